@@ -1,0 +1,708 @@
+"""The embodied world: robots, pucks, sensors and controller as Taichi fields and kernels.
+
+Layout (struct of arrays, leading environment axis, as in VMAS): robots ``(E, N)``, pucks
+``(E, P)``, histories ``(E, N, H)`` ring buffers with running per-type counts ``(E, N, K)``.
+One environment is one independent run; environments may differ in seed/run id and in history
+lengths (so one batch can hold a whole parameter study).
+
+A tick (``dt`` seconds) is synchronous: every robot senses the world as it was at the start of
+the tick, then all act. Phases of one tick in one environment:
+
+1. ``sense_act`` per robot: Observing (odometry since the last observation >= 2 m: record every
+   puck and beacon in the camera cone, apply the transition rule), then the motion behaviour by
+   the priority of paper Table I: Avoiding (sonar echo within range) > Grasping (break-beam on)
+   > Visual Servoing (desired-type puck in the cone) > Wandering. Writes a candidate pose.
+2. ``resolve`` per robot: a candidate move is accepted only if it keeps the body inside the wall
+   and clear of every other robot's old *and* candidate position (as Stage does, a blocked robot
+   stalls; rotation is always allowed). Any mix of accepted and rejected moves is then
+   overlap-free, and the rule does not depend on the order robots are visited.
+3. ``commit`` per robot: the new pose, task and odometry.
+4. pucks: a claimed puck (lowest robot index wins, via atomic min) is consumed and a puck of the
+   same type appears at a uniformly random free spot.
+5. metrics, at sample boundaries.
+
+Randomness comes from :mod:`lmms.kernels.rng` keyed by (seed, run, entity, tick, purpose), so a
+run is bit-identical for any thread count. Per-robot logic is written once as ``ti.func``
+methods; ``advance_env`` is the env-parallel driver (outer parallel loop over environments,
+each running many ticks serially within one launch).
+"""
+
+import math
+
+import numpy as np
+import taichi as ti
+
+from lmms.kernels import rng
+
+# Behaviour codes (what moved the robot in the last tick).
+WANDERING = 0
+AVOIDING = 1
+VISUAL_SERVOING = 2
+GRASPING = 3
+BEHAVIOURS = ("wandering", "avoiding", "visual_servoing", "grasping")
+
+AVOID_SIGN = 5  # rng purpose for breaking a head-on tie when starting to avoid
+
+_BIG = 1.0e9
+
+
+def _placement_rng(seed: int, run: int, what: int) -> np.random.Generator:
+    return np.random.default_rng([int(seed), int(run), 0x504C4143, what])
+
+
+@ti.data_oriented
+class World:
+    """E independent environments of one scenario, on the Taichi runtime already initialised.
+
+    ``run_ids`` (E,) label each environment's random streams (default 0..E-1);
+    ``puck_histories`` / ``robot_histories`` (E,) override the scenario's history lengths per
+    environment. Call :meth:`reset` before :meth:`advance`, and :meth:`close` when done (frees
+    the fields' SNode tree; a process has a limited number of them).
+    """
+
+    def __init__(self, sc, n_envs: int, *, seed: int | None = None, run_ids=None,
+                 puck_histories=None, robot_histories=None):
+        self.sc = sc
+        E = self.E = int(n_envs)
+        N = self.N = int(sc.robots.count)
+        P = self.P = int(sc.pucks.count)
+        K = self.K = int(len(sc.tasks.names))
+        self.seed = int(sc.run.seed if seed is None else seed) & 0xFFFFFFFF
+        self.run_ids = np.arange(E, dtype=np.int32) if run_ids is None else np.asarray(
+            run_ids, dtype=np.int32)
+        hp = np.full(E, sc.controller.puck_history) if puck_histories is None else np.asarray(
+            puck_histories)
+        hr = np.full(E, sc.controller.robot_history) if robot_histories is None else np.asarray(
+            robot_histories)
+        self.hp_np = hp.astype(np.int32)
+        self.hr_np = hr.astype(np.int32)
+        HP = self.HPmax = int(self.hp_np.max())
+        HR = self.HRmax = int(self.hr_np.max())
+
+        # ---- compile-time constants (SI units, radians) ----
+        run = sc.run
+        self.dt = float(run.dt)
+        self.tps = int(round(run.sample_interval / run.dt))  # ticks per sample
+        self.tpw = int(round(run.switch_window / run.dt))  # ticks per switch window
+        self.n_ticks_total = int(round(run.duration / run.dt))
+        self.S = self.n_ticks_total // self.tps + 1
+        self.W = max(1, self.n_ticks_total // self.tpw)
+        self.R = float(sc.arena.radius)
+        self.RR = 0.5 * float(sc.robots.diameter)
+        self.PR = 0.5 * float(sc.pucks.diameter)
+        self.cruise = float(sc.robots.cruise_speed)
+        self.vmax = float(sc.robots.max_speed)
+        self.wmax = math.radians(sc.robots.max_turn_rate_deg)
+        sen = sc.sensors
+        self.sonar_range = float(sen.sonar_range)
+        n_son = int(sen.sonar_count)
+        fov = math.radians(sen.sonar_fov_deg)
+        bw = fov / n_son  # each transducer covers its share of the ring: full coverage
+        self.sonar_lo = [-0.5 * fov + k * bw for k in range(n_son)]
+        self.sonar_hi = [-0.5 * fov + (k + 1) * bw for k in range(n_son)]
+        self.cam_r2 = float(sen.camera_range) ** 2
+        self.cam_half = 0.5 * math.radians(sen.camera_fov_deg)
+        self.cam_cos = math.cos(self.cam_half)
+        self.cam_cos2 = self.cam_cos ** 2
+        self.grip_near = self.RR
+        self.grip_far = self.RR + float(sen.gripper_depth)
+        self.grip_half = 0.5 * float(sen.gripper_width)
+        ctl = sc.controller
+        self.obs_dist = float(ctl.observation_distance)
+        self.ws_min, self.ws_max = float(ctl.wander_straight_min), float(ctl.wander_straight_max)
+        self.wt_min, self.wt_max = float(ctl.wander_turn_min), float(ctl.wander_turn_max)
+        self.wr_min = math.radians(ctl.wander_turn_rate_min_deg)
+        self.wr_max = math.radians(ctl.wander_turn_rate_max_deg)
+        self.servo_gain = float(ctl.servo_gain)
+        self.avoid_rate = math.radians(ctl.avoid_turn_rate_deg)
+        self.grasp_any = bool(ctl.grasp_any_type)
+        self.respawn_attempts = 64
+
+        # ---- fields ----
+        fb = ti.FieldsBuilder()
+
+        def f(dtype, shape):
+            x = ti.field(dtype)
+            fb.dense(ti.ij if len(shape) == 2 else (ti.i if len(shape) == 1 else ti.ijk),
+                     shape).place(x)
+            return x
+
+        # per environment
+        self.run_id = f(ti.i32, (E,))
+        self.hp = f(ti.i32, (E,))
+        self.hr = f(ti.i32, (E,))
+        self.tick = f(ti.i32, (E,))
+        # robots
+        self.rx, self.ry, self.rth = f(ti.f32, (E, N)), f(ti.f32, (E, N)), f(ti.f32, (E, N))
+        self.cx, self.cy, self.cth = f(ti.f32, (E, N)), f(ti.f32, (E, N)), f(ti.f32, (E, N))
+        self.task, self.tnext = f(ti.i32, (E, N)), f(ti.i32, (E, N))
+        self.alive = f(ti.i32, (E, N))
+        self.odo = f(ti.f32, (E, N))
+        self.accept = f(ti.i32, (E, N))
+        self.beh = f(ti.i32, (E, N))
+        self.avoid_dir = f(ti.i32, (E, N))
+        self.wphase = f(ti.i32, (E, N))
+        self.wtimer = f(ti.f32, (E, N))
+        self.wrate = f(ti.f32, (E, N))
+        self.last_obs = f(ti.i32, (E, N))
+        # histories: ring buffers + running counts
+        self.ph_buf = f(ti.i8, (E, N, HP))
+        self.ph_head, self.ph_len = f(ti.i32, (E, N)), f(ti.i32, (E, N))
+        self.ph_cnt = f(ti.i32, (E, N, K))
+        self.rh_buf = f(ti.i8, (E, N, HR))
+        self.rh_head, self.rh_len = f(ti.i32, (E, N)), f(ti.i32, (E, N))
+        self.rh_cnt = f(ti.i32, (E, N, K))
+        # pucks
+        self.px, self.py = f(ti.f32, (E, P)), f(ti.f32, (E, P))
+        self.ptype = f(ti.i32, (E, P))  # -1: no puck in this slot
+        self.pclaim = f(ti.i32, (E, P))  # N: unclaimed
+        # metrics
+        self.m_robots = f(ti.i32, (E, self.S, K))
+        self.m_pucks = f(ti.i32, (E, self.S, K))
+        self.m_alive = f(ti.i32, (E, self.S))
+        self.m_collected = f(ti.i32, (E, self.S, K))
+        self.acc_collected = f(ti.i32, (E, K))
+        self.m_switches = f(ti.i32, (E, self.W))
+        self.m_obs = f(ti.i32, (E,))
+        self.m_pseen = f(ti.i32, (E,))
+        self.m_rseen = f(ti.i32, (E,))
+        self.m_respawn_fail = f(ti.i32, (E,))
+        self._tree = fb.finalize()
+        self._closed = False
+
+    # ------------------------------------------------------------------ life cycle
+
+    def close(self) -> None:
+        """Free the Taichi fields of this world."""
+        if not self._closed:
+            self._tree.destroy()
+            self._closed = True
+
+    def reset(self, env_index=None) -> None:
+        """Random initial layout for environments ``env_index`` (None: all).
+
+        Robots: uniform, non-overlapping, inside the wall, uniform heading; the first
+        round(f_k * N) robots (by index) forage task k. Pucks: uniform on free floor, the first
+        round(f_k * P) of type k. Histories empty, odometry 0, metrics cleared. Drawn with NumPy
+        generators keyed by (seed, run id), so a reset is reproducible.
+        """
+        envs = range(self.E) if env_index is None else np.atleast_1d(env_index)
+        st = self.state()
+        for e in envs:
+            run = int(self.run_ids[e])
+            g = _placement_rng(self.seed, run, 1)
+            x, y = _place_discs(g, self.N, self.R - self.RR, self.RR)
+            st["rx"][e], st["ry"][e] = x, y
+            st["rth"][e] = g.uniform(-math.pi, math.pi, self.N)
+            st["task"][e] = _split(self.N, self.sc.robots.initial_fractions)
+            st["alive"][e] = 1
+            st["wtimer"][e] = g.uniform(self.ws_min, self.ws_max, self.N)
+            gp = _placement_rng(self.seed, run, 2)
+            qx, qy = _place_free(gp, self.P, self.R - self.PR, x, y, self.RR + self.PR)
+            st["px"][e], st["py"][e] = qx, qy
+            st["ptype"][e] = _split(self.P, self.sc.tasks.initial_puck_fractions)
+            for k in ("odo", "wphase", "wrate", "avoid_dir", "beh", "accept"):
+                st[k][e] = 0
+            st["last_obs"][e] = -1
+            st["tick"][e] = 0
+        self.load_state(st)
+        self._clear(envs)
+
+    def _clear(self, envs) -> None:
+        """Empty histories and metrics of ``envs``; record sample 0."""
+        for name in ("ph_buf", "ph_head", "ph_len", "ph_cnt", "rh_buf", "rh_head", "rh_len",
+                     "rh_cnt", "m_robots", "m_pucks", "m_alive", "m_collected", "acc_collected",
+                     "m_switches", "m_obs", "m_pseen", "m_rseen", "m_respawn_fail"):
+            fld = getattr(self, name)
+            a = fld.to_numpy()
+            a[list(envs)] = 0
+            fld.from_numpy(a)
+        self.pclaim.fill(self.N)
+        self.run_id.from_numpy(self.run_ids)
+        self.hp.from_numpy(self.hp_np)
+        self.hr.from_numpy(self.hr_np)
+        self._sample_all(0)
+
+    _STATE = ("rx", "ry", "rth", "task", "alive", "odo", "wphase", "wtimer", "wrate",
+              "avoid_dir", "beh", "accept", "last_obs", "px", "py", "ptype", "tick")
+
+    def state(self) -> dict:
+        """Copy of the world's state as NumPy arrays (robots (E,N), pucks (E,P), tick (E,))."""
+        return {k: getattr(self, k).to_numpy() for k in self._STATE}
+
+    def load_state(self, st: dict) -> None:
+        """Write back (part of) a state dict from :meth:`state`. Positions in metres, headings
+        in radians. Does not touch histories or metrics."""
+        for k, v in st.items():
+            fld = getattr(self, k)
+            fld.from_numpy(np.ascontiguousarray(v, dtype=fld.to_numpy().dtype))
+
+    def histories(self) -> dict:
+        """Ring buffers, heads, lengths and running counts of both histories (NumPy)."""
+        names = ("ph_buf", "ph_head", "ph_len", "ph_cnt", "rh_buf", "rh_head", "rh_len",
+                 "rh_cnt")
+        return {k: getattr(self, k).to_numpy() for k in names}
+
+    def metrics(self) -> dict:
+        """In-kernel metrics as NumPy arrays (see :mod:`lmms.result` for their meaning)."""
+        names = ("m_robots", "m_pucks", "m_alive", "m_collected", "m_switches", "m_obs",
+                 "m_pseen", "m_rseen", "m_respawn_fail")
+        return {k[2:]: getattr(self, k).to_numpy() for k in names}
+
+    def advance(self, n_ticks: int) -> None:
+        """Advance every environment by ``n_ticks`` ticks (env-parallel driver)."""
+        if n_ticks > 0:
+            self.advance_env(int(n_ticks))
+
+    # ------------------------------------------------------------------ kernels
+
+    @ti.kernel
+    def advance_env(self, n: ti.i32):
+        """Env-parallel driver: environments in parallel, ``n`` ticks serially in each."""
+        for e in range(self.E):
+            for _ in range(n):
+                self.tick_env(e)
+
+    @ti.kernel
+    def _sample_all(self, s: ti.i32):
+        for e in range(self.E):
+            self.sample(e, s)
+
+    @ti.func
+    def tick_env(self, e):
+        t = self.tick[e]
+        for i in range(self.N):
+            self.sense_act(e, i, t)
+        for i in range(self.N):
+            self.resolve(e, i)
+        for i in range(self.N):
+            self.commit(e, i)
+        self.pucks_step(e, t)
+        t1 = t + 1
+        self.tick[e] = t1
+        if t1 % self.tps == 0:
+            s = t1 // self.tps
+            if s < self.S:
+                self.sample(e, s)
+
+    # ---- per-robot logic (shared by every driver) ----
+
+    @ti.func
+    def sense_act(self, e, i, t):
+        """Phase 1 for robot i: observe, choose a behaviour, write the candidate pose."""
+        x = self.rx[e, i]
+        y = self.ry[e, i]
+        th = self.rth[e, i]
+        task = self.task[e, i]
+        v = 0.0
+        w = 0.0
+        if self.alive[e, i] != 0:
+            c = ti.cos(th)
+            s = ti.sin(th)
+            if self.odo[e, i] >= self.obs_dist:
+                task = self.observe(e, i, t, x, y, c, s, task)
+                self.odo[e, i] = 0.0
+                self.last_obs[e, i] = t
+            near, bearing = self.sonar(e, i, x, y, c, s)
+            beam_p, found, sf, sl = self.puck_scan(e, i, x, y, c, s, task)
+            beh = WANDERING
+            if near < self.sonar_range:
+                beh = AVOIDING
+                if self.avoid_dir[e, i] == 0:
+                    d = 1
+                    if bearing > 0.0:
+                        d = -1
+                    elif bearing == 0.0:
+                        if rng.uniform(self.seed, self.run_id[e], i, t, AVOID_SIGN) < 0.5:
+                            d = -1
+                    self.avoid_dir[e, i] = d
+                w = self.avoid_dir[e, i] * self.avoid_rate
+            else:
+                self.avoid_dir[e, i] = 0
+                if beam_p >= 0:
+                    beh = GRASPING
+                    ti.atomic_min(self.pclaim[e, beam_p], i)
+                elif found != 0:
+                    beh = VISUAL_SERVOING
+                    v = self.cruise
+                    w = self.servo_gain * ti.atan2(sl, sf)
+                else:
+                    v, w = self.wander(e, i, t)
+            self.beh[e, i] = beh
+        v = ti.min(v, self.vmax)
+        w = ti.max(-self.wmax, ti.min(self.wmax, w))
+        thm = th + 0.5 * w * self.dt
+        self.cx[e, i] = x + v * self.dt * ti.cos(thm)
+        self.cy[e, i] = y + v * self.dt * ti.sin(thm)
+        th2 = th + w * self.dt
+        if th2 > math.pi:
+            th2 -= 2.0 * math.pi
+        elif th2 < -math.pi:
+            th2 += 2.0 * math.pi
+        self.cth[e, i] = th2
+        self.tnext[e, i] = task
+
+    @ti.func
+    def observe(self, e, i, t, x, y, c, s, task):
+        """Observing: push every puck and beacon in the camera cone into the histories, then
+        apply the transition rule (paper Eq. 1-2). Returns the (possibly new) task."""
+        npk = 0
+        for p in range(self.P):
+            tp = self.ptype[e, p]
+            if tp >= 0:
+                if self.in_cone(self.px[e, p] - x, self.py[e, p] - y, c, s):
+                    self.push_puck(e, i, tp)
+                    npk += 1
+        nrb = 0
+        for j in range(self.N):
+            if j != i and self.alive[e, j] != 0:
+                if self.in_cone(self.rx[e, j] - x, self.ry[e, j] - y, c, s):
+                    self.push_robot(e, i, self.task[e, j])
+                    nrb += 1
+        self.m_obs[e] += 1
+        self.m_pseen[e] += npk
+        self.m_rseen[e] += nrb
+        new_task = task
+        lp = self.ph_len[e, i]
+        lr = self.rh_len[e, i]
+        if lp > 0 and lr > 0:
+            r_own = ti.cast(self.rh_cnt[e, i, task], ti.f32) / ti.cast(lr, ti.f32)
+            p_own = ti.cast(self.ph_cnt[e, i, task], ti.f32) / ti.cast(lp, ti.f32)
+            prob = switch_probability(r_own, p_own)
+            if rng.uniform(self.seed, self.run_id[e], i, t, rng.OBSERVE_SWITCH) < prob:
+                new_task = (task + 1) % self.K
+                wi = t // self.tpw
+                if wi < self.W:
+                    self.m_switches[e, wi] += 1
+        return new_task
+
+    @ti.func
+    def in_cone(self, dx, dy, c, s):
+        """Is the point (dx, dy) relative to the robot inside the camera cone?"""
+        d2 = dx * dx + dy * dy
+        res = False
+        if d2 <= self.cam_r2:
+            f = dx * c + dy * s
+            if ti.static(self.cam_half < 0.5 * math.pi):
+                res = f > 0.0 and f * f >= self.cam_cos2 * d2
+            else:
+                res = f >= self.cam_cos * ti.sqrt(d2)
+        return res
+
+    @ti.func
+    def push_puck(self, e, i, v):
+        H = self.hp[e]
+        head = self.ph_head[e, i]
+        if self.ph_len[e, i] == H:
+            self.ph_cnt[e, i, ti.cast(self.ph_buf[e, i, head], ti.i32)] -= 1
+        else:
+            self.ph_len[e, i] += 1
+        self.ph_buf[e, i, head] = ti.cast(v, ti.i8)
+        self.ph_cnt[e, i, v] += 1
+        head += 1
+        if head == H:
+            head = 0
+        self.ph_head[e, i] = head
+
+    @ti.func
+    def push_robot(self, e, i, v):
+        H = self.hr[e]
+        head = self.rh_head[e, i]
+        if self.rh_len[e, i] == H:
+            self.rh_cnt[e, i, ti.cast(self.rh_buf[e, i, head], ti.i32)] -= 1
+        else:
+            self.rh_len[e, i] += 1
+        self.rh_buf[e, i, head] = ti.cast(v, ti.i8)
+        self.rh_cnt[e, i, v] += 1
+        head += 1
+        if head == H:
+            head = 0
+        self.rh_head[e, i] = head
+
+    @ti.func
+    def sonar(self, e, i, x, y, c, s):
+        """Nearest echo over the sonar ring: (distance from the body surface in m, bearing in
+        rad, positive to the left). Each transducer covers an equal share of the ring's span;
+        walls and robots echo, pucks do not. Returns (1e9, 0) when nothing is in range."""
+        best = _BIG
+        bear = 0.0
+        rho2 = x * x + y * y
+        rho = ti.sqrt(rho2)
+        if self.R - rho - self.RR < self.sonar_range:
+            # The wall is nearest along the outward direction; along other directions the
+            # distance grows with the angle away from it, so the nearest wall point a
+            # transducer sees is at the direction of its sector closest to the outward one.
+            beta = ti.atan2(c * y - s * x, c * x + s * y)
+            gap = _BIG
+            ang = 0.0
+            for k in ti.static(range(len(self.sonar_lo))):
+                a = ti.max(self.sonar_lo[k], ti.min(self.sonar_hi[k], beta))
+                g = ti.abs(a - beta)
+                if g < gap:
+                    gap = g
+                    ang = a
+            ca = ti.cos(ang)
+            sa = ti.sin(ang)
+            ux = c * ca - s * sa
+            uy = s * ca + c * sa
+            pu = x * ux + y * uy
+            dist = -pu + ti.sqrt(ti.max(0.0, pu * pu + self.R * self.R - rho2)) - self.RR
+            best = dist
+            bear = ang
+        reach2 = (self.sonar_range + 2.0 * self.RR) ** 2
+        for j in range(self.N):
+            if j != i and self.alive[e, j] != 0:
+                dx = self.rx[e, j] - x
+                dy = self.ry[e, j] - y
+                d2 = dx * dx + dy * dy
+                if d2 < reach2:
+                    d = ti.sqrt(d2)
+                    bj = ti.atan2(c * dy - s * dx, dx * c + dy * s)
+                    half = ti.asin(ti.min(1.0, self.RR / ti.max(d, 1e-6)))
+                    seen = False
+                    for k in ti.static(range(len(self.sonar_lo))):
+                        if bj + half >= self.sonar_lo[k] and bj - half <= self.sonar_hi[k]:
+                            seen = True
+                    dist = d - 2.0 * self.RR
+                    if seen and dist < best:
+                        best = dist
+                        bear = bj
+        return best, bear
+
+    @ti.func
+    def puck_scan(self, e, i, x, y, c, s, task):
+        """One pass over the pucks: the break-beam (lowest-index puck between the jaws) and the
+        nearest puck of the desired type in the camera cone. Returns (beam puck or -1,
+        found flag, forward and left offsets of the servo target in m)."""
+        beam_p = -1
+        best = _BIG
+        bf = 0.0
+        bl = 0.0
+        found = 0
+        for p in range(self.P):
+            tp = self.ptype[e, p]
+            if tp >= 0:
+                dx = self.px[e, p] - x
+                dy = self.py[e, p] - y
+                d2 = dx * dx + dy * dy
+                if d2 <= self.cam_r2:
+                    f = dx * c + dy * s
+                    l = c * dy - s * dx
+                    if beam_p < 0 and f >= self.grip_near and f <= self.grip_far and \
+                            ti.abs(l) <= self.grip_half:
+                        if ti.static(self.grasp_any):
+                            beam_p = p
+                        elif tp == task:
+                            beam_p = p
+                    if tp == task and d2 < best:
+                        if self.in_cone(dx, dy, c, s):
+                            best = d2
+                            bf = f
+                            bl = l
+                            found = 1
+        return beam_p, found, bf, bl
+
+    @ti.func
+    def wander(self, e, i, t):
+        """Wandering: straight for U(ws_min, ws_max) s, then an arc at +-U(wr_min, wr_max)
+        rad/s for U(wt_min, wt_max) s, and so on. The timer runs only while wandering."""
+        timer = self.wtimer[e, i] - self.dt
+        rate = self.wrate[e, i]
+        run = self.run_id[e]
+        if timer <= 0.0:
+            if self.wphase[e, i] == 0:
+                self.wphase[e, i] = 1
+                u = rng.uniform(self.seed, run, i, t, rng.WANDER_DURATION)
+                timer += self.wt_min + (self.wt_max - self.wt_min) * u
+                mag = self.wr_min + (self.wr_max - self.wr_min) * rng.uniform(
+                    self.seed, run, i, t, rng.WANDER_RATE)
+                rate = mag
+                if rng.uniform(self.seed, run, i, t, rng.WANDER_SIGN) < 0.5:
+                    rate = -mag
+            else:
+                self.wphase[e, i] = 0
+                u = rng.uniform(self.seed, run, i, t, rng.WANDER_DURATION)
+                timer += self.ws_min + (self.ws_max - self.ws_min) * u
+                rate = 0.0
+        self.wtimer[e, i] = timer
+        self.wrate[e, i] = rate
+        return self.cruise, rate
+
+    @ti.func
+    def resolve(self, e, i):
+        """Phase 2: accept robot i's candidate move unless it would leave the arena or overlap
+        another robot's old or candidate position."""
+        x = self.cx[e, i]
+        y = self.cy[e, i]
+        ok = 1
+        if x != self.rx[e, i] or y != self.ry[e, i]:
+            lim = self.R - self.RR
+            if x * x + y * y > lim * lim:
+                ok = 0
+            else:
+                d2min = (2.0 * self.RR) ** 2
+                for j in range(self.N):
+                    if j != i and self.alive[e, j] != 0:
+                        ax = self.rx[e, j] - x
+                        ay = self.ry[e, j] - y
+                        bx = self.cx[e, j] - x
+                        by = self.cy[e, j] - y
+                        if ax * ax + ay * ay < d2min or bx * bx + by * by < d2min:
+                            ok = 0
+        self.accept[e, i] = ok
+
+    @ti.func
+    def commit(self, e, i):
+        """Phase 3: the new pose (position only if accepted), task and odometry."""
+        if self.accept[e, i] != 0:
+            dx = self.cx[e, i] - self.rx[e, i]
+            dy = self.cy[e, i] - self.ry[e, i]
+            self.odo[e, i] += ti.sqrt(dx * dx + dy * dy)
+            self.rx[e, i] = self.cx[e, i]
+            self.ry[e, i] = self.cy[e, i]
+        self.rth[e, i] = self.cth[e, i]
+        self.task[e, i] = self.tnext[e, i]
+
+    # ---- pucks ----
+
+    @ti.func
+    def pucks_step(self, e, t):
+        """Consume claimed pucks and respawn each, same type, at a random free spot."""
+        for p in range(self.P):
+            if self.pclaim[e, p] < self.N:
+                self.acc_collected[e, self.ptype[e, p]] += 1
+                self.respawn(e, p, t)
+        for p in range(self.P):
+            self.pclaim[e, p] = self.N
+
+    @ti.func
+    def respawn(self, e, p, t):
+        """Uniform point on the floor, clear of every robot body and of the pucks not being
+        respawned this tick; up to ``respawn_attempts`` tries (counted if all fail)."""
+        run = self.run_id[e]
+        lim = self.R - self.PR
+        nx = 0.0
+        ny = 0.0
+        done = False
+        for a in range(self.respawn_attempts):
+            if not done:
+                u1 = rng.uniform(self.seed, run, p, t, rng.RESPAWN_BASE + 2 * a)
+                u2 = rng.uniform(self.seed, run, p, t, rng.RESPAWN_BASE + 2 * a + 1)
+                r = lim * ti.sqrt(u1)
+                ang = 2.0 * math.pi * u2
+                nx = r * ti.cos(ang)
+                ny = r * ti.sin(ang)
+                free = True
+                rr2 = (self.RR + self.PR) ** 2
+                for j in range(self.N):
+                    if self.alive[e, j] != 0:
+                        dx = self.rx[e, j] - nx
+                        dy = self.ry[e, j] - ny
+                        if dx * dx + dy * dy < rr2:
+                            free = False
+                pp2 = (2.0 * self.PR) ** 2
+                for q in range(self.P):
+                    if q != p and self.ptype[e, q] >= 0 and self.pclaim[e, q] == self.N:
+                        dx = self.px[e, q] - nx
+                        dy = self.py[e, q] - ny
+                        if dx * dx + dy * dy < pp2:
+                            free = False
+                done = free
+        if not done:
+            self.m_respawn_fail[e] += 1
+        self.px[e, p] = nx
+        self.py[e, p] = ny
+
+    @ti.func
+    def sample(self, e, s):
+        """Record robots per task (alive only), pucks per type, alive robots and the pucks
+        collected since the previous sample."""
+        for k in range(self.K):
+            self.m_robots[e, s, k] = 0
+            self.m_pucks[e, s, k] = 0
+        n_alive = 0
+        for i in range(self.N):
+            if self.alive[e, i] != 0:
+                n_alive += 1
+                self.m_robots[e, s, self.task[e, i]] += 1
+        for p in range(self.P):
+            tp = self.ptype[e, p]
+            if tp >= 0:
+                self.m_pucks[e, s, tp] += 1
+        self.m_alive[e, s] = n_alive
+        for k in range(self.K):
+            self.m_collected[e, s, k] = self.acc_collected[e, k]
+            self.acc_collected[e, k] = 0
+
+
+@ti.func
+def switch_probability(r_own, p_own):
+    """Kernel copy of :func:`lmms.rule.switch_probability` (paper Eq. 1-2): leave the task with
+    probability (R - P)(1 - P) when the robot history's own-colour share R exceeds the puck
+    history's own-colour share P."""
+    prob = 0.0
+    if r_own > p_own:
+        prob = (r_own - p_own) * (1.0 - p_own)
+    return prob
+
+
+# ---------------------------------------------------------------------- placement (NumPy)
+
+def _split(n: int, fractions) -> np.ndarray:
+    """Types for n entities: the first round(f_0 n) get type 0, and so on (largest remainder
+    rounding so the counts add up to n)."""
+    f = np.asarray(fractions, dtype=np.float64)
+    counts = _round_counts(n, f)
+    return np.repeat(np.arange(len(f), dtype=np.int32), counts)
+
+
+def _round_counts(n: int, f: np.ndarray) -> np.ndarray:
+    """Integer counts summing to n, nearest to n*f (largest remainder)."""
+    raw = n * np.asarray(f, dtype=np.float64)
+    counts = np.floor(raw + 1e-9).astype(np.int64)
+    rem = n - counts.sum()
+    if rem > 0:
+        order = np.argsort(-(raw - counts), kind="stable")
+        counts[order[:rem]] += 1
+    return counts
+
+
+def _uniform_disc(g: np.random.Generator, n: int, radius: float):
+    r = radius * np.sqrt(g.random(n))
+    a = g.uniform(0.0, 2.0 * math.pi, n)
+    return r * np.cos(a), r * np.sin(a)
+
+
+def _place_discs(g: np.random.Generator, n: int, radius: float, body_r: float):
+    """n non-overlapping discs of radius body_r, uniformly inside a disc of ``radius``
+    (random sequential adsorption)."""
+    xs = np.empty(n)
+    ys = np.empty(n)
+    k = 0
+    tries = 0
+    min2 = (2.0 * body_r) ** 2
+    while k < n:
+        tries += 1
+        if tries > 1000 * n + 1000:
+            raise RuntimeError(f"could not place {n} robots without overlap")
+        x, y = _uniform_disc(g, 1, radius)
+        if k and np.min((xs[:k] - x) ** 2 + (ys[:k] - y) ** 2) < min2:
+            continue
+        xs[k], ys[k] = x[0], y[0]
+        k += 1
+    return xs, ys
+
+
+def _place_free(g: np.random.Generator, n: int, radius: float, ox, oy, clear: float):
+    """n uniform points in a disc, each at least ``clear`` from every (ox, oy)."""
+    xs = np.empty(n)
+    ys = np.empty(n)
+    k = 0
+    c2 = clear * clear
+    while k < n:
+        x, y = _uniform_disc(g, 1, radius)
+        if len(ox) and np.min((ox - x) ** 2 + (oy - y) ** 2) < c2:
+            continue
+        xs[k], ys[k] = x[0], y[0]
+        k += 1
+    return xs, ys

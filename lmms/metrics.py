@@ -1,0 +1,289 @@
+"""Metrics of a :class:`~lmms.result.Result`: how well and how fast the swarm divides its labour.
+
+Everything here is plain numpy on the arrays of a ``Result`` (axes: run R, sample S, task K);
+no plotting, no simulation. Times are in seconds.
+
+Phases
+    A scenario's run is cut into phases at every puck-proportion change: the boundaries are 0,
+    each ``sc.schedule.events[i].time`` and ``sc.run.duration``. Phase 0's target shares are
+    ``sc.tasks.initial_puck_fractions``; phase i >= 1 has ``events[i-1].puck_fractions``.
+
+Steady state
+    The division of labour a phase settles to is measured over the phase's *last quarter*
+    (samples with ``end - (end - start) / 4 <= t <= end``): long enough after the change for the
+    transient to be gone in the paper's 10 000-s phases, and long enough to average the noise.
+
+Convergence (the definition used throughout the project)
+    For a phase that starts at a change (phase index >= 1; phase 0 is reported too, for
+    completeness), ``steady`` is the across-run mean of the red (task 0) robot fraction over the
+    last quarter of the phase. ``convergence_time(times, series, start, end, steady, window, tol)``
+    is the time from ``start`` until the trailing moving average of ``series`` enters
+    ``steady +- tol`` and stays there until the end of the phase; ``None`` if never. The trailing
+    moving average at sample time t is the mean of the samples with times in
+    ``(t - window, t]`` intersected with ``[start, end]`` (only samples within the phase).
+
+    - Mean-series version: ``series`` is the across-run mean of the red robot fraction,
+      ``window`` = 200 s, ``tol`` = 0.05.
+    - Per-run version: each run's own red robot fraction, ``window`` = 500 s, ``tol`` = 0.1,
+      with the same across-run ``steady``; the mean and std of the convergence time are taken
+      over the runs that converged, and their count is reported.
+
+Standard deviations across runs use ddof = 1 when there are at least two values, else 0.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from lmms.result import Result
+    from lmms.scenario import Scenario
+
+#: Mean-series convergence: moving-average window (s) and band half-width (fraction).
+MEAN_WINDOW_S = 200.0
+MEAN_TOL = 0.05
+#: Per-run convergence: moving-average window (s) and band half-width (fraction).
+RUN_WINDOW_S = 500.0
+RUN_TOL = 0.1
+
+#: Slack added to band comparisons so that a value exactly on the band edge counts as inside
+#: despite floating-point rounding in the moving average.
+_EPS = 1e-12
+
+
+def phases(sc: Scenario) -> list[tuple[float, float, list[float]]]:
+    """Cut a scenario's run into phases at its puck-proportion changes.
+
+    Returns ``(start_s, end_s, target_shares)`` per phase, in time order. Boundaries are 0,
+    each event time and ``sc.run.duration``; phase 0's target is the initial puck fractions and
+    phase i's is ``events[i-1].puck_fractions``. Phases of zero (or negative) length, from an
+    event at t = 0 or at/after the end of the run, are dropped: they hold no samples to measure.
+    """
+    duration = float(sc.run.duration)
+    events = sorted(sc.schedule.events, key=lambda e: float(e.time))
+    bounds = [0.0] + [float(e.time) for e in events] + [duration]
+    targets = [list(map(float, sc.tasks.initial_puck_fractions))] + [
+        list(map(float, e.puck_fractions)) for e in events
+    ]
+    out: list[tuple[float, float, list[float]]] = []
+    for i, target in enumerate(targets):
+        start, end = bounds[i], min(bounds[i + 1], duration)
+        if end > start:
+            out.append((start, end, target))
+    return out
+
+
+def last_quarter_mask(times: np.ndarray, start: float, end: float) -> np.ndarray:
+    """Boolean mask of the samples in the last quarter of ``[start, end]`` (seconds).
+
+    Selects ``end - (end - start) / 4 <= t <= end``: where a phase's steady state is measured.
+    """
+    t = np.asarray(times, dtype=np.float64)
+    return (t >= end - (end - start) / 4.0) & (t <= end)
+
+
+def mean_std(values: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and across-run standard deviation along ``axis``.
+
+    The std uses ddof = 1 when there are at least two values along ``axis`` (an unbiased
+    estimate of the spread between runs), else 0 (a single run has no spread).
+    """
+    a = np.asarray(values, dtype=np.float64)
+    n = a.shape[axis]
+    if n == 0:
+        shape = a.shape[:axis] + a.shape[axis + 1 :]
+        return np.full(shape, np.nan), np.full(shape, np.nan)
+    return a.mean(axis=axis), a.std(axis=axis, ddof=1 if n > 1 else 0)
+
+
+def _run_phase_means(result: Result, start: float, end: float) -> np.ndarray:
+    """Per-run robot fraction averaged over the phase's last quarter, shape (R, K)."""
+    mask = last_quarter_mask(result.times, start, end)
+    rf = np.asarray(result.robot_fraction, dtype=np.float64)
+    if not mask.any():
+        return np.full((rf.shape[0], rf.shape[2]), np.nan)
+    return rf[:, mask, :].mean(axis=1)
+
+
+def phase_stats(result: Result) -> list[dict[str, Any]]:
+    """Steady-state division of labour per phase.
+
+    For each phase: ``{"start", "end", "target": {task: share}, "robot_fraction_mean":
+    {task: x}, "robot_fraction_std": {task: x}}``. Each run's robot fraction is averaged over
+    the phase's last quarter; the mean and std (ddof = 1 when R > 1, else 0) are across runs.
+    Fractions are shares of alive robots; times are seconds. Why: the paper judges the mechanism
+    by how close the settled robot shares come to the puck shares, and how much runs differ.
+    """
+    names = list(result.scenario.tasks.names)
+    out: list[dict[str, Any]] = []
+    for start, end, target in phases(result.scenario):
+        mean, std = mean_std(_run_phase_means(result, start, end), axis=0)
+        out.append(
+            {
+                "start": float(start),
+                "end": float(end),
+                "target": {n: float(x) for n, x in zip(names, target, strict=True)},
+                "robot_fraction_mean": {n: float(mean[k]) for k, n in enumerate(names)},
+                "robot_fraction_std": {n: float(std[k]) for k, n in enumerate(names)},
+            }
+        )
+    return out
+
+
+def switches_per_robot_hour(result: Result) -> float:
+    """Foraging-state changes per alive robot per hour of simulated time, averaged over runs.
+
+    Per run: total switches / (mean alive robots * duration / 3600). Why: it is the paper's
+    Fig. 2 cost of adaptation, normalised so that swarms of different sizes and runs of
+    different lengths compare. Runs with no alive robots are left out; NaN if none remain.
+    """
+    duration = float(result.scenario.run.duration)
+    switches = np.asarray(result.switches, dtype=np.float64)
+    alive = np.asarray(result.alive, dtype=np.float64)
+    rates = []
+    for r in range(switches.shape[0]):
+        robot_hours = (alive[r].mean() if alive[r].size else 0.0) * duration / 3600.0
+        if robot_hours > 0:
+            rates.append(switches[r].sum() / robot_hours)
+    return float(np.mean(rates)) if rates else float("nan")
+
+
+def objects_per_observation(result: Result) -> dict[str, float]:
+    """Mean number of pucks and of robots seen per observation, over all runs.
+
+    ``{"pucks": total pucks seen / total observations, "robots": ...}``; 0 for both when no
+    observation was made. Why: the paper reports about two objects seen per observation, a check
+    that the camera model gives the histories the information the paper's robots had.
+    """
+    obs = float(np.sum(result.observations))
+    if obs <= 0:
+        return {"pucks": 0.0, "robots": 0.0}
+    return {
+        "pucks": float(np.sum(result.pucks_seen)) / obs,
+        "robots": float(np.sum(result.robots_seen)) / obs,
+    }
+
+
+def trailing_moving_average(
+    times: np.ndarray, series: np.ndarray, start: float, end: float, window: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Trailing moving average of ``series`` within the phase ``[start, end]``.
+
+    Returns ``(t, ma)`` for the samples with ``start <= t <= end``; ``ma`` at t is the mean of
+    the samples with times in ``(t - window, t]`` and in ``[start, end]`` (seconds). Samples
+    before the phase are excluded so that the previous phase's level does not leak in.
+    """
+    t_all = np.asarray(times, dtype=np.float64)
+    x_all = np.asarray(series, dtype=np.float64)
+    inside = (t_all >= start) & (t_all <= end)
+    t = t_all[inside]
+    x = x_all[inside]
+    if t.size == 0:
+        return t, x
+    csum = np.concatenate([[0.0], np.cumsum(x)])
+    hi = np.arange(1, t.size + 1)
+    lo = np.searchsorted(t, t - window, side="right")
+    return t, (csum[hi] - csum[lo]) / (hi - lo)
+
+
+def convergence_time(
+    times: np.ndarray,
+    series: np.ndarray,
+    start: float,
+    end: float,
+    steady: float,
+    window: float,
+    tol: float,
+) -> float | None:
+    """Seconds from ``start`` until ``series`` settles at ``steady +- tol`` for good.
+
+    The trailing moving average (see :func:`trailing_moving_average`, ``window`` seconds) must
+    enter the band ``|ma - steady| <= tol`` and stay in it for every later sample up to ``end``;
+    the answer is the time of that last entry minus ``start``. ``None`` if the moving average is
+    outside the band at the end of the phase (never settles) or the phase has no samples.
+    Why: the paper's observation that longer histories converge more slowly after a change.
+    """
+    if steady is None or not math.isfinite(steady):
+        return None
+    t, ma = trailing_moving_average(times, series, start, end, window)
+    if t.size == 0:
+        return None
+    inside = np.abs(ma - steady) <= tol + _EPS
+    if not inside[-1]:
+        return None
+    outside = np.flatnonzero(~inside)
+    first = 0 if outside.size == 0 else int(outside[-1]) + 1
+    return float(t[first] - start)
+
+
+def phase_convergence(result: Result) -> list[dict[str, Any]]:
+    """Convergence of the red (task 0) robot fraction per phase (module docstring definition).
+
+    Per phase: ``convergence_time`` (mean-series version, seconds or None),
+    ``convergence_time_mean`` and ``convergence_time_std`` (per-run version, over the runs that
+    converged; None when none did; std ddof = 1 when two or more converged, else 0) and
+    ``converged_runs`` (their count). Also ``start`` and ``end`` of the phase, in seconds.
+    """
+    times = np.asarray(result.times, dtype=np.float64)
+    red = np.asarray(result.robot_fraction, dtype=np.float64)[:, :, 0]
+    mean_series = red.mean(axis=0) if red.shape[0] else np.full(times.shape, np.nan)
+    out: list[dict[str, Any]] = []
+    for start, end, _ in phases(result.scenario):
+        run_means = _run_phase_means(result, start, end)[:, 0]
+        steady = float(run_means.mean()) if run_means.size else float("nan")
+        t_mean = convergence_time(times, mean_series, start, end, steady, MEAN_WINDOW_S, MEAN_TOL)
+        per_run = [
+            convergence_time(times, red[r], start, end, steady, RUN_WINDOW_S, RUN_TOL)
+            for r in range(red.shape[0])
+        ]
+        done = np.array([x for x in per_run if x is not None], dtype=np.float64)
+        if done.size:
+            m, s = mean_std(done)
+            c_mean, c_std = float(m), float(s)
+        else:
+            c_mean = c_std = None
+        out.append(
+            {
+                "start": float(start),
+                "end": float(end),
+                "convergence_time": t_mean,
+                "convergence_time_mean": c_mean,
+                "convergence_time_std": c_std,
+                "converged_runs": int(done.size),
+            }
+        )
+    return out
+
+
+def _jsonable(x: Any) -> Any:
+    """Plain JSON values: numpy scalars to Python numbers, non-finite floats to None."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return [_jsonable(v) for v in x.tolist()]
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def summary(result: Result) -> dict[str, Any]:
+    """The headline numbers of a Result, as plain JSON-serialisable values.
+
+    ``{"phases": phase_stats(result), "switches_per_robot_hour": x,
+    "objects_per_observation": {"pucks": x, "robots": x}}``. Non-finite numbers (e.g. a phase
+    with no samples in its last quarter) become None so the output is strict JSON.
+    """
+    return _jsonable(
+        {
+            "phases": phase_stats(result),
+            "switches_per_robot_hour": switches_per_robot_hour(result),
+            "objects_per_observation": objects_per_observation(result),
+        }
+    )

@@ -1,0 +1,150 @@
+"""The paper's figures, redrawn from Results.
+
+- Fig. 1: fraction of red pucks and fraction of robots foraging red over time, one panel per
+  history length, robots as mean +- 1 std across runs.
+- Fig. 2: foraging-state changes summed over the previous ``switch_window`` (50 s) seconds,
+  mean +- 1 std across runs, one series per history length.
+
+Figures are built with :class:`matplotlib.figure.Figure` and a
+:class:`~matplotlib.backends.backend_agg.FigureCanvasAgg` directly, never through pyplot or
+``matplotlib.use``: no process-wide state is touched, so plotting is safe in a library, in
+threads and beside an interactive session. ``build_fig*`` return the Figure (for tests and
+notebooks); ``fig*`` also save it as PNG, atomically.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from lmms.metrics import mean_std
+from lmms.result import Result, atomic_write
+
+#: Error bars are drawn every this many seconds so that they stay readable (paper: sparse bars).
+ERRORBAR_EVERY_S = 500.0
+#: Resolution of saved figures, dots per inch.
+DPI = 120
+
+
+def _thin(times: np.ndarray, every: float, offset: float = 0.0) -> np.ndarray:
+    """Indices of the first sample at or after ``offset + j * every`` (seconds), j = 0, 1, ..."""
+    t = np.asarray(times, dtype=np.float64)
+    if t.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    if every <= 0:
+        return np.arange(t.size)
+    marks = np.arange(t[0] + offset, t[-1] + 1e-9, every)
+    idx = np.searchsorted(t, marks - 1e-9, side="left")
+    return np.unique(idx[idx < t.size])
+
+
+def _new_figure(width: float, height: float) -> Figure:
+    fig = Figure(figsize=(width, height), dpi=DPI)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save_png(fig: Figure, path: str | os.PathLike[str]) -> Path:
+    """Render ``fig`` to PNG in memory, then write it atomically to ``path``."""
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI)
+    return atomic_write(out, buf.getvalue())
+
+
+def build_fig1(results: Sequence[Result], errorbar_every: float = ERRORBAR_EVERY_S) -> Figure:
+    """Paper Fig. 1: red pucks and robots foraging red over time, one panel per Result.
+
+    Each panel is titled "Puck and Robot History Length = H" (H = the Result's
+    ``controller.puck_history``) and shows the across-run mean fraction of red (task 0) pucks as
+    a line and the fraction of alive robots foraging red as a mean line with +- 1 std error bars
+    (across runs) every ``errorbar_every`` seconds. Shared x axis in seconds; y in [0, 1].
+    """
+    if not results:
+        raise ValueError("build_fig1 needs at least one Result")
+    n = len(results)
+    fig = _new_figure(8.0, 1.0 + 2.3 * n)
+    axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
+    for ax, res in zip(axes, results, strict=True):
+        t = np.asarray(res.times, dtype=np.float64)
+        red = res.scenario.tasks.names[0]
+        pucks, _ = mean_std(np.asarray(res.puck_fraction)[:, :, 0])
+        robots, robots_std = mean_std(np.asarray(res.robot_fraction)[:, :, 0])
+        idx = _thin(t, errorbar_every)
+        runs = f"{res.runs} run" + ("" if res.runs == 1 else "s")
+        ax.plot(t, pucks, color="tab:red", linestyle="--", linewidth=1.5, label=f"{red} pucks")
+        ax.plot(t, robots, color="tab:blue", linewidth=0.8, alpha=0.7)
+        ax.errorbar(
+            t[idx],
+            robots[idx],
+            yerr=robots_std[idx],
+            fmt="o",
+            markersize=3,
+            capsize=3,
+            color="tab:blue",
+            label=f"robots foraging {red} (mean ± 1 std, {runs})",
+        )
+        ax.set_title(f"Puck and Robot History Length = {res.scenario.controller.puck_history}")
+        ax.set_ylim(0.0, 1.0)
+        ax.set_ylabel(f"Fraction {red}")
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper left", fontsize="small")
+    axes[-1].set_xlabel("Simulation Time (seconds)")
+    fig.tight_layout()
+    return fig
+
+
+def build_fig2(results: Sequence[Result], errorbar_every: float = ERRORBAR_EVERY_S) -> Figure:
+    """Paper Fig. 2: foraging-state changes over the previous switch window, per history length.
+
+    One series per Result, labelled "H = <puck_history>": the across-run mean of ``switches``
+    plotted at each window's end time (the count summed over the previous ``switch_window``
+    seconds, 50 s in the paper), with +- 1 std error bars every ``errorbar_every`` seconds,
+    staggered between series so that they do not hide each other.
+    """
+    if not results:
+        raise ValueError("build_fig2 needs at least one Result")
+    fig = _new_figure(8.0, 4.5)
+    ax = fig.add_subplot(1, 1, 1)
+    windows = {float(res.scenario.run.switch_window) for res in results}
+    for i, res in enumerate(results):
+        x = np.asarray(res.window_starts, dtype=np.float64) + float(res.scenario.run.switch_window)
+        mean, std = mean_std(np.asarray(res.switches))
+        line = ax.plot(x, mean, linewidth=0.8, label=f"H = {res.scenario.controller.puck_history}")
+        idx = _thin(x, errorbar_every, offset=errorbar_every * i / len(results))
+        ax.errorbar(
+            x[idx], mean[idx], yerr=std[idx], fmt="none", capsize=3, color=line[0].get_color()
+        )
+    window = f"{windows.pop():g} s" if len(windows) == 1 else "window"
+    ax.set_xlabel("Simulation Time (seconds)")
+    ax.set_ylabel(f"State changes per {window}")
+    ax.set_ylim(bottom=0.0)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right", fontsize="small")
+    fig.tight_layout()
+    return fig
+
+
+def fig1(
+    results: Sequence[Result],
+    path: str | os.PathLike[str],
+    errorbar_every: float = ERRORBAR_EVERY_S,
+) -> Path:
+    """Draw paper Fig. 1 (:func:`build_fig1`) and save it as PNG at ``path``; returns the path."""
+    return _save_png(build_fig1(results, errorbar_every), path)
+
+
+def fig2(
+    results: Sequence[Result],
+    path: str | os.PathLike[str],
+    errorbar_every: float = ERRORBAR_EVERY_S,
+) -> Path:
+    """Draw paper Fig. 2 (:func:`build_fig2`) and save it as PNG at ``path``; returns the path."""
+    return _save_png(build_fig2(results, errorbar_every), path)

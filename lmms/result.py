@@ -1,0 +1,398 @@
+"""`Result`: what every level of model returns, and its on-disk form.
+
+Arrays have a leading run axis (R), then time samples (S) and tasks (K):
+
+- ``times`` (S,): sample times in seconds, ``0, dt_s, 2 dt_s, ..., duration``.
+- ``robot_fraction`` (R, S, K): share of *alive* robots foraging each task at each sample.
+- ``puck_fraction`` (R, S, K): share of pucks of each type at each sample.
+- ``alive`` (R, S): number of alive robots.
+- ``collected`` (R, S, K): pucks of each type collected during the interval that ends at
+  the sample (0 at t = 0).
+- ``window_starts`` (W,) and ``switches`` (R, W): foraging-state changes summed over windows
+  ``[start, start + switch_window)`` (paper Fig. 2 uses 50 s).
+- ``observations``, ``pucks_seen``, ``robots_seen`` (R,): totals over the run, for the mean
+  number of objects seen per observation.
+
+On disk (:meth:`Result.save` / :meth:`Result.load`) a Result is a directory of
+``scenario.toml``, ``meta.json``, tidy ``timeseries.csv`` (run, time, task),
+``switches.csv``, ``observations.csv`` and ``summary.json``. Numbers are written exactly
+(floats as their shortest round-trip repr, integers as digits), so a load gives back equal
+arrays of the same kind (int or float); every file is replaced atomically; identical Results
+give byte-identical files.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import csv
+import io
+import json
+import os
+import secrets
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lmms.scenario import Scenario
+
+
+@dataclass
+class Result:
+    """Sampled time series of one batch of runs of one scenario (see module docstring)."""
+
+    scenario: Scenario
+    times: np.ndarray
+    robot_fraction: np.ndarray
+    puck_fraction: np.ndarray
+    alive: np.ndarray
+    collected: np.ndarray
+    window_starts: np.ndarray
+    switches: np.ndarray
+    observations: np.ndarray
+    pucks_seen: np.ndarray
+    robots_seen: np.ndarray
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def runs(self) -> int:
+        """Number of runs R."""
+        return int(self.robot_fraction.shape[0])
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write this Result to the directory ``path`` (created if missing) and return it.
+
+        Files: ``scenario.toml``, ``meta.json``, ``timeseries.csv`` (header
+        ``run,time,task,robot_fraction,puck_fraction,alive,collected``, one row per run x
+        sample x task, task by name), ``switches.csv`` (``run,window_start,switches``),
+        ``observations.csv`` (``run,observations,pucks_seen,robots_seen``) and ``summary.json``
+        (:func:`lmms.metrics.summary`). Floats are written as their shortest exact repr and
+        integers as integers, so :meth:`load` gives back equal arrays of the same kind. Each
+        file is written atomically (temp file in the same directory, then ``os.replace``), and
+        identical Results give byte-identical files.
+        """
+        from lmms import metrics
+        from lmms.scenario import dumps_toml
+
+        self._check_shapes()
+        out = Path(path)
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write(out / "scenario.toml", dumps_toml(self.scenario))
+        atomic_write(out / "meta.json", _json_text(self.meta))
+        atomic_write(out / "timeseries.csv", self._timeseries_csv())
+        atomic_write(out / "switches.csv", self._switches_csv())
+        atomic_write(out / "observations.csv", self._observations_csv())
+        atomic_write(out / "summary.json", _json_text(metrics.summary(self)))
+        return out
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> Result:
+        """Read a Result written by :meth:`save` from the directory ``path``.
+
+        Raises ``ValueError`` naming the file when a CSV's header or shape does not match what
+        :meth:`save` writes or the task names disagree with ``scenario.toml``.
+        """
+        from lmms.scenario import loads_toml
+
+        d = Path(path)
+        toml_path = d / "scenario.toml"
+        scenario = loads_toml(toml_path.read_text(encoding="utf-8"), str(toml_path))
+        meta = json.loads((d / "meta.json").read_text(encoding="utf-8"))
+        names = list(scenario.tasks.names)
+        k = len(names)
+
+        obs = _read_csv(d / "observations.csv", OBSERVATIONS_HEADER)
+        runs = len(obs[0])
+        _check_runs(d / "observations.csv", obs[0], runs, 1)
+
+        ts_path = d / "timeseries.csv"
+        ts = _read_csv(ts_path, TIMESERIES_HEADER)
+        n = len(ts[0])
+        if runs == 0 or n % (runs * k):
+            raise ValueError(f"{ts_path}: {n} rows is not runs ({runs}) x samples x tasks ({k})")
+        s = n // (runs * k)
+        _check_runs(ts_path, ts[0], runs, s * k)
+        task_col = np.array(ts[2], dtype=object).reshape(runs, s, k)
+        if not (task_col == np.array(names, dtype=object)).all():
+            raise ValueError(f"{ts_path}: task column does not repeat {names} (scenario.toml)")
+        time_col = _parse(ts[1]).reshape(runs, s, k)
+        times = time_col[0, :, 0].copy()
+        if not (time_col == times[None, :, None]).all():
+            raise ValueError(f"{ts_path}: sample times differ between rows of one sample")
+        alive_col = _parse(ts[5]).reshape(runs, s, k)
+        alive = alive_col[:, :, 0].copy()
+
+        sw_path = d / "switches.csv"
+        sw = _read_csv(sw_path, SWITCHES_HEADER)
+        if len(sw[0]) % runs:
+            raise ValueError(f"{sw_path}: {len(sw[0])} rows is not a multiple of {runs} runs")
+        w = len(sw[0]) // runs
+        _check_runs(sw_path, sw[0], runs, w)
+        ws = _parse(sw[1]).reshape(runs, w)
+        if not (ws == ws[:1]).all():
+            raise ValueError(f"{sw_path}: window_start differs between runs")
+
+        return cls(
+            scenario=scenario,
+            times=times,
+            robot_fraction=_parse(ts[3]).reshape(runs, s, k),
+            puck_fraction=_parse(ts[4]).reshape(runs, s, k),
+            alive=alive,
+            collected=_parse(ts[6]).reshape(runs, s, k),
+            window_starts=ws[0].copy(),
+            switches=_parse(sw[2]).reshape(runs, w),
+            observations=_parse(obs[1]),
+            pucks_seen=_parse(obs[2]),
+            robots_seen=_parse(obs[3]),
+            meta=meta,
+        )
+
+    def summary(self) -> dict[str, Any]:
+        """Headline metrics as plain JSON values (see :func:`lmms.metrics.summary`)."""
+        from lmms import metrics
+
+        return metrics.summary(self)
+
+    # -- internals -------------------------------------------------------------------------
+
+    def _check_shapes(self) -> None:
+        """Fail with a clear message if the arrays disagree with each other on R, S, K, W."""
+        r, s, k = np.shape(self.robot_fraction)
+        w = np.shape(self.window_starts)[0]
+        expected = {
+            "times": (s,),
+            "puck_fraction": (r, s, k),
+            "alive": (r, s),
+            "collected": (r, s, k),
+            "window_starts": (w,),
+            "switches": (r, w),
+            "observations": (r,),
+            "pucks_seen": (r,),
+            "robots_seen": (r,),
+        }
+        for name, shape in expected.items():
+            got = tuple(np.shape(getattr(self, name)))
+            if got != shape:
+                raise ValueError(f"Result.{name} has shape {got}, expected {shape}")
+        if k != self.scenario.n_tasks:
+            raise ValueError(
+                f"Result.robot_fraction has {k} tasks, scenario.tasks.names has "
+                f"{self.scenario.n_tasks}"
+            )
+
+    def _timeseries_csv(self) -> str:
+        r, s, k = np.shape(self.robot_fraction)
+        n = r * s * k
+        run_col = _repeat_tokens([str(i) for i in range(r)], s * k, 1)
+        time_col = _repeat_tokens(_tokens(np.asarray(self.times)), k, r)
+        task_col = [_csv_field(str(x)) for x in self.scenario.tasks.names] * (r * s)
+        alive_col = _repeat_tokens(_tokens(np.asarray(self.alive)), k, 1)
+        cols = [
+            run_col,
+            time_col,
+            task_col,
+            _tokens(np.asarray(self.robot_fraction)),
+            _tokens(np.asarray(self.puck_fraction)),
+            alive_col,
+            _tokens(np.asarray(self.collected)),
+        ]
+        assert all(len(c) == n for c in cols)
+        return _csv_text(TIMESERIES_HEADER, cols)
+
+    def _switches_csv(self) -> str:
+        r, w = np.shape(self.switches)
+        cols = [
+            _repeat_tokens([str(i) for i in range(r)], w, 1),
+            _tokens(np.asarray(self.window_starts)) * r,
+            _tokens(np.asarray(self.switches)),
+        ]
+        return _csv_text(SWITCHES_HEADER, cols)
+
+    def _observations_csv(self) -> str:
+        cols = [
+            [str(i) for i in range(self.runs)],
+            _tokens(np.asarray(self.observations)),
+            _tokens(np.asarray(self.pucks_seen)),
+            _tokens(np.asarray(self.robots_seen)),
+        ]
+        return _csv_text(OBSERVATIONS_HEADER, cols)
+
+
+TIMESERIES_HEADER = (
+    "run",
+    "time",
+    "task",
+    "robot_fraction",
+    "puck_fraction",
+    "alive",
+    "collected",
+)
+SWITCHES_HEADER = ("run", "window_start", "switches")
+OBSERVATIONS_HEADER = ("run", "observations", "pucks_seen", "robots_seen")
+
+
+def concat(results: list[Result]) -> Result:
+    """Join Results of the same scenario along the run axis.
+
+    The scenarios must be equal apart from ``run.runs`` (the new one is the first's with
+    ``runs`` set to the total), and ``times`` and ``window_starts`` must be equal. The meta of
+    the first Result is kept (copied). Why: batches of runs made separately (e.g. on several
+    workers) become one Result for metrics and figures.
+    """
+    if not results:
+        raise ValueError("concat needs at least one Result")
+    first = results[0]
+    ref = copy.deepcopy(first.scenario)
+    ref.run.runs = 0
+    for i, res in enumerate(results[1:], start=1):
+        other = copy.deepcopy(res.scenario)
+        other.run.runs = 0
+        if other != ref:
+            raise ValueError(f"concat: results[{i}].scenario differs from results[0].scenario")
+        if not np.array_equal(res.times, first.times):
+            raise ValueError(f"concat: results[{i}].times differ from results[0].times")
+        if not np.array_equal(res.window_starts, first.window_starts):
+            raise ValueError(
+                f"concat: results[{i}].window_starts differ from results[0].window_starts"
+            )
+    scenario = copy.deepcopy(first.scenario)
+    scenario.run.runs = sum(res.runs for res in results)
+
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([np.asarray(getattr(res, name)) for res in results], axis=0)
+
+    return Result(
+        scenario=scenario,
+        times=np.array(first.times, copy=True),
+        robot_fraction=cat("robot_fraction"),
+        puck_fraction=cat("puck_fraction"),
+        alive=cat("alive"),
+        collected=cat("collected"),
+        window_starts=np.array(first.window_starts, copy=True),
+        switches=cat("switches"),
+        observations=cat("observations"),
+        pucks_seen=cat("pucks_seen"),
+        robots_seen=cat("robots_seen"),
+        meta=copy.deepcopy(first.meta),
+    )
+
+
+def _tokens(a: np.ndarray) -> list[str]:
+    """Flatten (C order) to text: shortest exact repr for floats, plain digits for integers.
+
+    ``repr`` of a Python float always contains '.', 'e', 'inf' or 'nan', so :func:`_parse` can
+    tell the kinds apart again; repr is the shortest text that reads back to the same double.
+    """
+    if a.dtype.kind in "iub":
+        return [str(int(x)) for x in a.ravel().tolist()]
+    if a.dtype.kind == "f":
+        return list(map(repr, a.astype(np.float64, copy=False).ravel().tolist()))
+    raise TypeError(f"cannot write an array of dtype {a.dtype} to CSV")
+
+
+def _repeat_tokens(tokens: list[str], each: int, times: int) -> list[str]:
+    """Repeat every token ``each`` times in place, then the whole list ``times`` times."""
+    if each == 1:
+        inner = tokens
+    else:
+        inner = [t for t in tokens for _ in range(each)]
+    return inner * times
+
+
+def _parse(tokens: list[str]) -> np.ndarray:
+    """Inverse of :func:`_tokens`: int64 if every token is an integer literal, else float64."""
+    if "".join(tokens).replace("-", "").replace("+", "").isdigit():
+        return np.array(tokens, dtype=np.int64)
+    return np.array(tokens, dtype=np.float64)
+
+
+def _csv_field(text: str) -> str:
+    """One CSV field, quoted (RFC 4180) only when it holds a comma, quote or line break."""
+    if any(c in text for c in ',"\r\n'):
+        return '"' + text.replace('"', '""') + '"'
+    return text
+
+
+def _csv_text(header: tuple[str, ...], cols: list[list[str]]) -> str:
+    lines = [",".join(header)]
+    lines.extend(map(",".join, zip(*cols, strict=True)))
+    return "\n".join(lines) + "\n"
+
+
+def _read_csv(path: Path, header: tuple[str, ...]) -> list[list[str]]:
+    """Columns of a CSV written by :func:`_csv_text`, after checking its header.
+
+    Files without quotes (the usual case) are split in one go, several times faster than
+    :mod:`csv` on 10^5 rows; quoted fields (task names with commas) go through ``csv``.
+    """
+    text = path.read_bytes().decode("utf-8")  # no newline translation: "\r" in a name stays
+    width = len(header)
+    if '"' in text:
+        rows = list(csv.reader(io.StringIO(text, newline="")))
+        if not rows or tuple(rows[0]) != header:
+            got = ",".join(rows[0]) if rows else ""
+            raise ValueError(f"{path}: header is {got!r}, expected {','.join(header)!r}")
+        for i, row in enumerate(rows[1:], start=2):
+            if len(row) != width:
+                raise ValueError(f"{path}: line {i} has {len(row)} fields, expected {width}")
+        return [list(c) for c in zip(*rows[1:], strict=True)] or [[] for _ in header]
+    text = text.replace("\r\n", "\n")
+    first, _, body = text.partition("\n")
+    if tuple(first.split(",")) != header:
+        raise ValueError(f"{path}: header is {first!r}, expected {','.join(header)!r}")
+    body = body.removesuffix("\n")
+    if not body:
+        return [[] for _ in header]
+    lines = body.count("\n") + 1
+    flat = body.replace("\n", ",").split(",")
+    if len(flat) != lines * width:
+        raise ValueError(f"{path}: {len(flat)} fields in {lines} rows, expected {width} per row")
+    return [flat[j::width] for j in range(width)]
+
+
+def _check_runs(path: Path, run_col: list[str], runs: int, per_run: int) -> None:
+    """The run column must be 0..runs-1, each repeated ``per_run`` times, in order."""
+    expected = _repeat_tokens([str(i) for i in range(runs)], per_run, 1)
+    if run_col != expected:
+        raise ValueError(f"{path}: run column is not 0..{runs - 1} in blocks of {per_run} rows")
+
+
+def _json_default(x: Any) -> Any:
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, os.PathLike):
+        return os.fspath(x)
+    raise TypeError(f"meta value {x!r} of type {type(x).__name__} is not JSON-serialisable")
+
+
+def _json_text(obj: Any) -> str:
+    return json.dumps(obj, indent=2, default=_json_default) + "\n"
+
+
+def atomic_write(path: str | os.PathLike[str], data: str | bytes) -> Path:
+    """Write ``data`` to ``path`` via a temp file in the same directory and ``os.replace``.
+
+    Text is encoded as UTF-8 and written with '\\n' newlines as given (no platform
+    translation), so identical data gives identical bytes. A reader never sees a half-written
+    file, and a crash leaves the old file in place. Returns the path.
+    """
+    path = Path(path)
+    raw = data.encode("utf-8") if isinstance(data, str) else bytes(data)
+    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    # os.open with 0o666 (not mkstemp's 0o600): the file gets the usual umask permissions.
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(raw)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return path

@@ -1,0 +1,759 @@
+"""The scenario: every parameter of one experiment, as plain dataclasses.
+
+A :class:`Scenario` is the single specification that all three levels of model (embodied
+Taichi kernels, SimPy stochastic model, scipy rate equations) read. Every number the paper
+(Jones & Mataric, IROS 2003) gives is a default here; every choice the paper leaves open is a
+field, listed in the README's assumptions table.
+
+Units: metres, seconds. Angles are given in degrees at this surface (fields ending in
+``_deg``) because that is how people write them in TOML; the kernels convert to radians.
+"""
+
+from __future__ import annotations
+
+import difflib
+import functools
+import math
+import numbers
+import os
+import re
+import secrets
+import typing
+from collections.abc import Mapping
+from copy import deepcopy
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from typing import Any
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python < 3.11
+    import tomli as tomllib
+
+
+@dataclass
+class ArenaConfig:
+    """The arena: a circle enclosed by a wall (paper: "circular", area about 315 m^2)."""
+
+    #: Floor area in m^2; the radius follows from it (315 m^2 -> 10.01 m).
+    area: float = 315.0
+
+    @property
+    def radius(self) -> float:
+        """Radius of the circular arena in metres."""
+        return math.sqrt(self.area / math.pi)
+
+
+@dataclass
+class RobotsConfig:
+    """The robots: Pioneer 2DX-like differential-drive bodies."""
+
+    #: Number of robots (paper: 20).
+    count: int = 20
+    #: Body diameter in metres (paper: "approximately 30 cm").
+    diameter: float = 0.30
+    #: Forward speed when wandering or servoing, m/s (assumption: the paper gives none).
+    cruise_speed: float = 0.3
+    #: Upper bound on forward speed, m/s (Stage's Pioneer bound).
+    max_speed: float = 0.5
+    #: Upper bound on turn rate, degrees/s (Stage's Pioneer bound).
+    max_turn_rate_deg: float = 90.0
+    #: Share of robots that start foraging the first task (assumption: the paper does not say;
+    #: an even split). The count is rounded to the nearest integer.
+    initial_fractions: list[float] = field(default_factory=lambda: [0.5, 0.5])
+
+
+@dataclass
+class PucksConfig:
+    """The pucks to forage."""
+
+    #: Number of pucks, all types together (paper: 50); constant through a run.
+    count: int = 50
+    #: Puck diameter in metres (paper: 8 cm).
+    diameter: float = 0.08
+
+
+@dataclass
+class TasksConfig:
+    """The concurrent tasks: one puck type (colour) per task."""
+
+    #: Task / puck-type names, in index order. Only two tasks are supported by the transition
+    #: rule of the paper (Eq. 1-2); the kernels' data layout holds K types.
+    names: list[str] = field(default_factory=lambda: ["red", "green"])
+    #: Share of pucks of each type at t = 0 (paper: 30 % red).
+    initial_puck_fractions: list[float] = field(default_factory=lambda: [0.3, 0.7])
+
+
+@dataclass
+class SensorsConfig:
+    """Sonar ring, colour camera and gripper break-beam."""
+
+    #: Number of sonar transducers (paper: 8, evenly spaced over the front 180 degrees).
+    sonar_count: int = 8
+    #: Angular span covered by the sonar ring, degrees (paper: front 180).
+    sonar_fov_deg: float = 180.0
+    #: Obstacle-detection distance, metres from the robot's body surface (paper: 1 m).
+    sonar_range: float = 1.0
+    #: Camera field of view, degrees, centred on the heading (paper: 60, i.e. +-30).
+    camera_fov_deg: float = 60.0
+    #: Camera range, metres from the robot's centre to the object's centre (paper: ~5 m).
+    camera_range: float = 5.0
+    #: Depth of the gripper's jaws in front of the body, metres (assumption).
+    gripper_depth: float = 0.10
+    #: Width between the gripper's jaws, metres (assumption: twice the puck diameter).
+    gripper_width: float = 0.16
+
+
+@dataclass
+class ControllerConfig:
+    """The behaviour-based controller and the division-of-labour mechanism."""
+
+    #: Length of the puck history, MAX-PUCK-HISTORY (paper: 10, 30, 50, 100).
+    puck_history: int = 10
+    #: Length of the robot history, MAX-ROBOT-HISTORY (paper: equal to the puck history).
+    robot_history: int = 10
+    #: Odometry distance between observations, metres (paper: 2 m).
+    observation_distance: float = 2.0
+    #: Wandering: the straight stretch lasts U(min, max) seconds (assumption).
+    wander_straight_min: float = 2.0
+    wander_straight_max: float = 10.0
+    #: Wandering: the arc lasts U(min, max) seconds (assumption).
+    wander_turn_min: float = 1.0
+    wander_turn_max: float = 3.0
+    #: Wandering: the arc's turn rate magnitude is U(min, max) degrees/s, left or right with
+    #: equal probability (assumption).
+    wander_turn_rate_min_deg: float = 20.0
+    wander_turn_rate_max_deg: float = 60.0
+    #: Visual servoing: turn rate = gain * bearing to the puck (1/s), clamped to the bound.
+    servo_gain: float = 2.0
+    #: Avoiding: turn-in-place rate, degrees/s, away from the side of the nearest echo.
+    avoid_turn_rate_deg: float = 90.0
+    #: Grasping takes any puck in the jaws, whatever its colour (paper Table I: the
+    #: break-beam alone activates Grasping). False: wrong-colour pucks are ignored.
+    grasp_any_type: bool = True
+
+
+@dataclass
+class ProportionChange:
+    """At ``time`` seconds the puck-type shares become ``puck_fractions``.
+
+    The fewest pucks needed to reach the new counts are recoloured, chosen uniformly at
+    random among the pucks of the types in surplus (assumption: the paper does not say how).
+    """
+
+    time: float
+    puck_fractions: list[float]
+
+
+@dataclass
+class ScheduleConfig:
+    """Environmental perturbations over a run (paper: 30 % -> 80 % -> 50 % red)."""
+
+    events: list[ProportionChange] = field(
+        default_factory=lambda: [
+            ProportionChange(10000.0, [0.8, 0.2]),
+            ProportionChange(20000.0, [0.5, 0.5]),
+        ]
+    )
+
+
+@dataclass
+class RunConfig:
+    """How long and how finely to simulate, and on what."""
+
+    #: Simulated seconds per run (paper: 30 000).
+    duration: float = 30000.0
+    #: Physics tick, seconds (Stage's default 100 ms).
+    dt: float = 0.1
+    #: Metrics are sampled every this many seconds.
+    sample_interval: float = 10.0
+    #: State switches are summed over windows of this length, seconds (paper Fig. 2: 50 s).
+    switch_window: float = 50.0
+    #: Independent runs (paper: 30).
+    runs: int = 30
+    #: Master seed; every random draw is a hash of (seed, run, entity, tick, purpose).
+    seed: int = 0
+    #: Taichi backend: "cpu" or "gpu".
+    backend: str = "cpu"
+    #: Kernel driver: "env" (environments in parallel, many ticks per launch) or "auto".
+    driver: str = "auto"
+    #: CPU threads for Taichi; 0 means all cores.
+    threads: int = 0
+
+
+@dataclass
+class Scenario:
+    """One experiment: world, robots, controller, schedule and run settings."""
+
+    arena: ArenaConfig = field(default_factory=ArenaConfig)
+    robots: RobotsConfig = field(default_factory=RobotsConfig)
+    pucks: PucksConfig = field(default_factory=PucksConfig)
+    tasks: TasksConfig = field(default_factory=TasksConfig)
+    sensors: SensorsConfig = field(default_factory=SensorsConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    @classmethod
+    def paper(cls, history: int = 10) -> Scenario:
+        """The Jones & Mataric (2003) concurrent-foraging experiment.
+
+        ``history`` sets both MAX-PUCK-HISTORY and MAX-ROBOT-HISTORY (the paper uses 10, 30,
+        50 and 100, always equal).
+        """
+        sc = cls()
+        sc.controller.puck_history = history
+        sc.controller.robot_history = history
+        return sc
+
+    @property
+    def n_tasks(self) -> int:
+        """Number of task types K."""
+        return len(self.tasks.names)
+
+    def copy(self) -> Scenario:
+        """A deep copy: changing the copy (its lists included) never changes this scenario."""
+        return deepcopy(self)
+
+
+# --------------------------------------------------------------------------------------------
+# Errors, dict conversion and type checking
+# --------------------------------------------------------------------------------------------
+
+
+class ScenarioError(ValueError):
+    """Bad scenario input (a file, a dict, an override or a value out of range).
+
+    The message is one line meant for users: it names the field (or file and line), the value
+    and what is allowed.
+    """
+
+
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    """Resolved field types of a dataclass (annotations are strings under PEP 563)."""
+    return typing.get_type_hints(cls)
+
+
+def _sections() -> dict[str, type]:
+    """Section name -> config dataclass, in the order of :class:`Scenario`'s fields."""
+    return {f.name: _hints(Scenario)[f.name] for f in fields(Scenario)}
+
+
+def _suggest(word: str, candidates: list[str]) -> str:
+    """`` (did you mean 'x'?)`` for the closest candidate, or ``""`` when none is close."""
+    close = difflib.get_close_matches(word, candidates, n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _unknown_section(name: str) -> ScenarioError:
+    known = list(_sections())
+    hint = _suggest(name, known) or f" (sections: {', '.join(known)})"
+    return ScenarioError(f"unknown section {name!r}{hint}")
+
+
+def _show(value: Any) -> str:
+    """A value as the user wrote it: TOML spelling for booleans, else ``repr``."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    return repr(value)
+
+
+def _unknown_key(prefix: str, key: str, known: list[str]) -> ScenarioError:
+    """Unknown ``prefix.key``; suggests a close key of the same table, else the same key in
+    another section (``robots.puck_history`` -> ``controller.puck_history``)."""
+    close = difflib.get_close_matches(key, known, n=1)
+    hint = f" (did you mean '{prefix}.{close[0]}'?)" if close else ""
+    if not close and "." not in prefix and "[" not in prefix:
+        for section, cls in _sections().items():
+            if section != prefix and key in {f.name for f in fields(cls)}:
+                hint = f" (did you mean '{section}.{key}'?)"
+                break
+    return ScenarioError(f"unknown key '{prefix}.{key}'{hint}")
+
+
+def _scalar(value: Any, tp: type, name: str) -> Any:
+    """Check one scalar against its field type; return it in canonical form (int -> float for
+    float fields). Bools are never numbers; floats are never integers."""
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{name} must be true or false, got {_show(value)}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+            raise ScenarioError(f"{name} must be an integer, got {_show(value)}")
+        return int(value)
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            raise ScenarioError(f"{name} must be a number, got {_show(value)}")
+        try:
+            out = float(value)
+        except OverflowError:
+            out = math.inf
+        if not math.isfinite(out):
+            raise ScenarioError(f"{name} must be a finite number, got {_show(value)}")
+        return out
+    if tp is str:
+        if not isinstance(value, str):
+            raise ScenarioError(f"{name} must be a string, got {_show(value)}")
+        return value
+    raise TypeError(f"unsupported scenario field type {tp!r} for {name}")  # programming error
+
+
+_KIND = {bool: "true/false values", int: "integers", float: "numbers", str: "strings"}
+
+
+def _value(value: Any, tp: Any, name: str) -> Any:
+    """Check (and canonicalise) a scalar or a list of scalars from plain data."""
+    if typing.get_origin(tp) is list:
+        (item,) = typing.get_args(tp)
+        if not isinstance(value, list):
+            what = _KIND.get(item, "tables")
+            raise ScenarioError(f"{name} must be a list of {what}, got {_show(value)}")
+        if is_dataclass(item):
+            return [_record(v, item, f"{name}[{i}]") for i, v in enumerate(value)]
+        return [_scalar(v, item, f"{name}[{i}]") for i, v in enumerate(value)]
+    return _scalar(value, tp, name)
+
+
+def _record(d: Any, cls: type, name: str, base: Any = None) -> Any:
+    """Build a ``cls`` instance from a mapping; fields missing from ``d`` come from ``base``
+    (a section's defaults) or, without one, must all be present."""
+    if not isinstance(d, Mapping):
+        raise ScenarioError(f"{name} must be a table, got {d!r}")
+    hints = _hints(cls)
+    names = [f.name for f in fields(cls)]
+    for key in d:
+        if key not in hints:
+            raise _unknown_key(name, str(key), names)
+    kwargs = {}
+    for key in names:
+        if key in d:
+            kwargs[key] = _value(d[key], hints[key], f"{name}.{key}")
+        elif base is not None:
+            kwargs[key] = deepcopy(getattr(base, key))
+        else:
+            raise ScenarioError(f"{name} is missing the required key {key!r}")
+    return cls(**kwargs)
+
+
+def _check_types(sc: Scenario) -> None:
+    """Check that every field of a :class:`Scenario` object holds a value of its type."""
+    if not isinstance(sc, Scenario):
+        raise ScenarioError(f"expected a Scenario, got {type(sc).__name__}")
+    for section, cls in _sections().items():
+        obj = getattr(sc, section)
+        if not isinstance(obj, cls):
+            raise ScenarioError(f"{section} must be a {cls.__name__}, got {obj!r}")
+        for key, tp in _hints(cls).items():
+            value = getattr(obj, key)
+            if tp == list[ProportionChange]:
+                if not isinstance(value, list):
+                    raise ScenarioError(f"{section}.{key} must be a list of events, got {value!r}")
+                for i, ev in enumerate(value):
+                    n = f"{section}.{key}[{i}]"
+                    if not isinstance(ev, ProportionChange):
+                        raise ScenarioError(f"{n} must be a ProportionChange, got {ev!r}")
+                    _scalar(ev.time, float, f"{n}.time")
+                    _value(ev.puck_fractions, list[float], f"{n}.puck_fractions")
+            else:
+                _value(value, tp, f"{section}.{key}")
+
+
+def to_dict(sc: Scenario) -> dict[str, Any]:
+    """The scenario as plain nested dicts and lists, keyed by section name (a deep copy).
+
+    ``schedule`` is ``{"events": [{"time": .., "puck_fractions": [..]}, ...]}``.
+    """
+    return asdict(sc)
+
+
+def from_dict(d: Mapping[str, Any]) -> Scenario:
+    """Build and :func:`validate` a scenario from nested dicts (as :func:`to_dict` writes).
+
+    Starts from the defaults (``Scenario()``): a partial dict overrides only what it names;
+    a ``schedule.events`` list replaces the whole schedule. Unknown sections or keys and
+    values of the wrong type raise :class:`ScenarioError`.
+    """
+    if not isinstance(d, Mapping):
+        raise ScenarioError(f"a scenario must be a table of sections, got {d!r}")
+    sections = _sections()
+    for key in d:
+        if key not in sections:
+            raise _unknown_section(str(key))
+    default = Scenario()
+    kwargs = {}
+    for section, cls in sections.items():
+        base = getattr(default, section)
+        kwargs[section] = _record(d[section], cls, section, base) if section in d else base
+    return validate(Scenario(**kwargs))
+
+
+# --------------------------------------------------------------------------------------------
+# Validation
+# --------------------------------------------------------------------------------------------
+
+
+def _require(ok: bool, message: str) -> None:
+    if not ok:
+        raise ScenarioError(message)
+
+
+def _positive(name: str, value: float) -> None:
+    _require(value > 0, f"{name} must be > 0, got {value!r}")
+
+
+def _at_least(name: str, value: int, low: int) -> None:
+    _require(value >= low, f"{name} must be >= {low}, got {value!r}")
+
+
+def _fractions(name: str, values: list[float], k: int) -> None:
+    """A share per task: ``k`` entries, each in [0, 1], summing to 1 within 1e-9."""
+    _require(
+        len(values) == k,
+        f"{name} must have {k} entries (one per task in tasks.names), got {len(values)}",
+    )
+    for i, x in enumerate(values):
+        _require(0 <= x <= 1, f"{name}[{i}] must be in [0, 1], got {x!r}")
+    total = math.fsum(values)
+    _require(abs(total - 1.0) <= 1e-9, f"{name} must sum to 1, got {values!r} (sum {total!r})")
+
+
+def _multiple(name: str, value: float, unit_name: str, unit: float) -> None:
+    """``value`` is a positive whole multiple of ``unit`` (within 1e-9 relative)."""
+    ratio = value / unit
+    k = round(ratio)
+    _require(
+        k >= 1 and abs(ratio - k) <= 1e-9 * k,
+        f"{name} must be a whole multiple of {unit_name} ({unit!r}), got {value!r}",
+    )
+
+
+#: Clearance added to a body's radius when checking that the bodies fit in the arena, metres.
+_FIT_CLEARANCE = 0.05
+#: At most this share of the arena's floor may be taken by the bodies (with clearance).
+_FIT_SHARE = 0.5
+
+BACKENDS = ("cpu", "gpu")
+DRIVERS = ("auto", "env", "robot")
+
+
+def validate(sc: Scenario) -> Scenario:
+    """Check every field's type and range; return ``sc`` unchanged or raise
+    :class:`ScenarioError` for the first problem found. Nothing is clamped."""
+    _check_types(sc)
+    a, r, p, t = sc.arena, sc.robots, sc.pucks, sc.tasks
+    s, c, run = sc.sensors, sc.controller, sc.run
+
+    _positive("arena.area", a.area)
+
+    _at_least("robots.count", r.count, 1)
+    _positive("robots.diameter", r.diameter)
+    _positive("robots.max_speed", r.max_speed)
+    _positive("robots.cruise_speed", r.cruise_speed)
+    _require(
+        r.cruise_speed <= r.max_speed,
+        f"robots.cruise_speed must be <= robots.max_speed ({r.max_speed!r}), "
+        f"got {r.cruise_speed!r}",
+    )
+    _positive("robots.max_turn_rate_deg", r.max_turn_rate_deg)
+
+    _require(
+        len(t.names) == 2,
+        "tasks.names must have exactly 2 entries (the transition rule of Jones & Mataric 2003 "
+        f"is defined for two tasks), got {len(t.names)}",
+    )
+    for i, task in enumerate(t.names):
+        _require(task.strip() != "", f"tasks.names[{i}] must be a non-empty string, got {task!r}")
+    _require(len(set(t.names)) == len(t.names), f"tasks.names must be distinct, got {t.names!r}")
+    k = len(t.names)
+    _fractions("robots.initial_fractions", r.initial_fractions, k)
+    _fractions("tasks.initial_puck_fractions", t.initial_puck_fractions, k)
+
+    _at_least("sensors.sonar_count", s.sonar_count, 1)
+    _require(
+        0 < s.sonar_fov_deg <= 360,
+        f"sensors.sonar_fov_deg must be in (0, 360], got {s.sonar_fov_deg!r}",
+    )
+    _positive("sensors.sonar_range", s.sonar_range)
+    _require(
+        0 < s.camera_fov_deg < 360,
+        f"sensors.camera_fov_deg must be in (0, 360), got {s.camera_fov_deg!r}",
+    )
+    _positive("sensors.camera_range", s.camera_range)
+    _positive("sensors.gripper_depth", s.gripper_depth)
+    _positive("sensors.gripper_width", s.gripper_width)
+
+    _at_least("pucks.count", p.count, 1)
+    _positive("pucks.diameter", p.diameter)
+    _require(
+        p.diameter < s.gripper_width,
+        f"pucks.diameter must be < sensors.gripper_width ({s.gripper_width!r}), got {p.diameter!r}",
+    )
+
+    _at_least("controller.puck_history", c.puck_history, 1)
+    _at_least("controller.robot_history", c.robot_history, 1)
+    _positive("controller.observation_distance", c.observation_distance)
+    for kind in ("straight", "turn"):
+        low_name, high_name = f"wander_{kind}_min", f"wander_{kind}_max"
+        low, high = getattr(c, low_name), getattr(c, high_name)
+        _positive(f"controller.{low_name}", low)
+        _require(
+            low <= high,
+            f"controller.{high_name} must be >= controller.{low_name} ({low!r}), got {high!r}",
+        )
+    lo, hi = c.wander_turn_rate_min_deg, c.wander_turn_rate_max_deg
+    _require(lo >= 0, f"controller.wander_turn_rate_min_deg must be >= 0, got {lo!r}")
+    _require(
+        lo <= hi,
+        "controller.wander_turn_rate_max_deg must be >= controller.wander_turn_rate_min_deg "
+        f"({lo!r}), got {hi!r}",
+    )
+    _require(
+        hi <= r.max_turn_rate_deg,
+        "controller.wander_turn_rate_max_deg must be <= robots.max_turn_rate_deg "
+        f"({r.max_turn_rate_deg!r}), got {hi!r}",
+    )
+    _positive("controller.servo_gain", c.servo_gain)
+    _positive("controller.avoid_turn_rate_deg", c.avoid_turn_rate_deg)
+    _require(
+        c.avoid_turn_rate_deg <= r.max_turn_rate_deg,
+        "controller.avoid_turn_rate_deg must be <= robots.max_turn_rate_deg "
+        f"({r.max_turn_rate_deg!r}), got {c.avoid_turn_rate_deg!r}",
+    )
+
+    _positive("run.duration", run.duration)
+    _positive("run.dt", run.dt)
+    _require(run.dt <= 1, f"run.dt must be <= 1 second, got {run.dt!r}")
+    _positive("run.sample_interval", run.sample_interval)
+    _multiple("run.sample_interval", run.sample_interval, "run.dt", run.dt)
+    _positive("run.switch_window", run.switch_window)
+    _multiple("run.switch_window", run.switch_window, "run.dt", run.dt)
+    _multiple("run.duration", run.duration, "run.sample_interval", run.sample_interval)
+    _multiple("run.switch_window", run.switch_window, "run.sample_interval", run.sample_interval)
+    _at_least("run.runs", run.runs, 1)
+    _require(0 <= run.seed < 2**32, f"run.seed must be in [0, 2**32), got {run.seed!r}")
+    _require(
+        run.backend in BACKENDS,
+        f"run.backend must be one of {', '.join(map(repr, BACKENDS))}, got {run.backend!r}",
+    )
+    _require(
+        run.driver in DRIVERS,
+        f"run.driver must be one of {', '.join(map(repr, DRIVERS))}, got {run.driver!r}",
+    )
+    _at_least("run.threads", run.threads, 0)
+
+    previous = None
+    for i, ev in enumerate(sc.schedule.events):
+        name = f"schedule.events[{i}]"
+        _require(
+            0 < ev.time < run.duration,
+            f"{name}.time must be in (0, run.duration={run.duration!r}), got {ev.time!r}",
+        )
+        _require(
+            previous is None or ev.time > previous,
+            f"{name}.time must be greater than schedule.events[{i - 1}].time ({previous!r}); "
+            f"event times must be strictly increasing, got {ev.time!r}",
+        )
+        previous = ev.time
+        _fractions(f"{name}.puck_fractions", ev.puck_fractions, k)
+
+    free = _FIT_SHARE * a.area
+    robot_fp = math.pi * (r.diameter / 2 + _FIT_CLEARANCE) ** 2
+    _require(
+        r.count * robot_fp <= free,
+        f"robots.count={r.count} robots of diameter {r.diameter!r} do not fit in an arena of "
+        f"area {a.area!r} m^2 (at most {math.floor(free / robot_fp)})",
+    )
+    # The pucks get the same test on their own (the robots' share is not tightly packed).
+    puck_fp = math.pi * (p.diameter / 2 + _FIT_CLEARANCE) ** 2
+    _require(
+        p.count * puck_fp <= free,
+        f"pucks.count={p.count} pucks of diameter {p.diameter!r} do not fit in an arena of "
+        f"area {a.area!r} m^2 (at most {math.floor(free / puck_fp)})",
+    )
+    return sc
+
+
+# --------------------------------------------------------------------------------------------
+# TOML
+# --------------------------------------------------------------------------------------------
+
+_TOML_ESCAPES = {
+    '"': '\\"',
+    "\\": "\\\\",
+    "\b": "\\b",
+    "\t": "\\t",
+    "\n": "\\n",
+    "\f": "\\f",
+    "\r": "\\r",
+}
+
+
+def _toml_string(s: str) -> str:
+    out = []
+    for ch in s:
+        if ch in _TOML_ESCAPES:
+            out.append(_TOML_ESCAPES[ch])
+        elif ord(ch) < 0x20 or ord(ch) == 0x7F:
+            out.append(f"\\u{ord(ch):04X}")
+        else:
+            out.append(ch)
+    return '"' + "".join(out) + '"'
+
+
+def _toml_value(value: Any, tp: Any) -> str:
+    """One value in TOML syntax; floats via ``repr`` so they round-trip exactly."""
+    if typing.get_origin(tp) is list:
+        (item,) = typing.get_args(tp)
+        return "[" + ", ".join(_toml_value(v, item) for v in value) + "]"
+    if tp is bool:
+        return "true" if value else "false"
+    if tp is int:
+        return str(int(value))
+    if tp is float:
+        return repr(float(value))
+    return _toml_string(value)
+
+
+def dumps_toml(sc: Scenario) -> str:
+    """The scenario as TOML text: one table per section, schedule events as an array of
+    tables ``[[schedule.events]]``. ``loads_toml(dumps_toml(sc)) == sc`` for a valid ``sc``.
+
+    Only the field types are checked here (not the ranges), so any well-typed scenario can be
+    written, e.g. to inspect a bad one.
+    """
+    _check_types(sc)
+    lines = ["# lmms scenario (units: metres, seconds; angles in degrees)"]
+    for section, cls in _sections().items():
+        obj = getattr(sc, section)
+        if cls is ScheduleConfig:
+            if not obj.events:
+                lines += ["", f"[{section}]", "events = []"]
+            for ev in obj.events:
+                lines += ["", f"[[{section}.events]]"]
+                for f in fields(ProportionChange):
+                    tp = _hints(ProportionChange)[f.name]
+                    lines.append(f"{f.name} = {_toml_value(getattr(ev, f.name), tp)}")
+            continue
+        lines += ["", f"[{section}]"]
+        hints = _hints(cls)
+        for f in fields(cls):
+            lines.append(f"{f.name} = {_toml_value(getattr(obj, f.name), hints[f.name])}")
+    return "\n".join(lines) + "\n"
+
+
+_TOML_POS = re.compile(r"^(?P<msg>.*) \(at line (?P<line>\d+), column (?P<col>\d+)\)$", re.S)
+_TOML_END = re.compile(r"^(?P<msg>.*) \(at end of document\)$", re.S)
+
+
+def _toml_error(err: Exception, text: str, source: str) -> ScenarioError:
+    """Reword a TOMLDecodeError so that the file and line come first."""
+    message = str(err)
+    m = _TOML_POS.match(message)
+    if m:
+        where = f"line {m['line']}, column {m['col']}"
+        message = m["msg"]
+    else:
+        m = _TOML_END.match(message)
+        where = f"line {text.count(chr(10)) + 1}, at end of file"
+        if m:
+            message = m["msg"]
+    message = " ".join(message.split())
+    return ScenarioError(f"{source}: {where}: {message}")
+
+
+def loads_toml(text: str, source: str = "<string>") -> Scenario:
+    """Parse and :func:`validate` a scenario from TOML text. Every error raised is a
+    :class:`ScenarioError` whose message starts with ``source`` (a file name, say)."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise _toml_error(err, text, source) from err
+    try:
+        return from_dict(data)
+    except ScenarioError as err:
+        raise ScenarioError(f"{source}: {err}") from err
+
+
+def load_scenario(path: str | os.PathLike[str]) -> Scenario:
+    """Read and :func:`validate` a scenario TOML file (UTF-8)."""
+    name = os.fspath(path)
+    try:
+        with open(name, "rb") as f:
+            raw = f.read()
+    except OSError as err:
+        raise ScenarioError(f"{name}: cannot read scenario file: {err.strerror or err}") from err
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as err:
+        raise ScenarioError(f"{name}: not UTF-8 text ({err.reason} at byte {err.start})") from err
+    return loads_toml(text, source=name)
+
+
+def save_scenario(sc: Scenario, path: str | os.PathLike[str]) -> None:
+    """Write ``sc`` as TOML to ``path`` atomically: a temporary file in the same directory,
+    then ``os.replace``, so readers never see a half-written file."""
+    text = dumps_toml(sc)
+    name = os.fspath(path)
+    directory, base = os.path.split(os.path.abspath(name))
+    tmp = os.path.join(directory, f".{base}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, name)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+# --------------------------------------------------------------------------------------------
+# Command-line overrides
+# --------------------------------------------------------------------------------------------
+
+
+def _parse_override_value(text: str) -> Any:
+    """A TOML value (``40``, ``0.5``, ``false``, ``["a", "b"]``, ``"x"``); text that is not a
+    single valid TOML value is taken as a plain string (``gpu``)."""
+    try:
+        parsed = tomllib.loads(f"v = {text}")
+    except tomllib.TOMLDecodeError:
+        return text
+    if set(parsed) != {"v"}:
+        return text
+    return parsed["v"]
+
+
+def apply_overrides(sc: Scenario, items: list[str]) -> Scenario:
+    """A validated deep copy of ``sc`` with each ``section.key=value`` item applied in order.
+
+    The value is parsed as TOML (``robots.count=40``, ``tasks.names=["a","b"]``,
+    ``controller.grasp_any_type=false``); a bare word that is not valid TOML is a string
+    (``run.backend=gpu``). ``sc`` itself is never changed.
+    """
+    d = to_dict(sc)
+    sections = _sections()
+    for item in items:
+        if "=" not in item:
+            raise ScenarioError(
+                f"override {item!r} must have the form section.key=value, e.g. robots.count=40"
+            )
+        key, _, text = item.partition("=")
+        key, text = key.strip(), text.strip()
+        section, dot, name = key.partition(".")
+        if not dot or not section or not name:
+            raise ScenarioError(
+                f"override {item!r} must have the form section.key=value, e.g. robots.count=40"
+            )
+        if section not in sections:
+            raise _unknown_section(section)
+        known = [f.name for f in fields(sections[section])]
+        if name not in known:
+            raise _unknown_key(section, name, known)
+        d[section][name] = _parse_override_value(text)
+    return from_dict(d)

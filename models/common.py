@@ -1,0 +1,212 @@
+"""Helpers shared by the stochastic (``des``) and macroscopic (``ode``) models.
+
+Both models replace the embodied world by a *well-mixed* one: a robot's observation is a number
+of pucks and a number of robots, whose colours are drawn from the current global shares. What an
+observation looks like on average is an :class:`ObservationModel`; its defaults come from the
+scenario's geometry (:meth:`ObservationModel.from_scenario`):
+
+- **interval** between two observations of one robot: ``controller.observation_distance /
+  robots.cruise_speed`` (2 m at 0.3 m/s: 6.67 s). The embodied robot is slower on average
+  (it turns in place while avoiding), so this is a lower bound; the interval is gamma distributed
+  with coefficient of variation :data:`DEFAULT_INTERVAL_CV` (an assumption: driving is nearly
+  regular, avoidance manoeuvres add jitter).
+- **camera cone area** ``A_cam``: the cone of half-angle ``camera_fov/2`` and radius
+  ``camera_range`` covers ``(fov/360) * pi * range^2`` (13.1 m^2 for 60 deg, 5 m) in an open
+  plane. In the circular arena part of it lies behind the wall; :func:`camera_visible_area`
+  averages the part inside the arena over a robot position uniform on the disc and a heading
+  uniform in angle (quadrature, deterministic). For the paper's arena (radius 10.01 m) this
+  gives 10.33 m^2, i.e. 79 % of the open-plane cone (a Monte Carlo check agrees to 0.1 %). Occlusion by other robots, the robots'
+  own footprint and the heading bias near walls (robots turn away from them) are ignored.
+- **pucks seen** per observation: Poisson with mean ``A_cam * pucks.count / arena.area``
+  (1.64 for the paper's 50 pucks in 315 m^2);
+- **robots seen**: Poisson with mean ``A_cam * (N - 1) / arena.area`` (0.62 for 20 robots).
+
+The paper reports "2 pucks and robots" per observation on average; the defaults (1.64 + 0.62)
+land near it (DESIGN.md's reference models, with occlusion and wall effects, saw ~1.4 + ~0.6).
+
+Schedules: the red-puck share is ``tasks.initial_puck_fractions[0]`` until the first event's
+``time`` and ``events[i].puck_fractions[0]`` from ``events[i].time`` on (right-continuous). Task
+index 0 is "red", 1 is "green"; both models support exactly two tasks (the rule of Eq. 1-2).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+from functools import lru_cache
+
+import numpy as np
+
+from lmms.scenario import Scenario
+
+#: Default coefficient of variation of the time between two observations of one robot
+#: (assumption; see the module docstring).
+DEFAULT_INTERVAL_CV = 0.2
+
+
+@dataclass(frozen=True)
+class ObservationModel:
+    """What one observation of one robot looks like in a well-mixed world.
+
+    ``interval_mean``: mean time between two observations of one robot, seconds.
+    ``interval_cv``: coefficient of variation of that time (std / mean); 0 = periodic. The
+    stochastic model draws gamma-distributed intervals with this CV.
+    ``pucks_mean``: mean number of pucks seen per observation (Poisson).
+    ``robots_mean``: mean number of other robots seen per observation (Poisson).
+    """
+
+    interval_mean: float
+    interval_cv: float
+    pucks_mean: float
+    robots_mean: float
+
+    def __post_init__(self) -> None:
+        for name in ("interval_mean", "interval_cv", "pucks_mean", "robots_mean"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v)):
+                raise ValueError(f"ObservationModel.{name} = {v!r}: must be a finite number")
+        if self.interval_mean <= 0:
+            raise ValueError(
+                f"ObservationModel.interval_mean = {self.interval_mean!r}: must be > 0 seconds"
+            )
+        for name in ("interval_cv", "pucks_mean", "robots_mean"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"ObservationModel.{name} = {getattr(self, name)!r}: must be >= 0")
+
+    @property
+    def rate(self) -> float:
+        """Observations per second per robot (``1 / interval_mean``): the ODE's epsilon."""
+        return 1.0 / self.interval_mean
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario, *, interval_cv: float = DEFAULT_INTERVAL_CV
+                      ) -> ObservationModel:
+        """The geometric defaults of the module docstring for scenario ``sc``."""
+        speed = float(sc.robots.cruise_speed)
+        if speed <= 0:
+            raise ValueError(f"robots.cruise_speed = {speed!r}: must be > 0 m/s")
+        if sc.arena.area <= 0:
+            raise ValueError(f"arena.area = {sc.arena.area!r}: must be > 0 m^2")
+        area = camera_visible_area(sc)
+        return cls(
+            interval_mean=float(sc.controller.observation_distance) / speed,
+            interval_cv=float(interval_cv),
+            pucks_mean=area * sc.pucks.count / sc.arena.area,
+            robots_mean=area * max(sc.robots.count - 1, 0) / sc.arena.area,
+        )
+
+    def with_overrides(self, *, interval: float | None = None, pucks: float | None = None,
+                       robots: float | None = None) -> ObservationModel:
+        """A copy with the given means replaced (``None`` keeps the current value)."""
+        kw = {}
+        if interval is not None:
+            kw["interval_mean"] = float(interval)
+        if pucks is not None:
+            kw["pucks_mean"] = float(pucks)
+        if robots is not None:
+            kw["robots_mean"] = float(robots)
+        return replace(self, **kw)
+
+    def as_dict(self) -> dict[str, float]:
+        """Plain dict, for ``Result.meta``."""
+        return asdict(self)
+
+
+def camera_visible_area(sc: Scenario) -> float:
+    """Mean area (m^2) of the camera cone that lies inside the circular arena.
+
+    Averaged over a robot centre uniform on the arena's disc and a heading uniform in angle.
+    A ray leaving a point at radius ``r`` at angle ``a`` to the outward radial meets the wall at
+    distance ``d = -r cos a + sqrt(R^2 - r^2 sin^2 a)``; the cone's area inside the arena is the
+    integral over its rays of ``min(range, d)^2 / 2``. Averaged over a uniform heading, that is
+    ``fov * E[min(range, d)^2 / 2]`` with ``a`` uniform, so only this mean needs quadrature.
+    """
+    return _visible_area(float(sc.arena.radius), float(sc.sensors.camera_range),
+                         float(sc.sensors.camera_fov_deg))
+
+
+@lru_cache(maxsize=64)
+def _visible_area(radius: float, cam_range: float, fov_deg: float) -> float:
+    fov = math.radians(min(max(fov_deg, 0.0), 360.0))
+    n = 400
+    u = (np.arange(n) + 0.5) / n                     # r^2 / R^2, uniform for a uniform point
+    r = radius * np.sqrt(u)[:, None]
+    a = (np.arange(n) + 0.5) / n * math.pi           # symmetric in a -> [0, pi] suffices
+    d = -r * np.cos(a) + np.sqrt(np.maximum(radius**2 - (r * np.sin(a)) ** 2, 0.0))
+    return float(fov * np.mean(0.5 * np.minimum(cam_range, d) ** 2))
+
+
+# --------------------------------------------------------------------------------------------
+# scenario checks and schedule
+
+
+def check_two_tasks(sc: Scenario) -> None:
+    """Fail (ValueError) unless the scenario is one both models can run."""
+    if sc.n_tasks != 2:
+        raise ValueError(f"tasks.names = {sc.tasks.names!r}: the DES and ODE models support "
+                         "exactly two tasks (the transition rule of Eq. 1-2)")
+    if sc.robots.count < 1:
+        raise ValueError(f"robots.count = {sc.robots.count!r}: must be >= 1")
+    for name in ("puck_history", "robot_history"):
+        h = getattr(sc.controller, name)
+        if not isinstance(h, int) or h < 1:
+            raise ValueError(f"controller.{name} = {h!r}: must be an integer >= 1")
+    for name in ("duration", "sample_interval", "switch_window"):
+        v = getattr(sc.run, name)
+        if not v > 0:
+            raise ValueError(f"run.{name} = {v!r}: must be > 0 seconds")
+
+
+def initial_red_count(sc: Scenario) -> int:
+    """Robots foraging red at t = 0: ``round(robots.initial_fractions[0] * N)``."""
+    return int(round(sc.robots.initial_fractions[0] * sc.robots.count))
+
+
+def schedule_phases(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Phase start times ``(P,)`` (first is 0) and the puck fractions ``(P, K)`` of each phase.
+
+    Events are applied in time order; an event at t <= 0 replaces the initial shares.
+    """
+    starts = [0.0]
+    fracs = [list(map(float, sc.tasks.initial_puck_fractions))]
+    for ev in sorted(sc.schedule.events, key=lambda e: e.time):
+        f = list(map(float, ev.puck_fractions))
+        if ev.time <= 0:
+            fracs[0] = f
+        elif ev.time == starts[-1]:
+            fracs[-1] = f
+        else:
+            starts.append(float(ev.time))
+            fracs.append(f)
+    return np.asarray(starts), np.asarray(fracs)
+
+
+def puck_fractions_at(sc: Scenario, times: np.ndarray) -> np.ndarray:
+    """Puck fractions ``(S, K)`` at ``times`` (s), from the schedule (right-continuous)."""
+    starts, fracs = schedule_phases(sc)
+    idx = np.searchsorted(starts, np.asarray(times, dtype=float), side="right") - 1
+    return fracs[np.clip(idx, 0, len(starts) - 1)]
+
+
+def red_share_mean(starts: np.ndarray, red: np.ndarray, t0: float, t1: float) -> float:
+    """Mean of the piecewise-constant red share (phases ``starts``, ``red``) over [t0, t1]."""
+    if t1 <= t0:
+        i = int(np.searchsorted(starts, t1, side="right")) - 1
+        return float(red[max(i, 0)])
+    ends = np.append(starts[1:], np.inf)
+    overlap = np.clip(np.minimum(ends, t1) - np.maximum(starts, t0), 0.0, None)
+    return float(np.dot(overlap, red) / (t1 - t0))
+
+
+def sample_times(sc: Scenario) -> np.ndarray:
+    """``0, dt, 2 dt, ..., <= duration`` with ``dt = run.sample_interval`` (seconds)."""
+    dt = float(sc.run.sample_interval)
+    n = int(math.floor(sc.run.duration / dt + 1e-9)) + 1
+    return np.arange(n) * dt
+
+
+def window_starts(sc: Scenario) -> np.ndarray:
+    """Starts of the switch-count windows ``[s, s + switch_window)`` that fit in the run."""
+    w = float(sc.run.switch_window)
+    n = int(math.floor(sc.run.duration / w + 1e-9))
+    return np.arange(n) * w
