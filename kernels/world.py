@@ -31,8 +31,9 @@ import math
 
 import numpy as np
 import taichi as ti
-
 from lmms.kernels import rng
+
+from lmms.schedule import target_counts
 
 # Behaviour codes (what moved the robot in the last tick).
 WANDERING = 0
@@ -133,8 +134,11 @@ class World:
         self.hr = f(ti.i32, (E,))
         self.tick = f(ti.i32, (E,))
         # robots
-        self.rx, self.ry, self.rth = f(ti.f32, (E, N)), f(ti.f32, (E, N)), f(ti.f32, (E, N))
-        self.cx, self.cy, self.cth = f(ti.f32, (E, N)), f(ti.f32, (E, N)), f(ti.f32, (E, N))
+        # heading is kept as a unit vector (hc, hs) = (cos, sin): no trig per tick
+        self.rx, self.ry = f(ti.f32, (E, N)), f(ti.f32, (E, N))
+        self.hc, self.hs = f(ti.f32, (E, N)), f(ti.f32, (E, N))
+        self.cx, self.cy = f(ti.f32, (E, N)), f(ti.f32, (E, N))
+        self.chc, self.chs = f(ti.f32, (E, N)), f(ti.f32, (E, N))
         self.task, self.tnext = f(ti.i32, (E, N)), f(ti.i32, (E, N))
         self.alive = f(ti.i32, (E, N))
         self.odo = f(ti.f32, (E, N))
@@ -156,19 +160,31 @@ class World:
         self.px, self.py = f(ti.f32, (E, P)), f(ti.f32, (E, P))
         self.ptype = f(ti.i32, (E, P))  # -1: no puck in this slot
         self.pclaim = f(ti.i32, (E, P))  # N: unclaimed
+        # uniform grid over the pucks of each environment, rebuilt (counting sort, by cell
+        # then index) only when a puck moves or changes type: pucks are static otherwise
+        self.cell = float(max(sen.camera_range / 2.0, 0.5))
+        self.G = int(math.ceil(2.0 * self.R / self.cell))
+        G2 = self.G * self.G
+        self.g_start = f(ti.i32, (E, G2 + 1))
+        self.g_fill = f(ti.i32, (E, G2))
+        self.g_idx = f(ti.i32, (E, P))
+        self.g_x, self.g_y = f(ti.f32, (E, P)), f(ti.f32, (E, P))
+        self.g_type = f(ti.i32, (E, P))
+        self.g_dirty = f(ti.i32, (E,))
         # metrics
-        self.m_robots = f(ti.i32, (E, self.S, K))
-        self.m_pucks = f(ti.i32, (E, self.S, K))
-        self.m_alive = f(ti.i32, (E, self.S))
-        self.m_collected = f(ti.i32, (E, self.S, K))
+        # per sample: robots per task [0, K), pucks per type [K, 2K), collected per type
+        # [2K, 3K), alive robots [3K]
+        self.m_samp = f(ti.i32, (E, self.S, 3 * K + 1))
         self.acc_collected = f(ti.i32, (E, K))
         self.m_switches = f(ti.i32, (E, self.W))
-        self.m_obs = f(ti.i32, (E,))
-        self.m_pseen = f(ti.i32, (E,))
-        self.m_rseen = f(ti.i32, (E,))
-        self.m_respawn_fail = f(ti.i32, (E,))
+        # totals: observations, pucks seen, robots seen, failed respawns
+        self.m_cnt = f(ti.i32, (E, 4))
         self._tree = fb.finalize()
         self._closed = False
+        self._frf = [getattr(self, k) for k in self._RF]
+        self._fri = [getattr(self, k) for k in self._RI]
+        self._fpf = [getattr(self, k) for k in self._PF]
+        self._fpi = [getattr(self, k) for k in self._PI]
 
     # ------------------------------------------------------------------ life cycle
 
@@ -186,14 +202,15 @@ class World:
         round(f_k * P) of type k. Histories empty, odometry 0, metrics cleared. Drawn with NumPy
         generators keyed by (seed, run id), so a reset is reproducible.
         """
-        envs = range(self.E) if env_index is None else np.atleast_1d(env_index)
+        envs = np.arange(self.E) if env_index is None else np.atleast_1d(env_index)
         st = self.state()
         for e in envs:
             run = int(self.run_ids[e])
             g = _placement_rng(self.seed, run, 1)
             x, y = _place_discs(g, self.N, self.R - self.RR, self.RR)
             st["rx"][e], st["ry"][e] = x, y
-            st["rth"][e] = g.uniform(-math.pi, math.pi, self.N)
+            th = g.uniform(-math.pi, math.pi, self.N)
+            st["hc"][e], st["hs"][e] = np.cos(th), np.sin(th)
             st["task"][e] = _split(self.N, self.sc.robots.initial_fractions)
             st["alive"][e] = 1
             st["wtimer"][e] = g.uniform(self.ws_min, self.ws_max, self.N)
@@ -205,37 +222,68 @@ class World:
                 st[k][e] = 0
             st["last_obs"][e] = -1
             st["tick"][e] = 0
+        st.pop("heading")
         self.load_state(st)
-        self._clear(envs)
+        self.clear(envs)
 
-    def _clear(self, envs) -> None:
-        """Empty histories and metrics of ``envs``; record sample 0."""
-        for name in ("ph_buf", "ph_head", "ph_len", "ph_cnt", "rh_buf", "rh_head", "rh_len",
-                     "rh_cnt", "m_robots", "m_pucks", "m_alive", "m_collected", "acc_collected",
-                     "m_switches", "m_obs", "m_pseen", "m_rseen", "m_respawn_fail"):
-            fld = getattr(self, name)
-            a = fld.to_numpy()
-            a[list(envs)] = 0
-            fld.from_numpy(a)
-        self.pclaim.fill(self.N)
+    def clear(self, env_index=None) -> None:
+        """Empty the histories, zero odometry-free metrics and record sample 0 (the current
+        state) for environments ``env_index`` (None: all). Used after hand-placing a world."""
+        mask = np.zeros(self.E, dtype=np.int32)
+        mask[np.arange(self.E) if env_index is None else np.atleast_1d(env_index)] = 1
         self.run_id.from_numpy(self.run_ids)
         self.hp.from_numpy(self.hp_np)
         self.hr.from_numpy(self.hr_np)
-        self._sample_all(0)
+        self._clear_kernel(mask)
 
-    _STATE = ("rx", "ry", "rth", "task", "alive", "odo", "wphase", "wtimer", "wrate",
-              "avoid_dir", "beh", "accept", "last_obs", "px", "py", "ptype", "tick")
+    # robot float, robot int, puck float, puck int state fields, in packing order
+    _RF = ("rx", "ry", "hc", "hs", "odo", "wtimer", "wrate")
+    _RI = ("task", "alive", "wphase", "avoid_dir", "beh", "accept", "last_obs")
+    _PF = ("px", "py")
+    _PI = ("ptype",)
 
     def state(self) -> dict:
-        """Copy of the world's state as NumPy arrays (robots (E,N), pucks (E,P), tick (E,))."""
-        return {k: getattr(self, k).to_numpy() for k in self._STATE}
+        """Copy of the world's state as NumPy arrays: robots (E, N), pucks (E, P), ``tick``
+        (E,). ``heading`` (rad) is derived from the unit vector (``hc``, ``hs``)."""
+        E, N, P = self.E, self.N, self.P
+        rf = np.zeros((E, N, len(self._RF)), np.float32)
+        ri = np.zeros((E, N, len(self._RI)), np.int32)
+        pf = np.zeros((E, P, len(self._PF)), np.float32)
+        pi = np.zeros((E, P, len(self._PI)), np.int32)
+        tk = np.zeros(E, np.int32)
+        self._get_state(rf, ri, pf, pi, tk)
+        st = {}
+        for names, arr in ((self._RF, rf), (self._RI, ri), (self._PF, pf), (self._PI, pi)):
+            for k, name in enumerate(names):
+                st[name] = arr[..., k].copy()
+        st["tick"] = tk
+        st["heading"] = np.arctan2(st["hs"], st["hc"])
+        return st
 
     def load_state(self, st: dict) -> None:
-        """Write back (part of) a state dict from :meth:`state`. Positions in metres, headings
-        in radians. Does not touch histories or metrics."""
-        for k, v in st.items():
-            fld = getattr(self, k)
-            fld.from_numpy(np.ascontiguousarray(v, dtype=fld.to_numpy().dtype))
+        """Write back a state dict (all keys of :meth:`state`, or a subset). Positions in m.
+        A ``heading`` entry (rad) that differs from atan2(hs, hc) replaces that robot's unit
+        heading vector. Marks the puck grids for rebuilding. Histories and metrics are left
+        as they are (see :meth:`clear`)."""
+        cur = self.state()
+        if "heading" in st:
+            hc = np.asarray(st.get("hc", cur["hc"]), np.float32).copy()
+            hs = np.asarray(st.get("hs", cur["hs"]), np.float32).copy()
+            h = np.asarray(st["heading"], np.float64)
+            changed = h != np.arctan2(hs, hc)
+            hc[changed] = np.cos(h[changed])
+            hs[changed] = np.sin(h[changed])
+            st = dict(st, hc=hc, hs=hs)
+        unknown = set(st) - set(cur)
+        if unknown:
+            raise KeyError(f"unknown state keys: {sorted(unknown)}")
+        packs = []
+        for names, dtype in ((self._RF, np.float32), (self._RI, np.int32),
+                             (self._PF, np.float32), (self._PI, np.int32)):
+            packs.append(np.ascontiguousarray(
+                np.stack([np.asarray(st.get(k, cur[k]), dtype) for k in names], axis=-1)))
+        tk = np.ascontiguousarray(np.asarray(st.get("tick", cur["tick"]), np.int32))
+        self._set_state(*packs, tk)
 
     def histories(self) -> dict:
         """Ring buffers, heads, lengths and running counts of both histories (NumPy)."""
@@ -244,10 +292,19 @@ class World:
         return {k: getattr(self, k).to_numpy() for k in names}
 
     def metrics(self) -> dict:
-        """In-kernel metrics as NumPy arrays (see :mod:`lmms.result` for their meaning)."""
-        names = ("m_robots", "m_pucks", "m_alive", "m_collected", "m_switches", "m_obs",
-                 "m_pseen", "m_rseen", "m_respawn_fail")
-        return {k[2:]: getattr(self, k).to_numpy() for k in names}
+        """In-kernel metrics as NumPy arrays: ``robots``, ``pucks``, ``collected`` (E, S, K),
+        ``alive`` (E, S), ``switches`` (E, W), and totals ``obs``, ``pseen``, ``rseen``,
+        ``respawn_fail`` (E,). See :mod:`lmms.result` for their meaning."""
+        K = self.K
+        samp = self.m_samp.to_numpy()
+        cnt = self.m_cnt.to_numpy()
+        return {
+            "robots": samp[..., :K], "pucks": samp[..., K:2 * K],
+            "collected": samp[..., 2 * K:3 * K], "alive": samp[..., 3 * K],
+            "switches": self.m_switches.to_numpy(),
+            "obs": cnt[:, 0], "pseen": cnt[:, 1], "rseen": cnt[:, 2],
+            "respawn_fail": cnt[:, 3],
+        }
 
     def advance(self, n_ticks: int) -> None:
         """Advance every environment by ``n_ticks`` ticks (env-parallel driver)."""
@@ -260,13 +317,74 @@ class World:
     def advance_env(self, n: ti.i32):
         """Env-parallel driver: environments in parallel, ``n`` ticks serially in each."""
         for e in range(self.E):
+            if self.g_dirty[e] != 0:
+                self.rebuild_grid(e)
             for _ in range(n):
                 self.tick_env(e)
 
     @ti.kernel
-    def _sample_all(self, s: ti.i32):
+    def _get_state(self, rf: ti.types.ndarray(), ri: ti.types.ndarray(),
+                   pf: ti.types.ndarray(), pi: ti.types.ndarray(), tk: ti.types.ndarray()):
         for e in range(self.E):
-            self.sample(e, s)
+            tk[e] = self.tick[e]
+            for i in range(self.N):
+                for k in ti.static(range(len(self._RF))):
+                    rf[e, i, k] = self._frf[k][e, i]
+                for k in ti.static(range(len(self._RI))):
+                    ri[e, i, k] = self._fri[k][e, i]
+            for p in range(self.P):
+                for k in ti.static(range(len(self._PF))):
+                    pf[e, p, k] = self._fpf[k][e, p]
+                for k in ti.static(range(len(self._PI))):
+                    pi[e, p, k] = self._fpi[k][e, p]
+
+    @ti.kernel
+    def _set_state(self, rf: ti.types.ndarray(), ri: ti.types.ndarray(),
+                   pf: ti.types.ndarray(), pi: ti.types.ndarray(), tk: ti.types.ndarray()):
+        for e in range(self.E):
+            self.tick[e] = tk[e]
+            for i in range(self.N):
+                for k in ti.static(range(len(self._RF))):
+                    self._frf[k][e, i] = rf[e, i, k]
+                for k in ti.static(range(len(self._RI))):
+                    self._fri[k][e, i] = ri[e, i, k]
+            for p in range(self.P):
+                for k in ti.static(range(len(self._PF))):
+                    self._fpf[k][e, p] = pf[e, p, k]
+                for k in ti.static(range(len(self._PI))):
+                    self._fpi[k][e, p] = pi[e, p, k]
+                self.pclaim[e, p] = self.N
+            self.g_dirty[e] = 1
+
+    @ti.kernel
+    def _clear_kernel(self, mask: ti.types.ndarray()):
+        for e in range(self.E):
+            if mask[e] != 0:
+                for i in range(self.N):
+                    self.ph_head[e, i] = 0
+                    self.ph_len[e, i] = 0
+                    self.rh_head[e, i] = 0
+                    self.rh_len[e, i] = 0
+                    for h in range(self.HPmax):
+                        self.ph_buf[e, i, h] = ti.i8(0)
+                    for h in range(self.HRmax):
+                        self.rh_buf[e, i, h] = ti.i8(0)
+                    for k in range(self.K):
+                        self.ph_cnt[e, i, k] = 0
+                        self.rh_cnt[e, i, k] = 0
+                for s in range(self.S):
+                    for k in range(3 * self.K + 1):
+                        self.m_samp[e, s, k] = 0
+                for k in range(self.K):
+                    self.acc_collected[e, k] = 0
+                for w in range(self.W):
+                    self.m_switches[e, w] = 0
+                for k in range(4):
+                    self.m_cnt[e, k] = 0
+                for p in range(self.P):
+                    self.pclaim[e, p] = self.N
+                self.rebuild_grid(e)
+                self.sample(e, self.tick[e] // self.tps)
 
     @ti.func
     def tick_env(self, e):
@@ -278,12 +396,50 @@ class World:
         for i in range(self.N):
             self.commit(e, i)
         self.pucks_step(e, t)
+        if self.g_dirty[e] != 0:
+            self.rebuild_grid(e)
         t1 = t + 1
         self.tick[e] = t1
         if t1 % self.tps == 0:
             s = t1 // self.tps
             if s < self.S:
                 self.sample(e, s)
+
+    @ti.func
+    def rebuild_grid(self, e):
+        """Counting sort of environment e's pucks by cell, stable in puck index."""
+        G2 = self.G * self.G
+        for c in range(G2):
+            self.g_fill[e, c] = 0
+        for p in range(self.P):
+            if self.ptype[e, p] >= 0:
+                self.g_fill[e, self.cell_of(self.px[e, p], self.py[e, p])] += 1
+        acc = 0
+        for c in range(G2):
+            self.g_start[e, c] = acc
+            acc += self.g_fill[e, c]
+            self.g_fill[e, c] = self.g_start[e, c]
+        self.g_start[e, G2] = acc
+        for p in range(self.P):
+            tp = self.ptype[e, p]
+            if tp >= 0:
+                c = self.cell_of(self.px[e, p], self.py[e, p])
+                k = self.g_fill[e, c]
+                self.g_fill[e, c] = k + 1
+                self.g_idx[e, k] = p
+                self.g_x[e, k] = self.px[e, p]
+                self.g_y[e, k] = self.py[e, p]
+                self.g_type[e, k] = tp
+        self.g_dirty[e] = 0
+
+    @ti.func
+    def cell_index(self, v):
+        return ti.max(0, ti.min(self.G - 1, ti.cast(ti.floor((v + self.R) / self.cell),
+                                                    ti.i32)))
+
+    @ti.func
+    def cell_of(self, x, y):
+        return self.cell_index(y) * self.G + self.cell_index(x)
 
     # ---- per-robot logic (shared by every driver) ----
 
@@ -292,19 +448,17 @@ class World:
         """Phase 1 for robot i: observe, choose a behaviour, write the candidate pose."""
         x = self.rx[e, i]
         y = self.ry[e, i]
-        th = self.rth[e, i]
+        c = self.hc[e, i]
+        s = self.hs[e, i]
         task = self.task[e, i]
         v = 0.0
         w = 0.0
         if self.alive[e, i] != 0:
-            c = ti.cos(th)
-            s = ti.sin(th)
             if self.odo[e, i] >= self.obs_dist:
                 task = self.observe(e, i, t, x, y, c, s, task)
                 self.odo[e, i] = 0.0
                 self.last_obs[e, i] = t
             near, bearing = self.sonar(e, i, x, y, c, s)
-            beam_p, found, sf, sl = self.puck_scan(e, i, x, y, c, s, task)
             beh = WANDERING
             if near < self.sonar_range:
                 beh = AVOIDING
@@ -319,6 +473,7 @@ class World:
                 w = self.avoid_dir[e, i] * self.avoid_rate
             else:
                 self.avoid_dir[e, i] = 0
+                beam_p, found, sf, sl = self.puck_scan(e, i, x, y, c, s, task)
                 if beam_p >= 0:
                     beh = GRASPING
                     ti.atomic_min(self.pclaim[e, beam_p], i)
@@ -331,15 +486,24 @@ class World:
             self.beh[e, i] = beh
         v = ti.min(v, self.vmax)
         w = ti.max(-self.wmax, ti.min(self.wmax, w))
-        thm = th + 0.5 * w * self.dt
-        self.cx[e, i] = x + v * self.dt * ti.cos(thm)
-        self.cy[e, i] = y + v * self.dt * ti.sin(thm)
-        th2 = th + w * self.dt
-        if th2 > math.pi:
-            th2 -= 2.0 * math.pi
-        elif th2 < -math.pi:
-            th2 += 2.0 * math.pi
-        self.cth[e, i] = th2
+        # Rotate the heading by w*dt (Taylor series to the 7th order: exact to f32 for any
+        # turn a tick allows), renormalise, then move along the new heading.
+        nc = c
+        ns = s
+        if w != 0.0:
+            a = w * self.dt
+            a2 = a * a
+            ca = 1.0 - a2 / 2.0 * (1.0 - a2 / 12.0 * (1.0 - a2 / 30.0))
+            sa = a * (1.0 - a2 / 6.0 * (1.0 - a2 / 20.0 * (1.0 - a2 / 42.0)))
+            nc = c * ca - s * sa
+            ns = s * ca + c * sa
+            inv = 1.0 / ti.sqrt(nc * nc + ns * ns)
+            nc *= inv
+            ns *= inv
+        self.chc[e, i] = nc
+        self.chs[e, i] = ns
+        self.cx[e, i] = x + v * self.dt * nc
+        self.cy[e, i] = y + v * self.dt * ns
         self.tnext[e, i] = task
 
     @ti.func
@@ -359,9 +523,9 @@ class World:
                 if self.in_cone(self.rx[e, j] - x, self.ry[e, j] - y, c, s):
                     self.push_robot(e, i, self.task[e, j])
                     nrb += 1
-        self.m_obs[e] += 1
-        self.m_pseen[e] += npk
-        self.m_rseen[e] += nrb
+        self.m_cnt[e, 0] += 1
+        self.m_cnt[e, 1] += npk
+        self.m_cnt[e, 2] += nrb
         new_task = task
         lp = self.ph_len[e, i]
         lr = self.rh_len[e, i]
@@ -471,35 +635,68 @@ class World:
 
     @ti.func
     def puck_scan(self, e, i, x, y, c, s, task):
-        """One pass over the pucks: the break-beam (lowest-index puck between the jaws) and the
-        nearest puck of the desired type in the camera cone. Returns (beam puck or -1,
-        found flag, forward and left offsets of the servo target in m)."""
+        """The break-beam (lowest-index puck between the jaws) and the nearest puck of the
+        desired type in the camera cone (ties: lowest index), scanning only the grid cells
+        under the cone's bounding box. Returns (beam puck or -1, found flag, forward and left
+        offsets of the servo target in m)."""
+        # bounding box of the cone: apex, both edge ends, and the arc's axis extremes
+        rc = ti.sqrt(self.cam_r2)
+        ch = self.cam_cos
+        sh = ti.sin(self.cam_half)
+        lx = c * ch - s * sh
+        ly = s * ch + c * sh
+        rx_ = c * ch + s * sh
+        ry_ = s * ch - c * sh
+        x0 = ti.min(0.0, rc * ti.min(lx, rx_))
+        x1 = ti.max(0.0, rc * ti.max(lx, rx_))
+        y0 = ti.min(0.0, rc * ti.min(ly, ry_))
+        y1 = ti.max(0.0, rc * ti.max(ly, ry_))
+        # an axis direction lies inside the cone if its cosine with the heading >= cos(half)
+        if c >= ch:
+            x1 = rc
+        if -c >= ch:
+            x0 = -rc
+        if s >= ch:
+            y1 = rc
+        if -s >= ch:
+            y0 = -rc
+        if ti.static(self.cam_half >= 0.5 * math.pi):
+            x0, x1, y0, y1 = -rc, rc, -rc, rc
+        ix0 = self.cell_index(x + x0)
+        ix1 = self.cell_index(x + x1)
+        iy0 = self.cell_index(y + y0)
+        iy1 = self.cell_index(y + y1)
         beam_p = -1
         best = _BIG
+        best_p = self.P
         bf = 0.0
         bl = 0.0
         found = 0
-        for p in range(self.P):
-            tp = self.ptype[e, p]
-            if tp >= 0:
-                dx = self.px[e, p] - x
-                dy = self.py[e, p] - y
-                d2 = dx * dx + dy * dy
-                if d2 <= self.cam_r2:
-                    f = dx * c + dy * s
-                    l = c * dy - s * dx
-                    if beam_p < 0 and f >= self.grip_near and f <= self.grip_far and \
-                            ti.abs(l) <= self.grip_half:
-                        if ti.static(self.grasp_any):
-                            beam_p = p
-                        elif tp == task:
-                            beam_p = p
-                    if tp == task and d2 < best:
-                        if self.in_cone(dx, dy, c, s):
-                            best = d2
-                            bf = f
-                            bl = l
-                            found = 1
+        for cy in range(iy0, iy1 + 1):
+            for cx in range(ix0, ix1 + 1):
+                cell = cy * self.G + cx
+                for k in range(self.g_start[e, cell], self.g_start[e, cell + 1]):
+                    dx = self.g_x[e, k] - x
+                    dy = self.g_y[e, k] - y
+                    d2 = dx * dx + dy * dy
+                    if d2 <= self.cam_r2:
+                        tp = self.g_type[e, k]
+                        p = self.g_idx[e, k]
+                        f = dx * c + dy * s
+                        l = c * dy - s * dx
+                        if f >= self.grip_near and f <= self.grip_far and \
+                                ti.abs(l) <= self.grip_half and (beam_p < 0 or p < beam_p):
+                            if ti.static(self.grasp_any):
+                                beam_p = p
+                            elif tp == task:
+                                beam_p = p
+                        if tp == task and (d2 < best or (d2 == best and p < best_p)):
+                            if self.in_cone(dx, dy, c, s):
+                                best = d2
+                                best_p = p
+                                bf = f
+                                bl = l
+                                found = 1
         return beam_p, found, bf, bl
 
     @ti.func
@@ -560,7 +757,8 @@ class World:
             self.odo[e, i] += ti.sqrt(dx * dx + dy * dy)
             self.rx[e, i] = self.cx[e, i]
             self.ry[e, i] = self.cy[e, i]
-        self.rth[e, i] = self.cth[e, i]
+        self.hc[e, i] = self.chc[e, i]
+        self.hs[e, i] = self.chs[e, i]
         self.task[e, i] = self.tnext[e, i]
 
     # ---- pucks ----
@@ -572,6 +770,7 @@ class World:
             if self.pclaim[e, p] < self.N:
                 self.acc_collected[e, self.ptype[e, p]] += 1
                 self.respawn(e, p, t)
+                self.g_dirty[e] = 1
         for p in range(self.P):
             self.pclaim[e, p] = self.N
 
@@ -609,7 +808,7 @@ class World:
                             free = False
                 done = free
         if not done:
-            self.m_respawn_fail[e] += 1
+            self.m_cnt[e, 3] += 1
         self.px[e, p] = nx
         self.py[e, p] = ny
 
@@ -617,21 +816,21 @@ class World:
     def sample(self, e, s):
         """Record robots per task (alive only), pucks per type, alive robots and the pucks
         collected since the previous sample."""
-        for k in range(self.K):
-            self.m_robots[e, s, k] = 0
-            self.m_pucks[e, s, k] = 0
+        K = self.K
+        for k in range(2 * K):
+            self.m_samp[e, s, k] = 0
         n_alive = 0
         for i in range(self.N):
             if self.alive[e, i] != 0:
                 n_alive += 1
-                self.m_robots[e, s, self.task[e, i]] += 1
+                self.m_samp[e, s, self.task[e, i]] += 1
         for p in range(self.P):
             tp = self.ptype[e, p]
             if tp >= 0:
-                self.m_pucks[e, s, tp] += 1
-        self.m_alive[e, s] = n_alive
-        for k in range(self.K):
-            self.m_collected[e, s, k] = self.acc_collected[e, k]
+                self.m_samp[e, s, K + tp] += 1
+        self.m_samp[e, s, 3 * K] = n_alive
+        for k in range(K):
+            self.m_samp[e, s, 2 * K + k] = self.acc_collected[e, k]
             self.acc_collected[e, k] = 0
 
 
@@ -651,20 +850,8 @@ def switch_probability(r_own, p_own):
 def _split(n: int, fractions) -> np.ndarray:
     """Types for n entities: the first round(f_0 n) get type 0, and so on (largest remainder
     rounding so the counts add up to n)."""
-    f = np.asarray(fractions, dtype=np.float64)
-    counts = _round_counts(n, f)
-    return np.repeat(np.arange(len(f), dtype=np.int32), counts)
-
-
-def _round_counts(n: int, f: np.ndarray) -> np.ndarray:
-    """Integer counts summing to n, nearest to n*f (largest remainder)."""
-    raw = n * np.asarray(f, dtype=np.float64)
-    counts = np.floor(raw + 1e-9).astype(np.int64)
-    rem = n - counts.sum()
-    if rem > 0:
-        order = np.argsort(-(raw - counts), kind="stable")
-        counts[order[:rem]] += 1
-    return counts
+    counts = target_counts(n, fractions)
+    return np.repeat(np.arange(len(counts), dtype=np.int32), counts)
 
 
 def _uniform_disc(g: np.random.Generator, n: int, radius: float):

@@ -44,14 +44,10 @@ from __future__ import annotations
 
 import itertools
 import time
-from collections import deque
 from collections.abc import Iterator
 
 import numpy as np
 import simpy
-from simpy.events import Timeout
-
-from lmms import rule
 from lmms.models.common import (
     ObservationModel,
     check_two_tasks,
@@ -61,6 +57,9 @@ from lmms.models.common import (
     schedule_phases,
     window_starts,
 )
+from simpy.events import Timeout
+
+from lmms import rule
 from lmms.result import Result
 from lmms.scenario import Scenario
 
@@ -68,9 +67,9 @@ _BLOCK = 1 << 15
 
 
 def _stream(draw, block: int = _BLOCK) -> Iterator:
-    """Endless iterator over values drawn ``block`` at a time by ``draw(block)``."""
+    """Endless iterator over the values of ``draw(block)`` (an iterable), block after block."""
     while True:
-        yield from draw(block).tolist()
+        yield from draw(block)
 
 
 class _RuleTable:
@@ -170,69 +169,145 @@ def simulate_des(sc: Scenario, runs: int | None = None, seed: int | None = None,
     )
 
 
+_BIN = bytes.maketrans(b"\x00\x01", b"01")
+
+
+def _pack_bits(bits: np.ndarray, k: np.ndarray) -> list[int]:
+    """Pack consecutive segments (lengths ``k``) of the 0/1 array ``bits`` into Python ints;
+    bit ``i`` of code ``j`` is element ``i`` of segment ``j`` (vectorised; segments over 62
+    bits are packed one by one)."""
+    n = len(k)
+    codes = np.zeros(n, dtype=np.int64)
+    if bits.size:
+        starts = np.concatenate(([0], np.cumsum(k)[:-1]))
+        pos = np.arange(bits.size) - np.repeat(starts, k)
+        big = k > 62
+        ok = ~np.repeat(big, k)
+        w = np.where(ok, bits.astype(np.int64) << np.where(ok, pos, 0), 0)
+        nonempty = k > 0
+        codes[nonempty] = np.add.reduceat(w, starts[nonempty])
+    out = codes.tolist()
+    if bits.size and big.any():
+        for j in np.flatnonzero(big).tolist():
+            seg = bits[starts[j]:starts[j] + k[j]].astype(np.uint8)
+            out[j] = int(seg[::-1].tobytes().translate(_BIN), 2)
+    return out
+
+
+def push_bits(hist: int, length: int, h: int, m: int, code: int) -> tuple[int, int]:
+    """Push ``m`` colours (bit ``i`` of ``code`` = the ``i``-th, 1 = red) into the bit-packed
+    ring buffer ``hist`` of capacity ``h``; return the new ``(hist, length)``.
+
+    Bit 0 holds the newest entry; entries shifted past bit ``h - 1`` are the oldest and drop
+    out, exactly as ``collections.deque(maxlen=h)`` drops from its left end. The red count is
+    ``hist.bit_count()``. The DES inlines this (tested against a deque in tests/test_des.py).
+    Only the last ``h`` of the ``m`` entries can survive, so ``code`` may hold just those.
+    """
+    k = m if m < h else h
+    hist = ((hist << k) | (code & ((1 << k) - 1))) & ((1 << h) - 1)
+    return hist, (length + m if length + m < h else h)
+
+
 def _one_run(sc: Scenario, om: ObservationModel, rng: np.random.Generator, times: np.ndarray,
              w_count: int, table: _RuleTable) -> tuple[list[int], list[int], list[int]]:
-    """One replicate: red-robot counts at ``times``, switches per window, (obs, pucks, robots)."""
+    """One replicate: red-robot counts at ``times``, switches per window, (obs, pucks, robots).
+
+    Histories are bit-packed ring buffers (Python ints, see :func:`push_bits`): a push of any
+    number of entries is a shift, an or and a mask, and the red count a ``bit_count()``, which
+    keeps the per-observation work at a few hundred nanoseconds. Puck colours depend only on
+    the schedule phase, so they are drawn and packed in numpy blocks per phase; robot colours
+    depend on the other robots' states at the instant of the observation and are drawn then.
+    """
     env = simpy.Environment()
     n = sc.robots.count
     hp, hr = sc.controller.puck_history, sc.controller.robot_history
+    pmask, rmask = (1 << hp) - 1, (1 << hr) - 1
     duration = float(sc.run.duration)
     sw = float(sc.run.switch_window)
     starts, fracs = schedule_phases(sc)
+    mu_p = om.pucks_mean
+    mu_r = om.robots_mean if n > 1 else 0.0
 
+    # Per observation, drawn before it: (interval, robots seen, how many of them are kept).
     if om.interval_cv > 0:
-        k = 1.0 / om.interval_cv**2
-        theta = om.interval_mean / k
-        next_interval = _stream(lambda m: rng.gamma(k, theta, m)).__next__
+        shape = 1.0 / om.interval_cv**2
+        theta = om.interval_mean / shape
+
+        def draw_interval(m: int) -> list[float]:
+            return rng.gamma(shape, theta, m).tolist()
     else:
-        next_interval = itertools.repeat(float(om.interval_mean)).__next__
-    next_npucks = _stream(lambda m: rng.poisson(om.pucks_mean, m)).__next__
-    next_nrobots = _stream(lambda m: rng.poisson(om.robots_mean if n > 1 else 0.0, m)).__next__
-    next_u = _stream(rng.random).__next__
+        def draw_interval(m: int):
+            return itertools.repeat(float(om.interval_mean), m)
+
+    def draw_obs(m: int):
+        nr = rng.poisson(mu_r, m)
+        return zip(draw_interval(m), nr.tolist(), np.minimum(nr, hr).tolist(), strict=False)
+
+    def puck_stream(q: float) -> Iterator[tuple[int, int, int]]:
+        """(pucks seen, how many kept, packed colours) per observation, for red share q."""
+        while True:
+            m = rng.poisson(mu_p, _BLOCK)
+            k = np.minimum(m, hp)
+            bits = rng.random(int(k.sum())) < q
+            yield from zip(m.tolist(), k.tolist(), _pack_bits(bits, k), strict=False)
+
+    next_obs = _stream(draw_obs).__next__
+    next_puck = puck_stream(float(fracs[0][0])).__next__
+    next_u = _stream(lambda m: rng.random(m).tolist()).__next__
+    ublock: list[float] = []
+    ui = 0
+
+    def take_uniforms(m: int) -> list[float]:
+        """``m`` uniforms from a second block source (for many robot colours at once)."""
+        nonlocal ublock, ui
+        j = ui + m
+        if j > len(ublock):
+            ublock = ublock[ui:] + rng.random(max(_BLOCK, m)).tolist()
+            ui, j = 0, m
+        seg = ublock[ui:j]
+        ui = j
+        return seg
+
     full = table.full
     partial = table.partial
     inv_others = 1.0 / (n - 1) if n > 1 else 0.0
 
     red = initial_red_count(sc)
-    p_red = float(fracs[0][0])
     n_obs = n_pucks = n_robots = 0
     sw_counts = [0] * w_count
     rec: list[int | None] = [None] * len(times)
 
     def robot(s: int):
-        """One robot: ``s`` = 1 red, 0 green. Observes forever."""
+        """One robot: ``s`` = 1 red, 0 green. Observes forever.
+
+        Two copies of the observation step: while a history is filling (lengths tracked, the
+        rule's cache for part-filled histories), and once both are full (the common case)."""
         nonlocal red, n_obs, n_pucks, n_robots
-        ph: deque[int] = deque(maxlen=hp)
-        rh: deque[int] = deque(maxlen=hr)
+        ph = rh = 0      # bit-packed puck / robot history, bit 0 = newest, 1 = red
         kp = kr = 0      # red entries in the puck / robot history
         lp = lr = 0      # entries in the puck / robot history
-        while True:
-            yield Timeout(env, next_interval())
+        while lp < hp or lr < hr:
+            dt, mr, kr_ = next_obs()
+            yield Timeout(env, dt)
             n_obs += 1
-            m = next_npucks()
-            if m:
-                n_pucks += m
-                q = p_red
-                for _ in range(m):
-                    c = 1 if next_u() < q else 0
-                    if lp == hp:
-                        kp += c - ph[0]
-                    else:
-                        lp += 1
-                        kp += c
-                    ph.append(c)
-            m = next_nrobots()
-            if m:
-                n_robots += m
+            mp, kp_, code = next_puck()
+            if mp:
+                n_pucks += mp
+                ph = ((ph << kp_) | code) & pmask
+                lp = lp + mp if lp + mp < hp else hp
+                kp = ph.bit_count()
+            if mr:
+                n_robots += mr
                 q = (red - s) * inv_others
-                for _ in range(m):
-                    c = 1 if next_u() < q else 0
-                    if lr == hr:
-                        kr += c - rh[0]
-                    else:
-                        lr += 1
-                        kr += c
-                    rh.append(c)
+                if kr_ < 5:
+                    code = 0
+                    for _ in range(kr_):
+                        code = (code << 1) | (next_u() < q)
+                else:
+                    code = int(bytes(map(q.__gt__, take_uniforms(kr_))).translate(_BIN), 2)
+                rh = ((rh << kr_) | code) & rmask
+                lr = lr + mr if lr + mr < hr else hr
+                kr = rh.bit_count()
             if lp and lr:
                 if lp == hp and lr == hr:
                     p = full[s][kr][kp]
@@ -248,14 +323,50 @@ def _one_run(sc: Scenario, om: ObservationModel, rng: np.random.Generator, times
                     w = int(env.now // sw)
                     if w < w_count:
                         sw_counts[w] += 1
+        tab = full[s]
+        while True:
+            dt, mr, kr_ = next_obs()
+            yield Timeout(env, dt)
+            n_obs += 1
+            mp, kp_, code = next_puck()
+            if mp:
+                n_pucks += mp
+                ph = ((ph << kp_) | code) & pmask
+                kp = ph.bit_count()
+            if mr:
+                n_robots += mr
+                q = (red - s) * inv_others
+                if kr_ == 1:
+                    rh = ((rh << 1) | (next_u() < q)) & rmask
+                else:
+                    if kr_ < 5:
+                        code = 0
+                        for _ in range(kr_):
+                            code = (code << 1) | (next_u() < q)
+                    else:
+                        code = int(bytes(map(q.__gt__, take_uniforms(kr_))).translate(_BIN), 2)
+                    rh = ((rh << kr_) | code) & rmask
+                kr = rh.bit_count()
+            p = tab[kr][kp]
+            if p and next_u() < p:
+                if s:
+                    s = 0
+                    red -= 1
+                else:
+                    s = 1
+                    red += 1
+                tab = full[s]
+                w = int(env.now // sw)
+                if w < w_count:
+                    sw_counts[w] += 1
 
     def schedule():
-        nonlocal p_red
-        for t, f in zip(starts[1:], fracs[1:]):
+        nonlocal next_puck
+        for t, f in zip(starts[1:], fracs[1:], strict=False):
             if t >= duration:
                 break
             yield Timeout(env, t - env.now)
-            p_red = float(f[0])
+            next_puck = puck_stream(float(f[0])).__next__
 
     def sampler():
         for j, t in enumerate(times):

@@ -1,0 +1,122 @@
+"""Command line: ``lmms run`` (and friends). Bad input exits with status 2 and one line."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from lmms.scenario import Scenario, ScenarioError, apply_overrides, load_scenario, validate
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, status 2, no usage dump
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seed", type=int, help="master seed (default: the scenario's, 0)")
+    p.add_argument("--threads", type=int,
+                   help="CPU threads for Taichi (default: all cores); results do not depend "
+                        "on it")
+    p.add_argument("--out", type=Path, help="output directory")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or messages")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``lmms`` argument parser."""
+    ap = _Parser(prog="lmms", description="Simulate large-scale minimalist multi-robot systems "
+                 "(Jones & Mataric 2003 division of labour).")
+    from lmms import __version__
+
+    ap.add_argument("--version", action="version", version=f"lmms {__version__}")
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    r = sub.add_parser("run", help="simulate a scenario (default: the paper's experiment)")
+    r.add_argument("scenario", nargs="?", type=Path, help="scenario TOML file")
+    r.add_argument("--history", type=int,
+                   help="puck and robot history length (paper: 10, 30, 50, 100)")
+    r.add_argument("--runs", type=int, help="independent runs (paper: 30)")
+    r.add_argument("--duration", type=float,
+                   help="simulated seconds; schedule events at or after it are dropped")
+    r.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="SECTION.KEY=VALUE", help="override a scenario field (repeatable)")
+    _add_common(r)
+    return ap
+
+
+def _scenario_from_args(args) -> tuple[Scenario, list[str]]:
+    """Scenario from file/preset + flags + --set overrides, validated. Returns notes."""
+    notes = []
+    sc = load_scenario(args.scenario) if args.scenario else Scenario.paper()
+    items = []
+    if args.history is not None:
+        items += [f"controller.puck_history={args.history}",
+                  f"controller.robot_history={args.history}"]
+    if args.runs is not None:
+        items.append(f"run.runs={args.runs}")
+    if args.seed is not None:
+        items.append(f"run.seed={args.seed}")
+    if args.threads is not None:
+        items.append(f"run.threads={args.threads}")
+    items += list(args.overrides)
+    if args.duration is not None:
+        d = float(args.duration)
+        dropped = [e for e in sc.schedule.events if e.time >= d]
+        if dropped and d > 0:
+            sc = sc.copy()
+            sc.schedule.events = [e for e in sc.schedule.events if e.time < d]
+            notes.append("schedule events at " + ", ".join(f"{e.time:g} s" for e in dropped)
+                         + f" fall at or after --duration {d:g} s and are dropped")
+        items.append(f"run.duration={d!r}")
+    sc = apply_overrides(sc, items) if items else validate(sc)
+    return sc, notes
+
+
+def _default_out(prefix: str) -> Path:
+    return Path("lmms-results") / f"{prefix}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def cmd_run(args) -> int:
+    """``lmms run``: simulate and save a result directory."""
+    from lmms.runner import simulate
+
+    sc, notes = _scenario_from_args(args)
+    if not args.quiet:
+        for n in notes:
+            print(f"note: {n}", file=sys.stderr)
+    out = args.out or _default_out("run")
+    res = simulate(sc, progress=None if not args.quiet else False)
+    res.save(out)
+    if not args.quiet:
+        m = res.meta
+        print(f"{sc.run.runs} runs x {sc.run.duration:g} s of {sc.robots.count} robots in "
+              f"{m['wall_seconds']:.1f} s wall ({m['env_ticks_per_second']:,.0f} env-ticks/s)",
+              file=sys.stderr)
+    print(f"wrote {out}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``lmms`` console script."""
+    os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # no network call at init
+    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")  # stdout is for results
+    args = build_parser().parse_args(argv)
+    try:
+        if args.command == "run":
+            return cmd_run(args)
+    except ScenarioError as err:
+        print(f"lmms: error: {err}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
+        print(f"lmms: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("lmms: interrupted", file=sys.stderr)
+        return 130
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

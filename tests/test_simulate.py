@@ -1,0 +1,124 @@
+"""Whole-world tests of the embodied model: invariants, determinism, schedule, statistics."""
+
+import math
+
+import numpy as np
+import pytest
+
+from lmms.scenario import ProportionChange, Scenario
+
+
+def short_paper(duration=3000.0, history=10) -> Scenario:
+    sc = Scenario.paper(history=history)
+    sc.run.duration = duration
+    sc.schedule.events = [ProportionChange(duration / 2, [0.8, 0.2])]
+    return sc
+
+
+@pytest.fixture(scope="module")
+def paper_world(ti_runtime):
+    from lmms.kernels.world import World
+
+    w = World(short_paper(), 4, seed=11)
+    w.reset()
+    yield w
+    w.close()
+
+
+def test_invariants_over_many_ticks(paper_world):
+    """Inside the arena, no robot overlaps, constant puck counts per type, alive constant."""
+    w = paper_world
+    types0 = [np.bincount(t, minlength=2) for t in w.state()["ptype"]]
+    for _ in range(30):
+        w.advance(100)
+        st = w.state()
+        r = np.hypot(st["rx"], st["ry"])
+        assert (r <= w.R - w.RR + 1e-4).all()
+        pr = np.hypot(st["px"], st["py"])
+        assert (pr <= w.R - w.PR + 1e-4).all()
+        dx = st["rx"][:, :, None] - st["rx"][:, None, :]
+        dy = st["ry"][:, :, None] - st["ry"][:, None, :]
+        d = np.hypot(dx, dy)
+        d[:, np.arange(w.N), np.arange(w.N)] = np.inf
+        assert d.min() >= 2 * w.RR - 1e-4
+        for e, t in enumerate(st["ptype"]):
+            assert (np.bincount(t, minlength=2) == types0[e]).all()
+        assert (st["alive"] == 1).all()
+        np.testing.assert_allclose(np.hypot(st["hc"], st["hs"]), 1.0, atol=1e-5)
+    m = w.metrics()
+    assert m["respawn_fail"].sum() == 0
+    s = m["robots"][:, :31].sum(-1)
+    assert (s == w.N).all()
+
+
+def test_same_seed_identical_and_seed_matters(ti_runtime):
+    from lmms import simulate
+
+    sc = short_paper(duration=1000.0)
+    a = simulate(sc, runs=2, seed=5)
+    b = simulate(sc, runs=2, seed=5)
+    c = simulate(sc, runs=2, seed=6)
+    for name in ("robot_fraction", "puck_fraction", "collected", "switches", "observations",
+                 "pucks_seen", "robots_seen"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert not np.array_equal(a.collected, c.collected)
+    # runs are independent streams: run 0 and run 1 differ
+    assert not np.array_equal(a.collected[0], a.collected[1])
+
+
+def test_schedule_recolours_fewest_pucks(ti_runtime):
+    from lmms import simulate
+
+    sc = short_paper(duration=1000.0)
+    res = simulate(sc, runs=2, seed=1)
+    t = res.times
+    # the sample at t = 500 s is the state just before the change scheduled at 500 s
+    before = res.puck_fraction[:, t <= 500.0, 0]
+    after = res.puck_fraction[:, t > 500.0, 0]
+    assert np.allclose(before, 0.3) and np.allclose(after, 0.8)
+
+
+def test_recolour_plan_changes_the_minimum():
+    from lmms.schedule import recolour_plan
+
+    g = np.random.default_rng(0)
+    types = np.array([0] * 15 + [1] * 35)
+    new = recolour_plan(types, [0.8, 0.2], g)
+    assert (new == 0).sum() == 40 and (new != types).sum() == 25
+    assert ((types == 0) <= (new == 0)).all()  # no red puck turned green
+    new2 = recolour_plan(new, [0.8, 0.2], g)
+    assert (new2 == new).all()
+
+
+def test_user_process_runs_between_chunks(ti_runtime):
+    """A SimPy process sees the world at its own times and can change it."""
+    from lmms import simulate
+
+    seen = []
+
+    def census(tl):
+        while True:
+            yield tl.env.timeout(250.0)
+            assert tl.tick == round(tl.env.now / tl.scenario.run.dt)
+            seen.append((tl.env.now, int(tl.world.state()["tick"][0])))
+
+    sc = short_paper(duration=1000.0)
+    simulate(sc, runs=1, seed=2, processes=[census])
+    assert seen == [(250.0, 2500), (500.0, 5000), (750.0, 7500), (1000.0, 10000)]
+
+
+def test_red_share_of_robots_approaches_red_share_of_pucks(ti_runtime):
+    """Statistical: with 30 % red pucks the red share of robots, started at 50 %, settles near
+    30 %. Tolerance: 3 standard errors across runs plus 0.05 for the mechanism's known bias
+    toward an even split (DESIGN.md, modelling notes)."""
+    from lmms import simulate
+
+    sc = short_paper(duration=3000.0)
+    sc.schedule.events = []
+    res = simulate(sc, runs=8, seed=21)
+    late = res.times >= 1500.0
+    per_run = res.robot_fraction[:, late, 0].mean(axis=1)
+    mean = per_run.mean()
+    se = per_run.std(ddof=1) / math.sqrt(len(per_run))
+    assert abs(mean - 0.3) <= 0.05 + 3 * se, (mean, se)
+    assert mean < 0.5 - 3 * se  # it moved away from the even start toward the target
