@@ -31,8 +31,8 @@ import math
 
 import numpy as np
 import taichi as ti
-from lmms.kernels import rng
 
+from lmms.kernels import rng
 from lmms.schedule import target_counts
 
 # Behaviour codes (what moved the robot in the last tick).
@@ -143,6 +143,13 @@ class World:
         self.alive = f(ti.i32, (E, N))
         self.odo = f(ti.f32, (E, N))
         self.accept = f(ti.i32, (E, N))
+        # neighbour lists for sonar and collisions: robots within nb_r at the tick's start
+        # (the sonar reach, or the farthest two bodies can close in one tick)
+        self.NB = 16
+        self.nb_r = max(self.sonar_range + 2 * self.RR, 2 * self.RR + 2 * self.vmax * self.dt
+                        ) + 1e-3
+        self.nb_cnt = f(ti.i32, (E, N))
+        self.nb_list = f(ti.i32, (E, N, self.NB))
         self.beh = f(ti.i32, (E, N))
         self.avoid_dir = f(ti.i32, (E, N))
         self.wphase = f(ti.i32, (E, N))
@@ -162,7 +169,7 @@ class World:
         self.pclaim = f(ti.i32, (E, P))  # N: unclaimed
         # uniform grid over the pucks of each environment, rebuilt (counting sort, by cell
         # then index) only when a puck moves or changes type: pucks are static otherwise
-        self.cell = float(max(sen.camera_range / 2.0, 0.5))
+        self.cell = float(max(sen.camera_range / 4.0, 0.25))
         self.G = int(math.ceil(2.0 * self.R / self.cell))
         G2 = self.G * self.G
         self.g_start = f(ti.i32, (E, G2 + 1))
@@ -389,6 +396,7 @@ class World:
     @ti.func
     def tick_env(self, e):
         t = self.tick[e]
+        self.build_neighbours(e)
         for i in range(self.N):
             self.sense_act(e, i, t)
         for i in range(self.N):
@@ -613,25 +621,65 @@ class World:
             dist = -pu + ti.sqrt(ti.max(0.0, pu * pu + self.R * self.R - rho2)) - self.RR
             best = dist
             bear = ang
-        reach2 = (self.sonar_range + 2.0 * self.RR) ** 2
-        for j in range(self.N):
-            if j != i and self.alive[e, j] != 0:
-                dx = self.rx[e, j] - x
-                dy = self.ry[e, j] - y
-                d2 = dx * dx + dy * dy
-                if d2 < reach2:
-                    d = ti.sqrt(d2)
-                    bj = ti.atan2(c * dy - s * dx, dx * c + dy * s)
-                    half = ti.asin(ti.min(1.0, self.RR / ti.max(d, 1e-6)))
-                    seen = False
-                    for k in ti.static(range(len(self.sonar_lo))):
-                        if bj + half >= self.sonar_lo[k] and bj - half <= self.sonar_hi[k]:
-                            seen = True
-                    dist = d - 2.0 * self.RR
-                    if seen and dist < best:
-                        best = dist
-                        bear = bj
+        n_nb = self.nb_cnt[e, i]
+        if n_nb <= self.NB:
+            for k in range(n_nb):
+                best, bear = self.sonar_robot(e, self.nb_list[e, i, k], x, y, c, s, best, bear)
+        else:  # the neighbour list overflowed: every robot is a candidate
+            for j in range(self.N):
+                if j != i and self.alive[e, j] != 0:
+                    best, bear = self.sonar_robot(e, j, x, y, c, s, best, bear)
         return best, bear
+
+    @ti.func
+    def sonar_robot(self, e, j, x, y, c, s, best, bear):
+        """Update the nearest echo (best, bear) with robot j's body."""
+        dx = self.rx[e, j] - x
+        dy = self.ry[e, j] - y
+        d2 = dx * dx + dy * dy
+        nb = best
+        nbear = bear
+        if d2 < (self.sonar_range + 2.0 * self.RR) ** 2:
+            d = ti.sqrt(d2)
+            bj = ti.atan2(c * dy - s * dx, dx * c + dy * s)
+            half = ti.asin(ti.min(1.0, self.RR / ti.max(d, 1e-6)))
+            seen = False
+            for k in ti.static(range(len(self.sonar_lo))):
+                if bj + half >= self.sonar_lo[k] and bj - half <= self.sonar_hi[k]:
+                    seen = True
+            dist = d - 2.0 * self.RR
+            if seen and dist < best:
+                nb = dist
+                nbear = bj
+        return nb, nbear
+
+    @ti.func
+    def build_neighbours(self, e):
+        """Env-parallel neighbour lists: for each robot, the alive robots within ``nb_r`` at
+        the start of the tick, in index order (each pair tested once). A list that would
+        exceed ``NB`` entries is marked NB + 1 and its users scan every robot instead."""
+        for i in range(self.N):
+            self.nb_cnt[e, i] = 0
+        r2 = self.nb_r * self.nb_r
+        for i in range(self.N):
+            if self.alive[e, i] != 0:
+                x = self.rx[e, i]
+                y = self.ry[e, i]
+                for j in range(i + 1, self.N):
+                    dx = self.rx[e, j] - x
+                    dy = self.ry[e, j] - y
+                    if dx * dx + dy * dy < r2 and self.alive[e, j] != 0:
+                        self.nb_add(e, i, j)
+                        self.nb_add(e, j, i)
+
+    @ti.func
+    def nb_add(self, e, i, j):
+        k = self.nb_cnt[e, i]
+        if k < self.NB:
+            self.nb_list[e, i, k] = j
+            self.nb_cnt[e, i] = k + 1
+        else:
+            self.nb_cnt[e, i] = self.NB + 1
 
     @ti.func
     def puck_scan(self, e, i, x, y, c, s, task):
@@ -673,30 +721,30 @@ class World:
         bl = 0.0
         found = 0
         for cy in range(iy0, iy1 + 1):
-            for cx in range(ix0, ix1 + 1):
-                cell = cy * self.G + cx
-                for k in range(self.g_start[e, cell], self.g_start[e, cell + 1]):
-                    dx = self.g_x[e, k] - x
-                    dy = self.g_y[e, k] - y
-                    d2 = dx * dx + dy * dy
-                    if d2 <= self.cam_r2:
-                        tp = self.g_type[e, k]
-                        p = self.g_idx[e, k]
-                        f = dx * c + dy * s
-                        l = c * dy - s * dx
-                        if f >= self.grip_near and f <= self.grip_far and \
-                                ti.abs(l) <= self.grip_half and (beam_p < 0 or p < beam_p):
-                            if ti.static(self.grasp_any):
-                                beam_p = p
-                            elif tp == task:
-                                beam_p = p
-                        if tp == task and (d2 < best or (d2 == best and p < best_p)):
-                            if self.in_cone(dx, dy, c, s):
-                                best = d2
-                                best_p = p
-                                bf = f
-                                bl = l
-                                found = 1
+            # the cells of one grid row are contiguous in the sorted arrays
+            for k in range(self.g_start[e, cy * self.G + ix0],
+                           self.g_start[e, cy * self.G + ix1 + 1]):
+                dx = self.g_x[e, k] - x
+                dy = self.g_y[e, k] - y
+                d2 = dx * dx + dy * dy
+                if d2 <= self.cam_r2:
+                    tp = self.g_type[e, k]
+                    p = self.g_idx[e, k]
+                    f = dx * c + dy * s
+                    l = c * dy - s * dx
+                    if f >= self.grip_near and f <= self.grip_far and \
+                            ti.abs(l) <= self.grip_half and (beam_p < 0 or p < beam_p):
+                        if ti.static(self.grasp_any):
+                            beam_p = p
+                        elif tp == task:
+                            beam_p = p
+                    if tp == task and (d2 < best or (d2 == best and p < best_p)):
+                        if self.in_cone(dx, dy, c, s):
+                            best = d2
+                            best_p = p
+                            bf = f
+                            bl = l
+                            found = 1
         return beam_p, found, bf, bl
 
     @ti.func
@@ -737,16 +785,27 @@ class World:
             if x * x + y * y > lim * lim:
                 ok = 0
             else:
-                d2min = (2.0 * self.RR) ** 2
-                for j in range(self.N):
-                    if j != i and self.alive[e, j] != 0:
-                        ax = self.rx[e, j] - x
-                        ay = self.ry[e, j] - y
-                        bx = self.cx[e, j] - x
-                        by = self.cy[e, j] - y
-                        if ax * ax + ay * ay < d2min or bx * bx + by * by < d2min:
+                n_nb = self.nb_cnt[e, i]
+                if n_nb <= self.NB:
+                    for k in range(n_nb):
+                        if self.blocks(e, self.nb_list[e, i, k], x, y):
                             ok = 0
+                else:
+                    for j in range(self.N):
+                        if j != i and self.alive[e, j] != 0:
+                            if self.blocks(e, j, x, y):
+                                ok = 0
         self.accept[e, i] = ok
+
+    @ti.func
+    def blocks(self, e, j, x, y):
+        """Would a body at (x, y) overlap robot j's old or candidate position?"""
+        d2min = (2.0 * self.RR) ** 2
+        ax = self.rx[e, j] - x
+        ay = self.ry[e, j] - y
+        bx = self.cx[e, j] - x
+        by = self.cy[e, j] - y
+        return ax * ax + ay * ay < d2min or bx * bx + by * by < d2min
 
     @ti.func
     def commit(self, e, i):

@@ -1,4 +1,5 @@
-"""Command line: ``lmms run`` (and friends). Bad input exits with status 2 and one line."""
+"""Command line: ``lmms run``, ``lmms reproduce``, ``lmms plot``. Bad input exits with status 2
+and one line."""
 
 from __future__ import annotations
 
@@ -43,6 +44,39 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="SECTION.KEY=VALUE", help="override a scenario field (repeatable)")
     _add_common(r)
+
+    from lmms import experiments as ex
+
+    rp = sub.add_parser(
+        "reproduce", help="the paper's history-length study: Fig. 1, Fig. 2, claims report",
+        description="Run Jones & Mataric's study (default: history lengths 10,30,50,100 x 30 "
+        "runs x 30000 s, 20 robots, 50 pucks, red pucks 30% -> 80% at 10000 s -> 50% at "
+        "20000 s) as one batched simulation, and write DIR/H<h>/ result directories, "
+        "fig1.png, fig2.png, summary.csv and report.md (the paper's three claims, PASS/FAIL). "
+        "A --duration below 30000 s keeps three phases: the changes move to duration/3 and "
+        "2*duration/3 (rounded to a multiple of 50 s); a longer one keeps them at 10000 and "
+        "20000 s. The exit status is 0 whatever the verdicts.")
+    rp.add_argument("--runs", type=int, default=ex.PAPER_RUNS,
+                    help=f"runs per history length (default: {ex.PAPER_RUNS}, the paper's)")
+    rp.add_argument("--histories", default=",".join(map(str, ex.PAPER_HISTORIES)),
+                    metavar="H,H,...",
+                    help="comma-separated history lengths, puck = robot (default: "
+                         f"{','.join(map(str, ex.PAPER_HISTORIES))})")
+    rp.add_argument("--duration", type=float, default=ex.PAPER_DURATION,
+                    help="simulated seconds per run (default: 30000); shorter: the two "
+                         "proportion changes are scaled to duration/3 and 2*duration/3")
+    _add_common(rp)
+
+    pl = sub.add_parser(
+        "plot", help="redraw fig1.png and fig2.png from saved results (no simulation)",
+        description="Redraw the paper's Fig. 1 and Fig. 2 from result directories (lmms run "
+        "or lmms reproduce H<h>/ outputs) or from reproduce output directories, without "
+        "simulating.")
+    pl.add_argument("results", nargs="+", type=Path, metavar="RESULT_DIR",
+                    help="a result directory, or a reproduce output holding H<h>/ ones")
+    pl.add_argument("--out", type=Path,
+                    help="where to write fig1.png and fig2.png (default: the common parent "
+                         "of the result directories, i.e. the reproduce directory)")
     return ap
 
 
@@ -98,6 +132,43 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_reproduce(args) -> int:
+    """``lmms reproduce``: the paper's study, its figures, summary and claims report."""
+    from lmms import experiments as ex
+
+    histories = ex.parse_histories(args.histories)
+    # Validate everything before the (long) simulation starts.
+    ex.study_scenario(histories, args.runs, args.duration,
+                      0 if args.seed is None else args.seed,
+                      0 if args.threads is None else args.threads)
+    out = args.out or _default_out("reproduce")
+    if not args.quiet:
+        print(f"{len(histories)} history lengths ({','.join(map(str, histories))}) x "
+              f"{args.runs} runs x {args.duration:g} s ...", file=sys.stderr)
+    rep = ex.reproduce(histories, runs=args.runs, duration=args.duration,
+                       seed=0 if args.seed is None else args.seed,
+                       threads=0 if args.threads is None else args.threads, out=out,
+                       progress=None if not args.quiet else False)
+    if not args.quiet:
+        info = rep.run_info
+        print(f"simulated in {info['simulation_seconds']:.1f} s "
+              f"({info['env_ticks_per_second']:,.0f} env-ticks/s), "
+              f"{info['wall_seconds']:.1f} s in all", file=sys.stderr)
+        for c in rep.claims:
+            print(f"claim {c.number}: {c.verdict}: {c.numbers}", file=sys.stderr)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_plot(args) -> int:
+    """``lmms plot``: redraw Fig. 1 and Fig. 2 from saved result directories."""
+    from lmms import experiments as ex
+
+    for path in ex.redraw(args.results, args.out):
+        print(f"wrote {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``lmms`` console script."""
     os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # no network call at init
@@ -106,6 +177,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.command == "run":
             return cmd_run(args)
+        if args.command == "reproduce":
+            return cmd_reproduce(args)
+        if args.command == "plot":
+            return cmd_plot(args)
     except ScenarioError as err:
         print(f"lmms: error: {err}", file=sys.stderr)
         return 2
