@@ -55,6 +55,9 @@ def _placement_rng(seed: int, run: int, what: int) -> np.random.Generator:
 class World:
     """E independent environments of one scenario, on the Taichi runtime already initialised.
 
+    ``driver``: "env" (environments in parallel, many ticks per launch: small swarms, many
+    runs) or "robot" (one tick per launch, parallel over every robot and puck, neighbours
+    from uniform grids: large swarms); both give identical results.
     ``run_ids`` (E,) label each environment's random streams (default 0..E-1);
     ``puck_histories`` / ``robot_histories`` (E,) override the scenario's history lengths per
     environment. Call :meth:`reset` before :meth:`advance`, and :meth:`close` when done (frees
@@ -62,7 +65,10 @@ class World:
     """
 
     def __init__(self, sc, n_envs: int, *, seed: int | None = None, run_ids=None,
-                 puck_histories=None, robot_histories=None):
+                 puck_histories=None, robot_histories=None, driver: str = "env"):
+        if driver not in ("env", "robot"):
+            raise ValueError(f"driver must be 'env' or 'robot', got {driver!r}")
+        self.driver = driver
         self.sc = sc
         E = self.E = int(n_envs)
         N = self.N = int(sc.robots.count)
@@ -141,15 +147,21 @@ class World:
         self.chc, self.chs = f(ti.f32, (E, N)), f(ti.f32, (E, N))
         self.task, self.tnext = f(ti.i32, (E, N)), f(ti.i32, (E, N))
         self.alive = f(ti.i32, (E, N))
+        # Robot identity. The robot-parallel driver keeps robots in memory in spatial order
+        # (re-sorted every few ticks); slot i then holds robot rid[e, i]. Everything that
+        # depends on identity (random streams, tie-breaks, sighting order) uses rid, so the
+        # order in memory never changes a result. The env-parallel driver keeps rid = i.
+        self.rid = f(ti.i32, (E, N))
+        self.perm = f(ti.i32, (E, N))
         self.odo = f(ti.f32, (E, N))
         self.accept = f(ti.i32, (E, N))
         # neighbour lists for sonar and collisions: robots within nb_r at the tick's start
         # (the sonar reach, or the farthest two bodies can close in one tick)
-        self.NB = 16
+        self.NB = 16 if driver == "env" else 1  # the robot driver uses grids instead
         self.nb_r = max(self.sonar_range + 2 * self.RR, 2 * self.RR + 2 * self.vmax * self.dt
                         ) + 1e-3
-        self.nb_cnt = f(ti.i32, (E, N))
-        self.nb_list = f(ti.i32, (E, N, self.NB))
+        self.nb_cnt = f(ti.i32, (E, N) if driver == "env" else (1, 1))
+        self.nb_list = f(ti.i32, (E, N, self.NB) if driver == "env" else (1, 1, 1))
         self.beh = f(ti.i32, (E, N))
         self.avoid_dir = f(ti.i32, (E, N))
         self.wphase = f(ti.i32, (E, N))
@@ -169,7 +181,8 @@ class World:
         self.pclaim = f(ti.i32, (E, P))  # N: unclaimed
         # uniform grid over the pucks of each environment, rebuilt (counting sort, by cell
         # then index) only when a puck moves or changes type: pucks are static otherwise
-        self.cell = float(max(sen.camera_range / 4.0, 0.25))
+        # about one puck per cell, never finer than a quarter of the camera range
+        self.cell = float(max(sen.camera_range / 4.0, math.sqrt(sc.arena.area / max(P, 1))))
         self.G = int(math.ceil(2.0 * self.R / self.cell))
         G2 = self.G * self.G
         self.g_start = f(ti.i32, (E, G2 + 1))
@@ -178,6 +191,25 @@ class World:
         self.g_x, self.g_y = f(ti.f32, (E, P)), f(ti.f32, (E, P))
         self.g_type = f(ti.i32, (E, P))
         self.g_dirty = f(ti.i32, (E,))
+        # robot-parallel driver: a uniform grid over the alive robots, rebuilt every tick
+        # (counting sort; the order inside a cell is arbitrary, every user is order-free)
+        self.rcell = float(max(self.nb_r, math.sqrt(sc.arena.area / (4.0 * max(N, 1)))))
+        self.RG = int(math.ceil(2.0 * self.R / self.rcell))
+        self.rg_start = f(ti.i32, (E, self.RG * self.RG + 1))
+        self.rg_fill = f(ti.i32, (E, self.RG * self.RG))
+        self.rg_idx = f(ti.i32, (E, N))
+        self.rg_on = f(ti.i32, (E,))  # always 1: "rebuild this environment's robot grid"
+        self.SCAN_BLOCKS = 64
+        self.scan_sum = f(ti.i32, (E, self.SCAN_BLOCKS))
+        #: ticks between spatial re-sorts of the robots (robot-parallel driver)
+        self.reorder_every = 100
+        # scratch for permuting robot data (robot-parallel driver only)
+        shp = (E, N) if driver == "robot" else (1, 1)
+        self.tmp_f = f(ti.f32, shp)
+        self.tmp_i = f(ti.i32, shp)
+        self.tmp_h = f(ti.i8, shp + (max(HP, HR),) if driver == "robot" else (1, 1, 1))
+        self.tmp_k = f(ti.i32, shp + (K,) if driver == "robot" else (1, 1, 1))
+        self._ticks_since_sort = 0
         # metrics
         # per sample: robots per task [0, K), pucks per type [K, 2K), collected per type
         # [2K, 3K), alive robots [3K]
@@ -188,6 +220,13 @@ class World:
         self.m_cnt = f(ti.i32, (E, 4))
         self._tree = fb.finalize()
         self._closed = False
+        self.rg_on.fill(1)
+        self._perm_f = [self.rx, self.ry, self.hc, self.hs, self.odo, self.wtimer, self.wrate]
+        self._perm_i = [self.task, self.alive, self.wphase, self.avoid_dir, self.beh,
+                        self.accept, self.last_obs, self.rid, self.ph_head, self.ph_len,
+                        self.rh_head, self.rh_len]
+        self._perm_h = [(self.ph_buf, HP), (self.rh_buf, HR)]
+        self._perm_k = [self.ph_cnt, self.rh_cnt]
         self._frf = [getattr(self, k) for k in self._RF]
         self._fri = [getattr(self, k) for k in self._RI]
         self._fpf = [getattr(self, k) for k in self._PF]
@@ -218,13 +257,14 @@ class World:
             st["rx"][e], st["ry"][e] = x, y
             th = g.uniform(-math.pi, math.pi, self.N)
             st["hc"][e], st["hs"][e] = np.cos(th), np.sin(th)
-            st["task"][e] = _split(self.N, self.sc.robots.initial_fractions)
+            st["task"][e] = g.permutation(_split(self.N, self.sc.robots.initial_fractions))
             st["alive"][e] = 1
             st["wtimer"][e] = g.uniform(self.ws_min, self.ws_max, self.N)
             gp = _placement_rng(self.seed, run, 2)
-            qx, qy = _place_free(gp, self.P, self.R - self.PR, x, y, self.RR + self.PR)
+            qx, qy = _place_free(gp, self.P, self.R - self.PR, x, y, self.RR + self.PR,
+                                 2.0 * self.PR)
             st["px"][e], st["py"][e] = qx, qy
-            st["ptype"][e] = _split(self.P, self.sc.tasks.initial_puck_fractions)
+            st["ptype"][e] = gp.permutation(_split(self.P, self.sc.tasks.initial_puck_fractions))
             for k in ("odo", "wphase", "wrate", "avoid_dir", "beh", "accept"):
                 st[k][e] = 0
             st["last_obs"][e] = -1
@@ -250,8 +290,10 @@ class World:
     _PI = ("ptype",)
 
     def state(self) -> dict:
-        """Copy of the world's state as NumPy arrays: robots (E, N), pucks (E, P), ``tick``
-        (E,). ``heading`` (rad) is derived from the unit vector (``hc``, ``hs``)."""
+        """Copy of the world's state as NumPy arrays: robots (E, N) by robot id, pucks
+        (E, P), ``tick`` (E,). ``heading`` (rad) is derived from the unit vector (``hc``,
+        ``hs``)."""
+        self._to_logical()
         E, N, P = self.E, self.N, self.P
         rf = np.zeros((E, N, len(self._RF)), np.float32)
         ri = np.zeros((E, N, len(self._RI)), np.int32)
@@ -293,7 +335,9 @@ class World:
         self._set_state(*packs, tk)
 
     def histories(self) -> dict:
-        """Ring buffers, heads, lengths and running counts of both histories (NumPy)."""
+        """Ring buffers, heads, lengths and running counts of both histories (NumPy), by
+        robot id."""
+        self._to_logical()
         names = ("ph_buf", "ph_head", "ph_len", "ph_cnt", "rh_buf", "rh_head", "rh_len",
                  "rh_cnt")
         return {k: getattr(self, k).to_numpy() for k in names}
@@ -314,9 +358,91 @@ class World:
         }
 
     def advance(self, n_ticks: int) -> None:
-        """Advance every environment by ``n_ticks`` ticks (env-parallel driver)."""
-        if n_ticks > 0:
+        """Advance every environment by ``n_ticks`` ticks with this world's driver."""
+        if n_ticks <= 0:
+            return
+        if self.driver == "env":
             self.advance_env(int(n_ticks))
+        else:
+            if self.g_dirty.to_numpy().any():
+                self._rebuild_dirty()
+            for _ in range(int(n_ticks)):
+                if self._ticks_since_sort % self.reorder_every == 0:
+                    self._sort_spatially()
+                self._ticks_since_sort += 1
+                self.tick_robot()
+
+    def _to_logical(self) -> None:
+        """Put robots back in id order (slot i holds robot i): before reading or writing
+        state from Python."""
+        if self.driver == "robot":
+            self._perm_logical()
+            self._permute()
+            self._ticks_since_sort = 0
+
+    def _sort_spatially(self) -> None:
+        """Robot-parallel driver: store robots in grid-cell order for memory locality."""
+        self._perm_spatial()
+        self._permute()
+
+    @ti.kernel
+    def _perm_logical(self):
+        for e, i in self.rid:
+            self.perm[e, self.rid[e, i]] = i
+
+    @ti.kernel
+    def _perm_spatial(self):
+        for e, c in self.rg_fill:
+            self.rg_fill[e, c] = 0
+        for e, i in ti.ndrange(self.E, self.N):
+            if self.alive[e, i] != 0:
+                ti.atomic_add(self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])], 1)
+        self.scan_cells(self.rg_fill, self.rg_start, self.RG * self.RG, self.rg_on)
+        for e, i in ti.ndrange(self.E, self.N):
+            if self.alive[e, i] != 0:
+                k = ti.atomic_add(self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])],
+                                  1)
+                self.perm[e, k] = i
+        for e in range(self.E):  # removed robots go last
+            k = self.rg_start[e, self.RG * self.RG]
+            for i in range(self.N):
+                if self.alive[e, i] == 0:
+                    self.perm[e, k] = i
+                    k += 1
+
+    @ti.kernel
+    def _permute(self):
+        """Slot k takes what slot perm[e, k] held, for every per-robot field."""
+        for q in ti.static(range(len(self._perm_f))):
+            for e, k in ti.ndrange(self.E, self.N):
+                self.tmp_f[e, k] = self._perm_f[q][e, self.perm[e, k]]
+            for e, k in ti.ndrange(self.E, self.N):
+                self._perm_f[q][e, k] = self.tmp_f[e, k]
+        for q in ti.static(range(len(self._perm_i))):
+            for e, k in ti.ndrange(self.E, self.N):
+                self.tmp_i[e, k] = self._perm_i[q][e, self.perm[e, k]]
+            for e, k in ti.ndrange(self.E, self.N):
+                self._perm_i[q][e, k] = self.tmp_i[e, k]
+        for q in ti.static(range(len(self._perm_h))):
+            for e, k in ti.ndrange(self.E, self.N):
+                for h in range(self._perm_h[q][1]):
+                    self.tmp_h[e, k, h] = self._perm_h[q][0][e, self.perm[e, k], h]
+            for e, k in ti.ndrange(self.E, self.N):
+                for h in range(self._perm_h[q][1]):
+                    self._perm_h[q][0][e, k, h] = self.tmp_h[e, k, h]
+        for q in ti.static(range(len(self._perm_k))):
+            for e, k in ti.ndrange(self.E, self.N):
+                for c in range(self.K):
+                    self.tmp_k[e, k, c] = self._perm_k[q][e, self.perm[e, k], c]
+            for e, k in ti.ndrange(self.E, self.N):
+                for c in range(self.K):
+                    self._perm_k[q][e, k, c] = self.tmp_k[e, k, c]
+
+    @ti.kernel
+    def _rebuild_dirty(self):
+        for e in range(self.E):
+            if self.g_dirty[e] != 0:
+                self.rebuild_grid(e)
 
     # ------------------------------------------------------------------ kernels
 
@@ -328,6 +454,104 @@ class World:
                 self.rebuild_grid(e)
             for _ in range(n):
                 self.tick_env(e)
+
+    @ti.kernel
+    def tick_robot(self):
+        """Robot-parallel driver: one tick of every environment, each phase a parallel
+        loop over (environment, robot) or (environment, puck), all in one launch."""
+        # robot grid
+        for e, c in self.rg_fill:
+            self.rg_fill[e, c] = 0
+        for e, i in ti.ndrange(self.E, self.N):
+            if self.alive[e, i] != 0:
+                ti.atomic_add(self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])], 1)
+        self.scan_cells(self.rg_fill, self.rg_start, self.RG * self.RG, self.rg_on)
+        for e, i in ti.ndrange(self.E, self.N):
+            if self.alive[e, i] != 0:
+                k = ti.atomic_add(self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])],
+                                  1)
+                self.rg_idx[e, k] = i
+        # the tick's phases
+        for e, i in ti.ndrange(self.E, self.N):
+            self.sense_act(e, i, self.tick[e], True)
+        for e, i in ti.ndrange(self.E, self.N):
+            self.resolve(e, i, True)
+        for e, i in ti.ndrange(self.E, self.N):
+            self.commit(e, i)
+        for e, p in ti.ndrange(self.E, self.P):
+            if self.pclaim[e, p] < self.N:
+                self.consume(e, p, self.tick[e], True)
+        for e, p in ti.ndrange(self.E, self.P):
+            self.pclaim[e, p] = self.N
+        # puck grid, where a puck moved
+        for e, c in self.g_fill:
+            if self.g_dirty[e] != 0:
+                self.g_fill[e, c] = 0
+        for e, p in ti.ndrange(self.E, self.P):
+            if self.g_dirty[e] != 0 and self.ptype[e, p] >= 0:
+                ti.atomic_add(self.g_fill[e, self.cell_of(self.px[e, p], self.py[e, p])], 1)
+        self.scan_cells(self.g_fill, self.g_start, self.G * self.G, self.g_dirty)
+        for e, p in ti.ndrange(self.E, self.P):
+            if self.g_dirty[e] != 0 and self.ptype[e, p] >= 0:
+                k = ti.atomic_add(self.g_fill[e, self.cell_of(self.px[e, p], self.py[e, p])], 1)
+                self.g_idx[e, k] = p
+                self.g_x[e, k] = self.px[e, p]
+                self.g_y[e, k] = self.py[e, p]
+                self.g_type[e, k] = self.ptype[e, p]
+        # samples (counts by atomics: exact, order-free)
+        for e in range(self.E):
+            self.g_dirty[e] = 0
+            t1 = self.tick[e] + 1
+            if t1 % self.tps == 0 and t1 // self.tps < self.S:
+                s = t1 // self.tps
+                for k in range(2 * self.K):
+                    self.m_samp[e, s, k] = 0
+                self.m_samp[e, s, 3 * self.K] = 0
+                for k in range(self.K):
+                    self.m_samp[e, s, 2 * self.K + k] = self.acc_collected[e, k]
+                    self.acc_collected[e, k] = 0
+        for e, i in ti.ndrange(self.E, self.N):
+            t1 = self.tick[e] + 1
+            if t1 % self.tps == 0 and t1 // self.tps < self.S and self.alive[e, i] != 0:
+                s = t1 // self.tps
+                ti.atomic_add(self.m_samp[e, s, self.task[e, i]], 1)
+                ti.atomic_add(self.m_samp[e, s, 3 * self.K], 1)
+        for e, p in ti.ndrange(self.E, self.P):
+            t1 = self.tick[e] + 1
+            if t1 % self.tps == 0 and t1 // self.tps < self.S and self.ptype[e, p] >= 0:
+                ti.atomic_add(self.m_samp[e, t1 // self.tps, self.K + self.ptype[e, p]], 1)
+        for e in range(self.E):
+            self.tick[e] += 1
+
+    @ti.func
+    def scan_cells(self, fill: ti.template(), start: ti.template(), n: ti.template(),
+                   on: ti.template()):
+        """Exclusive prefix sum of ``fill`` (E, n) into ``start`` (E, n + 1) for the
+        environments with ``on[e] != 0``, in SCAN_BLOCKS parallel blocks; afterwards
+        ``fill`` = ``start`` (the scatter cursors of a counting sort)."""
+        B = self.SCAN_BLOCKS
+        for e, b in ti.ndrange(self.E, B):
+            if on[e] != 0:
+                acc = 0
+                for c in range(b * n // B, (b + 1) * n // B):
+                    acc += fill[e, c]
+                self.scan_sum[e, b] = acc
+        for e in range(self.E):
+            if on[e] != 0:
+                acc = 0
+                for b in range(B):
+                    v = self.scan_sum[e, b]
+                    self.scan_sum[e, b] = acc
+                    acc += v
+                start[e, n] = acc
+        for e, b in ti.ndrange(self.E, B):
+            if on[e] != 0:
+                acc = self.scan_sum[e, b]
+                for c in range(b * n // B, (b + 1) * n // B):
+                    v = fill[e, c]
+                    start[e, c] = acc
+                    fill[e, c] = acc
+                    acc += v
 
     @ti.kernel
     def _get_state(self, rf: ti.types.ndarray(), ri: ti.types.ndarray(),
@@ -351,6 +575,7 @@ class World:
         for e in range(self.E):
             self.tick[e] = tk[e]
             for i in range(self.N):
+                self.rid[e, i] = i
                 for k in ti.static(range(len(self._RF))):
                     self._frf[k][e, i] = rf[e, i, k]
                 for k in ti.static(range(len(self._RI))):
@@ -398,12 +623,16 @@ class World:
         t = self.tick[e]
         self.build_neighbours(e)
         for i in range(self.N):
-            self.sense_act(e, i, t)
+            self.sense_act(e, i, t, False)
         for i in range(self.N):
-            self.resolve(e, i)
+            self.resolve(e, i, False)
         for i in range(self.N):
             self.commit(e, i)
-        self.pucks_step(e, t)
+        for p in range(self.P):
+            if self.pclaim[e, p] < self.N:
+                self.consume(e, p, t, False)
+        for p in range(self.P):
+            self.pclaim[e, p] = self.N
         if self.g_dirty[e] != 0:
             self.rebuild_grid(e)
         t1 = t + 1
@@ -442,17 +671,56 @@ class World:
 
     @ti.func
     def cell_index(self, v):
-        return ti.max(0, ti.min(self.G - 1, ti.cast(ti.floor((v + self.R) / self.cell),
-                                                    ti.i32)))
+        return self.grid_index(v, self.cell, self.G)
 
     @ti.func
     def cell_of(self, x, y):
         return self.cell_index(y) * self.G + self.cell_index(x)
 
+    @ti.func
+    def grid_index(self, v, cell: ti.template(), G: ti.template()):
+        """Column (or row) of coordinate v in a G x G grid of ``cell``-metre cells laid
+        over the arena's bounding square (clamped at the edges)."""
+        return ti.max(0, ti.min(G - 1, ti.cast(ti.floor((v + self.R) / cell), ti.i32)))
+
+    @ti.func
+    def rcell_of(self, x, y):
+        return (self.grid_index(y, self.rcell, self.RG) * self.RG
+                + self.grid_index(x, self.rcell, self.RG))
+
+    @ti.func
+    def cone_box(self, x, y, c, s, cell: ti.template(), G: ti.template()):
+        """Columns and rows (ix0, ix1, iy0, iy1) of the grid cells under the bounding box
+        of the camera cone of a robot at (x, y) heading (c, s)."""
+        rc = ti.sqrt(self.cam_r2)
+        ch = self.cam_cos
+        sh = ti.sin(self.cam_half)
+        lx = c * ch - s * sh
+        ly = s * ch + c * sh
+        rx_ = c * ch + s * sh
+        ry_ = s * ch - c * sh
+        x0 = ti.min(0.0, rc * ti.min(lx, rx_))
+        x1 = ti.max(0.0, rc * ti.max(lx, rx_))
+        y0 = ti.min(0.0, rc * ti.min(ly, ry_))
+        y1 = ti.max(0.0, rc * ti.max(ly, ry_))
+        # an axis direction lies inside the cone if its cosine with the heading >= cos(half)
+        if c >= ch:
+            x1 = rc
+        if -c >= ch:
+            x0 = -rc
+        if s >= ch:
+            y1 = rc
+        if -s >= ch:
+            y0 = -rc
+        if ti.static(self.cam_half >= 0.5 * math.pi):
+            x0, x1, y0, y1 = -rc, rc, -rc, rc
+        return (self.grid_index(x + x0, cell, G), self.grid_index(x + x1, cell, G),
+                self.grid_index(y + y0, cell, G), self.grid_index(y + y1, cell, G))
+
     # ---- per-robot logic (shared by every driver) ----
 
     @ti.func
-    def sense_act(self, e, i, t):
+    def sense_act(self, e, i, t, rp: ti.template()):
         """Phase 1 for robot i: observe, choose a behaviour, write the candidate pose."""
         x = self.rx[e, i]
         y = self.ry[e, i]
@@ -463,10 +731,14 @@ class World:
         w = 0.0
         if self.alive[e, i] != 0:
             if self.odo[e, i] >= self.obs_dist:
-                task = self.observe(e, i, t, x, y, c, s, task)
+                if ti.static(rp):
+                    self.observe_grid(e, i, x, y, c, s)
+                else:
+                    self.observe_scan(e, i, x, y, c, s)
+                task = self.decide(e, i, t, task)
                 self.odo[e, i] = 0.0
                 self.last_obs[e, i] = t
-            near, bearing = self.sonar(e, i, x, y, c, s)
+            near, bearing = self.sonar(e, i, x, y, c, s, rp)
             beh = WANDERING
             if near < self.sonar_range:
                 beh = AVOIDING
@@ -475,7 +747,8 @@ class World:
                     if bearing > 0.0:
                         d = -1
                     elif bearing == 0.0:
-                        if rng.uniform(self.seed, self.run_id[e], i, t, AVOID_SIGN) < 0.5:
+                        u = rng.uniform(self.seed, self.run_id[e], self.rid[e, i], t, AVOID_SIGN)
+                        if u < 0.5:
                             d = -1
                     self.avoid_dir[e, i] = d
                 w = self.avoid_dir[e, i] * self.avoid_rate
@@ -484,7 +757,7 @@ class World:
                 beam_p, found, sf, sl = self.puck_scan(e, i, x, y, c, s, task)
                 if beam_p >= 0:
                     beh = GRASPING
-                    ti.atomic_min(self.pclaim[e, beam_p], i)
+                    ti.atomic_min(self.pclaim[e, beam_p], self.rid[e, i])
                 elif found != 0:
                     beh = VISUAL_SERVOING
                     v = self.cruise
@@ -515,9 +788,9 @@ class World:
         self.tnext[e, i] = task
 
     @ti.func
-    def observe(self, e, i, t, x, y, c, s, task):
-        """Observing: push every puck and beacon in the camera cone into the histories, then
-        apply the transition rule (paper Eq. 1-2). Returns the (possibly new) task."""
+    def observe_scan(self, e, i, x, y, c, s):
+        """Observing (env-parallel): push every puck, then every beacon, in the camera cone
+        into the histories, each in index order."""
         npk = 0
         for p in range(self.P):
             tp = self.ptype[e, p]
@@ -534,6 +807,86 @@ class World:
         self.m_cnt[e, 0] += 1
         self.m_cnt[e, 1] += npk
         self.m_cnt[e, 2] += nrb
+
+    @ti.func
+    def observe_grid(self, e, i, x, y, c, s):
+        """Observing (robot-parallel): the same result as :meth:`observe_scan`, with the
+        candidates taken from the grids in arbitrary order. Each sighting's rank by index
+        among the m sightings fixes its ring-buffer slot, as if pushed in index order; only
+        the last H ranks can survive, so the others are skipped."""
+        ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
+        m = 0
+        for cy in range(iy0, iy1 + 1):
+            for k in range(self.g_start[e, cy * self.G + ix0],
+                           self.g_start[e, cy * self.G + ix1 + 1]):
+                if self.in_cone(self.g_x[e, k] - x, self.g_y[e, k] - y, c, s):
+                    m += 1
+        if m > 0:
+            H = self.hp[e]
+            h = self.ph_head[e, i]
+            for cy in range(iy0, iy1 + 1):
+                for k in range(self.g_start[e, cy * self.G + ix0],
+                               self.g_start[e, cy * self.G + ix1 + 1]):
+                    if self.in_cone(self.g_x[e, k] - x, self.g_y[e, k] - y, c, s):
+                        p = self.g_idx[e, k]
+                        r = 0
+                        if m > 1:
+                            for cy2 in range(iy0, iy1 + 1):
+                                for k2 in range(self.g_start[e, cy2 * self.G + ix0],
+                                                self.g_start[e, cy2 * self.G + ix1 + 1]):
+                                    if self.g_idx[e, k2] < p and self.in_cone(
+                                            self.g_x[e, k2] - x, self.g_y[e, k2] - y, c, s):
+                                        r += 1
+                        if r >= m - H:
+                            self.ph_buf[e, i, (h + r) % H] = ti.cast(self.g_type[e, k], ti.i8)
+            self.ph_head[e, i] = (h + m) % H
+            self.ph_len[e, i] = ti.min(H, self.ph_len[e, i] + m)
+            for k in range(self.K):
+                self.ph_cnt[e, i, k] = 0
+            for k in range(self.ph_len[e, i]):
+                self.ph_cnt[e, i, ti.cast(self.ph_buf[e, i, k], ti.i32)] += 1
+        jx0, jx1, jy0, jy1 = self.cone_box(x, y, c, s, self.rcell, self.RG)
+        n = 0
+        for cy in range(jy0, jy1 + 1):
+            for k in range(self.rg_start[e, cy * self.RG + jx0],
+                           self.rg_start[e, cy * self.RG + jx1 + 1]):
+                j = self.rg_idx[e, k]
+                if j != i and self.in_cone(self.rx[e, j] - x, self.ry[e, j] - y, c, s):
+                    n += 1
+        if n > 0:
+            H = self.hr[e]
+            h = self.rh_head[e, i]
+            for cy in range(jy0, jy1 + 1):
+                for k in range(self.rg_start[e, cy * self.RG + jx0],
+                               self.rg_start[e, cy * self.RG + jx1 + 1]):
+                    j = self.rg_idx[e, k]
+                    if j != i and self.in_cone(self.rx[e, j] - x, self.ry[e, j] - y, c, s):
+                        r = 0
+                        if n > 1:
+                            for cy2 in range(jy0, jy1 + 1):
+                                for k2 in range(self.rg_start[e, cy2 * self.RG + jx0],
+                                                self.rg_start[e, cy2 * self.RG + jx1 + 1]):
+                                    j2 = self.rg_idx[e, k2]
+                                    if self.rid[e, j2] < self.rid[e, j] and j2 != i and \
+                                            self.in_cone(
+                                            self.rx[e, j2] - x, self.ry[e, j2] - y, c, s):
+                                        r += 1
+                        if r >= n - H:
+                            self.rh_buf[e, i, (h + r) % H] = ti.cast(self.task[e, j], ti.i8)
+            self.rh_head[e, i] = (h + n) % H
+            self.rh_len[e, i] = ti.min(H, self.rh_len[e, i] + n)
+            for k in range(self.K):
+                self.rh_cnt[e, i, k] = 0
+            for k in range(self.rh_len[e, i]):
+                self.rh_cnt[e, i, ti.cast(self.rh_buf[e, i, k], ti.i32)] += 1
+        self.m_cnt[e, 0] += 1
+        self.m_cnt[e, 1] += m
+        self.m_cnt[e, 2] += n
+
+    @ti.func
+    def decide(self, e, i, t, task):
+        """After an observation: the transition rule (paper Eq. 1-2) on the updated
+        histories. Returns the (possibly new) task."""
         new_task = task
         lp = self.ph_len[e, i]
         lr = self.rh_len[e, i]
@@ -541,7 +894,8 @@ class World:
             r_own = ti.cast(self.rh_cnt[e, i, task], ti.f32) / ti.cast(lr, ti.f32)
             p_own = ti.cast(self.ph_cnt[e, i, task], ti.f32) / ti.cast(lp, ti.f32)
             prob = switch_probability(r_own, p_own)
-            if rng.uniform(self.seed, self.run_id[e], i, t, rng.OBSERVE_SWITCH) < prob:
+            if rng.uniform(self.seed, self.run_id[e], self.rid[e, i], t,
+                           rng.OBSERVE_SWITCH) < prob:
                 new_task = (task + 1) % self.K
                 wi = t // self.tpw
                 if wi < self.W:
@@ -592,7 +946,7 @@ class World:
         self.rh_head[e, i] = head
 
     @ti.func
-    def sonar(self, e, i, x, y, c, s):
+    def sonar(self, e, i, x, y, c, s, rp: ti.template()):
         """Nearest echo over the sonar ring: (distance from the body surface in m, bearing in
         rad, positive to the left). Each transducer covers an equal share of the ring's span;
         walls and robots echo, pucks do not. Returns (1e9, 0) when nothing is in range."""
@@ -621,24 +975,39 @@ class World:
             dist = -pu + ti.sqrt(ti.max(0.0, pu * pu + self.R * self.R - rho2)) - self.RR
             best = dist
             bear = ang
-        n_nb = self.nb_cnt[e, i]
-        if n_nb <= self.NB:
-            for k in range(n_nb):
-                best, bear = self.sonar_robot(e, self.nb_list[e, i, k], x, y, c, s, best, bear)
-        else:  # the neighbour list overflowed: every robot is a candidate
-            for j in range(self.N):
-                if j != i and self.alive[e, j] != 0:
-                    best, bear = self.sonar_robot(e, j, x, y, c, s, best, bear)
+        bj = -1  # the wall counts as index -1: it wins exact ties
+        if ti.static(rp):
+            gx = self.grid_index(x, self.rcell, self.RG)
+            gy = self.grid_index(y, self.rcell, self.RG)
+            for cy in range(ti.max(0, gy - 1), ti.min(self.RG - 1, gy + 1) + 1):
+                row = cy * self.RG
+                for k in range(self.rg_start[e, row + ti.max(0, gx - 1)],
+                               self.rg_start[e, row + ti.min(self.RG - 1, gx + 1) + 1]):
+                    j = self.rg_idx[e, k]
+                    if j != i:
+                        best, bear, bj = self.sonar_robot(e, j, x, y, c, s, best, bear, bj)
+        else:
+            n_nb = self.nb_cnt[e, i]
+            if n_nb <= self.NB:
+                for k in range(n_nb):
+                    best, bear, bj = self.sonar_robot(e, self.nb_list[e, i, k], x, y, c, s,
+                                                      best, bear, bj)
+            else:  # the neighbour list overflowed: every robot is a candidate
+                for j in range(self.N):
+                    if j != i and self.alive[e, j] != 0:
+                        best, bear, bj = self.sonar_robot(e, j, x, y, c, s, best, bear, bj)
         return best, bear
 
     @ti.func
-    def sonar_robot(self, e, j, x, y, c, s, best, bear):
-        """Update the nearest echo (best, bear) with robot j's body."""
+    def sonar_robot(self, e, j, x, y, c, s, best, bear, best_j):
+        """Update the nearest echo (best, bear, best_j) with robot j's body (ties: lowest
+        index, so the candidates' order does not matter)."""
         dx = self.rx[e, j] - x
         dy = self.ry[e, j] - y
         d2 = dx * dx + dy * dy
         nb = best
         nbear = bear
+        nj = best_j
         if d2 < (self.sonar_range + 2.0 * self.RR) ** 2:
             d = ti.sqrt(d2)
             bj = ti.atan2(c * dy - s * dx, dx * c + dy * s)
@@ -648,10 +1017,12 @@ class World:
                 if bj + half >= self.sonar_lo[k] and bj - half <= self.sonar_hi[k]:
                     seen = True
             dist = d - 2.0 * self.RR
-            if seen and dist < best:
+            me = self.rid[e, j]
+            if seen and (dist < best or (dist == best and me < best_j)):
                 nb = dist
                 nbear = bj
-        return nb, nbear
+                nj = me
+        return nb, nbear, nj
 
     @ti.func
     def build_neighbours(self, e):
@@ -687,33 +1058,7 @@ class World:
         desired type in the camera cone (ties: lowest index), scanning only the grid cells
         under the cone's bounding box. Returns (beam puck or -1, found flag, forward and left
         offsets of the servo target in m)."""
-        # bounding box of the cone: apex, both edge ends, and the arc's axis extremes
-        rc = ti.sqrt(self.cam_r2)
-        ch = self.cam_cos
-        sh = ti.sin(self.cam_half)
-        lx = c * ch - s * sh
-        ly = s * ch + c * sh
-        rx_ = c * ch + s * sh
-        ry_ = s * ch - c * sh
-        x0 = ti.min(0.0, rc * ti.min(lx, rx_))
-        x1 = ti.max(0.0, rc * ti.max(lx, rx_))
-        y0 = ti.min(0.0, rc * ti.min(ly, ry_))
-        y1 = ti.max(0.0, rc * ti.max(ly, ry_))
-        # an axis direction lies inside the cone if its cosine with the heading >= cos(half)
-        if c >= ch:
-            x1 = rc
-        if -c >= ch:
-            x0 = -rc
-        if s >= ch:
-            y1 = rc
-        if -s >= ch:
-            y0 = -rc
-        if ti.static(self.cam_half >= 0.5 * math.pi):
-            x0, x1, y0, y1 = -rc, rc, -rc, rc
-        ix0 = self.cell_index(x + x0)
-        ix1 = self.cell_index(x + x1)
-        iy0 = self.cell_index(y + y0)
-        iy1 = self.cell_index(y + y1)
+        ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
         beam_p = -1
         best = _BIG
         best_p = self.P
@@ -754,19 +1099,20 @@ class World:
         timer = self.wtimer[e, i] - self.dt
         rate = self.wrate[e, i]
         run = self.run_id[e]
+        me = self.rid[e, i]
         if timer <= 0.0:
             if self.wphase[e, i] == 0:
                 self.wphase[e, i] = 1
-                u = rng.uniform(self.seed, run, i, t, rng.WANDER_DURATION)
+                u = rng.uniform(self.seed, run, me, t, rng.WANDER_DURATION)
                 timer += self.wt_min + (self.wt_max - self.wt_min) * u
                 mag = self.wr_min + (self.wr_max - self.wr_min) * rng.uniform(
-                    self.seed, run, i, t, rng.WANDER_RATE)
+                    self.seed, run, me, t, rng.WANDER_RATE)
                 rate = mag
-                if rng.uniform(self.seed, run, i, t, rng.WANDER_SIGN) < 0.5:
+                if rng.uniform(self.seed, run, me, t, rng.WANDER_SIGN) < 0.5:
                     rate = -mag
             else:
                 self.wphase[e, i] = 0
-                u = rng.uniform(self.seed, run, i, t, rng.WANDER_DURATION)
+                u = rng.uniform(self.seed, run, me, t, rng.WANDER_DURATION)
                 timer += self.ws_min + (self.ws_max - self.ws_min) * u
                 rate = 0.0
         self.wtimer[e, i] = timer
@@ -774,7 +1120,7 @@ class World:
         return self.cruise, rate
 
     @ti.func
-    def resolve(self, e, i):
+    def resolve(self, e, i, rp: ti.template()):
         """Phase 2: accept robot i's candidate move unless it would leave the arena or overlap
         another robot's old or candidate position."""
         x = self.cx[e, i]
@@ -785,9 +1131,18 @@ class World:
             if x * x + y * y > lim * lim:
                 ok = 0
             else:
-                n_nb = self.nb_cnt[e, i]
-                if n_nb <= self.NB:
-                    for k in range(n_nb):
+                if ti.static(rp):
+                    gx = self.grid_index(self.rx[e, i], self.rcell, self.RG)
+                    gy = self.grid_index(self.ry[e, i], self.rcell, self.RG)
+                    for cy in range(ti.max(0, gy - 1), ti.min(self.RG - 1, gy + 1) + 1):
+                        row = cy * self.RG
+                        for k in range(self.rg_start[e, row + ti.max(0, gx - 1)],
+                                       self.rg_start[e, row + ti.min(self.RG - 1, gx + 1) + 1]):
+                            j = self.rg_idx[e, k]
+                            if j != i and self.blocks(e, j, x, y):
+                                ok = 0
+                elif self.nb_cnt[e, i] <= self.NB:
+                    for k in range(self.nb_cnt[e, i]):
                         if self.blocks(e, self.nb_list[e, i, k], x, y):
                             ok = 0
                 else:
@@ -823,18 +1178,14 @@ class World:
     # ---- pucks ----
 
     @ti.func
-    def pucks_step(self, e, t):
-        """Consume claimed pucks and respawn each, same type, at a random free spot."""
-        for p in range(self.P):
-            if self.pclaim[e, p] < self.N:
-                self.acc_collected[e, self.ptype[e, p]] += 1
-                self.respawn(e, p, t)
-                self.g_dirty[e] = 1
-        for p in range(self.P):
-            self.pclaim[e, p] = self.N
+    def consume(self, e, p, t, rp: ti.template()):
+        """A claimed puck is consumed and respawned, same type, at a random free spot."""
+        self.acc_collected[e, self.ptype[e, p]] += 1
+        self.respawn(e, p, t, rp)
+        self.g_dirty[e] = 1
 
     @ti.func
-    def respawn(self, e, p, t):
+    def respawn(self, e, p, t, rp: ti.template()):
         """Uniform point on the floor, clear of every robot body and of the pucks not being
         respawned this tick; up to ``respawn_attempts`` tries (counted if all fail)."""
         run = self.run_id[e]
@@ -852,19 +1203,46 @@ class World:
                 ny = r * ti.sin(ang)
                 free = True
                 rr2 = (self.RR + self.PR) ** 2
-                for j in range(self.N):
-                    if self.alive[e, j] != 0:
-                        dx = self.rx[e, j] - nx
-                        dy = self.ry[e, j] - ny
-                        if dx * dx + dy * dy < rr2:
-                            free = False
                 pp2 = (2.0 * self.PR) ** 2
-                for q in range(self.P):
-                    if q != p and self.ptype[e, q] >= 0 and self.pclaim[e, q] == self.N:
-                        dx = self.px[e, q] - nx
-                        dy = self.py[e, q] - ny
-                        if dx * dx + dy * dy < pp2:
-                            free = False
+                if ti.static(rp):
+                    # grids: robots moved at most vmax*dt since theirs was built, far less
+                    # than a cell, so the 3 x 3 cells around the spot hold every candidate
+                    gx = self.grid_index(nx, self.rcell, self.RG)
+                    gy = self.grid_index(ny, self.rcell, self.RG)
+                    for cy in range(ti.max(0, gy - 1), ti.min(self.RG - 1, gy + 1) + 1):
+                        row = cy * self.RG
+                        for k in range(self.rg_start[e, row + ti.max(0, gx - 1)],
+                                       self.rg_start[e, row + ti.min(self.RG - 1, gx + 1) + 1]):
+                            j = self.rg_idx[e, k]
+                            dx = self.rx[e, j] - nx
+                            dy = self.ry[e, j] - ny
+                            if dx * dx + dy * dy < rr2:
+                                free = False
+                    hx = self.cell_index(nx)
+                    hy = self.cell_index(ny)
+                    for cy in range(ti.max(0, hy - 1), ti.min(self.G - 1, hy + 1) + 1):
+                        row = cy * self.G
+                        for k in range(self.g_start[e, row + ti.max(0, hx - 1)],
+                                       self.g_start[e, row + ti.min(self.G - 1, hx + 1) + 1]):
+                            q = self.g_idx[e, k]
+                            if q != p and self.pclaim[e, q] == self.N:
+                                dx = self.g_x[e, k] - nx
+                                dy = self.g_y[e, k] - ny
+                                if dx * dx + dy * dy < pp2:
+                                    free = False
+                else:
+                    for j in range(self.N):
+                        if self.alive[e, j] != 0:
+                            dx = self.rx[e, j] - nx
+                            dy = self.ry[e, j] - ny
+                            if dx * dx + dy * dy < rr2:
+                                free = False
+                    for q in range(self.P):
+                        if q != p and self.ptype[e, q] >= 0 and self.pclaim[e, q] == self.N:
+                            dx = self.px[e, q] - nx
+                            dy = self.py[e, q] - ny
+                            if dx * dx + dy * dy < pp2:
+                                free = False
                 done = free
         if not done:
             self.m_cnt[e, 3] += 1
@@ -920,35 +1298,47 @@ def _uniform_disc(g: np.random.Generator, n: int, radius: float):
 
 
 def _place_discs(g: np.random.Generator, n: int, radius: float, body_r: float):
-    """n non-overlapping discs of radius body_r, uniformly inside a disc of ``radius``
-    (random sequential adsorption)."""
-    xs = np.empty(n)
-    ys = np.empty(n)
-    k = 0
+    """n non-overlapping discs of radius ``body_r``, uniformly inside a disc of ``radius``."""
+    return _rsa(g, n, radius, 2.0 * body_r, np.empty(0), np.empty(0), 0.0)
+
+
+def _place_free(g: np.random.Generator, n: int, radius: float, ox, oy, clear: float,
+                self_clear: float = 0.0):
+    """n uniform points in a disc, each at least ``clear`` from every (ox, oy) and
+    ``self_clear`` from each other."""
+    return _rsa(g, n, radius, self_clear, np.asarray(ox), np.asarray(oy), clear)
+
+
+def _rsa(g, n, radius, d_self, ox, oy, d_other):
+    """Random sequential adsorption in batches: candidates uniform in the disc, kept if at
+    least ``d_self`` from every point kept before (and earlier in their batch) and
+    ``d_other`` from every (ox, oy). O(n log n) with k-d trees."""
+    from scipy.spatial import cKDTree
+
+    other = cKDTree(np.column_stack([ox, oy])) if len(ox) and d_other > 0 else None
+    xs = np.empty(0)
+    ys = np.empty(0)
     tries = 0
-    min2 = (2.0 * body_r) ** 2
-    while k < n:
-        tries += 1
-        if tries > 1000 * n + 1000:
-            raise RuntimeError(f"could not place {n} robots without overlap")
-        x, y = _uniform_disc(g, 1, radius)
-        if k and np.min((xs[:k] - x) ** 2 + (ys[:k] - y) ** 2) < min2:
-            continue
-        xs[k], ys[k] = x[0], y[0]
-        k += 1
-    return xs, ys
-
-
-def _place_free(g: np.random.Generator, n: int, radius: float, ox, oy, clear: float):
-    """n uniform points in a disc, each at least ``clear`` from every (ox, oy)."""
-    xs = np.empty(n)
-    ys = np.empty(n)
-    k = 0
-    c2 = clear * clear
-    while k < n:
-        x, y = _uniform_disc(g, 1, radius)
-        if len(ox) and np.min((ox - x) ** 2 + (oy - y) ** 2) < c2:
-            continue
-        xs[k], ys[k] = x[0], y[0]
-        k += 1
+    while len(xs) < n:
+        need = n - len(xs)
+        batch = max(64, min(2 * need, 200_000))
+        tries += batch
+        if tries > 200 * n + 10_000:
+            raise RuntimeError(f"could not place {n} discs without overlap (arena too full)")
+        cx, cy = _uniform_disc(g, batch, radius)
+        pts = np.column_stack([cx, cy])
+        ok = np.ones(batch, dtype=bool)
+        if other is not None:
+            ok &= np.isinf(other.query(pts, distance_upper_bound=d_other)[0])
+        if d_self > 0 and len(xs):
+            kept = cKDTree(np.column_stack([xs, ys]))
+            ok &= np.isinf(kept.query(pts, distance_upper_bound=d_self)[0])
+        if d_self > 0:
+            # within the batch, a candidate loses to any earlier candidate too close to it
+            for a, b in sorted(cKDTree(pts).query_pairs(d_self)):
+                if ok[a]:
+                    ok[b] = False
+        idx = np.flatnonzero(ok)[:need]
+        xs = np.concatenate([xs, cx[idx]])
+        ys = np.concatenate([ys, cy[idx]])
     return xs, ys

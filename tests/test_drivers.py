@@ -1,0 +1,48 @@
+"""The robot-parallel driver (grids, one tick per launch, robots re-sorted in memory) gives
+bit-identical results to the env-parallel driver (brute force, many ticks per launch)."""
+
+import numpy as np
+import pytest
+
+from lmms.scenario import ProportionChange, Scenario
+
+
+def crowded(n_robots: int, area: float, seed_events=True) -> Scenario:
+    sc = Scenario.paper(history=7)
+    sc.robots.count = n_robots
+    sc.pucks.count = int(2.5 * n_robots)
+    sc.arena.area = area
+    sc.controller.robot_history = 4  # different lengths exercise both rings separately
+    sc.run.duration = 200.0
+    sc.schedule.events = [ProportionChange(100.0, [0.8, 0.2])] if seed_events else []
+    return sc
+
+
+@pytest.mark.parametrize("n_robots,area,seed", [(20, 315.0, 3), (60, 315.0, 8)])
+def test_env_and_robot_drivers_identical(ti_runtime, n_robots, area, seed):
+    from lmms.kernels.world import World
+    from lmms.runner import recolour
+
+    sc = crowded(n_robots, area)
+    worlds = {d: World(sc, 2, seed=seed, driver=d) for d in ("env", "robot")}
+    try:
+        for w in worlds.values():
+            w.reset()
+        for chunk in range(4):
+            for w in worlds.values():
+                w.advance(250)  # crosses several spatial re-sorts of the robot driver
+                if chunk == 1:
+                    recolour(w, [0.8, 0.2], event_index=0)
+            a, b = worlds["env"].state(), worlds["robot"].state()
+            for k in a:
+                assert np.array_equal(a[k], b[k]), (chunk, k)
+        ha, hb = worlds["env"].histories(), worlds["robot"].histories()
+        for k in ha:
+            assert np.array_equal(ha[k], hb[k]), k
+        ma, mb = worlds["env"].metrics(), worlds["robot"].metrics()
+        for k in ma:
+            assert np.array_equal(ma[k], mb[k]), k
+        assert ma["obs"].sum() > 0 and ma["collected"].sum() > 0 and ma["switches"].sum() > 0
+    finally:
+        for w in worlds.values():
+            w.close()
