@@ -45,6 +45,7 @@ BEHAVIOURS = ("wandering", "avoiding", "visual_servoing", "grasping")
 AVOID_SIGN = 5  # rng purpose for breaking a head-on tie when starting to avoid
 
 _BIG = 1.0e9
+_DTYPE_BYTES = {ti.f32: 4, ti.i32: 4, ti.i8: 1}
 
 
 def _placement_rng(seed: int, run: int, what: int) -> np.random.Generator:
@@ -128,7 +129,10 @@ class World:
         # ---- fields ----
         fb = ti.FieldsBuilder()
 
+        self._nbytes = 0
+
         def f(dtype, shape):
+            self._nbytes += int(np.prod(shape)) * _DTYPE_BYTES[dtype]
             x = ti.field(dtype)
             fb.dense(ti.ij if len(shape) == 2 else (ti.i if len(shape) == 1 else ti.ijk),
                      shape).place(x)
@@ -233,6 +237,10 @@ class World:
         self._fpi = [getattr(self, k) for k in self._PI]
 
     # ------------------------------------------------------------------ life cycle
+
+    def nbytes(self) -> int:
+        """Bytes of Taichi field memory this world holds (all environments)."""
+        return self._nbytes
 
     def close(self) -> None:
         """Free the Taichi fields of this world."""
@@ -357,6 +365,16 @@ class World:
             "respawn_fail": cnt[:, 3],
         }
 
+    def compile(self) -> None:
+        """Compile this world's stepping kernels now (a few seconds the first time; Taichi
+        caches them on disk), so that timing :meth:`advance` measures stepping only."""
+        if self.driver == "env":
+            self.advance_env(0)
+            return
+        self._perm_spatial()
+        self._permute()
+        self.tick_robot(0)
+
     def advance(self, n_ticks: int) -> None:
         """Advance every environment by ``n_ticks`` ticks with this world's driver."""
         if n_ticks <= 0:
@@ -370,7 +388,7 @@ class World:
                 if self._ticks_since_sort % self.reorder_every == 0:
                     self._sort_spatially()
                 self._ticks_since_sort += 1
-                self.tick_robot()
+                self.tick_robot(1)
 
     def _to_logical(self) -> None:
         """Put robots back in id order (slot i holds robot i): before reading or writing
@@ -397,7 +415,7 @@ class World:
         for e, i in ti.ndrange(self.E, self.N):
             if self.alive[e, i] != 0:
                 ti.atomic_add(self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])], 1)
-        self.scan_cells(self.rg_fill, self.rg_start, self.RG * self.RG, self.rg_on)
+        self.scan_cells(self.rg_fill, self.rg_start, self.RG * self.RG, self.rg_on, self.E)
         for e, i in ti.ndrange(self.E, self.N):
             if self.alive[e, i] != 0:
                 k = ti.atomic_add(self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])],
@@ -456,42 +474,44 @@ class World:
                 self.tick_env(e)
 
     @ti.kernel
-    def tick_robot(self):
+    def tick_robot(self, go: ti.i32):
         """Robot-parallel driver: one tick of every environment, each phase a parallel
-        loop over (environment, robot) or (environment, puck), all in one launch."""
+        loop over (environment, robot) or (environment, puck), all in one launch.
+        ``go`` = 0 runs nothing (used to compile the kernel ahead of timing)."""
+        ne = self.E * go
         # robot grid
-        for e, c in self.rg_fill:
+        for e, c in ti.ndrange(ne, self.RG * self.RG):
             self.rg_fill[e, c] = 0
-        for e, i in ti.ndrange(self.E, self.N):
+        for e, i in ti.ndrange(ne, self.N):
             if self.alive[e, i] != 0:
                 ti.atomic_add(self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])], 1)
-        self.scan_cells(self.rg_fill, self.rg_start, self.RG * self.RG, self.rg_on)
-        for e, i in ti.ndrange(self.E, self.N):
+        self.scan_cells(self.rg_fill, self.rg_start, self.RG * self.RG, self.rg_on, ne)
+        for e, i in ti.ndrange(ne, self.N):
             if self.alive[e, i] != 0:
                 k = ti.atomic_add(self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])],
                                   1)
                 self.rg_idx[e, k] = i
         # the tick's phases
-        for e, i in ti.ndrange(self.E, self.N):
+        for e, i in ti.ndrange(ne, self.N):
             self.sense_act(e, i, self.tick[e], True)
-        for e, i in ti.ndrange(self.E, self.N):
+        for e, i in ti.ndrange(ne, self.N):
             self.resolve(e, i, True)
-        for e, i in ti.ndrange(self.E, self.N):
+        for e, i in ti.ndrange(ne, self.N):
             self.commit(e, i)
-        for e, p in ti.ndrange(self.E, self.P):
+        for e, p in ti.ndrange(ne, self.P):
             if self.pclaim[e, p] < self.N:
                 self.consume(e, p, self.tick[e], True)
-        for e, p in ti.ndrange(self.E, self.P):
+        for e, p in ti.ndrange(ne, self.P):
             self.pclaim[e, p] = self.N
         # puck grid, where a puck moved
-        for e, c in self.g_fill:
+        for e, c in ti.ndrange(ne, self.G * self.G):
             if self.g_dirty[e] != 0:
                 self.g_fill[e, c] = 0
-        for e, p in ti.ndrange(self.E, self.P):
+        for e, p in ti.ndrange(ne, self.P):
             if self.g_dirty[e] != 0 and self.ptype[e, p] >= 0:
                 ti.atomic_add(self.g_fill[e, self.cell_of(self.px[e, p], self.py[e, p])], 1)
-        self.scan_cells(self.g_fill, self.g_start, self.G * self.G, self.g_dirty)
-        for e, p in ti.ndrange(self.E, self.P):
+        self.scan_cells(self.g_fill, self.g_start, self.G * self.G, self.g_dirty, ne)
+        for e, p in ti.ndrange(ne, self.P):
             if self.g_dirty[e] != 0 and self.ptype[e, p] >= 0:
                 k = ti.atomic_add(self.g_fill[e, self.cell_of(self.px[e, p], self.py[e, p])], 1)
                 self.g_idx[e, k] = p
@@ -499,7 +519,7 @@ class World:
                 self.g_y[e, k] = self.py[e, p]
                 self.g_type[e, k] = self.ptype[e, p]
         # samples (counts by atomics: exact, order-free)
-        for e in range(self.E):
+        for e in range(ne):
             self.g_dirty[e] = 0
             t1 = self.tick[e] + 1
             if t1 % self.tps == 0 and t1 // self.tps < self.S:
@@ -510,33 +530,33 @@ class World:
                 for k in range(self.K):
                     self.m_samp[e, s, 2 * self.K + k] = self.acc_collected[e, k]
                     self.acc_collected[e, k] = 0
-        for e, i in ti.ndrange(self.E, self.N):
+        for e, i in ti.ndrange(ne, self.N):
             t1 = self.tick[e] + 1
             if t1 % self.tps == 0 and t1 // self.tps < self.S and self.alive[e, i] != 0:
                 s = t1 // self.tps
                 ti.atomic_add(self.m_samp[e, s, self.task[e, i]], 1)
                 ti.atomic_add(self.m_samp[e, s, 3 * self.K], 1)
-        for e, p in ti.ndrange(self.E, self.P):
+        for e, p in ti.ndrange(ne, self.P):
             t1 = self.tick[e] + 1
             if t1 % self.tps == 0 and t1 // self.tps < self.S and self.ptype[e, p] >= 0:
                 ti.atomic_add(self.m_samp[e, t1 // self.tps, self.K + self.ptype[e, p]], 1)
-        for e in range(self.E):
+        for e in range(ne):
             self.tick[e] += 1
 
     @ti.func
     def scan_cells(self, fill: ti.template(), start: ti.template(), n: ti.template(),
-                   on: ti.template()):
+                   on: ti.template(), ne):
         """Exclusive prefix sum of ``fill`` (E, n) into ``start`` (E, n + 1) for the
-        environments with ``on[e] != 0``, in SCAN_BLOCKS parallel blocks; afterwards
+        first ``ne`` environments with ``on[e] != 0``, in SCAN_BLOCKS parallel blocks; afterwards
         ``fill`` = ``start`` (the scatter cursors of a counting sort)."""
         B = self.SCAN_BLOCKS
-        for e, b in ti.ndrange(self.E, B):
+        for e, b in ti.ndrange(ne, B):
             if on[e] != 0:
                 acc = 0
                 for c in range(b * n // B, (b + 1) * n // B):
                     acc += fill[e, c]
                 self.scan_sum[e, b] = acc
-        for e in range(self.E):
+        for e in range(ne):
             if on[e] != 0:
                 acc = 0
                 for b in range(B):
@@ -544,7 +564,7 @@ class World:
                     self.scan_sum[e, b] = acc
                     acc += v
                 start[e, n] = acc
-        for e, b in ti.ndrange(self.E, B):
+        for e, b in ti.ndrange(ne, B):
             if on[e] != 0:
                 acc = self.scan_sum[e, b]
                 for c in range(b * n // B, (b + 1) * n // B):

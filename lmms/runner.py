@@ -82,9 +82,6 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
     set of kernel launches. Returns one Result per pair, in order; run r of every pair uses
     the same random streams (common random numbers)."""
     validate(sc)
-    if sc.run.driver not in ("auto", "env"):
-        raise ScenarioError(
-            f"run.driver = {sc.run.driver!r} is not built yet; allowed now: 'auto', 'env'")
     from lmms.kernels.runtime import BackendUnavailable, ensure_init
     from lmms.kernels.world import World
 
@@ -97,11 +94,12 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
     hp = np.repeat([h[0] for h in histories], R)
     hr = np.repeat([h[1] for h in histories], R)
     run_ids = np.tile(np.arange(R), len(histories))
+    driver = choose_driver(sc, len(hp))
     world = World(sc, len(hp), seed=sc.run.seed, run_ids=run_ids, puck_histories=hp,
-                  robot_histories=hr)
+                  robot_histories=hr, driver=driver)
     try:
         world.reset()
-        world.advance_env(0)  # compile now, so the stepping time below is pure stepping
+        world.compile()  # now, so that the stepping time below is pure stepping
         t_step = time.perf_counter()
         tl = _run_timeline(world, sc, processes, progress, label)
         step_s = time.perf_counter() - t_step
@@ -115,7 +113,7 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
         "level": "embodied",
         "seed": sc.run.seed,
         "backend": sc.run.backend,
-        "driver": "env",
+        "driver": driver,
         "threads": sc.run.threads or (os.cpu_count() or 1),
         "environments": world.E,
         "wall_seconds": wall,
@@ -132,6 +130,19 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
         meta = dict(meta_common, respawn_failures=int(m["respawn_fail"][sel].sum()))
         results.append(_to_result(sch, world, m, sel, meta))
     return results
+
+
+def choose_driver(sc: Scenario, n_envs: int) -> str:
+    """``run.driver``, with "auto" resolved: env-parallel for small swarms (its neighbour
+    search is brute force, O(N^2) per environment, but it runs many ticks per launch),
+    robot-parallel from ``AUTO_ROBOT_DRIVER_N`` robots up."""
+    if sc.run.driver != "auto":
+        return sc.run.driver
+    return "robot" if sc.robots.count >= AUTO_ROBOT_DRIVER_N else "env"
+
+
+#: From this many robots per environment, driver="auto" picks the robot-parallel driver.
+AUTO_ROBOT_DRIVER_N = 400
 
 
 def _run_timeline(world, sc: Scenario, processes, progress, label) -> Timeline:
