@@ -32,7 +32,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from lmms.kernels import rng
+from lmms.kernels import fastmath, rng
 from lmms.schedule import target_counts
 
 # Behaviour codes (what moved the robot in the last tick).
@@ -108,6 +108,8 @@ class World:
         bw = fov / n_son  # each transducer covers its share of the ring: full coverage
         self.sonar_lo = [-0.5 * fov + k * bw for k in range(n_son)]
         self.sonar_hi = [-0.5 * fov + (k + 1) * bw for k in range(n_son)]
+        self.sonar_lo_cs = [(math.cos(a), math.sin(a)) for a in self.sonar_lo]
+        self.sonar_hi_cs = [(math.cos(a), math.sin(a)) for a in self.sonar_hi]
         self.cam_r2 = float(sen.camera_range) ** 2
         self.cam_half = 0.5 * math.radians(sen.camera_fov_deg)
         self.cam_cos = math.cos(self.cam_half)
@@ -188,9 +190,10 @@ class World:
         # about one puck per cell, never finer than a quarter of the camera range
         self.cell = float(max(sen.camera_range / 4.0, math.sqrt(sc.arena.area / max(P, 1))))
         self.G = int(math.ceil(2.0 * self.R / self.cell))
-        G2 = self.G * self.G
-        self.g_start = f(ti.i32, (E, G2 + 1))
-        self.g_fill = f(ti.i32, (E, G2))
+        # keyed by (type, cell): the pucks of one type in one grid row are contiguous
+        self.G2 = self.G * self.G
+        self.g_start = f(ti.i32, (E, K * self.G2 + 1))
+        self.g_fill = f(ti.i32, (E, K * self.G2))
         self.g_idx = f(ti.i32, (E, P))
         self.g_x, self.g_y = f(ti.f32, (E, P)), f(ti.f32, (E, P))
         self.g_type = f(ti.i32, (E, P))
@@ -198,7 +201,9 @@ class World:
         # robot-parallel driver: a uniform grid over the alive robots, rebuilt every tick
         # (counting sort; the order inside a cell is arbitrary, every user is order-free)
         self.rcell = float(max(self.nb_r, math.sqrt(sc.arena.area / (4.0 * max(N, 1)))))
-        self.RG = int(math.ceil(2.0 * self.R / self.rcell))
+        # a multiple of TILE, so that the cells also tile into TILE x TILE blocks
+        self.TILE = 8
+        self.RG = int(math.ceil(2.0 * self.R / self.rcell / self.TILE)) * self.TILE
         self.rg_start = f(ti.i32, (E, self.RG * self.RG + 1))
         self.rg_fill = f(ti.i32, (E, self.RG * self.RG))
         self.rg_idx = f(ti.i32, (E, N))
@@ -408,17 +413,29 @@ class World:
         for e, i in self.rid:
             self.perm[e, self.rid[e, i]] = i
 
+    @ti.func
+    def tile_key(self, x, y):
+        """Robot-grid cell of (x, y) numbered tile by tile (TILE x TILE cells, tiles and the
+        cells inside them row-major): robots close in this order are close in 2-D, so the
+        data their sensing touches stays in cache."""
+        T = self.TILE
+        cx = self.grid_index(x, self.rcell, self.RG)
+        cy = self.grid_index(y, self.rcell, self.RG)
+        return ((cy // T) * (self.RG // T) + cx // T) * (T * T) + (cy % T) * T + cx % T
+
     @ti.kernel
     def _perm_spatial(self):
+        # a counting sort by tile key, using the robot grid's arrays as scratch (the grid
+        # is rebuilt at the start of every tick)
         for e, c in self.rg_fill:
             self.rg_fill[e, c] = 0
         for e, i in ti.ndrange(self.E, self.N):
             if self.alive[e, i] != 0:
-                ti.atomic_add(self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])], 1)
+                ti.atomic_add(self.rg_fill[e, self.tile_key(self.rx[e, i], self.ry[e, i])], 1)
         self.scan_cells(self.rg_fill, self.rg_start, self.RG * self.RG, self.rg_on, self.E)
         for e, i in ti.ndrange(self.E, self.N):
             if self.alive[e, i] != 0:
-                k = ti.atomic_add(self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])],
+                k = ti.atomic_add(self.rg_fill[e, self.tile_key(self.rx[e, i], self.ry[e, i])],
                                   1)
                 self.perm[e, k] = i
         for e in range(self.E):  # removed robots go last
@@ -504,16 +521,16 @@ class World:
         for e, p in ti.ndrange(ne, self.P):
             self.pclaim[e, p] = self.N
         # puck grid, where a puck moved
-        for e, c in ti.ndrange(ne, self.G * self.G):
+        for e, c in ti.ndrange(ne, self.K * self.G2):
             if self.g_dirty[e] != 0:
                 self.g_fill[e, c] = 0
         for e, p in ti.ndrange(ne, self.P):
             if self.g_dirty[e] != 0 and self.ptype[e, p] >= 0:
-                ti.atomic_add(self.g_fill[e, self.cell_of(self.px[e, p], self.py[e, p])], 1)
-        self.scan_cells(self.g_fill, self.g_start, self.G * self.G, self.g_dirty, ne)
+                ti.atomic_add(self.g_fill[e, self.key_of(e, p)], 1)
+        self.scan_cells(self.g_fill, self.g_start, self.K * self.G2, self.g_dirty, ne)
         for e, p in ti.ndrange(ne, self.P):
             if self.g_dirty[e] != 0 and self.ptype[e, p] >= 0:
-                k = ti.atomic_add(self.g_fill[e, self.cell_of(self.px[e, p], self.py[e, p])], 1)
+                k = ti.atomic_add(self.g_fill[e, self.key_of(e, p)], 1)
                 self.g_idx[e, k] = p
                 self.g_x[e, k] = self.px[e, p]
                 self.g_y[e, k] = self.py[e, p]
@@ -664,13 +681,13 @@ class World:
 
     @ti.func
     def rebuild_grid(self, e):
-        """Counting sort of environment e's pucks by cell, stable in puck index."""
-        G2 = self.G * self.G
+        """Counting sort of environment e's pucks by (type, cell), stable in puck index."""
+        G2 = self.K * self.G2
         for c in range(G2):
             self.g_fill[e, c] = 0
         for p in range(self.P):
             if self.ptype[e, p] >= 0:
-                self.g_fill[e, self.cell_of(self.px[e, p], self.py[e, p])] += 1
+                self.g_fill[e, self.key_of(e, p)] += 1
         acc = 0
         for c in range(G2):
             self.g_start[e, c] = acc
@@ -680,7 +697,7 @@ class World:
         for p in range(self.P):
             tp = self.ptype[e, p]
             if tp >= 0:
-                c = self.cell_of(self.px[e, p], self.py[e, p])
+                c = self.key_of(e, p)
                 k = self.g_fill[e, c]
                 self.g_fill[e, c] = k + 1
                 self.g_idx[e, k] = p
@@ -688,6 +705,18 @@ class World:
                 self.g_y[e, k] = self.py[e, p]
                 self.g_type[e, k] = tp
         self.g_dirty[e] = 0
+
+    @ti.func
+    def key_of(self, e, p):
+        """Puck grid key of puck p: type * G^2 + cell."""
+        return self.ptype[e, p] * self.G2 + self.cell_of(self.px[e, p], self.py[e, p])
+
+    @ti.func
+    def puck_row(self, e, k, cy, ix0, ix1):
+        """Range [lo, hi) of the sorted puck arrays holding type-k pucks of row cy,
+        columns ix0..ix1."""
+        base = k * self.G2 + cy * self.G
+        return self.g_start[e, base + ix0], self.g_start[e, base + ix1 + 1]
 
     @ti.func
     def cell_index(self, v):
@@ -781,7 +810,7 @@ class World:
                 elif found != 0:
                     beh = VISUAL_SERVOING
                     v = self.cruise
-                    w = self.servo_gain * ti.atan2(sl, sf)
+                    w = self.servo_gain * fastmath.atan2(sl, sf)
                 else:
                     v, w = self.wander(e, i, t)
             self.beh[e, i] = beh
@@ -836,29 +865,33 @@ class World:
         the last H ranks can survive, so the others are skipped."""
         ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
         m = 0
-        for cy in range(iy0, iy1 + 1):
-            for k in range(self.g_start[e, cy * self.G + ix0],
-                           self.g_start[e, cy * self.G + ix1 + 1]):
-                if self.in_cone(self.g_x[e, k] - x, self.g_y[e, k] - y, c, s):
-                    m += 1
+        for tk in ti.static(range(self.K)):
+            for cy in range(iy0, iy1 + 1):
+                lo, hi = self.puck_row(e, tk, cy, ix0, ix1)
+                for k in range(lo, hi):
+                    if self.in_cone(self.g_x[e, k] - x, self.g_y[e, k] - y, c, s):
+                        m += 1
         if m > 0:
             H = self.hp[e]
             h = self.ph_head[e, i]
-            for cy in range(iy0, iy1 + 1):
-                for k in range(self.g_start[e, cy * self.G + ix0],
-                               self.g_start[e, cy * self.G + ix1 + 1]):
-                    if self.in_cone(self.g_x[e, k] - x, self.g_y[e, k] - y, c, s):
-                        p = self.g_idx[e, k]
-                        r = 0
-                        if m > 1:
-                            for cy2 in range(iy0, iy1 + 1):
-                                for k2 in range(self.g_start[e, cy2 * self.G + ix0],
-                                                self.g_start[e, cy2 * self.G + ix1 + 1]):
-                                    if self.g_idx[e, k2] < p and self.in_cone(
-                                            self.g_x[e, k2] - x, self.g_y[e, k2] - y, c, s):
-                                        r += 1
-                        if r >= m - H:
-                            self.ph_buf[e, i, (h + r) % H] = ti.cast(self.g_type[e, k], ti.i8)
+            for tk in ti.static(range(self.K)):
+                for cy in range(iy0, iy1 + 1):
+                    lo, hi = self.puck_row(e, tk, cy, ix0, ix1)
+                    for k in range(lo, hi):
+                        if self.in_cone(self.g_x[e, k] - x, self.g_y[e, k] - y, c, s):
+                            p = self.g_idx[e, k]
+                            r = 0
+                            if m > 1:
+                                for tk2 in ti.static(range(self.K)):
+                                    for cy2 in range(iy0, iy1 + 1):
+                                        lo2, hi2 = self.puck_row(e, tk2, cy2, ix0, ix1)
+                                        for k2 in range(lo2, hi2):
+                                            if self.g_idx[e, k2] < p and self.in_cone(
+                                                    self.g_x[e, k2] - x, self.g_y[e, k2] - y,
+                                                    c, s):
+                                                r += 1
+                            if r >= m - H:
+                                self.ph_buf[e, i, (h + r) % H] = ti.cast(tk, ti.i8)
             self.ph_head[e, i] = (h + m) % H
             self.ph_len[e, i] = ti.min(H, self.ph_len[e, i] + m)
             for k in range(self.K):
@@ -978,21 +1011,37 @@ class World:
             # The wall is nearest along the outward direction; along other directions the
             # distance grows with the angle away from it, so the nearest wall point a
             # transducer sees is at the direction of its sector closest to the outward one.
-            beta = ti.atan2(c * y - s * x, c * x + s * y)
+            beta = fastmath.atan2(c * y - s * x, c * x + s * y)
+            # nearest direction to beta inside any transducer's sector: beta itself, or a
+            # sector edge (whose cosine and sine are compile-time constants)
             gap = _BIG
             ang = 0.0
+            ca = 1.0
+            sa = 0.0
             for k in ti.static(range(len(self.sonar_lo))):
-                a = ti.max(self.sonar_lo[k], ti.min(self.sonar_hi[k], beta))
-                g = ti.abs(a - beta)
-                if g < gap:
-                    gap = g
-                    ang = a
-            ca = ti.cos(ang)
-            sa = ti.sin(ang)
-            ux = c * ca - s * sa
-            uy = s * ca + c * sa
-            pu = x * ux + y * uy
-            dist = -pu + ti.sqrt(ti.max(0.0, pu * pu + self.R * self.R - rho2)) - self.RR
+                lo = self.sonar_lo[k]
+                hi = self.sonar_hi[k]
+                if beta >= lo and beta <= hi:
+                    gap = 0.0
+                    ang = beta
+                elif beta < lo and lo - beta < gap:
+                    gap = lo - beta
+                    ang = lo
+                    ca = self.sonar_lo_cs[k][0]
+                    sa = self.sonar_lo_cs[k][1]
+                elif beta > hi and beta - hi < gap:
+                    gap = beta - hi
+                    ang = hi
+                    ca = self.sonar_hi_cs[k][0]
+                    sa = self.sonar_hi_cs[k][1]
+            dist = 0.0
+            if gap == 0.0:  # the outward direction itself: the wall is R - rho away
+                dist = self.R - rho - self.RR
+            else:
+                ux = c * ca - s * sa
+                uy = s * ca + c * sa
+                pu = x * ux + y * uy
+                dist = -pu + ti.sqrt(ti.max(0.0, pu * pu + self.R * self.R - rho2)) - self.RR
             best = dist
             bear = ang
         bj = -1  # the wall counts as index -1: it wins exact ties
@@ -1030,7 +1079,7 @@ class World:
         nj = best_j
         if d2 < (self.sonar_range + 2.0 * self.RR) ** 2:
             d = ti.sqrt(d2)
-            bj = ti.atan2(c * dy - s * dx, dx * c + dy * s)
+            bj = fastmath.atan2(c * dy - s * dx, dx * c + dy * s)
             half = ti.asin(ti.min(1.0, self.RR / ti.max(d, 1e-6)))
             seen = False
             for k in ti.static(range(len(self.sonar_lo))):
@@ -1075,41 +1124,50 @@ class World:
     @ti.func
     def puck_scan(self, e, i, x, y, c, s, task):
         """The break-beam (lowest-index puck between the jaws) and the nearest puck of the
-        desired type in the camera cone (ties: lowest index), scanning only the grid cells
-        under the cone's bounding box. Returns (beam puck or -1, found flag, forward and left
-        offsets of the servo target in m)."""
+        desired type in the camera cone (ties: lowest index). The jaws lie within
+        ``grip_far`` of the centre, so the beam looks only at the cells around the robot;
+        the servo search only at the desired type's cells under the cone's bounding box.
+        Returns (beam puck or -1, found flag, forward and left offsets of the target in m)."""
+        beam_p = self.P
+        bx0 = self.cell_index(x - self.grip_far)
+        bx1 = self.cell_index(x + self.grip_far)
+        by0 = self.cell_index(y - self.grip_far)
+        by1 = self.cell_index(y + self.grip_far)
+        for tk in ti.static(range(self.K)):
+            if ti.static(self.grasp_any) or tk == task:
+                for cy in range(by0, by1 + 1):
+                    lo, hi = self.puck_row(e, tk, cy, bx0, bx1)
+                    for k in range(lo, hi):
+                        dx = self.g_x[e, k] - x
+                        dy = self.g_y[e, k] - y
+                        f = dx * c + dy * s
+                        l = c * dy - s * dx
+                        if f >= self.grip_near and f <= self.grip_far and \
+                                ti.abs(l) <= self.grip_half:
+                            beam_p = ti.min(beam_p, self.g_idx[e, k])
+        if beam_p == self.P:
+            beam_p = -1
         ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
-        beam_p = -1
         best = _BIG
         best_p = self.P
         bf = 0.0
         bl = 0.0
         found = 0
         for cy in range(iy0, iy1 + 1):
-            # the cells of one grid row are contiguous in the sorted arrays
-            for k in range(self.g_start[e, cy * self.G + ix0],
-                           self.g_start[e, cy * self.G + ix1 + 1]):
+            # the desired type's pucks of one grid row are contiguous in the sorted arrays
+            lo, hi = self.puck_row(e, task, cy, ix0, ix1)
+            for k in range(lo, hi):
                 dx = self.g_x[e, k] - x
                 dy = self.g_y[e, k] - y
                 d2 = dx * dx + dy * dy
-                if d2 <= self.cam_r2:
-                    tp = self.g_type[e, k]
+                if d2 <= self.cam_r2 and d2 <= best:
                     p = self.g_idx[e, k]
-                    f = dx * c + dy * s
-                    l = c * dy - s * dx
-                    if f >= self.grip_near and f <= self.grip_far and \
-                            ti.abs(l) <= self.grip_half and (beam_p < 0 or p < beam_p):
-                        if ti.static(self.grasp_any):
-                            beam_p = p
-                        elif tp == task:
-                            beam_p = p
-                    if tp == task and (d2 < best or (d2 == best and p < best_p)):
-                        if self.in_cone(dx, dy, c, s):
-                            best = d2
-                            best_p = p
-                            bf = f
-                            bl = l
-                            found = 1
+                    if (d2 < best or p < best_p) and self.in_cone(dx, dy, c, s):
+                        best = d2
+                        best_p = p
+                        bf = dx * c + dy * s
+                        bl = c * dy - s * dx
+                        found = 1
         return beam_p, found, bf, bl
 
     @ti.func
@@ -1240,16 +1298,17 @@ class World:
                                 free = False
                     hx = self.cell_index(nx)
                     hy = self.cell_index(ny)
-                    for cy in range(ti.max(0, hy - 1), ti.min(self.G - 1, hy + 1) + 1):
-                        row = cy * self.G
-                        for k in range(self.g_start[e, row + ti.max(0, hx - 1)],
-                                       self.g_start[e, row + ti.min(self.G - 1, hx + 1) + 1]):
-                            q = self.g_idx[e, k]
-                            if q != p and self.pclaim[e, q] == self.N:
-                                dx = self.g_x[e, k] - nx
-                                dy = self.g_y[e, k] - ny
-                                if dx * dx + dy * dy < pp2:
-                                    free = False
+                    for tk in ti.static(range(self.K)):
+                        for cy in range(ti.max(0, hy - 1), ti.min(self.G - 1, hy + 1) + 1):
+                            lo, hi = self.puck_row(e, tk, cy, ti.max(0, hx - 1),
+                                                   ti.min(self.G - 1, hx + 1))
+                            for k in range(lo, hi):
+                                q = self.g_idx[e, k]
+                                if q != p and self.pclaim[e, q] == self.N:
+                                    dx = self.g_x[e, k] - nx
+                                    dy = self.g_y[e, k] - ny
+                                    if dx * dx + dy * dy < pp2:
+                                        free = False
                 else:
                     for j in range(self.N):
                         if self.alive[e, j] != 0:

@@ -15,8 +15,9 @@ scenario's geometry (:meth:`ObservationModel.from_scenario`):
   plane. In the circular arena part of it lies behind the wall; :func:`camera_visible_area`
   averages the part inside the arena over a robot position uniform on the disc and a heading
   uniform in angle (quadrature, deterministic). For the paper's arena (radius 10.01 m) this
-  gives 10.33 m^2, i.e. 79 % of the open-plane cone (a Monte Carlo check agrees to 0.1 %). Occlusion by other robots, the robots'
-  own footprint and the heading bias near walls (robots turn away from them) are ignored.
+  gives 10.33 m^2, i.e. 79 % of the open-plane cone (a Monte Carlo check agrees to 0.1 %).
+  Occlusion by other robots, the robots' own footprint and the heading bias near walls (robots
+  turn away from them) are ignored.
 - **pucks seen** per observation: Poisson with mean ``A_cam * pucks.count / arena.area``
   (1.64 for the paper's 50 pucks in 315 m^2);
 - **robots seen**: Poisson with mean ``A_cam * (N - 1) / arena.area`` (0.62 for 20 robots).
@@ -31,7 +32,12 @@ index 0 is "red", 1 is "green"; both models support exactly two tasks (the rule 
 
 from __future__ import annotations
 
+import ctypes
+import glob
 import math
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
 
@@ -210,3 +216,46 @@ def window_starts(sc: Scenario) -> np.ndarray:
     w = float(sc.run.switch_window)
     n = int(math.floor(sc.run.duration / w + 1e-9))
     return np.arange(n) * w
+
+
+# --------------------------------------------------------------------------------------------
+# BLAS threads
+
+
+@contextmanager
+def single_threaded_blas() -> Iterator[None]:
+    """Run the body with numpy's OpenBLAS limited to one thread (for the calling thread only).
+
+    The mean-field model multiplies many small matrices (~60-100 wide); a multi-threaded BLAS
+    spends more time synchronising its threads than computing, and was measured 4-5x slower
+    than one thread on the 2-core machine. Uses OpenBLAS's ``openblas_set_num_threads_local``
+    (found in the library numpy loaded) and restores the previous value; a no-op where that
+    symbol is not available (other BLAS, other platforms).
+    """
+    fn = _openblas_local_threads()
+    if fn is None:
+        yield
+        return
+    prev = fn(1)
+    try:
+        yield
+    finally:
+        fn(prev if prev > 0 else 0)
+
+
+@lru_cache(maxsize=1)
+def _openblas_local_threads():
+    try:
+        libs = glob.glob(os.path.join(os.path.dirname(np.__file__), os.pardir, "numpy.libs",
+                                      "*openblas*"))
+        libs += glob.glob(os.path.join(os.path.dirname(np.__file__), ".dylibs", "*openblas*"))
+        for path in libs:
+            lib = ctypes.CDLL(path)
+            fn = getattr(lib, "openblas_set_num_threads_local", None)
+            if fn is not None:
+                fn.argtypes = [ctypes.c_int]
+                fn.restype = ctypes.c_int
+                return fn
+    except OSError:
+        return None
+    return None

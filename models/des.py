@@ -14,13 +14,15 @@ correlation, no repeated sightings of the same object). The counts and the inter
 Per run, one ``simpy.Environment`` holds
 
 - ``N`` robot processes (plain generators). Each waits a gamma-distributed interval (mean
-  ``interval_mean``, coefficient of variation ``interval_cv``), then observes: it draws
-  ``Poisson(pucks_mean)`` puck colours and ``Poisson(robots_mean)`` robot colours one by one
-  (i.i.d.; red with the current probability), pushes each into its ``collections.deque(maxlen)``
-  history while a running red count is kept (O(1) per entry), and switches task with the
-  probability the rule gives for its histories, using its own uniform draw. Empty history (no
-  puck or no robot seen yet): no switch (the rule's convention). All robots start with empty
-  histories; ``round(initial_fractions[0] * N)`` of them on red, the rest on green.
+  ``interval_mean``, coefficient of variation ``interval_cv``), then observes: it sees
+  ``Poisson(pucks_mean)`` pucks and ``Poisson(robots_mean)`` other robots, each red
+  independently with the current probability (pucks: the schedule's red share; robots: the share
+  of red among the other robots at that instant), pushes their colours into its two
+  histories, and switches task with the probability the rule gives for its histories, using
+  its own uniform draw. Of more than H entries seen at once only the last H are drawn (the
+  others would drop out at once). Empty history (no puck or no robot seen yet): no switch
+  (the rule's convention). All robots start with empty histories;
+  ``round(initial_fractions[0] * N)`` of them on red, the rest on green.
 - one schedule process that changes the puck shares at the events' times;
 - one sampling process recording, at ``0, sample_interval, ..., duration``, the share of robots
   on each task (the global red count is kept incrementally, so a sample is O(1)).
@@ -33,11 +35,21 @@ Randomness: run ``r`` uses ``numpy.random.default_rng([seed, r])`` only; identic
 identical results. Random numbers are drawn in blocks (Python lists) and consumed in the
 deterministic order in which SimPy processes the events.
 
-Speed: the per-observation Python work is a handful of list/deque operations; the transition
-probabilities for full histories are a precomputed ``(H_r+1) x (H_p+1)`` table per state (built
-with :func:`lmms.rule.switch_probability_counts`), and for part-filled histories a per-call
-cache of the same function. Measured (2-core machine, CPython 3.11, SimPy 4.1): see
-``simulate_des``'s docstring.
+Histories: each is a FIFO ring buffer of the last H colours with a running red count. It is
+stored bit-packed in a Python int (bit 0 = newest, 1 = red; see :func:`push_bits`), which has
+exactly the semantics of ``collections.deque(maxlen=H)`` of 0/1 plus a running count (the tests
+check this against a deque), but pushes any number of entries in three integer operations and
+counts with ``int.bit_count()``. A ``deque`` costs ~0.2 us per entry; at 1000 robots that alone
+would have missed the speed target.
+
+Speed: apart from SimPy's own event handling (~1.2-2 us per event), an observation costs a few
+hundred nanoseconds: random numbers are drawn in numpy blocks; puck colours (which depend only
+on the schedule phase) are drawn and bit-packed per block and phase; robot colours (which depend
+on the others' states at the observation instant) take one block-drawn uniform each, compared
+at the observation (in C, through ``map``, when there are many); the transition probabilities
+for full histories are a precomputed ``(H_r+1) x (H_p+1)`` table per state (built with
+:func:`lmms.rule.switch_probability_counts`), and for part-filled histories a per-call cache of
+the same function. Measured figures: see ``simulate_des``'s docstring.
 """
 
 from __future__ import annotations
@@ -48,6 +60,9 @@ from collections.abc import Iterator
 
 import numpy as np
 import simpy
+from simpy.events import Timeout
+
+from lmms import rule
 from lmms.models.common import (
     ObservationModel,
     check_two_tasks,
@@ -57,9 +72,6 @@ from lmms.models.common import (
     schedule_phases,
     window_starts,
 )
-from simpy.events import Timeout
-
-from lmms import rule
 from lmms.result import Result
 from lmms.scenario import Scenario
 
@@ -119,9 +131,12 @@ def simulate_des(sc: Scenario, runs: int | None = None, seed: int | None = None,
     ``switch_window``; ``observations``/``pucks_seen``/``robots_seen`` totals per run.
     ``meta``: ``level="des"``, ``seed``, ``wall_seconds``, ``observation_model``.
 
-    Measured on the 2-core dev machine (``python benchmarks/bench_models.py``, CPython 3.11):
-    paper scenario (20 robots, 30 000 s, H = 10) ~0.13 s per run; 1000 robots x 30 000 s
-    (4.5 M observations) ~10 s per run.
+    Measured (2-core dev machine shared with other jobs, CPython 3.11, SimPy 4.1): the paper
+    scenario (20 robots, 30 000 s, 90 000 observations) 0.17-0.22 s per run for H = 10,
+    0.20-0.27 s for H = 100; 1000 robots x 30 000 s (4.5 M observations) 10-11 s at the paper's
+    density (arena and pucks scaled with N: 1.6 pucks and 0.8 robots per observation), 20 s in
+    the paper's 315 m^2 arena (33 robots per observation). SimPy's own event handling is
+    1.2-2 us of the 2.3 us per observation.
     """
     check_two_tasks(sc)
     runs = int(sc.run.runs if runs is None else runs)
@@ -195,8 +210,8 @@ def _pack_bits(bits: np.ndarray, k: np.ndarray) -> list[int]:
 
 
 def push_bits(hist: int, length: int, h: int, m: int, code: int) -> tuple[int, int]:
-    """Push ``m`` colours (bit ``i`` of ``code`` = the ``i``-th, 1 = red) into the bit-packed
-    ring buffer ``hist`` of capacity ``h``; return the new ``(hist, length)``.
+    """Push ``m`` colours (1 = red; bit ``i`` of ``code`` is the ``i``-th most recent of them)
+    into the bit-packed ring buffer ``hist`` of capacity ``h``; return ``(hist, length)``.
 
     Bit 0 holds the newest entry; entries shifted past bit ``h - 1`` are the oldest and drop
     out, exactly as ``collections.deque(maxlen=h)`` drops from its left end. The red count is
@@ -228,7 +243,8 @@ def _one_run(sc: Scenario, om: ObservationModel, rng: np.random.Generator, times
     mu_p = om.pucks_mean
     mu_r = om.robots_mean if n > 1 else 0.0
 
-    # Per observation, drawn before it: (interval, robots seen, how many of them are kept).
+    # Per observation, drawn before it: (interval, robots seen, how many of them are kept:
+    # the last h_r at most, as older ones would drop out within the same observation).
     if om.interval_cv > 0:
         shape = 1.0 / om.interval_cv**2
         theta = om.interval_mean / shape
@@ -257,16 +273,22 @@ def _one_run(sc: Scenario, om: ObservationModel, rng: np.random.Generator, times
     ublock: list[float] = []
     ui = 0
 
-    def take_uniforms(m: int) -> list[float]:
-        """``m`` uniforms from a second block source (for many robot colours at once)."""
+    def robot_code(k: int, q: float) -> int:
+        """``k`` robot colours, red w.p. ``q`` each, packed (bit i = i-th): one uniform each,
+        compared in C for many (a second block source of uniforms)."""
         nonlocal ublock, ui
-        j = ui + m
+        if k < 5:
+            code = 0
+            for _ in range(k):
+                code = (code << 1) | (next_u() < q)
+            return code
+        j = ui + k
         if j > len(ublock):
-            ublock = ublock[ui:] + rng.random(max(_BLOCK, m)).tolist()
-            ui, j = 0, m
+            ublock = ublock[ui:] + rng.random(max(_BLOCK, k)).tolist()
+            ui, j = 0, k
         seg = ublock[ui:j]
         ui = j
-        return seg
+        return int(bytes(map(q.__gt__, seg)).translate(_BIN), 2)
 
     full = table.full
     partial = table.partial
@@ -298,14 +320,7 @@ def _one_run(sc: Scenario, om: ObservationModel, rng: np.random.Generator, times
                 kp = ph.bit_count()
             if mr:
                 n_robots += mr
-                q = (red - s) * inv_others
-                if kr_ < 5:
-                    code = 0
-                    for _ in range(kr_):
-                        code = (code << 1) | (next_u() < q)
-                else:
-                    code = int(bytes(map(q.__gt__, take_uniforms(kr_))).translate(_BIN), 2)
-                rh = ((rh << kr_) | code) & rmask
+                rh = ((rh << kr_) | robot_code(kr_, (red - s) * inv_others)) & rmask
                 lr = lr + mr if lr + mr < hr else hr
                 kr = rh.bit_count()
             if lp and lr:
@@ -335,17 +350,10 @@ def _one_run(sc: Scenario, om: ObservationModel, rng: np.random.Generator, times
                 kp = ph.bit_count()
             if mr:
                 n_robots += mr
-                q = (red - s) * inv_others
                 if kr_ == 1:
-                    rh = ((rh << 1) | (next_u() < q)) & rmask
+                    rh = ((rh << 1) | (next_u() < (red - s) * inv_others)) & rmask
                 else:
-                    if kr_ < 5:
-                        code = 0
-                        for _ in range(kr_):
-                            code = (code << 1) | (next_u() < q)
-                    else:
-                        code = int(bytes(map(q.__gt__, take_uniforms(kr_))).translate(_BIN), 2)
-                    rh = ((rh << kr_) | code) & rmask
+                    rh = ((rh << kr_) | robot_code(kr_, (red - s) * inv_others)) & rmask
                 kr = rh.bit_count()
             p = tab[kr][kp]
             if p and next_u() < p:

@@ -1,0 +1,720 @@
+r"""Macroscopic models: the expected share of robots on each task, without simulating robots.
+
+After Lerman, Jones, Galstyan & Mataric (IJRR 2006), for the well-mixed world of
+:mod:`lmms.models.des` (same :class:`~lmms.models.common.ObservationModel`: a robot observes
+every ``tau = interval_mean`` seconds on average, sees Poisson(``mu_p``) pucks and
+Poisson(``mu_r``) other robots per observation, colours i.i.d. with the current shares).
+
+Derivation
+----------
+Let ``n(t)`` be the expected share of the ``N`` robots foraging red. A robot observes at rate
+``eps = 1/tau``; after an observation a red robot leaves red with probability ``f_RG(h)`` and a
+green one leaves green with ``f_GR(h)``, both given by the rule of Eq. 1-2 (:mod:`lmms.rule`) for
+its history contents ``h``. Hence, exactly,
+
+    dn/dt = eps * [ (1 - n) <f_GR>_green  -  n <f_RG>_red ],
+
+where ``<.>_red`` averages over the histories *of the robots currently on red*, and the expected
+number of switches per second is ``N eps [(1 - n) <f_GR>_green + n <f_RG>_red]``. The two
+methods differ in how they close these averages.
+
+``method="rate"`` - the rate equation of Lerman et al.
+    Each decision is taken as if the histories were drawn afresh: the puck history holds ``L_p``
+    entries, each red with probability ``pbar(t)``, the mean red *puck* share over the window the
+    history spans, ``[t - T_p, t]`` with ``T_p = H_p tau / mu_p`` (H_p entries at mu_p per
+    observation); the robot history holds ``L_r`` entries, each red with the mean red *robot*
+    share ``rbar(t)`` over ``[t - T_r, t]``, ``T_r = H_r tau / mu_r``. A robot never sees itself,
+    so a red robot sees red with ``(N rbar - 1)/(N - 1)`` and a green one with
+    ``N rbar/(N - 1)`` (clipped to [0, 1]). Then
+
+        <f_RG> = sum_{k_r, k_p} Bin(k_r; L_r, r_red) Bin(k_p; L_p, pbar) f_RG(k_r/L_r, k_p/L_p)
+
+    and likewise ``<f_GR>`` (with the own-colour shares ``1 - k/L``). At the start the histories
+    fill up: ``L = min(H, mu t / tau)`` (expected entries seen so far), the windows are
+    ``[0, t]`` until they reach ``T``, and a non-integer ``L`` is handled by linear
+    interpolation between ``floor(L)`` and ``ceil(L)``. ``rbar`` needs ``n`` in the past - a
+    delay equation. The state is augmented with ``C(t) = int_0^t n``, so that
+    ``rbar = (C(t) - C(t - T_r)) / T_r``, and integrated by the method of steps: ``solve_ivp``
+    (RK45) on consecutive segments no longer than ``T_r``, the delayed ``C`` read from the
+    dense output of the segments already solved. A third state integrates the switch flux.
+
+    Approximations: a robot's state and history are treated as independent, and successive
+    decisions as independent draws. In the DES a robot's consecutive decisions share almost the
+    whole history, and a robot that has just switched holds a history that argued for the
+    switch, i.e. against switching back. The rate equation therefore over-predicts switching
+    (DESIGN.md: ~2x) and the overshoot after a change. Also: boxcar windows, binomial contents
+    of fixed length (the number of entries in a window is really random), self-exclusion only in
+    the mean.
+
+``method="mean-field"`` - master equation for one robot (default)
+    Keeps exactly the correlation the rate equation drops. The state of one robot is
+    ``(s, k_p, k_r)``: task, red entries in the puck history (0..H_p), red entries in the robot
+    history (0..H_r); ``P[s, k_p, k_r](t)`` is its distribution (``2 (H_p+1)(H_r+1)`` numbers;
+    all robots are exchangeable, so it is also the population's). One observation maps ``P`` by
+
+    1. puck pushes: ``m ~ Poisson(mu_p)`` entries, each red w.p. ``p(t)`` (current schedule);
+    2. robot pushes: ``m ~ Poisson(mu_r)`` entries, each red w.p. ``(N n - 1)/(N - 1)`` for a red
+       robot and ``N n/(N - 1)`` for a green one, ``n = sum P[red]`` - the model is nonlinear
+       through this mean-field coupling;
+    3. the decision: mass ``P[s, k_p, k_r] f_s(k_r, k_p)`` moves to the other task (the switch
+       count of the step is ``N`` times the total moved).
+
+    A push into a full history of ``H`` entries holding ``k`` red adds an entry red w.p. ``q``
+    and drops the oldest. A chain over ``k`` alone cannot know the oldest entry's colour; two
+    closures are combined:
+
+    - *urn* ("binomial mixing"): the content is treated as exchangeable, so the dropped entry
+      is red w.p. ``k/H``. One push is the tridiagonal ``A(q) = A0 + q A1``; ``Poisson(mu)``
+      pushes are ``M(q) = sum_m pi_m A(q)^m``, a polynomial in ``q`` whose coefficient matrices
+      are computed once, so ``M(q)`` costs one small product per step. Under steady shares this
+      is exact for the content's distribution (``Bin(H, q)`` is stationary), but it gives each
+      entry a geometric lifetime instead of exactly ``H`` pushes: after a change the urn's
+      memory decays exponentially where the ring buffer's is a boxcar. That difference
+      matters: with H = 100 the robot history spans ~1100 s, the boxcar delay makes the
+      division of labour oscillate in the DES (also with 500 robots), and the pure urn model
+      damps it out (RMS error 0.13 against 0.05 with the correction below).
+    - *FIFO-aware drop*: the oldest entry was pushed a history span ago (``H/mu``
+      observations), so it is red w.p. ``q_old`` (the share then); taking the other ``H - 1``
+      as i.i.d. with the window-mean share ``q_bar`` gives
+      ``P(dropped red | k) = d_k = rho k / (rho k + H - k)``, ``rho`` the odds ratio of
+      ``q_old`` to ``q_bar`` (:func:`_drop_red`): ``k/H`` when steady, mean ``~q_old`` always,
+      so the mean content follows the ring buffer's window. It is applied as a first-order
+      split: before the urn push, mass moves ``k -> k -+ 1`` with probability
+      ``mu |d_k - k/H|`` (the expected extra red / green drops). A reference path applies
+      ``d_k`` inside every push (``_mean_field(..., exact_pushes=True)``, ~4x slower); the two
+      differ by < 0.015 in the red share for H <= 30 (tested for H = 10) and by < 0.04 RMS for
+      H = 100, with the same distance to the DES.
+
+    Time: the chain advances in fixed steps of ``tau``, all robots observing together - an exact
+    discrete-time Markov chain per observation, and the same as forward Euler with step ``tau``
+    of the continuous-time master equation ``dP/dt = eps (T - I) P``. In the DES the observation
+    clocks drift apart (gamma intervals), which spreads a schedule change over a few ``tau``:
+    negligible next to the relaxation times (hundreds of seconds). Outputs at the sample times
+    and window edges are linear interpolations between steps.
+
+    Approximations: (a) the history closure above: a Markov chain over the red count cannot
+    carry the order of the entries. It is exact for H = 1 (tests/test_des.py checks the fixed
+    point and switch rate against the DES), and for longer histories it under-predicts
+    switching by ~15-25 % and puts the steady share a few thousandths (0.003-0.007) off the
+    DES; (b) mean-field closure: robot colours use the expected share ``n`` rather than the
+    fluctuating ``N``-robot one, and robots are independent given ``n`` (errors O(1/N));
+    (c) filling: while a history is not full every robot is taken to hold the expected number
+    of entries ``min(H, round(j mu))`` after ``j`` observations (the DES spreads it, Poisson);
+    (d) Poisson tails below 1e-10 are cut (weights renormalised) and grid cells with less than
+    1e-13 of the mass at the edge of the occupied window are dropped (mass renormalised); on
+    grids of more than 1000 cells per task (H ~ 30 and up) the chain runs in float32 and drops
+    cells below 1e-9 (results move by ~1e-6).
+
+    Cost: the grid is kept only where it carries mass (a window around the occupied ``k``
+    values, ~70 x 70 for H = 100), numpy's OpenBLAS is held to one thread for the small
+    products (:func:`~lmms.models.common.single_threaded_blas`), and each step is a few
+    matrix products and a dozen array operations.
+
+Which agrees better with the DES: on the paper scenario (20 robots, 30 000 s, 30 DES runs)
+the mean-field method, for every history length (numbers in ``simulate_ode``'s docstring); it
+is therefore the default.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from bisect import bisect_right
+from functools import lru_cache
+
+import numpy as np
+from scipy.integrate import solve_ivp
+from scipy.special import gammaln
+from scipy.stats import poisson
+
+from lmms import rule
+from lmms.models.common import (
+    ObservationModel,
+    check_two_tasks,
+    initial_red_count,
+    puck_fractions_at,
+    red_share_mean,
+    sample_times,
+    schedule_phases,
+    single_threaded_blas,
+    window_starts,
+)
+from lmms.result import Result
+from lmms.scenario import Scenario
+
+METHODS = ("mean-field", "rate")
+
+#: Mass below which a grid cell at the edge of the occupied window is dropped (mean-field).
+_TOL = 1e-13
+#: On large grids (more than 1000 cells per task) the mean-field model computes in float32 and
+#: drops edge cells below this mass instead (its rounding noise is ~1e-9): results move by
+#: ~1e-6 and H = 100 runs ~1.5x faster.
+_TOL32 = 1e-9
+
+
+def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
+                 method: str = "mean-field") -> Result:
+    """Expected time course of the division of labour for scenario ``sc`` (one "run").
+
+    ``obs_model``: observation statistics (default :meth:`ObservationModel.from_scenario`,
+    the same as the DES); only the means matter here (``interval_cv`` is ignored).
+    ``method``: ``"mean-field"`` (master equation over one robot's task and history contents;
+    default, it agrees better with the DES) or ``"rate"`` (the rate equation with binomially
+    sampled, window-averaged histories). See the module docstring for both derivations.
+
+    Returns a :class:`Result` with ``R = 1``: ``robot_fraction`` the expected shares,
+    ``switches`` the expected number of switches per window (all ``N`` robots; comparable with
+    the paper's Fig. 2), ``observations`` / ``pucks_seen`` / ``robots_seen`` the expected totals,
+    ``collected`` zeros, ``alive`` = N. ``meta``: ``level="ode"``, ``method``,
+    ``wall_seconds``, ``observation_model``.
+
+    Measured (2-core dev machine, shared with other jobs; ``simulate_ode(Scenario.paper(H))``,
+    30 000 s, second call): mean-field 0.11-0.2 / 0.26-0.6 / 0.8-1.4 s for H = 10 / 30 / 100
+    (the first call adds ~0.05 s of cached set-up); rate 0.5-1.1 s.
+
+    Agreement with the DES on the paper scenario (20 robots, 30 000 s; DES 30 runs, seed 7):
+
+    ======  =========================  ==================================
+    H       RMS of mean red share      switches per robot-hour
+            mean-field / rate          DES / mean-field / rate
+    ======  =========================  ==================================
+    10      0.015 / 0.022              12.9 / 10.0 / 20.9
+    30      0.016 / 0.101              5.56 / 4.09 / 9.91
+    100     0.052 / 0.249              2.76 / 2.17 / 4.35
+    ======  =========================  ==================================
+
+    (The DES mean of 30 runs itself has a standard error of 0.014-0.022, so an RMS near that
+    is agreement within noise.) Steady shares, 500 robots, 30 % red: DES 0.336 / 0.324 / 0.317
+    for H = 10 / 30 / 100, mean-field 0.339 / 0.327 / 0.316, rate 0.315 / 0.297 / 0.303.
+        """
+    check_two_tasks(sc)
+    if method not in METHODS:
+        raise ValueError(f"method = {method!r}: must be one of {', '.join(METHODS)}")
+    om = obs_model or ObservationModel.from_scenario(sc)
+    t_wall = time.perf_counter()
+    times = sample_times(sc)
+    wst = window_starts(sc)
+    n = sc.robots.count
+    if method == "mean-field":
+        with single_threaded_blas():
+            tg, ng, cg = _mean_field(sc, om)
+    else:
+        tg, ng, cg = _rate(sc, om)
+    frac_red = np.clip(np.interp(times, tg, ng), 0.0, 1.0)
+    edges = np.append(wst, wst[-1] + sc.run.switch_window) if len(wst) else np.zeros(1)
+    cum = np.interp(edges, tg, cg)
+    switches = np.diff(cum)[None, :] if len(wst) else np.zeros((1, 0))
+
+    s_count = len(times)
+    robot_fraction = np.empty((1, s_count, 2))
+    robot_fraction[0, :, 0] = frac_red
+    robot_fraction[0, :, 1] = 1.0 - frac_red
+    n_obs = n * sc.run.duration / om.interval_mean
+    return Result(
+        scenario=sc,
+        times=times,
+        robot_fraction=robot_fraction,
+        puck_fraction=puck_fractions_at(sc, times)[None].copy(),
+        alive=np.full((1, s_count), n, dtype=np.int64),
+        collected=np.zeros((1, s_count, 2)),
+        window_starts=wst,
+        switches=switches,
+        observations=np.array([n_obs]),
+        pucks_seen=np.array([n_obs * om.pucks_mean]),
+        robots_seen=np.array([n_obs * (om.robots_mean if n > 1 else 0.0)]),
+        meta={"level": "ode", "method": method, "seed": None,
+              "wall_seconds": time.perf_counter() - t_wall,
+              "observation_model": om.as_dict()},
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# shared pieces
+
+
+def _rule_tables(hr: int, lr: int, hp: int, lp: int) -> np.ndarray:
+    """Switch probabilities ``T[s, k_p, k_r]`` on the ``(H_p+1) x (H_r+1)`` grid for history
+    lengths ``lp``, ``lr``: ``s = 0`` a red robot leaving red, ``s = 1`` a green one leaving
+    green (from :func:`lmms.rule.switch_probability_counts`); 0 where ``k > L``."""
+    kp = np.arange(hp + 1)[:, None]
+    kr = np.arange(hr + 1)[None, :]
+    valid = (kp <= lp) & (kr <= lr)
+    kpv, krv = np.minimum(kp, lp), np.minimum(kr, lr)
+    red = rule.switch_probability_counts(krv, lr, kpv, lp)
+    green = rule.switch_probability_counts(lr - krv, lr, lp - kpv, lp)
+    return np.stack([np.where(valid, red, 0.0), np.where(valid, green, 0.0)])
+
+
+def _robot_share_seen(nbar: float, n: int) -> tuple[float, float]:
+    """Red share of the *other* robots as seen by a red and by a green robot, when the mean red
+    share of all ``n`` robots is ``nbar``."""
+    if n < 2:
+        return 0.0, 0.0
+    q_red = (n * nbar - 1.0) / (n - 1)
+    q_green = n * nbar / (n - 1)
+    return min(max(q_red, 0.0), 1.0), min(max(q_green, 0.0), 1.0)
+
+
+# --------------------------------------------------------------------------------------------
+# mean-field master equation
+
+
+def _poisson_weights(mu: float, tol: float = 1e-10) -> np.ndarray:
+    """``pi_m`` for ``m = 0..M``, the Poisson(mu) pmf cut where the tail is below ``tol``,
+    renormalised."""
+    if mu <= 0:
+        return np.ones(1)
+    m_max = max(int(poisson.isf(tol, mu)) + 1, 1)
+    w = poisson.pmf(np.arange(m_max + 1), mu)
+    return w / w.sum()
+
+
+def _urn_push(h: int) -> tuple[np.ndarray, np.ndarray]:
+    """``A(q) = A0 + q A1``: one push into a full history of ``h`` entries holding ``k`` red
+    (``new = A @ old`` over ``k``), the new entry red w.p. ``q``, the dropped one red w.p.
+    ``k/h``."""
+    k = np.arange(h + 1)
+    a0 = np.zeros((h + 1, h + 1))
+    a1 = np.zeros((h + 1, h + 1))
+    # stay: (1 - k/h)(1 - q) + (k/h) q ; up (k -> k+1): (1 - k/h) q ; down: (k/h)(1 - q)
+    a0[k, k] = 1.0 - k / h
+    a1[k, k] = 2.0 * k / h - 1.0
+    a1[k[1:], k[:-1]] = 1.0 - k[:-1] / h
+    a0[k[:-1], k[1:]] = k[1:] / h
+    a1[k[:-1], k[1:]] = -k[1:] / h
+    return a0, a1
+
+
+@lru_cache(maxsize=16)
+def _push_poly(h: int, mu: float) -> np.ndarray:
+    """Coefficients ``C[j]`` with ``M(q) = sum_j q^j C[j]``, where ``M(q) = sum_m pi_m A(q)^m``
+    is the transition matrix of Poisson(mu) pushes into a full history (:func:`_urn_push`)."""
+    a0, a1 = _urn_push(h)
+    w = _poisson_weights(mu)
+    b = [np.eye(h + 1)]                      # coefficients of A(q)^m, degree 0..m
+    c = [w[0] * b[0]]
+    for m in range(1, len(w)):
+        nb = [a0 @ b[0]]
+        nb += [a0 @ b[j] + a1 @ b[j - 1] for j in range(1, m)]
+        nb.append(a1 @ b[m - 1])
+        b = nb
+        c.append(np.zeros((h + 1, h + 1)))
+        for j in range(m + 1):
+            c[j] += w[m] * b[j]
+    c_arr = np.stack(c)
+    c_arr.setflags(write=False)
+    return c_arr
+
+
+def _odds_ratio(q_old: float, q_bar: float) -> float:
+    """Odds of ``q_old`` over odds of ``q_bar`` (both clipped to [1e-12, 1 - 1e-12])."""
+    qo = min(max(q_old, 1e-12), 1.0 - 1e-12)
+    qb = min(max(q_bar, 1e-12), 1.0 - 1e-12)
+    return qo * (1.0 - qb) / ((1.0 - qo) * qb)
+
+
+def _drop_red(h: int, rho) -> np.ndarray:
+    """P(the oldest of ``h`` entries is red | ``k`` of them are red), ``k = 0..h``.
+
+    The oldest entry is red w.p. ``q_old`` (the share when it was pushed), the other ``h - 1``
+    are taken as i.i.d. red w.p. ``q_bar`` (the share averaged over the history's span):
+    ``P = q_old B(k-1) / (q_old B(k-1) + (1 - q_old) B(k))`` with ``B = Bin(., h-1, q_bar)``,
+    which is ``rho k / (rho k + h - k)`` with ``rho`` the odds ratio of ``q_old`` to ``q_bar``
+    (:func:`_odds_ratio`; Fisher's noncentral hypergeometric law for one draw). It is ``k/h``
+    for ``rho = 1`` (steady shares), and its mean over ``Bin(h, q_bar)`` contents is about
+    ``q_old``, so the mean content follows the FIFO window. ``rho`` scalar or ``(S,)``
+    (one per robot state) -> ``(h+1,)`` or ``(S, h+1)``.
+    """
+    k = np.arange(h + 1, dtype=float)
+    r = np.asarray(rho, dtype=float)[..., None] * k
+    return r / (r + (h - k))
+
+
+def _push_matrix(h: int, weights: np.ndarray, q_new: float, drop: np.ndarray) -> np.ndarray:
+    """``M = sum_m pi_m A^m`` for pushes into a full history, each adding red w.p. ``q_new``
+    and dropping red w.p. ``drop[k]`` (Horner's scheme on the tridiagonal ``A``). Used by the
+    reference path ``exact_pushes=True``."""
+    up = (1.0 - drop) * q_new                # k -> k + 1
+    down = drop * (1.0 - q_new)              # k -> k - 1
+    stay = 1.0 - up - down
+    eye = np.eye(h + 1)
+    m = weights[-1] * eye
+    for w in weights[-2::-1]:
+        new = stay[:, None] * m
+        new[1:, :] += up[:-1, None] * m[:-1, :]
+        new[:-1, :] += down[1:, None] * m[1:, :]
+        new += w * eye
+        m = new
+    return m
+
+
+def _drift(w: np.ndarray, e: np.ndarray, axis: int) -> np.ndarray:
+    """Move mass along ``axis`` (1 or 2 of ``w[s, k_p, k_r]``) from cell ``k`` to ``k - 1``
+    w.p. ``e[s, k]`` where positive, to ``k + 1`` w.p. ``-e[s, k]`` where negative (``e`` is
+    ``(S, K)`` over the window's cells on that axis, one sign per row ``s``; ``S`` is 1 or 2).
+    Mass leaving the window is dropped (the window has a margin). Rates above 1 are split into
+    equal sub-steps."""
+    n_sub = max(int(math.ceil(float(np.abs(e).max()))), 1)
+    if axis == 1:
+        rate = np.abs(e)[:, :, None] / n_sub
+    else:
+        rate = np.abs(e)[:, None, :] / n_sub
+    downs = [bool(x) for x in (e.sum(axis=1) > 0)]
+    for _ in range(n_sub):
+        mv = w * rate
+        w = w - mv
+        for s_ in range(w.shape[0]):
+            down = downs[s_ if len(downs) > 1 else 0]
+            if axis == 1:
+                if down:
+                    w[s_, :-1, :] += mv[s_, 1:, :]
+                else:
+                    w[s_, 1:, :] += mv[s_, :-1, :]
+            else:
+                if down:
+                    w[s_, :, :-1] += mv[s_, :, 1:]
+                else:
+                    w[s_, :, 1:] += mv[s_, :, :-1]
+    return w
+
+
+def _fill_matrix(h: int, d: int, q: float) -> np.ndarray:
+    """``d`` pushes into a history that does not drop yet: ``k -> k + Bin(d, q)``."""
+    m = np.zeros((h + 1, h + 1))
+    pmf = _binom_pmf(d, q)
+    for i in range(d + 1):
+        m += pmf[i] * np.eye(h + 1, k=-i)
+    return m
+
+
+def _fill_lengths(h: int, mu: float, steps: int) -> np.ndarray:
+    """Entries held after ``j = 0..steps`` observations: ``min(h, round(j mu))``."""
+    return np.minimum(h, np.round(np.arange(steps + 1) * mu)).astype(int)
+
+
+def _trim(marg: np.ndarray, tol: float) -> tuple[int, int]:
+    """Index range ``[a, b)`` from the first to the last cell of ``marg`` above ``tol``."""
+    nz = np.flatnonzero(marg > tol)
+    if len(nz) == 0:
+        return 0, len(marg)
+    return int(nz[0]), int(nz[-1]) + 1
+
+
+def _schedule_per_step(sc: Scenario, t: np.ndarray, span: float
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Red puck share at times ``t``, at ``t - span`` and its mean over ``[t - span, t]``
+    (window clipped at 0), vectorised over ``t`` (seconds)."""
+    starts, fracs = schedule_phases(sc)
+    red = fracs[:, 0]
+    ends = np.append(starts[1:], np.inf)
+
+    def integral(x: np.ndarray) -> np.ndarray:
+        return (np.clip(x[:, None] - starts[None, :], 0.0, ends - starts) * red).sum(axis=1)
+
+    def at(x: np.ndarray) -> np.ndarray:
+        return red[np.clip(np.searchsorted(starts, x, side="right") - 1, 0, len(red) - 1)]
+
+    t0 = np.maximum(t - span, 0.0)
+    width = t - t0
+    mean = np.where(width > 0, (integral(t) - integral(t0)) / np.where(width > 0, width, 1.0),
+                    at(t))
+    return at(t), at(t0), mean
+
+
+def _mean_field(sc: Scenario, om: ObservationModel, margin: int = 3,
+                exact_pushes: bool = False, precise: bool | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Step the master equation; return step times, red share and cumulative switches.
+
+    ``exact_pushes=False`` (used): a full history's Poisson pushes are the urn operator
+    ``M(q)`` (cached polynomial in ``q``) preceded by a drift that moves the content by
+    ``mu (d_k - k/H)``, the expected difference between the FIFO-aware drop probability
+    ``d_k`` (:func:`_drop_red`) and the urn's ``k/H`` - a first-order splitting. ``True``: the
+    reference, every step builds ``sum_m pi_m A^m`` with ``d_k`` in each push (slow; the tests
+    compare the two).
+
+    The distribution is kept as a contiguous window ``w[s, k_p - pl, k_r - rl]`` over the cells
+    up to the last cells carrying more than :data:`_TOL` (only when the grid is large);
+    each step the window grows by ``margin`` cells per side (at most the Poisson band width)
+    and is trimmed again after the decision. ``precise``: float64 and :data:`_TOL` (True) or
+    float32 and :data:`_TOL32` (False); default by grid size.
+    """
+    n = sc.robots.count
+    trim = (sc.controller.puck_history + 1) * (sc.controller.robot_history + 1) > 1000
+    large = trim if precise is None else not precise
+    dt = np.float32 if large else np.float64
+    tol = _TOL32 if large else _TOL
+    hp, hr = sc.controller.puck_history, sc.controller.robot_history
+    tau = om.interval_mean
+    mu_p = om.pucks_mean
+    mu_r = om.robots_mean if n > 1 else 0.0
+    steps = int(math.floor(sc.run.duration / tau + 1e-9))
+    span_p = hp / mu_p if mu_p > 0 else math.inf     # observations a full history spans
+    span_r = hr / mu_r if mu_r > 0 else math.inf
+    t_grid = np.arange(steps + 1) * tau
+    qp_new, qp_old, qp_bar = (x.tolist() for x in _schedule_per_step(
+        sc, t_grid, span_p * tau if math.isfinite(span_p) else 0.0))
+    wp_, wr_ = _poisson_weights(mu_p), _poisson_weights(mu_r)
+    gp, gr = min(len(wp_) - 1, margin), min(len(wr_) - 1, margin)
+    len_p = _fill_lengths(hp, mu_p, steps).tolist()
+    len_r = _fill_lengths(hr, mu_r, steps).tolist()
+    kk_p, kk_r = np.arange(hp + 1) / hp, np.arange(hr + 1) / hr
+    inv = 1.0 / (n - 1) if n > 1 else 0.0
+
+    push_cache: dict[tuple, np.ndarray] = {}
+    cp = _push_poly(hp, mu_p)
+    cr = _push_poly(hr, mu_r)
+    cr_flat = cr.reshape(len(cr), -1).astype(dt)
+    qpow_r = np.arange(len(cr)).astype(dt)
+
+    def urn_p(q: float) -> np.ndarray:
+        m = push_cache.get(("p", q))
+        if m is None:
+            m = push_cache[("p", q)] = np.tensordot(q ** np.arange(len(cp)), cp, 1).astype(dt)
+        return m
+
+    def exact(h: int, weights: np.ndarray, q_new: float, q_old: float, q_bar: float
+              ) -> np.ndarray:
+        key = (h, q_new, q_old, q_bar)
+        m = push_cache.get(key)
+        if m is None:
+            m = push_cache[key] = _push_matrix(
+                h, weights, q_new, _drop_red(h, _odds_ratio(q_old, q_bar))).astype(dt)
+        return m
+
+    def seen(x: float) -> tuple[float, float]:
+        """Red share among the others seen by a red / a green robot at mean share x."""
+        if n < 2:
+            return 0.0, 0.0
+        return min(max((n * x - 1.0) * inv, 0.0), 1.0), min(max(n * x * inv, 0.0), 1.0)
+
+    table_cache: dict[tuple[int, int], np.ndarray] = {}
+    n_red = initial_red_count(sc) / n
+    w = np.array([n_red, 1.0 - n_red], dtype=dt).reshape(2, 1, 1)
+    pl, ph, rl, rh = 0, 1, 0, 1                # window [pl, ph) x [rl, rh) on the full grid
+    n_grid = np.empty(steps + 1)
+    c_grid = np.zeros(steps + 1)
+    n_list = [n_red]
+    csum = [0.0, n_red]                        # csum[i] = sum of n_list[:i]
+    cum = 0.0
+
+    for j in range(1, steps + 1):
+        q_p = qp_new[j]
+        # 1. puck pushes (full history: Poisson pushes with FIFO-aware drops; else d pushes)
+        lp_prev, lp_now = len_p[j - 1], len_p[j]
+        if lp_prev == hp:
+            q_old, q_bar = qp_old[j], qp_bar[j]
+            if exact_pushes:
+                mp = exact(hp, wp_, q_p, q_old, q_bar)
+            else:
+                if abs(q_old - q_bar) > 1e-12:
+                    e = (mu_p * (_drop_red(hp, _odds_ratio(q_old, q_bar)) - kk_p)).astype(dt)
+                    w = _drift(w, e[None, pl:ph], axis=1)
+                mp = urn_p(q_p)
+            npl, nph = max(pl - gp, 0), min(ph + gp, hp + 1)
+            w = np.matmul(mp[npl:nph, pl:ph], w)
+            pl, ph = npl, nph
+        elif lp_now > lp_prev:
+            d = lp_now - lp_prev
+            nph = min(ph + d, hp + 1)
+            w = np.matmul(_fill_matrix(hp, d, q_p)[pl:nph, pl:ph].astype(dt), w)
+            ph = nph
+        # 2. robot pushes: red w.p. the share of red among the others, per own state
+        q_red, q_green = seen(n_red)
+        lr_prev, lr_now = len_r[j - 1], len_r[j]
+        if lr_prev == hr:
+            # the oldest entry was seen span_r observations ago; the window mean of n
+            a = max(j - span_r, 0.0)
+            i = min(int(a), j - 1)
+            f = a - i
+            n_old = n_list[i] + f * (n_list[min(i + 1, j - 1)] - n_list[i])
+            n_bar = (csum[j] - csum[i] - f * n_list[i]) / (j - a) if j - a > 1e-9 else n_old
+            o_red, o_green = seen(n_old)
+            b_red, b_green = seen(n_bar)
+            if exact_pushes:
+                mr = np.stack([exact(hr, wr_, q_red, o_red, b_red),
+                               exact(hr, wr_, q_green, o_green, b_green)])
+            else:
+                if abs(o_red - b_red) > 1e-12 or abs(o_green - b_green) > 1e-12:
+                    rho = (_odds_ratio(o_red, b_red), _odds_ratio(o_green, b_green))
+                    e = (mu_r * (_drop_red(hr, rho) - kk_r)).astype(dt)
+                    w = _drift(w, e[:, rl:rh], axis=2)
+                mr = push_cache.get(("r", q_red, q_green))
+                if mr is None:
+                    if len(push_cache) > 64:
+                        push_cache.clear()
+                    mr = (np.array([q_red, q_green], dtype=dt)[:, None] ** qpow_r) @ cr_flat
+                    mr = push_cache[("r", q_red, q_green)] = mr.reshape(2, hr + 1, hr + 1)
+            nrl, nrh = max(rl - gr, 0), min(rh + gr, hr + 1)
+            w = np.matmul(w, mr[:, nrl:nrh, rl:rh].transpose(0, 2, 1))
+            rl, rh = nrl, nrh
+        elif lr_now > lr_prev:
+            d = lr_now - lr_prev
+            nrh = min(rh + d, hr + 1)
+            mr = np.stack([_fill_matrix(hr, d, q_red), _fill_matrix(hr, d, q_green)]).astype(dt)
+            w = np.matmul(w, mr[:, rl:nrh, rl:rh].transpose(0, 2, 1))
+            rh = nrh
+        # 3. decisions: mass f_s * P moves to the other task
+        tab = table_cache.get((lp_now, lr_now))
+        if tab is None:
+            tab = table_cache[(lp_now, lr_now)] = _rule_tables(hr, lr_now, hp, lp_now).astype(dt)
+        out = w * tab[:, pl:ph, rl:rh]
+        w -= out
+        w += out[::-1]
+        cum += n * float(out.sum(dtype=np.float64))
+        # 4. trim the window to where the mass is; renormalise
+        m_sp = w.sum(axis=2)
+        if trim:
+            a0, b0 = _trim(m_sp.sum(axis=0), tol)
+            c0, d0 = _trim(w.sum(axis=(0, 1)), tol)
+            if a0 > 0 or b0 < ph - pl or c0 > 0 or d0 < rh - rl:
+                w = w[:, a0:b0, c0:d0]
+                pl, ph, rl, rh = pl + a0, pl + b0, rl + c0, rl + d0
+                m_sp = w.sum(axis=2)
+        total = float(m_sp.sum(dtype=np.float64))
+        n_red = float(m_sp[0].sum(dtype=np.float64)) / total
+        if abs(total - 1.0) > 1e-12:
+            w = w * dt(1.0 / total)
+        n_list.append(n_red)
+        csum.append(csum[-1] + n_red)
+        c_grid[j] = cum
+    n_grid[:] = n_list
+    return t_grid, n_grid, c_grid
+
+
+# --------------------------------------------------------------------------------------------
+# rate equation
+
+
+@lru_cache(maxsize=512)
+def _log_binom_coef(length: int) -> np.ndarray:
+    k = np.arange(length + 1)
+    return gammaln(length + 1) - gammaln(k + 1) - gammaln(length - k + 1)
+
+
+def _binom_pmf(length: int, p: float) -> np.ndarray:
+    """Binomial(length, p) pmf over ``0..length``."""
+    if p <= 0.0:
+        out = np.zeros(length + 1)
+        out[0] = 1.0
+        return out
+    if p >= 1.0:
+        out = np.zeros(length + 1)
+        out[-1] = 1.0
+        return out
+    k = np.arange(length + 1)
+    return np.exp(_log_binom_coef(length) + k * math.log(p) + (length - k) * math.log1p(-p))
+
+
+class _RateRHS:
+    """Right-hand side of the rate equation, state ``y = (n, C, S)``: red share, its integral
+    (for the delayed window mean) and the cumulative expected switches."""
+
+    def __init__(self, sc: Scenario, om: ObservationModel) -> None:
+        self.n = sc.robots.count
+        self.hp, self.hr = sc.controller.puck_history, sc.controller.robot_history
+        self.eps = 1.0 / om.interval_mean
+        self.mu_p = om.pucks_mean
+        self.mu_r = om.robots_mean if self.n > 1 else 0.0
+        self.tp = self.hp / (self.mu_p * self.eps) if self.mu_p > 0 else math.inf
+        self.tr = self.hr / (self.mu_r * self.eps) if self.mu_r > 0 else math.inf
+        self.starts, fracs = schedule_phases(sc)
+        self.red = fracs[:, 0]
+        self.tables: dict[tuple[int, int], np.ndarray] = {}
+        self.segments: list[tuple[float, float, object]] = []   # (t0, t1, OdeSolution)
+        self.seg_starts: list[float] = []
+
+    def table(self, lr: int, lp: int) -> np.ndarray:
+        """``T[s, k_r, k_p]`` for lengths ``lr``, ``lp`` (s = 0 red leaving, 1 green leaving)."""
+        key = (lr, lp)
+        t = self.tables.get(key)
+        if t is None:
+            kr = np.arange(lr + 1)[:, None]
+            kp = np.arange(lp + 1)[None, :]
+            t = np.stack([rule.switch_probability_counts(kr, lr, kp, lp),
+                          rule.switch_probability_counts(lr - kr, lr, lp - kp, lp)])
+            self.tables[key] = t
+        return t
+
+    def c_at(self, t: float) -> float:
+        """``C(t)`` from the segments already solved (``t`` inside one of them)."""
+        i = max(bisect_right(self.seg_starts, t) - 1, 0)
+        return float(self.segments[i][2](t)[1])
+
+    @staticmethod
+    def _lengths(expected: float, h: int) -> list[tuple[int, float]]:
+        """Integer lengths and weights interpolating a non-integer expected length."""
+        x = min(float(h), expected)
+        lo = int(math.floor(x))
+        w = x - lo
+        if w < 1e-12 or lo >= h:
+            return [(lo, 1.0)]
+        return [(lo, 1.0 - w), (lo + 1, w)]
+
+    def averages(self, t: float, n_now: float, c_now: float) -> tuple[float, float]:
+        """``(<f_RG>_red, <f_GR>_green)`` at time ``t``."""
+        if self.mu_p <= 0 or self.mu_r <= 0:
+            return 0.0, 0.0
+        # window means
+        t0p = max(t - self.tp, 0.0)
+        pbar = red_share_mean(self.starts, self.red, t0p, t)
+        if t <= 0:
+            rbar = n_now
+        elif t <= self.tr:
+            rbar = c_now / t
+        else:
+            rbar = (c_now - self.c_at(t - self.tr)) / self.tr
+        q_red, q_green = _robot_share_seen(rbar, self.n)
+        f_rg = f_gr = 0.0
+        for lp, wp in self._lengths(self.mu_p * self.eps * t, self.hp):
+            if lp == 0:
+                continue
+            bp = _binom_pmf(lp, pbar)
+            for lr, wr in self._lengths(self.mu_r * self.eps * t, self.hr):
+                if lr == 0:
+                    continue
+                tab = self.table(lr, lp)
+                f_rg += wp * wr * float(_binom_pmf(lr, q_red) @ tab[0] @ bp)
+                f_gr += wp * wr * float(_binom_pmf(lr, q_green) @ tab[1] @ bp)
+        return f_rg, f_gr
+
+    def __call__(self, t: float, y: np.ndarray) -> np.ndarray:
+        n_now = min(max(float(y[0]), 0.0), 1.0)
+        f_rg, f_gr = self.averages(t, n_now, float(y[1]))
+        out = (1.0 - n_now) * f_gr
+        back = n_now * f_rg
+        return np.array([self.eps * (out - back), n_now, self.n * self.eps * (out + back)])
+
+
+def _rate(sc: Scenario, om: ObservationModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Integrate the rate equation; return a time grid, red share and cumulative switches."""
+    rhs = _RateRHS(sc, om)
+    duration = float(sc.run.duration)
+    # segment boundaries: <= T_r apart (method of steps) and at every kink of pbar / lengths
+    cuts = {0.0, duration}
+    step = min(rhs.tr, duration)
+    if math.isfinite(step) and step > 0:
+        cuts.update(np.arange(0.0, duration, step).tolist())
+    for t in list(rhs.starts[1:]) + [rhs.tp, rhs.tr]:
+        for u in (t, t + rhs.tp):
+            if math.isfinite(u) and 0 < u < duration:
+                cuts.add(float(u))
+    cuts = sorted(cuts)
+    y = np.array([initial_red_count(sc) / sc.robots.count, 0.0, 0.0])
+    t_out = [0.0]
+    y_out = [y.copy()]
+    fill_end = max(rhs.tp, rhs.tr) if math.isfinite(max(rhs.tp, rhs.tr)) else duration
+    for t0, t1 in zip(cuts[:-1], cuts[1:], strict=True):
+        max_step = om.interval_mean if t0 < fill_end else np.inf
+        sol = solve_ivp(rhs, (t0, t1), y, method="RK45", rtol=1e-7, atol=1e-10,
+                        dense_output=True, max_step=max_step)
+        if not sol.success:
+            raise RuntimeError(f"rate equation: solve_ivp failed on [{t0}, {t1}]: {sol.message}")
+        rhs.segments.append((t0, t1, sol.sol))
+        rhs.seg_starts.append(t0)
+        y = sol.y[:, -1]
+        ts = np.linspace(t0, t1, max(int(math.ceil((t1 - t0) / 5.0)), 1) + 1)[1:]
+        t_out.extend(ts.tolist())
+        y_out.extend(sol.sol(ts).T)
+    ys = np.asarray(y_out)
+    return np.asarray(t_out), ys[:, 0], ys[:, 2]

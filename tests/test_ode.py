@@ -1,0 +1,196 @@
+"""Macroscopic models (lmms.models.ode): shapes, invariants, fixed points, the rule's use, and
+the mean-field machinery (push matrices, FIFO-aware drops, windowing, fast vs reference)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+from scipy.stats import binom
+
+import lmms.rule
+from lmms.models import ode
+from lmms.models.common import ObservationModel
+from lmms.scenario import ProportionChange, Scenario
+
+
+def _short(history: int = 10, duration: float = 3000.0) -> Scenario:
+    sc = Scenario.paper(history)
+    sc.run.duration = duration
+    sc.schedule.events = [ProportionChange(1000.0, [0.8, 0.2]),
+                          ProportionChange(2000.0, [0.5, 0.5])]
+    return sc
+
+
+def _constant(history: int, p: float, duration: float) -> Scenario:
+    sc = Scenario.paper(history)
+    sc.schedule.events = []
+    sc.tasks.initial_puck_fractions = [p, 1.0 - p]
+    sc.run.duration = duration
+    return sc
+
+
+@pytest.mark.parametrize("method", ode.METHODS)
+def test_shapes_and_invariants(method: str) -> None:
+    sc = _short()
+    r = ode.simulate_ode(sc, method=method)
+    s = len(r.times)
+    assert r.times[0] == 0 and r.times[-1] == sc.run.duration and s == 301
+    assert r.robot_fraction.shape == (1, s, 2)
+    assert r.puck_fraction.shape == (1, s, 2)
+    assert r.alive.shape == (1, s) and np.all(r.alive == sc.robots.count)
+    assert r.collected.shape == (1, s, 2) and not r.collected.any()
+    assert r.window_starts.shape == (60,) and r.window_starts[-1] == 2950.0
+    assert r.switches.shape == (1, 60)
+    assert r.observations.shape == r.pucks_seen.shape == r.robots_seen.shape == (1,)
+    f = r.robot_fraction
+    assert np.all((f >= 0) & (f <= 1))
+    np.testing.assert_allclose(f.sum(axis=2), 1.0, atol=1e-12)
+    np.testing.assert_allclose(r.puck_fraction.sum(axis=2), 1.0, atol=1e-12)
+    assert np.all(r.switches >= 0) and r.switches.sum() > 0
+    assert r.robot_fraction[0, 0, 0] == 0.5
+    # the puck shares follow the schedule
+    assert r.puck_fraction[0, 50, 0] == 0.3 and r.puck_fraction[0, 100, 0] == 0.8
+    assert r.puck_fraction[0, 250, 0] == 0.5
+    # the division of labour follows the pucks (loosely: within 0.1 at the end of each phase)
+    for i, target in ((99, 0.3), (199, 0.8), (300, 0.5)):
+        assert abs(f[0, i, 0] - target) < 0.1
+    assert r.meta["level"] == "ode" and r.meta["method"] == method
+
+
+def _rate_equation_root(sc: Scenario, om: ObservationModel, p: float) -> float:
+    """The steady state of the rate equation, computed independently: full histories of H
+    entries, binomial contents, robots seen with self-exclusion."""
+    n_rob = sc.robots.count
+    hp, hr = sc.controller.puck_history, sc.controller.robot_history
+    kp = np.arange(hp + 1)
+    kr = np.arange(hr + 1)[:, None]
+    leave_red = lmms.rule.switch_probability_counts(kr, hr, kp, hp)
+    leave_green = lmms.rule.switch_probability_counts(hr - kr, hr, hp - kp, hp)
+    pp = binom.pmf(kp, hp, p)
+
+    def g(n: float) -> float:
+        q_red = min(max((n_rob * n - 1) / (n_rob - 1), 0.0), 1.0)
+        q_green = min(max(n_rob * n / (n_rob - 1), 0.0), 1.0)
+        f_rg = binom.pmf(kr[:, 0], hr, q_red) @ leave_red @ pp
+        f_gr = binom.pmf(kr[:, 0], hr, q_green) @ leave_green @ pp
+        return (1 - n) * f_gr - n * f_rg
+
+    return brentq(g, 0.0, 1.0, xtol=1e-12)
+
+
+@pytest.mark.parametrize("p", [0.3, 0.8])
+def test_rate_fixed_point_is_the_root_of_the_rate_equation(p: float) -> None:
+    sc = _constant(10, p, 8000.0)
+    om = ObservationModel.from_scenario(sc)
+    r = ode.simulate_ode(sc, obs_model=om, method="rate")
+    root = _rate_equation_root(sc, om, p)
+    assert abs(r.robot_fraction[0, -1, 0] - root) < 1e-5
+    assert abs(r.robot_fraction[0, -200, 0] - root) < 1e-5     # settled, not passing through
+
+
+def test_mean_field_settles_under_constant_shares() -> None:
+    r = ode.simulate_ode(_constant(10, 0.3, 8000.0))
+    f = r.robot_fraction[0, :, 0]
+    assert abs(f[-1] - f[-200]) < 1e-6
+    assert 0.3 < f[-1] < 0.36          # a few hundredths off the target, toward an even split
+
+
+@pytest.mark.parametrize("method", ode.METHODS)
+def test_the_rule_comes_from_lmms_rule(monkeypatch: pytest.MonkeyPatch, method: str) -> None:
+    monkeypatch.setattr(lmms.rule, "switch_probability",
+                        lambda r, p: np.zeros(np.broadcast(np.asarray(r), np.asarray(p)).shape))
+    r = ode.simulate_ode(_short(), method=method)
+    assert r.switches.sum() == 0
+    np.testing.assert_allclose(r.robot_fraction[0, :, 0], 0.5, atol=1e-12)
+
+
+def test_bad_input_is_refused() -> None:
+    with pytest.raises(ValueError, match="method"):
+        ode.simulate_ode(_short(), method="euler")
+    sc = _short()
+    sc.tasks.names = ["a", "b", "c"]
+    with pytest.raises(ValueError, match="tasks.names"):
+        ode.simulate_ode(sc)
+
+
+def test_expected_observation_totals() -> None:
+    sc = _short()
+    om = ObservationModel.from_scenario(sc)
+    r = ode.simulate_ode(sc, obs_model=om)
+    n_obs = sc.robots.count * sc.run.duration / om.interval_mean
+    np.testing.assert_allclose(r.observations, n_obs)
+    np.testing.assert_allclose(r.pucks_seen / r.observations, om.pucks_mean)
+    np.testing.assert_allclose(r.robots_seen / r.observations, om.robots_mean)
+
+
+# --------------------------------------------------------------------------------------------
+# mean-field machinery
+
+
+@pytest.mark.parametrize("h, mu, q", [(10, 1.6, 0.3), (30, 0.6, 0.8), (5, 3.0, 0.5)])
+def test_urn_push_is_stochastic_and_keeps_the_binomial(h: int, mu: float, q: float) -> None:
+    """Poisson pushes of i.i.d. colours into a full history: columns sum to 1, and the content
+    of i.i.d. entries, Bin(h, q), is stationary."""
+    c = ode._push_poly(h, mu)
+    m = np.tensordot(q ** np.arange(len(c)), c, 1)
+    np.testing.assert_allclose(m.sum(axis=0), 1.0, atol=1e-12)
+    assert m.min() > -1e-12
+    pmf = binom.pmf(np.arange(h + 1), h, q)
+    np.testing.assert_allclose(m @ pmf, pmf, atol=1e-12)
+    # the polynomial form equals the direct sum of matrix powers
+    a0, a1 = ode._urn_push(h)
+    a = a0 + q * a1
+    w = ode._poisson_weights(mu)
+    direct = sum(wm * np.linalg.matrix_power(a, i) for i, wm in enumerate(w))
+    np.testing.assert_allclose(m, direct, atol=1e-10)
+
+
+def test_fifo_drop_probability() -> None:
+    h = 50
+    k = np.arange(h + 1)
+    np.testing.assert_allclose(ode._drop_red(h, 1.0), k / h)
+    d = ode._drop_red(h, ode._odds_ratio(0.8, 0.4))
+    assert d[0] == 0 and d[-1] == 1 and np.all(np.diff(d) >= 0)
+    # averaged over contents of the window, the oldest entry is red about as often as q_old
+    mean = binom.pmf(k, h, 0.4) @ d
+    assert abs(mean - 0.8) < 0.05
+
+
+def test_fast_pushes_match_the_reference() -> None:
+    """The first-order splitting (urn push + FIFO drift) against the reference that puts the
+    FIFO-aware drop into every push."""
+    sc = _short(10, 6000.0)
+    sc.schedule.events = [ProportionChange(2000.0, [0.8, 0.2]),
+                          ProportionChange(4000.0, [0.5, 0.5])]
+    om = ObservationModel.from_scenario(sc)
+    t, n_fast, c_fast = ode._mean_field(sc, om)
+    _, n_ref, c_ref = ode._mean_field(sc, om, exact_pushes=True)
+    assert np.abs(n_fast - n_ref).max() < 0.02
+    assert abs(c_fast[-1] / c_ref[-1] - 1) < 0.01
+
+
+def test_window_margin_is_enough() -> None:
+    sc = _short(30, 4000.0)
+    om = ObservationModel.from_scenario(sc)
+    _, n_a, c_a = ode._mean_field(sc, om)
+    _, n_b, c_b = ode._mean_field(sc, om, margin=100)
+    assert np.abs(n_a - n_b).max() < 1e-9
+    assert abs(c_a[-1] - c_b[-1]) < 1e-6
+
+
+def test_no_robots_seen_means_no_switching() -> None:
+    sc = _short()
+    om = ObservationModel.from_scenario(sc).with_overrides(robots=0.0)
+    for method in ode.METHODS:
+        r = ode.simulate_ode(sc, obs_model=om, method=method)
+        assert r.switches.sum() == 0
+
+
+def test_float32_path_matches_float64() -> None:
+    sc = _short(40, 3000.0)
+    om = ObservationModel.from_scenario(sc)
+    _, n32, c32 = ode._mean_field(sc, om, precise=False)
+    _, n64, c64 = ode._mean_field(sc, om, precise=True)
+    assert np.abs(n32 - n64).max() < 1e-5
+    assert abs(c32[-1] / c64[-1] - 1) < 1e-5
