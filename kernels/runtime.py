@@ -7,7 +7,6 @@ or thread count asked for differs from the current one.
 
 import contextlib
 import os
-import sys
 
 import taichi as ti
 
@@ -33,8 +32,9 @@ def ensure_init(backend: str = "cpu", threads: int = 0) -> None:
     if _current is not None:
         ti.reset()
     common = dict(log_level=ti.WARN, random_seed=0, offline_cache=True, fast_math=False)
-    # ti.init prints "[Taichi] Starting on arch=..." to stdout: keep stdout for results.
-    with contextlib.redirect_stdout(sys.stderr):
+    # ti.init prints "[Taichi] Starting on arch=..." to stdout, which is for results; the
+    # backend is recorded in every result's meta.json instead.
+    with open(os.devnull, "w") as devnull, contextlib.redirect_stdout(devnull):
         if backend == "cpu":
             ti.init(arch=ti.cpu, cpu_max_num_threads=n, **common)
         elif backend == "gpu":
