@@ -114,9 +114,13 @@ class World:
         self.cam_half = 0.5 * math.radians(sen.camera_fov_deg)
         self.cam_cos = math.cos(self.cam_half)
         self.cam_cos2 = self.cam_cos ** 2
+        self.cam_sin = math.sin(self.cam_half)
+        self.cam_r = float(sen.camera_range)
         self.grip_near = self.RR
         self.grip_far = self.RR + float(sen.gripper_depth)
         self.grip_half = 0.5 * float(sen.gripper_width)
+        # every point of the jaws is within this distance of the centre
+        self.grip_far2 = self.grip_far ** 2 + self.grip_half ** 2
         ctl = sc.controller
         self.obs_dist = float(ctl.observation_distance)
         self.ws_min, self.ws_max = float(ctl.wander_straight_min), float(ctl.wander_straight_max)
@@ -741,9 +745,9 @@ class World:
     def cone_box(self, x, y, c, s, cell: ti.template(), G: ti.template()):
         """Columns and rows (ix0, ix1, iy0, iy1) of the grid cells under the bounding box
         of the camera cone of a robot at (x, y) heading (c, s)."""
-        rc = ti.sqrt(self.cam_r2)
+        rc = self.cam_r
         ch = self.cam_cos
-        sh = ti.sin(self.cam_half)
+        sh = self.cam_sin
         lx = c * ch - s * sh
         ly = s * ch + c * sh
         rx_ = c * ch + s * sh
@@ -1133,8 +1137,10 @@ class World:
         bx1 = self.cell_index(x + self.grip_far)
         by0 = self.cell_index(y - self.grip_far)
         by1 = self.cell_index(y + self.grip_far)
+        # the desired type's jaws are checked in the servo loop below (the jaws lie inside
+        # the camera cone); here only the other types, if any colour can be grasped
         for tk in ti.static(range(self.K)):
-            if ti.static(self.grasp_any) or tk == task:
+            if ti.static(self.grasp_any) and tk != task:
                 for cy in range(by0, by1 + 1):
                     lo, hi = self.puck_row(e, tk, cy, bx0, bx1)
                     for k in range(lo, hi):
@@ -1145,8 +1151,6 @@ class World:
                         if f >= self.grip_near and f <= self.grip_far and \
                                 ti.abs(l) <= self.grip_half:
                             beam_p = ti.min(beam_p, self.g_idx[e, k])
-        if beam_p == self.P:
-            beam_p = -1
         ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
         best = _BIG
         best_p = self.P
@@ -1160,6 +1164,12 @@ class World:
                 dx = self.g_x[e, k] - x
                 dy = self.g_y[e, k] - y
                 d2 = dx * dx + dy * dy
+                if d2 <= self.grip_far2:
+                    f = dx * c + dy * s
+                    l = c * dy - s * dx
+                    if f >= self.grip_near and f <= self.grip_far and \
+                            ti.abs(l) <= self.grip_half:
+                        beam_p = ti.min(beam_p, self.g_idx[e, k])
                 if d2 <= self.cam_r2 and d2 <= best:
                     p = self.g_idx[e, k]
                     if (d2 < best or p < best_p) and self.in_cone(dx, dy, c, s):
@@ -1168,6 +1178,8 @@ class World:
                         bf = dx * c + dy * s
                         bl = c * dy - s * dx
                         found = 1
+        if beam_p == self.P:
+            beam_p = -1
         return beam_p, found, bf, bl
 
     @ti.func
