@@ -5,6 +5,10 @@ Taichi kernels, SimPy stochastic model, scipy rate equations) read. Every number
 (Jones & Mataric, IROS 2003) gives is a default here; every choice the paper leaves open is a
 field, listed in the README's assumptions table.
 
+The optional ``[model]`` section (:class:`ModelConfig`) holds the observation model of the
+two well-mixed levels as measured by ``lmms calibrate``; unset fields (all, by default) are
+derived from the geometry and are not written to TOML.
+
 Units: metres, seconds. Angles are given in degrees at this surface (fields ending in
 ``_deg``) because that is how people write them in TOML; the kernels convert to radians.
 """
@@ -18,6 +22,7 @@ import numbers
 import os
 import re
 import secrets
+import types
 import typing
 from collections.abc import Mapping
 from copy import deepcopy
@@ -181,8 +186,37 @@ class RunConfig:
 
 
 @dataclass
+class ModelConfig:
+    """What one observation of one robot looks like on average, for the two well-mixed levels
+    (the stochastic ``models/des.py`` and the macroscopic ``models/ode.py``); the embodied
+    level ignores it (it has real cameras).
+
+    Every field is optional: ``None`` (left out of the TOML) means "derive from the geometry"
+    (:meth:`lmms.models.common.ObservationModel.from_scenario`: the 2-m odometry trigger at
+    cruise speed, the camera cone's mean area inside the arena times the puck and robot
+    densities; ``interval_cv`` :data:`~lmms.models.common.DEFAULT_INTERVAL_CV`).
+    ``lmms calibrate`` (:func:`lmms.calibrate.calibrate`) fills the measured ones from a
+    short embodied simulation.
+    """
+
+    #: Mean time between two observations of one robot, seconds (> 0).
+    interval_mean: float | None = None
+    #: Coefficient of variation (std / mean) of that time (>= 0; 0 = periodic).
+    interval_cv: float | None = None
+    #: Mean number of pucks seen per observation (>= 0).
+    pucks_mean: float | None = None
+    #: Mean number of other robots seen per observation (>= 0).
+    robots_mean: float | None = None
+
+    def is_empty(self) -> bool:
+        """True when every field is ``None`` (nothing calibrated: all from geometry)."""
+        return all(getattr(self, f.name) is None for f in fields(self))
+
+
+@dataclass
 class Scenario:
-    """One experiment: world, robots, controller, schedule and run settings."""
+    """One experiment: world, robots, controller, schedule and run settings, and (optional)
+    the calibrated observation model of the well-mixed levels."""
 
     arena: ArenaConfig = field(default_factory=ArenaConfig)
     robots: RobotsConfig = field(default_factory=RobotsConfig)
@@ -192,6 +226,7 @@ class Scenario:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
 
     @classmethod
     def paper(cls, history: int = 10) -> Scenario:
@@ -302,8 +337,21 @@ def _scalar(value: Any, tp: type, name: str) -> Any:
 _KIND = {bool: "true/false values", int: "integers", float: "numbers", str: "strings"}
 
 
+def _optional(tp: Any) -> Any:
+    """``X`` for ``X | None`` (or ``Optional[X]``), else ``None``."""
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1 and len(typing.get_args(tp)) == 2:
+            return args[0]
+    return None
+
+
 def _value(value: Any, tp: Any, name: str) -> Any:
-    """Check (and canonicalise) a scalar or a list of scalars from plain data."""
+    """Check (and canonicalise) a scalar or a list of scalars from plain data. A field typed
+    ``X | None`` also takes ``None`` (unset)."""
+    inner = _optional(tp)
+    if inner is not None:
+        return None if value is None else _value(value, inner, name)
     if typing.get_origin(tp) is list:
         (item,) = typing.get_args(tp)
         if not isinstance(value, list):
@@ -362,9 +410,15 @@ def _check_types(sc: Scenario) -> None:
 def to_dict(sc: Scenario) -> dict[str, Any]:
     """The scenario as plain nested dicts and lists, keyed by section name (a deep copy).
 
-    ``schedule`` is ``{"events": [{"time": .., "puck_fractions": [..]}, ...]}``.
+    ``schedule`` is ``{"events": [{"time": .., "puck_fractions": [..]}, ...]}``. ``model``
+    holds only the fields that are set (not ``None``), and is left out altogether when none
+    is (an uncalibrated scenario), exactly as :func:`dumps_toml` writes it.
     """
-    return asdict(sc)
+    d = asdict(sc)
+    model = {k: v for k, v in d.pop("model").items() if v is not None}
+    if model:
+        d["model"] = model
+    return d
 
 
 def from_dict(d: Mapping[str, Any]) -> Scenario:
@@ -557,6 +611,13 @@ def validate(sc: Scenario) -> Scenario:
         previous = ev.time
         _fractions(f"{name}.puck_fractions", ev.puck_fractions, k)
 
+    m = sc.model
+    if m.interval_mean is not None:
+        _positive("model.interval_mean", m.interval_mean)
+    for key in ("interval_cv", "pucks_mean", "robots_mean"):
+        v = getattr(m, key)
+        _require(v is None or v >= 0, f"model.{key} must be >= 0, got {v!r}")
+
     free = _FIT_SHARE * a.area
     robot_fp = math.pi * (r.diameter / 2 + _FIT_CLEARANCE) ** 2
     _require(
@@ -617,7 +678,9 @@ def _toml_value(value: Any, tp: Any) -> str:
 
 def dumps_toml(sc: Scenario) -> str:
     """The scenario as TOML text: one table per section, schedule events as an array of
-    tables ``[[schedule.events]]``. ``loads_toml(dumps_toml(sc)) == sc`` for a valid ``sc``.
+    tables ``[[schedule.events]]``, and a ``[model]`` table with the fields that are set (none
+    at all for an uncalibrated scenario). ``loads_toml(dumps_toml(sc)) == sc`` for a valid
+    ``sc``.
 
     Only the field types are checked here (not the ranges), so any well-typed scenario can be
     written, e.g. to inspect a bad one.
@@ -635,8 +698,18 @@ def dumps_toml(sc: Scenario) -> str:
                     tp = _hints(ProportionChange)[f.name]
                     lines.append(f"{f.name} = {_toml_value(getattr(ev, f.name), tp)}")
             continue
-        lines += ["", f"[{section}]"]
         hints = _hints(cls)
+        if cls is ModelConfig:
+            # Optional fields: only those set are written; no table at all when none is.
+            if obj.is_empty():
+                continue
+            lines += ["", f"[{section}]"]
+            for f in fields(cls):
+                v = getattr(obj, f.name)
+                if v is not None:
+                    lines.append(f"{f.name} = {_toml_value(v, _optional(hints[f.name]))}")
+            continue
+        lines += ["", f"[{section}]"]
         for f in fields(cls):
             lines.append(f"{f.name} = {_toml_value(getattr(obj, f.name), hints[f.name])}")
     return "\n".join(lines) + "\n"
@@ -755,5 +828,5 @@ def apply_overrides(sc: Scenario, items: list[str]) -> Scenario:
         known = [f.name for f in fields(sections[section])]
         if name not in known:
             raise _unknown_key(section, name, known)
-        d[section][name] = _parse_override_value(text)
+        d.setdefault(section, {})[name] = _parse_override_value(text)
     return from_dict(d)

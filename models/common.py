@@ -3,7 +3,9 @@
 Both models replace the embodied world by a *well-mixed* one: a robot's observation is a number
 of pucks and a number of robots, whose colours are drawn from the current global shares. What an
 observation looks like on average is an :class:`ObservationModel`; its defaults come from the
-scenario's geometry (:meth:`ObservationModel.from_scenario`):
+scenario's geometry (:meth:`ObservationModel.from_scenario`), except where the scenario's
+``[model]`` table (``sc.model``, filled by ``lmms calibrate`` from a short embodied run) sets
+a value:
 
 - **interval** between two observations of one robot: ``controller.observation_distance /
   robots.cruise_speed`` (2 m at 0.3 m/s: 6.67 s). The embodied robot is slower on average
@@ -85,21 +87,37 @@ class ObservationModel:
         return 1.0 / self.interval_mean
 
     @classmethod
-    def from_scenario(cls, sc: Scenario, *, interval_cv: float = DEFAULT_INTERVAL_CV
-                      ) -> ObservationModel:
-        """The geometric defaults of the module docstring for scenario ``sc``."""
+    def from_scenario(cls, sc: Scenario, *, interval_cv: float | None = None,
+                      use_model: bool = True) -> ObservationModel:
+        """The observation model of scenario ``sc``: each field from its ``[model]`` table
+        (``sc.model``, e.g. written by ``lmms calibrate``) where set, else the geometric
+        default of the module docstring.
+
+        ``interval_cv``: overrides both ``sc.model.interval_cv`` and
+        :data:`DEFAULT_INTERVAL_CV`. ``use_model=False``: ignore ``sc.model`` (pure
+        geometry).
+        """
         speed = float(sc.robots.cruise_speed)
         if speed <= 0:
             raise ValueError(f"robots.cruise_speed = {speed!r}: must be > 0 m/s")
         if sc.arena.area <= 0:
             raise ValueError(f"arena.area = {sc.arena.area!r}: must be > 0 m^2")
         area = camera_visible_area(sc)
-        return cls(
-            interval_mean=float(sc.controller.observation_distance) / speed,
-            interval_cv=float(interval_cv),
-            pucks_mean=area * sc.pucks.count / sc.arena.area,
-            robots_mean=area * max(sc.robots.count - 1, 0) / sc.arena.area,
-        )
+        geo = {
+            "interval_mean": float(sc.controller.observation_distance) / speed,
+            "interval_cv": DEFAULT_INTERVAL_CV,
+            "pucks_mean": area * sc.pucks.count / sc.arena.area,
+            "robots_mean": area * max(sc.robots.count - 1, 0) / sc.arena.area,
+        }
+        model = getattr(sc, "model", None)
+        if use_model and model is not None:
+            for name in geo:
+                v = getattr(model, name, None)
+                if v is not None:
+                    geo[name] = float(v)
+        if interval_cv is not None:
+            geo["interval_cv"] = float(interval_cv)
+        return cls(**geo)
 
     def with_overrides(self, *, interval: float | None = None, pucks: float | None = None,
                        robots: float | None = None) -> ObservationModel:

@@ -120,7 +120,7 @@ def test_schedule_events_replace_the_whole_schedule() -> None:
         ({"robots": {"cont": 3}}, "unknown key 'robots.cont' (did you mean 'robots.count'?)"),
         ({"robot": {"count": 3}}, "unknown section 'robot' (did you mean 'robots'?)"),
         ({"robots": {"puck_history": 3}}, "(did you mean 'controller.puck_history'?)"),
-        ({"model": {"level": "ode"}}, "unknown section 'model'"),
+        ({"level": {"kind": "ode"}}, "unknown section 'level'"),
         ({"run": {"zzzzzz": 1}}, "unknown key 'run.zzzzzz'"),
         (
             {"schedule": {"events": [{"tme": 5, "puck_fractions": [0.5, 0.5]}]}},
@@ -393,8 +393,8 @@ def test_loads_toml_partial_and_int_for_float() -> None:
 def test_loads_toml_errors_name_the_source() -> None:
     with pytest.raises(ScenarioError, match=r"^my\.toml: robots\.count must be >= 1, got 0$"):
         loads_toml("[robots]\ncount = 0\n", source="my.toml")
-    with pytest.raises(ScenarioError, match=r"^my\.toml: unknown section 'model'"):
-        loads_toml("[model]\nlevel = 'ode'\n", source="my.toml")
+    with pytest.raises(ScenarioError, match=r"^my\.toml: unknown section 'level'"):
+        loads_toml("[level]\nkind = 'ode'\n", source="my.toml")
 
 
 def test_malformed_toml_file_names_file_and_line(tmp_path) -> None:
