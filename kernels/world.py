@@ -45,7 +45,7 @@ BEHAVIOURS = ("wandering", "avoiding", "visual_servoing", "grasping")
 AVOID_SIGN = 5  # rng purpose for breaking a head-on tie when starting to avoid
 
 _BIG = 1.0e9
-_DTYPE_BYTES = {ti.f32: 4, ti.i32: 4, ti.i8: 1}
+_DTYPE_BYTES = {ti.f32: 4, ti.i32: 4, ti.i8: 1, ti.i64: 8}
 
 
 def _placement_rng(seed: int, run: int, what: int) -> np.random.Generator:
@@ -231,6 +231,9 @@ class World:
         self.m_switches = f(ti.i32, (E, self.W))
         # totals: observations, pucks seen, robots seen, failed respawns
         self.m_cnt = f(ti.i32, (E, 4))
+        # intervals between a robot's consecutive observations, in ticks: count, sum, sum of
+        # squares (integers: exact in any summation order)
+        self.m_ivl = f(ti.i64, (E, 3))
         self._tree = fb.finalize()
         self._closed = False
         self.rg_on.fill(1)
@@ -361,8 +364,10 @@ class World:
 
     def metrics(self) -> dict:
         """In-kernel metrics as NumPy arrays: ``robots``, ``pucks``, ``collected`` (E, S, K),
-        ``alive`` (E, S), ``switches`` (E, W), and totals ``obs``, ``pseen``, ``rseen``,
-        ``respawn_fail`` (E,). See :mod:`lmms.result` for their meaning."""
+        ``alive`` (E, S), ``switches`` (E, W), totals ``obs``, ``pseen``, ``rseen``,
+        ``respawn_fail`` (E,), and ``interval_ticks`` (E, 3): count, sum and sum of squares
+        of the intervals between consecutive observations of a robot, in ticks. See
+        :mod:`lmms.result` for their meaning."""
         K = self.K
         samp = self.m_samp.to_numpy()
         cnt = self.m_cnt.to_numpy()
@@ -372,6 +377,7 @@ class World:
             "switches": self.m_switches.to_numpy(),
             "obs": cnt[:, 0], "pseen": cnt[:, 1], "rseen": cnt[:, 2],
             "respawn_fail": cnt[:, 3],
+            "interval_ticks": self.m_ivl.to_numpy(),  # (E, 3): count, sum, sum of squares
         }
 
     def compile(self) -> None:
@@ -654,6 +660,8 @@ class World:
                     self.m_switches[e, w] = 0
                 for k in range(4):
                     self.m_cnt[e, k] = 0
+                for k in range(3):
+                    self.m_ivl[e, k] = ti.i64(0)
                 for p in range(self.P):
                     self.pclaim[e, p] = self.N
                 self.rebuild_grid(e)
@@ -790,6 +798,12 @@ class World:
                     self.observe_scan(e, i, x, y, c, s)
                 task = self.decide(e, i, t, task)
                 self.odo[e, i] = 0.0
+                last = self.last_obs[e, i]
+                if last >= 0:
+                    d = ti.cast(t - last, ti.i64)
+                    self.m_ivl[e, 0] += ti.i64(1)
+                    self.m_ivl[e, 1] += d
+                    self.m_ivl[e, 2] += d * d
                 self.last_obs[e, i] = t
             near, bearing = self.sonar(e, i, x, y, c, s, rp)
             beh = WANDERING

@@ -20,9 +20,13 @@ What is measured, from the totals every embodied :class:`~lmms.result.Result` ho
   the estimate by about half an interval per robot and run, ~0.2 % for 2000 s.)
 - ``pucks_mean`` = pucks seen / observations and ``robots_mean`` = robots seen /
   observations.
-- ``interval_cv`` is NOT measured: a CV needs the individual intervals, and the embodied
-  Result keeps totals only. It is left as it was in the scenario (normally unset, i.e. the
-  default :data:`~lmms.models.common.DEFAULT_INTERVAL_CV` = 0.2). Only the DES uses it.
+- ``interval_cv``: the kernels accumulate, per environment, the count, sum and sum of
+  squares of the intervals between each robot's consecutive observations (exact integers, in
+  ticks); the embodied runner reports their pooled mean and coefficient of variation in
+  ``Result.meta`` (``observation_interval_mean_s``, ``observation_interval_cv``). The CV is
+  taken from there; a Result without it (e.g. built by hand) leaves ``interval_cv`` unset,
+  i.e. the default :data:`~lmms.models.common.DEFAULT_INTERVAL_CV` = 0.2. Only the DES uses
+  it.
 
 Defaults: :data:`DEFAULT_RUNS` = 4 runs x :data:`DEFAULT_DURATION` = 2000 s (about 20 000
 observations for the paper's 20 robots: standard errors well below 1 %); schedule events at or
@@ -75,7 +79,8 @@ def measure(result: Result) -> ModelConfig:
     """The observation statistics of an embodied Result, from its totals (module docstring).
 
     Returns a :class:`ModelConfig` with ``interval_mean``, ``pucks_mean`` and ``robots_mean``
-    set and ``interval_cv`` ``None`` (not measurable from totals). Raises
+    set, and ``interval_cv`` from ``result.meta["observation_interval_cv"]`` when the Result
+    carries it (else ``None``). Raises
     :class:`ScenarioError` when the Result holds no observation (nothing to measure).
     """
     obs = float(np.sum(result.observations))
@@ -89,10 +94,14 @@ def measure(result: Result) -> ModelConfig:
         raise ScenarioError("calibration: no robot was alive during the embodied runs")
     return ModelConfig(
         interval_mean=robot_seconds / obs,
-        interval_cv=None,
+        interval_cv=_cv(result.meta.get("observation_interval_cv")),
         pucks_mean=float(np.sum(result.pucks_seen)) / obs,
         robots_mean=float(np.sum(result.robots_seen)) / obs,
     )
+
+
+def _cv(value) -> float | None:
+    return float(value) if value is not None and float(value) > 0 else None
 
 
 def calibration_scenario(sc: Scenario, runs: int = DEFAULT_RUNS,
@@ -127,7 +136,7 @@ def run_calibration(sc: Scenario, runs: int = DEFAULT_RUNS, duration: float = DE
 
     The calibrated scenario is a copy of ``sc`` (its own duration, runs, seed and schedule
     unchanged) whose ``model`` holds the measured ``interval_mean``, ``pucks_mean`` and
-    ``robots_mean``; ``interval_cv`` keeps ``sc.model.interval_cv`` (normally unset).
+    ``robots_mean`` and, when measured, ``interval_cv`` (else ``sc.model.interval_cv``).
     """
     from lmms.runner import simulate
 
@@ -136,7 +145,9 @@ def run_calibration(sc: Scenario, runs: int = DEFAULT_RUNS, duration: float = DE
     t0 = time.perf_counter()
     res = simulate(cal, progress=progress)
     wall = time.perf_counter() - t0
-    model = replace(measure(res), interval_cv=sc.model.interval_cv)
+    model = measure(res)
+    if model.interval_cv is None:
+        model = replace(model, interval_cv=sc.model.interval_cv)
     out = sc.copy()
     out.model = model
     validate(out)

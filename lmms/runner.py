@@ -127,7 +127,8 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
         sch = sc.copy()
         sch.controller.puck_history = int(hpk)
         sch.controller.robot_history = int(hrk)
-        meta = dict(meta_common, respawn_failures=int(m["respawn_fail"][sel].sum()))
+        meta = dict(meta_common, respawn_failures=int(m["respawn_fail"][sel].sum()),
+                    **_interval_stats(m["interval_ticks"][sel], sc.run.dt))
         results.append(_to_result(sch, world, m, sel, meta))
     return results
 
@@ -220,6 +221,18 @@ def _to_result(sc: Scenario, world, m: dict, sel: slice, meta: dict) -> Result:
         robots_seen=m["rseen"][sel].astype(np.int64),
         meta=meta,
     )
+
+
+def _interval_stats(ivl: np.ndarray, dt: float) -> dict:
+    """Mean (s) and coefficient of variation of the time between a robot's consecutive
+    observations, pooled over the runs of ``ivl`` (rows: count, sum, sum of squares, ticks)."""
+    n, s1, s2 = (float(v) for v in np.asarray(ivl, dtype=np.float64).sum(axis=0))
+    if n < 2:
+        return {"observation_interval_mean_s": None, "observation_interval_cv": None}
+    mean = s1 / n
+    var = max(0.0, (s2 - n * mean * mean) / (n - 1))
+    return {"observation_interval_mean_s": mean * dt,
+            "observation_interval_cv": math.sqrt(var) / mean if mean > 0 else None}
 
 
 def _progress_bar(total: int, progress: bool | None, label: str):

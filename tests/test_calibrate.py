@@ -56,7 +56,7 @@ def test_measure_recovers_known_rates() -> None:
     assert m.interval_mean == pytest.approx(8.0, rel=1e-12)
     assert m.pucks_mean == pytest.approx(9000 / 5000, rel=1e-12)
     assert m.robots_mean == pytest.approx(3200 / 5000, rel=1e-12)
-    assert m.interval_cv is None          # not measurable from totals
+    assert m.interval_cv is None          # no meta: not measurable from totals
 
 
 def test_measure_uses_alive_robots() -> None:
@@ -140,7 +140,7 @@ def test_calibrate_runs_the_embodied_model(ti_runtime) -> None:
     # slower than the geometric bound (avoidance), and near the paper's ~2 objects seen
     assert 2.0 / 0.3 < m.interval_mean < 15.0
     assert 0.5 < m.pucks_mean < 4.0 and 0.1 < m.robots_mean < 2.0
-    assert m.interval_cv is None
+    assert 0.0 < m.interval_cv < 1.0  # measured in-kernel, carried in Result.meta
     assert cal.scenario.run == sc.run and cal.scenario.schedule == sc.schedule
     assert cal.result.runs == 2 and cal.result.scenario.run.duration == 300.0
     assert cal.scenario.model == m
