@@ -16,6 +16,7 @@ puck-proportion changes; user processes (plain SimPy generator functions taking 
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import sys
@@ -80,46 +81,53 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
     """Simulate ``sc.run.runs`` runs for each (puck history, robot history) pair in ONE
     batched world (environment axis = pairs x runs), so a whole history-length study is one
     set of kernel launches. Returns one Result per pair, in order; run r of every pair uses
-    the same random streams (common random numbers)."""
-    validate(sc)
-    from lmms.kernels.runtime import BackendUnavailable, ensure_init
-    from lmms.kernels.world import World
+    the same random streams (common random numbers).
 
-    t_start = time.perf_counter()
-    try:
-        ensure_init(sc.run.backend, sc.run.threads)
-    except BackendUnavailable as err:
-        raise ScenarioError(str(err)) from None
+    Parallelism: Taichi's CPU thread pool keeps the launching thread spinning while its
+    workers run, which on a two-core machine leaves one core for the work. So with the
+    env-parallel driver, ``run.threads`` > 1 (0: all cores), at least two environments, no
+    user ``processes`` and enough work (``SPLIT_MIN_ENV_TICKS``), the environments are split
+    over that many worker processes (spawned, each single-threaded); the results are
+    identical to one process, because every random draw is keyed by (seed, run, ...).
+    """
+    validate(sc)
     R = sc.run.runs
-    hp = np.repeat([h[0] for h in histories], R)
-    hr = np.repeat([h[1] for h in histories], R)
-    run_ids = np.tile(np.arange(R), len(histories))
+    hp = np.repeat([h[0] for h in histories], R).astype(np.int32)
+    hr = np.repeat([h[1] for h in histories], R).astype(np.int32)
+    run_ids = np.tile(np.arange(R), len(histories)).astype(np.int32)
     driver = choose_driver(sc, len(hp))
-    world = World(sc, len(hp), seed=sc.run.seed, run_ids=run_ids, puck_histories=hp,
-                  robot_histories=hr, driver=driver)
+    n_cpu = os.cpu_count() or 1
+    threads = sc.run.threads or n_cpu
+    workers = split_workers(sc, len(hp), driver, threads, processes)
+    t_start = time.perf_counter()
+    bar = _progress_bar(round(sc.run.duration / sc.run.dt), progress, label)
     try:
-        world.reset()
-        world.compile()  # now, so that the stepping time below is pure stepping
-        t_step = time.perf_counter()
-        tl = _run_timeline(world, sc, processes, progress, label)
-        step_s = time.perf_counter() - t_step
-        m = world.metrics()
+        if workers > 1:
+            out = _run_split(sc, run_ids, hp, hr, workers, bar)
+        else:
+            out = _run_envs(sc, run_ids, hp, hr, driver, threads, processes,
+                            None if bar is None else bar.update)
     finally:
-        world.close()
+        if bar is not None:
+            bar.close()
+    m, tick, step_s, dims = out
     wall = time.perf_counter() - t_start
-    env_ticks = world.E * tl.tick
+    E = len(hp)
+    env_ticks = E * tick
     meta_common = {
         "version": __version__,
         "level": "embodied",
         "seed": sc.run.seed,
         "backend": sc.run.backend,
         "driver": driver,
-        "threads": sc.run.threads or (os.cpu_count() or 1),
-        "environments": world.E,
+        "threads": 1 if workers > 1 else threads,
+        "processes": workers,
+        "environments": E,
         "wall_seconds": wall,
         "step_seconds": step_s,
         "env_ticks_per_second": env_ticks / step_s if step_s > 0 else math.nan,
-        "robot_ticks_per_second": env_ticks * world.N / step_s if step_s > 0 else math.nan,
+        "robot_ticks_per_second": env_ticks * sc.robots.count / step_s if step_s > 0
+        else math.nan,
     }
     results = []
     for h, (hpk, hrk) in enumerate(histories):
@@ -129,8 +137,125 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
         sch.controller.robot_history = int(hrk)
         meta = dict(meta_common, respawn_failures=int(m["respawn_fail"][sel].sum()),
                     **_interval_stats(m["interval_ticks"][sel], sc.run.dt))
-        results.append(_to_result(sch, world, m, sel, meta))
+        results.append(_to_result(sch, dims, m, sel, meta))
     return results
+
+
+#: Below this many env-ticks a batch is not worth spawning worker processes for (each costs
+#: about two seconds of start-up: imports, Taichi init, kernels from the on-disk cache).
+SPLIT_MIN_ENV_TICKS = 3_000_000
+
+
+def split_workers(sc: Scenario, n_envs: int, driver: str, threads: int, processes) -> int:
+    """How many worker processes a batch of ``n_envs`` environments is split over (1: run
+    in this process). See :func:`simulate_batch`."""
+    work = n_envs * round(sc.run.duration / sc.run.dt)
+    if (driver != "env" or processes or sc.run.backend != "cpu" or threads < 2
+            or n_envs < 2 or work < SPLIT_MIN_ENV_TICKS):
+        return 1
+    return min(threads, n_envs)
+
+
+def _run_envs(sc: Scenario, run_ids, hp, hr, driver: str, threads: int, processes,
+              on_advance) -> tuple[dict, int, float, tuple[int, int]]:
+    """Build, run and free one world for these environments (in this process). Returns
+    (metrics, ticks run, stepping seconds, (S, W))."""
+    from lmms.kernels.runtime import BackendUnavailable, ensure_init
+    from lmms.kernels.world import World
+
+    try:
+        ensure_init(sc.run.backend, threads)
+    except BackendUnavailable as err:
+        raise ScenarioError(str(err)) from None
+    world = World(sc, len(hp), seed=sc.run.seed, run_ids=run_ids, puck_histories=hp,
+                  robot_histories=hr, driver=driver)
+    try:
+        world.reset()
+        world.compile()  # now, so that the stepping time below is pure stepping
+        t_step = time.perf_counter()
+        tl = _run_timeline(world, sc, processes, on_advance)
+        step_s = time.perf_counter() - t_step
+        m = world.metrics()
+    finally:
+        world.close()
+    return m, tl.tick, step_s, (world.S, world.W)
+
+
+def _worker(sc: Scenario, run_ids, hp, hr, queue) -> None:
+    """Worker process body: run a share of the environments single-threaded; report ticks
+    as they pass and the metrics at the end through ``queue``."""
+    os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
+    try:
+        out = _run_envs(sc, run_ids, hp, hr, "env", 1, (), lambda n: queue.put(("tick", n)))
+        queue.put(("done", out))
+    except BaseException as err:  # noqa: BLE001 - reported to the parent, which re-raises
+        queue.put(("error", f"{type(err).__name__}: {err}"))
+
+
+@contextlib.contextmanager
+def _main_hidden():
+    """While starting spawned workers, keep them from re-running the caller's ``__main__``
+    script: the workers need nothing from it (their target lives in this module), and a
+    script that calls :func:`simulate` at top level without an ``if __name__ ==
+    "__main__"`` guard would otherwise recurse."""
+    main = sys.modules.get("__main__")
+    saved = {k: getattr(main, k) for k in ("__file__", "__spec__") if hasattr(main, k)}
+    try:
+        for k in saved:
+            if k == "__file__":
+                delattr(main, k)
+            else:
+                setattr(main, k, None)
+        yield
+    finally:
+        for k, v in saved.items():
+            setattr(main, k, v)
+
+
+def _run_split(sc: Scenario, run_ids, hp, hr, workers: int, bar):
+    """Split the environments into ``workers`` contiguous shares, run each in a spawned
+    process, and join their metrics in environment order."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    shares = np.array_split(np.arange(len(hp)), workers)
+    queues = [ctx.Queue() for _ in shares]
+    procs = [ctx.Process(target=_worker, args=(sc, run_ids[idx], hp[idx], hr[idx], q),
+                         daemon=True) for idx, q in zip(shares, queues, strict=True)]
+    with _main_hidden():
+        for p in procs:
+            p.start()
+    outs: list = [None] * workers
+    ticks = [0] * workers
+    try:
+        while any(o is None for o in outs):
+            for k, q in enumerate(queues):
+                while outs[k] is None:
+                    try:
+                        kind, val = q.get(timeout=0.05)
+                    except Exception:  # noqa: BLE001 - queue.Empty: poll the others
+                        if not procs[k].is_alive() and q.empty():
+                            raise RuntimeError(f"simulation worker {k} died (exit code "
+                                               f"{procs[k].exitcode})") from None
+                        break
+                    if kind == "tick":
+                        ticks[k] += val
+                        if bar is not None and k == 0:
+                            bar.update(val)
+                    elif kind == "done":
+                        outs[k] = val
+                    else:
+                        raise RuntimeError(f"simulation worker {k} failed: {val}")
+    finally:
+        for p in procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+    ms = [o[0] for o in outs]
+    m = {k: np.concatenate([mk[k] for mk in ms], axis=0) for k in ms[0]}
+    step_s = max(o[2] for o in outs)
+    return m, outs[0][1], step_s, outs[0][3]
 
 
 def choose_driver(sc: Scenario, n_envs: int) -> str:
@@ -146,13 +271,12 @@ def choose_driver(sc: Scenario, n_envs: int) -> str:
 AUTO_ROBOT_DRIVER_N = 400
 
 
-def _run_timeline(world, sc: Scenario, processes, progress, label) -> Timeline:
+def _run_timeline(world, sc: Scenario, processes, on_advance) -> Timeline:
     env = simpy.Environment()
     tl = Timeline(env=env, world=world, scenario=sc)
     total = world.n_ticks_total
     dt = sc.run.dt
     chunk = max(1, CHUNK_ENV_TICKS // world.E)
-    bar = _progress_bar(total, progress, label)
 
     def physics():
         while tl.tick < total:
@@ -166,8 +290,8 @@ def _run_timeline(world, sc: Scenario, processes, progress, label) -> Timeline:
             if n > 0:
                 world.advance(n)
                 tl.tick = target
-                if bar is not None:
-                    bar.update(n)
+                if on_advance is not None:
+                    on_advance(n)
                 yield env.timeout(max(0.0, tl.tick * dt - env.now))
 
     env.process(_schedule_process(tl))
@@ -175,8 +299,6 @@ def _run_timeline(world, sc: Scenario, processes, progress, label) -> Timeline:
         env.process(proc(tl))
     done = env.process(physics())
     env.run(until=done)
-    if bar is not None:
-        bar.close()
     return tl
 
 
@@ -199,7 +321,7 @@ def recolour(world, fractions, event_index: int = 0) -> None:
     world.load_state({"ptype": types})
 
 
-def _to_result(sc: Scenario, world, m: dict, sel: slice, meta: dict) -> Result:
+def _to_result(sc: Scenario, dims: tuple[int, int], m: dict, sel: slice, meta: dict) -> Result:
     robots = m["robots"][sel].astype(np.float64)
     pucks = m["pucks"][sel].astype(np.float64)
     alive = m["alive"][sel].astype(np.int64)
@@ -209,12 +331,12 @@ def _to_result(sc: Scenario, world, m: dict, sel: slice, meta: dict) -> Result:
         pf = np.where(ptot > 0, pucks / np.maximum(ptot, 1), 0.0)
     return Result(
         scenario=sc,
-        times=np.arange(world.S, dtype=np.float64) * sc.run.sample_interval,
+        times=np.arange(dims[0], dtype=np.float64) * sc.run.sample_interval,
         robot_fraction=rf,
         puck_fraction=pf,
         alive=alive,
         collected=m["collected"][sel].astype(np.int64),
-        window_starts=np.arange(world.W, dtype=np.float64) * sc.run.switch_window,
+        window_starts=np.arange(dims[1], dtype=np.float64) * sc.run.switch_window,
         switches=m["switches"][sel].astype(np.int64),
         observations=m["obs"][sel].astype(np.int64),
         pucks_seen=m["pseen"][sel].astype(np.int64),

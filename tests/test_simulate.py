@@ -122,3 +122,19 @@ def test_red_share_of_robots_approaches_red_share_of_pucks(ti_runtime):
     se = per_run.std(ddof=1) / math.sqrt(len(per_run))
     assert abs(mean - 0.3) <= 0.05 + 3 * se, (mean, se)
     assert mean < 0.5 - 3 * se  # it moved away from the even start toward the target
+
+
+def test_split_over_worker_processes_is_identical(ti_runtime, monkeypatch):
+    """Environments split over spawned worker processes give the same result as one
+    process (every draw is keyed by seed and run id, not by position in a batch)."""
+    from lmms import runner
+
+    monkeypatch.setattr(runner, "SPLIT_MIN_ENV_TICKS", 0)
+    sc = short_paper(duration=600.0)
+    a = runner.simulate(sc, runs=3, seed=4, threads=2)
+    b = runner.simulate(sc, runs=3, seed=4, threads=1)
+    assert a.meta["processes"] == 2 and b.meta["processes"] == 1
+    for name in ("robot_fraction", "puck_fraction", "collected", "switches", "observations",
+                 "pucks_seen", "robots_seen"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.meta["observation_interval_cv"] == b.meta["observation_interval_cv"]
