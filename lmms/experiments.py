@@ -590,7 +590,9 @@ def report_markdown(rows: Sequence[dict[str, Any]], cl: Sequence[Claim], *,
         if "environments" in info:
             parts.append(f"{info['environments']} environments in "
                          f"{info.get('batches', 1)} batch(es)")
-        if "threads" in info:
+        if info.get("processes", 1) > 1:
+            parts.append(f"{info['processes']} single-threaded worker processes")
+        elif "threads" in info:
             parts.append(f"{info['threads']} CPU threads")
         out.append("- Run: " + "; ".join(parts))
     out += ["", "## Claims", "", claims_table(cl)]
@@ -683,6 +685,7 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
     env_ticks = 0.0
     envs = 0
     threads_used = None
+    processes_used = 1
     for g in groups:
         if on_batch is not None:
             on_batch(g)
@@ -694,6 +697,7 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
         env_ticks += float(m["env_ticks_per_second"]) * float(m["step_seconds"])
         envs += int(m["environments"])
         threads_used = m.get("threads", threads_used)
+        processes_used = m.get("processes", 1)
         results.extend(batch)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -714,6 +718,7 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
         "environments": envs,
         "batches": len(groups),
         "threads": threads_used,
+        "processes": processes_used,
     }
     info = {"wall_seconds": time.perf_counter() - t0, **info}
     files.append(write_report(out / "report.md", rows, cl, scenario=sc, histories=hs,
