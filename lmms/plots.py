@@ -101,33 +101,42 @@ def build_fig1(results: Sequence[Result], errorbar_every: float = ERRORBAR_EVERY
     return fig
 
 
-def build_fig2(results: Sequence[Result], errorbar_every: float = ERRORBAR_EVERY_S) -> Figure:
+def build_fig2(results: Sequence[Result], errorbar_every: float = 2 * ERRORBAR_EVERY_S
+               ) -> Figure:
     """Paper Fig. 2: foraging-state changes over the previous switch window, per history length.
 
-    One series per Result, labelled "H = <puck_history>": the across-run mean of ``switches``
-    plotted at each window's end time (the count summed over the previous ``switch_window``
-    seconds, 50 s in the paper), with +- 1 std error bars every ``errorbar_every`` seconds,
-    staggered between series so that they do not hide each other.
+    One panel per Result (stacked, shared axes so that the rates compare at a glance), titled
+    "Puck and Robot History Length = H": the across-run mean of ``switches`` (all robots'
+    changes summed over the previous ``switch_window`` seconds, 50 s in the paper) plotted at
+    each window's end time, a light +- 1 std band, and +- 1 std error bars every
+    ``errorbar_every`` seconds.
     """
     if not results:
         raise ValueError("build_fig2 needs at least one Result")
-    fig = _new_figure(8.0, 4.5)
-    ax = fig.add_subplot(1, 1, 1)
+    n = len(results)
+    fig = _new_figure(8.0, 1.0 + 1.9 * n)
+    axes = fig.subplots(n, 1, sharex=True, sharey=True, squeeze=False)[:, 0]
     windows = {float(res.scenario.run.switch_window) for res in results}
-    for i, res in enumerate(results):
-        x = np.asarray(res.window_starts, dtype=np.float64) + float(res.scenario.run.switch_window)
-        mean, std = mean_std(np.asarray(res.switches))
-        line = ax.plot(x, mean, linewidth=0.8, label=f"H = {res.scenario.controller.puck_history}")
-        idx = _thin(x, errorbar_every, offset=errorbar_every * i / len(results))
-        ax.errorbar(
-            x[idx], mean[idx], yerr=std[idx], fmt="none", capsize=3, color=line[0].get_color()
-        )
     window = f"{windows.pop():g} s" if len(windows) == 1 else "window"
-    ax.set_xlabel("Simulation Time (seconds)")
-    ax.set_ylabel(f"State changes per {window}")
-    ax.set_ylim(bottom=0.0)
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper right", fontsize="small")
+    colours = ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown")
+    for i, (ax, res) in enumerate(zip(axes, results, strict=True)):
+        colour = colours[i % len(colours)]
+        x = np.asarray(res.window_starts, dtype=np.float64) + float(res.scenario.run.switch_window)
+        mean, std = mean_std(np.asarray(res.switches, dtype=np.float64))
+        runs = f"{res.runs} run" + ("" if res.runs == 1 else "s")
+        h = res.scenario.controller.puck_history
+        ax.fill_between(x, np.maximum(mean - std, 0.0), mean + std, color=colour, alpha=0.15,
+                        linewidth=0)
+        ax.plot(x, mean, color=colour, linewidth=0.8, label=f"H = {h} (mean ± 1 std, {runs})")
+        idx = _thin(x, errorbar_every)
+        ax.errorbar(x[idx], mean[idx], yerr=std[idx], fmt="o", markersize=3, capsize=3,
+                    color=colour)
+        ax.set_title(f"Puck and Robot History Length = {h}")
+        ax.set_ylabel(f"Changes per {window}")
+        ax.set_ylim(bottom=0.0)
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="upper right", fontsize="small")
+    axes[-1].set_xlabel("Simulation Time (seconds)")
     fig.tight_layout()
     return fig
 
@@ -144,7 +153,7 @@ def fig1(
 def fig2(
     results: Sequence[Result],
     path: str | os.PathLike[str],
-    errorbar_every: float = ERRORBAR_EVERY_S,
+    errorbar_every: float = 2 * ERRORBAR_EVERY_S,
 ) -> Path:
     """Draw paper Fig. 2 (:func:`build_fig2`) and save it as PNG at ``path``; returns the path."""
     return _save_png(build_fig2(results, errorbar_every), path)

@@ -63,14 +63,15 @@ def test_build_fig1_one_panel_per_history():
     assert all(ax.get_legend() is not None for ax in axes)
 
 
-def test_build_fig2_one_series_per_history():
+def test_build_fig2_one_panel_per_history():
     fig = plots.build_fig2(RESULTS)
-    assert len(fig.axes) == 1
-    ax = fig.axes[0]
-    labels = [t.get_text() for t in ax.get_legend().get_texts()]
-    assert labels == ["H = 10", "H = 30", "H = 100"]
-    assert ax.get_xlabel() == "Simulation Time (seconds)"
-    assert ax.get_ylabel() == "State changes per 50 s"
+    assert len(fig.axes) == 3
+    labels = [ax.get_legend().get_texts()[0].get_text() for ax in fig.axes]
+    assert [lab.split(" (")[0] for lab in labels] == ["H = 10", "H = 30", "H = 100"]
+    assert [ax.get_title() for ax in fig.axes] == [
+        f"Puck and Robot History Length = {h}" for h in (10, 30, 100)]
+    assert fig.axes[-1].get_xlabel() == "Simulation Time (seconds)"
+    assert all(ax.get_ylabel() == "Changes per 50 s" for ax in fig.axes)
 
 
 def test_thinning_picks_one_sample_per_interval():
