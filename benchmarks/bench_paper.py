@@ -1,10 +1,18 @@
 """Env-ticks per second of the env-parallel driver on the paper setup.
 
 E = 120 environments (4 history lengths x 30 runs, as `lmms reproduce` batches them),
-N = 20 robots, P = 50 pucks, dt = 0.1 s, full sensing and controller. Prints the figure and
-writes it as JSON (default benchmarks/results/bench_paper.json). Not part of the test run.
+N = 20 robots, P = 50 pucks, dt = 0.1 s, full sensing and controller. Two figures:
 
-    python benchmarks/bench_paper.py [--ticks 3000] [--repeats 3] [--threads 0] [--out FILE]
+- ``world``: one World in this process (Taichi threads = ``--threads``), stepping only;
+- ``batch``: the runner's ``simulate_batch`` as ``lmms reproduce`` calls it (the environments
+  split over ``--threads`` spawned single-threaded worker processes), ``--batch-seconds`` of
+  simulated time, stepping time as the runner reports it (compile and start-up excluded).
+
+Prints the figures and writes them as JSON (default benchmarks/results/bench_paper.json).
+Not part of the test run.
+
+    python benchmarks/bench_paper.py [--ticks 3000] [--repeats 3] [--threads 0]
+                                     [--batch-seconds 3000] [--out FILE]
 """
 
 import argparse
@@ -25,6 +33,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=0, help="0: all cores")
     ap.add_argument("--envs", type=int, default=120)
+    ap.add_argument("--batch-seconds", type=float, default=3000.0,
+                    help="simulated seconds of the batch measurement (0: skip it)")
     ap.add_argument("--out", type=Path,
                     default=Path(__file__).parent / "results" / "bench_paper.json")
     args = ap.parse_args()
@@ -53,6 +63,18 @@ def main() -> None:
         rates.append(args.envs * args.ticks / dt)
     w.close()
     med = statistics.median(rates)
+    batch = None
+    if args.batch_seconds > 0:
+        from lmms.runner import simulate_batch
+
+        bs = Scenario.paper(history=10)
+        bs.run.duration = args.batch_seconds
+        bs.schedule.events = []
+        bs.run.runs = args.envs // 4
+        bs.run.threads = args.threads
+        res = simulate_batch(bs, [(h, h) for h in (10, 30, 50, 100)], progress=False)
+        batch = {k: res[0].meta[k] for k in ("env_ticks_per_second", "step_seconds",
+                                              "wall_seconds", "processes", "threads")}
     out = {
         "benchmark": "bench_paper",
         "version": __version__,
@@ -66,12 +88,17 @@ def main() -> None:
         "ns_per_robot_tick": 1e9 / (med * sc.robots.count),
         "first_launch_seconds": compile_s,
         "paper_study_seconds_estimate": 120 * 300000 / med,
+        "batch": batch,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(out, indent=2) + "\n")
     print(f"{med:,.0f} env-ticks/s (median of {args.repeats}; {out['ns_per_robot_tick']:.0f} "
           f"ns per robot-tick; paper study ~{out['paper_study_seconds_estimate']:.0f} s) "
           f"-> {args.out}")
+    if batch is not None:
+        print(f"batch: {batch['env_ticks_per_second']:,.0f} env-ticks/s in "
+              f"{batch['processes']} process(es) (paper study stepping "
+              f"~{120 * 300000 / batch['env_ticks_per_second']:.0f} s)")
 
 
 if __name__ == "__main__":
