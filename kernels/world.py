@@ -121,6 +121,7 @@ class World:
         self.grip_half = 0.5 * float(sen.gripper_width)
         # every point of the jaws is within this distance of the centre
         self.grip_far2 = self.grip_far ** 2 + self.grip_half ** 2
+        self.grip_reach = math.sqrt(self.grip_far2)
         ctl = sc.controller
         self.obs_dist = float(ctl.observation_distance)
         self.ws_min, self.ws_max = float(ctl.wander_straight_min), float(ctl.wander_straight_max)
@@ -230,7 +231,7 @@ class World:
         self.acc_collected = f(ti.i32, (E, K))
         self.m_switches = f(ti.i32, (E, self.W))
         # totals: observations, pucks seen, robots seen, failed respawns
-        self.m_cnt = f(ti.i32, (E, 4))
+        self.m_cnt = f(ti.i64, (E, 4))  # 64-bit: sums over 10^6 robots x hours
         # intervals between a robot's consecutive observations, in ticks: count, sum, sum of
         # squares (integers: exact in any summation order)
         self.m_ivl = f(ti.i64, (E, 3))
@@ -659,7 +660,7 @@ class World:
                 for w in range(self.W):
                     self.m_switches[e, w] = 0
                 for k in range(4):
-                    self.m_cnt[e, k] = 0
+                    self.m_cnt[e, k] = ti.i64(0)
                 for k in range(3):
                     self.m_ivl[e, k] = ti.i64(0)
                 for p in range(self.P):
@@ -1143,14 +1144,14 @@ class World:
     def puck_scan(self, e, i, x, y, c, s, task):
         """The break-beam (lowest-index puck between the jaws) and the nearest puck of the
         desired type in the camera cone (ties: lowest index). The jaws lie within
-        ``grip_far`` of the centre, so the beam looks only at the cells around the robot;
+        ``grip_reach`` of the centre, so the beam looks only at the cells around the robot;
         the servo search only at the desired type's cells under the cone's bounding box.
         Returns (beam puck or -1, found flag, forward and left offsets of the target in m)."""
         beam_p = self.P
-        bx0 = self.cell_index(x - self.grip_far)
-        bx1 = self.cell_index(x + self.grip_far)
-        by0 = self.cell_index(y - self.grip_far)
-        by1 = self.cell_index(y + self.grip_far)
+        bx0 = self.cell_index(x - self.grip_reach)
+        bx1 = self.cell_index(x + self.grip_reach)
+        by0 = self.cell_index(y - self.grip_reach)
+        by1 = self.cell_index(y + self.grip_reach)
         # the desired type's jaws are checked in the servo loop below (the jaws lie inside
         # the camera cone); here only the other types, if any colour can be grasped
         for tk in ti.static(range(self.K)):

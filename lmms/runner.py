@@ -267,8 +267,9 @@ def choose_driver(sc: Scenario, n_envs: int) -> str:
     return "robot" if sc.robots.count >= AUTO_ROBOT_DRIVER_N else "env"
 
 
-#: From this many robots per environment, driver="auto" picks the robot-parallel driver.
-AUTO_ROBOT_DRIVER_N = 400
+#: From this many robots per environment, driver="auto" picks the robot-parallel driver
+#: (measured crossover for one environment: between 1 000 and 2 000 robots).
+AUTO_ROBOT_DRIVER_N = 1500
 
 
 def _run_timeline(world, sc: Scenario, processes, on_advance) -> Timeline:

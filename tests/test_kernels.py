@@ -336,3 +336,29 @@ def test_rng_matches_numpy_reference(ti_runtime):
     ref = rng.uniform_np(12345, i % 7, i, 3 * i, rng.OBSERVE_SWITCH)
     assert (out.to_numpy().astype(np.float64) == ref).all()
     assert 0.3 < ref.mean() < 0.7
+
+
+def test_beam_sees_a_puck_at_the_far_corner_of_the_jaws_across_a_cell_edge(world):
+    """Regression: the break-beam's cell search must reach the jaws' far corners
+    (sqrt(depth_far^2 + half_width^2) from the centre), not only ``grip_far``. Robot i=0 in
+    each environment sits just left of a puck-grid cell edge; the puck lies at the far corner
+    of its jaws, in the next cell; it is of the other colour (grasp_any_type)."""
+    from lmms.kernels.world import GRASPING
+
+    w = world
+    st = blank(w)
+    far, half = w.grip_far - 0.002, w.grip_half - 0.002
+    th = -math.atan2(half, far)  # the far left corner of the jaws lies straight ahead (+x)
+    reach = math.hypot(far, half)
+    edges = [-w.R + k * w.cell for k in range(1, w.G)]  # the grid's inner cell edges
+    edges = [x for x in edges if abs(x) < w.R - 3.0]
+    assert edges
+    for e, edge in enumerate(edges):
+        x0 = edge - reach + 0.005  # robot in one cell, the puck just across the edge
+        put_robot(st, e, 0, x0, 0.0, heading=th, task=1)
+        put_puck(st, e, 0, x0 + reach, 0.0, 0)
+        col = lambda v: math.floor((v + w.R) / w.cell)  # noqa: E731
+        assert col(x0 + reach) != col(x0 + w.grip_far)
+    load(w, st)
+    beh = step(w)["beh"]
+    assert (beh[:len(edges), 0] == GRASPING).all()
