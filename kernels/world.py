@@ -98,6 +98,8 @@ class World:
         self.R = float(sc.arena.radius)
         self.RR = 0.5 * float(sc.robots.diameter)
         self.PR = 0.5 * float(sc.pucks.diameter)
+        # pucks lie within this radius (the wall clearance of their centres)
+        self.puck_lim = self.R - max(self.PR, float(sc.pucks.wall_clearance))
         self.cruise = float(sc.robots.cruise_speed)
         self.vmax = float(sc.robots.max_speed)
         self.wmax = math.radians(sc.robots.max_turn_rate_deg)
@@ -282,7 +284,7 @@ class World:
             st["alive"][e] = 1
             st["wtimer"][e] = g.uniform(self.ws_min, self.ws_max, self.N)
             gp = _placement_rng(self.seed, run, 2)
-            qx, qy = _place_free(gp, self.P, self.R - self.PR, x, y, self.RR + self.PR,
+            qx, qy = _place_free(gp, self.P, self.puck_lim, x, y, self.RR + self.PR,
                                  2.0 * self.PR)
             st["px"][e], st["py"][e] = qx, qy
             st["ptype"][e] = gp.permutation(_split(self.P, self.sc.tasks.initial_puck_fractions))
@@ -1294,7 +1296,7 @@ class World:
         """Uniform point on the floor, clear of every robot body and of the pucks not being
         respawned this tick; up to ``respawn_attempts`` tries (counted if all fail)."""
         run = self.run_id[e]
-        lim = self.R - self.PR
+        lim = self.puck_lim
         nx = 0.0
         ny = 0.0
         done = False

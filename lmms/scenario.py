@@ -75,6 +75,13 @@ class PucksConfig:
     count: int = 50
     #: Puck diameter in metres (paper: 8 cm).
     diameter: float = 0.08
+    #: Pucks are placed (at the start and at every respawn) at least this far from the wall,
+    #: metres (assumption; paper: "a random location", with the aim of a constant puck
+    #: density). Robots avoid walls within ``sensors.sonar_range`` and Avoiding outranks
+    #: Grasping, so a puck closer to the wall than about sonar range + robot radius is never
+    #: taken: with 0 nearly all pucks end up there within ~1 000 s and foraging stops. The
+    #: default, sonar range + robot diameter (1.3 m), keeps every puck reachable.
+    wall_clearance: float = 1.3
 
 
 @dataclass
@@ -539,6 +546,11 @@ def validate(sc: Scenario) -> Scenario:
 
     _at_least("pucks.count", p.count, 1)
     _positive("pucks.diameter", p.diameter)
+    _require(
+        0.0 <= p.wall_clearance < 0.5 * sc.arena.radius,
+        f"pucks.wall_clearance must be >= 0 and < half the arena radius "
+        f"({0.5 * sc.arena.radius:.4g} m), got {p.wall_clearance!r}",
+    )
     _require(
         p.diameter < s.gripper_width,
         f"pucks.diameter must be < sensors.gripper_width ({s.gripper_width!r}), got {p.diameter!r}",
