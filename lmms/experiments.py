@@ -83,35 +83,43 @@ README_DEFINITIONS = "README.md, section \"Reproduce the paper\" -> \"Definition
 # --------------------------------------------------------------------------------------------
 
 
-def parse_histories(text: str) -> list[int]:
-    """History lengths from a comma-separated list such as ``"10,30,50,100"``.
+def parse_int_list(text: str, option: str, example: str, noun: str, too_small: str) -> list[int]:
+    """Distinct positive integers from a comma-separated command-line list, sorted ascending.
 
-    Returns them sorted ascending (the claims compare neighbouring lengths). Raises
-    :class:`ScenarioError` naming the bad item for anything that is not a positive integer, or
-    for a length given twice (their result directories would collide).
+    ``option`` (e.g. "--histories"), ``example`` ("10,30,50,100"), ``noun`` ("history
+    lengths") and ``too_small`` (what a value below 1 violates) word the one-line
+    :class:`ScenarioError` raised for an empty item, a non-integer (``_`` digit separators are
+    allowed: ``2_000_000``), a value below 1 or a value given twice (result directories named
+    after the values would collide).
     """
     items = [s.strip() for s in str(text).split(",")]
     if not items or any(s == "" for s in items):
         raise ScenarioError(
-            f"--histories must be a comma-separated list of positive integers, e.g. "
-            f"10,30,50,100; got {text!r}")
+            f"{option} must be a comma-separated list of positive integers, e.g. "
+            f"{example}; got {text!r}")
     out = []
     for s in items:
-        if not re.fullmatch(r"[+]?\d+", s):
+        if not re.fullmatch(r"[+]?\d+(_\d+)*", s):
             raise ScenarioError(
-                f"--histories: {s!r} is not a positive integer (in {text!r}); history lengths "
-                f"are whole numbers >= 1, e.g. 10,30,50,100")
-        h = int(s)
-        if h < 1:
-            raise ScenarioError(
-                f"--histories: history length must be >= 1 (controller.puck_history and "
-                f"controller.robot_history), got {h} in {text!r}")
-        out.append(h)
-    dup = sorted({h for h in out if out.count(h) > 1})
+                f"{option}: {s!r} is not a positive integer (in {text!r}); {noun} are "
+                f"whole numbers >= 1, e.g. {example}")
+        v = int(s)
+        if v < 1:
+            raise ScenarioError(f"{option}: {too_small}, got {v} in {text!r}")
+        out.append(v)
+    dup = sorted({v for v in out if out.count(v) > 1})
     if dup:
         raise ScenarioError(
-            f"--histories: {', '.join(map(str, dup))} given more than once in {text!r}")
+            f"{option}: {', '.join(map(str, dup))} given more than once in {text!r}")
     return sorted(out)
+
+
+def parse_histories(text: str) -> list[int]:
+    """History lengths from a comma-separated list such as ``"10,30,50,100"``, sorted
+    ascending (the claims compare neighbouring lengths); see :func:`parse_int_list`."""
+    return parse_int_list(text, "--histories", "10,30,50,100", "history lengths",
+                          "history length must be >= 1 (controller.puck_history and "
+                          "controller.robot_history)")
 
 
 def study_events(duration: float, switch_window: float = 50.0) -> list[ProportionChange]:

@@ -33,7 +33,6 @@ import json
 import math
 import os
 import platform
-import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -79,33 +78,12 @@ _STR_COLUMNS = {"driver", "mode"}
 
 
 def parse_robots(text: str) -> list[int]:
-    """Swarm sizes from a comma-separated list such as ``"20,200,2000"``.
+    """Swarm sizes from a comma-separated list such as ``"20,200,2000"``, sorted ascending;
+    see :func:`lmms.experiments.parse_int_list`."""
+    from lmms.experiments import parse_int_list
 
-    Returns them sorted ascending. Raises :class:`ScenarioError` naming the bad item for
-    anything that is not a positive integer (``_`` digit separators are allowed: ``2_000_000``),
-    or for a size given twice (their result directories would collide).
-    """
-    items = [s.strip() for s in str(text).split(",")]
-    if not items or any(s == "" for s in items):
-        raise ScenarioError(
-            f"--robots must be a comma-separated list of positive integers, e.g. "
-            f"20,200,2000; got {text!r}")
-    out = []
-    for s in items:
-        if not re.fullmatch(r"[+]?\d+(_\d+)*", s):
-            raise ScenarioError(
-                f"--robots: {s!r} is not a positive integer (in {text!r}); robot counts are "
-                f"whole numbers >= 1, e.g. 20,200,2000")
-        n = int(s)
-        if n < 1:
-            raise ScenarioError(
-                f"--robots: a swarm needs at least 1 robot (robots.count), got {n} in {text!r}")
-        out.append(n)
-    dup = sorted({n for n in out if out.count(n) > 1})
-    if dup:
-        raise ScenarioError(f"--robots: {', '.join(map(str, dup))} given more than once in "
-                            f"{text!r}")
-    return sorted(out)
+    return parse_int_list(text, "--robots", "20,200,2000", "robot counts",
+                          "a swarm needs at least 1 robot (robots.count)")
 
 
 def runs_for(n: int, runs: int) -> int:
