@@ -91,6 +91,12 @@ def runs_for(n: int, runs: int) -> int:
     return int(runs) if n < LARGE_N else 1
 
 
+#: Below this many simulated seconds a scaling study has no room for the paper's three phases
+#: (one 50-s switch window each); it then runs at constant proportions: a throughput
+#: measurement (its convergence and steady-state columns mean little).
+SHORT_STUDY_S = 150.0
+
+
 def scale_scenario(n: int, mode: str = "constant-density", history: int = DEFAULT_HISTORY,
                    duration: float = DEFAULT_DURATION, runs: int = DEFAULT_RUNS, seed: int = 0,
                    threads: int = 0, backend: str = "cpu", driver: str = "auto") -> Scenario:
@@ -114,7 +120,18 @@ def scale_scenario(n: int, mode: str = "constant-density", history: int = DEFAUL
         raise ScenarioError(f"--driver must be one of {', '.join(DRIVERS)}, got {driver!r}")
     n = int(n)
     # errors in the study's own settings (duration, runs, seed, ...) are not about this N
-    sc = ex.study_scenario([history], runs_for(n, runs), duration, seed, threads, backend)
+    short = (isinstance(duration, (int, float)) and not isinstance(duration, bool)
+             and 0 < float(duration) < SHORT_STUDY_S)
+    if short:
+        # too short for three phases: a throughput run at the paper's initial 30 % red,
+        # with one switch window spanning the run
+        sc = ex.study_scenario([history], runs_for(n, runs), SHORT_STUDY_S, seed, threads,
+                               backend)
+        sc.schedule.events = []
+        sc.run.duration = float(duration)
+        sc.run.switch_window = float(duration)
+    else:
+        sc = ex.study_scenario([history], runs_for(n, runs), duration, seed, threads, backend)
     try:
         sc.robots.count = n
         if mode == "constant-density":

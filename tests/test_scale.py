@@ -78,7 +78,7 @@ def test_tiny_study_writes_parseable_outputs(tiny):
     (["--robots", "20,20"], "more than once"),
     (["--robots", "20,2000", "--mode", "fixed-arena"], "--robots 2000 (fixed-arena)"),
     (["--mode", "dense"], "--mode"),
-    (["--duration", "100"], "--duration"),
+    (["--duration", "-5"], "run.duration"),
     (["--runs", "0"], "--runs"),
     (["--history", "0"], "--history"),
     (["--robots", "900000000"], "--robots 900000000"),
@@ -228,3 +228,12 @@ def test_figure_has_three_log_panels_and_reference_line(tmp_path):
     ref = [ln for ln in a3.get_lines() if "N^{-1/2}" in ln.get_label()]
     assert len(ref) == 1
     assert scale.scale_figure(rows, tmp_path / "s.png").read_bytes()[:8] == PNG_SIGNATURE
+
+
+def test_a_study_too_short_for_three_phases_runs_at_constant_proportions():
+    """Below SHORT_STUDY_S (e.g. the issue's --duration 20 throughput check) there is no room
+    for the paper's changes: no events, one switch window spanning the run."""
+    sc = scale.scale_scenario(1000, duration=20.0, runs=1)
+    assert sc.schedule.events == [] and sc.run.duration == 20.0
+    assert sc.run.switch_window == 20.0
+    assert scale.scale_scenario(1000, duration=150.0).schedule.events  # three phases again
