@@ -27,8 +27,6 @@ last phase. Times are in seconds throughout; fractions are shares of alive robot
 
 from __future__ import annotations
 
-import csv
-import io
 import math
 import os
 import re
@@ -40,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from lmms import metrics
+from lmms import metrics, tables
 from lmms.result import Result, atomic_write
 from lmms.scenario import ProportionChange, Scenario, ScenarioError, validate
 
@@ -299,41 +297,14 @@ def _finite(x: float | None) -> float | None:
 def summary_csv(rows: Sequence[dict[str, Any]]) -> str:
     """``summary.csv`` text: header :data:`SUMMARY_COLUMNS`; floats as their shortest exact
     repr (so that reading gives back the same numbers), integers as integers, ``None`` empty."""
-    buf = io.StringIO()
-    wr = csv.writer(buf, lineterminator="\n")
-    wr.writerow(SUMMARY_COLUMNS)
-    for row in rows:
-        out = []
-        for c in SUMMARY_COLUMNS:
-            v = row[c]
-            if v is None:
-                out.append("")
-            elif c in _INT_COLUMNS:
-                out.append(str(int(v)))
-            else:
-                out.append(repr(float(v)))
-        wr.writerow(out)
-    return buf.getvalue()
+    return tables.format_rows(rows, SUMMARY_COLUMNS, _INT_COLUMNS)
 
 
 def read_summary_csv(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     """Rows of a ``summary.csv`` written by :func:`summary_csv`, typed like
     :func:`summary_rows` (ints, floats, ``None`` for empty). Raises ``ValueError`` naming the
     file if the header is not :data:`SUMMARY_COLUMNS`."""
-    p = Path(path)
-    with p.open(newline="", encoding="utf-8") as f:
-        rd = csv.reader(f)
-        header = tuple(next(rd, ()))
-        if header != SUMMARY_COLUMNS:
-            raise ValueError(f"{p}: header is {','.join(header)!r}, expected "
-                             f"{','.join(SUMMARY_COLUMNS)!r}")
-        rows = []
-        for line in rd:
-            row: dict[str, Any] = {}
-            for c, v in zip(SUMMARY_COLUMNS, line, strict=True):
-                row[c] = None if v == "" else (int(v) if c in _INT_COLUMNS else float(v))
-            rows.append(row)
-    return rows
+    return tables.parse_rows(path, lambda header: SUMMARY_COLUMNS, _INT_COLUMNS)
 
 
 # --------------------------------------------------------------------------------------------

@@ -26,9 +26,7 @@ Times are in seconds, areas in m^2, fractions are shares of alive robots.
 
 from __future__ import annotations
 
-import csv
 import ctypes
-import io
 import json
 import math
 import os
@@ -41,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from lmms import metrics
+from lmms import metrics, tables
 from lmms.result import Result, atomic_write
 from lmms.scenario import BACKENDS, DRIVERS, Scenario, ScenarioError, validate
 
@@ -329,47 +327,17 @@ def scale_csv(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None = No
     if columns is None:
         phases = sum(1 for k in (rows[0] if rows else {}) if k.startswith("convergence_time_"))
         columns = scale_columns(phases or 3)
-    buf = io.StringIO()
-    wr = csv.writer(buf, lineterminator="\n")
-    wr.writerow(columns)
-    for row in rows:
-        out = []
-        for c in columns:
-            v = row.get(c)
-            if v is None:
-                out.append("")
-            elif c in _STR_COLUMNS:
-                out.append(str(v))
-            elif c in _INT_COLUMNS:
-                out.append(str(int(v)))
-            else:
-                out.append(repr(float(v)))
-        wr.writerow(out)
-    return buf.getvalue()
+    return tables.format_rows(rows, columns, _INT_COLUMNS, _STR_COLUMNS)
 
 
 def read_scale_csv(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     """Rows of a ``scale.csv`` written by :func:`scale_csv`, typed like :func:`scale_row`.
     Raises ``ValueError`` naming the file if the header is not a :func:`scale_columns`
     header."""
-    p = Path(path)
-    with p.open(newline="", encoding="utf-8") as f:
-        rd = csv.reader(f)
-        header = tuple(next(rd, ()))
-        phases = sum(1 for c in header if c.startswith("convergence_time_"))
-        if header != scale_columns(phases):
-            raise ValueError(f"{p}: header is {','.join(header)!r}, expected "
-                             f"{','.join(scale_columns(phases))!r}")
-        rows = []
-        for line in rd:
-            row: dict[str, Any] = {}
-            for c, v in zip(header, line, strict=True):
-                if c in _STR_COLUMNS:
-                    row[c] = v
-                else:
-                    row[c] = None if v == "" else (int(v) if c in _INT_COLUMNS else float(v))
-            rows.append(row)
-    return rows
+    def expected(header):
+        return scale_columns(sum(1 for c in header if c.startswith("convergence_time_")))
+
+    return tables.parse_rows(path, expected, _INT_COLUMNS, _STR_COLUMNS)
 
 
 # --------------------------------------------------------------------------------------------
