@@ -239,20 +239,22 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # no network call at init
     os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")  # stdout is for results
     args = build_parser().parse_args(argv)
-    try:
-        from lmms import cli_models
+    from lmms import cli_models
 
-        rc = cli_models.run_command(args)
-        if rc is not None:
-            return rc
-        if args.command == "run":
-            return cmd_run(args)
-        if args.command == "reproduce":
-            return cmd_reproduce(args)
-        if args.command == "plot":
-            return cmd_plot(args)
-        if args.command == "scale":
-            return cmd_scale(args)
+    rc = cli_models.run_command(args)
+    if rc is not None:
+        return rc
+    handlers = {"run": cmd_run, "reproduce": cmd_reproduce, "plot": cmd_plot,
+                "scale": cmd_scale}
+    fn = handlers.get(args.command)
+    return 2 if fn is None else run_guarded(fn, args)
+
+
+def run_guarded(fn, args) -> int:
+    """Run one subcommand and return its exit status: bad input (a scenario error, a missing
+    or unreadable file) prints one line on stderr and gives 2, Ctrl-C gives 130."""
+    try:
+        return fn(args)
     except ScenarioError as err:
         print(f"lmms: error: {err}", file=sys.stderr)
         return 2
@@ -262,7 +264,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("lmms: interrupted", file=sys.stderr)
         return 130
-    return 2
 
 
 if __name__ == "__main__":

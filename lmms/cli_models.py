@@ -13,21 +13,13 @@ import argparse
 import math
 import os
 import sys
-import time
 from pathlib import Path
 
+from lmms.cli import _default_out, _Parser, run_guarded
 from lmms.scenario import Scenario, ScenarioError, load_scenario, save_scenario, validate
 
 COMMANDS: tuple[str, ...] = ("calibrate", "compare", "tradeoff")
 
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, status 2, no usage dump
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def _default_out(prefix: str) -> Path:
-    return Path("lmms-results") / f"{prefix}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
 def add_commands(sub) -> None:
@@ -283,14 +275,7 @@ def run_command(args) -> int | None:
     fn = handlers.get(getattr(args, "command", None))
     if fn is None:
         return None
-    try:
-        return fn(args)
-    except ScenarioError as err:
-        print(f"lmms: error: {err}", file=sys.stderr)
-        return 2
-    except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
-        print(f"lmms: error: {err}", file=sys.stderr)
-        return 2
+    return run_guarded(fn, args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -307,11 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
     os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
     args = build_parser().parse_args(argv)
-    try:
-        rc = run_command(args)
-    except KeyboardInterrupt:
-        print("lmms: interrupted", file=sys.stderr)
-        return 130
+    rc = run_command(args)
     return 2 if rc is None else rc
 
 
