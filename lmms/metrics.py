@@ -140,15 +140,23 @@ def switches_per_robot_hour(result: Result) -> float:
     Fig. 2 cost of adaptation, normalised so that swarms of different sizes and runs of
     different lengths compare. Runs with no alive robots are left out; NaN if none remain.
     """
+    rate = per_robot_hour(result, result.switches)
+    return float("nan") if rate is None else rate
+
+
+def per_robot_hour(result: Result, counts: np.ndarray) -> float | None:
+    """Events per alive robot and hour of simulated time, mean over runs: per run r, the sum
+    of ``counts[r]`` (any shape after the run axis) / (mean alive robots * duration / 3600).
+    Runs with no alive robots are left out; ``None`` if none remain."""
     duration = float(result.scenario.run.duration)
-    switches = np.asarray(result.switches, dtype=np.float64)
+    counts = np.asarray(counts, dtype=np.float64)
     alive = np.asarray(result.alive, dtype=np.float64)
     rates = []
-    for r in range(switches.shape[0]):
+    for r in range(counts.shape[0]):
         robot_hours = (alive[r].mean() if alive[r].size else 0.0) * duration / 3600.0
         if robot_hours > 0:
-            rates.append(switches[r].sum() / robot_hours)
-    return float(np.mean(rates)) if rates else float("nan")
+            rates.append(counts[r].sum() / robot_hours)
+    return float(np.mean(rates)) if rates else None
 
 
 def objects_per_observation(result: Result) -> dict[str, float]:

@@ -249,15 +249,7 @@ def steady_state_std(result: Result) -> float | None:
 def pucks_per_robot_hour(result: Result) -> float | None:
     """Pucks collected (all types) per alive robot and hour of simulated time, mean over
     runs; ``None`` if no run had alive robots."""
-    duration = float(result.scenario.run.duration)
-    col = np.asarray(result.collected, dtype=np.float64)
-    alive = np.asarray(result.alive, dtype=np.float64)
-    rates = []
-    for r in range(col.shape[0]):
-        robot_hours = (alive[r].mean() if alive[r].size else 0.0) * duration / 3600.0
-        if robot_hours > 0:
-            rates.append(col[r].sum() / robot_hours)
-    return float(np.mean(rates)) if rates else None
+    return metrics.per_robot_hour(result, result.collected)
 
 
 def n_phases(sc: Scenario) -> int:
