@@ -217,7 +217,7 @@ def test_grasp_consumes_and_respawns_same_type(world):
         assert math.hypot(st["px"][e, 0], st["py"][e, 0]) <= w.R - w.PR + 1e-5
     assert (before == after).all()
     # collected is reported at the next sample boundary
-    w.advance(w.tps - 1)
+    w.advance(w.ticks_per_sample - 1)
     col = w.metrics()["collected"][:4, 1]
     assert (col[:, 0] == [1, 0, 1, 0]).all() and (col[:, 1] == [0, 1, 0, 1]).all()
 
@@ -304,7 +304,7 @@ def _in_cone(w, dx, dy, c, s):
 def test_kernel_rule_matches_python_rule(ti_runtime):
     """The kernel copy of Eq. 1-2 equals lmms.rule on every (robot count, puck count) of a
     history of length 20."""
-    from lmms.kernels.world import switch_probability
+    from lmms.kernels.controller import switch_probability
 
     H = 20
     out = ti.field(ti.f32, shape=(H + 1, H + 1))

@@ -1,0 +1,301 @@
+"""Spatial indices: uniform grids over the pucks and the robots, and neighbour lists.
+
+Every query here returns a *superset* of the objects within reach; the callers then test the
+exact geometry and break ties by index, so a grid's cell size or the order inside a cell
+never changes a result (the property the drivers' bit-identity rests on).
+
+- **Puck grid** (both drivers): the pucks of each environment sorted by (type, cell) with a
+  counting sort, stable in puck index, so the pucks of one type in one grid row are
+  contiguous (:meth:`GridsMixin.puck_row`). Pucks are static; the grid is rebuilt only in an
+  environment where a puck moved or changed type (``g_dirty``).
+- **Robot grid** (robot-parallel driver): the alive robots by cell, rebuilt every tick
+  (counting sort; order inside a cell arbitrary). Its cells are at least the sonar reach, so
+  the 3 x 3 cells around a robot hold every robot it can hear, bump into or respawn on.
+- **Tile order** (robot-parallel driver): every ``reorder_every`` ticks the robots are
+  re-sorted in memory tile by tile, for cache locality.
+- **Neighbour lists** (env-parallel driver): per robot, the robots within ``nb_r`` at the
+  start of the tick.
+"""
+
+import math
+
+import taichi as ti
+
+
+class GridsMixin:
+    """Grid constants, grid queries and grid (re)builds. Mixed into :class:`World`."""
+
+    def _configure_grids(self, sc) -> None:
+        """Cell sizes and grid dimensions (compile-time constants)."""
+        N, P = self.N, self.P
+        # neighbour lists for sonar and collisions: robots within nb_r at the tick's start
+        # (the sonar reach, or the farthest two bodies can close in one tick)
+        self.NB = 16 if self.driver == "env" else 1  # the robot driver uses grids instead
+        self.nb_r = max(self.sonar_range + 2 * self.RR, 2 * self.RR + 2 * self.vmax * self.dt
+                        ) + 1e-3
+        # puck grid: about one puck per cell, never finer than a quarter of the camera range
+        self.cell = float(max(sc.sensors.camera_range / 4.0, math.sqrt(sc.arena.area / max(P, 1))))
+        self.G = int(math.ceil(2.0 * self.R / self.cell))
+        self.G2 = self.G * self.G
+        # robot grid: cells no smaller than the neighbour reach
+        self.rcell = float(max(self.nb_r, math.sqrt(sc.arena.area / (4.0 * max(N, 1)))))
+        # a multiple of TILE, so that the cells also tile into TILE x TILE blocks
+        self.TILE = 8
+        self.RG = int(math.ceil(2.0 * self.R / self.rcell / self.TILE)) * self.TILE
+        #: parallel blocks of the prefix sums (:meth:`scan_cells`)
+        self.SCAN_BLOCKS = 64
+        #: ticks between spatial re-sorts of the robots (robot-parallel driver)
+        self.reorder_every = 100
+
+    # ------------------------------------------------------------------ cell arithmetic
+
+    @ti.func
+    def grid_index(self, v, cell: ti.template(), G: ti.template()):
+        """Column (or row) of coordinate v in a G x G grid of ``cell``-metre cells laid
+        over the arena's bounding square (clamped at the edges)."""
+        return ti.max(0, ti.min(G - 1, ti.cast(ti.floor((v + self.R) / cell), ti.i32)))
+
+    @ti.func
+    def cell_index(self, v):
+        """Puck-grid column (or row) of coordinate v."""
+        return self.grid_index(v, self.cell, self.G)
+
+    @ti.func
+    def cell_of(self, x, y):
+        """Puck-grid cell of (x, y)."""
+        return self.cell_index(y) * self.G + self.cell_index(x)
+
+    @ti.func
+    def rcell_of(self, x, y):
+        """Robot-grid cell of (x, y)."""
+        return (self.grid_index(y, self.rcell, self.RG) * self.RG
+                + self.grid_index(x, self.rcell, self.RG))
+
+    @ti.func
+    def key_of(self, e, p):
+        """Puck grid key of puck p: type * G^2 + cell."""
+        return self.ptype[e, p] * self.G2 + self.cell_of(self.px[e, p], self.py[e, p])
+
+    @ti.func
+    def tile_key(self, x, y):
+        """Robot-grid cell of (x, y) numbered tile by tile (TILE x TILE cells, tiles and the
+        cells inside them row-major): robots close in this order are close in 2-D, so the
+        data their sensing touches stays in cache."""
+        T = self.TILE
+        cx = self.grid_index(x, self.rcell, self.RG)
+        cy = self.grid_index(y, self.rcell, self.RG)
+        return ((cy // T) * (self.RG // T) + cx // T) * (T * T) + (cy % T) * T + cx % T
+
+    # ------------------------------------------------------------------ queries
+
+    @ti.func
+    def puck_row(self, e, k, cy, ix0, ix1):
+        """Range [lo, hi) of the sorted puck arrays holding type-k pucks of row cy,
+        columns ix0..ix1."""
+        base = k * self.G2 + cy * self.G
+        return self.g_start[e, base + ix0], self.g_start[e, base + ix1 + 1]
+
+    @ti.func
+    def robot_row(self, e, cy, ix0, ix1):
+        """Range [lo, hi) of ``rg_idx`` holding the robots of robot-grid row cy, columns
+        ix0..ix1."""
+        row = cy * self.RG
+        return self.rg_start[e, row + ix0], self.rg_start[e, row + ix1 + 1]
+
+    @ti.func
+    def robot_cells_near(self, x, y):
+        """Columns and rows (ix0, ix1, iy0, iy1) of the 3 x 3 robot-grid cells around (x, y),
+        clipped to the grid: they hold every robot within one cell size of (x, y)."""
+        gx = self.grid_index(x, self.rcell, self.RG)
+        gy = self.grid_index(y, self.rcell, self.RG)
+        return (ti.max(0, gx - 1), ti.min(self.RG - 1, gx + 1),
+                ti.max(0, gy - 1), ti.min(self.RG - 1, gy + 1))
+
+    @ti.func
+    def cone_box(self, x, y, c, s, cell: ti.template(), G: ti.template()):
+        """Columns and rows (ix0, ix1, iy0, iy1) of the grid cells under the bounding box
+        of the camera cone of a robot at (x, y) heading (c, s)."""
+        rc = self.cam_r
+        ch = self.cam_cos
+        sh = self.cam_sin
+        lx = c * ch - s * sh
+        ly = s * ch + c * sh
+        rx_ = c * ch + s * sh
+        ry_ = s * ch - c * sh
+        x0 = ti.min(0.0, rc * ti.min(lx, rx_))
+        x1 = ti.max(0.0, rc * ti.max(lx, rx_))
+        y0 = ti.min(0.0, rc * ti.min(ly, ry_))
+        y1 = ti.max(0.0, rc * ti.max(ly, ry_))
+        # an axis direction lies inside the cone if its cosine with the heading >= cos(half)
+        if c >= ch:
+            x1 = rc
+        if -c >= ch:
+            x0 = -rc
+        if s >= ch:
+            y1 = rc
+        if -s >= ch:
+            y0 = -rc
+        if ti.static(self.cam_half >= 0.5 * math.pi):
+            x0, x1, y0, y1 = -rc, rc, -rc, rc
+        return (self.grid_index(x + x0, cell, G), self.grid_index(x + x1, cell, G),
+                self.grid_index(y + y0, cell, G), self.grid_index(y + y1, cell, G))
+
+    # ------------------------------------------------------------------ builds
+
+    @ti.func
+    def scan_cells(self, fill: ti.template(), start: ti.template(), n: ti.template(),
+                   on: ti.template(), ne):
+        """Exclusive prefix sum of ``fill`` (E, n) into ``start`` (E, n + 1) for the
+        first ``ne`` environments with ``on[e] != 0``, in SCAN_BLOCKS parallel blocks; afterwards
+        ``fill`` = ``start`` (the scatter cursors of a counting sort). Three parallel loops:
+        call it at the top level of a kernel."""
+        B = self.SCAN_BLOCKS
+        for e, b in ti.ndrange(ne, B):
+            if on[e] != 0:
+                acc = 0
+                for c in range(b * n // B, (b + 1) * n // B):
+                    acc += fill[e, c]
+                self.scan_sum[e, b] = acc
+        for e in range(ne):
+            if on[e] != 0:
+                acc = 0
+                for b in range(B):
+                    v = self.scan_sum[e, b]
+                    self.scan_sum[e, b] = acc
+                    acc += v
+                start[e, n] = acc
+        for e, b in ti.ndrange(ne, B):
+            if on[e] != 0:
+                acc = self.scan_sum[e, b]
+                for c in range(b * n // B, (b + 1) * n // B):
+                    v = fill[e, c]
+                    start[e, c] = acc
+                    fill[e, c] = acc
+                    acc += v
+
+    @ti.func
+    def puck_grid_count(self, e, p):
+        """Counting pass of the puck grid's sort: puck p adds one to its cell."""
+        if self.ptype[e, p] >= 0:
+            ti.atomic_add(self.g_fill[e, self.key_of(e, p)], 1)
+
+    @ti.func
+    def puck_grid_scatter(self, e, p):
+        """Scatter pass of the puck grid's sort: puck p takes the next slot of its cell and
+        a copy of its position and type (the queries read these contiguous copies)."""
+        tp = self.ptype[e, p]
+        if tp >= 0:
+            k = ti.atomic_add(self.g_fill[e, self.key_of(e, p)], 1)
+            self.g_idx[e, k] = p
+            self.g_x[e, k] = self.px[e, p]
+            self.g_y[e, k] = self.py[e, p]
+            self.g_type[e, k] = tp
+
+    @ti.func
+    def rebuild_grid(self, e):
+        """Counting sort of environment e's pucks by (type, cell), stable in puck index:
+        serial within the environment (env-parallel driver, and every reset)."""
+        G2 = self.K * self.G2
+        for c in range(G2):
+            self.g_fill[e, c] = 0
+        for p in range(self.P):
+            self.puck_grid_count(e, p)
+        acc = 0
+        for c in range(G2):
+            self.g_start[e, c] = acc
+            acc += self.g_fill[e, c]
+            self.g_fill[e, c] = self.g_start[e, c]
+        self.g_start[e, G2] = acc
+        for p in range(self.P):
+            self.puck_grid_scatter(e, p)
+        self.g_dirty[e] = 0
+
+    @ti.func
+    def rebuild_puck_grids_parallel(self, ne):
+        """The same sort in parallel over (environment, puck), for the first ``ne``
+        environments whose pucks changed. The order inside a cell is then arbitrary, which no
+        query depends on. The caller clears ``g_dirty``. Top level of a kernel only."""
+        for e, c in ti.ndrange(ne, self.K * self.G2):
+            if self.g_dirty[e] != 0:
+                self.g_fill[e, c] = 0
+        for e, p in ti.ndrange(ne, self.P):
+            if self.g_dirty[e] != 0:
+                self.puck_grid_count(e, p)
+        self.scan_cells(self.g_fill, self.g_start, self.K * self.G2, self.g_dirty, ne)
+        for e, p in ti.ndrange(ne, self.P):
+            if self.g_dirty[e] != 0:
+                self.puck_grid_scatter(e, p)
+
+    @ti.func
+    def rebuild_robot_grids_parallel(self, ne):
+        """Counting sort of the alive robots by robot-grid cell, for the first ``ne``
+        environments. Top level of a kernel only."""
+        for e, c in ti.ndrange(ne, self.RG * self.RG):
+            self.rg_fill[e, c] = 0
+        for e, i in ti.ndrange(ne, self.N):
+            if self.alive[e, i] != 0:
+                ti.atomic_add(self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])], 1)
+        self.scan_cells(self.rg_fill, self.rg_start, self.RG * self.RG, self.rg_on, ne)
+        for e, i in ti.ndrange(ne, self.N):
+            if self.alive[e, i] != 0:
+                k = ti.atomic_add(self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])],
+                                  1)
+                self.rg_idx[e, k] = i
+
+    @ti.kernel
+    def _rebuild_dirty(self):
+        for e in range(self.E):
+            if self.g_dirty[e] != 0:
+                self.rebuild_grid(e)
+
+    @ti.kernel
+    def _perm_spatial(self):
+        """``perm``: the robots' slots in tile order (alive robots first, removed ones
+        last). A counting sort by tile key, using the robot grid's arrays as scratch (the
+        grid is rebuilt at the start of every tick)."""
+        for e, c in self.rg_fill:
+            self.rg_fill[e, c] = 0
+        for e, i in ti.ndrange(self.E, self.N):
+            if self.alive[e, i] != 0:
+                ti.atomic_add(self.rg_fill[e, self.tile_key(self.rx[e, i], self.ry[e, i])], 1)
+        self.scan_cells(self.rg_fill, self.rg_start, self.RG * self.RG, self.rg_on, self.E)
+        for e, i in ti.ndrange(self.E, self.N):
+            if self.alive[e, i] != 0:
+                k = ti.atomic_add(self.rg_fill[e, self.tile_key(self.rx[e, i], self.ry[e, i])],
+                                  1)
+                self.perm[e, k] = i
+        for e in range(self.E):  # removed robots go last
+            k = self.rg_start[e, self.RG * self.RG]
+            for i in range(self.N):
+                if self.alive[e, i] == 0:
+                    self.perm[e, k] = i
+                    k += 1
+
+    @ti.func
+    def build_neighbours(self, e):
+        """Env-parallel neighbour lists: for each robot, the alive robots within ``nb_r`` at
+        the start of the tick, in index order (each pair tested once). A list that would
+        exceed ``NB`` entries is marked NB + 1 and its users scan every robot instead."""
+        for i in range(self.N):
+            self.nb_cnt[e, i] = 0
+        r2 = self.nb_r * self.nb_r
+        for i in range(self.N):
+            if self.alive[e, i] != 0:
+                x = self.rx[e, i]
+                y = self.ry[e, i]
+                for j in range(i + 1, self.N):
+                    dx = self.rx[e, j] - x
+                    dy = self.ry[e, j] - y
+                    if dx * dx + dy * dy < r2 and self.alive[e, j] != 0:
+                        self.nb_add(e, i, j)
+                        self.nb_add(e, j, i)
+
+    @ti.func
+    def nb_add(self, e, i, j):
+        """Append robot j to robot i's neighbour list (or mark the list as overflowed)."""
+        k = self.nb_cnt[e, i]
+        if k < self.NB:
+            self.nb_list[e, i, k] = j
+            self.nb_cnt[e, i] = k + 1
+        else:
+            self.nb_cnt[e, i] = self.NB + 1

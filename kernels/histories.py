@@ -1,0 +1,142 @@
+"""The robot's only memory: a puck history and a robot history (paper section IV).
+
+Each is a ring buffer of the last H colours seen (``*_buf`` (E, N, Hmax), ``*_head`` the next
+slot, ``*_len`` the entries held, at most H) with running counts per colour (``*_cnt``
+(E, N, K)), so a push and the shares the rule needs are O(1). H may differ per environment
+(``hp``, ``hr``), in buffers as wide as the largest H of the batch.
+
+An observation pushes every puck in the camera cone, then every beacon, each in index order
+(by robot id for beacons): :meth:`HistoriesMixin.observe_scan` tests every object
+(env-parallel driver); :meth:`HistoriesMixin.observe_grid` takes the candidates from the grids
+in arbitrary order and writes each sighting to the slot its index rank gives it, which leaves
+the buffers exactly as the ordered pushes would.
+"""
+
+import taichi as ti
+
+
+class HistoriesMixin:
+    """Ring-buffer histories and the Observing behaviour. Mixed into :class:`World`."""
+
+    @ti.func
+    def push(self, buf: ti.template(), head: ti.template(), length: ti.template(),
+             cnt: ti.template(), H, e, i, v):
+        """Append colour v to robot i's history (``buf``, ``head``, ``length``, ``cnt``) of
+        capacity H, dropping the oldest entry when it is full."""
+        h = head[e, i]
+        if length[e, i] == H:
+            cnt[e, i, ti.cast(buf[e, i, h], ti.i32)] -= 1
+        else:
+            length[e, i] += 1
+        buf[e, i, h] = ti.cast(v, ti.i8)
+        cnt[e, i, v] += 1
+        h += 1
+        if h == H:
+            h = 0
+        head[e, i] = h
+
+    @ti.func
+    def push_ranked(self, buf: ti.template(), H, h, e, i, r, m, v):
+        """Sighting of rank r (by index) among the m sightings of one observation: write
+        colour v where the r-th of m ordered pushes from head h would leave it. Only the last
+        H ranks survive the observation; the others are skipped."""
+        if r >= m - H:
+            buf[e, i, (h + r) % H] = ti.cast(v, ti.i8)
+
+    @ti.func
+    def finish_ranked(self, buf: ti.template(), head: ti.template(), length: ti.template(),
+                      cnt: ti.template(), H, h, e, i, m):
+        """After m ranked writes from head h: move the head and length on and recount."""
+        head[e, i] = (h + m) % H
+        length[e, i] = ti.min(H, length[e, i] + m)
+        for k in range(self.K):
+            cnt[e, i, k] = 0
+        for k in range(length[e, i]):
+            cnt[e, i, ti.cast(buf[e, i, k], ti.i32)] += 1
+
+    @ti.func
+    def observe_scan(self, e, i, x, y, c, s):
+        """Observing (env-parallel): push every puck, then every beacon, in the camera cone
+        into the histories, each in index order."""
+        npk = 0
+        for p in range(self.P):
+            tp = self.ptype[e, p]
+            if tp >= 0:
+                if self.in_cone(self.px[e, p] - x, self.py[e, p] - y, c, s):
+                    self.push(self.ph_buf, self.ph_head, self.ph_len, self.ph_cnt, self.hp[e],
+                              e, i, tp)
+                    npk += 1
+        nrb = 0
+        for j in range(self.N):
+            if j != i and self.alive[e, j] != 0:
+                if self.in_cone(self.rx[e, j] - x, self.ry[e, j] - y, c, s):
+                    self.push(self.rh_buf, self.rh_head, self.rh_len, self.rh_cnt, self.hr[e],
+                              e, i, self.task[e, j])
+                    nrb += 1
+        self.count_observation(e, npk, nrb)
+
+    @ti.func
+    def observe_grid(self, e, i, x, y, c, s):
+        """Observing (robot-parallel): the same result as :meth:`observe_scan`, with the
+        candidates taken from the grids in arbitrary order. Each sighting's rank by index
+        among the m sightings fixes its ring-buffer slot, as if pushed in index order."""
+        ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
+        m = 0
+        for tk in ti.static(range(self.K)):
+            for cy in range(iy0, iy1 + 1):
+                lo, hi = self.puck_row(e, tk, cy, ix0, ix1)
+                for k in range(lo, hi):
+                    if self.in_cone(self.g_x[e, k] - x, self.g_y[e, k] - y, c, s):
+                        m += 1
+        if m > 0:
+            H = self.hp[e]
+            h = self.ph_head[e, i]
+            for tk in ti.static(range(self.K)):
+                for cy in range(iy0, iy1 + 1):
+                    lo, hi = self.puck_row(e, tk, cy, ix0, ix1)
+                    for k in range(lo, hi):
+                        if self.in_cone(self.g_x[e, k] - x, self.g_y[e, k] - y, c, s):
+                            p = self.g_idx[e, k]
+                            r = 0
+                            if m > 1:
+                                for tk2 in ti.static(range(self.K)):
+                                    for cy2 in range(iy0, iy1 + 1):
+                                        lo2, hi2 = self.puck_row(e, tk2, cy2, ix0, ix1)
+                                        for k2 in range(lo2, hi2):
+                                            if self.g_idx[e, k2] < p and self.in_cone(
+                                                    self.g_x[e, k2] - x, self.g_y[e, k2] - y,
+                                                    c, s):
+                                                r += 1
+                            self.push_ranked(self.ph_buf, H, h, e, i, r, m, tk)
+            self.finish_ranked(self.ph_buf, self.ph_head, self.ph_len, self.ph_cnt, H, h, e,
+                               i, m)
+        jx0, jx1, jy0, jy1 = self.cone_box(x, y, c, s, self.rcell, self.RG)
+        n = 0
+        for cy in range(jy0, jy1 + 1):
+            lo, hi = self.robot_row(e, cy, jx0, jx1)
+            for k in range(lo, hi):
+                j = self.rg_idx[e, k]
+                if j != i and self.in_cone(self.rx[e, j] - x, self.ry[e, j] - y, c, s):
+                    n += 1
+        if n > 0:
+            H = self.hr[e]
+            h = self.rh_head[e, i]
+            for cy in range(jy0, jy1 + 1):
+                lo, hi = self.robot_row(e, cy, jx0, jx1)
+                for k in range(lo, hi):
+                    j = self.rg_idx[e, k]
+                    if j != i and self.in_cone(self.rx[e, j] - x, self.ry[e, j] - y, c, s):
+                        r = 0
+                        if n > 1:
+                            for cy2 in range(jy0, jy1 + 1):
+                                lo2, hi2 = self.robot_row(e, cy2, jx0, jx1)
+                                for k2 in range(lo2, hi2):
+                                    j2 = self.rg_idx[e, k2]
+                                    if self.rid[e, j2] < self.rid[e, j] and j2 != i and \
+                                            self.in_cone(
+                                            self.rx[e, j2] - x, self.ry[e, j2] - y, c, s):
+                                        r += 1
+                        self.push_ranked(self.rh_buf, H, h, e, i, r, n, self.task[e, j])
+            self.finish_ranked(self.rh_buf, self.rh_head, self.rh_len, self.rh_cnt, H, h, e,
+                               i, n)
+        self.count_observation(e, m, n)

@@ -1,0 +1,104 @@
+"""Physics: the wheel command turned into a candidate pose, collisions, and the commit.
+
+As in Stage, a move that would overlap the wall or another robot is refused (the robot
+stalls; it may still turn). The test is against every other robot's old *and* candidate
+position, so any mix of accepted and refused moves is overlap-free and the outcome does not
+depend on the order robots are visited.
+"""
+
+import math
+
+import taichi as ti
+
+
+class PhysicsMixin:
+    """Integration, collision resolution and the pose commit. Mixed into :class:`World`."""
+
+    def _configure_physics(self, sc) -> None:
+        """Arena, bodies and motion bounds (SI units, radians)."""
+        self.dt = float(sc.run.dt)
+        self.R = float(sc.arena.radius)  # arena radius, m
+        self.RR = 0.5 * float(sc.robots.diameter)  # robot radius, m
+        self.cruise = float(sc.robots.cruise_speed)
+        self.vmax = float(sc.robots.max_speed)
+        self.wmax = math.radians(sc.robots.max_turn_rate_deg)
+
+    @ti.func
+    def integrate(self, e, i, x, y, c, s, v, w):
+        """Candidate pose of robot i after one tick of command (v, w), clamped to the
+        robot's bounds: the heading turns by w*dt, then the robot moves v*dt along it."""
+        vc = ti.min(v, self.vmax)
+        wc = ti.max(-self.wmax, ti.min(self.wmax, w))
+        # Rotate the heading by w*dt (Taylor series to the 7th order: exact to f32 for any
+        # turn a tick allows), renormalise, then move along the new heading.
+        nc = c
+        ns = s
+        if wc != 0.0:
+            a = wc * self.dt
+            a2 = a * a
+            ca = 1.0 - a2 / 2.0 * (1.0 - a2 / 12.0 * (1.0 - a2 / 30.0))
+            sa = a * (1.0 - a2 / 6.0 * (1.0 - a2 / 20.0 * (1.0 - a2 / 42.0)))
+            nc = c * ca - s * sa
+            ns = s * ca + c * sa
+            inv = 1.0 / ti.sqrt(nc * nc + ns * ns)
+            nc *= inv
+            ns *= inv
+        self.cand_cos[e, i] = nc
+        self.cand_sin[e, i] = ns
+        self.cand_x[e, i] = x + vc * self.dt * nc
+        self.cand_y[e, i] = y + vc * self.dt * ns
+
+    @ti.func
+    def resolve(self, e, i, robot_parallel: ti.template()):
+        """Phase 2: accept robot i's candidate move unless it would leave the arena or overlap
+        another robot's old or candidate position."""
+        x = self.cand_x[e, i]
+        y = self.cand_y[e, i]
+        ok = 1
+        if x != self.rx[e, i] or y != self.ry[e, i]:
+            lim = self.R - self.RR
+            if x * x + y * y > lim * lim:
+                ok = 0
+            else:
+                if ti.static(robot_parallel):
+                    ix0, ix1, iy0, iy1 = self.robot_cells_near(self.rx[e, i], self.ry[e, i])
+                    for cy in range(iy0, iy1 + 1):
+                        lo, hi = self.robot_row(e, cy, ix0, ix1)
+                        for k in range(lo, hi):
+                            j = self.rg_idx[e, k]
+                            if j != i and self.blocks(e, j, x, y):
+                                ok = 0
+                elif self.nb_cnt[e, i] <= self.NB:
+                    for k in range(self.nb_cnt[e, i]):
+                        if self.blocks(e, self.nb_list[e, i, k], x, y):
+                            ok = 0
+                else:
+                    for j in range(self.N):
+                        if j != i and self.alive[e, j] != 0:
+                            if self.blocks(e, j, x, y):
+                                ok = 0
+        self.accept[e, i] = ok
+
+    @ti.func
+    def blocks(self, e, j, x, y):
+        """Would a body at (x, y) overlap robot j's old or candidate position?"""
+        d2min = (2.0 * self.RR) ** 2
+        ax = self.rx[e, j] - x
+        ay = self.ry[e, j] - y
+        bx = self.cand_x[e, j] - x
+        by = self.cand_y[e, j] - y
+        return ax * ax + ay * ay < d2min or bx * bx + by * by < d2min
+
+    @ti.func
+    def commit(self, e, i):
+        """Phase 3: the new pose (position only if accepted), task and odometry (the
+        distance actually moved)."""
+        if self.accept[e, i] != 0:
+            dx = self.cand_x[e, i] - self.rx[e, i]
+            dy = self.cand_y[e, i] - self.ry[e, i]
+            self.odo[e, i] += ti.sqrt(dx * dx + dy * dy)
+            self.rx[e, i] = self.cand_x[e, i]
+            self.ry[e, i] = self.cand_y[e, i]
+        self.head_cos[e, i] = self.cand_cos[e, i]
+        self.head_sin[e, i] = self.cand_sin[e, i]
+        self.task[e, i] = self.next_task[e, i]

@@ -1,0 +1,84 @@
+"""Initial placement of robots and pucks (NumPy, at reset only).
+
+Robots are non-overlapping discs inside the wall; pucks are uniform on the free floor, clear
+of the robots and of each other. Every draw comes from a NumPy generator keyed by (seed, run
+id, purpose), so a reset is reproducible and independent of the other environments.
+"""
+
+import math
+
+import numpy as np
+
+from lmms.schedule import target_counts
+
+#: ``what`` keys of :func:`placement_rng`
+ROBOTS = 1
+PUCKS = 2
+
+
+def placement_rng(seed: int, run: int, what: int) -> np.random.Generator:
+    """The generator for one environment's placement of ``what`` (ROBOTS or PUCKS)."""
+    return np.random.default_rng([int(seed), int(run), 0x504C4143, what])
+
+
+def split_types(n: int, fractions) -> np.ndarray:
+    """Types for n entities: the first round(f_0 n) get type 0, and so on (largest remainder
+    rounding so the counts add up to n)."""
+    counts = target_counts(n, fractions)
+    return np.repeat(np.arange(len(counts), dtype=np.int32), counts)
+
+
+def uniform_disc(g: np.random.Generator, n: int, radius: float):
+    """n points uniform in the disc of ``radius`` (m) around the origin: (x, y) arrays."""
+    r = radius * np.sqrt(g.random(n))
+    a = g.uniform(0.0, 2.0 * math.pi, n)
+    return r * np.cos(a), r * np.sin(a)
+
+
+def place_discs(g: np.random.Generator, n: int, radius: float, body_r: float):
+    """n non-overlapping discs of radius ``body_r``, uniformly inside a disc of ``radius``."""
+    return random_sequential_adsorption(g, n, radius, 2.0 * body_r, np.empty(0), np.empty(0),
+                                        0.0)
+
+
+def place_free(g: np.random.Generator, n: int, radius: float, ox, oy, clear: float,
+               self_clear: float = 0.0):
+    """n uniform points in a disc, each at least ``clear`` from every (ox, oy) and
+    ``self_clear`` from each other."""
+    return random_sequential_adsorption(g, n, radius, self_clear, np.asarray(ox),
+                                        np.asarray(oy), clear)
+
+
+def random_sequential_adsorption(g, n, radius, d_self, ox, oy, d_other):
+    """Random sequential adsorption in batches: candidates uniform in the disc, kept if at
+    least ``d_self`` from every point kept before (and earlier in their batch) and
+    ``d_other`` from every (ox, oy). O(n log n) with k-d trees."""
+    from scipy.spatial import cKDTree
+
+    other = cKDTree(np.column_stack([ox, oy])) if len(ox) and d_other > 0 else None
+    xs = np.empty(0)
+    ys = np.empty(0)
+    tries = 0
+    while len(xs) < n:
+        need = n - len(xs)
+        batch = max(64, min(2 * need, 200_000))
+        tries += batch
+        if tries > 200 * n + 10_000:
+            raise RuntimeError(f"could not place {n} discs without overlap (arena too full)")
+        cx, cy = uniform_disc(g, batch, radius)
+        pts = np.column_stack([cx, cy])
+        ok = np.ones(batch, dtype=bool)
+        if other is not None:
+            ok &= np.isinf(other.query(pts, distance_upper_bound=d_other)[0])
+        if d_self > 0 and len(xs):
+            kept = cKDTree(np.column_stack([xs, ys]))
+            ok &= np.isinf(kept.query(pts, distance_upper_bound=d_self)[0])
+        if d_self > 0:
+            # within the batch, a candidate loses to any earlier candidate too close to it
+            for a, b in sorted(cKDTree(pts).query_pairs(d_self)):
+                if ok[a]:
+                    ok[b] = False
+        idx = np.flatnonzero(ok)[:need]
+        xs = np.concatenate([xs, cx[idx]])
+        ys = np.concatenate([ys, cy[idx]])
+    return xs, ys

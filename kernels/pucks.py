@@ -1,0 +1,102 @@
+"""The foraging task's rules (ARGoS's "loop functions"): grasped pucks are consumed and
+respawn.
+
+A robot in Grasping claims the puck between its jaws (``pclaim``: the lowest robot id wins,
+by atomic min during the tick). After the tick's moves each claimed puck is consumed, counted
+as collected for its type, and at once a puck of the same type appears at a uniformly random
+spot at least ``wall_clearance`` from the wall, clear of every robot body and of the pucks
+not being respawned this tick. The puck count of each type therefore stays constant.
+"""
+
+import math
+
+import taichi as ti
+
+from lmms.kernels import rng
+
+
+class PucksMixin:
+    """Consume and respawn. Mixed into :class:`World`."""
+
+    def _configure_pucks(self, sc) -> None:
+        """Puck geometry and the respawn's bounds."""
+        self.PR = 0.5 * float(sc.pucks.diameter)  # puck radius, m
+        # pucks lie within this radius (the wall clearance of their centres)
+        self.puck_lim = self.R - max(self.PR, float(sc.pucks.wall_clearance))
+        self.respawn_attempts = 64
+
+    @ti.func
+    def consume(self, e, p, t, robot_parallel: ti.template()):
+        """A claimed puck is consumed and respawned, same type, at a random free spot."""
+        self.acc_collected[e, self.ptype[e, p]] += 1
+        self.respawn(e, p, t, robot_parallel)
+        self.g_dirty[e] = 1
+
+    @ti.func
+    def respawn(self, e, p, t, robot_parallel: ti.template()):
+        """Uniform point on the floor, clear of every robot body and of the pucks not being
+        respawned this tick; up to ``respawn_attempts`` tries (counted if all fail)."""
+        run = self.run_id[e]
+        lim = self.puck_lim
+        nx = 0.0
+        ny = 0.0
+        done = False
+        for a in range(self.respawn_attempts):
+            if not done:
+                u1 = rng.uniform(self.seed, run, p, t, rng.RESPAWN_BASE + 2 * a)
+                u2 = rng.uniform(self.seed, run, p, t, rng.RESPAWN_BASE + 2 * a + 1)
+                r = lim * ti.sqrt(u1)
+                ang = 2.0 * math.pi * u2
+                nx = r * ti.cos(ang)
+                ny = r * ti.sin(ang)
+                done = self.spot_is_free(e, p, nx, ny, robot_parallel)
+        if not done:
+            self.count_respawn_failure(e)
+        self.px[e, p] = nx
+        self.py[e, p] = ny
+
+    @ti.func
+    def spot_is_free(self, e, p, nx, ny, robot_parallel: ti.template()):
+        """Is (nx, ny) clear of every robot body and of every other puck that stays?"""
+        free = True
+        rr2 = (self.RR + self.PR) ** 2
+        pp2 = (2.0 * self.PR) ** 2
+        if ti.static(robot_parallel):
+            # grids: robots moved at most vmax*dt since theirs was built, far less
+            # than a cell, so the 3 x 3 cells around the spot hold every candidate
+            ix0, ix1, iy0, iy1 = self.robot_cells_near(nx, ny)
+            for cy in range(iy0, iy1 + 1):
+                lo, hi = self.robot_row(e, cy, ix0, ix1)
+                for k in range(lo, hi):
+                    j = self.rg_idx[e, k]
+                    dx = self.rx[e, j] - nx
+                    dy = self.ry[e, j] - ny
+                    if dx * dx + dy * dy < rr2:
+                        free = False
+            hx = self.cell_index(nx)
+            hy = self.cell_index(ny)
+            for tk in ti.static(range(self.K)):
+                for cy in range(ti.max(0, hy - 1), ti.min(self.G - 1, hy + 1) + 1):
+                    lo, hi = self.puck_row(e, tk, cy, ti.max(0, hx - 1),
+                                           ti.min(self.G - 1, hx + 1))
+                    for k in range(lo, hi):
+                        q = self.g_idx[e, k]
+                        if q != p and self.pclaim[e, q] == self.N:
+                            dx = self.g_x[e, k] - nx
+                            dy = self.g_y[e, k] - ny
+                            if dx * dx + dy * dy < pp2:
+                                free = False
+        else:
+            for j in range(self.N):
+                if self.alive[e, j] != 0:
+                    dx = self.rx[e, j] - nx
+                    dy = self.ry[e, j] - ny
+                    if dx * dx + dy * dy < rr2:
+                        free = False
+            for q in range(self.P):
+                if q != p and self.ptype[e, q] >= 0 and self.pclaim[e, q] == self.N:
+                    dx = self.px[e, q] - nx
+                    dy = self.py[e, q] - ny
+                    if dx * dx + dy * dy < pp2:
+                        free = False
+        return free
