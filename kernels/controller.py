@@ -13,6 +13,7 @@ behaviours are arbitrated (:mod:`lmms.kernels.behaviours`).
 import taichi as ti
 
 from lmms.kernels import rng
+from lmms.kernels.status import ACTIVE
 
 
 @ti.func
@@ -37,11 +38,11 @@ class ControllerMixin:
     def control_step(self, e, i, t, x, y, c, s, robot_parallel: ti.template()):
         """Robot i's decisions this tick from the world as it was at the tick's start:
         observe and decide when due, then the motion behaviour. Returns (task, v, w); a
-        stopped robot keeps its task and does not move."""
+        robot that is not ACTIVE keeps its task and does not move."""
         task = self.task[e, i]
         v = 0.0
         w = 0.0
-        if self.alive[e, i] != 0:
+        if self.alive[e, i] == ACTIVE:
             if self.odo[e, i] >= self.obs_dist:
                 if ti.static(robot_parallel):
                     self.observe_grid(e, i, x, y, c, s)

@@ -14,6 +14,8 @@ the buffers exactly as the ordered pushes would.
 
 import taichi as ti
 
+from lmms.kernels.status import ACTIVE
+
 
 class HistoriesMixin:
     """Ring-buffer histories and the Observing behaviour. Mixed into :class:`World`."""
@@ -68,7 +70,7 @@ class HistoriesMixin:
                     npk += 1
         nrb = 0
         for j in range(self.N):
-            if j != i and self.alive[e, j] != 0:
+            if j != i and self.alive[e, j] == ACTIVE:  # a stopped robot's beacon is dark
                 if self.in_cone(self.rx[e, j] - x, self.ry[e, j] - y, c, s):
                     self.push(self.rh_buf, self.rh_head, self.rh_len, self.rh_cnt, self.hr[e],
                               e, i, self.task[e, j])
@@ -116,7 +118,8 @@ class HistoriesMixin:
             lo, hi = self.robot_row(e, cy, jx0, jx1)
             for k in range(lo, hi):
                 j = self.rg_idx[e, k]
-                if j != i and self.in_cone(self.rx[e, j] - x, self.ry[e, j] - y, c, s):
+                if j != i and self.alive[e, j] == ACTIVE and self.in_cone(
+                        self.rx[e, j] - x, self.ry[e, j] - y, c, s):
                     n += 1
         if n > 0:
             H = self.hr[e]
@@ -125,7 +128,8 @@ class HistoriesMixin:
                 lo, hi = self.robot_row(e, cy, jx0, jx1)
                 for k in range(lo, hi):
                     j = self.rg_idx[e, k]
-                    if j != i and self.in_cone(self.rx[e, j] - x, self.ry[e, j] - y, c, s):
+                    if j != i and self.alive[e, j] == ACTIVE and self.in_cone(
+                            self.rx[e, j] - x, self.ry[e, j] - y, c, s):
                         r = 0
                         if n > 1:
                             for cy2 in range(jy0, jy1 + 1):
@@ -133,7 +137,7 @@ class HistoriesMixin:
                                 for k2 in range(lo2, hi2):
                                     j2 = self.rg_idx[e, k2]
                                     if self.rid[e, j2] < self.rid[e, j] and j2 != i and \
-                                            self.in_cone(
+                                            self.alive[e, j2] == ACTIVE and self.in_cone(
                                             self.rx[e, j2] - x, self.ry[e, j2] - y, c, s):
                                         r += 1
                         self.push_ranked(self.rh_buf, H, h, e, i, r, n, self.task[e, j])

@@ -37,25 +37,26 @@ def uniform_disc(g: np.random.Generator, n: int, radius: float):
 
 def place_discs(g: np.random.Generator, n: int, radius: float, body_r: float):
     """n non-overlapping discs of radius ``body_r``, uniformly inside a disc of ``radius``."""
-    return random_sequential_adsorption(g, n, radius, 2.0 * body_r, np.empty(0), np.empty(0),
-                                        0.0)
+    return random_sequential_adsorption(g, n, radius, 2.0 * body_r, ())
 
 
 def place_free(g: np.random.Generator, n: int, radius: float, ox, oy, clear: float,
-               self_clear: float = 0.0):
+               self_clear: float = 0.0, more=()):
     """n uniform points in a disc, each at least ``clear`` from every (ox, oy) and
-    ``self_clear`` from each other."""
-    return random_sequential_adsorption(g, n, radius, self_clear, np.asarray(ox),
-                                        np.asarray(oy), clear)
+    ``self_clear`` from each other; ``more``: further (ox, oy, clear) obstacle sets."""
+    return random_sequential_adsorption(
+        g, n, radius, self_clear, ((np.asarray(ox), np.asarray(oy), clear), *more))
 
 
-def random_sequential_adsorption(g, n, radius, d_self, ox, oy, d_other):
+def random_sequential_adsorption(g, n, radius, d_self, obstacles):
     """Random sequential adsorption in batches: candidates uniform in the disc, kept if at
-    least ``d_self`` from every point kept before (and earlier in their batch) and
-    ``d_other`` from every (ox, oy). O(n log n) with k-d trees."""
+    least ``d_self`` from every point kept before (and earlier in their batch) and at least
+    ``d`` from every point of each obstacle set (ox, oy, d) in ``obstacles``. O(n log n)
+    with k-d trees."""
     from scipy.spatial import cKDTree
 
-    other = cKDTree(np.column_stack([ox, oy])) if len(ox) and d_other > 0 else None
+    others = [(cKDTree(np.column_stack([ox, oy])), d) for ox, oy, d in obstacles
+              if len(ox) and d > 0]
     xs = np.empty(0)
     ys = np.empty(0)
     tries = 0
@@ -68,8 +69,8 @@ def random_sequential_adsorption(g, n, radius, d_self, ox, oy, d_other):
         cx, cy = uniform_disc(g, batch, radius)
         pts = np.column_stack([cx, cy])
         ok = np.ones(batch, dtype=bool)
-        if other is not None:
-            ok &= np.isinf(other.query(pts, distance_upper_bound=d_other)[0])
+        for tree, d_other in others:
+            ok &= np.isinf(tree.query(pts, distance_upper_bound=d_other)[0])
         if d_self > 0 and len(xs):
             kept = cKDTree(np.column_stack([xs, ys]))
             ok &= np.isinf(kept.query(pts, distance_upper_bound=d_self)[0])

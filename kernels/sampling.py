@@ -11,6 +11,8 @@ not depend on threads or drivers). :meth:`lmms.kernels.world.World.metrics` read
 
 import taichi as ti
 
+from lmms.kernels.status import ACTIVE
+
 # m_totals slots
 OBSERVATIONS = 0
 PUCKS_SEEN = 1
@@ -93,8 +95,8 @@ class SamplingMixin:
 
     @ti.func
     def sample_robot(self, e, s, i):
-        """Count robot i (if alive) into sample s (atomics: exact, order-free)."""
-        if self.alive[e, i] != 0:
+        """Count robot i (if ACTIVE) into sample s (atomics: exact, order-free)."""
+        if self.alive[e, i] == ACTIVE:
             ti.atomic_add(self.m_samp[e, s, self.task[e, i]], 1)
             ti.atomic_add(self.m_samp[e, s, self.SLOT_ALIVE], 1)
 

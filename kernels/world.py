@@ -17,7 +17,9 @@ module                    what it holds
 ``pucks``                 consume and respawn (the task's rules)
 ``sampling``              in-kernel metrics
 ``drivers``               the order of a tick, env-parallel and robot-parallel
+``perturbations``         robots fail or join, pucks are added or removed (between launches)
 ``placement``             initial placement (NumPy)
+``status``                robot status codes: GONE, ACTIVE, STOPPED
 ========================  =====================================================================
 
 Randomness comes from :mod:`lmms.kernels.rng` keyed by (seed, run, entity, tick, purpose), so a
@@ -42,6 +44,7 @@ from lmms.kernels.controller import ControllerMixin, switch_probability  # noqa:
 from lmms.kernels.drivers import DriversMixin
 from lmms.kernels.grids import GridsMixin
 from lmms.kernels.histories import HistoriesMixin
+from lmms.kernels.perturbations import PerturbationsMixin
 from lmms.kernels.physics import PhysicsMixin
 from lmms.kernels.pucks import PucksMixin
 from lmms.kernels.sampling import (
@@ -56,11 +59,13 @@ from lmms.kernels.sampling import (
 )
 from lmms.kernels.sensors import SensorsMixin
 from lmms.kernels.state import StateMixin
+from lmms.kernels.status import ACTIVE, GONE, STOPPED  # noqa: F401  (re-exported)
 
 
 @ti.data_oriented
 class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixin,
-            BehavioursMixin, PhysicsMixin, PucksMixin, SamplingMixin, DriversMixin):
+            BehavioursMixin, PhysicsMixin, PucksMixin, SamplingMixin, DriversMixin,
+            PerturbationsMixin):
     """E independent environments of one scenario, on the Taichi runtime already initialised.
 
     ``driver``: "env" (environments in parallel, many ticks per launch: small swarms, many
@@ -68,17 +73,23 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
     from uniform grids: large swarms); both give identical results.
     ``run_ids`` (E,) label each environment's random streams (default 0..E-1);
     ``puck_histories`` / ``robot_histories`` (E,) override the scenario's history lengths per
-    environment. Call :meth:`reset` before :meth:`advance`, and :meth:`close` when done (frees
-    the fields' SNode tree; a process has a limited number of them).
+    environment. ``robot_capacity`` / ``puck_capacity``: slots for robots and pucks (default
+    and minimum: the scenario's counts); the slots beyond the scenario's counts start empty
+    and are for robots and pucks that perturbations add (:mod:`lmms.kernels.perturbations`).
+    Call :meth:`reset` before :meth:`advance`, and :meth:`close` when done (frees the fields'
+    SNode tree; a process has a limited number of them).
     """
 
     def __init__(self, sc, n_envs: int, *, seed: int | None = None, run_ids=None,
-                 puck_histories=None, robot_histories=None, driver: str = "env"):
+                 puck_histories=None, robot_histories=None, driver: str = "env",
+                 robot_capacity: int | None = None, puck_capacity: int | None = None):
         if driver not in ("env", "robot"):
             raise ValueError(f"driver must be 'env' or 'robot', got {driver!r}")
         self.driver = driver
         self.sc = sc
         self._size(sc, n_envs, seed, run_ids, puck_histories, robot_histories)
+        self.N = max(self.n_robots0, int(robot_capacity or 0))
+        self.P = max(self.n_pucks0, int(puck_capacity or 0))
         # compile-time constants (SI units, radians), each concept's own; the order matters
         # only where one derives from another (grids need the sensor and motion reach)
         self._configure_physics(sc)
@@ -91,10 +102,10 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
         self._allocate()
 
     def _size(self, sc, n_envs, seed, run_ids, puck_histories, robot_histories) -> None:
-        """Counts, the seed, run ids and the per-environment history lengths."""
+        """Initial counts, the seed, run ids and the per-environment history lengths."""
         E = self.E = int(n_envs)
-        self.N = int(sc.robots.count)
-        self.P = int(sc.pucks.count)
+        self.n_robots0 = int(sc.robots.count)
+        self.n_pucks0 = int(sc.pucks.count)
         self.K = int(len(sc.tasks.names))
         self.seed = int(sc.run.seed if seed is None else seed) & 0xFFFFFFFF
         self.run_ids = np.arange(E, dtype=np.int32) if run_ids is None else np.asarray(
@@ -123,30 +134,39 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
     def reset(self, env_index=None) -> None:
         """Random initial layout for environments ``env_index`` (None: all).
 
-        Robots: uniform, non-overlapping, inside the wall, uniform heading; the first
-        round(f_k * N) robots (by index) forage task k. Pucks: uniform on free floor, the first
-        round(f_k * P) of type k. Histories empty, odometry 0, metrics cleared. Drawn with NumPy
-        generators keyed by (seed, run id), so a reset is reproducible.
+        Robots: the scenario's count, uniform, non-overlapping, inside the wall, uniform
+        heading; round(f_k * N) of them, at random, forage task k. Pucks: the scenario's count,
+        uniform on free floor, round(f_k * P) of type k at random. Slots beyond the counts are
+        empty (robots GONE, pucks of type -1). Histories empty, odometry 0, metrics cleared.
+        Drawn with NumPy generators keyed by (seed, run id), so a reset is reproducible.
         """
         envs = np.arange(self.E) if env_index is None else np.atleast_1d(env_index)
         st = self.state()
+        n, p = self.n_robots0, self.n_pucks0
         for e in envs:
             run = int(self.run_ids[e])
             g = placement.placement_rng(self.seed, run, placement.ROBOTS)
-            x, y = placement.place_discs(g, self.N, self.R - self.RR, self.RR)
-            st["rx"][e], st["ry"][e] = x, y
-            th = g.uniform(-math.pi, math.pi, self.N)
-            st["hc"][e], st["hs"][e] = np.cos(th), np.sin(th)
-            st["task"][e] = g.permutation(
-                placement.split_types(self.N, self.sc.robots.initial_fractions))
-            st["alive"][e] = 1
-            st["wtimer"][e] = g.uniform(self.ws_min, self.ws_max, self.N)
+            x, y = placement.place_discs(g, n, self.R - self.RR, self.RR)
+            st["rx"][e], st["ry"][e] = 0.0, 0.0
+            st["rx"][e, :n], st["ry"][e, :n] = x, y
+            th = g.uniform(-math.pi, math.pi, n)
+            st["hc"][e], st["hs"][e] = 1.0, 0.0
+            st["hc"][e, :n], st["hs"][e, :n] = np.cos(th), np.sin(th)
+            st["task"][e] = 0
+            st["task"][e, :n] = g.permutation(
+                placement.split_types(n, self.sc.robots.initial_fractions))
+            st["alive"][e] = GONE
+            st["alive"][e, :n] = ACTIVE
+            st["wtimer"][e] = 0.0
+            st["wtimer"][e, :n] = g.uniform(self.ws_min, self.ws_max, n)
             gp = placement.placement_rng(self.seed, run, placement.PUCKS)
-            qx, qy = placement.place_free(gp, self.P, self.puck_lim, x, y, self.RR + self.PR,
+            qx, qy = placement.place_free(gp, p, self.puck_lim, x, y, self.RR + self.PR,
                                           2.0 * self.PR)
-            st["px"][e], st["py"][e] = qx, qy
-            st["ptype"][e] = gp.permutation(
-                placement.split_types(self.P, self.sc.tasks.initial_puck_fractions))
+            st["px"][e], st["py"][e] = 0.0, 0.0
+            st["px"][e, :p], st["py"][e, :p] = qx, qy
+            st["ptype"][e] = -1
+            st["ptype"][e, :p] = gp.permutation(
+                placement.split_types(p, self.sc.tasks.initial_puck_fractions))
             for k in ("odo", "wphase", "wrate", "avoid_dir", "beh", "accept"):
                 st[k][e] = 0
             st["last_obs"][e] = -1
