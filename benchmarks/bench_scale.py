@@ -48,7 +48,7 @@ def bench_one(n: int, args) -> dict:
     import numpy as np
 
     from lmms.kernels.world import World
-    from lmms.scale import scale_scenario
+    from lmms.studies.scale import scale_scenario
 
     sc = scale_scenario(n, "constant-density", history=args.history, duration=3000.0, runs=1,
                         threads=args.threads)
@@ -106,7 +106,7 @@ def main() -> None:
 
     from lmms import __version__
     from lmms.kernels.runtime import ensure_init
-    from lmms.scale import parse_robots
+    from lmms.studies.scale import parse_robots
 
     sizes = parse_robots(args.robots)
     ensure_init("cpu", args.threads)

@@ -9,10 +9,9 @@ initialised only when a simulation runs.
 30
 """
 
-__version__ = "0.1.0"
-
-from lmms.result import Result  # noqa: E402
-from lmms.runner import simulate  # noqa: E402
-from lmms.scenario import Scenario, ScenarioError, load_scenario  # noqa: E402
+from lmms.result import Result
+from lmms.runner import simulate
+from lmms.scenario import Scenario, ScenarioError, load_scenario
+from lmms.version import __version__
 
 __all__ = ["Result", "Scenario", "ScenarioError", "load_scenario", "simulate", "__version__"]

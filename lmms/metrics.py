@@ -1,7 +1,9 @@
 """Metrics of a :class:`~lmms.result.Result`: how well and how fast the swarm divides its labour.
 
 Everything here is plain numpy on the arrays of a ``Result`` (axes: run R, sample S, task K);
-no plotting, no simulation. Times are in seconds.
+no plotting, no simulation. Times are in seconds. Functions take any object with a Result's
+arrays (:class:`ResultLike`); this module never imports :mod:`lmms.result`, which uses
+:func:`summary` for a result directory's ``summary.json``.
 
 Phases
     A scenario's run is cut into phases at every puck-proportion change: the boundaries are 0,
@@ -34,13 +36,27 @@ Standard deviations across runs use ddof = 1 when there are at least two values,
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from lmms.io import jsonable
+
 if TYPE_CHECKING:
-    from lmms.result import Result
     from lmms.scenario import Scenario
+
+
+class ResultLike(Protocol):
+    """The fields of a :class:`lmms.result.Result` that the metrics read (shapes as there)."""
+
+    scenario: Scenario
+    times: np.ndarray
+    robot_fraction: np.ndarray
+    alive: np.ndarray
+    switches: np.ndarray
+    observations: np.ndarray
+    pucks_seen: np.ndarray
+    robots_seen: np.ndarray
 
 #: Mean-series convergence: moving-average window (s) and band half-width (fraction).
 MEAN_WINDOW_S = 200.0
@@ -99,7 +115,7 @@ def mean_std(values: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]
     return a.mean(axis=axis), a.std(axis=axis, ddof=1 if n > 1 else 0)
 
 
-def _run_phase_means(result: Result, start: float, end: float) -> np.ndarray:
+def _run_phase_means(result: ResultLike, start: float, end: float) -> np.ndarray:
     """Per-run robot fraction averaged over the phase's last quarter, shape (R, K)."""
     mask = last_quarter_mask(result.times, start, end)
     rf = np.asarray(result.robot_fraction, dtype=np.float64)
@@ -108,7 +124,7 @@ def _run_phase_means(result: Result, start: float, end: float) -> np.ndarray:
     return rf[:, mask, :].mean(axis=1)
 
 
-def phase_stats(result: Result) -> list[dict[str, Any]]:
+def phase_stats(result: ResultLike) -> list[dict[str, Any]]:
     """Steady-state division of labour per phase.
 
     For each phase: ``{"start", "end", "target": {task: share}, "robot_fraction_mean":
@@ -133,7 +149,7 @@ def phase_stats(result: Result) -> list[dict[str, Any]]:
     return out
 
 
-def switches_per_robot_hour(result: Result) -> float:
+def switches_per_robot_hour(result: ResultLike) -> float:
     """Foraging-state changes per alive robot per hour of simulated time, averaged over runs.
 
     Per run: total switches / (mean alive robots * duration / 3600). Why: it is the paper's
@@ -144,7 +160,7 @@ def switches_per_robot_hour(result: Result) -> float:
     return float("nan") if rate is None else rate
 
 
-def per_robot_hour(result: Result, counts: np.ndarray) -> float | None:
+def per_robot_hour(result: ResultLike, counts: np.ndarray) -> float | None:
     """Events per alive robot and hour of simulated time, mean over runs: per run r, the sum
     of ``counts[r]`` (any shape after the run axis) / (mean alive robots * duration / 3600).
     Runs with no alive robots are left out; ``None`` if none remain."""
@@ -159,7 +175,7 @@ def per_robot_hour(result: Result, counts: np.ndarray) -> float | None:
     return float(np.mean(rates)) if rates else None
 
 
-def objects_per_observation(result: Result) -> dict[str, float]:
+def objects_per_observation(result: ResultLike) -> dict[str, float]:
     """Mean number of pucks and of robots seen per observation, over all runs.
 
     ``{"pucks": total pucks seen / total observations, "robots": ...}``; 0 for both when no
@@ -227,7 +243,7 @@ def convergence_time(
     return float(t[first] - start)
 
 
-def phase_convergence(result: Result) -> list[dict[str, Any]]:
+def phase_convergence(result: ResultLike) -> list[dict[str, Any]]:
     """Convergence of the red (task 0) robot fraction per phase (module docstring definition).
 
     Per phase: ``convergence_time`` (mean-series version, seconds or None),
@@ -266,29 +282,14 @@ def phase_convergence(result: Result) -> list[dict[str, Any]]:
     return out
 
 
-def _jsonable(x: Any) -> Any:
-    """Plain JSON values: numpy scalars to Python numbers, non-finite floats to None."""
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return [_jsonable(v) for v in x.tolist()]
-    if isinstance(x, np.generic):
-        x = x.item()
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    return x
-
-
-def summary(result: Result) -> dict[str, Any]:
+def summary(result: ResultLike) -> dict[str, Any]:
     """The headline numbers of a Result, as plain JSON-serialisable values.
 
     ``{"phases": phase_stats(result), "switches_per_robot_hour": x,
     "objects_per_observation": {"pucks": x, "robots": x}}``. Non-finite numbers (e.g. a phase
     with no samples in its last quarter) become None so the output is strict JSON.
     """
-    return _jsonable(
+    return jsonable(
         {
             "phases": phase_stats(result),
             "switches_per_robot_hour": switches_per_robot_hour(result),

@@ -9,7 +9,8 @@ Figures are built with :class:`matplotlib.figure.Figure` and a
 :class:`~matplotlib.backends.backend_agg.FigureCanvasAgg` directly, never through pyplot or
 ``matplotlib.use``: no process-wide state is touched, so plotting is safe in a library, in
 threads and beside an interactive session. ``build_fig*`` return the Figure (for tests and
-notebooks); ``fig*`` also save it as PNG, atomically.
+notebooks); ``fig*`` also save it as PNG, atomically. The studies draw their own figures on
+:func:`new_figure` and save them with :func:`save_png`.
 """
 
 from __future__ import annotations
@@ -23,8 +24,9 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from lmms.io import atomic_write
 from lmms.metrics import mean_std
-from lmms.result import Result, atomic_write
+from lmms.result import Result
 
 #: Error bars are drawn every this many seconds so that they stay readable (paper: sparse bars).
 ERRORBAR_EVERY_S = 500.0
@@ -44,13 +46,15 @@ def _thin(times: np.ndarray, every: float, offset: float = 0.0) -> np.ndarray:
     return np.unique(idx[idx < t.size])
 
 
-def _new_figure(width: float, height: float) -> Figure:
+def new_figure(width: float, height: float) -> Figure:
+    """A Figure of ``width`` x ``height`` inches at :data:`DPI`, with an Agg canvas attached
+    (no pyplot): what every figure of the package is drawn on."""
     fig = Figure(figsize=(width, height), dpi=DPI)
     FigureCanvasAgg(fig)
     return fig
 
 
-def _save_png(fig: Figure, path: str | os.PathLike[str]) -> Path:
+def save_png(fig: Figure, path: str | os.PathLike[str]) -> Path:
     """Render ``fig`` to PNG in memory, then write it atomically to ``path``."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -70,7 +74,7 @@ def build_fig1(results: Sequence[Result], errorbar_every: float = ERRORBAR_EVERY
     if not results:
         raise ValueError("build_fig1 needs at least one Result")
     n = len(results)
-    fig = _new_figure(8.0, 1.0 + 2.3 * n)
+    fig = new_figure(8.0, 1.0 + 2.3 * n)
     axes = fig.subplots(n, 1, sharex=True, squeeze=False)[:, 0]
     for ax, res in zip(axes, results, strict=True):
         t = np.asarray(res.times, dtype=np.float64)
@@ -114,7 +118,7 @@ def build_fig2(results: Sequence[Result], errorbar_every: float = 2 * ERRORBAR_E
     if not results:
         raise ValueError("build_fig2 needs at least one Result")
     n = len(results)
-    fig = _new_figure(8.0, 1.0 + 1.9 * n)
+    fig = new_figure(8.0, 1.0 + 1.9 * n)
     axes = fig.subplots(n, 1, sharex=True, sharey=True, squeeze=False)[:, 0]
     windows = {float(res.scenario.run.switch_window) for res in results}
     window = f"{windows.pop():g} s" if len(windows) == 1 else "window"
@@ -147,7 +151,7 @@ def fig1(
     errorbar_every: float = ERRORBAR_EVERY_S,
 ) -> Path:
     """Draw paper Fig. 1 (:func:`build_fig1`) and save it as PNG at ``path``; returns the path."""
-    return _save_png(build_fig1(results, errorbar_every), path)
+    return save_png(build_fig1(results, errorbar_every), path)
 
 
 def fig2(
@@ -156,4 +160,4 @@ def fig2(
     errorbar_every: float = 2 * ERRORBAR_EVERY_S,
 ) -> Path:
     """Draw paper Fig. 2 (:func:`build_fig2`) and save it as PNG at ``path``; returns the path."""
-    return _save_png(build_fig2(results, errorbar_every), path)
+    return save_png(build_fig2(results, errorbar_every), path)

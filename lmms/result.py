@@ -17,26 +17,26 @@ On disk (:meth:`Result.save` / :meth:`Result.load`) a Result is a directory of
 ``scenario.toml``, ``meta.json``, tidy ``timeseries.csv`` (run, time, task),
 ``switches.csv``, ``observations.csv`` and ``summary.json``. Numbers are written exactly
 (floats as their shortest round-trip repr, integers as digits), so a load gives back equal
-arrays of the same kind (int or float); every file is replaced atomically; identical Results
-give byte-identical files.
+arrays of the same kind (int or float); every file is replaced atomically
+(:func:`lmms.io.atomic_write`); identical Results give byte-identical files.
 """
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import csv
 import io
 import json
 import os
-import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from lmms.scenario import Scenario
+from lmms import metrics
+from lmms.io import atomic_write, json_text
+from lmms.scenario import Scenario, dumps_toml, loads_toml
 
 
 @dataclass
@@ -73,18 +73,15 @@ class Result:
         file is written atomically (temp file in the same directory, then ``os.replace``), and
         identical Results give byte-identical files.
         """
-        from lmms import metrics
-        from lmms.scenario import dumps_toml
-
         self._check_shapes()
         out = Path(path)
         out.mkdir(parents=True, exist_ok=True)
         atomic_write(out / "scenario.toml", dumps_toml(self.scenario))
-        atomic_write(out / "meta.json", _json_text(self.meta))
+        atomic_write(out / "meta.json", json_text(self.meta))
         atomic_write(out / "timeseries.csv", self._timeseries_csv())
         atomic_write(out / "switches.csv", self._switches_csv())
         atomic_write(out / "observations.csv", self._observations_csv())
-        atomic_write(out / "summary.json", _json_text(metrics.summary(self)))
+        atomic_write(out / "summary.json", json_text(metrics.summary(self)))
         return out
 
     @classmethod
@@ -94,8 +91,6 @@ class Result:
         Raises ``ValueError`` naming the file when a CSV's header or shape does not match what
         :meth:`save` writes or the task names disagree with ``scenario.toml``.
         """
-        from lmms.scenario import loads_toml
-
         d = Path(path)
         toml_path = d / "scenario.toml"
         scenario = loads_toml(toml_path.read_text(encoding="utf-8"), str(toml_path))
@@ -151,8 +146,6 @@ class Result:
 
     def summary(self) -> dict[str, Any]:
         """Headline metrics as plain JSON values (see :func:`lmms.metrics.summary`)."""
-        from lmms import metrics
-
         return metrics.summary(self)
 
     # -- internals -------------------------------------------------------------------------
@@ -358,41 +351,3 @@ def _check_runs(path: Path, run_col: list[str], runs: int, per_run: int) -> None
     if run_col != expected:
         raise ValueError(f"{path}: run column is not 0..{runs - 1} in blocks of {per_run} rows")
 
-
-def _json_default(x: Any) -> Any:
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, os.PathLike):
-        return os.fspath(x)
-    raise TypeError(f"meta value {x!r} of type {type(x).__name__} is not JSON-serialisable")
-
-
-def _json_text(obj: Any) -> str:
-    return json.dumps(obj, indent=2, default=_json_default) + "\n"
-
-
-def atomic_write(path: str | os.PathLike[str], data: str | bytes) -> Path:
-    """Write ``data`` to ``path`` via a temp file in the same directory and ``os.replace``.
-
-    Text is encoded as UTF-8 and written with '\\n' newlines as given (no platform
-    translation), so identical data gives identical bytes. A reader never sees a half-written
-    file, and a crash leaves the old file in place. Returns the path.
-    """
-    path = Path(path)
-    raw = data.encode("utf-8") if isinstance(data, str) else bytes(data)
-    tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    # os.open with 0o666 (not mkstemp's 0o600): the file gets the usual umask permissions.
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(raw)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    return path

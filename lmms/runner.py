@@ -27,10 +27,10 @@ from dataclasses import dataclass
 import numpy as np
 import simpy
 
-from lmms import __version__
 from lmms.result import Result
 from lmms.scenario import Scenario, ScenarioError, validate
 from lmms.schedule import recolour_plan
+from lmms.version import __version__
 
 #: Env-ticks per physics chunk: about a quarter to half a second of work on a small CPU.
 CHUNK_ENV_TICKS = 150_000

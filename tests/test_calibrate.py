@@ -1,4 +1,4 @@
-"""Calibration (lmms.calibrate), the scenario's [model] table and ``lmms calibrate``."""
+"""Calibration (lmms.studies.calibrate), the scenario's [model] table and ``lmms calibrate``."""
 
 from __future__ import annotations
 
@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from lmms import calibrate as cal_
-from lmms import cli_models
+from lmms import cli
 from lmms.models.common import DEFAULT_INTERVAL_CV, ObservationModel
 from lmms.result import Result
 from lmms.scenario import (
@@ -22,6 +21,7 @@ from lmms.scenario import (
     loads_toml,
     to_dict,
 )
+from lmms.studies import calibrate as cal_
 
 try:
     import tomllib
@@ -150,12 +150,12 @@ def test_calibrate_runs_the_embodied_model(ti_runtime) -> None:
 
 
 def _cli(argv: list[str]) -> int:
-    ap = cli_models.build_parser()
+    ap = cli.build_parser()
     try:
         args = ap.parse_args(argv)
     except SystemExit as e:
         return int(e.code)
-    rc = cli_models.run_command(args)
+    rc = cli.run_command(args)
     assert rc is not None
     return rc
 
@@ -194,8 +194,8 @@ def test_cli_calibrate_bad_input_exits_2_with_one_line(argv, needle, capsys, tmp
     assert not (tmp_path / "x.toml").exists()
 
 
-def test_run_command_ignores_other_commands() -> None:
+def test_run_command_ignores_unknown_commands() -> None:
     class A:
-        command = "run"
+        command = "no-such-command"
 
-    assert cli_models.run_command(A()) is None
+    assert cli.run_command(A()) is None

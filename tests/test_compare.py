@@ -1,4 +1,4 @@
-"""Three levels side by side (lmms.compare: compare, tradeoff) and their command lines."""
+"""Three levels side by side (lmms.studies: compare, tradeoff) and their command lines."""
 
 from __future__ import annotations
 
@@ -8,22 +8,23 @@ import math
 import numpy as np
 import pytest
 
-from lmms import cli_models
-from lmms import compare as cmp_
+from lmms import cli
 from lmms.models.des import simulate_des
 from lmms.result import Result
 from lmms.scenario import ModelConfig, ProportionChange, Scenario, ScenarioError, dumps_toml
+from lmms.studies import compare as cmp_
+from lmms.studies import tradeoff as tr_
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
 def _cli(argv: list[str]) -> int:
-    ap = cli_models.build_parser()
+    ap = cli.build_parser()
     try:
         args = ap.parse_args(argv)
     except SystemExit as e:
         return int(e.code)
-    rc = cli_models.run_command(args)
+    rc = cli.run_command(args)
     assert rc is not None
     return rc
 
@@ -59,7 +60,7 @@ def test_overshoot_definition_on_a_known_series() -> None:
     t = np.arange(201) * 10.0
     red = np.where(t <= 1000.0, 0.3, np.where(t < 1500.0, 0.9, 0.8))
     red[(t >= 1500.0) & (t < 1750.0)] = 0.75          # ring back below the new level
-    m = cmp_.transient_metrics(_series_result(red, sc))
+    m = tr_.transient_metrics(_series_result(red, sc))
     (ch,) = m["changes"]
     assert m["steady_state"] == pytest.approx([0.3, 0.8])
     assert ch["overshoot"] == pytest.approx(0.1)
@@ -80,15 +81,15 @@ def test_rms_difference() -> None:
 
 
 def test_parse_history_spec_and_subsample() -> None:
-    assert cmp_.parse_history_spec("1:5") == [1, 2, 3, 4, 5]
-    assert cmp_.parse_history_spec("10:30:10") == [10, 20, 30]
-    assert cmp_.parse_history_spec("30, 10,10") == [10, 30]
-    hs = cmp_.subsample_histories(list(range(1, 201)), 30)
+    assert tr_.parse_history_spec("1:5") == [1, 2, 3, 4, 5]
+    assert tr_.parse_history_spec("10:30:10") == [10, 20, 30]
+    assert tr_.parse_history_spec("30, 10,10") == [10, 30]
+    hs = tr_.subsample_histories(list(range(1, 201)), 30)
     assert len(hs) == 30 and hs[0] == 1 and hs[-1] == 200 and hs == sorted(set(hs))
-    assert cmp_.subsample_histories([1, 2, 3], 30) == [1, 2, 3]
+    assert tr_.subsample_histories([1, 2, 3], 30) == [1, 2, 3]
     for bad in ("0:5", "x", "5:1", "1:2:3:4", "", "1:5:0", "-3"):
         with pytest.raises(ScenarioError, match="--histories"):
-            cmp_.parse_history_spec(bad)
+            tr_.parse_history_spec(bad)
 
 
 # --------------------------------------------------------------------------------------------
@@ -172,7 +173,7 @@ def test_tradeoff_without_a_change_is_refused(tmp_path) -> None:
     sc = _short()
     sc.schedule.events = []
     with pytest.raises(ScenarioError, match="at least one schedule event"):
-        cmp_.tradeoff(sc, [1, 5], out=tmp_path)
+        tr_.tradeoff(sc, [1, 5], out=tmp_path)
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""``lmms reproduce`` / ``lmms plot`` and :mod:`lmms.experiments`: a reduced study end to end,
+"""``lmms reproduce`` / ``lmms plot`` and :mod:`lmms.studies.reproduce`: a reduced study end to end,
 the summary's consistency with the saved results, and the claims logic on synthetic rows."""
 
 from __future__ import annotations
@@ -10,10 +10,11 @@ import sys
 import numpy as np
 import pytest
 
-from lmms import experiments as ex
 from lmms import metrics, plots
 from lmms.result import Result
 from lmms.scenario import ScenarioError
+from lmms.studies import common
+from lmms.studies import reproduce as ex
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 HISTORIES = [10, 30]
@@ -177,19 +178,19 @@ def test_parse_histories_sorts():
 
 
 def test_study_events_scale_only_below_the_papers_duration():
-    assert [e.time for e in ex.study_events(30000.0)] == [10000.0, 20000.0]
-    assert [e.time for e in ex.study_events(60000.0)] == [10000.0, 20000.0]
-    assert [e.time for e in ex.study_events(3000.0)] == [1000.0, 2000.0]
-    assert [e.time for e in ex.study_events(1000.0)] == [350.0, 650.0]  # 50-s grid
-    sc = ex.study_scenario([10, 30], runs=2, duration=6000.0)
+    assert [e.time for e in common.study_events(30000.0)] == [10000.0, 20000.0]
+    assert [e.time for e in common.study_events(60000.0)] == [10000.0, 20000.0]
+    assert [e.time for e in common.study_events(3000.0)] == [1000.0, 2000.0]
+    assert [e.time for e in common.study_events(1000.0)] == [350.0, 650.0]  # 50-s grid
+    sc = common.study_scenario([10, 30], runs=2, duration=6000.0)
     assert [e.time for e in sc.schedule.events] == [2000.0, 4000.0]
     assert sc.run.runs == 2 and sc.controller.puck_history == 10
 
 
 def test_plan_batches_splits_only_when_memory_runs_short():
-    sc = ex.study_scenario()
+    sc = common.study_scenario()
     assert ex.plan_batches(sc, [10, 30, 50, 100]) == [[10, 30, 50, 100]]
-    one = ex._batch_bytes(sc, [100])
+    one = ex.batch_bytes(sc, [100])
     assert ex.plan_batches(sc, [10, 30, 50, 100], limit=int(1.5 * one)) == [
         [10], [30], [50], [100]]
 

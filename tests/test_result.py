@@ -8,7 +8,8 @@ import os
 import numpy as np
 import pytest
 
-from lmms.result import Result, atomic_write, concat
+from lmms.io import atomic_write
+from lmms.result import Result, concat
 from lmms.scenario import ProportionChange, Scenario
 
 FILES = (

@@ -1,4 +1,4 @@
-"""``lmms scale`` and :mod:`lmms.scale`: a tiny study end to end, its input checks, and the
+"""``lmms scale`` and :mod:`lmms.studies.scale`: a tiny study end to end, its input checks, and the
 measures on synthetic Results."""
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ import sys
 import numpy as np
 import pytest
 
-from lmms import scale
 from lmms.result import Result
 from lmms.scenario import ProportionChange, Scenario, ScenarioError
+from lmms.studies import scale
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 GPU = scale.gpu_available()

@@ -12,7 +12,7 @@ well the mechanism divides the labour. Two ways of growing the swarm (``mode``):
 
 Schedule: the paper's proportions with the changes at ``duration / 3`` and
 ``2 * duration / 3`` for a duration below 30 000 s, the paper's 10 000 s and 20 000 s
-otherwise (:func:`lmms.experiments.study_events`, as ``lmms reproduce``). Runs: ``runs`` per N
+otherwise (:func:`lmms.studies.common.study_events`, as ``lmms reproduce``). Runs: ``runs`` per N
 below :data:`LARGE_N` robots, one from there up (one run of 200 000 robots already averages
 over as many robots as 10 000 runs of the paper's swarm, and it costs as much).
 
@@ -27,7 +27,6 @@ Times are in seconds, areas in m^2, fractions are shares of alive robots.
 from __future__ import annotations
 
 import ctypes
-import json
 import math
 import os
 import platform
@@ -40,8 +39,11 @@ from typing import Any
 import numpy as np
 
 from lmms import metrics, tables
-from lmms.result import Result, atomic_write
+from lmms.io import atomic_write, finite, json_text
+from lmms.result import Result
 from lmms.scenario import BACKENDS, DRIVERS, Scenario, ScenarioError, validate
+from lmms.studies.common import parse_int_list, physical_memory, study_scenario, swarm_dir_name
+from lmms.version import __version__
 
 #: Ways of growing the swarm.
 MODES: tuple[str, ...] = ("constant-density", "fixed-arena")
@@ -77,9 +79,7 @@ _STR_COLUMNS = {"driver", "mode"}
 
 def parse_robots(text: str) -> list[int]:
     """Swarm sizes from a comma-separated list such as ``"20,200,2000"``, sorted ascending;
-    see :func:`lmms.experiments.parse_int_list`."""
-    from lmms.experiments import parse_int_list
-
+    see :func:`lmms.studies.common.parse_int_list`."""
     return parse_int_list(text, "--robots", "20,200,2000", "robot counts",
                           "a swarm needs at least 1 robot (robots.count)")
 
@@ -103,11 +103,9 @@ def scale_scenario(n: int, mode: str = "constant-density", history: int = DEFAUL
     The paper preset with ``n`` robots; in ``"constant-density"`` mode the arena area is
     ``315 * n / 20`` m^2 and there are ``round(2.5 n)`` pucks, in ``"fixed-arena"`` mode the
     paper's 315 m^2 and 50 pucks. History length ``history`` (puck = robot), ``duration`` s
-    with the study's events (:func:`lmms.experiments.study_events`), :func:`runs_for` runs.
+    with the study's events (:func:`lmms.studies.common.study_events`), :func:`runs_for` runs.
     Raises :class:`ScenarioError`, naming ``n``, on bad input (e.g. robots that do not fit).
     """
-    from lmms import experiments as ex
-
     if mode not in MODES:
         raise ScenarioError(f"--mode must be one of {', '.join(MODES)}, got {mode!r}")
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
@@ -123,13 +121,13 @@ def scale_scenario(n: int, mode: str = "constant-density", history: int = DEFAUL
     if short:
         # too short for three phases: a throughput run at the paper's initial 30 % red,
         # with one switch window spanning the run
-        sc = ex.study_scenario([history], runs_for(n, runs), SHORT_STUDY_S, seed, threads,
+        sc = study_scenario([history], runs_for(n, runs), SHORT_STUDY_S, seed, threads,
                                backend)
         sc.schedule.events = []
         sc.run.duration = float(duration)
         sc.run.switch_window = float(duration)
     else:
-        sc = ex.study_scenario([history], runs_for(n, runs), duration, seed, threads, backend)
+        sc = study_scenario([history], runs_for(n, runs), duration, seed, threads, backend)
     try:
         sc.robots.count = n
         if mode == "constant-density":
@@ -149,13 +147,6 @@ def estimate_bytes(sc: Scenario) -> int:
     n, p = sc.robots.count, sc.pucks.count
     h = sc.controller.puck_history + sc.controller.robot_history
     return int(sc.run.runs * (n * (h + 1000) + p * 150))
-
-
-def _physical_memory() -> int:
-    try:
-        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-    except (ValueError, OSError, AttributeError):
-        return 0
 
 
 def gpu_available() -> bool:
@@ -198,7 +189,7 @@ def plan_study(robots: Sequence[int], mode: str = "constant-density",
                             f"got {history!r}")
     scs = [scale_scenario(int(n), mode, int(history), duration, int(runs), seed, threads,
                           backend, driver) for n in sorted(robots)]
-    limit = (MEMORY_SHARE * _physical_memory()) if memory_limit is None else memory_limit
+    limit = (MEMORY_SHARE * physical_memory()) if memory_limit is None else memory_limit
     if limit:
         for sc in scs:
             need = estimate_bytes(sc)
@@ -291,26 +282,22 @@ def scale_row(result: Result, bytes_per_robot: float | None, mode: str) -> dict[
         "runs": int(result.runs),
         "area": float(sc.arena.area),
         "pucks": int(sc.pucks.count),
-        "wall_seconds": _finite(m.get("wall_seconds")),
-        "step_seconds": _finite(m.get("step_seconds")),
-        "robot_ticks_per_second": _finite(m.get("robot_ticks_per_second")),
-        "bytes_per_robot": _finite(bytes_per_robot),
+        "wall_seconds": finite(m.get("wall_seconds")),
+        "step_seconds": finite(m.get("step_seconds")),
+        "robot_ticks_per_second": finite(m.get("robot_ticks_per_second")),
+        "bytes_per_robot": finite(bytes_per_robot),
     }
     for i, cv in enumerate(metrics.phase_convergence(result)):
         row[f"convergence_time_{i}"] = cv["convergence_time"]
     row.update({
         "abs_error": max(errs) if errs else None,
         "steady_state_std": steady_state_std(result),
-        "switches_per_robot_hour": _finite(metrics.switches_per_robot_hour(result)),
+        "switches_per_robot_hour": finite(metrics.switches_per_robot_hour(result)),
         "pucks_per_robot_hour": pucks_per_robot_hour(result),
         "driver": str(m.get("driver", "")),
         "mode": mode,
     })
     return row
-
-
-def _finite(x: Any) -> float | None:
-    return None if x is None or not math.isfinite(float(x)) else float(x)
 
 
 def scale_csv(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None = None) -> str:
@@ -343,13 +330,13 @@ def build_scale_figure(rows: Sequence[dict[str, Any]]):
     driver); convergence time per phase (phases after a change; a phase that never
     converged is left out); steady-state std of the red share (log-log) with an N^-1/2
     reference line through the smallest swarm's value."""
-    from lmms.plots import _new_figure
+    from lmms.plots import new_figure
 
     if not rows:
         raise ValueError("build_scale_figure needs at least one row")
     rows = sorted(rows, key=lambda r: r["robots"])
     n = np.array([r["robots"] for r in rows], dtype=np.float64)
-    fig = _new_figure(13.0, 4.2)
+    fig = new_figure(13.0, 4.2)
     ax1, ax2, ax3 = fig.subplots(1, 3, sharex=True)
 
     for drv, marker in (("env", "s"), ("robot", "o")):
@@ -408,9 +395,9 @@ def build_scale_figure(rows: Sequence[dict[str, Any]]):
 
 def scale_figure(rows: Sequence[dict[str, Any]], path: str | os.PathLike[str]) -> Path:
     """Draw :func:`build_scale_figure` and save it as PNG at ``path`` (atomically)."""
-    from lmms.plots import _save_png
+    from lmms.plots import save_png
 
-    return _save_png(build_scale_figure(rows), path)
+    return save_png(build_scale_figure(rows), path)
 
 
 # --------------------------------------------------------------------------------------------
@@ -428,11 +415,6 @@ class ScaleReport:
     rows: list[dict[str, Any]]
     info: dict[str, Any]
     files: list[Path]
-
-
-def result_dir_name(n: int) -> str:
-    """Name of the result directory of one swarm size inside a scale output."""
-    return f"N{int(n)}"
 
 
 def world_bytes(sc: Scenario, driver: str) -> int:
@@ -496,8 +478,6 @@ def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-dens
         "threads": int(threads) or (os.cpu_count() or 1),
         "machine": f"{platform.machine()} {os.cpu_count()} cpus",
     }
-    from lmms import __version__
-
     info["version"] = __version__
     results: list[Result] = []
     rows: list[dict[str, Any]] = []
@@ -513,7 +493,7 @@ def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-dens
         row = scale_row(res, nbytes / (sc.run.runs * n), mode)
         results.append(res)
         rows.append(row)
-        files.append(res.save(out / result_dir_name(n)))
+        files.append(res.save(out / swarm_dir_name(n)))
         atomic_write(out / "scale.csv", scale_csv(rows, columns))
         scale_figure(rows, out / "scale.png")
         if on_done is not None:
@@ -521,5 +501,5 @@ def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-dens
     info["wall_seconds"] = time.perf_counter() - t0
     files.append(out / "scale.csv")
     files.append(out / "scale.png")
-    files.append(atomic_write(out / "scale.json", json.dumps(info, indent=2) + "\n"))
+    files.append(atomic_write(out / "scale.json", json_text(info)))
     return ScaleReport(out=out, results=results, rows=rows, info=info, files=files)

@@ -1,13 +1,4 @@
-"""The three levels of model side by side, and the history-length trade-off.
-
-:func:`compare` runs one scenario at all three levels - embodied (Taichi kernels,
-:func:`lmms.runner.simulate`), stochastic well-mixed (SimPy, :func:`lmms.models.des.simulate_des`)
-and macroscopic (mean-field master equation, :func:`lmms.models.ode.simulate_ode`) - after
-calibrating the two well-mixed levels' observation model on a short embodied run
-(:mod:`lmms.calibrate`) unless the scenario already has a ``[model]`` table. It writes
-``compare.json`` (per level: wall time, switches per robot-hour, steady state and convergence
-time per phase; RMS differences of the mean red share between the levels) and
-``compare.png``.
+"""The history-length trade-off, from the macroscopic model.
 
 :func:`tradeoff` uses the macroscopic model (fast) to draw what the paper describes in words:
 short histories adapt fast but switch often, long ones switch rarely but converge slowly and
@@ -18,8 +9,6 @@ embodied points from saved ``lmms reproduce`` results. It writes ``tradeoff.json
 
 Definitions (all on the across-run mean of the red robot share; times in seconds):
 
-- RMS difference between two levels: ``sqrt(mean((a(t) - b(t))^2))`` over the sample times
-  the two share (all of them for one scenario: ``0, sample_interval, ..., duration``).
 - Steady state and convergence time per phase: :func:`lmms.metrics.phase_stats` (last quarter
   of the phase) and :func:`lmms.metrics.phase_convergence` (mean-series version: 200-s
   trailing average within +-0.05 of the steady state for good).
@@ -46,19 +35,19 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from lmms import metrics
-from lmms.result import Result, _json_text, atomic_write
-from lmms.scenario import Scenario, ScenarioError, dumps_toml, validate
+from lmms.io import atomic_write, finite, json_text, jsonable
+from lmms.result import Result
+from lmms.scenario import Scenario, ScenarioError, validate
+from lmms.studies.common import check_well_mixed, find_result_dirs, mean_red_share, notify
 
-#: The three levels, in the order they are run and reported.
-LEVELS: tuple[str, ...] = ("embodied", "des", "ode")
-#: Pairs whose RMS difference ``compare.json`` reports (key "a-b").
-RMS_PAIRS: tuple[tuple[str, str], ...] = (("embodied", "ode"), ("des", "ode"),
-                                          ("embodied", "des"))
+if TYPE_CHECKING:
+    from lmms.models.common import ObservationModel
+
 #: Moving-average window for overshoot, seconds (the convergence metric's window).
 OVERSHOOT_WINDOW_S: float = metrics.MEAN_WINDOW_S
 #: Default ratios (pucks seen / robots seen per observation) of the overshoot map; the
@@ -75,34 +64,8 @@ DEFAULT_DES_RUNS: int = 20
 OVERSHOOT_THRESHOLD: float = 0.1
 
 
-def _say(fn: Callable[[str], None] | None, msg: str) -> None:
-    if fn is not None:
-        fn(msg)
-
-
-def _finite(x: Any) -> float | None:
-    if x is None:
-        return None
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
-def _red_mean(res: Result) -> np.ndarray:
-    return np.asarray(res.robot_fraction, dtype=np.float64)[:, :, 0].mean(axis=0)
-
-
-def _check_models(sc: Scenario) -> None:
-    """Fail (ScenarioError) unless the well-mixed models can run ``sc``."""
-    from lmms.models.common import check_two_tasks
-
-    try:
-        check_two_tasks(sc)
-    except ValueError as err:
-        raise ScenarioError(str(err)) from None
-
-
 # --------------------------------------------------------------------------------------------
-# Transient metrics shared by compare and tradeoff
+# Transient metrics
 # --------------------------------------------------------------------------------------------
 
 
@@ -149,7 +112,7 @@ def transient_metrics(res: Result) -> dict[str, Any]:
     stats = metrics.phase_stats(res)
     conv = metrics.phase_convergence(res)
     steady = [float(s["robot_fraction_mean"][red]) for s in stats]
-    changes = _overshoot_from_series(np.asarray(res.times, dtype=np.float64), _red_mean(res),
+    changes = _overshoot_from_series(np.asarray(res.times, dtype=np.float64), mean_red_share(res),
                                      res.scenario, steady)
     for row in changes:
         row["convergence_time"] = conv[row["phase"]]["convergence_time"]
@@ -157,8 +120,8 @@ def transient_metrics(res: Result) -> dict[str, Any]:
     return {
         "history": int(res.scenario.controller.puck_history),
         "runs": int(res.runs),
-        "switches_per_robot_hour": _finite(metrics.switches_per_robot_hour(res)),
-        "steady_state": [_finite(x) for x in steady],
+        "switches_per_robot_hour": finite(metrics.switches_per_robot_hour(res)),
+        "steady_state": [finite(x) for x in steady],
         "convergence_time": [c["convergence_time"] for c in conv],
         "changes": changes,
         "overshoot_ratio": float(np.mean(ratios)) if ratios else None,
@@ -166,196 +129,7 @@ def transient_metrics(res: Result) -> dict[str, Any]:
 
 
 # --------------------------------------------------------------------------------------------
-# compare
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass
-class CompareReport:
-    """What :func:`compare` returns: the (calibrated) scenario, one Result per level, the
-    content of ``compare.json`` and the files written."""
-
-    out: Path
-    scenario: Scenario
-    results: dict[str, Result]
-    data: dict[str, Any]
-    files: list[Path] = field(default_factory=list)
-
-
-def rms_difference(a: Result, b: Result) -> float:
-    """RMS difference of the across-run mean red share of two Results, over the sample times
-    they share (seconds, matched to 1e-6 s). NaN when they share none."""
-    ta = np.round(np.asarray(a.times, dtype=np.float64), 6)
-    tb = np.round(np.asarray(b.times, dtype=np.float64), 6)
-    _, ia, ib = np.intersect1d(ta, tb, assume_unique=True, return_indices=True)
-    if ia.size == 0:
-        return float("nan")
-    d = _red_mean(a)[ia] - _red_mean(b)[ib]
-    return float(np.sqrt(np.mean(d * d)))
-
-
-def level_summary(res: Result) -> dict[str, Any]:
-    """One level's entry of ``compare.json``."""
-    red = res.scenario.tasks.names[0]
-    stats = metrics.phase_stats(res)
-    conv = metrics.phase_convergence(res)
-    out = {
-        "wall_seconds": float(res.meta.get("wall_seconds", float("nan"))),
-        "runs": int(res.runs),
-        "switches_per_robot_hour": _finite(metrics.switches_per_robot_hour(res)),
-        "steady_state": [_finite(s["robot_fraction_mean"][red]) for s in stats],
-        "steady_state_std": [_finite(s["robot_fraction_std"][red]) for s in stats],
-        "convergence_time": [c["convergence_time"] for c in conv],
-        "objects_per_observation": metrics.objects_per_observation(res),
-    }
-    if "observation_model" in res.meta:
-        out["observation_model"] = res.meta["observation_model"]
-    if "method" in res.meta:
-        out["method"] = res.meta["method"]
-    return out
-
-
-def compare(sc: Scenario, *, runs: int | None = None, seed: int | None = None,
-            out: str | os.PathLike[str] = "lmms-results/compare",
-            calibration_runs: int | None = None, calibration_duration: float | None = None,
-            threads: int | None = None, progress: bool | None = None,
-            say: Callable[[str], None] | None = None) -> CompareReport:
-    """Run ``sc`` at the three levels and write ``compare.json`` and ``compare.png`` to ``out``.
-
-    ``runs`` and ``seed`` (default: the scenario's) apply to the embodied and DES levels (the
-    ODE is one deterministic "run"). Unless ``sc`` has a ``[model]`` table, the observation
-    model is first calibrated (:func:`lmms.calibrate.run_calibration`, ``calibration_runs`` x
-    ``calibration_duration`` s, defaults 4 x 2000 s) with seed ``seed + 1`` so that the
-    calibration runs are not the comparison's first runs. Also written: ``scenario.toml`` (the
-    scenario compared, with its ``[model]`` table) and one result directory per level
-    (``embodied/``, ``des/``, ``ode/``). ``say``: a callable for progress messages.
-    Bad input raises :class:`ScenarioError` before any simulation.
-    """
-    from lmms import calibrate as cal_
-    from lmms.models.des import simulate_des
-    from lmms.models.ode import simulate_ode
-    from lmms.runner import simulate
-
-    t0 = time.perf_counter()
-    sc = sc.copy()
-    if runs is not None:
-        sc.run.runs = runs
-    if seed is not None:
-        sc.run.seed = seed
-    if threads is not None:
-        sc.run.threads = threads
-    validate(sc)
-    _check_models(sc)
-    c_runs = cal_.DEFAULT_RUNS if calibration_runs is None else calibration_runs
-    c_dur = cal_.DEFAULT_DURATION if calibration_duration is None else calibration_duration
-    c_seed = (sc.run.seed + 1) % 2**32
-    calibration: dict[str, Any] | None = None
-    if sc.model.is_empty():
-        cal_.calibration_scenario(sc, c_runs, c_dur, c_seed)  # check before simulating
-        _say(say, f"calibrating: {c_runs} embodied runs x {c_dur:g} s ...")
-        cal = cal_.run_calibration(sc, c_runs, c_dur, c_seed, progress=progress)
-        sc = cal.scenario
-        calibration = {"calibrated": True, **cal.as_dict()}
-        m = cal.model
-        _say(say, f"calibrated in {cal.wall_seconds:.1f} s: one observation every "
-             f"{m.interval_mean:.2f} s, {m.pucks_mean:.2f} pucks and {m.robots_mean:.2f} "
-             "robots seen per observation")
-    else:
-        calibration = {"calibrated": False, "model": {
-            k: getattr(sc.model, k) for k in ("interval_mean", "interval_cv", "pucks_mean",
-                                              "robots_mean")}}
-    n, dur = sc.run.runs, sc.run.duration
-    results: dict[str, Result] = {}
-    _say(say, f"embodied: {n} runs x {dur:g} s ...")
-    results["embodied"] = simulate(sc, progress=progress)
-    _say(say, f"embodied: {results['embodied'].meta['wall_seconds']:.1f} s; DES: {n} runs ...")
-    results["des"] = simulate_des(sc)
-    _say(say, f"DES: {results['des'].meta['wall_seconds']:.1f} s; ODE ...")
-    results["ode"] = simulate_ode(sc)
-    _say(say, f"ODE: {results['ode'].meta['wall_seconds']:.2f} s")
-
-    levels = {name: level_summary(res) for name, res in results.items()}
-    rms = {f"{a}-{b}": _finite(rms_difference(results[a], results[b])) for a, b in RMS_PAIRS}
-    rates = [levels[k]["switches_per_robot_hour"] for k in LEVELS]
-    ratio = (max(rates) / min(rates) if all(r is not None and r > 0 for r in rates)
-             else None)
-    data = {
-        "scenario": {
-            "robots": sc.robots.count, "pucks": sc.pucks.count, "arena_area": sc.arena.area,
-            "puck_history": sc.controller.puck_history,
-            "robot_history": sc.controller.robot_history,
-            "duration": sc.run.duration, "runs": sc.run.runs, "seed": sc.run.seed,
-            "phases": [{"start": s, "end": e, "target_red": tg[0]}
-                       for s, e, tg in metrics.phases(sc)],
-        },
-        "calibration": calibration,
-        "levels": levels,
-        "rms": rms,
-        "switch_rate_max_over_min": ratio,
-        "wall_seconds": None,
-    }
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    files = [atomic_write(out / "scenario.toml", dumps_toml(sc))]
-    for name, res in results.items():
-        files.append(res.save(out / name))
-    files.append(plot_compare(results, out / "compare.png", rms))
-    data["wall_seconds"] = time.perf_counter() - t0
-    files.append(atomic_write(out / "compare.json", _json_text(metrics._jsonable(data))))
-    return CompareReport(out=out, scenario=sc, results=results, data=data, files=files)
-
-
-_COLOURS = {"embodied": "tab:blue", "des": "tab:orange", "ode": "tab:green"}
-_LABELS = {"embodied": "embodied", "des": "stochastic (DES)", "ode": "macroscopic (ODE)"}
-
-
-def plot_compare(results: dict[str, Result], path: str | os.PathLike[str],
-                 rms: dict[str, float | None] | None = None) -> Path:
-    """``compare.png``: top, the red puck share and each level's mean red robot share with a
-    +-1 std band across runs (where a level has several runs); bottom, each level's mean
-    switches per ``switch_window``."""
-    from lmms.plots import _new_figure, _save_png
-
-    fig = _new_figure(9.0, 7.0)
-    ax, ax2 = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [2, 1]})
-    first = next(iter(results.values()))
-    red = first.scenario.tasks.names[0]
-    t = np.asarray(first.times, dtype=np.float64)
-    ax.plot(t, np.asarray(first.puck_fraction)[:, :, 0].mean(axis=0), color="tab:red",
-            linestyle="--", linewidth=1.5, label=f"{red} pucks")
-    for name, res in results.items():
-        tt = np.asarray(res.times, dtype=np.float64)
-        rf = np.asarray(res.robot_fraction, dtype=np.float64)[:, :, 0]
-        mean, std = metrics.mean_std(rf)
-        c = _COLOURS.get(name)
-        lab = f"{_LABELS.get(name, name)}"
-        if res.runs > 1:
-            ax.fill_between(tt, mean - std, mean + std, color=c, alpha=0.15, linewidth=0)
-            lab += f" (mean ± 1 std, {res.runs} runs)"
-        ax.plot(tt, mean, color=c, linewidth=1.0, label=lab)
-        w = float(res.scenario.run.switch_window)
-        x = np.asarray(res.window_starts, dtype=np.float64) + w
-        sw, _ = metrics.mean_std(np.asarray(res.switches, dtype=np.float64))
-        ax2.plot(x, sw, color=c, linewidth=0.7, alpha=0.8, label=_LABELS.get(name, name))
-    sc = first.scenario
-    title = (f"{sc.robots.count} robots, H = {sc.controller.puck_history}")
-    if rms:
-        title += "; RMS " + ", ".join(f"{k} {v:.3f}" for k, v in rms.items() if v is not None)
-    ax.set_title(title, fontsize="medium")
-    ax.set_ylim(0.0, 1.0)
-    ax.set_ylabel(f"Fraction {red}")
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper left", fontsize="small")
-    ax2.set_ylabel(f"State changes per {sc.run.switch_window:g} s")
-    ax2.set_xlabel("Simulation Time (seconds)")
-    ax2.set_ylim(bottom=0.0)
-    ax2.grid(True, alpha=0.3)
-    fig.tight_layout()
-    return _save_png(fig, path)
-
-
-# --------------------------------------------------------------------------------------------
-# tradeoff
+# Input and the points of the sweep
 # --------------------------------------------------------------------------------------------
 
 
@@ -491,9 +265,7 @@ def _run_tasks(fn, tasks: list[tuple], workers: int) -> list[Any]:
 
 def load_embodied(path: str | os.PathLike[str]) -> list[Result]:
     """The result directories of a saved ``lmms reproduce`` output (``DIR/H*/``) or of one
-    result directory, loaded (:func:`lmms.experiments.find_result_dirs`)."""
-    from lmms.experiments import find_result_dirs
-
+    result directory, loaded (:func:`lmms.studies.common.find_result_dirs`)."""
     out = []
     for d in find_result_dirs([path]):
         try:
@@ -507,6 +279,153 @@ def _same_schedule(a: Scenario, b: Scenario) -> bool:
     return (a.run.duration == b.run.duration and a.schedule == b.schedule
             and a.tasks.initial_puck_fractions == b.tasks.initial_puck_fractions
             and a.robots.count == b.robots.count)
+
+
+# --------------------------------------------------------------------------------------------
+# The study
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Sweep:
+    """The ODE points of a trade-off study: the sweep's history lengths at the scenario's
+    sightings per observation (``pucks_mean``, ``robots_mean``), and the overshoot map over
+    (``heat_h`` x ``ratios``) at the scenario's total sightings per observation."""
+
+    hs: list[int]
+    heat_h: list[int]
+    ratios: list[float]
+    pucks_mean: float
+    robots_mean: float
+
+    @property
+    def total(self) -> float:
+        return self.pucks_mean + self.robots_mean
+
+    @property
+    def base_ratio(self) -> float:
+        return self.pucks_mean / self.robots_mean
+
+    def mus(self, r: float) -> tuple[float, float]:
+        """Pucks and robots seen per observation at the ratio ``r`` (the scenario's own at
+        its own ratio)."""
+        if r == self.base_ratio:
+            return (self.pucks_mean, self.robots_mean)
+        return (self.total * r / (1 + r), self.total / (1 + r))
+
+    def keys(self) -> list[tuple[int, float, float]]:
+        """One ODE task per distinct (H, pucks, robots); the sweep is the map's base-ratio
+        row."""
+        keys = [(h, self.pucks_mean, self.robots_mean) for h in self.hs]
+        for r in self.ratios:
+            for h in self.heat_h:
+                k = (h, *self.mus(r))
+                if k not in keys:
+                    keys.append(k)
+        return keys
+
+
+def _base_scenario(sc: Scenario | None, embodied: list[Result],
+                   reproduce: str | os.PathLike[str] | None, notes: list[str]) -> Scenario:
+    """The validated scenario the trade-off sweeps: ``sc``, else that of the first embodied
+    result, else the paper preset; it must have a change to adapt to and >= 2 robots."""
+    if sc is None:
+        if embodied:
+            sc = embodied[0].scenario.copy()
+            notes.append(f"base scenario: that of {reproduce} (its [model] table or geometry)")
+        else:
+            sc = Scenario.paper()
+    sc = validate(sc.copy())
+    check_well_mixed(sc)
+    if len(metrics.phases(sc)) < 2:
+        raise ScenarioError("tradeoff needs at least one schedule event inside the run (a "
+                            "change of puck shares to adapt to); schedule.events is empty")
+    if sc.robots.count < 2:
+        raise ScenarioError(f"robots.count = {sc.robots.count}: tradeoff needs >= 2 robots "
+                            "(a robot history to fill)")
+    return sc
+
+
+def _check_des_runs_and_ratios(des_runs: int, ratios: Sequence[float]) -> list[float]:
+    """``ratios`` as floats, after checking them and ``des_runs`` (ScenarioError)."""
+    if isinstance(des_runs, bool) or not isinstance(des_runs, int) or des_runs < 1:
+        raise ScenarioError(f"--des-runs must be an integer >= 1, got {des_runs!r}")
+    ratios = [float(r) for r in ratios]
+    if not ratios or any(not (math.isfinite(r) and r > 0) for r in ratios):
+        raise ScenarioError(f"--ratios must be positive numbers, got {list(ratios)!r}")
+    return ratios
+
+
+def _sweep_histories(histories: Sequence[int], points: int,
+                     notes: list[str]) -> tuple[list[int], list[int]]:
+    """The requested history lengths (sorted, distinct) and the at most ``points`` of them
+    the ODE sweep evaluates."""
+    hs_all = sorted(set(int(h) for h in histories))
+    if not hs_all or hs_all[0] < 1:
+        raise ScenarioError(f"history lengths must be integers >= 1, got {list(histories)!r}")
+    hs = subsample_histories(hs_all, points)
+    if len(hs) < len(hs_all):
+        notes.append(f"ODE sweep subsampled: {len(hs)} of the {len(hs_all)} history lengths "
+                     f"{hs_all[0]}..{hs_all[-1]}, log-spaced (its cost grows with H)")
+    return hs_all, hs
+
+
+def _plan_sweep(om: ObservationModel, hs: list[int], ratios: list[float]) -> _Sweep:
+    """The sweep at the observation model ``om``'s sightings and the map over ``ratios`` (the
+    scenario's own ratio added) and up to :data:`HEATMAP_HISTORIES` of ``hs``."""
+    mu_p, mu_r = om.pucks_mean, om.robots_mean
+    if not (mu_p > 0 and mu_r > 0):
+        raise ScenarioError("tradeoff needs pucks and robots seen per observation > 0 "
+                            f"(model.pucks_mean = {mu_p!r}, model.robots_mean = {mu_r!r})")
+    all_ratios = sorted(set(ratios) | {mu_p / mu_r})
+    return _Sweep(hs=hs, heat_h=subsample_histories(hs, HEATMAP_HISTORIES), ratios=all_ratios,
+                  pucks_mean=mu_p, robots_mean=mu_r)
+
+
+def _des_check_points(plan: _Sweep, heat: list[list[float | None]]) -> list[tuple[int, float]]:
+    """The DES check points (H, ratio): near H = 10 at the scenario's ratio, and the map's
+    strongest predicted overshoot at H <= 100."""
+    base_ratio = plan.base_ratio
+    h_a = min(plan.heat_h, key=lambda h: abs(math.log(h / 10.0)))
+    cand = [(v if v is not None else -1.0, h, r)
+            for r, row in zip(plan.ratios, heat, strict=True)
+            for h, v in zip(plan.heat_h, row, strict=True)
+            if h <= 100 and (h, r) != (h_a, base_ratio)]
+    checks_at = [(h_a, base_ratio)]
+    if cand:
+        _, h_b, r_b = max(cand)
+        checks_at.append((h_b, r_b))
+    return checks_at
+
+
+def _des_checks(sc: Scenario, plan: _Sweep, table: dict[tuple[int, float, float], Any],
+                checks_at: list[tuple[int, float]], des_runs: int, seed: int, workers: int,
+                say: Callable[[str], None] | None) -> list[dict[str, Any]]:
+    """Run the DES at ``checks_at`` and compare each with the ODE's prediction there."""
+    notify(say, f"DES check at {len(checks_at)} points x {des_runs} runs ...")
+    des_vals = _run_tasks(_des_point,
+                          [(sc, h, *plan.mus(r), des_runs, seed) for h, r in checks_at],
+                          workers if len(checks_at) > 1 else 1)
+    checks = []
+    for (h, r), dv in zip(checks_at, des_vals, strict=True):
+        ov = table[(h, *plan.mus(r))]
+        pred = ov["overshoot_ratio"]
+        pct = dv.get("overshoot_ratio_percentiles")
+        meas = dv["overshoot_ratio"]
+        within = (None if pred is None or pct is None
+                  else bool(pct["2.5"] <= pred <= pct["97.5"]))
+        cls_ode = None if pred is None else pred > OVERSHOOT_THRESHOLD
+        cls_des = None if meas is None else meas > OVERSHOOT_THRESHOLD
+        checks.append({
+            "history": h, "ratio": r, "pucks_mean": plan.mus(r)[0],
+            "robots_mean": plan.mus(r)[1],
+            "des_runs": des_runs,
+            "ode": _brief(ov), "des": _brief(dv),
+            "des_overshoot_ratio_percentiles": pct,
+            "ode_within_des_95": within,
+            "same_class": None if cls_ode is None or cls_des is None else cls_ode == cls_des,
+        })
+    return checks
 
 
 def tradeoff(sc: Scenario | None, histories: Sequence[int], *,
@@ -534,96 +453,31 @@ def tradeoff(sc: Scenario | None, histories: Sequence[int], *,
     t0 = time.perf_counter()
     notes: list[str] = []
     embodied = load_embodied(reproduce) if reproduce is not None else []
-    if sc is None:
-        if embodied:
-            sc = embodied[0].scenario.copy()
-            notes.append(f"base scenario: that of {reproduce} (its [model] table or geometry)")
-        else:
-            sc = Scenario.paper()
-    sc = validate(sc.copy())
-    _check_models(sc)
-    if len(metrics.phases(sc)) < 2:
-        raise ScenarioError("tradeoff needs at least one schedule event inside the run (a "
-                            "change of puck shares to adapt to); schedule.events is empty")
-    if sc.robots.count < 2:
-        raise ScenarioError(f"robots.count = {sc.robots.count}: tradeoff needs >= 2 robots "
-                            "(a robot history to fill)")
-    if isinstance(des_runs, bool) or not isinstance(des_runs, int) or des_runs < 1:
-        raise ScenarioError(f"--des-runs must be an integer >= 1, got {des_runs!r}")
-    ratios = [float(r) for r in ratios]
-    if not ratios or any(not (math.isfinite(r) and r > 0) for r in ratios):
-        raise ScenarioError(f"--ratios must be positive numbers, got {list(ratios)!r}")
+    sc = _base_scenario(sc, embodied, reproduce, notes)
+    ratios = _check_des_runs_and_ratios(des_runs, ratios)
     seed = int(sc.run.seed if seed is None else seed)
-    hs_all = sorted(set(int(h) for h in histories))
-    if not hs_all or hs_all[0] < 1:
-        raise ScenarioError(f"history lengths must be integers >= 1, got {list(histories)!r}")
-    hs = subsample_histories(hs_all, points)
-    if len(hs) < len(hs_all):
-        notes.append(f"ODE sweep subsampled: {len(hs)} of the {len(hs_all)} history lengths "
-                     f"{hs_all[0]}..{hs_all[-1]}, log-spaced (its cost grows with H)")
+    hs_all, hs = _sweep_histories(histories, points, notes)
     for res in embodied:
         if not _same_schedule(res.scenario, sc):
             notes.append(f"embodied H={res.scenario.controller.puck_history}: its scenario "
                          "(robots, duration or schedule) differs from the sweep's")
     om = ObservationModel.from_scenario(sc)
-    mu_p, mu_r = om.pucks_mean, om.robots_mean
-    if not (mu_p > 0 and mu_r > 0):
-        raise ScenarioError("tradeoff needs pucks and robots seen per observation > 0 "
-                            f"(model.pucks_mean = {mu_p!r}, model.robots_mean = {mu_r!r})")
-    total = mu_p + mu_r
-    base_ratio = mu_p / mu_r
-    all_ratios = sorted(set(ratios) | {base_ratio})
-    heat_h = subsample_histories(hs, HEATMAP_HISTORIES)
+    plan = _plan_sweep(om, hs, ratios)
     workers = int(workers if workers is not None else min(os.cpu_count() or 1, 8))
 
-    # one ODE task per distinct (H, pucks, robots); the sweep is the map's base-ratio row
-    def mus(r: float) -> tuple[float, float]:
-        return (mu_p, mu_r) if r == base_ratio else (total * r / (1 + r), total / (1 + r))
-
-    keys: list[tuple[int, float, float]] = [(h, mu_p, mu_r) for h in hs]
-    for r in all_ratios:
-        for h in heat_h:
-            k = (h, *mus(r))
-            if k not in keys:
-                keys.append(k)
-    _say(say, f"ODE: {len(keys)} points ({len(hs)} history lengths, map {len(heat_h)} x "
-         f"{len(all_ratios)}) on {min(workers, len(keys))} worker(s) ...")
+    keys = plan.keys()
+    notify(say, f"ODE: {len(keys)} points ({len(hs)} history lengths, map "
+           f"{len(plan.heat_h)} x {len(plan.ratios)}) on {min(workers, len(keys))} "
+           "worker(s) ...")
     t_ode = time.perf_counter()
     vals = _run_tasks(_ode_point, [(sc, *k) for k in keys], workers)
     ode_wall = time.perf_counter() - t_ode
     table = dict(zip(keys, vals, strict=True))
-    sweep = [table[(h, mu_p, mu_r)] for h in hs]
-    heat = [[table[(h, *mus(r))]["overshoot_ratio"] for h in heat_h] for r in all_ratios]
-
-    # DES check: near H = 10 at the scenario's ratio, and the strongest predicted overshoot
-    h_a = min(heat_h, key=lambda h: abs(math.log(h / 10.0)))
-    cand = [(v if v is not None else -1.0, h, r) for r, row in zip(all_ratios, heat, strict=True)
-            for h, v in zip(heat_h, row, strict=True) if h <= 100 and (h, r) != (h_a, base_ratio)]
-    checks_at = [(h_a, base_ratio)]
-    if cand:
-        _, h_b, r_b = max(cand)
-        checks_at.append((h_b, r_b))
-    _say(say, f"DES check at {len(checks_at)} points x {des_runs} runs ...")
-    des_vals = _run_tasks(_des_point, [(sc, h, *mus(r), des_runs, seed) for h, r in checks_at],
-                          workers if len(checks_at) > 1 else 1)
-    checks = []
-    for (h, r), dv in zip(checks_at, des_vals, strict=True):
-        ov = table[(h, *mus(r))]
-        pred = ov["overshoot_ratio"]
-        pct = dv.get("overshoot_ratio_percentiles")
-        meas = dv["overshoot_ratio"]
-        within = (None if pred is None or pct is None
-                  else bool(pct["2.5"] <= pred <= pct["97.5"]))
-        cls_ode = None if pred is None else pred > OVERSHOOT_THRESHOLD
-        cls_des = None if meas is None else meas > OVERSHOOT_THRESHOLD
-        checks.append({
-            "history": h, "ratio": r, "pucks_mean": mus(r)[0], "robots_mean": mus(r)[1],
-            "des_runs": des_runs,
-            "ode": _brief(ov), "des": _brief(dv),
-            "des_overshoot_ratio_percentiles": pct,
-            "ode_within_des_95": within,
-            "same_class": None if cls_ode is None or cls_des is None else cls_ode == cls_des,
-        })
+    sweep = [table[(h, plan.pucks_mean, plan.robots_mean)] for h in hs]
+    heat = [[table[(h, *plan.mus(r))]["overshoot_ratio"] for h in plan.heat_h]
+            for r in plan.ratios]
+    checks = _des_checks(sc, plan, table, _des_check_points(plan, heat), des_runs, seed,
+                         workers, say)
 
     emb = [dict(_brief(transient_metrics(res)), source=str(res.meta.get("level", "embodied")))
            for res in sorted(embodied, key=lambda r: r.scenario.controller.puck_history)]
@@ -640,8 +494,8 @@ def tradeoff(sc: Scenario | None, histories: Sequence[int], *,
         "subsampled": len(hs) < len(hs_all),
         "ode": [dict(_brief(m), wall_seconds=m["wall_seconds"]) for m in sweep],
         "heatmap": {
-            "histories": heat_h, "ratios": all_ratios, "base_ratio": base_ratio,
-            "total_sightings": total, "metric": "overshoot_ratio",
+            "histories": plan.heat_h, "ratios": plan.ratios, "base_ratio": plan.base_ratio,
+            "total_sightings": plan.total, "metric": "overshoot_ratio",
             "threshold": OVERSHOOT_THRESHOLD, "overshoot_ratio": heat,
         },
         "des_check": checks,
@@ -654,7 +508,7 @@ def tradeoff(sc: Scenario | None, histories: Sequence[int], *,
     out.mkdir(parents=True, exist_ok=True)
     files = [plot_tradeoff(data, out / "tradeoff.png")]
     data["wall_seconds"] = time.perf_counter() - t0
-    files.append(atomic_write(out / "tradeoff.json", _json_text(metrics._jsonable(data))))
+    files.append(atomic_write(out / "tradeoff.json", json_text(jsonable(data))))
     return TradeoffReport(out=out, data=data, files=files)
 
 
@@ -674,64 +528,64 @@ def _brief(m: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def plot_tradeoff(data: dict[str, Any], path: str | os.PathLike[str]) -> Path:
-    """``tradeoff.png``: convergence time, overshoot ratio and switching rate against history
-    length (ODE lines, embodied markers), and the ODE's overshoot map over (history length x
-    pucks/robots seen per observation) with the DES check points."""
-    from lmms.plots import _new_figure, _save_png
+def _column(rows: list[dict[str, Any]], key: str, i: int | None = None) -> np.ndarray:
+    """``rows[*][key]`` (or ``rows[*][key][i]``) as floats, NaN for ``None``."""
+    vals = [(r[key][i] if i is not None else r[key]) for r in rows]
+    return np.array([np.nan if v is None else v for v in vals], dtype=np.float64)
 
-    fig = _new_figure(12.0, 9.0)
-    (a1, a2), (a3, a4) = fig.subplots(2, 2)
+
+def _draw_changes(a1, a2, data: dict[str, Any]) -> None:
+    """Convergence time (``a1``) and overshoot ratio (``a2``) after each change against H:
+    ODE lines, embodied markers."""
     hs = np.asarray(data["histories"], dtype=np.float64)
     phases = data["scenario"]["phases"]
     markers = ["o", "s", "^", "D", "v"]
-
-    def arr(rows, key, i=None):
-        vals = [(r[key][i] if i is not None else r[key]) for r in rows]
-        return np.array([np.nan if v is None else v for v in vals], dtype=np.float64)
-
     emb = data["embodied"]
     eh = np.array([e["history"] for e in emb], dtype=np.float64)
     for i in range(len(phases) - 1):
         ph = phases[i + 1]
         lab = f"change at {ph['start']:g} s -> {ph['target_red']:g}"
         length = ph["end"] - ph["start"]
-        y = arr(data["ode"], "convergence_time", i)
+        y = _column(data["ode"], "convergence_time", i)
         line = a1.plot(hs, np.where(np.isnan(y), length, y), linewidth=1.2,
                        label=f"ODE, {lab}")
         c = line[0].get_color()
         never = np.isnan(y)
         if never.any():
             a1.plot(hs[never], np.full(never.sum(), length), "x", color=c)
-        a2.plot(hs, arr(data["ode"], "overshoot_ratio_per_change", i), color=c, linewidth=1.2,
-                label=f"ODE, {lab}")
+        a2.plot(hs, _column(data["ode"], "overshoot_ratio_per_change", i), color=c,
+                linewidth=1.2, label=f"ODE, {lab}")
         if emb:
-            ye = arr(emb, "convergence_time", i)
+            ye = _column(emb, "convergence_time", i)
             a1.plot(eh, np.where(np.isnan(ye), length, ye), markers[i % 5], color=c,
                     markerfacecolor="none", label=f"embodied, {lab}")
-            a2.plot(eh, arr(emb, "overshoot_ratio_per_change", i), markers[i % 5], color=c,
+            a2.plot(eh, _column(emb, "overshoot_ratio_per_change", i), markers[i % 5], color=c,
                     markerfacecolor="none", label=f"embodied, {lab}")
     a1.set_ylabel("Convergence time (s); x: never (drawn at the phase length)")
     a2.set_ylabel("Overshoot / size of the change")
-    a3.plot(hs, arr(data["ode"], "switches_per_robot_hour"), color="tab:green", linewidth=1.2,
-            label="ODE")
+
+
+def _draw_switching(a3, data: dict[str, Any]) -> None:
+    """Switches per robot-hour against H: ODE line, embodied markers, DES check points at
+    the scenario's ratio."""
+    hs = np.asarray(data["histories"], dtype=np.float64)
+    emb = data["embodied"]
+    eh = np.array([e["history"] for e in emb], dtype=np.float64)
+    a3.plot(hs, _column(data["ode"], "switches_per_robot_hour"), color="tab:green",
+            linewidth=1.2, label="ODE")
     if emb:
-        a3.plot(eh, arr(emb, "switches_per_robot_hour"), "o", color="tab:blue",
+        a3.plot(eh, _column(emb, "switches_per_robot_hour"), "o", color="tab:blue",
                 markerfacecolor="none", label="embodied")
     for c in data["des_check"]:
         if c["ratio"] == data["heatmap"]["base_ratio"]:
             a3.plot([c["history"]], [c["des"]["switches_per_robot_hour"]], "s",
                     color="tab:orange", label="DES")
     a3.set_ylabel("Switches per robot-hour")
-    for ax in (a1, a2, a3):
-        ax.set_xscale("log")
-        ax.set_xlabel("History length H (puck = robot)")
-        ax.grid(True, alpha=0.3, which="both")
-        ax.legend(fontsize="x-small")
-    a3.set_yscale("log")
-    a1.set_ylim(bottom=0.0)
-    a2.set_ylim(bottom=0.0)
 
+
+def _draw_overshoot_map(fig, a4, data: dict[str, Any]) -> None:
+    """The ODE's overshoot ratio over (H x pucks/robots seen per observation), annotated at
+    the DES check points."""
     hm = data["heatmap"]
     z = np.array([[np.nan if v is None else v for v in row] for row in hm["overshoot_ratio"]],
                  dtype=np.float64)
@@ -755,8 +609,29 @@ def plot_tradeoff(data: dict[str, Any], path: str | os.PathLike[str]) -> Path:
                 fontweight="bold")
     a4.set_title(f"Overshoot map (ODE; {hm['total_sightings']:.2f} sightings per "
                  "observation)", fontsize="small")
+
+
+def plot_tradeoff(data: dict[str, Any], path: str | os.PathLike[str]) -> Path:
+    """``tradeoff.png``: convergence time, overshoot ratio and switching rate against history
+    length (ODE lines, embodied markers), and the ODE's overshoot map over (history length x
+    pucks/robots seen per observation) with the DES check points."""
+    from lmms.plots import new_figure, save_png
+
+    fig = new_figure(12.0, 9.0)
+    (a1, a2), (a3, a4) = fig.subplots(2, 2)
+    _draw_changes(a1, a2, data)
+    _draw_switching(a3, data)
+    for ax in (a1, a2, a3):
+        ax.set_xscale("log")
+        ax.set_xlabel("History length H (puck = robot)")
+        ax.grid(True, alpha=0.3, which="both")
+        ax.legend(fontsize="x-small")
+    a3.set_yscale("log")
+    a1.set_ylim(bottom=0.0)
+    a2.set_ylim(bottom=0.0)
+    _draw_overshoot_map(fig, a4, data)
     a1.set_title("Convergence after each change", fontsize="small")
     a2.set_title("Overshoot after each change", fontsize="small")
     a3.set_title("Switching rate (whole run)", fontsize="small")
     fig.tight_layout()
-    return _save_png(fig, path)
+    return save_png(fig, path)

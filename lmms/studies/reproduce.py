@@ -18,18 +18,16 @@ environment of one Taichi world), then writes into its output directory:
 Verdicts are computed, never tuned for: a claim that the simulation does not support is
 reported as FAIL with its numbers.
 
-Shortened studies: a ``duration`` below the paper's 30 000 s keeps three phases, with the two
-proportion changes moved to ``duration / 3`` and ``2 * duration / 3`` (rounded to the nearest
-multiple of ``run.switch_window``, 50 s, so that samples and switch windows line up with the
-phases); a longer ``duration`` keeps the changes at 10 000 s and 20 000 s and lengthens the
-last phase. Times are in seconds throughout; fractions are shares of alive robots or pucks.
+Shortened studies: a ``duration`` below the paper's 30 000 s keeps three phases, the two
+proportion changes moved to about ``duration / 3`` and ``2 * duration / 3``
+(:func:`lmms.studies.common.study_events`). Times are in seconds throughout; fractions are
+shares of alive robots or pucks.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import re
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -39,15 +37,19 @@ from typing import Any
 import numpy as np
 
 from lmms import metrics, tables
-from lmms.result import Result, atomic_write
-from lmms.scenario import ProportionChange, Scenario, ScenarioError, validate
-
-#: The paper's history lengths (MAX-PUCK-HISTORY = MAX-ROBOT-HISTORY).
-PAPER_HISTORIES: tuple[int, ...] = (10, 30, 50, 100)
-#: The paper's number of runs per history length.
-PAPER_RUNS: int = 30
-#: The paper's run length, seconds.
-PAPER_DURATION: float = 30000.0
+from lmms.io import atomic_write, finite
+from lmms.result import Result
+from lmms.scenario import Scenario, ScenarioError
+from lmms.studies.common import (
+    PAPER_DURATION,
+    PAPER_HISTORIES,
+    PAPER_RUNS,
+    find_result_dirs,
+    history_dir_name,
+    parse_int_list,
+    physical_memory,
+    study_scenario,
+)
 
 #: Columns of ``summary.csv``, in order.
 SUMMARY_COLUMNS: tuple[str, ...] = (
@@ -81,37 +83,6 @@ README_DEFINITIONS = "README.md, section \"Reproduce the paper\" -> \"Definition
 # --------------------------------------------------------------------------------------------
 
 
-def parse_int_list(text: str, option: str, example: str, noun: str, too_small: str) -> list[int]:
-    """Distinct positive integers from a comma-separated command-line list, sorted ascending.
-
-    ``option`` (e.g. "--histories"), ``example`` ("10,30,50,100"), ``noun`` ("history
-    lengths") and ``too_small`` (what a value below 1 violates) word the one-line
-    :class:`ScenarioError` raised for an empty item, a non-integer (``_`` digit separators are
-    allowed: ``2_000_000``), a value below 1 or a value given twice (result directories named
-    after the values would collide).
-    """
-    items = [s.strip() for s in str(text).split(",")]
-    if not items or any(s == "" for s in items):
-        raise ScenarioError(
-            f"{option} must be a comma-separated list of positive integers, e.g. "
-            f"{example}; got {text!r}")
-    out = []
-    for s in items:
-        if not re.fullmatch(r"[+]?\d+(_\d+)*", s):
-            raise ScenarioError(
-                f"{option}: {s!r} is not a positive integer (in {text!r}); {noun} are "
-                f"whole numbers >= 1, e.g. {example}")
-        v = int(s)
-        if v < 1:
-            raise ScenarioError(f"{option}: {too_small}, got {v} in {text!r}")
-        out.append(v)
-    dup = sorted({v for v in out if out.count(v) > 1})
-    if dup:
-        raise ScenarioError(
-            f"{option}: {', '.join(map(str, dup))} given more than once in {text!r}")
-    return sorted(out)
-
-
 def parse_histories(text: str) -> list[int]:
     """History lengths from a comma-separated list such as ``"10,30,50,100"``, sorted
     ascending (the claims compare neighbouring lengths); see :func:`parse_int_list`."""
@@ -120,58 +91,7 @@ def parse_histories(text: str) -> list[int]:
                           "controller.robot_history)")
 
 
-def study_events(duration: float, switch_window: float = 50.0) -> list[ProportionChange]:
-    """The paper's puck-proportion changes for a run of ``duration`` seconds.
-
-    The paper changes red pucks to 80 % at 10 000 s and to 50 % at 20 000 s of a 30 000-s run.
-    For ``duration < 30000`` the changes are moved to ``duration / 3`` and
-    ``2 * duration / 3``, each rounded to the nearest multiple of ``switch_window`` seconds (so
-    that switch windows do not straddle a change); otherwise they stay at 10 000 and 20 000 s.
-    Raises :class:`ScenarioError` when ``duration`` is too short for three phases of at least
-    one switch window each.
-    """
-    d = float(duration)
-    w = float(switch_window)
-    if not math.isfinite(d) or d < 3 * w:
-        raise ScenarioError(
-            f"--duration (run.duration) must be >= {3 * w:g} s (three phases of at least one "
-            f"{w:g}-s switch window), got {duration!r}")
-    if d >= PAPER_DURATION:
-        times = [10000.0, 20000.0]
-    else:
-        times = [round(d / 3 / w) * w, round(2 * d / 3 / w) * w]
-    return [ProportionChange(float(times[0]), [0.8, 0.2]),
-            ProportionChange(float(times[1]), [0.5, 0.5])]
-
-
-def study_scenario(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS,
-                   duration: float = PAPER_DURATION, seed: int = 0, threads: int = 0,
-                   backend: str = "cpu") -> Scenario:
-    """The validated scenario of the history-length study (the paper preset, with ``runs``,
-    ``duration`` (s), ``seed``, ``threads`` and the events of :func:`study_events`).
-
-    Its ``controller`` histories are set to the first of ``histories``; the batch overrides
-    them per environment. Raises :class:`ScenarioError` on bad input, before any simulation.
-    """
-    if not histories:
-        raise ScenarioError("--histories must name at least one history length")
-    for h in histories:
-        if isinstance(h, bool) or not isinstance(h, (int, np.integer)) or h < 1:
-            raise ScenarioError(f"history lengths must be integers >= 1, got {h!r}")
-    sc = Scenario.paper(int(histories[0]))
-    sc.run.runs = runs
-    sc.run.seed = seed
-    sc.run.threads = threads
-    sc.run.backend = backend
-    sc.run.duration = float(duration) if isinstance(duration, (int, float)) else duration
-    # Check the run section (duration's sign and grid, runs, seed) before deriving events.
-    sc.schedule.events = []
-    validate(sc)
-    sc.schedule.events = study_events(sc.run.duration, sc.run.switch_window)
-    return validate(sc)
-
-
-def _batch_bytes(sc: Scenario, histories: Sequence[int]) -> int:
+def batch_bytes(sc: Scenario, histories: Sequence[int]) -> int:
     """Rough memory of one batched world over ``histories`` plus its Result arrays, bytes."""
     e = len(histories) * sc.run.runs
     n, p, k = sc.robots.count, sc.pucks.count, sc.n_tasks
@@ -184,11 +104,10 @@ def _batch_bytes(sc: Scenario, histories: Sequence[int]) -> int:
     return int(world + 2 * arrays)
 
 
-def _memory_limit() -> int:
-    try:
-        phys = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    except (ValueError, OSError, AttributeError):
-        phys = 0
+def memory_limit() -> int:
+    """Bytes one batched world may take here: :data:`MAX_BATCH_BYTES`, or half the physical
+    memory if that is less."""
+    phys = physical_memory()
     return min(MAX_BATCH_BYTES, phys // 2) if phys > 0 else MAX_BATCH_BYTES
 
 
@@ -200,11 +119,11 @@ def plan_batches(sc: Scenario, histories: Sequence[int],
     Normally (the paper's study included) this is one group: everything runs in one batch.
     A history length whose runs alone exceed the limit still gets a group of its own.
     """
-    limit = _memory_limit() if limit is None else int(limit)
+    limit = memory_limit() if limit is None else int(limit)
     groups: list[list[int]] = []
     cur: list[int] = []
     for h in histories:
-        if cur and _batch_bytes(sc, cur + [h]) > limit:
+        if cur and batch_bytes(sc, cur + [h]) > limit:
             groups.append(cur)
             cur = []
         cur.append(h)
@@ -278,9 +197,9 @@ def summary_rows(results: Sequence[Result]) -> list[dict[str, Any]]:
                 "start": float(st["start"]),
                 "end": float(st["end"]),
                 "target_red": float(target),
-                "robot_red_mean": _finite(mean),
-                "robot_red_std": _finite(st["robot_fraction_std"][red]),
-                "abs_error": _finite(abs(mean - target)),
+                "robot_red_mean": finite(mean),
+                "robot_red_std": finite(st["robot_fraction_std"][red]),
+                "abs_error": finite(abs(mean - target)),
                 "convergence_time": cv["convergence_time"],
                 "convergence_time_mean": cv["convergence_time_mean"],
                 "convergence_time_std": cv["convergence_time_std"],
@@ -288,10 +207,6 @@ def summary_rows(results: Sequence[Result]) -> list[dict[str, Any]]:
                 "switches_per_robot_hour": rate,
             })
     return rows
-
-
-def _finite(x: float | None) -> float | None:
-    return None if x is None or not math.isfinite(float(x)) else float(x)
 
 
 def summary_csv(rows: Sequence[dict[str, Any]]) -> str:
@@ -627,11 +542,6 @@ class ReproduceReport:
     files: list[Path]
 
 
-def result_dir_name(history: int) -> str:
-    """Name of the result directory of one history length inside a reproduce output."""
-    return f"H{int(history)}"
-
-
 def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS,
               duration: float = PAPER_DURATION, seed: int = 0, threads: int = 0,
               out: str | os.PathLike[str] = "lmms-results/reproduce",
@@ -641,11 +551,12 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
 
     ``histories``: history lengths (puck = robot), sorted ascending here; ``runs``: runs per
     history length; ``duration``: seconds per run (shorter than 30 000 s: the changes move to
-    duration/3 and 2*duration/3, see :func:`study_events`); ``seed``: master seed;
-    ``threads``: CPU threads (0 = all; results do not depend on it); ``progress``: progress
-    bar (None = only on a terminal). Every history length and run is one environment of ONE
-    batched world (:func:`lmms.runner.simulate_batch`) unless that would not fit in memory
-    (:func:`plan_batches`). Bad input raises :class:`ScenarioError` before anything runs.
+    duration/3 and 2*duration/3, see :func:`lmms.studies.common.study_events`); ``seed``:
+    master seed; ``threads``: CPU threads (0 = all; results do not depend on it);
+    ``progress``: progress bar (None = only on a terminal). Every history length and run is
+    one environment of ONE batched world (:func:`lmms.runner.simulate_batch`) unless that
+    would not fit in memory (:func:`plan_batches`). Bad input raises :class:`ScenarioError`
+    before anything runs.
 
     Writes ``out/H<h>/`` (result directories), ``fig1.png``, ``fig2.png``, ``summary.csv`` and
     ``report.md``, each atomically. Returns a :class:`ReproduceReport`.
@@ -682,7 +593,7 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
     out.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
     for h, res in zip(hs, results, strict=True):
-        files.append(res.save(out / result_dir_name(h)))
+        files.append(res.save(out / history_dir_name(h)))
     files.append(plots.fig1(results, out / "fig1.png"))
     files.append(plots.fig2(results, out / "fig2.png"))
     rows = summary_rows(results)
@@ -709,32 +620,6 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
 # --------------------------------------------------------------------------------------------
 # Redrawing figures from saved results
 # --------------------------------------------------------------------------------------------
-
-
-_H_DIR = re.compile(r"H(\d+)")
-
-
-def find_result_dirs(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
-    """Result directories named by ``paths``: each path is either a result directory (holds
-    ``scenario.toml``) or a reproduce output holding ``H<h>/`` result directories (taken in
-    ascending ``h``). Raises :class:`ScenarioError` for a path that is neither."""
-    found: list[Path] = []
-    for raw in paths:
-        p = Path(raw)
-        if not p.is_dir():
-            raise ScenarioError(f"{p}: no such directory")
-        if (p / "scenario.toml").is_file():
-            found.append(p)
-            continue
-        subs = [(int(m.group(1)), d) for d in p.iterdir()
-                if d.is_dir() and (m := _H_DIR.fullmatch(d.name))
-                and (d / "scenario.toml").is_file()]
-        if not subs:
-            raise ScenarioError(
-                f"{p}: neither a result directory (no scenario.toml) nor a reproduce output "
-                f"(no H<history>/ result directories)")
-        found.extend(d for _, d in sorted(subs))
-    return found
 
 
 def redraw(paths: Sequence[str | os.PathLike[str]],

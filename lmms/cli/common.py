@@ -1,0 +1,97 @@
+"""What every ``lmms`` subcommand shares: the process environment Taichi reads, the parser
+class, the common flags, default output directories, input checks and the
+error-to-exit-status wrapper (bad input: one line on stderr, status 2)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+from lmms.scenario import Scenario, ScenarioError
+
+#: ``--threads`` of the commands that run the embodied model through the runner.
+THREADS_HELP = ("CPU cores to use (default: all): many small runs are split over that many "
+                "worker processes, one large swarm uses Taichi threads; results do not depend "
+                "on it")
+#: ``--threads`` of ``lmms calibrate`` and ``lmms compare``.
+TAICHI_THREADS_HELP = ("CPU threads for Taichi (default: all cores); results do not depend "
+                       "on it")
+
+
+def configure_environment() -> None:
+    """Set, unless already set, the environment Taichi reads when it starts: no version check
+    over the network, no banner on stdout (stdout is for results). The one place the
+    command line touches Taichi's settings; call it before anything imports Taichi."""
+    os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # no network call at init
+    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")  # stdout is for results
+
+
+class Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line and exit status 2 (no usage dump)."""
+
+    def error(self, message: str):  # one line, status 2, no usage dump
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def add_common(p: argparse.ArgumentParser, *, threads_help: str = THREADS_HELP,
+               out: bool = True) -> None:
+    """Add ``--seed``, ``--threads``, ``--out`` (unless ``out`` is false) and ``--quiet``."""
+    p.add_argument("--seed", type=int, help="master seed (default: the scenario's, 0)")
+    p.add_argument("--threads", type=int, help=threads_help)
+    if out:
+        p.add_argument("--out", type=Path, help="output directory")
+    p.add_argument("--quiet", action="store_true", help="no progress bar or messages")
+
+
+def add_overrides(p: argparse.ArgumentParser) -> None:
+    """Add ``--set SECTION.KEY=VALUE`` (repeatable) as ``args.overrides``."""
+    p.add_argument("--set", dest="overrides", action="append", default=[],
+                   metavar="SECTION.KEY=VALUE", help="override a scenario field (repeatable)")
+
+
+def default_out(prefix: str) -> Path:
+    """``lmms-results/<prefix>-<YYYYmmdd-HHMMSS>``: the output directory when ``--out`` is
+    not given."""
+    return Path("lmms-results") / f"{prefix}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def finite_arg(name: str, value: float | None) -> None:
+    """Fail (ScenarioError) unless the option ``name``'s ``value`` is ``None`` or finite."""
+    if value is not None and not math.isfinite(value):
+        raise ScenarioError(f"{name} must be a finite number of seconds, got {value!r}")
+
+
+def drop_late_events(sc: Scenario, duration: float) -> list[str]:
+    """Drop, in place, ``sc``'s schedule events at or after ``duration`` (> 0) seconds;
+    return the note telling the user so (none when nothing is dropped)."""
+    dropped = [e for e in sc.schedule.events if e.time >= duration]
+    if not (dropped and duration > 0):
+        return []
+    sc.schedule.events = [e for e in sc.schedule.events if e.time < duration]
+    return ["schedule events at " + ", ".join(f"{e.time:g} s" for e in dropped)
+            + f" fall at or after --duration {duration:g} s and are dropped"]
+
+
+def say_on_stderr(quiet: bool):
+    """A progress-message callable that prints to stderr, or ``None`` when ``quiet``."""
+    return None if quiet else (lambda msg: print(msg, file=sys.stderr))
+
+
+def run_guarded(fn, args) -> int:
+    """Run one subcommand and return its exit status: bad input (a scenario error, a missing
+    or unreadable file) prints one line on stderr and gives 2, Ctrl-C gives 130."""
+    try:
+        return fn(args)
+    except ScenarioError as err:
+        print(f"lmms: error: {err}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
+        print(f"lmms: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("lmms: interrupted", file=sys.stderr)
+        return 130

@@ -1,0 +1,114 @@
+"""``lmms compare``: one scenario at the three levels (embodied, DES, ODE); compare.json,
+compare.png."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from lmms.cli.common import (
+    TAICHI_THREADS_HELP,
+    add_common,
+    default_out,
+    drop_late_events,
+    finite_arg,
+    say_on_stderr,
+)
+from lmms.scenario import Scenario, load_scenario, validate
+from lmms.studies import calibrate as cal_
+from lmms.studies.common import check_well_mixed, study_events
+from lmms.studies.compare import compare
+
+NAME = "compare"
+
+
+def add_parser(sub) -> None:
+    """Register ``compare`` on ``sub``."""
+    p = sub.add_parser(
+        "compare", help="run one scenario at the three levels (embodied, DES, ODE) and "
+        "compare them: compare.json, compare.png",
+        description="Run the scenario (default: the paper preset) with the embodied model, "
+        "the stochastic well-mixed model (DES) and the macroscopic mean-field model (ODE), "
+        "calibrating the latter two first unless the scenario has a [model] table, and write "
+        "DIR/compare.json (per level: wall seconds, switches per robot-hour, steady state and "
+        "convergence time per phase; RMS differences of the mean red share), compare.png, "
+        "scenario.toml and embodied/, des/, ode/ result directories. Without SCENARIO, "
+        "--duration below 30000 s moves the paper's two changes to duration/3 and "
+        "2*duration/3 (as lmms reproduce); with one, events at or after --duration are "
+        "dropped (as lmms run). --robots changes robots.count only (arena and pucks stay) "
+        "and discards a [model] table measured for another count.")
+    p.add_argument("scenario", nargs="?", type=Path, help="scenario TOML file")
+    p.add_argument("--history", type=int, help="puck and robot history length")
+    p.add_argument("--runs", type=int, help="embodied and DES runs (default: the scenario's)")
+    p.add_argument("--robots", type=int, help="number of robots (robots.count)")
+    p.add_argument("--duration", type=float,
+                   help="simulated seconds per run (default: the scenario's; paper 30000)")
+    p.add_argument("--calibration-runs", type=int, default=cal_.DEFAULT_RUNS,
+                   help=f"embodied runs of the calibration (default: {cal_.DEFAULT_RUNS})")
+    p.add_argument("--calibration-duration", type=float, default=cal_.DEFAULT_DURATION,
+                   help="seconds per calibration run (default: "
+                        f"{cal_.DEFAULT_DURATION:g})")
+    add_common(p, threads_help=TAICHI_THREADS_HELP)
+
+
+def compare_scenario(path: Path | None, *, history: int | None = None,
+                     runs: int | None = None, robots: int | None = None,
+                     duration: float | None = None, seed: int | None = None,
+                     threads: int | None = None) -> tuple[Scenario, list[str]]:
+    """The validated scenario ``lmms compare`` runs, and notes for the user (see its
+    description: --duration moves the paper preset's changes, drops a file's late events)."""
+    notes: list[str] = []
+    sc = load_scenario(path) if path is not None else Scenario.paper()
+    sc = sc.copy()
+    if history is not None:
+        sc.controller.puck_history = history
+        sc.controller.robot_history = history
+    if robots is not None and robots != sc.robots.count:
+        if not sc.model.is_empty():
+            notes.append(f"the [model] table was measured for {sc.robots.count} robots; "
+                         f"--robots {robots} discards it (the run recalibrates)")
+            sc.model = type(sc.model)()
+        sc.robots.count = robots
+    if runs is not None:
+        sc.run.runs = runs
+    if seed is not None:
+        sc.run.seed = seed
+    if threads is not None:
+        sc.run.threads = threads
+    if duration is not None:
+        finite_arg("--duration", duration)
+        d = float(duration)
+        if path is None:
+            sc.schedule.events = study_events(d, sc.run.switch_window)
+        else:
+            notes += drop_late_events(sc, d)
+        sc.run.duration = d
+    return validate(sc), notes
+
+
+def command(args) -> int:
+    """``lmms compare``: the three levels on one scenario; compare.json, compare.png."""
+    sc, notes = compare_scenario(args.scenario, history=args.history, runs=args.runs,
+                                 robots=args.robots, duration=args.duration, seed=args.seed,
+                                 threads=args.threads)
+    finite_arg("--calibration-duration", args.calibration_duration)
+    if sc.model.is_empty():  # check the calibration's settings before anything runs
+        cal_.calibration_scenario(sc, args.calibration_runs, args.calibration_duration,
+                                  (sc.run.seed + 1) % 2**32)
+    check_well_mixed(sc)
+    say = say_on_stderr(args.quiet)
+    for n in notes:
+        if say:
+            say(f"note: {n}")
+    out = args.out or default_out("compare")
+    rep = compare(sc, out=out, calibration_runs=args.calibration_runs,
+                  calibration_duration=args.calibration_duration,
+                  progress=None if not args.quiet else False, say=say)
+    if say:
+        d = rep.data
+        say("RMS of the mean red share: " + ", ".join(
+            f"{k} {v:.4f}" for k, v in d["rms"].items() if v is not None))
+        say("switches per robot-hour: " + ", ".join(
+            f"{k} {v['switches_per_robot_hour']:.2f}" for k, v in d["levels"].items()
+            if v["switches_per_robot_hour"] is not None))
+    print(f"wrote {out}")
+    return 0

@@ -1,0 +1,68 @@
+"""``lmms run``: simulate a scenario and save a result directory."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from lmms.cli.common import add_common, add_overrides, default_out, drop_late_events
+from lmms.scenario import Scenario, apply_overrides, load_scenario, validate
+
+NAME = "run"
+
+
+def add_parser(sub) -> None:
+    """Register ``run`` on ``sub`` (the object ``ArgumentParser.add_subparsers`` returns)."""
+    r = sub.add_parser("run", help="simulate a scenario (default: the paper's experiment)")
+    r.add_argument("scenario", nargs="?", type=Path, help="scenario TOML file")
+    r.add_argument("--history", type=int,
+                   help="puck and robot history length (paper: 10, 30, 50, 100)")
+    r.add_argument("--runs", type=int, help="independent runs (paper: 30)")
+    r.add_argument("--duration", type=float,
+                   help="simulated seconds; schedule events at or after it are dropped")
+    add_overrides(r)
+    add_common(r)
+
+
+def scenario_from_args(args) -> tuple[Scenario, list[str]]:
+    """Scenario from file/preset + flags + --set overrides, validated. Returns notes."""
+    notes = []
+    sc = load_scenario(args.scenario) if args.scenario else Scenario.paper()
+    items = []
+    if args.history is not None:
+        items += [f"controller.puck_history={args.history}",
+                  f"controller.robot_history={args.history}"]
+    if args.runs is not None:
+        items.append(f"run.runs={args.runs}")
+    if args.seed is not None:
+        items.append(f"run.seed={args.seed}")
+    if args.threads is not None:
+        items.append(f"run.threads={args.threads}")
+    items += list(args.overrides)
+    if args.duration is not None:
+        d = float(args.duration)
+        sc = sc.copy()
+        notes += drop_late_events(sc, d)
+        items.append(f"run.duration={d!r}")
+    sc = apply_overrides(sc, items) if items else validate(sc)
+    return sc, notes
+
+
+def command(args) -> int:
+    """``lmms run``: simulate and save a result directory."""
+    from lmms.runner import simulate
+
+    sc, notes = scenario_from_args(args)
+    if not args.quiet:
+        for n in notes:
+            print(f"note: {n}", file=sys.stderr)
+    out = args.out or default_out("run")
+    res = simulate(sc, progress=None if not args.quiet else False)
+    res.save(out)
+    if not args.quiet:
+        m = res.meta
+        print(f"{sc.run.runs} runs x {sc.run.duration:g} s of {sc.robots.count} robots in "
+              f"{m['wall_seconds']:.1f} s wall ({m['env_ticks_per_second']:,.0f} env-ticks/s)",
+              file=sys.stderr)
+    print(f"wrote {out}")
+    return 0

@@ -1,0 +1,70 @@
+"""``lmms scale``: one simulation per swarm size; scale.csv, scale.png, scale.json."""
+
+from __future__ import annotations
+
+import sys
+
+from lmms.cli.common import add_common, default_out
+from lmms.studies import scale as sc_
+
+NAME = "scale"
+
+
+def add_parser(sub) -> None:
+    """Register ``scale`` on ``sub``."""
+    sp = sub.add_parser(
+        "scale", help="scaling study: speed and division of labour from 20 robots to millions",
+        description="Simulate the paper's experiment once per swarm size N and write DIR/"
+        "scale.csv (one row per N: throughput, memory, convergence, accuracy, fluctuation, "
+        "switching and foraging rates), scale.png, scale.json and N<n>/ result directories. "
+        "constant-density grows the arena and the pucks with N (20 robots and 50 pucks per "
+        "315 m^2); fixed-arena crowds the paper's arena (sizes that do not fit are rejected). "
+        "The proportion changes are at duration/3 and 2*duration/3 below 30000 s (as in lmms "
+        f"reproduce). From {sc_.LARGE_N} robots up each N runs once.")
+    sp.add_argument("--robots", default=",".join(map(str, sc_.DEFAULT_ROBOTS)),
+                    metavar="N,N,...",
+                    help="comma-separated swarm sizes (default: "
+                         f"{','.join(map(str, sc_.DEFAULT_ROBOTS))})")
+    sp.add_argument("--mode", choices=sc_.MODES, default=sc_.MODES[0],
+                    help="how the swarm grows (default: constant-density)")
+    sp.add_argument("--history", type=int, default=sc_.DEFAULT_HISTORY,
+                    help=f"puck and robot history length (default: {sc_.DEFAULT_HISTORY})")
+    sp.add_argument("--duration", type=float, default=sc_.DEFAULT_DURATION,
+                    help=f"simulated seconds per run (default: {sc_.DEFAULT_DURATION:g})")
+    sp.add_argument("--runs", type=int, default=sc_.DEFAULT_RUNS,
+                    help=f"runs per N below {sc_.LARGE_N} robots (default: "
+                         f"{sc_.DEFAULT_RUNS}; larger N: 1)")
+    sp.add_argument("--backend", choices=("cpu", "gpu"), default="cpu",
+                    help="Taichi backend (gpu: CUDA; an error if there is none)")
+    sp.add_argument("--driver", choices=("auto", "env", "robot"), default="auto",
+                    help="kernel driver (default auto: robot-parallel from 1500 robots)")
+    add_common(sp)
+
+
+def command(args) -> int:
+    """``lmms scale``: one simulation per swarm size; scale.csv, scale.png, scale.json."""
+    robots = sc_.parse_robots(args.robots)
+    kw = dict(mode=args.mode, history=args.history, duration=args.duration, runs=args.runs,
+              seed=0 if args.seed is None else args.seed,
+              threads=0 if args.threads is None else args.threads, backend=args.backend,
+              driver=args.driver)
+    scs = sc_.plan_study(robots, **kw)  # everything is checked before the first simulation
+    out = args.out or default_out("scale")
+    say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
+    say(f"{len(scs)} swarm sizes ({','.join(map(str, robots))}), {args.mode}, H={args.history},"
+        f" {args.duration:g} s ...")
+
+    def on_start(sc, i, count):
+        say(f"[{i + 1}/{count}] N={sc.robots.count}: {sc.run.runs} run(s), arena "
+            f"{sc.arena.area:g} m^2, {sc.pucks.count} pucks ...")
+
+    def on_done(row, i, count):
+        say(f"[{i + 1}/{count}] N={row['robots']}: {row['wall_seconds'] or 0:.1f} s, "
+            f"{row['robot_ticks_per_second'] or 0:,.0f} robot-ticks/s ({row['driver']} "
+            f"driver), {row['bytes_per_robot'] or 0:.0f} B/robot")
+
+    rep = sc_.run_scale(robots, out=out, progress=None if not args.quiet else False,
+                        on_start=on_start, on_done=on_done, **kw)
+    say(f"{rep.info['wall_seconds']:.1f} s in all")
+    print(f"wrote {out}")
+    return 0

@@ -1,0 +1,198 @@
+"""What the studies share: the paper's study settings and its schedule rule for any run
+length, command-line integer lists, the names of result directories inside a study's output,
+the machine's memory, and the checks and series the three-level studies have in common.
+
+Shortened studies: a ``duration`` below the paper's 30 000 s keeps three phases, with the two
+proportion changes moved to ``duration / 3`` and ``2 * duration / 3`` (rounded to the nearest
+multiple of ``run.switch_window``, 50 s, so that samples and switch windows line up with the
+phases); a longer ``duration`` keeps the changes at 10 000 s and 20 000 s and lengthens the
+last phase (:func:`study_events`; used by ``lmms reproduce``, ``lmms scale`` and
+``lmms compare``).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from lmms.result import Result
+from lmms.scenario import ProportionChange, Scenario, ScenarioError, validate
+
+#: The paper's history lengths (MAX-PUCK-HISTORY = MAX-ROBOT-HISTORY).
+PAPER_HISTORIES: tuple[int, ...] = (10, 30, 50, 100)
+#: The paper's number of runs per history length.
+PAPER_RUNS: int = 30
+#: The paper's run length, seconds.
+PAPER_DURATION: float = 30000.0
+
+
+# --------------------------------------------------------------------------------------------
+# Input and the study's scenario
+# --------------------------------------------------------------------------------------------
+
+
+def parse_int_list(text: str, option: str, example: str, noun: str, too_small: str) -> list[int]:
+    """Distinct positive integers from a comma-separated command-line list, sorted ascending.
+
+    ``option`` (e.g. "--histories"), ``example`` ("10,30,50,100"), ``noun`` ("history
+    lengths") and ``too_small`` (what a value below 1 violates) word the one-line
+    :class:`ScenarioError` raised for an empty item, a non-integer (``_`` digit separators are
+    allowed: ``2_000_000``), a value below 1 or a value given twice (result directories named
+    after the values would collide).
+    """
+    items = [s.strip() for s in str(text).split(",")]
+    if not items or any(s == "" for s in items):
+        raise ScenarioError(
+            f"{option} must be a comma-separated list of positive integers, e.g. "
+            f"{example}; got {text!r}")
+    out = []
+    for s in items:
+        if not re.fullmatch(r"[+]?\d+(_\d+)*", s):
+            raise ScenarioError(
+                f"{option}: {s!r} is not a positive integer (in {text!r}); {noun} are "
+                f"whole numbers >= 1, e.g. {example}")
+        v = int(s)
+        if v < 1:
+            raise ScenarioError(f"{option}: {too_small}, got {v} in {text!r}")
+        out.append(v)
+    dup = sorted({v for v in out if out.count(v) > 1})
+    if dup:
+        raise ScenarioError(
+            f"{option}: {', '.join(map(str, dup))} given more than once in {text!r}")
+    return sorted(out)
+
+
+def study_events(duration: float, switch_window: float = 50.0) -> list[ProportionChange]:
+    """The paper's puck-proportion changes for a run of ``duration`` seconds.
+
+    The paper changes red pucks to 80 % at 10 000 s and to 50 % at 20 000 s of a 30 000-s run.
+    For ``duration < 30000`` the changes are moved to ``duration / 3`` and
+    ``2 * duration / 3``, each rounded to the nearest multiple of ``switch_window`` seconds (so
+    that switch windows do not straddle a change); otherwise they stay at 10 000 and 20 000 s.
+    Raises :class:`ScenarioError` when ``duration`` is too short for three phases of at least
+    one switch window each.
+    """
+    d = float(duration)
+    w = float(switch_window)
+    if not math.isfinite(d) or d < 3 * w:
+        raise ScenarioError(
+            f"--duration (run.duration) must be >= {3 * w:g} s (three phases of at least one "
+            f"{w:g}-s switch window), got {duration!r}")
+    if d >= PAPER_DURATION:
+        times = [10000.0, 20000.0]
+    else:
+        times = [round(d / 3 / w) * w, round(2 * d / 3 / w) * w]
+    return [ProportionChange(float(times[0]), [0.8, 0.2]),
+            ProportionChange(float(times[1]), [0.5, 0.5])]
+
+
+def study_scenario(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS,
+                   duration: float = PAPER_DURATION, seed: int = 0, threads: int = 0,
+                   backend: str = "cpu") -> Scenario:
+    """The validated scenario of the history-length study (the paper preset, with ``runs``,
+    ``duration`` (s), ``seed``, ``threads`` and the events of :func:`study_events`).
+
+    Its ``controller`` histories are set to the first of ``histories``; the batch overrides
+    them per environment. Raises :class:`ScenarioError` on bad input, before any simulation.
+    """
+    if not histories:
+        raise ScenarioError("--histories must name at least one history length")
+    for h in histories:
+        if isinstance(h, bool) or not isinstance(h, (int, np.integer)) or h < 1:
+            raise ScenarioError(f"history lengths must be integers >= 1, got {h!r}")
+    sc = Scenario.paper(int(histories[0]))
+    sc.run.runs = runs
+    sc.run.seed = seed
+    sc.run.threads = threads
+    sc.run.backend = backend
+    sc.run.duration = float(duration) if isinstance(duration, (int, float)) else duration
+    # Check the run section (duration's sign and grid, runs, seed) before deriving events.
+    sc.schedule.events = []
+    validate(sc)
+    sc.schedule.events = study_events(sc.run.duration, sc.run.switch_window)
+    return validate(sc)
+
+
+# --------------------------------------------------------------------------------------------
+# Result directories inside a study's output
+# --------------------------------------------------------------------------------------------
+
+
+def history_dir_name(history: int) -> str:
+    """Name of the result directory of one history length inside a reproduce output."""
+    return f"H{int(history)}"
+
+
+def swarm_dir_name(n: int) -> str:
+    """Name of the result directory of one swarm size inside a scale output."""
+    return f"N{int(n)}"
+
+
+_H_DIR = re.compile(r"H(\d+)")
+
+
+def find_result_dirs(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
+    """Result directories named by ``paths``: each path is either a result directory (holds
+    ``scenario.toml``) or a reproduce output holding ``H<h>/`` result directories (taken in
+    ascending ``h``). Raises :class:`ScenarioError` for a path that is neither."""
+    found: list[Path] = []
+    for raw in paths:
+        p = Path(raw)
+        if not p.is_dir():
+            raise ScenarioError(f"{p}: no such directory")
+        if (p / "scenario.toml").is_file():
+            found.append(p)
+            continue
+        subs = [(int(m.group(1)), d) for d in p.iterdir()
+                if d.is_dir() and (m := _H_DIR.fullmatch(d.name))
+                and (d / "scenario.toml").is_file()]
+        if not subs:
+            raise ScenarioError(
+                f"{p}: neither a result directory (no scenario.toml) nor a reproduce output "
+                f"(no H<history>/ result directories)")
+        found.extend(d for _, d in sorted(subs))
+    return found
+
+
+# --------------------------------------------------------------------------------------------
+# Memory
+# --------------------------------------------------------------------------------------------
+
+
+def physical_memory() -> int:
+    """Bytes of physical memory of this machine; 0 where it cannot be read."""
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return 0
+
+
+# --------------------------------------------------------------------------------------------
+# Shared by compare and tradeoff
+# --------------------------------------------------------------------------------------------
+
+
+def notify(say: Callable[[str], None] | None, msg: str) -> None:
+    """Pass ``msg`` to ``say`` (a progress-message callable) unless it is ``None``."""
+    if say is not None:
+        say(msg)
+
+
+def mean_red_share(res: Result) -> np.ndarray:
+    """The across-run mean of the red (task 0) robot share at each sample, shape (S,)."""
+    return np.asarray(res.robot_fraction, dtype=np.float64)[:, :, 0].mean(axis=0)
+
+
+def check_well_mixed(sc: Scenario) -> None:
+    """Fail (ScenarioError) unless the well-mixed models (DES, ODE) can run ``sc``."""
+    from lmms.models.common import check_two_tasks
+
+    try:
+        check_two_tasks(sc)
+    except ValueError as err:
+        raise ScenarioError(str(err)) from None
