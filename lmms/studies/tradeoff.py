@@ -382,6 +382,19 @@ def _plan_sweep(om: ObservationModel, hs: list[int], ratios: list[float]) -> _Sw
                   pucks_mean=mu_p, robots_mean=mu_r)
 
 
+def _ode_sweep(sc: Scenario, plan: _Sweep, workers: int, say: Callable[[str], None] | None
+               ) -> tuple[dict[tuple[int, float, float], dict[str, Any]], float]:
+    """The ODE's transient metrics at every point of ``plan`` (:func:`_ode_point`, on
+    ``workers`` processes) by (H, pucks, robots), and the sweep's wall time (s)."""
+    keys = plan.keys()
+    notify(say, f"ODE: {len(keys)} points ({len(plan.hs)} history lengths, map "
+           f"{len(plan.heat_h)} x {len(plan.ratios)}) on {min(workers, len(keys))} "
+           "worker(s) ...")
+    t_ode = time.perf_counter()
+    vals = _run_tasks(_ode_point, [(sc, *k) for k in keys], workers)
+    return dict(zip(keys, vals, strict=True)), time.perf_counter() - t_ode
+
+
 def _des_check_points(plan: _Sweep, heat: list[list[float | None]]) -> list[tuple[int, float]]:
     """The DES check points (H, ratio): near H = 10 at the scenario's ratio, and the map's
     strongest predicted overshoot at H <= 100."""
@@ -465,14 +478,7 @@ def tradeoff(sc: Scenario | None, histories: Sequence[int], *,
     plan = _plan_sweep(om, hs, ratios)
     workers = int(workers if workers is not None else min(os.cpu_count() or 1, 8))
 
-    keys = plan.keys()
-    notify(say, f"ODE: {len(keys)} points ({len(hs)} history lengths, map "
-           f"{len(plan.heat_h)} x {len(plan.ratios)}) on {min(workers, len(keys))} "
-           "worker(s) ...")
-    t_ode = time.perf_counter()
-    vals = _run_tasks(_ode_point, [(sc, *k) for k in keys], workers)
-    ode_wall = time.perf_counter() - t_ode
-    table = dict(zip(keys, vals, strict=True))
+    table, ode_wall = _ode_sweep(sc, plan, workers, say)
     sweep = [table[(h, plan.pucks_mean, plan.robots_mean)] for h in hs]
     heat = [[table[(h, *plan.mus(r))]["overshoot_ratio"] for h in plan.heat_h]
             for r in plan.ratios]
