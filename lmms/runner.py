@@ -181,11 +181,18 @@ def _run_envs(sc: Scenario, run_ids, hp, hr, driver: str, threads: int, processe
     return m, tl.tick, step_s, (world.S, world.W)
 
 
+def set_taichi_environment() -> None:
+    """Set, unless already set, the environment Taichi reads when it is imported: no version
+    check over the network, no banner on stdout (stdout is for results). The one place it is
+    set: the ``lmms`` command calls it first thing, and so does every worker process."""
+    os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # no network call at init
+    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")  # stdout is for results
+
+
 def _worker(sc: Scenario, run_ids, hp, hr, queue) -> None:
     """Worker process body: run a share of the environments single-threaded; report ticks
     as they pass and the metrics at the end through ``queue``."""
-    os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
-    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
+    set_taichi_environment()
     try:
         out = _run_envs(sc, run_ids, hp, hr, "env", 1, (), lambda n: queue.put(("tick", n)))
         queue.put(("done", out))

@@ -8,7 +8,8 @@ from __future__ import annotations
 import argparse
 
 from lmms.cli import calibrate, compare, plot, reproduce, run, scale, tradeoff
-from lmms.cli.common import Parser, configure_environment, run_guarded
+from lmms.cli.common import Parser, run_guarded
+from lmms.runner import set_taichi_environment
 from lmms.version import __version__
 
 #: The subcommands' modules, in the order ``lmms --help`` lists them.
@@ -36,7 +37,7 @@ def run_command(args) -> int | None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``lmms`` console script (and of ``python -m lmms.cli``)."""
-    configure_environment()
+    set_taichi_environment()  # before anything imports Taichi
     args = build_parser().parse_args(argv)
     rc = run_command(args)
     return 2 if rc is None else rc

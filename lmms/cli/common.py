@@ -1,12 +1,12 @@
-"""What every ``lmms`` subcommand shares: the process environment Taichi reads, the parser
-class, the common flags, default output directories, input checks and the
-error-to-exit-status wrapper (bad input: one line on stderr, status 2)."""
+"""What every ``lmms`` subcommand shares: the parser class, the common flags, default output
+directories, input checks and the error-to-exit-status wrapper (bad input: one line on
+stderr, status 2). The environment Taichi reads is set by :func:`lmms.cli.main`
+(:func:`lmms.runner.set_taichi_environment`)."""
 
 from __future__ import annotations
 
 import argparse
 import math
-import os
 import sys
 import time
 from pathlib import Path
@@ -20,14 +20,6 @@ THREADS_HELP = ("CPU cores to use (default: all): many small runs are split over
 #: ``--threads`` of ``lmms calibrate`` and ``lmms compare``.
 TAICHI_THREADS_HELP = ("CPU threads for Taichi (default: all cores); results do not depend "
                        "on it")
-
-
-def configure_environment() -> None:
-    """Set, unless already set, the environment Taichi reads when it starts: no version check
-    over the network, no banner on stdout (stdout is for results). The one place the
-    command line touches Taichi's settings; call it before anything imports Taichi."""
-    os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # no network call at init
-    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")  # stdout is for results
 
 
 class Parser(argparse.ArgumentParser):
