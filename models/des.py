@@ -36,11 +36,11 @@ identical results. Random numbers are drawn in blocks (Python lists) and consume
 deterministic order in which SimPy processes the events.
 
 Histories: each is a FIFO ring buffer of the last H colours with a running red count. It is
-stored bit-packed in a Python int (bit 0 = newest, 1 = red; see :func:`push_bits`), which has
-exactly the semantics of ``collections.deque(maxlen=H)`` of 0/1 plus a running count (the tests
-check this against a deque), but pushes any number of entries in three integer operations and
-counts with ``int.bit_count()``. A ``deque`` costs ~0.2 us per entry; at 1000 robots that alone
-would have missed the speed target.
+stored bit-packed in a Python int (bit 0 = newest, 1 = red), which has exactly the semantics of
+``collections.deque(maxlen=H)`` of 0/1 plus a running count, but pushes any number of entries
+in three integer operations (:func:`push_bits`, the one definition the robots call and the
+tests check against a deque) and counts with ``int.bit_count()``. A ``deque`` costs ~0.2 us
+per entry; at 1000 robots that alone would have missed the speed target.
 
 Speed: apart from SimPy's own event handling (~1.2-2 us per event), an observation costs a few
 hundred nanoseconds: random numbers are drawn in numpy blocks; puck colours (which depend only
@@ -56,7 +56,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
 
 import numpy as np
 import simpy
@@ -215,67 +215,91 @@ def push_bits(hist: int, length: int, h: int, m: int, code: int) -> tuple[int, i
 
     Bit 0 holds the newest entry; entries shifted past bit ``h - 1`` are the oldest and drop
     out, exactly as ``collections.deque(maxlen=h)`` drops from its left end. The red count is
-    ``hist.bit_count()``. The DES inlines this (tested against a deque in tests/test_des.py).
-    Only the last ``h`` of the ``m`` entries can survive, so ``code`` may hold just those.
+    ``hist.bit_count()``. Every push of the DES's robots goes through here (tested against a
+    deque in tests/test_des.py; the call costs ~0.1 us, ~10 % of a paper run). Only the last
+    ``h`` of the ``m`` entries can survive, so ``code`` may hold just those.
     """
     k = m if m < h else h
     hist = ((hist << k) | (code & ((1 << k) - 1))) & ((1 << h) - 1)
     return hist, (length + m if length + m < h else h)
 
 
-def _one_run(sc: Scenario, om: ObservationModel, rng: np.random.Generator, times: np.ndarray,
-             w_count: int, table: _RuleTable) -> tuple[list[int], list[int], list[int]]:
-    """One replicate: red-robot counts at ``times``, switches per window, (obs, pucks, robots).
+# --------------------------------------------------------------------------------------------
+# one replicate
+#
+# The order in which the random streams below draw from the run's generator fixes every result
+# (bit for bit): each stream draws a block when its previous one is used up, at the moment the
+# processes ask for it, so only the order of the requests matters - keep it when changing code.
 
-    Histories are bit-packed ring buffers (Python ints, see :func:`push_bits`): a push of any
-    number of entries is a shift, an or and a mask, and the red count a ``bit_count()``, which
-    keeps the per-observation work at a few hundred nanoseconds. Puck colours depend only on
-    the schedule phase, so they are drawn and packed in numpy blocks per phase; robot colours
-    depend on the other robots' states at the instant of the observation and are drawn then.
+
+def _interval_source(rng: np.random.Generator, om: ObservationModel
+                     ) -> Callable[[int], Iterable[float]]:
+    """``draw(m)``: the next ``m`` intervals between two observations of one robot, seconds.
+
+    Gamma distributed with mean ``om.interval_mean`` and coefficient of variation
+    ``om.interval_cv`` (shape ``1/cv^2``); all equal to the mean when the CV is 0 (periodic).
     """
-    env = simpy.Environment()
-    n = sc.robots.count
-    hp, hr = sc.controller.puck_history, sc.controller.robot_history
-    pmask, rmask = (1 << hp) - 1, (1 << hr) - 1
-    duration = float(sc.run.duration)
-    sw = float(sc.run.switch_window)
-    starts, fracs = schedule_phases(sc)
-    mu_p = om.pucks_mean
-    mu_r = om.robots_mean if n > 1 else 0.0
-
-    # Per observation, drawn before it: (interval, robots seen, how many of them are kept:
-    # the last h_r at most, as older ones would drop out within the same observation).
     if om.interval_cv > 0:
         shape = 1.0 / om.interval_cv**2
         theta = om.interval_mean / shape
 
-        def draw_interval(m: int) -> list[float]:
+        def draw(m: int) -> list[float]:
             return rng.gamma(shape, theta, m).tolist()
     else:
-        def draw_interval(m: int):
+        def draw(m: int) -> Iterable[float]:
             return itertools.repeat(float(om.interval_mean), m)
+    return draw
 
-    def draw_obs(m: int):
-        nr = rng.poisson(mu_r, m)
-        return zip(draw_interval(m), nr.tolist(), np.minimum(nr, hr).tolist(), strict=False)
 
-    def puck_stream(q: float) -> Iterator[tuple[int, int, int]]:
-        """(pucks seen, how many kept, packed colours) per observation, for red share q."""
+def _observation_source(rng: np.random.Generator, om: ObservationModel, mu_r: float,
+                        hr: int) -> Callable[[], tuple[float, int, int]]:
+    """``next_obs()``: ``(interval, robots seen, robots kept)`` of the next observation of any
+    robot, drawn before it: the wait in seconds, ``Poisson(mu_r)`` robots seen, and how many
+    of them enter the robot history (the last ``hr`` at most; older ones would drop out
+    within the same observation)."""
+    draw_interval = _interval_source(rng, om)
+
+    def draw(m: int):
+        seen = rng.poisson(mu_r, m)                  # drawn before the block's intervals
+        return zip(draw_interval(m), seen.tolist(), np.minimum(seen, hr).tolist(), strict=False)
+
+    return _stream(draw).__next__
+
+
+def _puck_source(rng: np.random.Generator, mu_p: float, hp: int, q: float
+                 ) -> Callable[[], tuple[int, int, int]]:
+    """``next_puck()``: ``(pucks seen, pucks kept, packed colours)`` of the next observation
+    while the red puck share is ``q``: ``Poisson(mu_p)`` pucks, the last ``hp`` at most
+    kept, each red with probability ``q``, packed as :func:`push_bits` takes them (bit ``i``
+    = ``i``-th most recent). Colours depend only on the schedule phase, so a whole block is
+    drawn and packed at once; a schedule change starts a new source."""
+
+    def blocks() -> Iterator[tuple[int, int, int]]:
         while True:
             m = rng.poisson(mu_p, _BLOCK)
             k = np.minimum(m, hp)
             bits = rng.random(int(k.sum())) < q
             yield from zip(m.tolist(), k.tolist(), _pack_bits(bits, k), strict=False)
 
-    next_obs = _stream(draw_obs).__next__
-    next_puck = puck_stream(float(fracs[0][0])).__next__
+    return blocks().__next__
+
+
+def _uniform_sources(rng: np.random.Generator
+                     ) -> tuple[Callable[[], float], Callable[[int, float], int]]:
+    """``(next_u, robot_code)``: uniforms on [0, 1), one at a time (decisions and a few robot
+    colours), and ``robot_code(k, q)``, ``k`` robot colours each red with probability ``q``
+    packed as :func:`push_bits` takes them (bit ``i`` = ``i``-th).
+
+    Robot colours depend on the other robots' states at the observation instant, so they
+    cannot be drawn ahead like the pucks' - only their uniforms can. Fewer than 5 take one
+    ``next_u()`` each; more take a slice of a second block of uniforms and are compared with
+    ``q`` in C (``map``), which is what keeps crowded arenas (tens of robots in view) fast.
+    """
     next_u = _stream(lambda m: rng.random(m).tolist()).__next__
     ublock: list[float] = []
     ui = 0
 
     def robot_code(k: int, q: float) -> int:
-        """``k`` robot colours, red w.p. ``q`` each, packed (bit i = i-th): one uniform each,
-        compared in C for many (a second block source of uniforms)."""
         nonlocal ublock, ui
         if k < 5:
             code = 0
@@ -290,38 +314,83 @@ def _one_run(sc: Scenario, om: ObservationModel, rng: np.random.Generator, times
         ui = j
         return int(bytes(map(q.__gt__, seg)).translate(_BIN), 2)
 
-    full = table.full
-    partial = table.partial
-    inv_others = 1.0 / (n - 1) if n > 1 else 0.0
+    return next_u, robot_code
 
-    red = initial_red_count(sc)
-    n_obs = n_pucks = n_robots = 0
-    sw_counts = [0] * w_count
-    rec: list[int | None] = [None] * len(times)
 
-    def robot(s: int):
-        """One robot: ``s`` = 1 red, 0 green. Observes forever.
+class _Swarm:
+    """What the SimPy processes of one replicate share: the random sources, the rule table,
+    the number of robots on red and the running totals (observations, pucks and robots seen,
+    switches per ``run.switch_window`` window).
 
-        Two copies of the observation step: while a history is filling (lengths tracked, the
-        rule's cache for part-filled histories), and once both are full (the common case)."""
-        nonlocal red, n_obs, n_pucks, n_robots
+    ``red`` is kept incrementally (one switch changes it by one), so the robots' colour draws
+    and the sampler read it in O(1). The processes are :meth:`robot` (one per robot),
+    :meth:`schedule` and :meth:`sampler`. Attributes, not closures, carry the shared state; the
+    robot process copies what does not change into locals, as its loop runs ~90 000 times per
+    paper run.
+    """
+
+    __slots__ = ("env", "rng", "hp", "hr", "mu_p", "inv_others", "table", "next_obs",
+                 "next_puck", "next_u", "robot_code", "red", "n_obs", "n_pucks", "n_robots",
+                 "switch_window", "switch_counts")
+
+    def __init__(self, env: simpy.Environment, sc: Scenario, om: ObservationModel,
+                 rng: np.random.Generator, table: _RuleTable, w_count: int) -> None:
+        n = sc.robots.count
+        self.env, self.rng, self.table = env, rng, table
+        self.hp, self.hr = sc.controller.puck_history, sc.controller.robot_history
+        self.mu_p = om.pucks_mean
+        mu_r = om.robots_mean if n > 1 else 0.0      # a lone robot has no one to see
+        self.inv_others = 1.0 / (n - 1) if n > 1 else 0.0
+        self.next_obs = _observation_source(rng, om, mu_r, self.hr)
+        self.next_puck = _puck_source(rng, self.mu_p, self.hp,
+                                      float(schedule_phases(sc)[1][0][0]))
+        self.next_u, self.robot_code = _uniform_sources(rng)
+        self.red = initial_red_count(sc)
+        self.n_obs = self.n_pucks = self.n_robots = 0
+        self.switch_window = float(sc.run.switch_window)
+        self.switch_counts = [0] * w_count
+
+    def switched(self, s: int) -> int:
+        """Robot in state ``s`` (1 red, 0 green) switches now: update ``red``, count the switch
+        in the window of ``env.now``; return the new state."""
+        if s:
+            self.red -= 1
+        else:
+            self.red += 1
+        w = int(self.env.now // self.switch_window)
+        if w < len(self.switch_counts):
+            self.switch_counts[w] += 1
+        return 0 if s else 1
+
+    def robot(self, s: int):
+        """One robot's process: ``s`` = 1 red, 0 green at the start; observes forever.
+
+        Per observation: wait the interval, push the pucks and robots seen into the two
+        histories (:func:`push_bits`; bit-packed, bit 0 newest, 1 = red), then switch with the
+        rule's probability for the histories' red counts, using its own uniform draw. Two
+        copies of that step: while a history is filling (lengths tracked, the rule's cache
+        for part-filled histories; no switch while either is empty), and once both are full
+        (the common case: a plain table lookup).
+        """
+        env, next_obs, next_u, robot_code = self.env, self.next_obs, self.next_u, self.robot_code
+        full, partial = self.table.full, self.table.partial
+        hp, hr, inv_others = self.hp, self.hr, self.inv_others
         ph = rh = 0      # bit-packed puck / robot history, bit 0 = newest, 1 = red
         kp = kr = 0      # red entries in the puck / robot history
         lp = lr = 0      # entries in the puck / robot history
         while lp < hp or lr < hr:
             dt, mr, kr_ = next_obs()
             yield Timeout(env, dt)
-            n_obs += 1
-            mp, kp_, code = next_puck()
+            self.n_obs += 1
+            mp, _, code = self.next_puck()
             if mp:
-                n_pucks += mp
-                ph = ((ph << kp_) | code) & pmask
-                lp = lp + mp if lp + mp < hp else hp
+                self.n_pucks += mp
+                ph, lp = push_bits(ph, lp, hp, mp, code)
                 kp = ph.bit_count()
             if mr:
-                n_robots += mr
-                rh = ((rh << kr_) | robot_code(kr_, (red - s) * inv_others)) & rmask
-                lr = lr + mr if lr + mr < hr else hr
+                self.n_robots += mr
+                q = (self.red - s) * inv_others      # red share among the others, now
+                rh, lr = push_bits(rh, lr, hr, mr, robot_code(kr_, q))
                 kr = rh.bit_count()
             if lp and lr:
                 if lp == hp and lr == hr:
@@ -329,66 +398,69 @@ def _one_run(sc: Scenario, om: ObservationModel, rng: np.random.Generator, times
                 else:
                     p = partial(s, kr, lr, kp, lp)
                 if p > 0.0 and next_u() < p:
-                    if s:
-                        s = 0
-                        red -= 1
-                    else:
-                        s = 1
-                        red += 1
-                    w = int(env.now // sw)
-                    if w < w_count:
-                        sw_counts[w] += 1
+                    s = self.switched(s)
         tab = full[s]
         while True:
             dt, mr, kr_ = next_obs()
             yield Timeout(env, dt)
-            n_obs += 1
-            mp, kp_, code = next_puck()
+            self.n_obs += 1
+            mp, _, code = self.next_puck()
             if mp:
-                n_pucks += mp
-                ph = ((ph << kp_) | code) & pmask
+                self.n_pucks += mp
+                ph, _ = push_bits(ph, hp, hp, mp, code)
                 kp = ph.bit_count()
             if mr:
-                n_robots += mr
-                if kr_ == 1:
-                    rh = ((rh << 1) | (next_u() < (red - s) * inv_others)) & rmask
-                else:
-                    rh = ((rh << kr_) | robot_code(kr_, (red - s) * inv_others)) & rmask
+                self.n_robots += mr
+                q = (self.red - s) * inv_others
+                # one robot seen (the usual case): its colour without a robot_code call
+                rh, _ = push_bits(rh, hr, hr, mr, next_u() < q if kr_ == 1 else robot_code(kr_, q))
                 kr = rh.bit_count()
             p = tab[kr][kp]
             if p and next_u() < p:
-                if s:
-                    s = 0
-                    red -= 1
-                else:
-                    s = 1
-                    red += 1
+                s = self.switched(s)
                 tab = full[s]
-                w = int(env.now // sw)
-                if w < w_count:
-                    sw_counts[w] += 1
 
-    def schedule():
-        nonlocal next_puck
+    def schedule(self, starts: np.ndarray, fracs: np.ndarray, duration: float):
+        """Process: at each phase start before ``duration`` (s), a new puck source with that
+        phase's red share (pucks already drawn for the old phase are discarded)."""
+        env = self.env
         for t, f in zip(starts[1:], fracs[1:], strict=False):
             if t >= duration:
                 break
             yield Timeout(env, t - env.now)
-            next_puck = puck_stream(float(f[0])).__next__
+            self.next_puck = _puck_source(self.rng, self.mu_p, self.hp, float(f[0]))
 
-    def sampler():
+    def sampler(self, times: np.ndarray, rec: list[int | None]):
+        """Process: ``rec[j]`` = robots on red at ``times[j]`` (s). SimPy stops before the
+        events due at ``until``, so the last entry may stay ``None`` (see :func:`_one_run`)."""
+        env = self.env
         for j, t in enumerate(times):
             d = t - env.now
             if d > 0:
                 yield Timeout(env, d)
-            rec[j] = red
+            rec[j] = self.red
 
-    env.process(schedule())
-    env.process(sampler())
-    n_red0 = red
-    for i in range(n):
-        env.process(robot(1 if i < n_red0 else 0))
+
+def _one_run(sc: Scenario, om: ObservationModel, rng: np.random.Generator, times: np.ndarray,
+             w_count: int, table: _RuleTable) -> tuple[list[int], list[int], list[int]]:
+    """One replicate: red-robot counts at ``times``, switches per window, (obs, pucks, robots).
+
+    One ``simpy.Environment`` with the schedule, the sampler and ``N`` robot processes (see
+    :class:`_Swarm`), created in that order (SimPy breaks ties between simultaneous events by
+    creation order, so the order is part of the result); robots ``0 .. round(f N) - 1`` start
+    on red. All random numbers come from ``rng``.
+    """
+    env = simpy.Environment()
+    swarm = _Swarm(env, sc, om, rng, table, w_count)
+    duration = float(sc.run.duration)
+    starts, fracs = schedule_phases(sc)
+    rec: list[int | None] = [None] * len(times)
+    env.process(swarm.schedule(starts, fracs, duration))
+    env.process(swarm.sampler(times, rec))
+    n_red0 = swarm.red
+    for i in range(sc.robots.count):
+        env.process(swarm.robot(1 if i < n_red0 else 0))
     env.run(until=duration)
     # SimPy stops before the events due at ``until``: the last sample is taken here.
-    out = [red if v is None else v for v in rec]
-    return out, sw_counts, [n_obs, n_pucks, n_robots]
+    out = [swarm.red if v is None else v for v in rec]
+    return out, swarm.switch_counts, [swarm.n_obs, swarm.n_pucks, swarm.n_robots]

@@ -64,7 +64,15 @@ def test_shapes_and_invariants() -> None:
     assert np.all(r.puck_fraction[:, 99, 0] == 0.3) and np.all(r.puck_fraction[:, 100, 0] == 0.8)
     assert np.all(r.puck_fraction[:, 300, 0] == 0.5)
     # switches change the red count by one each: a window's net change is bounded by its count
-    assert r.switches.sum() > 0
+    # and has its parity (exact, no tolerance: the windows [50 w, 50 w + 50) start and end on
+    # samples, and the gamma-distributed observation times never coincide with a sample's)
+    red = np.rint(r.robot_fraction[..., 0] * 20).astype(int)
+    per = int(sc.run.switch_window / sc.run.sample_interval)
+    net = red[:, per::per] - red[:, :-1:per]              # window w: samples per w .. per (w + 1)
+    assert net.shape == r.switches.shape
+    assert np.all(np.abs(net) <= r.switches)
+    assert np.all((r.switches - net) % 2 == 0)
+    assert np.count_nonzero(net) > 50 and r.switches.sum() > np.abs(net).sum()   # not vacuous
     assert r.meta["level"] == "des" and r.meta["seed"] == 1 and r.meta["wall_seconds"] > 0
 
 
@@ -125,7 +133,8 @@ def test_bad_input_is_refused() -> None:
 @given(h=st.integers(1, 80),
        pushes=st.lists(st.lists(st.integers(0, 1), max_size=90), max_size=30))
 def test_bit_packed_history_is_a_deque(h: int, pushes: list[list[int]]) -> None:
-    """push_bits (as inlined in the DES) against collections.deque(maxlen) + running count."""
+    """push_bits (through which the DES's robots push) against collections.deque(maxlen) +
+    running count."""
     ref: deque[int] = deque(maxlen=h)
     hist, length = 0, 0
     for colours in pushes:
@@ -136,6 +145,40 @@ def test_bit_packed_history_is_a_deque(h: int, pushes: list[list[int]]) -> None:
         assert length == len(ref)
         assert hist.bit_count() == sum(ref)
         assert [(hist >> i) & 1 for i in range(length)] == list(reversed(ref))
+
+
+def _deque_push(hist: int, length: int, h: int, m: int, code: int) -> tuple[int, int]:
+    """push_bits's contract written with a deque: unpack, push the ``m`` colours, pack."""
+    ref = deque([(hist >> i) & 1 for i in reversed(range(length))], maxlen=h)  # oldest first
+    k = min(m, h)
+    ref.extend([0] * (m - k) + [(code >> i) & 1 for i in reversed(range(k))])  # older drop out
+    return sum(c << i for i, c in enumerate(reversed(ref))), len(ref)
+
+
+@pytest.mark.parametrize("hp, hr, pucks, robots", [(10, 7, None, None), (100, 64, 70.0, 12.0)])
+def test_the_robots_push_through_push_bits(monkeypatch: pytest.MonkeyPatch, hp: int, hr: int,
+                                           pucks: float | None, robots: float | None) -> None:
+    """The DES's histories are push_bits's, not a copy of it: with push_bits replaced by a deque
+    reference the results are identical, and every puck and robot seen went through it (the
+    second case: many entries per push, packed segments over 62 bits, block-drawn robot
+    colours)."""
+    sc = _short(duration=1000.0, robots=30)
+    sc.controller.puck_history, sc.controller.robot_history = hp, hr
+    kw = {"runs": 1, "seed": 4, "pucks_per_obs": pucks, "robots_per_obs": robots}
+    fast = des.simulate_des(sc, **kw)
+    pushed = {hp: 0, hr: 0}
+
+    def reference(hist: int, length: int, h: int, m: int, code: int) -> tuple[int, int]:
+        pushed[h] += m
+        return _deque_push(hist, length, h, m, code)
+
+    monkeypatch.setattr(des, "push_bits", reference)
+    ref = des.simulate_des(sc, **kw)
+    for x, y in zip(_arrays(fast), _arrays(ref), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert pushed[hp] == ref.pucks_seen.sum() > 0
+    assert pushed[hr] == ref.robots_seen.sum() > 0
+    assert fast.switches.sum() > 0
 
 
 def test_pack_bits() -> None:
@@ -189,8 +232,9 @@ def test_history_one_agrees_with_the_exact_mean_field() -> None:
 @pytest.mark.slow
 def test_constant_shares_settle_at_the_mean_field_fixed_point() -> None:
     """500 robots, H = 10, 30 % red pucks throughout: the mean red share over the second half
-    lies within 4 standard errors (across runs) of the mean-field fixed point, plus the model's
-    known bias (the urn approximation of the ring buffer: measured 0.003-0.007 for H = 10..30)."""
+    lies within 4 standard errors (across runs) of the mean-field fixed point, plus 0.01 for the
+    model's known bias (the urn approximation of the ring buffer: measured 0.003-0.007 for
+    H = 10..30)."""
     sc, om = _constant(10, 0.3, 500, 3000.0)
     r = des.simulate_des(sc, runs=4, seed=11, obs_model=om)
     share = _second_half_mean(r)
