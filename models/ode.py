@@ -421,10 +421,218 @@ def _schedule_per_step(sc: Scenario, t: np.ndarray, span: float
     return at(t), at(t0), mean
 
 
+class _MeanFieldChain:
+    """The master equation of one robot's ``(s, k_p, k_r)`` (module docstring), advanced one
+    observation (``tau`` seconds) at a time by :meth:`step`.
+
+    State: ``w[s, k_p - pl, k_r - rl]``, the distribution on the window ``[pl, ph) x [rl, rh)``
+    of the ``(H_p+1) x (H_r+1)`` grid of each task (``s = 0`` red, ``1`` green); ``n_list``,
+    the red share after every step so far, and ``csum`` its running sums (``csum[i]`` = sum
+    of ``n_list[:i]``, for the robot history's window mean); ``cum``, the expected number of
+    switches so far (all ``N`` robots). Arguments as :func:`_mean_field`.
+    """
+
+    def __init__(self, sc: Scenario, om: ObservationModel, margin: int, exact_pushes: bool,
+                 precise: bool | None) -> None:
+        n = self.n = sc.robots.count
+        hp, hr = self.hp, self.hr = sc.controller.puck_history, sc.controller.robot_history
+        self.trim = (hp + 1) * (hr + 1) > 1000
+        large = self.trim if precise is None else not precise
+        dtype = self.dtype = np.float32 if large else np.float64
+        self.tol = _TOL32 if large else _TOL
+        self.exact_pushes = exact_pushes
+        tau = om.interval_mean
+        mu_p = self.mu_p = om.pucks_mean
+        mu_r = self.mu_r = om.robots_mean if n > 1 else 0.0
+        steps = self.steps = int(math.floor(sc.run.duration / tau + 1e-9))
+        # observations a full history spans (the age of its oldest entry)
+        span_p = hp / mu_p if mu_p > 0 else math.inf
+        self.span_r = hr / mu_r if mu_r > 0 else math.inf
+        self.t_grid = np.arange(steps + 1) * tau
+        # red puck share per step: now, when the oldest entry was pushed, and over the span
+        self.qp_new, self.qp_old, self.qp_bar = (x.tolist() for x in _schedule_per_step(
+            sc, self.t_grid, span_p * tau if math.isfinite(span_p) else 0.0))
+        self.wp, self.wr = _poisson_weights(mu_p), _poisson_weights(mu_r)
+        # cells the window may grow by per push step (at most the Poisson band width)
+        self.gp, self.gr = min(len(self.wp) - 1, margin), min(len(self.wr) - 1, margin)
+        self.len_p = _fill_lengths(hp, mu_p, steps).tolist()
+        self.len_r = _fill_lengths(hr, mu_r, steps).tolist()
+        self.kk_p, self.kk_r = np.arange(hp + 1) / hp, np.arange(hr + 1) / hr
+        self.inv = 1.0 / (n - 1) if n > 1 else 0.0
+        # push operators: the urn's M(q) as polynomial coefficients, cached per share
+        self.push_cache: dict[tuple, np.ndarray] = {}
+        self.cp = _push_poly(hp, mu_p)
+        cr = _push_poly(hr, mu_r)
+        self.cr_flat = cr.reshape(len(cr), -1).astype(dtype)
+        self.qpow_r = np.arange(len(cr)).astype(dtype)
+        self.table_cache: dict[tuple[int, int], np.ndarray] = {}
+        n_red = self.n_red = initial_red_count(sc) / n
+        # every robot starts with empty histories: all mass at k_p = k_r = 0
+        self.w = np.array([n_red, 1.0 - n_red], dtype=dtype).reshape(2, 1, 1)
+        self.pl, self.ph, self.rl, self.rh = 0, 1, 0, 1
+        self.n_list = [n_red]
+        self.csum = [0.0, n_red]
+        self.cum = 0.0
+
+    def step(self, j: int) -> None:
+        """Observation ``j`` (``j = 1..steps``, at ``j tau`` seconds): all robots observe."""
+        self.push_pucks(j)
+        self.push_robots(j)
+        self.decide(j)
+        self.trim_and_normalise()
+
+    # -- operators ---------------------------------------------------------------------------
+
+    def seen(self, x: float) -> tuple[float, float]:
+        """Red share among the others seen by a red / a green robot at mean share ``x``."""
+        n, inv = self.n, self.inv
+        if n < 2:
+            return 0.0, 0.0
+        return min(max((n * x - 1.0) * inv, 0.0), 1.0), min(max(n * x * inv, 0.0), 1.0)
+
+    def urn_pucks(self, q: float) -> np.ndarray:
+        """``M(q)``: Poisson(mu_p) urn pushes into the full puck history, red w.p. ``q``."""
+        m = self.push_cache.get(("p", q))
+        if m is None:
+            m = np.tensordot(q ** np.arange(len(self.cp)), self.cp, 1).astype(self.dtype)
+            self.push_cache[("p", q)] = m
+        return m
+
+    def urn_robots(self, q_red: float, q_green: float) -> np.ndarray:
+        """``(M(q_red), M(q_green))``: Poisson(mu_r) urn pushes into the full robot history
+        of a red and of a green robot; the cache is emptied past 64 entries (the shares seen
+        drift with ``n``, so old entries are rarely met again)."""
+        mr = self.push_cache.get(("r", q_red, q_green))
+        if mr is None:
+            if len(self.push_cache) > 64:
+                self.push_cache.clear()
+            dtype = self.dtype
+            mr = (np.array([q_red, q_green], dtype=dtype)[:, None] ** self.qpow_r) @ self.cr_flat
+            mr = mr.reshape(2, self.hr + 1, self.hr + 1)
+            self.push_cache[("r", q_red, q_green)] = mr
+        return mr
+
+    def exact(self, h: int, weights: np.ndarray, q_new: float, q_old: float, q_bar: float
+              ) -> np.ndarray:
+        """Reference path: Poisson pushes with the FIFO-aware drop inside every push."""
+        key = (h, q_new, q_old, q_bar)
+        m = self.push_cache.get(key)
+        if m is None:
+            m = self.push_cache[key] = _push_matrix(
+                h, weights, q_new, _drop_red(h, _odds_ratio(q_old, q_bar))).astype(self.dtype)
+        return m
+
+    def robot_window(self, j: int) -> tuple[float, float]:
+        """Red share when the robot history's oldest entry was seen (``span_r`` observations
+        before step ``j``) and the mean share over that span; linear interpolation between
+        steps."""
+        n_list, csum = self.n_list, self.csum
+        a = max(j - self.span_r, 0.0)
+        i = min(int(a), j - 1)
+        f = a - i
+        n_old = n_list[i] + f * (n_list[min(i + 1, j - 1)] - n_list[i])
+        n_bar = (csum[j] - csum[i] - f * n_list[i]) / (j - a) if j - a > 1e-9 else n_old
+        return n_old, n_bar
+
+    # -- the four parts of a step ------------------------------------------------------------
+
+    def push_pucks(self, j: int) -> None:
+        """1. Puck pushes, red w.p. the schedule's share: a full history takes Poisson pushes
+        with FIFO-aware drops; a filling one the ``d`` entries it gains this step."""
+        hp, w, pl, ph = self.hp, self.w, self.pl, self.ph
+        q_p = self.qp_new[j]
+        lp_prev, lp_now = self.len_p[j - 1], self.len_p[j]
+        if lp_prev == hp:
+            q_old, q_bar = self.qp_old[j], self.qp_bar[j]
+            if self.exact_pushes:
+                mp = self.exact(hp, self.wp, q_p, q_old, q_bar)
+            else:
+                if abs(q_old - q_bar) > 1e-12:
+                    drop = _drop_red(hp, _odds_ratio(q_old, q_bar))
+                    e = (self.mu_p * (drop - self.kk_p)).astype(self.dtype)
+                    w = _drift(w, e[None, pl:ph], axis=1)
+                mp = self.urn_pucks(q_p)
+            npl, nph = max(pl - self.gp, 0), min(ph + self.gp, hp + 1)
+            w = np.matmul(mp[npl:nph, pl:ph], w)
+            pl, ph = npl, nph
+        elif lp_now > lp_prev:
+            d = lp_now - lp_prev
+            nph = min(ph + d, hp + 1)
+            w = np.matmul(_fill_matrix(hp, d, q_p)[pl:nph, pl:ph].astype(self.dtype), w)
+            ph = nph
+        self.w, self.pl, self.ph = w, pl, ph
+
+    def push_robots(self, j: int) -> None:
+        """2. Robot pushes, red w.p. the share of red among the others, per own state (from
+        the red share after the previous step); as :meth:`push_pucks` otherwise."""
+        hr, w, rl, rh = self.hr, self.w, self.rl, self.rh
+        q_red, q_green = self.seen(self.n_red)
+        lr_prev, lr_now = self.len_r[j - 1], self.len_r[j]
+        if lr_prev == hr:
+            n_old, n_bar = self.robot_window(j)
+            o_red, o_green = self.seen(n_old)
+            b_red, b_green = self.seen(n_bar)
+            if self.exact_pushes:
+                mr = np.stack([self.exact(hr, self.wr, q_red, o_red, b_red),
+                               self.exact(hr, self.wr, q_green, o_green, b_green)])
+            else:
+                if abs(o_red - b_red) > 1e-12 or abs(o_green - b_green) > 1e-12:
+                    rho = (_odds_ratio(o_red, b_red), _odds_ratio(o_green, b_green))
+                    e = (self.mu_r * (_drop_red(hr, rho) - self.kk_r)).astype(self.dtype)
+                    w = _drift(w, e[:, rl:rh], axis=2)
+                mr = self.urn_robots(q_red, q_green)
+            nrl, nrh = max(rl - self.gr, 0), min(rh + self.gr, hr + 1)
+            w = np.matmul(w, mr[:, nrl:nrh, rl:rh].transpose(0, 2, 1))
+            rl, rh = nrl, nrh
+        elif lr_now > lr_prev:
+            d = lr_now - lr_prev
+            nrh = min(rh + d, hr + 1)
+            mr = np.stack([_fill_matrix(hr, d, q_red),
+                           _fill_matrix(hr, d, q_green)]).astype(self.dtype)
+            w = np.matmul(w, mr[:, rl:nrh, rl:rh].transpose(0, 2, 1))
+            rh = nrh
+        self.w, self.rl, self.rh = w, rl, rh
+
+    def decide(self, j: int) -> None:
+        """3. Decisions: mass ``f_s * P`` moves to the other task; ``N`` times the moved mass
+        is the step's expected number of switches."""
+        key = (self.len_p[j], self.len_r[j])
+        tab = self.table_cache.get(key)
+        if tab is None:
+            tab = _rule_tables(self.hr, key[1], self.hp, key[0]).astype(self.dtype)
+            self.table_cache[key] = tab
+        w = self.w
+        out = w * tab[:, self.pl:self.ph, self.rl:self.rh]
+        w -= out
+        w += out[::-1]
+        self.cum += self.n * float(out.sum(dtype=np.float64))
+
+    def trim_and_normalise(self) -> None:
+        """4. Trim the window to where the mass is (large grids only), renormalise, record
+        the new red share."""
+        w = self.w
+        m_sp = w.sum(axis=2)
+        if self.trim:
+            a0, b0 = _trim(m_sp.sum(axis=0), self.tol)
+            c0, d0 = _trim(w.sum(axis=(0, 1)), self.tol)
+            if a0 > 0 or b0 < self.ph - self.pl or c0 > 0 or d0 < self.rh - self.rl:
+                w = w[:, a0:b0, c0:d0]
+                pl, rl = self.pl, self.rl
+                self.pl, self.ph, self.rl, self.rh = pl + a0, pl + b0, rl + c0, rl + d0
+                m_sp = w.sum(axis=2)
+        total = float(m_sp.sum(dtype=np.float64))
+        n_red = float(m_sp[0].sum(dtype=np.float64)) / total
+        if abs(total - 1.0) > 1e-12:
+            w = w * self.dtype(1.0 / total)
+        self.w, self.n_red = w, n_red
+        self.n_list.append(n_red)
+        self.csum.append(self.csum[-1] + n_red)
+
+
 def _mean_field(sc: Scenario, om: ObservationModel, margin: int = 3,
                 exact_pushes: bool = False, precise: bool | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Step the master equation; return step times, red share and cumulative switches.
+    """Step the master equation; return step times (s), red share and cumulative switches.
 
     ``exact_pushes=False`` (used): a full history's Poisson pushes are the urn operator
     ``M(q)`` (cached polynomial in ``q``) preceded by a drift that moves the content by
@@ -437,149 +645,17 @@ def _mean_field(sc: Scenario, om: ObservationModel, margin: int = 3,
     up to the last cells carrying more than :data:`_TOL` (only when the grid is large);
     each step the window grows by ``margin`` cells per side (at most the Poisson band width)
     and is trimmed again after the decision. ``precise``: float64 and :data:`_TOL` (True) or
-    float32 and :data:`_TOL32` (False); default by grid size.
+    float32 and :data:`_TOL32` (False); default by grid size. The chain itself is
+    :class:`_MeanFieldChain`.
     """
-    n = sc.robots.count
-    trim = (sc.controller.puck_history + 1) * (sc.controller.robot_history + 1) > 1000
-    large = trim if precise is None else not precise
-    dt = np.float32 if large else np.float64
-    tol = _TOL32 if large else _TOL
-    hp, hr = sc.controller.puck_history, sc.controller.robot_history
-    tau = om.interval_mean
-    mu_p = om.pucks_mean
-    mu_r = om.robots_mean if n > 1 else 0.0
-    steps = int(math.floor(sc.run.duration / tau + 1e-9))
-    span_p = hp / mu_p if mu_p > 0 else math.inf     # observations a full history spans
-    span_r = hr / mu_r if mu_r > 0 else math.inf
-    t_grid = np.arange(steps + 1) * tau
-    qp_new, qp_old, qp_bar = (x.tolist() for x in _schedule_per_step(
-        sc, t_grid, span_p * tau if math.isfinite(span_p) else 0.0))
-    wp_, wr_ = _poisson_weights(mu_p), _poisson_weights(mu_r)
-    gp, gr = min(len(wp_) - 1, margin), min(len(wr_) - 1, margin)
-    len_p = _fill_lengths(hp, mu_p, steps).tolist()
-    len_r = _fill_lengths(hr, mu_r, steps).tolist()
-    kk_p, kk_r = np.arange(hp + 1) / hp, np.arange(hr + 1) / hr
-    inv = 1.0 / (n - 1) if n > 1 else 0.0
-
-    push_cache: dict[tuple, np.ndarray] = {}
-    cp = _push_poly(hp, mu_p)
-    cr = _push_poly(hr, mu_r)
-    cr_flat = cr.reshape(len(cr), -1).astype(dt)
-    qpow_r = np.arange(len(cr)).astype(dt)
-
-    def urn_p(q: float) -> np.ndarray:
-        m = push_cache.get(("p", q))
-        if m is None:
-            m = push_cache[("p", q)] = np.tensordot(q ** np.arange(len(cp)), cp, 1).astype(dt)
-        return m
-
-    def exact(h: int, weights: np.ndarray, q_new: float, q_old: float, q_bar: float
-              ) -> np.ndarray:
-        key = (h, q_new, q_old, q_bar)
-        m = push_cache.get(key)
-        if m is None:
-            m = push_cache[key] = _push_matrix(
-                h, weights, q_new, _drop_red(h, _odds_ratio(q_old, q_bar))).astype(dt)
-        return m
-
-    def seen(x: float) -> tuple[float, float]:
-        """Red share among the others seen by a red / a green robot at mean share x."""
-        if n < 2:
-            return 0.0, 0.0
-        return min(max((n * x - 1.0) * inv, 0.0), 1.0), min(max(n * x * inv, 0.0), 1.0)
-
-    table_cache: dict[tuple[int, int], np.ndarray] = {}
-    n_red = initial_red_count(sc) / n
-    w = np.array([n_red, 1.0 - n_red], dtype=dt).reshape(2, 1, 1)
-    pl, ph, rl, rh = 0, 1, 0, 1                # window [pl, ph) x [rl, rh) on the full grid
-    n_grid = np.empty(steps + 1)
-    c_grid = np.zeros(steps + 1)
-    n_list = [n_red]
-    csum = [0.0, n_red]                        # csum[i] = sum of n_list[:i]
-    cum = 0.0
-
-    for j in range(1, steps + 1):
-        q_p = qp_new[j]
-        # 1. puck pushes (full history: Poisson pushes with FIFO-aware drops; else d pushes)
-        lp_prev, lp_now = len_p[j - 1], len_p[j]
-        if lp_prev == hp:
-            q_old, q_bar = qp_old[j], qp_bar[j]
-            if exact_pushes:
-                mp = exact(hp, wp_, q_p, q_old, q_bar)
-            else:
-                if abs(q_old - q_bar) > 1e-12:
-                    e = (mu_p * (_drop_red(hp, _odds_ratio(q_old, q_bar)) - kk_p)).astype(dt)
-                    w = _drift(w, e[None, pl:ph], axis=1)
-                mp = urn_p(q_p)
-            npl, nph = max(pl - gp, 0), min(ph + gp, hp + 1)
-            w = np.matmul(mp[npl:nph, pl:ph], w)
-            pl, ph = npl, nph
-        elif lp_now > lp_prev:
-            d = lp_now - lp_prev
-            nph = min(ph + d, hp + 1)
-            w = np.matmul(_fill_matrix(hp, d, q_p)[pl:nph, pl:ph].astype(dt), w)
-            ph = nph
-        # 2. robot pushes: red w.p. the share of red among the others, per own state
-        q_red, q_green = seen(n_red)
-        lr_prev, lr_now = len_r[j - 1], len_r[j]
-        if lr_prev == hr:
-            # the oldest entry was seen span_r observations ago; the window mean of n
-            a = max(j - span_r, 0.0)
-            i = min(int(a), j - 1)
-            f = a - i
-            n_old = n_list[i] + f * (n_list[min(i + 1, j - 1)] - n_list[i])
-            n_bar = (csum[j] - csum[i] - f * n_list[i]) / (j - a) if j - a > 1e-9 else n_old
-            o_red, o_green = seen(n_old)
-            b_red, b_green = seen(n_bar)
-            if exact_pushes:
-                mr = np.stack([exact(hr, wr_, q_red, o_red, b_red),
-                               exact(hr, wr_, q_green, o_green, b_green)])
-            else:
-                if abs(o_red - b_red) > 1e-12 or abs(o_green - b_green) > 1e-12:
-                    rho = (_odds_ratio(o_red, b_red), _odds_ratio(o_green, b_green))
-                    e = (mu_r * (_drop_red(hr, rho) - kk_r)).astype(dt)
-                    w = _drift(w, e[:, rl:rh], axis=2)
-                mr = push_cache.get(("r", q_red, q_green))
-                if mr is None:
-                    if len(push_cache) > 64:
-                        push_cache.clear()
-                    mr = (np.array([q_red, q_green], dtype=dt)[:, None] ** qpow_r) @ cr_flat
-                    mr = push_cache[("r", q_red, q_green)] = mr.reshape(2, hr + 1, hr + 1)
-            nrl, nrh = max(rl - gr, 0), min(rh + gr, hr + 1)
-            w = np.matmul(w, mr[:, nrl:nrh, rl:rh].transpose(0, 2, 1))
-            rl, rh = nrl, nrh
-        elif lr_now > lr_prev:
-            d = lr_now - lr_prev
-            nrh = min(rh + d, hr + 1)
-            mr = np.stack([_fill_matrix(hr, d, q_red), _fill_matrix(hr, d, q_green)]).astype(dt)
-            w = np.matmul(w, mr[:, rl:nrh, rl:rh].transpose(0, 2, 1))
-            rh = nrh
-        # 3. decisions: mass f_s * P moves to the other task
-        tab = table_cache.get((lp_now, lr_now))
-        if tab is None:
-            tab = table_cache[(lp_now, lr_now)] = _rule_tables(hr, lr_now, hp, lp_now).astype(dt)
-        out = w * tab[:, pl:ph, rl:rh]
-        w -= out
-        w += out[::-1]
-        cum += n * float(out.sum(dtype=np.float64))
-        # 4. trim the window to where the mass is; renormalise
-        m_sp = w.sum(axis=2)
-        if trim:
-            a0, b0 = _trim(m_sp.sum(axis=0), tol)
-            c0, d0 = _trim(w.sum(axis=(0, 1)), tol)
-            if a0 > 0 or b0 < ph - pl or c0 > 0 or d0 < rh - rl:
-                w = w[:, a0:b0, c0:d0]
-                pl, ph, rl, rh = pl + a0, pl + b0, rl + c0, rl + d0
-                m_sp = w.sum(axis=2)
-        total = float(m_sp.sum(dtype=np.float64))
-        n_red = float(m_sp[0].sum(dtype=np.float64)) / total
-        if abs(total - 1.0) > 1e-12:
-            w = w * dt(1.0 / total)
-        n_list.append(n_red)
-        csum.append(csum[-1] + n_red)
-        c_grid[j] = cum
-    n_grid[:] = n_list
-    return t_grid, n_grid, c_grid
+    chain = _MeanFieldChain(sc, om, margin, exact_pushes, precise)
+    c_grid = np.zeros(chain.steps + 1)
+    for j in range(1, chain.steps + 1):
+        chain.step(j)
+        c_grid[j] = chain.cum
+    n_grid = np.empty(chain.steps + 1)
+    n_grid[:] = chain.n_list
+    return chain.t_grid, n_grid, c_grid
 
 
 # --------------------------------------------------------------------------------------------

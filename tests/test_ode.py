@@ -47,7 +47,13 @@ def test_shapes_and_invariants(method: str) -> None:
     assert np.all((f >= 0) & (f <= 1))
     np.testing.assert_allclose(f.sum(axis=2), 1.0, atol=1e-12)
     np.testing.assert_allclose(r.puck_fraction.sum(axis=2), 1.0, atol=1e-12)
-    assert np.all(r.switches >= 0) and r.switches.sum() > 0
+    # every switch moves one robot: the expected switches of a window bound the expected net
+    # change of the red count over it, N |n(end) - n(start)| (both methods: the switch flux is
+    # N eps (out + back) against dn/dt = eps (out - back); 1e-6 for the integrator's error)
+    per = int(sc.run.switch_window / sc.run.sample_interval)
+    net = sc.robots.count * np.abs(f[0, per::per, 0] - f[0, :-1:per, 0])
+    assert net.shape == r.switches[0].shape and net.max() > 1
+    assert np.all(r.switches[0] >= net - 1e-6)
     assert r.robot_fraction[0, 0, 0] == 0.5
     # the puck shares follow the schedule
     assert r.puck_fraction[0, 50, 0] == 0.3 and r.puck_fraction[0, 100, 0] == 0.8
