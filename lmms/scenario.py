@@ -500,13 +500,33 @@ DRIVERS = ("auto", "env", "robot")
 
 def validate(sc: Scenario) -> Scenario:
     """Check every field's type and range; return ``sc`` unchanged or raise
-    :class:`ScenarioError` for the first problem found. Nothing is clamped."""
-    _check_types(sc)
-    a, r, p, t = sc.arena, sc.robots, sc.pucks, sc.tasks
-    s, c, run = sc.sensors, sc.controller, sc.run
+    :class:`ScenarioError` for the first problem found. Nothing is clamped.
 
+    The checks run section by section in a fixed order (types, arena, robots, tasks, sensors,
+    pucks, controller, run, schedule, model, then whether the bodies fit), so which problem
+    is reported first is stable; a check that compares two fields runs with the later one.
+    """
+    _check_types(sc)
+    _check_arena(sc.arena)
+    _check_robots(sc.robots)
+    _check_tasks(sc.tasks, sc.robots)
+    _check_sensors(sc.sensors)
+    _check_pucks(sc.pucks, sc.arena, sc.sensors)
+    _check_controller(sc.controller, sc.robots)
+    _check_run(sc.run)
+    _check_schedule(sc.schedule, sc.run, len(sc.tasks.names))
+    _check_model(sc.model)
+    _check_bodies_fit(sc.arena, sc.robots, sc.pucks)
+    return sc
+
+
+def _check_arena(a: ArenaConfig) -> None:
     _positive("arena.area", a.area)
 
+
+def _check_robots(r: RobotsConfig) -> None:
+    """Count, size and speed bounds (the initial shares are checked with the tasks, whose
+    number they need)."""
     _at_least("robots.count", r.count, 1)
     _positive("robots.diameter", r.diameter)
     _positive("robots.max_speed", r.max_speed)
@@ -518,6 +538,10 @@ def validate(sc: Scenario) -> Scenario:
     )
     _positive("robots.max_turn_rate_deg", r.max_turn_rate_deg)
 
+
+def _check_tasks(t: TasksConfig, r: RobotsConfig) -> None:
+    """Exactly two distinct, non-empty task names; then one share per task for the robots
+    (``robots.initial_fractions``) and for the pucks (``tasks.initial_puck_fractions``)."""
     _require(
         len(t.names) == 2,
         "tasks.names must have exactly 2 entries (the transition rule of Jones & Mataric 2003 "
@@ -530,6 +554,9 @@ def validate(sc: Scenario) -> Scenario:
     _fractions("robots.initial_fractions", r.initial_fractions, k)
     _fractions("tasks.initial_puck_fractions", t.initial_puck_fractions, k)
 
+
+def _check_sensors(s: SensorsConfig) -> None:
+    """Sonar ring, camera cone (degrees; a full-circle camera is refused) and gripper."""
     _at_least("sensors.sonar_count", s.sonar_count, 1)
     _require(
         0 < s.sonar_fov_deg <= 360,
@@ -544,18 +571,26 @@ def validate(sc: Scenario) -> Scenario:
     _positive("sensors.gripper_depth", s.gripper_depth)
     _positive("sensors.gripper_width", s.gripper_width)
 
+
+def _check_pucks(p: PucksConfig, a: ArenaConfig, s: SensorsConfig) -> None:
+    """Count and size; the wall clearance leaves room to place pucks (under half the arena's
+    radius, metres), and a puck fits between the gripper's jaws."""
     _at_least("pucks.count", p.count, 1)
     _positive("pucks.diameter", p.diameter)
     _require(
-        0.0 <= p.wall_clearance < 0.5 * sc.arena.radius,
+        0.0 <= p.wall_clearance < 0.5 * a.radius,
         f"pucks.wall_clearance must be >= 0 and < half the arena radius "
-        f"({0.5 * sc.arena.radius:.4g} m), got {p.wall_clearance!r}",
+        f"({0.5 * a.radius:.4g} m), got {p.wall_clearance!r}",
     )
     _require(
         p.diameter < s.gripper_width,
         f"pucks.diameter must be < sensors.gripper_width ({s.gripper_width!r}), got {p.diameter!r}",
     )
 
+
+def _check_controller(c: ControllerConfig, r: RobotsConfig) -> None:
+    """History lengths, observation distance, the wandering ranges (min <= max), and turn
+    rates within the robots' bound (degrees/s)."""
     _at_least("controller.puck_history", c.puck_history, 1)
     _at_least("controller.robot_history", c.robot_history, 1)
     _positive("controller.observation_distance", c.observation_distance)
@@ -587,6 +622,12 @@ def validate(sc: Scenario) -> Scenario:
         f"({r.max_turn_rate_deg!r}), got {c.avoid_turn_rate_deg!r}",
     )
 
+
+def _check_run(run: RunConfig) -> None:
+    """Times (seconds) nest: the tick ``dt`` <= 1 s divides the sample interval and the switch
+    window, the sample interval divides the duration and the switch window (so every sample
+    and window edge falls on a tick, every window edge on a sample); then runs, seed and the
+    backend choices."""
     _positive("run.duration", run.duration)
     _positive("run.dt", run.dt)
     _require(run.dt <= 1, f"run.dt must be <= 1 second, got {run.dt!r}")
@@ -608,8 +649,12 @@ def validate(sc: Scenario) -> Scenario:
     )
     _at_least("run.threads", run.threads, 0)
 
+
+def _check_schedule(schedule: ScheduleConfig, run: RunConfig, k: int) -> None:
+    """Each event inside the run (0 < time < duration, seconds), strictly after the one
+    before it, with one puck share per task (``k`` tasks)."""
     previous = None
-    for i, ev in enumerate(sc.schedule.events):
+    for i, ev in enumerate(schedule.events):
         name = f"schedule.events[{i}]"
         _require(
             0 < ev.time < run.duration,
@@ -623,13 +668,20 @@ def validate(sc: Scenario) -> Scenario:
         previous = ev.time
         _fractions(f"{name}.puck_fractions", ev.puck_fractions, k)
 
-    m = sc.model
+
+def _check_model(m: ModelConfig) -> None:
+    """The calibrated observation model, where set: interval > 0 s, the rest >= 0."""
     if m.interval_mean is not None:
         _positive("model.interval_mean", m.interval_mean)
     for key in ("interval_cv", "pucks_mean", "robots_mean"):
         v = getattr(m, key)
         _require(v is None or v >= 0, f"model.{key} must be >= 0, got {v!r}")
 
+
+def _check_bodies_fit(a: ArenaConfig, r: RobotsConfig, p: PucksConfig) -> None:
+    """The robots, and separately the pucks, each with :data:`_FIT_CLEARANCE` around them,
+    cover at most :data:`_FIT_SHARE` of the floor (m^2), so that placing them at random can
+    succeed."""
     free = _FIT_SHARE * a.area
     robot_fp = math.pi * (r.diameter / 2 + _FIT_CLEARANCE) ** 2
     _require(
@@ -644,7 +696,6 @@ def validate(sc: Scenario) -> Scenario:
         f"pucks.count={p.count} pucks of diameter {p.diameter!r} do not fit in an arena of "
         f"area {a.area!r} m^2 (at most {math.floor(free / puck_fp)})",
     )
-    return sc
 
 
 # --------------------------------------------------------------------------------------------
