@@ -132,11 +132,11 @@ def simulate_des(sc: Scenario, runs: int | None = None, seed: int | None = None,
     ``meta``: ``level="des"``, ``seed``, ``wall_seconds``, ``observation_model``.
 
     Measured (2-core dev machine shared with other jobs, CPython 3.11, SimPy 4.1): the paper
-    scenario (20 robots, 30 000 s, 90 000 observations) 0.17-0.22 s per run for H = 10,
-    0.20-0.27 s for H = 100; 1000 robots x 30 000 s (4.5 M observations) 10-11 s at the paper's
-    density (arena and pucks scaled with N: 1.6 pucks and 0.8 robots per observation), 20 s in
-    the paper's 315 m^2 arena (33 robots per observation). SimPy's own event handling is
-    1.2-2 us of the 2.3 us per observation.
+    scenario (20 robots, 30 000 s, 90 000 observations) 0.17-0.21 s per run for H = 10,
+    0.20-0.25 s for H = 100; 1000 robots x 30 000 s (4.5 M observations) 10.5-11.5 s at the
+    paper's density (arena and pucks scaled with N: 1.6 pucks and 0.8 robots per observation),
+    about 21 s in the paper's 315 m^2 arena (33 robots per observation). SimPy's own event
+    handling is 1.2-2 us of the ~2.5 us per observation, the :func:`push_bits` calls ~0.15 us.
     """
     check_two_tasks(sc)
     runs = int(sc.run.runs if runs is None else runs)
@@ -216,7 +216,7 @@ def push_bits(hist: int, length: int, h: int, m: int, code: int) -> tuple[int, i
     Bit 0 holds the newest entry; entries shifted past bit ``h - 1`` are the oldest and drop
     out, exactly as ``collections.deque(maxlen=h)`` drops from its left end. The red count is
     ``hist.bit_count()``. Every push of the DES's robots goes through here (tested against a
-    deque in tests/test_des.py; the call costs ~0.1 us, ~10 % of a paper run). Only the last
+    deque in tests/test_des.py; the call costs ~0.1 us, 15-20 % of a paper run). Only the last
     ``h`` of the ``m`` entries can survive, so ``code`` may hold just those.
     """
     k = m if m < h else h
@@ -325,8 +325,8 @@ class _Swarm:
     ``red`` is kept incrementally (one switch changes it by one), so the robots' colour draws
     and the sampler read it in O(1). The processes are :meth:`robot` (one per robot),
     :meth:`schedule` and :meth:`sampler`. Attributes, not closures, carry the shared state; the
-    robot process copies what does not change into locals, as its loop runs ~90 000 times per
-    paper run.
+    robot process copies what does not change into locals, as its loop body runs once per
+    observation (90 000 times in a paper run).
     """
 
     __slots__ = ("env", "rng", "hp", "hr", "mu_p", "inv_others", "table", "next_obs",
