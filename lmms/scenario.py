@@ -21,13 +21,14 @@ import math
 import numbers
 import os
 import re
-import secrets
 import types
 import typing
 from collections.abc import Mapping
 from copy import deepcopy
 from dataclasses import asdict, dataclass, field, fields, is_dataclass
 from typing import Any
+
+from lmms.io import atomic_write
 
 try:
     import tomllib
@@ -202,7 +203,7 @@ class ModelConfig:
     (:meth:`lmms.models.common.ObservationModel.from_scenario`: the 2-m odometry trigger at
     cruise speed, the camera cone's mean area inside the arena times the puck and robot
     densities; ``interval_cv`` :data:`~lmms.models.common.DEFAULT_INTERVAL_CV`).
-    ``lmms calibrate`` (:func:`lmms.calibrate.calibrate`) fills the measured ones from a
+    ``lmms calibrate`` (:func:`lmms.studies.calibrate.calibrate`) fills the measured ones from a
     short embodied simulation.
     """
 
@@ -827,25 +828,9 @@ def load_scenario(path: str | os.PathLike[str]) -> Scenario:
 
 
 def save_scenario(sc: Scenario, path: str | os.PathLike[str]) -> None:
-    """Write ``sc`` as TOML to ``path`` atomically: a temporary file in the same directory,
-    then ``os.replace``, so readers never see a half-written file."""
-    text = dumps_toml(sc)
-    name = os.fspath(path)
-    directory, base = os.path.split(os.path.abspath(name))
-    tmp = os.path.join(directory, f".{base}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, name)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    """Write ``sc`` as TOML to ``path`` atomically (:func:`lmms.io.atomic_write`), so readers
+    never see a half-written file."""
+    atomic_write(path, dumps_toml(sc))
 
 
 # --------------------------------------------------------------------------------------------
