@@ -108,10 +108,20 @@ def test_compare_cli_writes_documented_outputs(ti_runtime, tmp_path, capsys) -> 
             assert key in lv, (name, key)
         assert len(lv["steady_state"]) == 3 and len(lv["convergence_time"]) == 3
         assert lv["wall_seconds"] > 0 and lv["switches_per_robot_hour"] > 0
-        assert all(0 <= x <= 1 for x in lv["steady_state"])
+        # Each phase's steady state (last quarter) lies between the phase's target, give or
+        # take 3 standard errors across runs (no lasting overshoot), and half-way back to
+        # where the phase started: within a 500-s phase the swarm covers at least half of the
+        # step, and it settles on the side it came from (the mechanism's lag and its bias
+        # toward an even split). Paper schedule: red pucks 30 % -> 80 % -> 50 %, robots start
+        # at 50 %. A swarm frozen at 0.5 fails phases 0 and 1.
+        targets, starts = (0.3, 0.8, 0.5), (0.5, 0.3, 0.8)
+        for k, (ss, sd) in enumerate(zip(lv["steady_state"], lv["steady_state_std"],
+                                         strict=True)):
+            se = max(sd / math.sqrt(lv["runs"]), 0.01)
+            lo, hi = sorted((targets[k], 0.5 * (targets[k] + starts[k])))
+            assert lo - 3 * se <= ss <= hi + 3 * se, (name, k, ss, se)
     assert d["levels"]["ode"]["runs"] == 1 and d["levels"]["des"]["runs"] == 2
     assert set(d["rms"]) == {"embodied-ode", "des-ode", "embodied-des"}
-    assert all(0 <= v < 0.3 for v in d["rms"].values())
     assert d["calibration"]["calibrated"] is True
     assert (out / "compare.png").read_bytes()[:8] == PNG
     # the compared scenario carries the calibration; each level's Result loads back
@@ -121,6 +131,26 @@ def test_compare_cli_writes_documented_outputs(ti_runtime, tmp_path, capsys) -> 
         res = Result.load(out / name)
         assert res.scenario.run.duration == 1500.0
         assert [e.time for e in res.scenario.schedule.events] == [500.0, 1000.0]
+        assert res.scenario.tasks.initial_puck_fractions[0] == 0.3
+        assert [e.puck_fractions[0] for e in res.scenario.schedule.events] == [0.8, 0.5]
+    # RMS of the across-run mean red share between two levels: levels that agree differ by
+    # the sampling noise of their run means, sigma * sqrt(1/n_a + 1/n_b) per sample (sigma:
+    # the per-sample std of the red share across runs, pooled over the two stochastic levels;
+    # the ODE has no noise), plus up to 0.06 of systematic difference over the transients
+    # (the embodied swarm lags the well-mixed levels after a change). Allowing 1.5 times the
+    # noise, a swarm frozen at its start (red share 0.5) must fail against the ODE.
+    res = {name: Result.load(out / name) for name in ("embodied", "des", "ode")}
+    sigma = math.sqrt(np.mean([np.var(res[n].robot_fraction[:, :, 0], axis=0, ddof=1).mean()
+                               for n in ("embodied", "des")]))
+    inv_n = {n: 0.0 if n == "ode" else 1.0 / res[n].runs for n in res}
+    bound = {}
+    for pair, v in d["rms"].items():
+        a, b = pair.split("-")
+        bound[pair] = 0.06 + 1.5 * sigma * math.sqrt(inv_n[a] + inv_n[b])
+        assert 0 <= v < bound[pair], (pair, v, bound[pair])
+    ode = res["ode"]
+    frozen = _series_result(np.full(len(ode.times), 0.5), ode.scenario)
+    assert cmp_.rms_difference(frozen, ode) > max(bound["embodied-ode"], bound["des-ode"])
     # the DES and ODE used the calibrated observation model
     model = d["calibration"]["model"]
     for name in ("des", "ode"):

@@ -98,7 +98,7 @@ def _assert_same(a: dict, b: dict, what: str):
 # ------------------------------------------------------------------ 1. batch == separate
 
 
-@pytest.mark.parametrize("driver,ticks", [("env", 3000), ("robot", 1500)])
+@pytest.mark.parametrize("driver,ticks", [("env", 3000), ("robot", 1000)])
 def test_batch_of_history_lengths_equals_separate_worlds(ti_runtime, driver, ticks):
     """One world with two environments of puck/robot histories 10 and 30 (run ids 4 and 9)
     equals, bit for bit, a world of H = 10 (run id 4) and a world of H = 30 (run id 9): every

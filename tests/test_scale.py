@@ -55,8 +55,16 @@ def test_tiny_study_writes_parseable_outputs(tiny):
         assert r["driver"] == "env" and r["mode"] == "constant-density"
         assert r["robot_ticks_per_second"] > 0 and r["wall_seconds"] > r["step_seconds"] > 0
         assert 0 < r["bytes_per_robot"] < 4096
-        assert 0 <= r["abs_error"] <= 1 and r["steady_state_std"] >= 0
-        assert r["switches_per_robot_hour"] >= 0 and r["pucks_per_robot_hour"] > 0
+        # abs_error (max over phases of |settled red share - target|): a swarm that did not
+        # adapt would stay at its start, 0.5, and show 0.3 (the 0.8 phase); this one must beat
+        # that by 2 standard errors of the across-run mean, at most sqrt(0.25 / (N runs))
+        # (binomial robot shares at p = 1/2).
+        se = math.sqrt(0.25 / (r["robots"] * r["runs"]))
+        assert 0 <= r["abs_error"] <= 0.3 - 2 * se, (r["robots"], r["abs_error"], se)
+        # a swarm keeps switching in its steady state: it fluctuates (a frozen one shows 0),
+        # but by less than twice the binomial std of one swarm's red share, sqrt(0.25 / N)
+        assert 0 < r["steady_state_std"] < 2 * math.sqrt(0.25 / r["robots"])
+        assert r["switches_per_robot_hour"] > 0 and r["pucks_per_robot_hour"] > 0
     data = (out / "scale.png").read_bytes()
     assert data[:8] == PNG_SIGNATURE and len(data) > 1000
     info = json.loads((out / "scale.json").read_text())

@@ -109,8 +109,10 @@ def test_user_process_runs_between_chunks(ti_runtime):
 
 def test_red_share_of_robots_approaches_red_share_of_pucks(ti_runtime):
     """Statistical: with 30 % red pucks the red share of robots, started at 50 %, settles near
-    30 %. Tolerance: 3 standard errors across runs plus 0.05 for the mechanism's known bias
-    toward an even split (DESIGN.md, modelling notes)."""
+    30 %, on the even split's side: the mechanism's known bias (DESIGN.md, modelling notes)
+    points toward 0.5, so the band is one-sided. Below the target only 3 standard errors
+    across runs are allowed; above it 0.05 for the bias (a few hundredths; measured 0.05-0.06
+    over seeds 21-23) plus 3 standard errors."""
     from lmms import simulate
 
     sc = short_paper(duration=3000.0)
@@ -120,7 +122,7 @@ def test_red_share_of_robots_approaches_red_share_of_pucks(ti_runtime):
     per_run = res.robot_fraction[:, late, 0].mean(axis=1)
     mean = per_run.mean()
     se = per_run.std(ddof=1) / math.sqrt(len(per_run))
-    assert abs(mean - 0.3) <= 0.05 + 3 * se, (mean, se)
+    assert 0.3 - 3 * se <= mean <= 0.3 + 0.05 + 3 * se, (mean, se)
     assert mean < 0.5 - 3 * se  # it moved away from the even start toward the target
 
 
