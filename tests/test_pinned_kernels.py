@@ -98,13 +98,17 @@ def _assert_same(a: dict, b: dict, what: str):
 # ------------------------------------------------------------------ 1. batch == separate
 
 
-@pytest.mark.parametrize("driver,ticks", [("env", 3000), ("robot", 1000)])
-def test_batch_of_history_lengths_equals_separate_worlds(ti_runtime, driver, ticks):
+def test_batch_of_history_lengths_equals_separate_worlds(ti_runtime):
     """One world with two environments of puck/robot histories 10 and 30 (run ids 4 and 9)
     equals, bit for bit, a world of H = 10 (run id 4) and a world of H = 30 (run id 9): every
     state array, every metric, and the histories' logical contents (heads, lengths, counts
     and the first H slots of the ring; the batched H = 10 ring lives in a width-30 buffer).
-    A mid-run recolouring (as a schedule event does) is applied to all three alike."""
+    A mid-run recolouring (as a schedule event does) is applied to all three alike.
+
+    The env-parallel driver (what such small batches run on); the robot-parallel driver's
+    rings below the buffer width are pinned by the ring-buffer test below, and the drivers'
+    equality by tests/test_drivers.py."""
+    driver, ticks = "env", 3000
     seed, runs, hs = 13, (4, 9), (10, 30)
     sc = Scenario.paper(history=10)
     sc.run.duration = 2 * ticks * sc.run.dt
@@ -158,58 +162,12 @@ def _with_duration(sc, duration):
     return sc
 
 
-# ------------------------------------------------------------------ 2. ring buffers
+# ------------------------------------------------------------------ 2 and 3: one probe world
 
-
-@pytest.mark.parametrize("driver", DRIVERS)
-def test_ring_buffer_below_buffer_width_with_more_sightings_than_H(ti_runtime, driver):
-    """Environments with puck/robot histories (3, 10), (10, 3), (30, 30) share buffers 30 wide.
-    Robot 0 observes four times; some observations hold more pucks or robots than H (up to
-    25 pucks and 13 robots in its cone at once). After each one, each history equals a
-    deque(maxlen=H) fed the sightings in index order: length capped at H, running counts
-    those of the last H entries, ring contents in order."""
-    hp, hr = [3, 10, 30], [10, 3, 30]
-    sc = _small(14, 40, history=30)
-    w = _world(sc, 3, seed=5, puck_histories=hp, robot_histories=hr, driver=driver)
-    try:
-        rng = np.random.default_rng(2)
-        refs_p = [deque(maxlen=h) for h in hp]
-        refs_r = [deque(maxlen=h) for h in hr]
-        st = _blank(w)
-        w.load_state(st)
-        w.clear()
-        for n_p, n_r in ((12, 8), (0, 2), (25, 13), (7, 0)):
-            st = _blank(w)
-            for e in range(w.E):
-                _put_robot(st, e, 0, 0.0, 0.0, task=int(rng.integers(2)), odo=2.5)
-                for i, (x, y) in enumerate(_cone_spots(n_r, 1.0, rng.uniform(-5, 5))):
-                    _put_robot(st, e, 1 + i, x, y, task=int(rng.integers(2)))
-                    refs_r[e].append(int(st["task"][e, 1 + i]))
-                for p, (x, y) in enumerate(_cone_spots(n_p, 0.8, rng.uniform(-5, 5))):
-                    st["px"][e, p], st["py"][e, p] = x, y
-                    st["ptype"][e, p] = int(rng.integers(2))
-                    refs_p[e].append(int(st["ptype"][e, p]))
-            w.load_state(st)  # histories are kept: no clear()
-            w.advance(1)
-            h = w.histories()
-            for e in range(w.E):
-                for pre, H, ref in (("ph", hp[e], refs_p[e]), ("rh", hr[e], refs_r[e])):
-                    buf, head = h[f"{pre}_buf"][e, 0], h[f"{pre}_head"][e, 0]
-                    n = int(h[f"{pre}_len"][e, 0])
-                    assert buf.shape == (30,)
-                    assert n == len(ref) <= H, (e, pre)
-                    assert _ring_contents(buf, head, n, H) == list(ref), (e, pre)
-                    assert h[f"{pre}_cnt"][e, 0].tolist() == [list(ref).count(0),
-                                                               list(ref).count(1)], (e, pre)
-        # every round observed exactly once per environment; the sightings were all counted
-        m = w.metrics()
-        assert m["obs"].tolist() == [4, 4, 4]
-        assert m["pseen"].tolist() == [44, 44, 44] and m["rseen"].tolist() == [23, 23, 23]
-    finally:
-        w.close()
-
-
-# ------------------------------------------------------------------ 3. the switching step
+# The ring-buffer and switching tests share one world per driver (one compilation each):
+# environments 0-2 for the rings, the rest (H = 5) one per switching case. Buffers are 30
+# wide, so every ring with H < 30 lives in a wider buffer.
+RING_HP, RING_HR = [3, 10, 30], [10, 3, 30]
 
 
 def _f32_rule(own_r, len_r, own_p, len_p):
@@ -220,22 +178,6 @@ def _f32_rule(own_r, len_r, own_p, len_p):
     r = f(own_r) / f(len_r)
     p = f(own_p) / f(len_p)
     return (r - p) * (f(1.0) - p) if r > p else f(0.0)
-
-
-def _pick_tick(seed, run, prob, want_switch, ticks):
-    """A tick whose switching draw for robot 0 lies clearly below ``prob`` (want_switch) or
-    clearly above it; for prob = 0, the tick with the smallest draw (a switch would need only
-    a tiny probability)."""
-    from lmms.kernels import rng
-
-    t = np.arange(ticks)
-    u = rng.uniform_np(seed, run, 0, t, rng.OBSERVE_SWITCH)
-    if prob <= 0.0:
-        return int(t[np.argmin(u)]), float(u.min())
-    ok = (u < prob - 1e-4) if want_switch else (u > prob + 1e-4)
-    assert ok.any()
-    k = int(np.flatnonzero(ok)[0])
-    return int(t[k]), float(u[k])
 
 
 # (task of robot 0, pucks seen, of them its own colour, robots seen, of them on its task)
@@ -260,15 +202,88 @@ SWITCH_CASES = [
     (0, 2, 1, 5, 4),  # 0.15
     (1, 5, 2, 4, 4),  # 0.36
 ]
+# each case once with a draw that switches where the probability allows it, and the cases
+# with 0 < probability < 1 once more with a draw that does not
+SWITCH_ENVS = [(c, True) for c in SWITCH_CASES] + [
+    (c, False) for c in SWITCH_CASES if 0.0 < _f32_rule(c[4], c[3], c[2], c[1]) < 1.0]
+S0 = len(RING_HP)  # the first switching environment
 
 
-@pytest.mark.parametrize("driver", DRIVERS)
-def test_kernel_switching_step_draw_for_draw(ti_runtime, driver):
+@pytest.fixture(scope="module", params=DRIVERS)
+def probe(request, ti_runtime):
+    n = S0 + len(SWITCH_ENVS)
+    w = _world(_small(14, 40, history=5), n, seed=5,
+               puck_histories=RING_HP + [5] * (n - S0),
+               robot_histories=RING_HR + [5] * (n - S0), driver=request.param)
+    yield w
+    w.close()
+
+
+def test_ring_buffer_below_buffer_width_with_more_sightings_than_H(probe):
+    """Environments with puck/robot histories (3, 10), (10, 3), (30, 30) in buffers 30 wide.
+    Robot 0 observes four times; some observations hold more pucks or robots than H (up to
+    25 pucks and 13 robots in its cone at once). After each one, each history equals a
+    deque(maxlen=H) fed the sightings in index order: length capped at H, running counts
+    those of the last H entries, ring contents in order."""
+    w = probe
+    hp, hr = RING_HP, RING_HR
+    rng = np.random.default_rng(2)
+    refs_p = [deque(maxlen=h) for h in hp]
+    refs_r = [deque(maxlen=h) for h in hr]
+    w.load_state(_blank(w))
+    w.clear()
+    for n_p, n_r in ((12, 8), (0, 2), (25, 13), (7, 0)):
+        st = _blank(w)
+        for e in range(len(hp)):
+            _put_robot(st, e, 0, 0.0, 0.0, task=int(rng.integers(2)), odo=2.5)
+            for i, (x, y) in enumerate(_cone_spots(n_r, 1.0, rng.uniform(-5, 5))):
+                _put_robot(st, e, 1 + i, x, y, task=int(rng.integers(2)))
+                refs_r[e].append(int(st["task"][e, 1 + i]))
+            for p, (x, y) in enumerate(_cone_spots(n_p, 0.8, rng.uniform(-5, 5))):
+                st["px"][e, p], st["py"][e, p] = x, y
+                st["ptype"][e, p] = int(rng.integers(2))
+                refs_p[e].append(int(st["ptype"][e, p]))
+        w.load_state(st)  # histories are kept: no clear()
+        w.advance(1)
+        h = w.histories()
+        for e in range(len(hp)):
+            for pre, H, ref in (("ph", hp[e], refs_p[e]), ("rh", hr[e], refs_r[e])):
+                buf, head = h[f"{pre}_buf"][e, 0], h[f"{pre}_head"][e, 0]
+                n = int(h[f"{pre}_len"][e, 0])
+                assert buf.shape == (30,)
+                assert n == len(ref) <= H, (e, pre)
+                assert _ring_contents(buf, head, n, H) == list(ref), (e, pre)
+                assert h[f"{pre}_cnt"][e, 0].tolist() == [list(ref).count(0),
+                                                           list(ref).count(1)], (e, pre)
+    # every round observed exactly once per environment; the sightings were all counted
+    m = w.metrics()
+    assert m["obs"][:S0].tolist() == [4, 4, 4] and (m["obs"][S0:] == 0).all()
+    assert m["pseen"][:S0].tolist() == [44] * 3 and m["rseen"][:S0].tolist() == [23] * 3
+
+
+def _pick_tick(seed, run, prob, want_switch, ticks):
+    """A tick whose switching draw for robot 0 lies clearly below ``prob`` (want_switch) or
+    clearly above it; for prob = 0, the tick with the smallest draw (a switch would need only
+    a tiny probability)."""
+    from lmms.kernels import rng
+
+    t = np.arange(ticks)
+    u = rng.uniform_np(seed, run, 0, t, rng.OBSERVE_SWITCH)
+    if prob <= 0.0:
+        return int(t[np.argmin(u)]), float(u.min())
+    ok = (u < prob - 1e-4) if want_switch else (u > prob + 1e-4)
+    assert ok.any()
+    k = int(np.flatnonzero(ok)[0])
+    return int(t[k]), float(u[k])
+
+
+def test_kernel_switching_step_draw_for_draw(probe):
     """The kernel's decision after an observation, against lmms.rule and the counter-based
-    draw u = rng.uniform_np(seed, run, robot id, tick, OBSERVE_SWITCH): switch iff
-    u < (R - P)(1 - P). Each case is one environment; its tick is chosen so that the draw lies
-    clearly on the intended side of the probability (switch or stay), or is the smallest
-    available draw where the rule gives 0 (empty histories, R = P, R < P).
+    draw u = rng.uniform_np(seed, run id, robot id, tick, OBSERVE_SWITCH): switch iff
+    u < (R - P)(1 - P). Each case is one environment (histories of 5 in 30-wide buffers); its
+    tick is chosen so that the draw lies clearly on the intended side of the probability
+    (switch or stay), or is the smallest available draw where the rule gives 0 (empty
+    histories, R = P, R < P).
 
     Step A: robot 0 observes a hand-placed cone (known puck and robot colours), filling its
     empty histories, and decides. Step B: with those histories kept and nothing in its cone,
@@ -277,84 +292,78 @@ def test_kernel_switching_step_draw_for_draw(ti_runtime, driver):
     from lmms.kernels import rng
     from lmms.rule import switch_probability_counts
 
-    cases = []
-    for c in SWITCH_CASES:
-        prob = _f32_rule(c[4], c[3], c[2], c[1])
-        cases.append((c, True))
-        if 0.0 < prob < 1.0:
-            cases.append((c, False))
-    E, seed, ticks = len(cases), 99, 900
-    sc = _small(8, 8, history=5)
-    w = _world(sc, E, seed=seed, driver=driver)
-    try:
-        st = _blank(w)
-        expect_a, cnt_p, cnt_r, n_switch = [], np.zeros((E, 2), int), np.zeros((E, 2), int), \
-            np.zeros(E, int)
-        for e, ((task, lp, a, lr, b), want) in enumerate(cases):
-            _put_robot(st, e, 0, 0.0, 0.0, task=task, odo=2.5)
-            # own/other colours interleaved in index order
-            ptypes = [task] * a + [1 - task] * (lp - a)
-            rtasks = [task] * b + [1 - task] * (lr - b)
-            ptypes = ptypes[::2] + ptypes[1::2]
-            rtasks = rtasks[1::2] + rtasks[::2]
-            for p, (x, y) in enumerate(_cone_spots(lp, 0.8, 3.0)):
-                st["px"][e, p], st["py"][e, p], st["ptype"][e, p] = x, y, ptypes[p]
-            for i, (x, y) in enumerate(_cone_spots(lr, 1.6, -3.0)):
-                _put_robot(st, e, 1 + i, x, y, task=rtasks[i])
-            cnt_p[e] = np.bincount(np.array(ptypes, int), minlength=2)
-            cnt_r[e] = np.bincount(np.array(rtasks, int), minlength=2)
-            prob = _f32_rule(b, lr, a, lp)
-            # the float32 kernel rule is lmms.rule's
-            assert prob == pytest.approx(float(switch_probability_counts(b, lr, a, lp)),
-                                         abs=1e-6)
-            t, u = _pick_tick(seed, e, float(prob), want, ticks)
-            assert u == rng.uniform_np(seed, e, 0, t, rng.OBSERVE_SWITCH)
-            st["tick"][e] = t
-            sw = bool(np.float32(u) < prob)
-            assert sw == (want and prob > 0.0)
-            expect_a.append(1 - task if sw else task)
-            n_switch[e] += sw
-        w.load_state(st)
-        w.clear()
-        w.advance(1)
-        st = w.state()
-        h = w.histories()
-        assert np.array_equal(h["ph_len"][:, 0], cnt_p.sum(1))
-        assert np.array_equal(h["rh_len"][:, 0], cnt_r.sum(1))
-        assert np.array_equal(h["ph_cnt"][:, 0], cnt_p)
-        assert np.array_equal(h["rh_cnt"][:, 0], cnt_r)
-        assert st["task"][:, 0].tolist() == expect_a
-        assert np.array_equal(w.metrics()["switches"].sum(1), n_switch)
-        assert 0 < n_switch.sum() < E  # both outcomes occur
-        # the other robots did not observe (odometry 0), so they kept their tasks
-        assert w.metrics()["obs"].tolist() == [1] * E
+    w = probe
+    seed, ticks = w.seed, 900
+    envs = range(S0, w.E)
+    n = w.E - S0
+    assert list(w.run_ids[S0:]) == list(envs)  # the default run ids: the env index
+    st = _blank(w)
+    expect_a = []
+    cnt_p, cnt_r, n_switch = np.zeros((n, 2), int), np.zeros((n, 2), int), np.zeros(n, int)
+    for k, ((task, lp, a, lr, b), want) in enumerate(SWITCH_ENVS):
+        e = S0 + k
+        _put_robot(st, e, 0, 0.0, 0.0, task=task, odo=2.5)
+        # own/other colours interleaved in index order
+        ptypes = [task] * a + [1 - task] * (lp - a)
+        rtasks = [task] * b + [1 - task] * (lr - b)
+        ptypes = ptypes[::2] + ptypes[1::2]
+        rtasks = rtasks[1::2] + rtasks[::2]
+        for p, (x, y) in enumerate(_cone_spots(lp, 0.8, 3.0)):
+            st["px"][e, p], st["py"][e, p], st["ptype"][e, p] = x, y, ptypes[p]
+        for i, (x, y) in enumerate(_cone_spots(lr, 1.6, -3.0)):
+            _put_robot(st, e, 1 + i, x, y, task=rtasks[i])
+        cnt_p[k] = np.bincount(np.array(ptypes, int), minlength=2)
+        cnt_r[k] = np.bincount(np.array(rtasks, int), minlength=2)
+        prob = _f32_rule(b, lr, a, lp)
+        # the float32 kernel rule is lmms.rule's
+        assert prob == pytest.approx(float(switch_probability_counts(b, lr, a, lp)), abs=1e-6)
+        t, u = _pick_tick(seed, e, float(prob), want, ticks)
+        assert u == rng.uniform_np(seed, e, 0, t, rng.OBSERVE_SWITCH)
+        st["tick"][e] = t
+        sw = bool(np.float32(u) < prob)
+        assert sw == (want and prob > 0.0)
+        expect_a.append(1 - task if sw else task)
+        n_switch[k] += sw
+    w.load_state(st)
+    w.clear()
+    w.advance(1)
+    st = w.state()
+    h = w.histories()
+    assert np.array_equal(h["ph_len"][S0:, 0], cnt_p.sum(1))
+    assert np.array_equal(h["rh_len"][S0:, 0], cnt_r.sum(1))
+    assert np.array_equal(h["ph_cnt"][S0:, 0], cnt_p)
+    assert np.array_equal(h["rh_cnt"][S0:, 0], cnt_r)
+    assert st["task"][S0:, 0].tolist() == expect_a
+    assert np.array_equal(w.metrics()["switches"][S0:].sum(1), n_switch)
+    assert 0 < n_switch.sum() < n  # both outcomes occur
+    # the other robots did not observe (odometry 0)
+    assert w.metrics()["obs"][S0:].tolist() == [1] * n
 
-        # step B: nothing in the cone; the histories from step A decide
-        st2 = _blank(w)
-        expect_b = []
-        for e in range(E):
-            task = e % 2
-            _put_robot(st2, e, 0, float(st["rx"][e, 0]), float(st["ry"][e, 0]), task=task,
-                       odo=2.5)
-            st2["hc"][e, 0], st2["hs"][e, 0] = st["hc"][e, 0], st["hs"][e, 0]
-            lp, lr = int(cnt_p[e].sum()), int(cnt_r[e].sum())
-            prob = _f32_rule(cnt_r[e, task], lr, cnt_p[e, task], lp)
-            t, u = _pick_tick(seed, e, float(prob), e % 4 < 2, ticks)
-            st2["tick"][e] = t
-            sw = bool(np.float32(u) < prob)
-            expect_b.append(1 - task if sw else task)
-            n_switch[e] += sw
-        w.load_state(st2)  # no clear(): the histories stay
-        w.advance(1)
-        h2 = w.histories()
-        for k in ("ph_len", "rh_len", "ph_cnt", "rh_cnt", "ph_head", "rh_head"):
-            assert np.array_equal(h2[k], h[k]), k
-        assert w.state()["task"][:, 0].tolist() == expect_b
-        assert np.array_equal(w.metrics()["switches"].sum(1), n_switch)
-        assert w.metrics()["obs"].tolist() == [2] * E
-        assert expect_b != [e % 2 for e in range(E)]  # some switched in step B too
-    finally:
-        w.close()
+    # step B: nothing in the cone; the histories from step A decide
+    st2 = _blank(w)
+    expect_b = []
+    for k in range(n):
+        e = S0 + k
+        task = k % 2
+        _put_robot(st2, e, 0, float(st["rx"][e, 0]), float(st["ry"][e, 0]), task=task,
+                   odo=2.5)
+        st2["hc"][e, 0], st2["hs"][e, 0] = st["hc"][e, 0], st["hs"][e, 0]
+        lp, lr = int(cnt_p[k].sum()), int(cnt_r[k].sum())
+        prob = _f32_rule(cnt_r[k, task], lr, cnt_p[k, task], lp)
+        t, u = _pick_tick(seed, e, float(prob), k % 4 < 2, ticks)
+        st2["tick"][e] = t
+        sw = bool(np.float32(u) < prob)
+        expect_b.append(1 - task if sw else task)
+        n_switch[k] += sw
+    w.load_state(st2)  # no clear(): the histories stay
+    w.advance(1)
+    h2 = w.histories()
+    for key in ("ph_len", "rh_len", "ph_cnt", "rh_cnt", "ph_head", "rh_head"):
+        assert np.array_equal(h2[key][S0:], h[key][S0:]), key
+    assert w.state()["task"][S0:, 0].tolist() == expect_b
+    assert np.array_equal(w.metrics()["switches"][S0:].sum(1), n_switch)
+    assert w.metrics()["obs"][S0:].tolist() == [2] * n
+    assert expect_b != [k % 2 for k in range(n)]  # some switched in step B too
 
 
 # ------------------------------------------------------------------ 4. legality
