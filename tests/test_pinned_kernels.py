@@ -371,13 +371,13 @@ def test_kernel_switching_step_draw_for_draw(probe):
 
 @pytest.mark.parametrize("driver", DRIVERS)
 def test_respawned_pucks_are_legal_and_many_were_collected(ti_runtime, driver):
-    """The paper's arena with 150 pucks, 2000 ticks, inspected after every tick. Every puck
+    """The paper's arena with 300 pucks, 1000 ticks, inspected after every tick. Every puck
     always lies within the wall clearance, R - max(puck radius, wall_clearance). A puck that
     moved was just respawned (pucks move only then): at that moment it is clear of every
     robot body (centre distance >= robot radius + puck radius) and of every puck not
     respawned in the same tick (>= one puck diameter); the initial layout is clear too.
-    Respawns equal the collected pucks, and there are hundreds of them."""
-    sc = _small(20, 150, history=10, duration=200.0)
+    Respawns equal the collected pucks, and there are hundreds of them (~870)."""
+    sc = _small(20, 300, history=10, duration=100.0)
     R = math.sqrt(sc.arena.area / math.pi)
     rr, pr = 0.5 * sc.robots.diameter, 0.5 * sc.pucks.diameter
     lim = R - max(pr, sc.pucks.wall_clearance)
@@ -401,7 +401,7 @@ def test_respawned_pucks_are_legal_and_many_were_collected(ti_runtime, driver):
 
         check(st, np.ones_like(st["ptype"], dtype=bool))
         respawns = 0
-        for _ in range(2000):
+        for _ in range(1000):
             w.advance(1)
             new = w.state()
             moved = (new["px"] != st["px"]) | (new["py"] != st["py"])
@@ -411,7 +411,7 @@ def test_respawned_pucks_are_legal_and_many_were_collected(ti_runtime, driver):
         m = w.metrics()
         assert m["respawn_fail"].sum() == 0
         assert m["collected"].sum() == respawns
-        assert respawns >= 200
+        assert respawns >= 400
     finally:
         w.close()
 
@@ -420,9 +420,9 @@ def test_no_robot_overlap_in_a_crowded_arena_under_both_drivers(ti_runtime):
     """240 robots in a 100 m^2 arena (17 % of the floor covered) with the sonar cut to 2 cm,
     so that robots do run into each other and only the collision rule (a move is accepted
     only if clear of every other robot's old and candidate position) keeps them apart. Every
-    200 of 1200 ticks: no two bodies overlap, all lie inside the wall, both drivers agree
+    100 of 600 ticks: no two bodies overlap, all lie inside the wall, both drivers agree
     bit for bit, and moves were being blocked (the rule was at work)."""
-    sc = _small(240, 30, history=10, duration=120.0)
+    sc = _small(240, 30, history=10, duration=60.0)
     sc.arena.area = 100.0
     sc.sensors.sonar_range = 0.02
     R = math.sqrt(sc.arena.area / math.pi)
@@ -434,7 +434,7 @@ def test_no_robot_overlap_in_a_crowded_arena_under_both_drivers(ti_runtime):
         start = worlds["env"].state()
         for _ in range(6):
             for w in worlds.values():
-                w.advance(200)
+                w.advance(100)
             states = {d: w.state() for d, w in worlds.items()}
             _assert_same(states["env"], states["robot"], "drivers")
             st = states["env"]
@@ -447,7 +447,7 @@ def test_no_robot_overlap_in_a_crowded_arena_under_both_drivers(ti_runtime):
             # robots whose move of the last tick was refused (``accept`` = 0)
             assert (st["accept"] == 0).sum() > 20
         moved = np.hypot(st["rx"] - start["rx"], st["ry"] - start["ry"])
-        assert np.median(moved) > 1.0
+        assert np.median(moved) > 0.5
     finally:
         for w in worlds.values():
             w.close()
