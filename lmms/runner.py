@@ -61,13 +61,10 @@ def simulate(scenario: Scenario, runs: int | None = None, seed: int | None = Non
     of one :class:`Timeline` argument. Returns a :class:`~lmms.result.Result` whose runs are
     numbered 0..runs-1.
     """
-    sc = scenario.copy()
-    if runs is not None:
-        sc.run.runs = int(runs)
-    if seed is not None:
-        sc.run.seed = int(seed)
-    if threads is not None:
-        sc.run.threads = int(threads)
+    def as_int(x):
+        return None if x is None else int(x)
+
+    sc = scenario.with_run(as_int(runs), as_int(seed), as_int(threads))
     validate(sc)
     res = simulate_batch(sc, [(sc.controller.puck_history, sc.controller.robot_history)],
                          progress=progress, processes=processes)

@@ -257,6 +257,19 @@ class Scenario:
         """A deep copy: changing the copy (its lists included) never changes this scenario."""
         return deepcopy(self)
 
+    def with_run(self, runs: int | None = None, seed: int | None = None,
+                 threads: int | None = None) -> Scenario:
+        """A copy with ``run.runs``, ``run.seed`` and ``run.threads`` set where given (None:
+        keep the scenario's), unchecked: :func:`validate` the result."""
+        sc = self.copy()
+        if runs is not None:
+            sc.run.runs = runs
+        if seed is not None:
+            sc.run.seed = seed
+        if threads is not None:
+            sc.run.threads = threads
+        return sc
+
 
 # --------------------------------------------------------------------------------------------
 # Errors, dict conversion and type checking

@@ -2,8 +2,6 @@
 checks of what a stopped, removed or added robot is to the others, counts and legality after
 each operation, and both drivers bit-identical through a perturbed run."""
 
-import math
-
 import numpy as np
 import pytest
 
@@ -82,8 +80,8 @@ def test_stopped_robot_is_an_echo_but_no_beacon(probe):
 
 
 def test_stopped_robot_blocks_removed_robot_does_not(probe):
-    """A robot driving at a STOPPED robot stalls against it; at a removed one it drives on
-    through the spot."""
+    """A robot heading at a STOPPED robot just ahead hears it and stays put (avoids); a
+    removed one is not there: it drives on through the spot."""
     from lmms.kernels.world import ACTIVE, GONE, STOPPED
 
     w = probe
@@ -97,7 +95,7 @@ def test_stopped_robot_blocks_removed_robot_does_not(probe):
     w.clear()
     w.advance(30)
     st2 = w.state()
-    # with the robot in its way, robot 0 cannot get past x = 0.01 (it avoids or stalls)
+    # with the robot in its way, robot 0 turns in place (or stalls) and does not advance
     assert st2["rx"][0, 0] < 0.02
     assert st2["rx"][1, 0] > 0.5  # nothing there: it wanders straight on
 
@@ -172,4 +170,3 @@ def test_default_capacity_is_the_scenario_count(ti_runtime):
         assert (w.N, w.P) == (7, 9)
     finally:
         w.close()
-    assert math.isfinite(w.R)

@@ -68,12 +68,7 @@ def compare_scenario(path: Path | None, *, history: int | None = None,
                          f"--robots {robots} discards it (the run recalibrates)")
             sc.model = type(sc.model)()
         sc.robots.count = robots
-    if runs is not None:
-        sc.run.runs = runs
-    if seed is not None:
-        sc.run.seed = seed
-    if threads is not None:
-        sc.run.threads = threads
+    sc = sc.with_run(runs, seed, threads)
     if duration is not None:
         finite_arg("--duration", duration)
         d = float(duration)

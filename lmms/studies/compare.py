@@ -93,13 +93,7 @@ def _prepare(sc: Scenario, runs: int | None, seed: int | None,
              threads: int | None) -> Scenario:
     """A validated copy of ``sc`` with ``runs``, ``seed`` and ``threads`` set where given, that
     the well-mixed models can run."""
-    sc = sc.copy()
-    if runs is not None:
-        sc.run.runs = runs
-    if seed is not None:
-        sc.run.seed = seed
-    if threads is not None:
-        sc.run.threads = threads
+    sc = sc.with_run(runs, seed, threads)
     validate(sc)
     check_well_mixed(sc)
     return sc
