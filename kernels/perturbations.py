@@ -77,17 +77,20 @@ class PerturbationsMixin:
         self._empty_histories(e, mask)
         return free
 
-    def set_puck_count(self, e: int, count: int, g: np.random.Generator) -> None:
-        """Environment ``e`` gets ``count`` pucks: the type counts are those nearest to the
-        current type shares (largest remainder); surplus pucks of a type are removed at
-        random, missing ones added at uniform random free spots (within the wall clearance,
-        clear of robots and pucks) in the lowest empty slots."""
+    def set_puck_count(self, e: int, count: int, g: np.random.Generator,
+                       fractions=None) -> None:
+        """Environment ``e`` gets ``count`` pucks: the type counts are those nearest to
+        ``fractions`` (default: the current type shares; largest remainder); surplus pucks of
+        a type are removed at random, missing ones added at uniform random free spots (within
+        the wall clearance, clear of robots and pucks) in the lowest empty slots."""
         st = self.state()
         types = st["ptype"][e]
         have = np.bincount(types[types >= 0], minlength=self.K)
-        if have.sum() == 0:
-            raise ValueError("no pucks left to take the type shares from")
-        want = target_counts(int(count), have / have.sum())
+        if fractions is None:
+            if have.sum() == 0:
+                raise ValueError("no pucks left to take the type shares from")
+            fractions = have / have.sum()
+        want = target_counts(int(count), fractions)
         if int(count) > self.P:
             raise ValueError(f"no room for {count} pucks: capacity {self.P}")
         for k in range(self.K):

@@ -6,9 +6,11 @@ arrays (:class:`ResultLike`); this module never imports :mod:`lmms.result`, whic
 :func:`summary` for a result directory's ``summary.json``.
 
 Phases
-    A scenario's run is cut into phases at every puck-proportion change: the boundaries are 0,
-    each ``sc.schedule.events[i].time`` and ``sc.run.duration``. Phase 0's target shares are
-    ``sc.tasks.initial_puck_fractions``; phase i >= 1 has ``events[i-1].puck_fractions``.
+    A scenario's run is cut into phases at every schedule event (of any kind): the boundaries
+    are 0, each ``sc.schedule.events[i].time`` and ``sc.run.duration``. Phase 0's target shares
+    are ``sc.tasks.initial_puck_fractions``; phase i >= 1 has the shares in force after event
+    i-1 (``puck_fractions`` events set them, the others keep them). A phase's *recovery time*
+    is its convergence time (below): how long the swarm takes to settle after the event.
 
 Steady state
     The division of labour a phase settles to is measured over the phase's *last quarter*
@@ -41,6 +43,8 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from lmms.io import jsonable
+from lmms.scenario import EVENT_ACTIONS
+from lmms.schedule import shares_in_force
 
 if TYPE_CHECKING:
     from lmms.scenario import Scenario
@@ -71,24 +75,33 @@ _EPS = 1e-12
 
 
 def phases(sc: Scenario) -> list[tuple[float, float, list[float]]]:
-    """Cut a scenario's run into phases at its puck-proportion changes.
+    """Cut a scenario's run into phases at its schedule events (of any kind).
 
     Returns ``(start_s, end_s, target_shares)`` per phase, in time order. Boundaries are 0,
-    each event time and ``sc.run.duration``; phase 0's target is the initial puck fractions and
-    phase i's is ``events[i-1].puck_fractions``. Phases of zero (or negative) length, from an
-    event at t = 0 or at/after the end of the run, are dropped: they hold no samples to measure.
+    each event time and ``sc.run.duration``; a phase's target is the puck shares in force
+    (:func:`lmms.schedule.shares_in_force`: the initial fractions, then each
+    ``puck_fractions`` event's; a failure, an addition or a new puck count keeps them).
+    Phases of zero (or negative) length, from an event at t = 0 or at/after the end of the
+    run, are dropped: they hold no samples to measure.
     """
+    return [(start, end, target) for start, end, target, _ in _phases(sc)]
+
+
+def _phases(sc: Scenario) -> list[tuple[float, float, list[float], str]]:
+    """:func:`phases` with the TOML name of the event that starts each phase ("start" for
+    the first)."""
     duration = float(sc.run.duration)
     events = sorted(sc.schedule.events, key=lambda e: float(e.time))
     bounds = [0.0] + [float(e.time) for e in events] + [duration]
-    targets = [list(map(float, sc.tasks.initial_puck_fractions))] + [
-        list(map(float, e.puck_fractions)) for e in events
-    ]
-    out: list[tuple[float, float, list[float]]] = []
+    sc_sorted = sc.copy()
+    sc_sorted.schedule.events = events
+    targets = shares_in_force(sc_sorted)
+    kinds = ["start"] + [EVENT_ACTIONS[type(e)] for e in events]
+    out: list[tuple[float, float, list[float], str]] = []
     for i, target in enumerate(targets):
         start, end = bounds[i], min(bounds[i + 1], duration)
         if end > start:
-            out.append((start, end, target))
+            out.append((start, end, target, kinds[i]))
     return out
 
 
@@ -125,25 +138,42 @@ def _run_phase_means(result: ResultLike, start: float, end: float) -> np.ndarray
 
 
 def phase_stats(result: ResultLike) -> list[dict[str, Any]]:
-    """Steady-state division of labour per phase.
+    """Steady-state division of labour, alive robots and recovery per phase.
 
-    For each phase: ``{"start", "end", "target": {task: share}, "robot_fraction_mean":
-    {task: x}, "robot_fraction_std": {task: x}}``. Each run's robot fraction is averaged over
-    the phase's last quarter; the mean and std (ddof = 1 when R > 1, else 0) are across runs.
-    Fractions are shares of alive robots; times are seconds. Why: the paper judges the mechanism
-    by how close the settled robot shares come to the puck shares, and how much runs differ.
+    For each phase: ``{"start", "end", "event", "target": {task: share},
+    "robot_fraction_mean": {task: x}, "robot_fraction_std": {task: x}, "alive_mean",
+    "recovery_time", "recovery_time_mean", "recovery_time_std", "recovered_runs"}``. Each run's
+    robot fraction is averaged over the phase's last quarter; the mean and std (ddof = 1 when
+    R > 1, else 0) are across runs. Fractions are shares of alive robots; times are seconds.
+    ``event``: what started the phase ("start", or the event's TOML action: "puck_fractions",
+    "fail", "add", "pucks"). ``alive_mean``: alive robots over the last quarter, mean over
+    runs. ``recovery_*``: the phase's convergence times (:func:`phase_convergence`: the
+    mean-series time, and the per-run mean, std and count of runs that settled), i.e. how
+    long the swarm took to settle again after the event. Why: the paper judges the mechanism
+    by how close the settled robot shares come to the puck shares, and how much runs differ;
+    a failure study reads how long the swarm takes to recover and how many robots are left.
     """
     names = list(result.scenario.tasks.names)
+    alive = np.asarray(result.alive, dtype=np.float64)
+    conv = phase_convergence(result)
     out: list[dict[str, Any]] = []
-    for start, end, target in phases(result.scenario):
+    for (start, end, target, kind), c in zip(_phases(result.scenario), conv, strict=True):
         mean, std = mean_std(_run_phase_means(result, start, end), axis=0)
+        mask = last_quarter_mask(result.times, start, end)
+        alive_mean = float(alive[:, mask].mean()) if mask.any() and alive.size else math.nan
         out.append(
             {
                 "start": float(start),
                 "end": float(end),
+                "event": kind,
                 "target": {n: float(x) for n, x in zip(names, target, strict=True)},
                 "robot_fraction_mean": {n: float(mean[k]) for k, n in enumerate(names)},
                 "robot_fraction_std": {n: float(std[k]) for k, n in enumerate(names)},
+                "alive_mean": alive_mean,
+                "recovery_time": c["convergence_time"],
+                "recovery_time_mean": c["convergence_time_mean"],
+                "recovery_time_std": c["convergence_time_std"],
+                "recovered_runs": c["converged_runs"],
             }
         )
     return out

@@ -27,9 +27,22 @@ from dataclasses import dataclass
 import numpy as np
 import simpy
 
+from lmms.kernels.status import ACTIVE
 from lmms.result import Result
-from lmms.scenario import Scenario, ScenarioError, validate
-from lmms.schedule import recolour_plan
+from lmms.scenario import (
+    RANDOM_TASK,
+    AddRobots,
+    Event,
+    FailRobots,
+    ProportionChange,
+    Scenario,
+    ScenarioError,
+    SetPuckCount,
+    puck_capacity,
+    robot_capacity,
+    validate,
+)
+from lmms.schedule import RECOLOUR_TAG, event_rng, recolour_plan, shares_in_force
 from lmms.version import __version__
 
 #: Env-ticks per physics chunk: about a quarter to half a second of work on a small CPU.
@@ -165,7 +178,8 @@ def _run_envs(sc: Scenario, run_ids, hp, hr, driver: str, threads: int, processe
     except BackendUnavailable as err:
         raise ScenarioError(str(err)) from None
     world = World(sc, len(hp), seed=sc.run.seed, run_ids=run_ids, puck_histories=hp,
-                  robot_histories=hr, driver=driver)
+                  robot_histories=hr, driver=driver, robot_capacity=robot_capacity(sc),
+                  puck_capacity=puck_capacity(sc))
     try:
         world.reset()
         world.compile()  # now, so that the stepping time below is pure stepping
@@ -308,11 +322,55 @@ def _run_timeline(world, sc: Scenario, processes, on_advance) -> Timeline:
 
 
 def _schedule_process(tl: Timeline):
-    """Apply the scenario's puck-proportion changes at their times."""
+    """Apply the scenario's schedule events at their times."""
     sc = tl.scenario
+    shares = shares_in_force(sc)
     for k, ev in enumerate(sc.schedule.events):
         yield tl.env.timeout(max(0.0, ev.time - tl.env.now))
-        recolour(tl.world, ev.puck_fractions, event_index=k)
+        apply_event(tl.world, sc, ev, k, shares[k + 1])
+
+
+def apply_event(world, sc: Scenario, ev: Event, event_index: int,
+                shares: Sequence[float] | None = None) -> None:
+    """Apply one schedule event to every environment of ``world`` now.
+
+    The random choices (which pucks change colour, which robots fail, new robots' tasks and
+    spots, which pucks go or where new ones lie) come from
+    :func:`lmms.schedule.event_rng` keyed by (seed, run, ``event_index``), so they do not
+    depend on threads, drivers or how the runs are split over processes. ``shares``: the puck
+    shares in force (for :class:`~lmms.scenario.SetPuckCount`; default: the current ones).
+    A user SimPy process may call this too (``apply_event(tl.world, tl.scenario, ev, k)``,
+    with a ``k`` of its own, distinct from the schedule's indices); the world's capacity must
+    leave room for added robots or pucks (``World(robot_capacity=, puck_capacity=)``).
+    """
+    if isinstance(ev, ProportionChange):
+        recolour(world, ev.puck_fractions, event_index)
+        return
+    names = list(sc.tasks.names)
+    if isinstance(ev, FailRobots):
+        st = world.state()
+        for e in range(world.E):
+            g = event_rng(world.seed, world.run_ids[e], event_index)
+            ok = st["alive"][e] == ACTIVE
+            if ev.task is not None:
+                ok &= st["task"][e] == names.index(ev.task)
+            eligible = np.flatnonzero(ok)
+            n = ev.how_many(len(eligible))
+            world.fail_robots(e, np.sort(g.choice(eligible, size=n, replace=False)), ev.mode)
+    elif isinstance(ev, AddRobots):
+        for e in range(world.E):
+            g = event_rng(world.seed, world.run_ids[e], event_index)
+            if ev.task == RANDOM_TASK:
+                tasks = g.integers(0, len(names), size=ev.count)
+            else:
+                tasks = np.full(ev.count, names.index(ev.task))
+            world.add_robots(e, tasks, g)
+    elif isinstance(ev, SetPuckCount):
+        for e in range(world.E):
+            g = event_rng(world.seed, world.run_ids[e], event_index)
+            world.set_puck_count(e, ev.count, g, shares)
+    else:
+        raise TypeError(f"not a schedule event: {ev!r}")
 
 
 def recolour(world, fractions, event_index: int = 0) -> None:
@@ -321,7 +379,7 @@ def recolour(world, fractions, event_index: int = 0) -> None:
     st = world.state()
     types = st["ptype"]
     for e in range(world.E):
-        g = np.random.default_rng([world.seed, int(world.run_ids[e]), 0x5245434F, event_index])
+        g = event_rng(world.seed, world.run_ids[e], event_index, RECOLOUR_TAG)
         types[e] = recolour_plan(types[e], fractions, g)
     world.load_state({"ptype": types})
 

@@ -25,7 +25,7 @@ import types
 import typing
 from collections.abc import Mapping
 from copy import deepcopy
-from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from typing import Any
 
 from lmms.io import atomic_write
@@ -157,11 +157,72 @@ class ProportionChange:
     puck_fractions: list[float]
 
 
+#: ``FailRobots.mode`` values: the robot halts where it is (its beacon dark, still a sonar echo
+#: and an obstacle), or leaves the arena.
+FAIL_MODES = ("stop", "remove")
+#: ``AddRobots.task`` value meaning: each new robot's task drawn uniformly among the tasks.
+RANDOM_TASK = "random"
+
+
+@dataclass
+class FailRobots:
+    """At ``time`` seconds some alive robots fail (the paper's "individual robot failure").
+
+    Exactly one of ``fraction`` (of the alive robots, in (0, 1], rounded half up to a whole
+    number of robots) and ``count`` is set. The robots are drawn uniformly at random among
+    the alive ones, or among those foraging ``task`` (a name in ``tasks.names``) when given;
+    when fewer are on that task than ``count``, all of them fail. ``mode``: "stop" (halts
+    where it is, beacon dark so no camera sees it, still a sonar echo and an obstacle) or
+    "remove" (leaves the arena).
+    """
+
+    time: float
+    fraction: float | None = None
+    count: int | None = None
+    task: str | None = None
+    mode: str = "stop"
+
+    def how_many(self, eligible: int) -> int:
+        """Robots that fail when ``eligible`` robots can (alive, on ``task`` if set)."""
+        if self.count is not None:
+            return min(int(self.count), eligible)
+        return min(eligible, math.floor(float(self.fraction) * eligible + 0.5))
+
+
+@dataclass
+class AddRobots:
+    """At ``time`` seconds ``count`` new robots join at uniformly random free spots, with
+    empty histories and a uniform heading, foraging ``task`` (a name in ``tasks.names``) or,
+    with ``"random"``, a task drawn uniformly for each."""
+
+    time: float
+    count: int
+    task: str = RANDOM_TASK
+
+
+@dataclass
+class SetPuckCount:
+    """At ``time`` seconds the number of pucks (all types) becomes ``count``: the type counts
+    nearest to the puck shares in force (largest remainder); surplus pucks of a type are removed
+    at random, missing ones placed at random free spots."""
+
+    time: float
+    count: int
+
+
+#: One schedule event: a change of puck shares, a failure, new robots or a new puck count.
+Event = ProportionChange | FailRobots | AddRobots | SetPuckCount
+#: The TOML key of each event's action (``[[schedule.events]]`` holds ``time`` and one of them).
+EVENT_ACTIONS: dict[type, str] = {ProportionChange: "puck_fractions", FailRobots: "fail",
+                                  AddRobots: "add", SetPuckCount: "pucks"}
+
+
 @dataclass
 class ScheduleConfig:
-    """Environmental perturbations over a run (paper: 30 % -> 80 % -> 50 % red)."""
+    """Perturbations over a run (paper: 30 % -> 80 % -> 50 % red), in time order: changes of
+    the puck shares, robot failures and additions, and changes of the puck count."""
 
-    events: list[ProportionChange] = field(
+    events: list[Event] = field(
         default_factory=lambda: [
             ProportionChange(10000.0, [0.8, 0.2]),
             ProportionChange(20000.0, [0.5, 0.5]),
@@ -378,6 +439,8 @@ def _value(value: Any, tp: Any, name: str) -> Any:
         if not isinstance(value, list):
             what = _KIND.get(item, "tables")
             raise ScenarioError(f"{name} must be a list of {what}, got {_show(value)}")
+        if item == Event:
+            return [_event(v, f"{name}[{i}]") for i, v in enumerate(value)]
         if is_dataclass(item):
             return [_record(v, item, f"{name}[{i}]") for i, v in enumerate(value)]
         return [_scalar(v, item, f"{name}[{i}]") for i, v in enumerate(value)]
@@ -405,6 +468,54 @@ def _record(d: Any, cls: type, name: str, base: Any = None) -> Any:
     return cls(**kwargs)
 
 
+def _event(d: Any, name: str) -> Event:
+    """One ``[[schedule.events]]`` table: ``time`` and exactly one action key (TOML names in
+    :data:`EVENT_ACTIONS`); ``puck_fractions`` is a list, the others are tables of the event
+    class's fields other than ``time``."""
+    if not isinstance(d, Mapping):
+        raise ScenarioError(f"{name} must be a table, got {d!r}")
+    actions = {key: cls for cls, key in EVENT_ACTIONS.items()}
+    for key in d:
+        if key != "time" and key not in actions:
+            raise _unknown_key(name, str(key), ["time", *actions])
+    if "time" not in d:
+        raise ScenarioError(f"{name} is missing the required key 'time'")
+    time = _scalar(d["time"], float, f"{name}.time")
+    given = [key for key in actions if key in d]
+    if len(given) != 1:
+        what = "no action" if not given else f"{len(given)} actions ({', '.join(given)})"
+        raise ScenarioError(f"{name} (at t = {time!r} s) has {what}: give exactly one of "
+                            f"{', '.join(actions)}")
+    key = given[0]
+    cls = actions[key]
+    if cls is ProportionChange:
+        return ProportionChange(time, _value(d[key], list[float], f"{name}.{key}"))
+    table, where = d[key], f"{name}.{key}"
+    if not isinstance(table, Mapping):
+        raise ScenarioError(f"{where} must be a table, e.g. {{ count = 5 }}, got {_show(table)}")
+    hints = _hints(cls)
+    names = [f.name for f in fields(cls) if f.name != "time"]
+    for k in table:
+        if k not in names:
+            raise _unknown_key(where, str(k), names)
+    kwargs = {k: _value(table[k], hints[k], f"{where}.{k}") for k in names if k in table}
+    for f in fields(cls):
+        if f.name != "time" and f.name not in kwargs and f.default is MISSING:
+            raise ScenarioError(f"{where} is missing the required key {f.name!r}")
+    return cls(time=time, **kwargs)
+
+
+def _event_dict(ev: Event) -> dict[str, Any]:
+    """One event as plain data, the way a ``[[schedule.events]]`` table holds it (unset
+    optional fields left out)."""
+    key = EVENT_ACTIONS[type(ev)]
+    if isinstance(ev, ProportionChange):
+        return {"time": ev.time, key: list(ev.puck_fractions)}
+    body = {f.name: getattr(ev, f.name) for f in fields(ev)
+            if f.name != "time" and getattr(ev, f.name) is not None}
+    return {"time": ev.time, key: body}
+
+
 def _check_types(sc: Scenario) -> None:
     """Check that every field of a :class:`Scenario` object holds a value of its type."""
     if not isinstance(sc, Scenario):
@@ -415,15 +526,17 @@ def _check_types(sc: Scenario) -> None:
             raise ScenarioError(f"{section} must be a {cls.__name__}, got {obj!r}")
         for key, tp in _hints(cls).items():
             value = getattr(obj, key)
-            if tp == list[ProportionChange]:
+            if tp == list[Event]:
                 if not isinstance(value, list):
                     raise ScenarioError(f"{section}.{key} must be a list of events, got {value!r}")
                 for i, ev in enumerate(value):
                     n = f"{section}.{key}[{i}]"
-                    if not isinstance(ev, ProportionChange):
-                        raise ScenarioError(f"{n} must be a ProportionChange, got {ev!r}")
-                    _scalar(ev.time, float, f"{n}.time")
-                    _value(ev.puck_fractions, list[float], f"{n}.puck_fractions")
+                    if type(ev) not in EVENT_ACTIONS:
+                        kinds = ", ".join(c.__name__ for c in EVENT_ACTIONS)
+                        raise ScenarioError(f"{n} must be one of {kinds}, got {ev!r}")
+                    hints = _hints(type(ev))
+                    for f in fields(ev):
+                        _value(getattr(ev, f.name), hints[f.name], f"{n}.{f.name}")
             else:
                 _value(value, tp, f"{section}.{key}")
 
@@ -436,6 +549,7 @@ def to_dict(sc: Scenario) -> dict[str, Any]:
     is (an uncalibrated scenario), exactly as :func:`dumps_toml` writes it.
     """
     d = asdict(sc)
+    d["schedule"]["events"] = [_event_dict(ev) for ev in sc.schedule.events]
     model = {k: v for k, v in d.pop("model").items() if v is not None}
     if model:
         d["model"] = model
@@ -528,7 +642,7 @@ def validate(sc: Scenario) -> Scenario:
     _check_pucks(sc.pucks, sc.arena, sc.sensors)
     _check_controller(sc.controller, sc.robots)
     _check_run(sc.run)
-    _check_schedule(sc.schedule, sc.run, len(sc.tasks.names))
+    _check_schedule(sc)
     _check_model(sc.model)
     _check_bodies_fit(sc.arena, sc.robots, sc.pucks)
     return sc
@@ -664,15 +778,20 @@ def _check_run(run: RunConfig) -> None:
     _at_least("run.threads", run.threads, 0)
 
 
-def _check_schedule(schedule: ScheduleConfig, run: RunConfig, k: int) -> None:
+def _check_schedule(sc: Scenario) -> None:
     """Each event inside the run (0 < time < duration, seconds), strictly after the one
-    before it, with one puck share per task (``k`` tasks)."""
+    before it, with a valid action: one puck share per task; a failure with exactly one of a
+    fraction in (0, 1] or a count no larger than the robots surely alive then, a known task
+    and mode; an addition or a puck count that fits in the arena. A problem in an event's
+    action is reported with the event's index, field and time."""
+    names = list(sc.tasks.names)
     previous = None
-    for i, ev in enumerate(schedule.events):
+    bounds = swarm_bounds(sc)
+    for i, ev in enumerate(sc.schedule.events):
         name = f"schedule.events[{i}]"
         _require(
-            0 < ev.time < run.duration,
-            f"{name}.time must be in (0, run.duration={run.duration!r}), got {ev.time!r}",
+            0 < ev.time < sc.run.duration,
+            f"{name}.time must be in (0, run.duration={sc.run.duration!r}), got {ev.time!r}",
         )
         _require(
             previous is None or ev.time > previous,
@@ -680,7 +799,102 @@ def _check_schedule(schedule: ScheduleConfig, run: RunConfig, k: int) -> None:
             f"event times must be strictly increasing, got {ev.time!r}",
         )
         previous = ev.time
-        _fractions(f"{name}.puck_fractions", ev.puck_fractions, k)
+        alive_lo = bounds[i][0]
+        try:
+            _check_event(ev, f"{name}.{EVENT_ACTIONS[type(ev)]}", names, alive_lo, bounds[i + 1],
+                         sc)
+        except ScenarioError as err:
+            raise ScenarioError(f"{err} (event at t = {ev.time!r} s)") from None
+
+
+def _check_task_name(where: str, task: str, names: list[str], extra: tuple[str, ...] = ()) -> None:
+    allowed = [*names, *extra]
+    _require(task in allowed, f"{where} must be one of {', '.join(map(repr, allowed))}, got "
+             f"{task!r}{_suggest(task, allowed)}")
+
+
+def _check_event(ev: Event, where: str, names: list[str], alive_before: int,
+                 after: tuple[int, int, int], sc: Scenario) -> None:
+    """One event's action (``where``: its TOML path); ``alive_before``: the fewest robots
+    that can be alive just before it; ``after``: :func:`swarm_bounds` just after it."""
+    if isinstance(ev, ProportionChange):
+        _fractions(where, ev.puck_fractions, len(names))
+    elif isinstance(ev, FailRobots):
+        _require((ev.fraction is None) != (ev.count is None),
+                 f"{where} must give exactly one of fraction and count, got "
+                 + ("both" if ev.fraction is not None else "neither"))
+        if ev.fraction is not None:
+            _require(0 < ev.fraction <= 1,
+                     f"{where}.fraction must be in (0, 1], got {ev.fraction!r}")
+        else:
+            _at_least(f"{where}.count", ev.count, 1)
+            _require(ev.count <= alive_before,
+                     f"{where}.count must be <= the robots alive then ({alive_before}), "
+                     f"got {ev.count!r}")
+        if ev.task is not None:
+            _check_task_name(f"{where}.task", ev.task, names)
+        _require(ev.mode in FAIL_MODES, f"{where}.mode must be one of "
+                 f"{', '.join(map(repr, FAIL_MODES))}, got {ev.mode!r}"
+                 f"{_suggest(ev.mode, list(FAIL_MODES))}")
+    elif isinstance(ev, AddRobots):
+        _at_least(f"{where}.count", ev.count, 1)
+        _check_task_name(f"{where}.task", ev.task, names, (RANDOM_TASK,))
+        slots = after[2]
+        free = _FIT_SHARE * sc.arena.area
+        fp = math.pi * (sc.robots.diameter / 2 + _FIT_CLEARANCE) ** 2
+        _require(slots * fp <= free,
+                 f"{where}.count={ev.count} brings the robots in the arena to up to {slots}, "
+                 f"which do not fit in an arena of area {sc.arena.area!r} m^2 (at most "
+                 f"{math.floor(free / fp)})")
+    else:
+        _at_least(f"{where}.count", ev.count, 1)
+        free = _FIT_SHARE * sc.arena.area
+        fp = math.pi * (sc.pucks.diameter / 2 + _FIT_CLEARANCE) ** 2
+        _require(ev.count * fp <= free,
+                 f"{where}.count={ev.count} pucks of diameter {sc.pucks.diameter!r} do not fit "
+                 f"in an arena of area {sc.arena.area!r} m^2 (at most {math.floor(free / fp)})")
+
+
+def swarm_bounds(sc: Scenario) -> list[tuple[int, int, int]]:
+    """Bounds on the swarm through the schedule: ``(fewest alive, most alive, most robot
+    slots in use)`` at the start and after each event (``len(events) + 1`` entries).
+
+    Which robots fail can depend on chance (a failure restricted to one task takes from
+    however many are on it then), so alive counts are bounded, not known: a failure of
+    ``fraction`` f of all alive robots takes ``round(f * alive)`` (half up) exactly; of one
+    task, between none and that many; a ``count`` at most ``count``. Stopped robots keep their
+    slot (they stay in the arena), removed ones free it. Why: the kernels allocate
+    ``robot_capacity`` slots before running, and validation must know whether a ``count`` can
+    exceed the robots alive.
+    """
+    n = int(sc.robots.count)
+    lo, hi, slots = n, n, n
+    out = [(lo, hi, slots)]
+    for ev in sc.schedule.events:
+        if isinstance(ev, FailRobots) and (ev.fraction is None) != (ev.count is None):
+            # alive - how_many(alive) grows with alive, so the bounds map to bounds
+            surely = ev.how_many(lo) if ev.task is None else 0  # robots that surely fail
+            hi = hi - ev.how_many(hi) if ev.task is None else hi
+            lo = lo - ev.how_many(lo)
+            if ev.mode == "remove":
+                slots -= surely  # a removed robot frees its slot; a stopped one keeps it
+        elif isinstance(ev, AddRobots):
+            lo, hi, slots = lo + int(ev.count), hi + int(ev.count), slots + int(ev.count)
+        out.append((lo, hi, slots))
+    return out
+
+
+def robot_capacity(sc: Scenario) -> int:
+    """Robot slots the kernels need for ``sc``'s schedule: the most that can be in use at once
+    (:func:`swarm_bounds`)."""
+    return max(b[2] for b in swarm_bounds(sc))
+
+
+def puck_capacity(sc: Scenario) -> int:
+    """Puck slots the kernels need: the largest puck count over the schedule."""
+    counts = [int(sc.pucks.count)]
+    counts += [int(ev.count) for ev in sc.schedule.events if isinstance(ev, SetPuckCount)]
+    return max(counts)
 
 
 def _check_model(m: ModelConfig) -> None:
@@ -770,10 +984,17 @@ def dumps_toml(sc: Scenario) -> str:
             if not obj.events:
                 lines += ["", f"[{section}]", "events = []"]
             for ev in obj.events:
-                lines += ["", f"[[{section}.events]]"]
-                for f in fields(ProportionChange):
-                    tp = _hints(ProportionChange)[f.name]
-                    lines.append(f"{f.name} = {_toml_value(getattr(ev, f.name), tp)}")
+                lines += ["", f"[[{section}.events]]", f"time = {_toml_value(ev.time, float)}"]
+                key, hints = EVENT_ACTIONS[type(ev)], _hints(type(ev))
+                if isinstance(ev, ProportionChange):
+                    lines.append(f"{key} = {_toml_value(ev.puck_fractions, list[float])}")
+                    continue
+                set_fields = [f.name for f in fields(ev)
+                              if f.name != "time" and getattr(ev, f.name) is not None]
+                body = ", ".join(
+                    f"{k} = {_toml_value(getattr(ev, k), _optional(hints[k]) or hints[k])}"
+                    for k in set_fields)
+                lines.append(f"{key} = {{ {body} }}")
             continue
         hints = _hints(cls)
         if cls is ModelConfig:

@@ -4,11 +4,41 @@ A :class:`~lmms.scenario.ProportionChange` at time T sets the share of each puck
 :func:`recolour_plan` decides which pucks change colour: the fewest possible (the surplus of
 each over-represented type), chosen uniformly at random among the pucks of that type, and
 handed to the under-represented types in random order. Positions do not change.
+
+The other events (:class:`~lmms.scenario.FailRobots`, :class:`~lmms.scenario.AddRobots`,
+:class:`~lmms.scenario.SetPuckCount`) keep the puck shares; :func:`shares_in_force` gives the
+shares each level aims at after every event, :func:`event_rng` the random stream an event's
+choices (which robots fail, where new ones go) come from.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from lmms.scenario import ProportionChange, Scenario
+
+#: Random-stream tags: puck recolouring (kept from the first release, so results of
+#: puck_fractions schedules never change) and every other event.
+RECOLOUR_TAG = 0x5245434F
+EVENT_TAG = 0x45564E54
+
+
+def event_rng(seed: int, run: int, event_index: int, tag: int = EVENT_TAG) -> np.random.Generator:
+    """The NumPy generator for event ``event_index``'s random choices in run ``run``: a pure
+    function of (seed, run, tag, event), so any level, process split or thread count draws
+    the same robots and spots."""
+    return np.random.default_rng([int(seed), int(run), int(tag), int(event_index)])
+
+
+def shares_in_force(sc: Scenario) -> list[list[float]]:
+    """The puck-type shares the schedule sets, at the start and after each event
+    (``len(events) + 1`` lists): a :class:`~lmms.scenario.ProportionChange` sets new ones,
+    every other event keeps the previous."""
+    out = [list(map(float, sc.tasks.initial_puck_fractions))]
+    for ev in sc.schedule.events:
+        out.append(list(map(float, ev.puck_fractions)) if isinstance(ev, ProportionChange)
+                   else list(out[-1]))
+    return out
 
 
 def target_counts(n: int, fractions) -> np.ndarray:
