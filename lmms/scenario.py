@@ -481,11 +481,18 @@ def _event(d: Any, name: str) -> Event:
     if "time" not in d:
         raise ScenarioError(f"{name} is missing the required key 'time'")
     time = _scalar(d["time"], float, f"{name}.time")
+    try:
+        return _event_action(d, name, time, actions)
+    except ScenarioError as err:
+        raise ScenarioError(f"{err} (event at t = {time!r} s)") from None
+
+
+def _event_action(d: Mapping, name: str, time: float, actions: dict[str, type]) -> Event:
+    """The event of :func:`_event` once its time is known."""
     given = [key for key in actions if key in d]
     if len(given) != 1:
         what = "no action" if not given else f"{len(given)} actions ({', '.join(given)})"
-        raise ScenarioError(f"{name} (at t = {time!r} s) has {what}: give exactly one of "
-                            f"{', '.join(actions)}")
+        raise ScenarioError(f"{name} has {what}: give exactly one of {', '.join(actions)}")
     key = given[0]
     cls = actions[key]
     if cls is ProportionChange:
