@@ -1,7 +1,9 @@
 """The paper's figures, redrawn from Results.
 
 - Fig. 1: fraction of red pucks and fraction of robots foraging red over time, one panel per
-  history length, robots as mean +- 1 std across runs.
+  history length, robots as mean +- 1 std across runs; when the swarm changes during the run
+  (robot failures or additions), the events are marked and the alive robots drawn on a
+  right-hand axis.
 - Fig. 2: foraging-state changes summed over the previous ``switch_window`` (50 s) seconds,
   mean +- 1 std across runs, one series per history length.
 
@@ -19,6 +21,7 @@ import io
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -27,6 +30,7 @@ from matplotlib.figure import Figure
 from lmms.io import atomic_write
 from lmms.metrics import mean_std
 from lmms.result import Result
+from lmms.scenario import EVENT_ACTIONS, ProportionChange
 
 #: Error bars are drawn every this many seconds so that they stay readable (paper: sparse bars).
 ERRORBAR_EVERY_S = 500.0
@@ -99,10 +103,38 @@ def build_fig1(results: Sequence[Result], errorbar_every: float = ERRORBAR_EVERY
         ax.set_ylim(0.0, 1.0)
         ax.set_ylabel(f"Fraction {red}")
         ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper left", fontsize="small")
+        handles, labels = ax.get_legend_handles_labels()
+        right = _swarm_events(ax, res, t)
+        if right is None:
+            ax.legend(loc="upper left", fontsize="small")
+        else:  # on the twin axis, drawn last, so its line does not cross the legend
+            h2, l2 = right.get_legend_handles_labels()
+            right.legend(handles + h2, labels + l2, loc="lower left", fontsize="small")
     axes[-1].set_xlabel("Simulation Time (seconds)")
     fig.tight_layout()
     return fig
+
+
+def _swarm_events(ax, res: Result, t: np.ndarray) -> Any:
+    """When the swarm changes during the run (failures, new robots), mark each such event
+    with a dotted vertical line and draw the alive robots (mean over runs) on a right-hand
+    axis, which is returned (None when the swarm never changes)."""
+    alive = np.asarray(res.alive, dtype=np.float64)
+    swarm = [ev for ev in res.scenario.schedule.events
+             if not isinstance(ev, ProportionChange)]
+    if not swarm and (alive.size == 0 or np.all(alive == alive.flat[0])):
+        return None
+    for ev in swarm:
+        ax.axvline(float(ev.time), color="0.4", linestyle=":", linewidth=1.0)
+        ax.annotate(EVENT_ACTIONS[type(ev)], (float(ev.time), 0.97),
+                    xycoords=("data", "axes fraction"), ha="left", va="top",
+                    fontsize="x-small", color="0.3", xytext=(3, 0), textcoords="offset points")
+    right = ax.twinx()
+    right.plot(t, alive.mean(axis=0), color="0.35", linewidth=1.2, drawstyle="steps-post",
+               label="alive robots (mean over runs)")
+    right.set_ylim(0.0, max(1.0, 1.1 * float(alive.max())))
+    right.set_ylabel("Alive robots")
+    return right
 
 
 def build_fig2(results: Sequence[Result], errorbar_every: float = 2 * ERRORBAR_EVERY_S
