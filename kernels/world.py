@@ -58,6 +58,7 @@ from lmms.kernels.sampling import (
     SamplingMixin,
 )
 from lmms.kernels.sensors import SensorsMixin
+from lmms.kernels.snapshot import SnapshotMixin
 from lmms.kernels.state import StateMixin
 from lmms.kernels.status import ACTIVE, GONE, STOPPED  # noqa: F401  (re-exported)
 
@@ -65,7 +66,7 @@ from lmms.kernels.status import ACTIVE, GONE, STOPPED  # noqa: F401  (re-exporte
 @ti.data_oriented
 class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixin,
             BehavioursMixin, PhysicsMixin, PucksMixin, SamplingMixin, DriversMixin,
-            PerturbationsMixin):
+            PerturbationsMixin, SnapshotMixin):
     """E independent environments of one scenario, on the Taichi runtime already initialised.
 
     ``driver``: "env" (environments in parallel, many ticks per launch: small swarms, many

@@ -19,14 +19,25 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import simpy
 
+from lmms.checkpoint import (
+    Checkpointing,
+    prune,
+    read_manifest,
+    read_share,
+    write_manifest,
+    write_share,
+)
 from lmms.kernels.status import ACTIVE
 from lmms.result import Result
 from lmms.scenario import (
@@ -38,6 +49,8 @@ from lmms.scenario import (
     Scenario,
     ScenarioError,
     SetPuckCount,
+    dumps_toml,
+    loads_toml,
     puck_capacity,
     robot_capacity,
     validate,
@@ -54,25 +67,31 @@ class Timeline:
     """What a SimPy process sees: the clock, the world and the scenario.
 
     ``world`` is a :class:`lmms.kernels.world.World` holding every run as one environment;
-    ``tick`` is the number of ticks simulated so far (the same in every environment).
+    ``tick`` is the number of ticks simulated so far (the same in every environment);
+    ``events_done`` the number of schedule events applied.
     """
 
     env: simpy.Environment
     world: object
     scenario: Scenario
     tick: int = 0
+    #: Schedule events applied so far (they are applied in order).
+    events_done: int = 0
 
 
 def simulate(scenario: Scenario, runs: int | None = None, seed: int | None = None, *,
              threads: int | None = None, progress: bool | None = None,
-             processes: Sequence[Callable[[Timeline], Iterable]] = ()) -> Result:
+             processes: Sequence[Callable[[Timeline], Iterable]] = (),
+             checkpoint: Checkpointing | None = None) -> Result:
     """Simulate ``runs`` independent runs of ``scenario`` with the embodied (Taichi) model.
 
     ``runs``, ``seed`` and ``threads`` default to the scenario's ``run`` section. Results are
     identical for any thread count. ``progress``: show a progress bar (default: only when
     stderr is a terminal). ``processes``: extra SimPy processes, each a generator function
-    of one :class:`Timeline` argument. Returns a :class:`~lmms.result.Result` whose runs are
-    numbered 0..runs-1.
+    of one :class:`Timeline` argument. ``checkpoint``: write the complete state every so
+    many simulated seconds into a directory, and resume from it if it already holds one
+    (:class:`lmms.checkpoint.Checkpointing`; not with ``processes``). Returns a
+    :class:`~lmms.result.Result` whose runs are numbered 0..runs-1.
     """
     def as_int(x):
         return None if x is None else int(x)
@@ -80,14 +99,15 @@ def simulate(scenario: Scenario, runs: int | None = None, seed: int | None = Non
     sc = scenario.with_run(as_int(runs), as_int(seed), as_int(threads))
     validate(sc)
     res = simulate_batch(sc, [(sc.controller.puck_history, sc.controller.robot_history)],
-                         progress=progress, processes=processes)
+                         progress=progress, processes=processes, checkpoint=checkpoint)
     return res[0]
 
 
 def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
                    progress: bool | None = None,
                    processes: Sequence[Callable[[Timeline], Iterable]] = (),
-                   label: str = "simulating") -> list[Result]:
+                   label: str = "simulating",
+                   checkpoint: Checkpointing | None = None) -> list[Result]:
     """Simulate ``sc.run.runs`` runs for each (puck history, robot history) pair in ONE
     batched world (environment axis = pairs x runs), so a whole history-length study is one
     set of kernel launches. Returns one Result per pair, in order; run r of every pair uses
@@ -99,6 +119,12 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
     user ``processes`` and enough work (``SPLIT_MIN_ENV_TICKS``), the environments are split
     over that many worker processes (spawned, each single-threaded); the results are
     identical to one process, because every random draw is keyed by (seed, run, ...).
+
+    Checkpoints (``checkpoint``): every ``checkpoint.every`` simulated seconds each process
+    writes its world's fields, then the manifest names them (:mod:`lmms.checkpoint`); when
+    the directory already holds a manifest of this same simulation, it continues from there
+    with the same split over processes, and the results are exactly those of an
+    uninterrupted run.
     """
     validate(sc)
     R = sc.run.runs
@@ -109,14 +135,20 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
     n_cpu = os.cpu_count() or 1
     threads = sc.run.threads or n_cpu
     workers = split_workers(sc, len(hp), driver, threads, processes)
+    ck = _checkpoint_plan(checkpoint, sc, histories, processes, workers)
+    if ck is not None:
+        workers = ck.workers
     t_start = time.perf_counter()
     bar = _progress_bar(round(sc.run.duration / sc.run.dt), progress, label)
+    if bar is not None and ck is not None and ck.tick:
+        bar.update(ck.tick)
     try:
         if workers > 1:
-            out = _run_split(sc, run_ids, hp, hr, workers, bar)
+            out = _run_split(sc, run_ids, hp, hr, workers, bar, ck)
         else:
             out = _run_envs(sc, run_ids, hp, hr, driver, threads, processes,
-                            None if bar is None else bar.update)
+                            None if bar is None else bar.update, ck, 0,
+                            None if ck is None else ck.saved)
     finally:
         if bar is not None:
             bar.close()
@@ -167,9 +199,13 @@ def split_workers(sc: Scenario, n_envs: int, driver: str, threads: int, processe
 
 
 def _run_envs(sc: Scenario, run_ids, hp, hr, driver: str, threads: int, processes,
-              on_advance) -> tuple[dict, int, float, tuple[int, int]]:
+              on_advance, ck: _Checkpoints | None = None, worker: int = 0,
+              on_saved: Callable[[int, int], None] | None = None
+              ) -> tuple[dict, int, float, tuple[int, int]]:
     """Build, run and free one world for these environments (in this process). Returns
-    (metrics, ticks run, stepping seconds, (S, W))."""
+    (metrics, ticks run, stepping seconds, (S, W)). With ``ck``: resume from its tick (this
+    process's share ``worker``) and save a share at every checkpoint tick, then call
+    ``on_saved(tick, next_event)``."""
     from lmms.kernels.runtime import BackendUnavailable, ensure_init
     from lmms.kernels.world import World
 
@@ -183,8 +219,20 @@ def _run_envs(sc: Scenario, run_ids, hp, hr, driver: str, threads: int, processe
     try:
         world.reset()
         world.compile()  # now, so that the stepping time below is pure stepping
+        start = first_event = every = 0
+        save = None
+        if ck is not None:
+            every = ck.every_ticks
+            if ck.tick > 0:
+                world.restore(read_share(ck.directory, worker, ck.tick))
+                start, first_event = ck.tick, ck.next_event
+
+            def save(tick: int, next_event: int) -> None:
+                write_share(ck.directory, worker, tick, world.snapshot())
+                on_saved(tick, next_event)
+
         t_step = time.perf_counter()
-        tl = _run_timeline(world, sc, processes, on_advance)
+        tl = _run_timeline(world, sc, processes, on_advance, start, first_event, every, save)
         step_s = time.perf_counter() - t_step
         m = world.metrics()
     finally:
@@ -200,12 +248,38 @@ def set_taichi_environment() -> None:
     os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")  # stdout is for results
 
 
-def _worker(sc: Scenario, run_ids, hp, hr, queue) -> None:
+def _die_with_parent(parent_pid: int) -> None:
+    """Make this worker process end when its parent does, even by SIGKILL, so that no
+    orphan keeps simulating or writes into the output directory: Linux's parent-death
+    signal where available, and a watchdog thread that polls the parent's pid."""
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            import ctypes
+
+            ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if os.getppid() != parent_pid:  # the parent died before the signal was armed
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            time.sleep(0.5)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="lmms-parent-watch").start()
+
+
+def _worker(sc: Scenario, run_ids, hp, hr, queue, ck: _Checkpoints | None = None,
+            index: int = 0, parent_pid: int | None = None) -> None:
     """Worker process body: run a share of the environments single-threaded; report ticks
-    as they pass and the metrics at the end through ``queue``."""
+    as they pass, checkpoints as they are saved and the metrics at the end through
+    ``queue``."""
+    if parent_pid is not None:
+        _die_with_parent(parent_pid)
     set_taichi_environment()
     try:
-        out = _run_envs(sc, run_ids, hp, hr, "env", 1, (), lambda n: queue.put(("tick", n)))
+        out = _run_envs(sc, run_ids, hp, hr, "env", 1, (), lambda n: queue.put(("tick", n)),
+                        ck, index, lambda t, k: queue.put(("saved", (t, k))))
         queue.put(("done", out))
     except BaseException as err:  # noqa: BLE001 - reported to the parent, which re-raises
         queue.put(("error", f"{type(err).__name__}: {err}"))
@@ -231,16 +305,21 @@ def _main_hidden():
             setattr(main, k, v)
 
 
-def _run_split(sc: Scenario, run_ids, hp, hr, workers: int, bar):
+def _run_split(sc: Scenario, run_ids, hp, hr, workers: int, bar,
+               ck: _Checkpoints | None = None):
     """Split the environments into ``workers`` contiguous shares, run each in a spawned
-    process, and join their metrics in environment order."""
+    process, and join their metrics in environment order. With ``ck``, a checkpoint's
+    manifest is written once every worker has saved its share for that tick."""
     import multiprocessing as mp
 
     ctx = mp.get_context("spawn")
     shares = np.array_split(np.arange(len(hp)), workers)
     queues = [ctx.Queue() for _ in shares]
-    procs = [ctx.Process(target=_worker, args=(sc, run_ids[idx], hp[idx], hr[idx], q),
-                         daemon=True) for idx, q in zip(shares, queues, strict=True)]
+    me = os.getpid()
+    procs = [ctx.Process(target=_worker, args=(sc, run_ids[idx], hp[idx], hr[idx], q, ck, k,
+                                               me), daemon=True)
+             for k, (idx, q) in enumerate(zip(shares, queues, strict=True))]
+    saved: dict[int, set[int]] = {}
     with _main_hidden():
         for p in procs:
             p.start()
@@ -261,6 +340,12 @@ def _run_split(sc: Scenario, run_ids, hp, hr, workers: int, bar):
                         ticks[k] += val
                         if bar is not None and k == 0:
                             bar.update(val)
+                    elif kind == "saved":
+                        tick, next_event = val
+                        saved.setdefault(tick, set()).add(k)
+                        if len(saved[tick]) == workers:
+                            ck.saved(tick, next_event)
+                            saved = {t: v for t, v in saved.items() if t > tick}
                     elif kind == "done":
                         outs[k] = val
                     else:
@@ -274,6 +359,64 @@ def _run_split(sc: Scenario, run_ids, hp, hr, workers: int, bar):
     m = {k: np.concatenate([mk[k] for mk in ms], axis=0) for k in ms[0]}
     step_s = max(o[2] for o in outs)
     return m, outs[0][1], step_s, outs[0][3]
+
+
+@dataclass
+class _Checkpoints:
+    """A simulation's checkpointing, as the runner and its workers use it (picklable: it
+    travels to spawned workers). ``tick``/``next_event``: where the run resumes (0/0: from
+    the start)."""
+
+    directory: Path
+    every_ticks: int
+    workers: int
+    tick: int
+    next_event: int
+    info: dict
+
+    def saved(self, tick: int, next_event: int) -> None:
+        """Every share of ``tick`` is on disk: name them in the manifest, drop older ones."""
+        write_manifest(self.directory, dict(self.info, tick=int(tick),
+                                            next_event=int(next_event)))
+        prune(self.directory, tick)
+
+
+def _checkpoint_plan(checkpoint: Checkpointing | None, sc: Scenario, histories, processes,
+                     workers: int) -> _Checkpoints | None:
+    """Check the checkpoint settings; resume from the directory's manifest when it is one of
+    this simulation, else start a new one (its manifest at tick 0: a kill before the first
+    checkpoint resumes from the start)."""
+    if checkpoint is None:
+        return None
+    if processes:
+        raise ValueError("checkpoints cannot hold user SimPy processes: run without "
+                         "processes, or without checkpoint")
+    every = float(checkpoint.every)
+    ratio = every / sc.run.dt if math.isfinite(every) else math.nan
+    if not (every > 0 and math.isfinite(every) and abs(ratio - round(ratio)) <= 1e-9 * ratio):
+        raise ScenarioError(f"the checkpoint interval must be a positive whole multiple of "
+                            f"run.dt ({sc.run.dt!r} s), got {checkpoint.every!r}")
+    d = Path(checkpoint.directory)
+    pairs = [[int(a), int(b)] for a, b in histories]
+    man = read_manifest(d)
+    if man is not None:
+        mine = loads_toml(man["scenario"], str(d / "manifest.json")).with_run(
+            threads=sc.run.threads)
+        if mine != sc or man["histories"] != pairs:
+            raise ScenarioError(f"{d} holds a checkpoint of another simulation (its scenario "
+                                "or history lengths differ); resume it with the same settings "
+                                "or remove it")
+        info = {k: man[k] for k in ("workers", "every", "scenario", "histories", "extra")
+                if k in man}
+        return _Checkpoints(d, int(round(float(man["every"]) / sc.run.dt)),
+                            int(man["workers"]), int(man["tick"]), int(man["next_event"]),
+                            info)
+    d.mkdir(parents=True, exist_ok=True)
+    info = {"workers": int(workers), "every": every, "scenario": dumps_toml(sc),
+            "histories": pairs, "extra": checkpoint.extra or {}}
+    ck = _Checkpoints(d, int(round(ratio)), int(workers), 0, 0, info)
+    ck.saved(0, 0)
+    return ck
 
 
 def choose_driver(sc: Scenario, n_envs: int) -> str:
@@ -290,19 +433,31 @@ def choose_driver(sc: Scenario, n_envs: int) -> str:
 AUTO_ROBOT_DRIVER_N = 1500
 
 
-def _run_timeline(world, sc: Scenario, processes, on_advance) -> Timeline:
-    env = simpy.Environment()
-    tl = Timeline(env=env, world=world, scenario=sc)
-    total = world.n_ticks_total
+def _run_timeline(world, sc: Scenario, processes, on_advance, start_tick: int = 0,
+                  first_event: int = 0, checkpoint_ticks: int = 0,
+                  save: Callable[[int, int], None] | None = None) -> Timeline:
+    """Run the SimPy timeline from ``start_tick`` (schedule events from index
+    ``first_event`` on) to the end; with ``save``, call ``save(tick, next_event)`` at every
+    multiple of ``checkpoint_ticks`` before the end, once the processes due then have acted
+    (so a resumed timeline starts exactly where this one stood)."""
     dt = sc.run.dt
+    env = simpy.Environment(initial_time=start_tick * dt)
+    tl = Timeline(env=env, world=world, scenario=sc, tick=start_tick, events_done=first_event)
+    total = world.n_ticks_total
     chunk = max(1, CHUNK_ENV_TICKS // world.E)
+    every = int(checkpoint_ticks) if save is not None else 0
+    next_save = (start_tick // every + 1) * every if every else math.inf
 
     def physics():
+        nonlocal next_save
         while tl.tick < total:
             # Let every process due now act before the world moves on.
             yield env.timeout(0)
+            if tl.tick == next_save:
+                save(tl.tick, tl.events_done)
+                next_save += every
             nxt = env.peek()
-            target = min(total, tl.tick + chunk)
+            target = min(total, tl.tick + chunk, next_save)
             if nxt < math.inf:
                 target = min(target, max(tl.tick, math.ceil(nxt / dt - 1e-9)))
             n = target - tl.tick
@@ -325,9 +480,11 @@ def _schedule_process(tl: Timeline):
     """Apply the scenario's schedule events at their times."""
     sc = tl.scenario
     shares = shares_in_force(sc)
-    for k, ev in enumerate(sc.schedule.events):
+    for k in range(tl.events_done, len(sc.schedule.events)):
+        ev = sc.schedule.events[k]
         yield tl.env.timeout(max(0.0, ev.time - tl.env.now))
         apply_event(tl.world, sc, ev, k, shares[k + 1])
+        tl.events_done = k + 1
 
 
 def apply_event(world, sc: Scenario, ev: Event, event_index: int,

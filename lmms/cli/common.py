@@ -7,10 +7,12 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from pathlib import Path
 
+from lmms.checkpoint import CHECKPOINT_DIR
 from lmms.scenario import Scenario, ScenarioError
 
 #: ``--threads`` of the commands that run the embodied model through the runner.
@@ -43,6 +45,78 @@ def add_overrides(p: argparse.ArgumentParser) -> None:
     """Add ``--set SECTION.KEY=VALUE`` (repeatable) as ``args.overrides``."""
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="SECTION.KEY=VALUE", help="override a scenario field (repeatable)")
+
+
+def add_reliability(p: argparse.ArgumentParser, *, every_default: float | None) -> None:
+    """Add ``--checkpoint-every``, ``--resume`` and ``--force``."""
+    default = ("off" if every_default is None
+               else f"{every_default:g} s; 0 turns checkpoints off")
+    p.add_argument("--checkpoint-every", type=float, default=every_default, metavar="SECONDS",
+                   help="write a checkpoint every this many simulated seconds into "
+                        f"OUT/{CHECKPOINT_DIR} (default: {default})")
+    p.add_argument("--resume", type=Path, metavar="DIR",
+                   help="continue the killed command whose output directory is DIR from its "
+                        "last checkpoint; the result is the one an uninterrupted run gives")
+    p.add_argument("--force", action="store_true",
+                   help="write into an existing output directory (its old result files are "
+                        "replaced)")
+
+
+def check_out(out: Path, force: bool) -> Path:
+    """Refuse, before anything runs, an output path that cannot take a result: an existing
+    file, a directory that already holds something (unless ``force``), or a place that cannot
+    be created or written. Nothing is created here. With ``force``, an old checkpoint folder
+    in ``out`` is removed (the new run starts over)."""
+    from lmms import checkpoint
+
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ScenarioError(f"--out {out}: exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            if (out / CHECKPOINT_DIR).is_dir():
+                raise ScenarioError(f"--out {out}: holds an unfinished run; continue it with "
+                                    f"--resume {out}, or start over with --force")
+            raise ScenarioError(f"--out {out}: already exists and is not empty; give --force "
+                                "to overwrite its result files, or another --out")
+        checkpoint.remove(out / CHECKPOINT_DIR)
+    probe = out
+    while not probe.exists():
+        probe = probe.parent
+    if not probe.is_dir():
+        raise ScenarioError(f"--out {out}: {probe} is not a directory")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        raise ScenarioError(f"--out {out}: {probe} is not writable")
+    return out
+
+
+def resume_manifest(directory: Path, command: str, args,
+                    defaults: dict[str, object] | None = None, name: str = "manifest.json"
+                    ) -> dict:
+    """The checkpoint file ``name`` (a simulation's manifest, or a study's ``study.json``) of
+    ``command``'s output directory ``directory`` (``--resume``), after checking that no
+    setting was given besides ``--threads`` and ``--quiet`` (a flag counts as given when it
+    differs from its default in ``defaults``, else from unset): a resumed command keeps the
+    settings it started with."""
+    from lmms import checkpoint
+
+    defaults = defaults or {}
+    for dest, value in vars(args).items():
+        if dest in ("command", "resume", "threads", "quiet"):
+            continue
+        if value == defaults.get(dest) or value in (None, False, [], ()):
+            continue
+        flag = "the scenario file" if dest == "scenario" else "--" + dest.replace("_", "-")
+        raise ScenarioError(f"--resume takes the settings of the run it continues; drop "
+                            f"{flag}")
+    d = Path(directory)
+    man = checkpoint.read_json(d / CHECKPOINT_DIR / name)
+    if man is None:
+        raise ScenarioError(f"--resume {d}: no checkpoint there (no {CHECKPOINT_DIR}/"
+                            f"{name}); nothing to resume")
+    if (man.get("extra") or man).get("command") != command:
+        raise ScenarioError(f"--resume {d}: the checkpoint there is not of `lmms {command}`")
+    return man
 
 
 def default_out(prefix: str) -> Path:

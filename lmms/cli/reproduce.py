@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import sys
 
-from lmms.cli.common import add_common, default_out
+from lmms.checkpoint import STUDY
+from lmms.cli.common import add_common, add_reliability, check_out, default_out, resume_manifest
+from lmms.scenario import ScenarioError
 from lmms.studies import reproduce as ex
 from lmms.studies.common import PAPER_DURATION, PAPER_HISTORIES, PAPER_RUNS, study_scenario
 
@@ -32,23 +34,42 @@ def add_parser(sub) -> None:
                     help="simulated seconds per run (default: 30000); shorter: the two "
                          "proportion changes are scaled to duration/3 and 2*duration/3")
     add_common(rp)
+    add_reliability(rp, every_default=CHECKPOINT_EVERY)
+
+
+#: ``--checkpoint-every`` default of ``lmms reproduce``: ten checkpoints in the paper's run.
+CHECKPOINT_EVERY = 3000.0
+#: Defaults of the settings a ``--resume`` must not be given (see resume_manifest).
+_DEFAULTS = {"runs": PAPER_RUNS, "histories": ",".join(map(str, PAPER_HISTORIES)),
+             "duration": PAPER_DURATION, "checkpoint_every": CHECKPOINT_EVERY}
 
 
 def command(args) -> int:
     """``lmms reproduce``: the paper's study, its figures, summary and claims report."""
+    if args.resume is not None:
+        st = resume_manifest(args.resume, NAME, args, _DEFAULTS, STUDY)
+        out = args.resume
+        args.histories = ",".join(map(str, st["histories"]))
+        args.runs, args.duration, args.seed = st["runs"], st["duration"], st["seed"]
+        args.checkpoint_every = st["checkpoint_every"]
     histories = ex.parse_histories(args.histories)
     # Validate everything before the (long) simulation starts.
     study_scenario(histories, args.runs, args.duration,
                    0 if args.seed is None else args.seed,
                    0 if args.threads is None else args.threads)
-    out = args.out or default_out("reproduce")
+    every = args.checkpoint_every or None  # 0: off
+    if every is not None and not every > 0:
+        raise ScenarioError(f"--checkpoint-every must be > 0 seconds (0: off), got {every!r}")
+    if args.resume is None:
+        out = check_out(args.out or default_out("reproduce"), args.force)
     if not args.quiet:
         print(f"{len(histories)} history lengths ({','.join(map(str, histories))}) x "
               f"{args.runs} runs x {args.duration:g} s ...", file=sys.stderr)
     rep = ex.reproduce(histories, runs=args.runs, duration=args.duration,
                        seed=0 if args.seed is None else args.seed,
                        threads=0 if args.threads is None else args.threads, out=out,
-                       progress=None if not args.quiet else False)
+                       progress=None if not args.quiet else False, checkpoint_every=every,
+                       resume=args.resume is not None)
     if not args.quiet:
         info = rep.run_info
         print(f"simulated in {info['simulation_seconds']:.1f} s "

@@ -5,8 +5,24 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from lmms.cli.common import add_common, add_overrides, default_out, drop_late_events
-from lmms.scenario import Scenario, apply_overrides, load_scenario, validate
+from lmms.checkpoint import CHECKPOINT_DIR
+from lmms.cli.common import (
+    add_common,
+    add_overrides,
+    add_reliability,
+    check_out,
+    default_out,
+    drop_late_events,
+    resume_manifest,
+)
+from lmms.scenario import (
+    Scenario,
+    ScenarioError,
+    apply_overrides,
+    load_scenario,
+    loads_toml,
+    validate,
+)
 
 NAME = "run"
 
@@ -22,6 +38,7 @@ def add_parser(sub) -> None:
                    help="simulated seconds; schedule events at or after it are dropped")
     add_overrides(r)
     add_common(r)
+    add_reliability(r, every_default=None)
 
 
 def scenario_from_args(args) -> tuple[Scenario, list[str]]:
@@ -49,16 +66,36 @@ def scenario_from_args(args) -> tuple[Scenario, list[str]]:
 
 
 def command(args) -> int:
-    """``lmms run``: simulate and save a result directory."""
+    """``lmms run``: simulate and save a result directory (``--checkpoint-every``: with
+    checkpoints; ``--resume DIR``: continue a killed one)."""
+    from lmms import checkpoint
     from lmms.runner import simulate
 
-    sc, notes = scenario_from_args(args)
+    notes: list[str] = []
+    if args.resume is not None:
+        out = Path(args.resume)
+        man = resume_manifest(out, NAME, args)
+        sc = loads_toml(man["scenario"], str(out / CHECKPOINT_DIR / checkpoint.MANIFEST))
+        if args.threads is not None:
+            sc = validate(sc.with_run(threads=args.threads))
+        every = float(man["every"])
+    else:
+        sc, notes = scenario_from_args(args)
+        out = check_out(args.out or default_out("run"), args.force)
+        every = args.checkpoint_every
+        if every is not None and not every > 0:
+            raise ScenarioError(f"--checkpoint-every must be > 0 seconds, got {every!r}")
     if not args.quiet:
         for n in notes:
             print(f"note: {n}", file=sys.stderr)
-    out = args.out or default_out("run")
-    res = simulate(sc, progress=None if not args.quiet else False)
+        if args.resume is not None:
+            print(f"resuming {out}", file=sys.stderr)
+    ck = None if every is None else checkpoint.Checkpointing(out / CHECKPOINT_DIR, every,
+                                                             extra={"command": NAME})
+    res = simulate(sc, progress=None if not args.quiet else False, checkpoint=ck)
     res.save(out)
+    if ck is not None:
+        checkpoint.remove(ck.directory)
     if not args.quiet:
         m = res.meta
         print(f"{sc.run.runs} runs x {sc.run.duration:g} s of {sc.robots.count} robots in "

@@ -546,7 +546,9 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
               duration: float = PAPER_DURATION, seed: int = 0, threads: int = 0,
               out: str | os.PathLike[str] = "lmms-results/reproduce",
               progress: bool | None = None, backend: str = "cpu",
-              on_batch: Callable[[list[int]], None] | None = None) -> ReproduceReport:
+              on_batch: Callable[[list[int]], None] | None = None,
+              checkpoint_every: float | None = None, resume: bool = False
+              ) -> ReproduceReport:
     """Run the paper's history-length study and write its outputs into ``out``.
 
     ``histories``: history lengths (puck = robot), sorted ascending here; ``runs``: runs per
@@ -560,7 +562,14 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
 
     Writes ``out/H<h>/`` (result directories), ``fig1.png``, ``fig2.png``, ``summary.csv`` and
     ``report.md``, each atomically. Returns a :class:`ReproduceReport`.
+
+    ``checkpoint_every`` (simulated seconds; None: off): each batch writes checkpoints into
+    ``out/.checkpoint/batch-<i>/`` and its result directories as soon as it finishes, and
+    the study's arguments go to ``out/.checkpoint/study.json``. ``resume``: continue such a
+    study: finished batches (their result directories complete) are read back, the batch it
+    was in resumes from its last checkpoint; the outputs are those of an uninterrupted study.
     """
+    from lmms import checkpoint as ckp
     from lmms import plots
     from lmms.runner import simulate_batch
 
@@ -570,17 +579,36 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
         raise ScenarioError(f"history lengths must be distinct, got {list(histories)}")
     sc = study_scenario(hs, runs, duration, seed, threads, backend)
     groups = plan_batches(sc, hs)
+    out = Path(out)
+    ck_root = out / ckp.CHECKPOINT_DIR
+    if checkpoint_every is not None:
+        study = {"command": "reproduce", "histories": hs, "runs": int(runs),
+                 "duration": float(duration), "seed": int(seed), "backend": backend,
+                 "checkpoint_every": float(checkpoint_every)}
+        if not resume:
+            ckp.write_study(ck_root, study)
     results: list[Result] = []
     sim_s = step_s = 0.0
     env_ticks = 0.0
     envs = 0
     threads_used = None
     processes_used = 1
-    for g in groups:
-        if on_batch is not None:
-            on_batch(g)
-        label = "reproducing H=" + ",".join(map(str, g))
-        batch = simulate_batch(sc, [(h, h) for h in g], progress=progress, label=label)
+    for i, g in enumerate(groups):
+        dirs = [out / history_dir_name(h) for h in g]
+        if resume and all((d / "summary.json").is_file() for d in dirs):  # a finished piece
+            batch = [Result.load(d) for d in dirs]
+        else:
+            if on_batch is not None:
+                on_batch(g)
+            label = "reproducing H=" + ",".join(map(str, g))
+            ck = None if checkpoint_every is None else ckp.Checkpointing(
+                ck_root / f"batch-{i}", checkpoint_every, extra={"command": "reproduce"})
+            batch = simulate_batch(sc, [(h, h) for h in g], progress=progress, label=label,
+                                   checkpoint=ck)
+            if ck is not None:  # keep the finished piece: a resumed study skips it
+                for d, res in zip(dirs, batch, strict=True):
+                    res.save(d)
+                ckp.remove(ck.directory)
         m = batch[0].meta
         sim_s += float(m["wall_seconds"])
         step_s += float(m["step_seconds"])
@@ -589,7 +617,6 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
         threads_used = m.get("threads", threads_used)
         processes_used = m.get("processes", 1)
         results.extend(batch)
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
     for h, res in zip(hs, results, strict=True):
@@ -613,6 +640,7 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
     info = {"wall_seconds": time.perf_counter() - t0, **info}
     files.append(write_report(out / "report.md", rows, cl, scenario=sc, histories=hs,
                               run_info=info))
+    ckp.remove(ck_root)
     return ReproduceReport(out=out, histories=hs, results=results, rows=rows, claims=cl,
                            run_info=info, files=files)
 
