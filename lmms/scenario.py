@@ -114,6 +114,12 @@ class SensorsConfig:
     gripper_depth: float = 0.10
     #: Width between the gripper's jaws, metres (assumption: twice the puck diameter).
     gripper_width: float = 0.16
+    #: Probability that an object in the camera cone is recorded at an observation, in [0, 1]
+    #: (paper: perfect sensors, 1).
+    camera_detect_probability: float = 1.0
+    #: Probability that a recorded object's colour is reported as another type, in [0, 1]
+    #: (paper: perfect sensors, 0).
+    camera_misclassify_probability: float = 0.0
 
 
 @dataclass
@@ -698,6 +704,9 @@ def _check_sensors(s: SensorsConfig) -> None:
     _positive("sensors.camera_range", s.camera_range)
     _positive("sensors.gripper_depth", s.gripper_depth)
     _positive("sensors.gripper_width", s.gripper_width)
+    for name in ("camera_detect_probability", "camera_misclassify_probability"):
+        v = getattr(s, name)
+        _require(0.0 <= v <= 1.0, f"sensors.{name} must be in [0, 1], got {v!r}")
 
 
 def _check_pucks(p: PucksConfig, a: ArenaConfig, s: SensorsConfig) -> None:

@@ -27,9 +27,32 @@ a value:
 The paper reports "2 pucks and robots" per observation on average; the defaults (1.64 + 0.62)
 land near it (DESIGN.md's reference models, with occlusion and wall effects, saw ~1.4 + ~0.6).
 
-Schedules: the red-puck share is ``tasks.initial_puck_fractions[0]`` until the first event's
-``time`` and ``events[i].puck_fractions[0]`` from ``events[i].time`` on (right-continuous). Task
+Noisy sensing (``[sensors]``): with ``camera_detect_probability`` ``p_d`` each object in the
+cone is recorded with probability ``p_d``, independently, so a Poisson(``mu``) count thins to
+Poisson(``p_d mu``): the geometric ``pucks_mean`` and ``robots_mean`` are multiplied by ``p_d``.
+A calibrated ``[model]`` value is taken as measured (the embodied camera already drops what it
+misses), so ``p_d`` is *not* applied to it. With ``camera_misclassify_probability`` ``m`` a
+recorded object's colour is reported as the other one (two types) w.p. ``m``: an object red
+w.p. ``q`` is recorded red w.p. ``q (1 - m) + (1 - q) m`` (:func:`observed_share`), for pucks and
+for robot beacons alike. Calibration measures counts, not colours, so ``m`` applies whether or
+not the model is calibrated.
+
+Schedules: the red-puck share is ``tasks.initial_puck_fractions[0]`` until the first
+``puck_fractions`` event's ``time`` and that event's ``puck_fractions[0]`` from its ``time`` on
+(right-continuous); the other events (``fail``, ``add``, ``pucks``) keep the shares. Task
 index 0 is "red", 1 is "green"; both models support exactly two tasks (the rule of Eq. 1-2).
+
+Swarm events (``fail``, ``add``, ``pucks``) change the densities the observation model was
+built for: the observation model of a scenario describes its *initial* swarm (``robots.count``
+robots, ``pucks.count`` pucks; a calibrated ``robots_mean`` is the number of *other* robots
+seen at that count), and :func:`density_scaled` rescales it - pucks seen in proportion to the
+puck count, robots seen in proportion to the number of other alive robots, ``alive - 1`` (a
+stopped robot's beacon is dark, so at the well-mixed levels "stop" and "remove" are the same:
+the robot leaves the world others see). The interval between observations is kept (the
+embodied robots avoid each other a little less in a thinner swarm; not modelled). Both models
+apply a swarm event at the first physics tick at or after its time (:func:`event_apply_time`),
+as the embodied runner does, and after a sample due at that instant, so ``Result.alive``
+matches the embodied rule sample for sample.
 """
 
 from __future__ import annotations
@@ -45,7 +68,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from lmms.scenario import Scenario
+from lmms.scenario import Event, ProportionChange, Scenario
 
 #: Default coefficient of variation of the time between two observations of one robot
 #: (assumption; see the module docstring).
@@ -95,7 +118,10 @@ class ObservationModel:
 
         ``interval_cv``: overrides both ``sc.model.interval_cv`` and
         :data:`DEFAULT_INTERVAL_CV`. ``use_model=False``: ignore ``sc.model`` (pure
-        geometry).
+        geometry). The geometric ``pucks_mean`` and ``robots_mean`` are multiplied by
+        ``sensors.camera_detect_probability`` (module docstring); calibrated ones are not.
+        The model is the scenario's *initial* swarm's; :func:`density_scaled` gives it for
+        another alive count or puck count.
         """
         speed = float(sc.robots.cruise_speed)
         if speed <= 0:
@@ -109,6 +135,10 @@ class ObservationModel:
             "pucks_mean": area * sc.pucks.count / sc.arena.area,
             "robots_mean": area * max(sc.robots.count - 1, 0) / sc.arena.area,
         }
+        p_d = detect_probability(sc)
+        if p_d != 1.0:  # objects the camera misses (not applied to calibrated values)
+            geo["pucks_mean"] *= p_d
+            geo["robots_mean"] *= p_d
         model = getattr(sc, "model", None)
         if use_model and model is not None:
             for name in geo:
@@ -189,11 +219,13 @@ def initial_red_count(sc: Scenario) -> int:
 def schedule_phases(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
     """Phase start times ``(P,)`` (first is 0) and the puck fractions ``(P, K)`` of each phase.
 
+    Only ``puck_fractions`` events start a phase here (the other events keep the shares).
     Events are applied in time order; an event at t <= 0 replaces the initial shares.
     """
     starts = [0.0]
     fracs = [list(map(float, sc.tasks.initial_puck_fractions))]
-    for ev in sorted(sc.schedule.events, key=lambda e: e.time):
+    changes = [e for e in sc.schedule.events if isinstance(e, ProportionChange)]
+    for ev in sorted(changes, key=lambda e: e.time):
         f = list(map(float, ev.puck_fractions))
         if ev.time <= 0:
             fracs[0] = f
@@ -234,6 +266,72 @@ def window_starts(sc: Scenario) -> np.ndarray:
     w = float(sc.run.switch_window)
     n = int(math.floor(sc.run.duration / w + 1e-9))
     return np.arange(n) * w
+
+
+# --------------------------------------------------------------------------------------------
+# swarm events and noisy sensing
+
+
+def swarm_events(sc: Scenario) -> list[tuple[int, Event]]:
+    """The schedule's events that change the swarm or the puck count (``fail``, ``add``,
+    ``pucks``), with their index in ``sc.schedule.events`` (the key of their random stream,
+    :func:`lmms.schedule.event_rng`), in time order."""
+    return [(i, ev) for i, ev in enumerate(sc.schedule.events)
+            if not isinstance(ev, ProportionChange)]
+
+
+def event_apply_time(sc: Scenario, t: float) -> float:
+    """When an event due at ``t`` seconds takes effect: at the end of the first physics tick
+    at or after ``t`` (``ceil(t / dt)`` ticks, the rule of the embodied runner, which advances
+    its kernels up to the next event's tick), rounded to 1e-9 s so that it compares equal to a
+    sample time it falls on. A sample due at that instant still sees the state before."""
+    dt = float(sc.run.dt)
+    return round(math.ceil(float(t) / dt - 1e-9) * dt, 9)
+
+
+def detect_probability(sc: Scenario) -> float:
+    """``sensors.camera_detect_probability`` (1 = every object in the cone recorded)."""
+    return float(getattr(sc.sensors, "camera_detect_probability", 1.0))
+
+
+def misclassify_probability(sc: Scenario) -> float:
+    """``sensors.camera_misclassify_probability`` (0 = colours always right)."""
+    return float(getattr(sc.sensors, "camera_misclassify_probability", 0.0))
+
+
+def observed_share(q, m: float):
+    """Share recorded as red when objects are red w.p. ``q`` and a colour is misreported w.p.
+    ``m`` (two types): ``q (1 - m) + (1 - q) m``. Exactly ``q`` for ``m = 0`` (scalar or
+    array)."""
+    if m == 0.0:
+        return q
+    return q * (1.0 - 2.0 * m) + m
+
+
+def density_scaled(om: ObservationModel, sc: Scenario, alive: float,
+                   pucks: float) -> ObservationModel:
+    """``om`` (the observation model of ``sc``'s initial swarm: ``robots.count`` robots and
+    ``pucks.count`` pucks) for a world of ``alive`` alive robots and ``pucks`` pucks.
+
+    Pucks seen scale with the puck density, ``pucks / pucks.count``; robots seen with the
+    number of *other* alive robots, ``(alive - 1) / (robots.count - 1)`` (``om.robots_mean``
+    is the number of others seen at the initial count; a calibrated value too, as the
+    calibration runs the initial swarm). A scenario that starts with one robot has no
+    measured rate per other robot: the geometric one (camera area / arena area, times the
+    detection probability) is used. ``alive`` may be a non-integer expected count (ODE).
+    The interval is kept. Returns ``om`` itself when nothing changes (so that results of
+    scenarios without swarm events do not move by a rounding).
+    """
+    n0, p0 = int(sc.robots.count), int(sc.pucks.count)
+    if alive == n0 and pucks == p0:
+        return om
+    others = max(float(alive) - 1.0, 0.0)
+    if n0 > 1:
+        robots_mean = om.robots_mean * others / (n0 - 1)
+    else:
+        robots_mean = (camera_visible_area(sc) / sc.arena.area * detect_probability(sc)
+                       * others)
+    return replace(om, pucks_mean=om.pucks_mean * float(pucks) / p0, robots_mean=robots_mean)
 
 
 # --------------------------------------------------------------------------------------------

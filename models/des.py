@@ -23,17 +23,46 @@ Per run, one ``simpy.Environment`` holds
   others would drop out at once). Empty history (no puck or no robot seen yet): no switch
   (the rule's convention). All robots start with empty histories;
   ``round(initial_fractions[0] * N)`` of them on red, the rest on green.
-- one schedule process that changes the puck shares at the events' times;
-- one sampling process recording, at ``0, sample_interval, ..., duration``, the share of robots
-  on each task (the global red count is kept incrementally, so a sample is O(1)).
+- one schedule process that applies the schedule's events at their times (below);
+- one sampling process recording, at ``0, sample_interval, ..., duration``, the robots on red
+  and the robots alive (both kept incrementally, so a sample is O(1)).
+
+Schedule events (:mod:`lmms.scenario`), the same objects the embodied level applies:
+
+- ``puck_fractions``: from its time on, puck colours are drawn with the new shares;
+- ``fail``: ``FailRobots.how_many(eligible)`` robots, drawn uniformly among the alive ones (of
+  ``task``, if given), leave the world: their processes end, they no longer count as alive or
+  on a task, and no one sees them. "stop" and "remove" are the same here (a stopped robot's
+  beacon is dark; that it still blocks others' paths is not modelled);
+- ``add``: ``count`` new robot processes with empty histories, on ``task`` or, with
+  ``"random"``, each on a task drawn uniformly;
+- ``pucks``: the puck count becomes ``count`` (shares kept).
+
+The swarm events take effect at the first physics tick at or after their time, after a sample
+due then (:func:`lmms.models.common.event_apply_time`), exactly as in the embodied runner, so
+``Result.alive`` follows the embodied rule sample for sample. After each, the observation model
+is rescaled to the new densities (:func:`lmms.models.common.density_scaled`: pucks seen in
+proportion to the puck count, robots seen to the other alive robots). The number of robots an
+observation sees is drawn when the robot starts waiting for it, so an observation whose
+interval spans a swarm event still sees the old density (one interval, a few seconds; robots
+seen when no other robot is alive are dropped).
+
+Noisy sensing: ``sensors.camera_detect_probability`` thins the counts through the observation
+model (:mod:`lmms.models.common`); ``sensors.camera_misclassify_probability`` ``m`` turns a red
+share ``q`` into the recorded ``q (1 - m) + (1 - q) m``, for pucks and beacons
+(:func:`lmms.models.common.observed_share`; exactly ``q`` for ``m = 0``).
 
 Not modelled: puck collection (``collected`` is all zeros - the DES has no pucks to grasp; the
-puck shares are imposed by the schedule), robot failures (``alive`` = N throughout), travel,
-occlusion. Switches are counted into ``run.switch_window`` windows by their time.
+puck shares are imposed by the schedule), travel, occlusion. Switches are counted into
+``run.switch_window`` windows by their time.
 
-Randomness: run ``r`` uses ``numpy.random.default_rng([seed, r])`` only; identical seeds give
-identical results. Random numbers are drawn in blocks (Python lists) and consumed in the
-deterministic order in which SimPy processes the events.
+Randomness: run ``r`` uses ``numpy.random.default_rng([seed, r])`` for everything the robots
+draw; identical seeds give identical results. Random numbers are drawn in blocks (Python lists)
+and consumed in the deterministic order in which SimPy processes the events. The choices of a
+swarm event (which robots fail, the tasks of new robots) come from
+:func:`lmms.schedule.event_rng` keyed by (seed, run, event index), the stream the embodied level
+keys them by; they draw nothing from the run's generator, so a scenario whose events are all
+``puck_fractions`` gives the same numbers as before swarm events existed.
 
 Histories: each is a FIFO ring buffer of the last H colours with a running red count. It is
 stored bit-packed in a Python int (bit 0 = newest, 1 = red), which has exactly the semantics of
@@ -61,19 +90,26 @@ from collections.abc import Callable, Iterable, Iterator
 import numpy as np
 import simpy
 from simpy.events import Timeout
+from simpy.exceptions import Interrupt
 
 from lmms import rule
 from lmms.models.common import (
     ObservationModel,
     check_two_tasks,
+    density_scaled,
+    event_apply_time,
     initial_red_count,
+    misclassify_probability,
+    observed_share,
     puck_fractions_at,
     sample_times,
     schedule_phases,
+    swarm_events,
     window_starts,
 )
 from lmms.result import Result
-from lmms.scenario import Scenario
+from lmms.scenario import RANDOM_TASK, AddRobots, Event, FailRobots, Scenario, SetPuckCount
+from lmms.schedule import event_rng
 
 _BLOCK = 1 << 15
 
@@ -126,7 +162,10 @@ def simulate_des(sc: Scenario, runs: int | None = None, seed: int | None = None,
     ``robots_per_obs`` override its means.
 
     Result shapes follow :mod:`lmms.result`: ``times`` ``0..duration`` step
-    ``sample_interval``; ``robot_fraction``/``puck_fraction`` ``(R, S, 2)``; ``alive`` = N;
+    ``sample_interval``; ``robot_fraction``/``puck_fraction`` ``(R, S, 2)`` (robot shares over
+    the alive robots; both 0 when none is alive, as the embodied level reports);
+    ``alive`` ``(R, S)`` the alive robots (integers, following the schedule's ``fail`` and
+    ``add`` events);
     ``collected`` zeros (collection is not modelled); ``switches`` ``(R, W)`` per
     ``switch_window``; ``observations``/``pucks_seen``/``robots_seen`` totals per run.
     ``meta``: ``level="des"``, ``seed``, ``wall_seconds``, ``observation_model``.
@@ -156,22 +195,29 @@ def simulate_des(sc: Scenario, runs: int | None = None, seed: int | None = None,
     s_count, w_count = len(times), len(wst)
 
     red = np.empty((runs, s_count))
+    alive = np.full((runs, s_count), n, dtype=np.int64)
     switches = np.zeros((runs, w_count), dtype=np.int64)
     totals = np.zeros((runs, 3), dtype=np.int64)
     for r in range(runs):
         rng = np.random.default_rng([seed, r])
-        red[r], switches[r], totals[r] = _one_run(sc, om, rng, times, w_count, table)
+        red[r], alive[r], switches[r], totals[r] = _one_run(sc, om, rng, times, w_count, table,
+                                                            seed, r)
 
-    robot_fraction = np.empty((runs, s_count, 2))
-    robot_fraction[:, :, 0] = red / n
-    robot_fraction[:, :, 1] = 1.0 - robot_fraction[:, :, 0]
+    robot_fraction = np.zeros((runs, s_count, 2))
+    if (alive == n).all():
+        robot_fraction[:, :, 0] = red / n
+        robot_fraction[:, :, 1] = 1.0 - robot_fraction[:, :, 0]
+    else:
+        some = alive > 0
+        robot_fraction[:, :, 0][some] = red[some] / alive[some]
+        robot_fraction[:, :, 1][some] = 1.0 - robot_fraction[:, :, 0][some]
     puck_fraction = np.broadcast_to(puck_fractions_at(sc, times), (runs, s_count, 2)).copy()
     return Result(
         scenario=sc,
         times=times,
         robot_fraction=robot_fraction,
         puck_fraction=puck_fraction,
-        alive=np.full((runs, s_count), n, dtype=np.int64),
+        alive=alive,
         collected=np.zeros((runs, s_count, 2)),
         window_starts=wst,
         switches=switches,
@@ -319,40 +365,68 @@ def _uniform_sources(rng: np.random.Generator
 
 class _Swarm:
     """What the SimPy processes of one replicate share: the random sources, the rule table,
-    the number of robots on red and the running totals (observations, pucks and robots seen,
-    switches per ``run.switch_window`` window).
+    the robots' tasks and processes, the number of robots on red and alive, and the running
+    totals (observations, pucks and robots seen, switches per ``run.switch_window`` window).
 
-    ``red`` is kept incrementally (one switch changes it by one), so the robots' colour draws
-    and the sampler read it in O(1). The processes are :meth:`robot` (one per robot),
-    :meth:`schedule` and :meth:`sampler`. Attributes, not closures, carry the shared state; the
-    robot process copies what does not change into locals, as its loop body runs once per
-    observation (90 000 times in a paper run).
+    ``red`` and ``alive`` are kept incrementally (one switch changes ``red`` by one), so the
+    robots' colour draws and the sampler read them in O(1); ``task[i]`` (1 red, 0 green) and
+    ``procs[i]`` (``None`` once failed) are what a ``fail`` event picks from. The processes
+    are :meth:`robot` (one per robot), :meth:`schedule` and :meth:`sampler`. Attributes, not
+    closures, carry the shared state; the robot process copies what does not change into
+    locals, as its loop body runs once per observation (90 000 times in a paper run).
+
+    Robot colours: an observing robot in state ``s`` records each robot it sees red w.p.
+    ``(red - s) * q_scale + q_off``, i.e. the red share among the ``others = alive - 1`` other
+    alive robots passed through :func:`~lmms.models.common.observed_share`
+    (``q_scale = (1 - 2m) / others``, ``q_off = m``; ``1 / others`` and ``0`` without
+    misclassification, exactly the share).
     """
 
-    __slots__ = ("env", "rng", "hp", "hr", "mu_p", "inv_others", "table", "next_obs",
-                 "next_puck", "next_u", "robot_code", "red", "n_obs", "n_pucks", "n_robots",
-                 "switch_window", "switch_counts")
+    __slots__ = ("env", "rng", "sc", "seed", "run", "om0", "hp", "hr", "mu_p", "q_puck",
+                 "mis", "next_obs", "next_puck", "next_u", "robot_code", "table", "red",
+                 "alive", "others", "q_scale", "q_off", "pucks", "task", "procs", "n_obs",
+                 "n_pucks", "n_robots", "switch_window", "switch_counts")
 
     def __init__(self, env: simpy.Environment, sc: Scenario, om: ObservationModel,
-                 rng: np.random.Generator, table: _RuleTable, w_count: int) -> None:
+                 rng: np.random.Generator, table: _RuleTable, w_count: int, seed: int = 0,
+                 run: int = 0) -> None:
         n = sc.robots.count
-        self.env, self.rng, self.table = env, rng, table
+        self.env, self.rng, self.table, self.sc = env, rng, table, sc
+        self.seed, self.run, self.om0 = seed, run, om
         self.hp, self.hr = sc.controller.puck_history, sc.controller.robot_history
+        self.mis = misclassify_probability(sc)
         self.mu_p = om.pucks_mean
         mu_r = om.robots_mean if n > 1 else 0.0      # a lone robot has no one to see
-        self.inv_others = 1.0 / (n - 1) if n > 1 else 0.0
+        self.alive, self.pucks = n, int(sc.pucks.count)
+        self._set_others()
         self.next_obs = _observation_source(rng, om, mu_r, self.hr)
+        self.q_puck = float(schedule_phases(sc)[1][0][0])
         self.next_puck = _puck_source(rng, self.mu_p, self.hp,
-                                      float(schedule_phases(sc)[1][0][0]))
+                                      observed_share(self.q_puck, self.mis))
         self.next_u, self.robot_code = _uniform_sources(rng)
         self.red = initial_red_count(sc)
+        self.task: list[int] = []
+        self.procs: list[simpy.Process | None] = []
         self.n_obs = self.n_pucks = self.n_robots = 0
         self.switch_window = float(sc.run.switch_window)
         self.switch_counts = [0] * w_count
 
-    def switched(self, s: int) -> int:
-        """Robot in state ``s`` (1 red, 0 green) switches now: update ``red``, count the switch
-        in the window of ``env.now``; return the new state."""
+    def _set_others(self) -> None:
+        """``others``, ``q_scale`` and ``q_off`` for the current ``alive`` count."""
+        self.others = max(self.alive - 1, 0)
+        inv = 1.0 / self.others if self.others else 0.0
+        self.q_scale = inv if self.mis == 0.0 else inv * (1.0 - 2.0 * self.mis)
+        self.q_off = self.mis if self.mis else 0.0
+
+    def start_robot(self, s: int) -> None:
+        """Start a new robot process in state ``s`` (1 red, 0 green) with empty histories."""
+        i = len(self.task)
+        self.task.append(s)
+        self.procs.append(self.env.process(self.robot(i, s)))
+
+    def switched(self, i: int, s: int) -> int:
+        """Robot ``i`` in state ``s`` (1 red, 0 green) switches now: update ``red`` and
+        ``task[i]``, count the switch in the window of ``env.now``; return the new state."""
         if s:
             self.red -= 1
         else:
@@ -360,10 +434,13 @@ class _Swarm:
         w = int(self.env.now // self.switch_window)
         if w < len(self.switch_counts):
             self.switch_counts[w] += 1
-        return 0 if s else 1
+        s = 0 if s else 1
+        self.task[i] = s
+        return s
 
-    def robot(self, s: int):
-        """One robot's process: ``s`` = 1 red, 0 green at the start; observes forever.
+    def robot(self, i: int, s: int):
+        """Robot ``i``'s process: ``s`` = 1 red, 0 green at the start; observes until it
+        fails (a ``fail`` event interrupts it).
 
         Per observation: wait the interval, push the pucks and robots seen into the two
         histories (:func:`push_bits`; bit-packed, bit 0 newest, 1 = red), then switch with the
@@ -372,95 +449,166 @@ class _Swarm:
         for part-filled histories; no switch while either is empty), and once both are full
         (the common case: a plain table lookup).
         """
-        env, next_obs, next_u, robot_code = self.env, self.next_obs, self.next_u, self.robot_code
+        env, next_u, robot_code = self.env, self.next_u, self.robot_code
         full, partial = self.table.full, self.table.partial
-        hp, hr, inv_others = self.hp, self.hr, self.inv_others
+        hp, hr = self.hp, self.hr
         ph = rh = 0      # bit-packed puck / robot history, bit 0 = newest, 1 = red
         kp = kr = 0      # red entries in the puck / robot history
         lp = lr = 0      # entries in the puck / robot history
-        while lp < hp or lr < hr:
-            dt, mr, kr_ = next_obs()
-            yield Timeout(env, dt)
-            self.n_obs += 1
-            mp, _, code = self.next_puck()
-            if mp:
-                self.n_pucks += mp
-                ph, lp = push_bits(ph, lp, hp, mp, code)
-                kp = ph.bit_count()
-            if mr:
-                self.n_robots += mr
-                q = (self.red - s) * inv_others      # red share among the others, now
-                rh, lr = push_bits(rh, lr, hr, mr, robot_code(kr_, q))
-                kr = rh.bit_count()
-            if lp and lr:
-                if lp == hp and lr == hr:
-                    p = full[s][kr][kp]
-                else:
-                    p = partial(s, kr, lr, kp, lp)
-                if p > 0.0 and next_u() < p:
-                    s = self.switched(s)
-        tab = full[s]
-        while True:
-            dt, mr, kr_ = next_obs()
-            yield Timeout(env, dt)
-            self.n_obs += 1
-            mp, _, code = self.next_puck()
-            if mp:
-                self.n_pucks += mp
-                ph, _ = push_bits(ph, hp, hp, mp, code)
-                kp = ph.bit_count()
-            if mr:
-                self.n_robots += mr
-                q = (self.red - s) * inv_others
-                # one robot seen (the usual case): its colour without a robot_code call
-                rh, _ = push_bits(rh, hr, hr, mr, next_u() < q if kr_ == 1 else robot_code(kr_, q))
-                kr = rh.bit_count()
-            p = tab[kr][kp]
-            if p and next_u() < p:
-                s = self.switched(s)
-                tab = full[s]
+        try:
+            while lp < hp or lr < hr:
+                dt, mr, kr_ = self.next_obs()
+                yield Timeout(env, dt)
+                self.n_obs += 1
+                mp, _, code = self.next_puck()
+                if mp:
+                    self.n_pucks += mp
+                    ph, lp = push_bits(ph, lp, hp, mp, code)
+                    kp = ph.bit_count()
+                if mr and self.others:
+                    self.n_robots += mr
+                    q = (self.red - s) * self.q_scale + self.q_off   # red among the others
+                    rh, lr = push_bits(rh, lr, hr, mr, robot_code(kr_, q))
+                    kr = rh.bit_count()
+                if lp and lr:
+                    if lp == hp and lr == hr:
+                        p = full[s][kr][kp]
+                    else:
+                        p = partial(s, kr, lr, kp, lp)
+                    if p > 0.0 and next_u() < p:
+                        s = self.switched(i, s)
+            tab = full[s]
+            while True:
+                dt, mr, kr_ = self.next_obs()
+                yield Timeout(env, dt)
+                self.n_obs += 1
+                mp, _, code = self.next_puck()
+                if mp:
+                    self.n_pucks += mp
+                    ph, _ = push_bits(ph, hp, hp, mp, code)
+                    kp = ph.bit_count()
+                if mr and self.others:
+                    self.n_robots += mr
+                    q = (self.red - s) * self.q_scale + self.q_off
+                    # one robot seen (the usual case): its colour without a robot_code call
+                    rh, _ = push_bits(rh, hr, hr, mr,
+                                      next_u() < q if kr_ == 1 else robot_code(kr_, q))
+                    kr = rh.bit_count()
+                p = tab[kr][kp]
+                if p and next_u() < p:
+                    s = self.switched(i, s)
+                    tab = full[s]
+        except Interrupt:
+            return
 
     def schedule(self, starts: np.ndarray, fracs: np.ndarray, duration: float):
-        """Process: at each phase start before ``duration`` (s), a new puck source with that
-        phase's red share (pucks already drawn for the old phase are discarded)."""
+        """Process: the schedule's events in time order, up to ``duration`` (s).
+
+        At each phase start of :func:`~lmms.models.common.schedule_phases` (the
+        ``puck_fractions`` events), a new puck source with that phase's red share (pucks
+        already drawn for the old phase are discarded). Each swarm event (``fail``, ``add``,
+        ``pucks``) at its :func:`~lmms.models.common.event_apply_time`, after a zero wait that
+        lets a sample due at that instant record the state before it (:meth:`apply`).
+        """
         env = self.env
-        for t, f in zip(starts[1:], fracs[1:], strict=False):
+        actions: list[tuple[float, int, int, Event | None, float]] = [
+            (float(t), 0, j, None, float(f[0]))
+            for j, (t, f) in enumerate(zip(starts[1:], fracs[1:], strict=False))]
+        actions += [(event_apply_time(self.sc, ev.time), 1, k, ev, 0.0)
+                    for k, ev in swarm_events(self.sc)]
+        actions.sort(key=lambda a: (a[0], a[1], a[2]))
+        for t, kind, k, ev, q in actions:
             if t >= duration:
                 break
             yield Timeout(env, t - env.now)
-            self.next_puck = _puck_source(self.rng, self.mu_p, self.hp, float(f[0]))
+            if kind == 0:
+                self.q_puck = q
+                self.next_puck = _puck_source(self.rng, self.mu_p, self.hp,
+                                              observed_share(q, self.mis))
+            else:
+                yield Timeout(env, 0.0)
+                self.apply(ev, k)
 
-    def sampler(self, times: np.ndarray, rec: list[int | None]):
-        """Process: ``rec[j]`` = robots on red at ``times[j]`` (s). SimPy stops before the
-        events due at ``until``, so the last entry may stay ``None`` (see :func:`_one_run`)."""
+    def apply(self, ev: Event, k: int) -> None:
+        """Apply swarm event ``ev`` (schedule index ``k``) now: see the module docstring. The
+        robots that fail and the tasks of new ones come from
+        :func:`lmms.schedule.event_rng` ``(seed, run, k)``; the observation model is then
+        rescaled to the new densities (:func:`~lmms.models.common.density_scaled`)."""
+        names = list(self.sc.tasks.names)
+        g = event_rng(self.seed, self.run, k)
+        if isinstance(ev, FailRobots):
+            want = None if ev.task is None else (1 if names.index(ev.task) == 0 else 0)
+            eligible = [i for i, p in enumerate(self.procs)
+                        if p is not None and (want is None or self.task[i] == want)]
+            m = ev.how_many(len(eligible))
+            if m:
+                for i in np.sort(g.choice(np.asarray(eligible), size=m, replace=False)).tolist():
+                    self.procs[i].interrupt()
+                    self.procs[i] = None
+                    self.red -= self.task[i]
+                    self.alive -= 1
+        elif isinstance(ev, AddRobots):
+            if ev.task == RANDOM_TASK:
+                idx = g.integers(0, len(names), size=ev.count).tolist()
+            else:
+                idx = [names.index(ev.task)] * int(ev.count)
+            for t in idx:
+                s = 1 if t == 0 else 0
+                self.red += s
+                self.alive += 1
+                self.start_robot(s)
+        elif isinstance(ev, SetPuckCount):
+            self.pucks = int(ev.count)
+        else:
+            raise TypeError(f"not a swarm event: {ev!r}")
+        om = density_scaled(self.om0, self.sc, self.alive, self.pucks)
+        if isinstance(ev, SetPuckCount):
+            self.mu_p = om.pucks_mean
+            self.next_puck = _puck_source(self.rng, self.mu_p, self.hp,
+                                          observed_share(self.q_puck, self.mis))
+        else:
+            self._set_others()
+            mu_r = om.robots_mean if self.alive > 1 else 0.0
+            self.next_obs = _observation_source(self.rng, om, mu_r, self.hr)
+
+    def sampler(self, times: np.ndarray, rec: list[int | None], rec_alive: list[int | None]):
+        """Process: ``rec[j]`` = robots on red and ``rec_alive[j]`` = robots alive at
+        ``times[j]`` (s). SimPy stops before the events due at ``until``, so the last entries
+        may stay ``None`` (see :func:`_one_run`)."""
         env = self.env
         for j, t in enumerate(times):
             d = t - env.now
             if d > 0:
                 yield Timeout(env, d)
             rec[j] = self.red
+            rec_alive[j] = self.alive
 
 
 def _one_run(sc: Scenario, om: ObservationModel, rng: np.random.Generator, times: np.ndarray,
-             w_count: int, table: _RuleTable) -> tuple[list[int], list[int], list[int]]:
-    """One replicate: red-robot counts at ``times``, switches per window, (obs, pucks, robots).
+             w_count: int, table: _RuleTable, seed: int = 0, run: int = 0
+             ) -> tuple[list[int], list[int], list[int], list[int]]:
+    """One replicate: red-robot and alive-robot counts at ``times``, switches per window,
+    (obs, pucks, robots).
 
     One ``simpy.Environment`` with the schedule, the sampler and ``N`` robot processes (see
     :class:`_Swarm`), created in that order (SimPy breaks ties between simultaneous events by
     creation order, so the order is part of the result); robots ``0 .. round(f N) - 1`` start
-    on red. All random numbers come from ``rng``.
+    on red. All random numbers of the robots come from ``rng``; a swarm event's choices from
+    :func:`lmms.schedule.event_rng` ``(seed, run, event index)``.
     """
     env = simpy.Environment()
-    swarm = _Swarm(env, sc, om, rng, table, w_count)
+    swarm = _Swarm(env, sc, om, rng, table, w_count, seed, run)
     duration = float(sc.run.duration)
     starts, fracs = schedule_phases(sc)
     rec: list[int | None] = [None] * len(times)
+    rec_alive: list[int | None] = [None] * len(times)
     env.process(swarm.schedule(starts, fracs, duration))
-    env.process(swarm.sampler(times, rec))
+    env.process(swarm.sampler(times, rec, rec_alive))
     n_red0 = swarm.red
     for i in range(sc.robots.count):
-        env.process(swarm.robot(1 if i < n_red0 else 0))
+        swarm.start_robot(1 if i < n_red0 else 0)
     env.run(until=duration)
     # SimPy stops before the events due at ``until``: the last sample is taken here.
     out = [swarm.red if v is None else v for v in rec]
-    return out, swarm.switch_counts, [swarm.n_obs, swarm.n_pucks, swarm.n_robots]
+    out_alive = [swarm.alive if v is None else v for v in rec_alive]
+    return out, out_alive, swarm.switch_counts, [swarm.n_obs, swarm.n_pucks, swarm.n_robots]
