@@ -120,6 +120,7 @@ from __future__ import annotations
 import math
 import time
 from bisect import bisect_right
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -131,16 +132,29 @@ from lmms import rule
 from lmms.models.common import (
     ObservationModel,
     check_two_tasks,
+    density_scaled,
+    event_apply_time,
     initial_red_count,
+    misclassify_probability,
+    observed_share,
     puck_fractions_at,
     red_share_mean,
     sample_times,
     schedule_phases,
     single_threaded_blas,
+    swarm_events,
     window_starts,
 )
 from lmms.result import Result
-from lmms.scenario import Scenario
+from lmms.scenario import (
+    EVENT_ACTIONS,
+    RANDOM_TASK,
+    AddRobots,
+    Event,
+    FailRobots,
+    Scenario,
+    SetPuckCount,
+)
 
 METHODS = ("mean-field", "rate")
 
@@ -190,17 +204,24 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     check_two_tasks(sc)
     if method not in METHODS:
         raise ValueError(f"method = {method!r}: must be one of {', '.join(METHODS)}")
+    if method == "rate" and swarm_events(sc):
+        k, ev = swarm_events(sc)[0]
+        raise ValueError(
+            f"schedule.events[{k}] ({EVENT_ACTIONS[type(ev)]} at t = {ev.time!r} s): "
+            "method='rate' draws every robot's histories afresh from the shares and cannot "
+            "hold robots with histories of different ages; use method='mean-field'")
     om = obs_model or ObservationModel.from_scenario(sc)
     t_wall = time.perf_counter()
     times = sample_times(sc)
     wst = window_starts(sc)
     n = sc.robots.count
+    marks: list[_Mark] = []
     if method == "mean-field":
         with single_threaded_blas():
-            tg, ng, cg = _mean_field(sc, om)
+            tg, ng, cg, marks = _run_chain(sc, om)
     else:
         tg, ng, cg = _rate(sc, om)
-    frac_red = np.clip(np.interp(times, tg, ng), 0.0, 1.0)
+    frac_red = np.clip(_red_at(times, tg, ng, marks), 0.0, 1.0)
     edges = np.append(wst, wst[-1] + sc.run.switch_window) if len(wst) else np.zeros(1)
     cum = np.interp(edges, tg, cg)
     switches = np.diff(cum)[None, :] if len(wst) else np.zeros((1, 0))
@@ -209,23 +230,87 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     robot_fraction = np.empty((1, s_count, 2))
     robot_fraction[0, :, 0] = frac_red
     robot_fraction[0, :, 1] = 1.0 - frac_red
-    n_obs = n * sc.run.duration / om.interval_mean
+    if marks:
+        alive = _alive_at(times, n, marks)
+        robot_fraction[0, alive[0] <= 0, :] = 0.0     # no robot: shares 0, as embodied
+        n_obs, n_pucks, n_robots = _expected_totals(sc, om, marks)
+    else:
+        alive = np.full((1, s_count), n, dtype=np.int64)
+        n_obs = n * sc.run.duration / om.interval_mean
+        n_pucks = n_obs * om.pucks_mean
+        n_robots = n_obs * (om.robots_mean if n > 1 else 0.0)
     return Result(
         scenario=sc,
         times=times,
         robot_fraction=robot_fraction,
         puck_fraction=puck_fractions_at(sc, times)[None].copy(),
-        alive=np.full((1, s_count), n, dtype=np.int64),
+        alive=alive,
         collected=np.zeros((1, s_count, 2)),
         window_starts=wst,
         switches=switches,
         observations=np.array([n_obs]),
-        pucks_seen=np.array([n_obs * om.pucks_mean]),
-        robots_seen=np.array([n_obs * (om.robots_mean if n > 1 else 0.0)]),
+        pucks_seen=np.array([n_pucks]),
+        robots_seen=np.array([n_robots]),
         meta={"level": "ode", "method": method, "seed": None,
               "wall_seconds": time.perf_counter() - t_wall,
               "observation_model": om.as_dict()},
     )
+
+
+def _red_at(times: np.ndarray, tg: np.ndarray, ng: np.ndarray, marks: list[_Mark]
+            ) -> np.ndarray:
+    """Red share at the sample ``times`` (s): linear interpolation between the chain's steps
+    ``(tg, ng)``, piecewise between swarm events. A sample at an event's time still has the
+    state before it (as in the embodied and DES levels); the next segment starts from the
+    state just after it (``marks``)."""
+    if not marks:
+        return np.interp(times, tg, ng)
+    out = np.empty(len(times))
+    bounds = [-math.inf] + [m.time for m in marks] + [math.inf]
+    for k in range(len(marks) + 1):
+        sel = (times > bounds[k]) & (times <= bounds[k + 1])
+        if not sel.any():
+            continue
+        j_lo = 0 if k == 0 else marks[k - 1].step + 1
+        j_hi = marks[k].step if k < len(marks) else len(tg) - 1
+        xs, ys = tg[j_lo:j_hi + 1], ng[j_lo:j_hi + 1]
+        if k > 0:
+            xs = np.concatenate(([marks[k - 1].time], xs))
+            ys = np.concatenate(([marks[k - 1].red], ys))
+        out[sel] = np.interp(times[sel], xs, ys)
+    return out
+
+
+def _alive_at(times: np.ndarray, n: int, marks: list[_Mark]) -> np.ndarray:
+    """Expected alive robots ``(1, S)`` at the sample ``times``: ``n``, then each event's
+    count from the first sample after it. ``int64`` when every count is a whole number (the
+    schedule makes the count certain: no earlier failure restricted to a task), else
+    ``float64``."""
+    vals = [float(n)] + [float(m.alive) for m in marks]
+    idx = np.searchsorted([m.time for m in marks], times, side="left")
+    alive = np.asarray(vals)[idx][None, :]
+    if all(isinstance(m.alive, int) for m in marks):
+        return alive.astype(np.int64)
+    return alive
+
+
+def _expected_totals(sc: Scenario, om: ObservationModel, marks: list[_Mark]
+                     ) -> tuple[float, float, float]:
+    """Expected observations, pucks seen and robots seen over the run: alive robots times
+    time over ``interval_mean``, per stretch between swarm events, times that stretch's
+    entry rates."""
+    n = sc.robots.count
+    t = [0.0] + [m.time for m in marks] + [float(sc.run.duration)]
+    alive = [float(n)] + [float(m.alive) for m in marks]
+    mu_p = [om.pucks_mean] + [m.mu_p for m in marks]
+    mu_r = [om.robots_mean if n > 1 else 0.0] + [m.mu_r for m in marks]
+    obs = pucks = robots = 0.0
+    for k in range(len(alive)):
+        o = alive[k] * max(t[k + 1] - t[k], 0.0) / om.interval_mean
+        obs += o
+        pucks += o * mu_p[k]
+        robots += o * mu_r[k]
+    return obs, pucks, robots
 
 
 # --------------------------------------------------------------------------------------------
@@ -387,11 +472,6 @@ def _fill_matrix(h: int, d: int, q: float) -> np.ndarray:
     return m
 
 
-def _fill_lengths(h: int, mu: float, steps: int) -> np.ndarray:
-    """Entries held after ``j = 0..steps`` observations: ``min(h, round(j mu))``."""
-    return np.minimum(h, np.round(np.arange(steps + 1) * mu)).astype(int)
-
-
 def _trim(marg: np.ndarray, tol: float) -> tuple[int, int]:
     """Index range ``[a, b)`` from the first to the last cell of ``marg`` above ``tol``."""
     nz = np.flatnonzero(marg > tol)
@@ -421,74 +501,192 @@ def _schedule_per_step(sc: Scenario, t: np.ndarray, span: float
     return at(t), at(t0), mean
 
 
+class _Cohort:
+    """Robots that joined together (the initial swarm, or one ``add`` event): their expected
+    number ``weight`` and the distribution ``w[s, k_p - pl, k_r - rl]`` of one of them over
+    task and history contents (normalised to 1), on the window ``[pl, ph) x [rl, rh)``.
+
+    All robots of a cohort have seen the same expected number of entries: ``e_p`` /
+    ``e_r`` expected puck / robot entries at step ``j_base``, growing by ``mu_p`` /
+    ``mu_r`` per observation since; ``lp``, ``lr`` the history lengths after the last step
+    (``min(H, round(expected entries))``, approximation (c) of the module docstring).
+    """
+
+    __slots__ = ("weight", "w", "pl", "ph", "rl", "rh", "e_p", "e_r", "j_base", "lp", "lr",
+                 "n_red")
+
+    def __init__(self, weight: float, red_share: float, j_base: int, dtype) -> None:
+        self.weight = weight
+        self.w = np.array([red_share, 1.0 - red_share], dtype=dtype).reshape(2, 1, 1)
+        self.pl, self.ph, self.rl, self.rh = 0, 1, 0, 1
+        self.e_p = self.e_r = 0.0
+        self.j_base = j_base
+        self.lp = self.lr = 0
+        self.n_red = red_share
+
+    def lengths(self, j: int, hp: int, hr: int, mu_p: float, mu_r: float) -> tuple[int, int]:
+        """History lengths after step ``j`` (``mu``: entries per observation since
+        ``j_base``)."""
+        d = j - self.j_base
+        return (min(hp, round(self.e_p + d * mu_p)) if self.lp < hp else hp,
+                min(hr, round(self.e_r + d * mu_r)) if self.lr < hr else hr)
+
+    def rebase(self, j: int, mu_p: float, mu_r: float) -> None:
+        """The entry rates change after step ``j``: fold the entries so far into the base."""
+        d = j - self.j_base
+        self.e_p += d * mu_p
+        self.e_r += d * mu_r
+        self.j_base = j
+
+
 class _MeanFieldChain:
     """The master equation of one robot's ``(s, k_p, k_r)`` (module docstring), advanced one
-    observation (``tau`` seconds) at a time by :meth:`step`.
+    observation (``tau`` seconds) at a time by :meth:`step`, with the schedule's swarm events
+    applied between steps by :meth:`apply`.
 
-    State: ``w[s, k_p - pl, k_r - rl]``, the distribution on the window ``[pl, ph) x [rl, rh)``
-    of the ``(H_p+1) x (H_r+1)`` grid of each task (``s = 0`` red, ``1`` green); ``n_list``,
-    the red share after every step so far, and ``csum`` its running sums (``csum[i]`` = sum
-    of ``n_list[:i]``, for the robot history's window mean); ``cum``, the expected number of
-    switches so far (all ``N`` robots). Arguments as :func:`_mean_field`.
+    State: the cohorts (:class:`_Cohort`; one at the start, one more per ``add`` event), each
+    a distribution on its window of the ``(H_p+1) x (H_r+1)`` grid of each task (``s = 0``
+    red, ``1`` green) and its expected number of robots; ``n``, the expected alive count (the
+    sum of the cohorts' weights) and ``pucks`` the puck count; ``n_list``, the red share of
+    the alive robots after every step so far, and ``csum`` its running sums (``csum[i]`` =
+    sum of ``n_list[:i]``, for the robot history's window mean); ``cum``, the expected number
+    of switches so far (all alive robots). Arguments as :func:`_mean_field`.
     """
 
     def __init__(self, sc: Scenario, om: ObservationModel, margin: int, exact_pushes: bool,
                  precise: bool | None) -> None:
+        self.sc, self.om0, self.margin = sc, om, margin
         n = self.n = sc.robots.count
+        self.pucks = int(sc.pucks.count)
         hp, hr = self.hp, self.hr = sc.controller.puck_history, sc.controller.robot_history
         self.trim = (hp + 1) * (hr + 1) > 1000
         large = self.trim if precise is None else not precise
         dtype = self.dtype = np.float32 if large else np.float64
         self.tol = _TOL32 if large else _TOL
         self.exact_pushes = exact_pushes
-        tau = om.interval_mean
-        mu_p = self.mu_p = om.pucks_mean
-        mu_r = self.mu_r = om.robots_mean if n > 1 else 0.0
-        steps = self.steps = int(math.floor(sc.run.duration / tau + 1e-9))
-        # observations a full history spans (the age of its oldest entry)
-        span_p = hp / mu_p if mu_p > 0 else math.inf
-        self.span_r = hr / mu_r if mu_r > 0 else math.inf
-        self.t_grid = np.arange(steps + 1) * tau
-        # red puck share per step: now, when the oldest entry was pushed, and over the span
-        self.qp_new, self.qp_old, self.qp_bar = (x.tolist() for x in _schedule_per_step(
-            sc, self.t_grid, span_p * tau if math.isfinite(span_p) else 0.0))
-        self.wp, self.wr = _poisson_weights(mu_p), _poisson_weights(mu_r)
-        # cells the window may grow by per push step (at most the Poisson band width)
-        self.gp, self.gr = min(len(self.wp) - 1, margin), min(len(self.wr) - 1, margin)
-        self.len_p = _fill_lengths(hp, mu_p, steps).tolist()
-        self.len_r = _fill_lengths(hr, mu_r, steps).tolist()
+        self.mis = misclassify_probability(sc)
+        self.tau = om.interval_mean
+        self.steps = int(math.floor(sc.run.duration / self.tau + 1e-9))
+        self.t_grid = np.arange(self.steps + 1) * self.tau
         self.kk_p, self.kk_r = np.arange(hp + 1) / hp, np.arange(hr + 1) / hr
-        self.inv = 1.0 / (n - 1) if n > 1 else 0.0
-        # push operators: the urn's M(q) as polynomial coefficients, cached per share
         self.push_cache: dict[tuple, np.ndarray] = {}
-        self.cp = _push_poly(hp, mu_p)
-        cr = _push_poly(hr, mu_r)
-        self.cr_flat = cr.reshape(len(cr), -1).astype(dtype)
-        self.qpow_r = np.arange(len(cr)).astype(dtype)
         self.table_cache: dict[tuple[int, int], np.ndarray] = {}
+        self._set_density(om, 0)
         n_red = self.n_red = initial_red_count(sc) / n
         # every robot starts with empty histories: all mass at k_p = k_r = 0
-        self.w = np.array([n_red, 1.0 - n_red], dtype=dtype).reshape(2, 1, 1)
-        self.pl, self.ph, self.rl, self.rh = 0, 1, 0, 1
+        self.cohorts = [_Cohort(n, n_red, 0, dtype)]
         self.n_list = [n_red]
         self.csum = [0.0, n_red]
         self.cum = 0.0
 
+    def _set_density(self, om: ObservationModel, j: int) -> None:
+        """Entry rates and push operators for the observation model ``om`` (the initial one,
+        or one rescaled by :func:`~lmms.models.common.density_scaled`), in force from step
+        ``j + 1`` on; the puck shares seen per step are recomputed from there when the puck
+        history's span changes."""
+        n = self.n
+        mu_p = om.pucks_mean
+        mu_r = om.robots_mean if n > 1 else 0.0
+        old_span_p = getattr(self, "span_p", None)
+        self.mu_p, self.mu_r = mu_p, mu_r
+        # observations a full history spans (the age of its oldest entry)
+        self.span_p = hp_span = self.hp / mu_p if mu_p > 0 else math.inf
+        self.span_r = self.hr / mu_r if mu_r > 0 else math.inf
+        if old_span_p is None or hp_span != old_span_p:
+            # red puck share per step: now, when the oldest entry was pushed, over the span
+            q_new, q_old, q_bar = (observed_share(x, self.mis) for x in _schedule_per_step(
+                self.sc, self.t_grid[j:], hp_span * self.tau if math.isfinite(hp_span) else 0.0))
+            if old_span_p is None:
+                self.qp_new, self.qp_old, self.qp_bar = (x.tolist() for x in (q_new, q_old,
+                                                                             q_bar))
+            else:
+                for lst, new in ((self.qp_new, q_new), (self.qp_old, q_old),
+                                 (self.qp_bar, q_bar)):
+                    lst[j:] = new.tolist()
+        self.wp, self.wr = _poisson_weights(mu_p), _poisson_weights(mu_r)
+        # cells the window may grow by per push step (at most the Poisson band width)
+        self.gp = min(len(self.wp) - 1, self.margin)
+        self.gr = min(len(self.wr) - 1, self.margin)
+        self.inv = 1.0 / (n - 1) if n > 1 else 0.0
+        # push operators: the urn's M(q) as polynomial coefficients, cached per share
+        self.push_cache.clear()
+        self.cp = _push_poly(self.hp, mu_p)
+        cr = _push_poly(self.hr, mu_r)
+        self.cr_flat = cr.reshape(len(cr), -1).astype(self.dtype)
+        self.qpow_r = np.arange(len(cr)).astype(self.dtype)
+
     def step(self, j: int) -> None:
         """Observation ``j`` (``j = 1..steps``, at ``j tau`` seconds): all robots observe."""
-        self.push_pucks(j)
-        self.push_robots(j)
-        self.decide(j)
+        robots = self.robot_pushes(j)
+        for c in self.cohorts:
+            lp, lr = c.lengths(j, self.hp, self.hr, self.mu_p, self.mu_r)
+            self.push_pucks(c, j, lp)
+            self.push_robots(c, lr, robots)
+            c.lp, c.lr = lp, lr
+            self.decide(c)
         self.trim_and_normalise()
+
+    # -- swarm events ------------------------------------------------------------------------
+
+    def apply(self, ev: Event, j: int) -> None:
+        """Apply swarm event ``ev`` after step ``j``: see "Schedule events" in the module
+        docstring."""
+        names = list(self.sc.tasks.names)
+        if isinstance(ev, FailRobots):
+            share = self.n_red if ev.task is None or names.index(ev.task) == 0 else \
+                1.0 - self.n_red
+            lost = expected_failures(ev, self.n, share)
+            if ev.task is None:
+                keep = 1.0 - lost / self.n if self.n > 0 else 0.0
+                for c in self.cohorts:
+                    c.weight = c.weight * keep
+            elif lost > 0:
+                s = names.index(ev.task)
+                frac = min(lost / (self.n * share), 1.0)
+                for c in self.cohorts:
+                    m_s = float(c.w[s].sum(dtype=np.float64))
+                    c.w[s] *= self.dtype(1.0 - frac)
+                    c.weight = c.weight * (1.0 - frac * m_s)
+                    total = float(c.w.sum(dtype=np.float64))
+                    if total > 0:
+                        c.w = c.w * self.dtype(1.0 / total)
+            self.n = _whole(self.n - lost)
+            self.cohorts = [c for c in self.cohorts if c.weight > 1e-12]
+        elif isinstance(ev, AddRobots):
+            red = 1.0 / len(names) if ev.task == RANDOM_TASK else \
+                (1.0 if names.index(ev.task) == 0 else 0.0)
+            self.cohorts.append(_Cohort(int(ev.count), red, j, self.dtype))
+            self.n = _whole(self.n + int(ev.count))
+        elif isinstance(ev, SetPuckCount):
+            self.pucks = int(ev.count)
+        else:
+            raise TypeError(f"not a swarm event: {ev!r}")
+        for c in self.cohorts:
+            c.rebase(j, self.mu_p, self.mu_r)
+            c.n_red = float(c.w[0].sum(dtype=np.float64)) / float(c.w.sum(dtype=np.float64))
+        self._set_density(density_scaled(self.om0, self.sc, self.n, self.pucks), j)
+        self.n_red = self._red_share()
+
+    def _red_share(self) -> float:
+        """Red share of the alive robots (0 when none is)."""
+        if len(self.cohorts) == 1:
+            return self.cohorts[0].n_red
+        total = sum(c.weight for c in self.cohorts)
+        if total <= 0:
+            return 0.0
+        return sum(c.weight * c.n_red for c in self.cohorts) / total
 
     # -- operators ---------------------------------------------------------------------------
 
     def seen(self, x: float) -> tuple[float, float]:
-        """Red share among the others seen by a red / a green robot at mean share ``x``."""
+        """Red share recorded for the others by a red / a green robot at mean share ``x`` (of
+        the ``n`` alive robots; misreported colours included)."""
         n, inv = self.n, self.inv
-        if n < 2:
+        if n <= 1:
             return 0.0, 0.0
-        return min(max((n * x - 1.0) * inv, 0.0), 1.0), min(max(n * x * inv, 0.0), 1.0)
+        q_red = min(max((n * x - 1.0) * inv, 0.0), 1.0)
+        q_green = min(max(n * x * inv, 0.0), 1.0)
+        return observed_share(q_red, self.mis), observed_share(q_green, self.mis)
 
     def urn_pucks(self, q: float) -> np.ndarray:
         """``M(q)``: Poisson(mu_p) urn pushes into the full puck history, red w.p. ``q``."""
@@ -534,14 +732,14 @@ class _MeanFieldChain:
         n_bar = (csum[j] - csum[i] - f * n_list[i]) / (j - a) if j - a > 1e-9 else n_old
         return n_old, n_bar
 
-    # -- the four parts of a step ------------------------------------------------------------
+    # -- the parts of a step -----------------------------------------------------------------
 
-    def push_pucks(self, j: int) -> None:
+    def push_pucks(self, c: _Cohort, j: int, lp_now: int) -> None:
         """1. Puck pushes, red w.p. the schedule's share: a full history takes Poisson pushes
         with FIFO-aware drops; a filling one the ``d`` entries it gains this step."""
-        hp, w, pl, ph = self.hp, self.w, self.pl, self.ph
+        hp, w, pl, ph = self.hp, c.w, c.pl, c.ph
         q_p = self.qp_new[j]
-        lp_prev, lp_now = self.len_p[j - 1], self.len_p[j]
+        lp_prev = c.lp
         if lp_prev == hp:
             q_old, q_bar = self.qp_old[j], self.qp_bar[j]
             if self.exact_pushes:
@@ -560,73 +758,120 @@ class _MeanFieldChain:
             nph = min(ph + d, hp + 1)
             w = np.matmul(_fill_matrix(hp, d, q_p)[pl:nph, pl:ph].astype(self.dtype), w)
             ph = nph
-        self.w, self.pl, self.ph = w, pl, ph
+        c.w, c.pl, c.ph = w, pl, ph
 
-    def push_robots(self, j: int) -> None:
-        """2. Robot pushes, red w.p. the share of red among the others, per own state (from
-        the red share after the previous step); as :meth:`push_pucks` otherwise."""
-        hr, w, rl, rh = self.hr, self.w, self.rl, self.rh
+    def robot_pushes(self, j: int) -> tuple:
+        """The robot-push operators of step ``j``, the same for every cohort: the shares
+        recorded by a red and a green robot (from the red share after the previous step) and,
+        for a full history, the FIFO-aware drift rates (or ``None``) and the push matrices."""
+        hr = self.hr
         q_red, q_green = self.seen(self.n_red)
-        lr_prev, lr_now = self.len_r[j - 1], self.len_r[j]
+        n_old, n_bar = self.robot_window(j)
+        o_red, o_green = self.seen(n_old)
+        b_red, b_green = self.seen(n_bar)
+        e = None
+        if self.exact_pushes:
+            mr = np.stack([self.exact(hr, self.wr, q_red, o_red, b_red),
+                           self.exact(hr, self.wr, q_green, o_green, b_green)])
+        else:
+            if abs(o_red - b_red) > 1e-12 or abs(o_green - b_green) > 1e-12:
+                rho = (_odds_ratio(o_red, b_red), _odds_ratio(o_green, b_green))
+                e = (self.mu_r * (_drop_red(hr, rho) - self.kk_r)).astype(self.dtype)
+            mr = self.urn_robots(q_red, q_green)
+        return q_red, q_green, e, mr
+
+    def push_robots(self, c: _Cohort, lr_now: int, robots: tuple) -> None:
+        """2. Robot pushes, red w.p. the share of red among the others, per own state (from
+        :meth:`robot_pushes`); as :meth:`push_pucks` otherwise."""
+        hr, w, rl, rh = self.hr, c.w, c.rl, c.rh
+        q_red, q_green, e, mr = robots
+        lr_prev = c.lr
         if lr_prev == hr:
-            n_old, n_bar = self.robot_window(j)
-            o_red, o_green = self.seen(n_old)
-            b_red, b_green = self.seen(n_bar)
-            if self.exact_pushes:
-                mr = np.stack([self.exact(hr, self.wr, q_red, o_red, b_red),
-                               self.exact(hr, self.wr, q_green, o_green, b_green)])
-            else:
-                if abs(o_red - b_red) > 1e-12 or abs(o_green - b_green) > 1e-12:
-                    rho = (_odds_ratio(o_red, b_red), _odds_ratio(o_green, b_green))
-                    e = (self.mu_r * (_drop_red(hr, rho) - self.kk_r)).astype(self.dtype)
-                    w = _drift(w, e[:, rl:rh], axis=2)
-                mr = self.urn_robots(q_red, q_green)
+            if e is not None:
+                w = _drift(w, e[:, rl:rh], axis=2)
             nrl, nrh = max(rl - self.gr, 0), min(rh + self.gr, hr + 1)
             w = np.matmul(w, mr[:, nrl:nrh, rl:rh].transpose(0, 2, 1))
             rl, rh = nrl, nrh
         elif lr_now > lr_prev:
             d = lr_now - lr_prev
             nrh = min(rh + d, hr + 1)
-            mr = np.stack([_fill_matrix(hr, d, q_red),
+            mf = np.stack([_fill_matrix(hr, d, q_red),
                            _fill_matrix(hr, d, q_green)]).astype(self.dtype)
-            w = np.matmul(w, mr[:, rl:nrh, rl:rh].transpose(0, 2, 1))
+            w = np.matmul(w, mf[:, rl:nrh, rl:rh].transpose(0, 2, 1))
             rh = nrh
-        self.w, self.rl, self.rh = w, rl, rh
+        c.w, c.rl, c.rh = w, rl, rh
 
-    def decide(self, j: int) -> None:
-        """3. Decisions: mass ``f_s * P`` moves to the other task; ``N`` times the moved mass
-        is the step's expected number of switches."""
-        key = (self.len_p[j], self.len_r[j])
+    def decide(self, c: _Cohort) -> None:
+        """3. Decisions: mass ``f_s * P`` moves to the other task; the cohort's expected
+        robots times the moved mass is its expected number of switches this step."""
+        key = (c.lp, c.lr)
         tab = self.table_cache.get(key)
         if tab is None:
             tab = _rule_tables(self.hr, key[1], self.hp, key[0]).astype(self.dtype)
             self.table_cache[key] = tab
-        w = self.w
-        out = w * tab[:, self.pl:self.ph, self.rl:self.rh]
+        w = c.w
+        out = w * tab[:, c.pl:c.ph, c.rl:c.rh]
         w -= out
         w += out[::-1]
-        self.cum += self.n * float(out.sum(dtype=np.float64))
+        self.cum += c.weight * float(out.sum(dtype=np.float64))
 
     def trim_and_normalise(self) -> None:
-        """4. Trim the window to where the mass is (large grids only), renormalise, record
-        the new red share."""
-        w = self.w
-        m_sp = w.sum(axis=2)
-        if self.trim:
-            a0, b0 = _trim(m_sp.sum(axis=0), self.tol)
-            c0, d0 = _trim(w.sum(axis=(0, 1)), self.tol)
-            if a0 > 0 or b0 < self.ph - self.pl or c0 > 0 or d0 < self.rh - self.rl:
-                w = w[:, a0:b0, c0:d0]
-                pl, rl = self.pl, self.rl
-                self.pl, self.ph, self.rl, self.rh = pl + a0, pl + b0, rl + c0, rl + d0
-                m_sp = w.sum(axis=2)
-        total = float(m_sp.sum(dtype=np.float64))
-        n_red = float(m_sp[0].sum(dtype=np.float64)) / total
-        if abs(total - 1.0) > 1e-12:
-            w = w * self.dtype(1.0 / total)
-        self.w, self.n_red = w, n_red
+        """4. Trim each cohort's window to where the mass is (large grids only), renormalise,
+        record the new red share of the alive robots."""
+        for c in self.cohorts:
+            w = c.w
+            m_sp = w.sum(axis=2)
+            if self.trim:
+                a0, b0 = _trim(m_sp.sum(axis=0), self.tol)
+                c0, d0 = _trim(w.sum(axis=(0, 1)), self.tol)
+                if a0 > 0 or b0 < c.ph - c.pl or c0 > 0 or d0 < c.rh - c.rl:
+                    w = w[:, a0:b0, c0:d0]
+                    pl, rl = c.pl, c.rl
+                    c.pl, c.ph, c.rl, c.rh = pl + a0, pl + b0, rl + c0, rl + d0
+                    m_sp = w.sum(axis=2)
+            total = float(m_sp.sum(dtype=np.float64))
+            c.n_red = float(m_sp[0].sum(dtype=np.float64)) / total
+            if abs(total - 1.0) > 1e-12:
+                w = w * self.dtype(1.0 / total)
+            c.w = w
+        n_red = self.n_red = self._red_share()
         self.n_list.append(n_red)
         self.csum.append(self.csum[-1] + n_red)
+
+
+def _whole(x: float) -> float:
+    """``x`` as an int when it is one to 1e-9 (expected alive counts stay integers where the
+    schedule makes them certain)."""
+    r = round(x)
+    return int(r) if abs(x - r) < 1e-9 else float(x)
+
+
+def expected_failures(ev: FailRobots, alive: float, share: float) -> float:
+    """Expected number of robots a ``fail`` event takes from ``alive`` (expected) alive
+    robots, ``share`` of which forage the event's task (ignored without a task).
+
+    Without a task the eligible robots are all ``alive`` ones, so the count is
+    ``ev.how_many(alive)`` exactly when ``alive`` is a whole number (it is, unless an earlier
+    failure was restricted to a task). With a task the eligible robots are, under the
+    mean-field closure (robots independent given the share), Binomial(``alive``, ``share``),
+    and the result is ``E[ev.how_many(X)]`` (``alive * share`` for ``fraction = 1``). A
+    non-integer ``alive`` interpolates linearly between its two neighbouring integers (as if
+    the count were spread over them with that mean).
+    """
+    lo = int(math.floor(alive + 1e-9))
+    f = alive - lo if alive - lo > 1e-9 else 0.0
+
+    def at(m: int) -> float:
+        if m <= 0:
+            return 0.0
+        if ev.task is None:
+            return float(ev.how_many(m))
+        k = np.arange(m + 1)
+        pmf = _binom_pmf(m, min(max(share, 0.0), 1.0))
+        return float(np.dot(pmf, [ev.how_many(int(x)) for x in k]))
+
+    out = at(lo) if f == 0.0 else (1.0 - f) * at(lo) + f * at(lo + 1)
+    return _whole(out)
 
 
 def _mean_field(sc: Scenario, om: ObservationModel, margin: int = 3,
@@ -646,16 +891,58 @@ def _mean_field(sc: Scenario, om: ObservationModel, margin: int = 3,
     each step the window grows by ``margin`` cells per side (at most the Poisson band width)
     and is trimmed again after the decision. ``precise``: float64 and :data:`_TOL` (True) or
     float32 and :data:`_TOL32` (False); default by grid size. The chain itself is
-    :class:`_MeanFieldChain`.
+    :class:`_MeanFieldChain`; swarm events are applied as :func:`_run_chain` says (the red
+    share returned jumps at them; :func:`simulate_ode` reads the jumps from there).
     """
+    tg, ng, cg, _ = _run_chain(sc, om, margin, exact_pushes, precise)
+    return tg, ng, cg
+
+
+def _run_chain(sc: Scenario, om: ObservationModel, margin: int = 3,
+               exact_pushes: bool = False, precise: bool | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[_Mark]]:
+    """Step the chain through the run, applying each swarm event after the last step at or
+    before its :func:`~lmms.models.common.event_apply_time` ``t'`` (step ``floor(t' / tau)``).
+    Returns step times, red share after each step, cumulative switches, and one
+    :class:`_Mark` per event applied (the state just after it)."""
     chain = _MeanFieldChain(sc, om, margin, exact_pushes, precise)
+    duration = float(sc.run.duration)
+    pending = [(event_apply_time(sc, ev.time), k, ev) for k, ev in swarm_events(sc)]
+    pending = sorted((p for p in pending if p[0] < duration), key=lambda p: (p[0], p[1]))
+    marks: list[_Mark] = []
+    tau = chain.tau
+
+    def apply_due(j: int) -> None:
+        while pending and (j >= chain.steps or
+                           int(math.floor(pending[0][0] / tau + 1e-9)) <= j):
+            t_apply, _, ev = pending.pop(0)
+            chain.apply(ev, j)
+            marks.append(_Mark(t_apply, j, chain.n_red, chain.n, chain.pucks, chain.mu_p,
+                               chain.mu_r))
+
     c_grid = np.zeros(chain.steps + 1)
     for j in range(1, chain.steps + 1):
+        apply_due(j - 1)
         chain.step(j)
         c_grid[j] = chain.cum
+    apply_due(chain.steps)
     n_grid = np.empty(chain.steps + 1)
     n_grid[:] = chain.n_list
-    return chain.t_grid, n_grid, c_grid
+    return chain.t_grid, n_grid, c_grid, marks
+
+
+@dataclass(frozen=True)
+class _Mark:
+    """The chain just after a swarm event: when it took effect (s), after which step, the red
+    share and expected alive robots then, the puck count and the entry rates in force."""
+
+    time: float
+    step: int
+    red: float
+    alive: float
+    pucks: int
+    mu_p: float
+    mu_r: float
 
 
 # --------------------------------------------------------------------------------------------
@@ -696,6 +983,7 @@ class _RateRHS:
         self.tr = self.hr / (self.mu_r * self.eps) if self.mu_r > 0 else math.inf
         self.starts, fracs = schedule_phases(sc)
         self.red = fracs[:, 0]
+        self.mis = misclassify_probability(sc)
         self.tables: dict[tuple[int, int], np.ndarray] = {}
         self.segments: list[tuple[float, float, object]] = []   # (t0, t1, OdeSolution)
         self.seg_starts: list[float] = []
@@ -741,6 +1029,8 @@ class _RateRHS:
         else:
             rbar = (c_now - self.c_at(t - self.tr)) / self.tr
         q_red, q_green = _robot_share_seen(rbar, self.n)
+        if self.mis:  # colours misreported (shares as recorded)
+            pbar, q_red, q_green = (observed_share(x, self.mis) for x in (pbar, q_red, q_green))
         f_rg = f_gr = 0.0
         for lp, wp in self._lengths(self.mu_p * self.eps * t, self.hp):
             if lp == 0:
