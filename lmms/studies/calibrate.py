@@ -29,9 +29,21 @@ What is measured, from the totals every embodied :class:`~lmms.result.Result` ho
   it.
 
 Defaults: :data:`DEFAULT_RUNS` = 4 runs x :data:`DEFAULT_DURATION` = 2000 s (about 20 000
-observations for the paper's 20 robots: standard errors well below 1 %); schedule events at or
-after the calibration's duration are dropped for the calibration run only (the puck shares
-barely change what a robot sees).
+observations for the paper's 20 robots: standard errors well below 1 %); ``puck_fractions``
+events at or after the calibration's duration are dropped for the calibration run only (the
+puck shares barely change what a robot sees).
+
+Swarm events (``fail``, ``add``, ``pucks``) are dropped from the calibration run whatever their
+time: the model measured is that of the scenario's *initial* swarm (``robots.count`` robots,
+``pucks.count`` pucks), which is what the well-mixed levels take a ``[model]`` table to mean -
+they rescale it by density after each such event (:func:`lmms.models.common.density_scaled`).
+Measuring across a failure would average over swarm sizes and then be rescaled again.
+
+Noisy sensing: the embodied camera drops and misreports objects itself, so a calibrated
+``pucks_mean`` / ``robots_mean`` already holds ``sensors.camera_detect_probability`` (the
+well-mixed levels do not apply it again to calibrated values); misreported colours do not
+change the counts, and the well-mixed levels apply ``camera_misclassify_probability``
+themselves.
 """
 
 from __future__ import annotations
@@ -43,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from lmms.result import Result
-from lmms.scenario import ModelConfig, Scenario, ScenarioError, validate
+from lmms.scenario import ModelConfig, ProportionChange, Scenario, ScenarioError, validate
 
 #: Default number of embodied runs of a calibration.
 DEFAULT_RUNS: int = 4
@@ -108,8 +120,9 @@ def calibration_scenario(sc: Scenario, runs: int = DEFAULT_RUNS,
                          duration: float = DEFAULT_DURATION, seed: int | None = None,
                          threads: int | None = None) -> Scenario:
     """The validated scenario of the calibration runs: a copy of ``sc`` with ``runs``,
-    ``duration`` (s), ``seed`` (default: ``sc``'s) and ``threads`` set and the schedule events
-    at or after ``duration`` dropped. Raises :class:`ScenarioError` on bad input."""
+    ``duration`` (s), ``seed`` (default: ``sc``'s) and ``threads`` set, the ``puck_fractions``
+    events at or after ``duration`` and every swarm event (``fail``, ``add``, ``pucks``)
+    dropped (module docstring). Raises :class:`ScenarioError` on bad input."""
     cal = sc.copy()
     for name, value in (("runs", runs), ("seed", seed), ("threads", threads)):
         if value is None:
@@ -121,7 +134,8 @@ def calibration_scenario(sc: Scenario, runs: int = DEFAULT_RUNS,
         raise ScenarioError(f"calibration duration must be a number of seconds, got "
                             f"{duration!r}")
     cal.run.duration = float(duration)
-    cal.schedule.events = [e for e in cal.schedule.events if e.time < cal.run.duration]
+    cal.schedule.events = [e for e in cal.schedule.events
+                           if isinstance(e, ProportionChange) and e.time < cal.run.duration]
     try:
         return validate(cal)
     except ScenarioError as err:

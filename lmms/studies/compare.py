@@ -17,6 +17,14 @@ Definitions (all on the across-run mean of the red robot share; times in seconds
   of the phase) and :func:`lmms.metrics.phase_convergence` (mean-series version: 200-s
   trailing average within +-0.05 of the steady state for good).
 - Switches per robot-hour: :func:`lmms.metrics.switches_per_robot_hour` (whole run).
+
+Schedules with swarm events (``fail``, ``add``, ``pucks``): every level applies them (the
+embodied kernels to their robots and pucks, the DES to its robot processes, the ODE to its
+state distribution), the red share is over the *alive* robots at every level (0 when none is
+alive), and each level's phases (one per event) report their mean alive count
+(``alive_mean``: integers at the embodied and DES levels, the expected count at the ODE's).
+The calibration runs the initial swarm only (:mod:`lmms.studies.calibrate`), and the two
+well-mixed levels rescale the calibrated model by density after each swarm event.
 """
 
 from __future__ import annotations
@@ -33,7 +41,7 @@ import numpy as np
 from lmms import metrics
 from lmms.io import atomic_write, finite, json_text, jsonable
 from lmms.result import Result
-from lmms.scenario import Scenario, dumps_toml, validate
+from lmms.scenario import EVENT_ACTIONS, Scenario, dumps_toml, validate
 from lmms.studies import calibrate as cal_
 from lmms.studies.common import check_well_mixed, mean_red_share, notify
 
@@ -80,6 +88,7 @@ def level_summary(res: Result) -> dict[str, Any]:
         "steady_state": [finite(s["robot_fraction_mean"][red]) for s in stats],
         "steady_state_std": [finite(s["robot_fraction_std"][red]) for s in stats],
         "convergence_time": [c["convergence_time"] for c in conv],
+        "alive_mean": [finite(s.get("alive_mean")) for s in stats],
         "objects_per_observation": metrics.objects_per_observation(res),
     }
     if "observation_model" in res.meta:
@@ -156,6 +165,8 @@ def _compare_data(sc: Scenario, calibration: dict[str, Any],
             "duration": sc.run.duration, "runs": sc.run.runs, "seed": sc.run.seed,
             "phases": [{"start": s, "end": e, "target_red": tg[0]}
                        for s, e, tg in metrics.phases(sc)],
+            "events": [{"time": ev.time, "action": EVENT_ACTIONS[type(ev)]}
+                       for ev in sc.schedule.events],
         },
         "calibration": calibration,
         "levels": levels,
