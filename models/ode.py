@@ -110,6 +110,64 @@ methods differ in how they close these averages.
     products (:func:`~lmms.models.common.single_threaded_blas`), and each step is a few
     matrix products and a dozen array operations.
 
+Schedule events (mean-field method)
+    ``puck_fractions`` events change the puck share ``p(t)`` as before. The swarm events act on
+    the state distribution between two steps: after the last step at or before the event's
+    :func:`~lmms.models.common.event_apply_time` (the embodied tick), so a sample at that
+    instant still has the state before it, as at the other levels.
+
+    - *Cohorts.* The chain's history-length bookkeeping (approximation (c)) assumes that all
+      robots have seen the same number of entries. New robots start with empty histories, so
+      the state is a set of cohorts - the initial robots, then one per ``add`` event - each a
+      distribution over ``(s, k_p, k_r)`` with its own fill level (expected entries seen since
+      it joined) and an expected number of robots. All cohorts observe the same world: the
+      robot colours come from the red share of *all* alive robots, ``n = sum_c N_c n_c /
+      sum_c N_c``. This is exact bookkeeping for approximation (c), not a new approximation.
+    - ``fail`` (uniform among the alive robots, of ``task`` if given): without a task every
+      state loses the same fraction of its mass (each cohort's ``N_c`` shrinks, its
+      distribution is unchanged); with one, the task's states of every cohort lose the
+      fraction ``F / (N n_task)`` of their mass, ``F`` the expected number of failures.
+      "stop" and "remove" are the same here: a stopped robot is dark to every camera.
+    - ``add``: a new cohort of ``count`` robots with all its mass at ``k_p = k_r = 0``, on
+      ``task`` (or split 1/K per task for ``"random"``, the embodied level's uniform draw).
+    - ``pucks``: the new puck count (shares kept).
+
+    After each, the entry rates are rescaled to the new densities
+    (:func:`~lmms.models.common.density_scaled`): ``mu_p`` with the puck count, ``mu_r`` with
+    ``N - 1`` other alive robots, and the push operators, Poisson weights and history spans
+    with them. Entries already in a history keep their colour (the robots that failed remain
+    in their peers' robot histories until pushed out, as in the DES and the embodied world);
+    the FIFO-aware drop uses the current span (a history spanning an event has a span in
+    between: small, transient).
+
+    The alive count ``N`` is the *expected* number of alive robots. The embodied and DES counts
+    are integers: ``alive - how_many(alive)`` for a failure of all robots, which is certain
+    as long as no earlier failure was restricted to a task, and the ODE reproduces it exactly
+    then (``Result.alive`` is ``int64`` when every count is a whole number). A failure of one
+    task takes a random number of robots (however many are on it then): the ODE takes
+    ``F = E[how_many(X)]`` with ``X ~ Binomial(N, n_task)``, the number on that task under the
+    mean-field closure (robots independent given the share; ``F = N n_task`` exactly for
+    ``fraction = 1``), and a non-integer ``N`` interpolates between its two neighbouring
+    integers (:func:`expected_failures`). ``Result.robot_fraction`` is the red share of the
+    expected alive robots, comparable with the mean over runs of the other levels' share over
+    their alive robots (``lmms compare``), and both shares are 0 while no robot is alive.
+    The expected switch count and sightings use the expected alive count.
+
+    What this gives up: the share is an expectation over a swarm whose size may be random
+    (after a task failure), so runs with few robots left (where the share of one robot is
+    large) are averaged as if the swarm had its expected size; and the observation interval is
+    kept (the embodied robots avoid each other less in a thinner swarm).
+
+    ``method="rate"`` refuses swarm events: it draws every robot's histories afresh from one
+    window-averaged share and cannot hold robots whose histories have different ages.
+
+Noisy sensing
+    ``sensors.camera_detect_probability`` thins the counts through the observation model
+    (:mod:`lmms.models.common`); ``sensors.camera_misclassify_probability`` ``m`` maps every
+    red share a robot records - pucks, and the beacons seen by a red and by a green robot -
+    through ``q -> q (1 - m) + (1 - q) m`` (:func:`~lmms.models.common.observed_share`), in
+    both methods; the FIFO-aware drop uses the mapped shares of the past too.
+
 Which agrees better with the DES: on the paper scenario (20 robots, 30 000 s, 30 DES runs)
 the mean-field method, for every history length (numbers in ``simulate_ode``'s docstring); it
 is therefore the default.
@@ -176,11 +234,13 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     default, it agrees better with the DES) or ``"rate"`` (the rate equation with binomially
     sampled, window-averaged histories). See the module docstring for both derivations.
 
-    Returns a :class:`Result` with ``R = 1``: ``robot_fraction`` the expected shares,
-    ``switches`` the expected number of switches per window (all ``N`` robots; comparable with
-    the paper's Fig. 2), ``observations`` / ``pucks_seen`` / ``robots_seen`` the expected totals,
-    ``collected`` zeros, ``alive`` = N. ``meta``: ``level="ode"``, ``method``,
-    ``wall_seconds``, ``observation_model``.
+    Returns a :class:`Result` with ``R = 1``: ``robot_fraction`` the expected shares (of the
+    alive robots), ``switches`` the expected number of switches per window (all alive robots;
+    comparable with the paper's Fig. 2), ``observations`` / ``pucks_seen`` / ``robots_seen``
+    the expected totals, ``collected`` zeros, ``alive`` the expected alive count (``N`` until a
+    ``fail`` or ``add`` event; ``int64`` while every count is certain, see "Schedule events"
+    in the module docstring). ``meta``: ``level="ode"``, ``method``, ``wall_seconds``,
+    ``observation_model`` (of the initial swarm).
 
     Measured (2-core dev machine, shared with other jobs; ``simulate_ode(Scenario.paper(H))``,
     30 000 s, second call): mean-field 0.11-0.2 / 0.26-0.6 / 0.8-1.4 s for H = 10 / 30 / 100

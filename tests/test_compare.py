@@ -11,7 +11,15 @@ import pytest
 from lmms import cli
 from lmms.models.des import simulate_des
 from lmms.result import Result
-from lmms.scenario import ModelConfig, ProportionChange, Scenario, ScenarioError, dumps_toml
+from lmms.scenario import (
+    AddRobots,
+    FailRobots,
+    ModelConfig,
+    ProportionChange,
+    Scenario,
+    ScenarioError,
+    dumps_toml,
+)
 from lmms.studies import compare as cmp_
 from lmms.studies import tradeoff as tr_
 
@@ -244,3 +252,23 @@ def test_tradeoff_cli_small_grid_with_overlay(tmp_path, capsys) -> None:
         assert c["history"] in hm["histories"] and c["ratio"] in hm["ratios"]
     assert [e["history"] for e in d["embodied"]] == [2, 8]
     assert (out / "tradeoff.png").read_bytes()[:8] == PNG
+
+
+def test_compare_accepts_swarm_events_and_alive_agrees(ti_runtime, tmp_path) -> None:
+    """A failure of half the robots and an addition: every level applies them at the same
+    tick, so the alive counts (certain here) are equal sample by sample at the three levels,
+    and compare.json reports the events and each phase's mean alive count."""
+    sc = _short(600.0)
+    sc.robots.count = 8
+    sc.model = ModelConfig(interval_mean=8.0, pucks_mean=2.0, robots_mean=0.3)
+    sc.schedule.events = [FailRobots(200.0, fraction=0.5), AddRobots(405.0, 2)]
+    rep = cmp_.compare(sc, runs=2, seed=3, out=tmp_path / "c", progress=False)
+    emb, des_, ode_ = (rep.results[k] for k in ("embodied", "des", "ode"))
+    np.testing.assert_array_equal(emb.alive, des_.alive)
+    np.testing.assert_array_equal(emb.alive[:1], ode_.alive)
+    assert emb.alive[0, 20] == 8 and emb.alive[0, 21] == 4 and emb.alive[0, -1] == 6
+    d = rep.data
+    assert [e["action"] for e in d["scenario"]["events"]] == ["fail", "add"]
+    for lv in d["levels"].values():
+        assert lv["alive_mean"] == [8.0, 4.0, 6.0]
+    assert all(math.isfinite(v) for v in d["rms"].values())
