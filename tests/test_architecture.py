@@ -2,7 +2,7 @@
 modules has no cycle, no module imports another's private (underscore) names, and
 dependencies point down the layers:
 
-    spec (scenario, rule, schedule, metrics, result, io, tables, version)
+    spec (scenario, rule, schedule, metrics, result, io, tables, version, checkpoint)
       <- levels (lmms.kernels, lmms.models; never each other)
       <- runner <- plots <- studies <- cli <- the top-level package ``lmms`` (the facade)
 
@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: prefix equal to it or a package prefix of it.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("spec", ("lmms.scenario", "lmms.rule", "lmms.schedule", "lmms.metrics", "lmms.result",
-              "lmms.io", "lmms.tables", "lmms.version")),
+              "lmms.io", "lmms.tables", "lmms.version", "lmms.checkpoint")),
     ("levels", ("lmms.kernels", "lmms.models")),
     ("runner", ("lmms.runner",)),
     ("plots", ("lmms.plots",)),
