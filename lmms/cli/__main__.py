@@ -4,4 +4,5 @@ import sys
 
 from lmms.cli import main
 
-sys.exit(main())
+if __name__ == "__main__":  # not when a spawned worker process imports it as __mp_main__
+    sys.exit(main())
