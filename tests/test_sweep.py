@@ -329,6 +329,7 @@ def test_dask_gives_the_same_csv_as_local(reference, tmp_path):
     out = tmp_path / "dask"
     p = lmms("sweep", str(f), "--executor", "dask", "--workers", "2", "--out", str(out))
     assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == f"wrote {out}"  # workers print nothing on stdout
     assert "Traceback" not in p.stderr
     pd.testing.assert_frame_equal(without_wall(out / "sweep.csv"), without_wall(ref / "sweep.csv"))
     info = json.loads((out / "sweep.json").read_text())
@@ -401,3 +402,27 @@ def test_a_worker_killed_mid_sweep_has_its_batch_retried(reference, cluster, tmp
     assert sorted(rep.ran) == sorted(gone)
     assert killed not in {b["pid"] for b in rep.info["batches"]}  # it never finished one
     pd.testing.assert_frame_equal(without_wall(out / "sweep.csv"), without_wall(ref / "sweep.csv"))
+
+
+def test_a_batch_that_keeps_failing_fails_the_sweep(cluster, tmp_path):
+    from lmms.studies.scale import gpu_available
+
+    if gpu_available():
+        pytest.skip("needs a machine without CUDA: the gpu backend must fail there")
+    f = write(tmp_path, ACCEPTANCE.replace("seeds = [0, 1, 2]", "seeds = [0]")
+              + '[set]\n"run.backend" = "gpu"\n')
+    out = tmp_path / "out"
+    with pytest.raises(sw.SweepFailed, match="failed after 0 retries.*CUDA"):
+        sw.run_sweep(sw.load_sweep(f), out, "dask", scheduler=cluster.scheduler_address,
+                     retries=0)
+    assert not any((out / "points").glob("*=*"))  # nothing finished, nothing half-written
+
+
+def test_a_failed_sweep_exits_1_with_one_line(tmp_path, capsys, monkeypatch):
+    def failing(*args, **kwargs):
+        raise sw.SweepFailed("batch of 1 point(s) (x, ...) failed after 2 retries: boom")
+
+    monkeypatch.setattr(sw, "run_sweep", failing)
+    assert main(["sweep", str(write(tmp_path, ACCEPTANCE)), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert err == "lmms: error: batch of 1 point(s) (x, ...) failed after 2 retries: boom\n"

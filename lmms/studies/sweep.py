@@ -108,6 +108,8 @@ PHASE_COLUMNS: tuple[str, ...] = (
     "convergence_time", "convergence_time_mean", "converged_runs", "switches_per_robot_hour",
     "pucks_per_robot_hour", "wall_seconds")
 _INT_COLUMNS = {"seed", "runs", "phase", "converged_runs"}
+#: Seconds to wait for a Dask cluster's workers before giving up.
+WORKER_WAIT_S = 120.0
 #: Longest point directory name before it is shortened with a hash.
 _MAX_NAME = 150
 
@@ -843,13 +845,17 @@ def _run_dask(todo: list[Point], scheduler: str | None, workers: int | None, ret
             except (OSError, TimeoutError) as err:
                 raise ExecutorUnavailable(f"--scheduler {scheduler}: cannot connect "
                                           f"({type(err).__name__}: {err})") from None
-            client.wait_for_workers(1, timeout=120)
+            try:
+                client.wait_for_workers(1, timeout=WORKER_WAIT_S)
+            except TimeoutError:
+                raise ExecutorUnavailable(f"--scheduler {scheduler}: no worker joined within "
+                                          f"{WORKER_WAIT_S:g} s") from None
         else:
             n = workers or os.cpu_count() or 1
             cluster = stack.enter_context(LocalCluster(
                 n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None))
             client = stack.enter_context(Client(cluster))
-            client.wait_for_workers(n, timeout=120)
+            client.wait_for_workers(n, timeout=WORKER_WAIT_S)
         winfo = client.scheduler_info()["workers"]
         threads = sum(int(w.get("nthreads", 1)) for w in winfo.values())
         cluster_info = {"address": client.scheduler.address, "workers": len(winfo),
