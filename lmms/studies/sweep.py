@@ -654,7 +654,7 @@ def build_sweep_figure(rows: Sequence[dict[str, Any]], axes: Sequence[Sequence[s
                     pts.append((pos[x], float(m), float(s) if len(vals) > 1 else 0.0))
             if pts:
                 px, py, ps = zip(*pts, strict=True)
-                label = None if lkey is None else f"{' / '.join(axes[1])} = {lv}"
+                label = None if lkey is None else str(lv)
                 ax.errorbar(px, py, yerr=ps, marker="o", capsize=3, label=label)
         tgt = next((r["target_red"] for r in rows if r["phase"] == ph), None)
         title = f"phase {ph}" + (f" (red pucks {tgt:.0%})" if tgt is not None else "")
@@ -664,8 +664,10 @@ def build_sweep_figure(rows: Sequence[dict[str, Any]], axes: Sequence[Sequence[s
             ax.set_xticks([pos[x] for x in xs], xs, rotation=30, fontsize="small")
         ax.set_ylabel(metric.replace("_", " "))
         ax.grid(True, alpha=0.3)
-        if lkey is not None and ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize="small")
+    if lkey is not None and panels[0].get_legend_handles_labels()[0]:
+        panels[0].legend(title=" / ".join(axes[1]), fontsize="x-small",
+                         title_fontsize="x-small", framealpha=0.6)
+    fig.suptitle(f"{metric.replace('_', ' ')}: mean ± 1 std over seeds", fontsize="medium")
     fig.tight_layout()
     return fig
 
