@@ -194,3 +194,21 @@ def test_resume_refuses_new_settings_and_missing_checkpoints(tmp_path):
     assert p.returncode == 2 and "nothing to resume" in p.stderr
     p = lmms("run", "--resume", str(tmp_path), "--runs", "3")
     assert p.returncode == 2 and "drop --runs" in p.stderr
+
+
+def test_scale_resumes_and_skips_finished_sizes(tmp_path):
+    from lmms.studies import scale
+
+    kw = dict(robots=[20, 40], history=10, duration=300.0, runs=2, seed=1, progress=False)
+    whole = scale.run_scale(out=tmp_path / "whole", **kw)
+    cut = tmp_path / "cut"
+    scale.run_scale(out=cut, checkpoint_every=100.0, **kw)
+    meta20 = (cut / "N20" / "meta.json").read_bytes()
+    (cut / "N40" / "summary.json").unlink()  # as if killed while N=40 ran
+    res = scale.run_scale(out=cut, checkpoint_every=100.0, resume=True, **kw)
+    assert (cut / "N20" / "meta.json").read_bytes() == meta20  # read back, not run again
+    for n in ("N20", "N40"):
+        assert (cut / n / "timeseries.csv").read_bytes() == (tmp_path / "whole" / n /
+                                                             "timeseries.csv").read_bytes()
+    assert [r["robots"] for r in res.rows] == [r["robots"] for r in whole.rows]
+    assert not (cut / ".checkpoint").exists()

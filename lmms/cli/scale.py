@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import sys
 
-from lmms.cli.common import add_common, default_out
+from lmms.checkpoint import STUDY
+from lmms.cli.common import add_common, add_reliability, check_out, default_out, resume_manifest
+from lmms.scenario import ScenarioError
 from lmms.studies import scale as sc_
 
 NAME = "scale"
@@ -39,17 +41,37 @@ def add_parser(sub) -> None:
     sp.add_argument("--driver", choices=("auto", "env", "robot"), default="auto",
                     help="kernel driver (default auto: robot-parallel from 1500 robots)")
     add_common(sp)
+    add_reliability(sp, every_default=CHECKPOINT_EVERY)
+
+
+#: ``--checkpoint-every`` default of ``lmms scale`` (simulated seconds).
+CHECKPOINT_EVERY = 1000.0
+#: Defaults of the settings a ``--resume`` must not be given (see resume_manifest).
+_DEFAULTS = {"robots": ",".join(map(str, sc_.DEFAULT_ROBOTS)), "mode": sc_.MODES[0],
+             "history": sc_.DEFAULT_HISTORY, "duration": sc_.DEFAULT_DURATION,
+             "runs": sc_.DEFAULT_RUNS, "backend": "cpu", "driver": "auto",
+             "checkpoint_every": CHECKPOINT_EVERY}
 
 
 def command(args) -> int:
     """``lmms scale``: one simulation per swarm size; scale.csv, scale.png, scale.json."""
+    if args.resume is not None:
+        st = resume_manifest(args.resume, NAME, args, _DEFAULTS, STUDY)
+        args.robots = ",".join(map(str, st["robots"]))
+        for key in ("mode", "history", "duration", "runs", "seed", "backend", "driver",
+                    "checkpoint_every"):
+            setattr(args, key, st[key])
     robots = sc_.parse_robots(args.robots)
     kw = dict(mode=args.mode, history=args.history, duration=args.duration, runs=args.runs,
               seed=0 if args.seed is None else args.seed,
               threads=0 if args.threads is None else args.threads, backend=args.backend,
               driver=args.driver)
     scs = sc_.plan_study(robots, **kw)  # everything is checked before the first simulation
-    out = args.out or default_out("scale")
+    every = args.checkpoint_every or None  # 0: off
+    if every is not None and not every > 0:
+        raise ScenarioError(f"--checkpoint-every must be > 0 seconds (0: off), got {every!r}")
+    out = args.resume if args.resume is not None else check_out(
+        args.out or default_out("scale"), args.force)
     say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     say(f"{len(scs)} swarm sizes ({','.join(map(str, robots))}), {args.mode}, H={args.history},"
         f" {args.duration:g} s ...")
@@ -64,7 +86,8 @@ def command(args) -> int:
             f"driver), {row['bytes_per_robot'] or 0:.0f} B/robot")
 
     rep = sc_.run_scale(robots, out=out, progress=None if not args.quiet else False,
-                        on_start=on_start, on_done=on_done, **kw)
+                        on_start=on_start, on_done=on_done, checkpoint_every=every,
+                        resume=args.resume is not None, **kw)
     say(f"{rep.info['wall_seconds']:.1f} s in all")
     print(f"wrote {out}")
     return 0

@@ -441,6 +441,7 @@ def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-dens
               progress: bool | None = None,
               on_start: Callable[[Scenario, int, int], None] | None = None,
               on_done: Callable[[dict[str, Any], int, int], None] | None = None,
+              checkpoint_every: float | None = None, resume: bool = False,
               ) -> ScaleReport:
     """Run a scaling study and write its outputs into ``out``.
 
@@ -453,7 +454,14 @@ def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-dens
     ``scale.png`` and ``scale.json``, each atomically, rewriting ``scale.csv`` and
     ``scale.png`` after every N so an interrupted study keeps what it finished. Returns a
     :class:`ScaleReport`.
+
+    ``checkpoint_every`` (simulated seconds; None: off): each N's simulation writes
+    checkpoints into ``out/.checkpoint/N<n>/`` and the study's arguments go to
+    ``out/.checkpoint/study.json``. ``resume``: continue such a study: the sizes whose result
+    directories are complete are read back (not run again), the one it was in resumes from
+    its last checkpoint.
     """
+    from lmms import checkpoint as ckp
     from lmms.runner import choose_driver, simulate_batch
 
     t0 = time.perf_counter()
@@ -479,6 +487,13 @@ def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-dens
         "machine": f"{platform.machine()} {os.cpu_count()} cpus",
     }
     info["version"] = __version__
+    ck_root = out / ckp.CHECKPOINT_DIR
+    if checkpoint_every is not None and not resume:
+        ckp.write_study(ck_root, {
+            "command": "scale", "robots": [int(r) for r in robots], "mode": mode,
+            "history": int(history), "duration": float(duration), "runs": int(runs),
+            "seed": int(seed), "backend": backend, "driver": driver,
+            "checkpoint_every": float(checkpoint_every)})
     results: list[Result] = []
     rows: list[dict[str, Any]] = []
     files: list[Path] = []
@@ -486,8 +501,17 @@ def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-dens
         if on_start is not None:
             on_start(sc, i, len(scs))
         n = sc.robots.count
-        res = simulate_batch(sc, [(int(history), int(history))], progress=progress,
-                             label=f"N={n}")[0]
+        piece = out / swarm_dir_name(n)
+        if resume and (piece / "summary.json").is_file():  # finished before the kill
+            res = Result.load(piece)
+        else:
+            ck = None if checkpoint_every is None else ckp.Checkpointing(
+                ck_root / swarm_dir_name(n), checkpoint_every, extra={"command": "scale"})
+            res = simulate_batch(sc, [(int(history), int(history))], progress=progress,
+                                 label=f"N={n}", checkpoint=ck)[0]
+            if ck is not None:
+                res.save(piece)
+                ckp.remove(ck.directory)
         drv = res.meta.get("driver", choose_driver(sc, sc.run.runs))
         nbytes = world_bytes(sc, drv)
         row = scale_row(res, nbytes / (sc.run.runs * n), mode)
@@ -502,4 +526,5 @@ def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-dens
     files.append(out / "scale.csv")
     files.append(out / "scale.png")
     files.append(atomic_write(out / "scale.json", json_text(info)))
+    ckp.remove(ck_root)
     return ScaleReport(out=out, results=results, rows=rows, info=info, files=files)
