@@ -212,3 +212,33 @@ def test_scale_resumes_and_skips_finished_sizes(tmp_path):
                                                              "timeseries.csv").read_bytes()
     assert [r["robots"] for r in res.rows] == [r["robots"] for r in whole.rows]
     assert not (cut / ".checkpoint").exists()
+
+
+def test_compare_resumes_without_recalibrating(tmp_path):
+    from lmms.studies import compare as cmp_
+
+    sc = Scenario.paper(10)
+    sc.run.duration = 600.0
+    sc.schedule.events = [FailRobots(300.0, fraction=0.5)]
+    kw = dict(runs=2, seed=4, calibration_runs=1, calibration_duration=300.0, progress=False)
+    whole = cmp_.compare(sc, out=tmp_path / "whole", **kw)
+    cut = tmp_path / "cut"
+    cmp_.compare(sc, out=cut, checkpoint_every=100.0, **kw)
+    # as if killed after the calibration, the embodied runs part-way
+    for sub in ("embodied", "des", "ode"):
+        checkpoint.remove(cut / sub)
+    (cut / "compare.json").unlink()
+    ck = cut / ".checkpoint"
+    ck.mkdir()
+    (ck / "calibrated.json").write_text(json.dumps({
+        "format": checkpoint.FORMAT, "scenario": (tmp_path / "whole" / "scenario.toml"
+                                                  ).read_text(),
+        "calibration": whole.data["calibration"]}))
+    said = []
+    res = cmp_.compare(sc, out=cut, checkpoint_every=100.0, resume=True, say=said.append,
+                       **kw)
+    assert not any("calibrating" in m for m in said)
+    assert res.data["rms"] == whole.data["rms"]
+    for sub in ("embodied", "des", "ode"):
+        assert (cut / sub / "timeseries.csv").read_bytes() == (
+            tmp_path / "whole" / sub / "timeseries.csv").read_bytes()

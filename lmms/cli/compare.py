@@ -5,15 +5,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from lmms.checkpoint import CHECKPOINT_DIR, STUDY
 from lmms.cli.common import (
     TAICHI_THREADS_HELP,
     add_common,
+    add_reliability,
+    check_out,
     default_out,
     drop_late_events,
     finite_arg,
+    resume_manifest,
     say_on_stderr,
 )
-from lmms.scenario import Scenario, load_scenario, validate
+from lmms.scenario import Scenario, ScenarioError, load_scenario, loads_toml, validate
 from lmms.studies import calibrate as cal_
 from lmms.studies.common import check_well_mixed, study_events
 from lmms.studies.compare import compare
@@ -48,6 +52,11 @@ def add_parser(sub) -> None:
                    help="seconds per calibration run (default: "
                         f"{cal_.DEFAULT_DURATION:g})")
     add_common(p, threads_help=TAICHI_THREADS_HELP)
+    add_reliability(p, every_default=CHECKPOINT_EVERY)
+
+
+#: ``--checkpoint-every`` default of ``lmms compare`` (simulated seconds).
+CHECKPOINT_EVERY = 3000.0
 
 
 def compare_scenario(path: Path | None, *, history: int | None = None,
@@ -82,9 +91,24 @@ def compare_scenario(path: Path | None, *, history: int | None = None,
 
 def command(args) -> int:
     """``lmms compare``: the three levels on one scenario; compare.json, compare.png."""
+    if args.resume is not None:
+        defaults = {"calibration_runs": cal_.DEFAULT_RUNS,
+                    "calibration_duration": cal_.DEFAULT_DURATION,
+                    "checkpoint_every": CHECKPOINT_EVERY}
+        st = resume_manifest(args.resume, NAME, args, defaults, STUDY)
+        sc = loads_toml(st["scenario"], str(args.resume / CHECKPOINT_DIR / STUDY))
+        compare(sc, out=args.resume, calibration_runs=st["calibration_runs"],
+                calibration_duration=st["calibration_duration"], threads=args.threads,
+                progress=None if not args.quiet else False, say=say_on_stderr(args.quiet),
+                checkpoint_every=st["checkpoint_every"], resume=True)
+        print(f"wrote {args.resume}")
+        return 0
     sc, notes = compare_scenario(args.scenario, history=args.history, runs=args.runs,
                                  robots=args.robots, duration=args.duration, seed=args.seed,
                                  threads=args.threads)
+    every = args.checkpoint_every or None  # 0: off
+    if every is not None and not every > 0:
+        raise ScenarioError(f"--checkpoint-every must be > 0 seconds (0: off), got {every!r}")
     finite_arg("--calibration-duration", args.calibration_duration)
     if sc.model.is_empty():  # check the calibration's settings before anything runs
         cal_.calibration_scenario(sc, args.calibration_runs, args.calibration_duration,
@@ -94,10 +118,11 @@ def command(args) -> int:
     for n in notes:
         if say:
             say(f"note: {n}")
-    out = args.out or default_out("compare")
+    out = check_out(args.out or default_out("compare"), args.force)
     rep = compare(sc, out=out, calibration_runs=args.calibration_runs,
                   calibration_duration=args.calibration_duration,
-                  progress=None if not args.quiet else False, say=say)
+                  progress=None if not args.quiet else False, say=say,
+                  checkpoint_every=every)
     if say:
         d = rep.data
         say("RMS of the mean red share: " + ", ".join(

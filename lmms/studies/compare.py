@@ -41,7 +41,7 @@ import numpy as np
 from lmms import metrics
 from lmms.io import atomic_write, finite, json_text, jsonable
 from lmms.result import Result
-from lmms.scenario import EVENT_ACTIONS, Scenario, dumps_toml, validate
+from lmms.scenario import EVENT_ACTIONS, Scenario, dumps_toml, loads_toml, validate
 from lmms.studies import calibrate as cal_
 from lmms.studies.common import check_well_mixed, mean_red_share, notify
 
@@ -131,16 +131,32 @@ def _calibrated(sc: Scenario, calibration_runs: int | None,
 
 
 def _run_levels(sc: Scenario, progress: bool | None,
-                say: Callable[[str], None] | None) -> dict[str, Result]:
-    """One Result per level of :data:`LEVELS`, in that order."""
+                say: Callable[[str], None] | None, out: Path | None = None,
+                checkpoint_every: float | None = None, resume: bool = False
+                ) -> dict[str, Result]:
+    """One Result per level of :data:`LEVELS`, in that order. With ``checkpoint_every``, the
+    embodied runs checkpoint into ``out/.checkpoint/embodied/`` and are saved to
+    ``out/embodied/`` as soon as they finish; ``resume`` reads them back from there."""
+    from lmms import checkpoint as ckp
     from lmms.models.des import simulate_des
     from lmms.models.ode import simulate_ode
     from lmms.runner import simulate
 
     n, dur = sc.run.runs, sc.run.duration
     results: dict[str, Result] = {}
-    notify(say, f"embodied: {n} runs x {dur:g} s ...")
-    results["embodied"] = simulate(sc, progress=progress)
+    done = None if out is None else out / "embodied"
+    if resume and done is not None and (done / "summary.json").is_file():
+        notify(say, f"embodied: read back from {done}")
+        results["embodied"] = Result.load(done)
+    else:
+        notify(say, f"embodied: {n} runs x {dur:g} s ...")
+        ck = None if checkpoint_every is None or out is None else ckp.Checkpointing(
+            out / ckp.CHECKPOINT_DIR / "embodied", checkpoint_every,
+            extra={"command": "compare"})
+        results["embodied"] = simulate(sc, progress=progress, checkpoint=ck)
+        if ck is not None:
+            results["embodied"].save(done)
+            ckp.remove(ck.directory)
     notify(say, f"embodied: {results['embodied'].meta['wall_seconds']:.1f} s; DES: {n} runs ...")
     results["des"] = simulate_des(sc)
     notify(say, f"DES: {results['des'].meta['wall_seconds']:.1f} s; ODE ...")
@@ -180,7 +196,8 @@ def compare(sc: Scenario, *, runs: int | None = None, seed: int | None = None,
             out: str | os.PathLike[str] = "lmms-results/compare",
             calibration_runs: int | None = None, calibration_duration: float | None = None,
             threads: int | None = None, progress: bool | None = None,
-            say: Callable[[str], None] | None = None) -> CompareReport:
+            say: Callable[[str], None] | None = None,
+            checkpoint_every: float | None = None, resume: bool = False) -> CompareReport:
     """Run ``sc`` at the three levels and write ``compare.json`` and ``compare.png`` to ``out``.
 
     ``runs`` and ``seed`` (default: the scenario's) apply to the embodied and DES levels (the
@@ -192,14 +209,37 @@ def compare(sc: Scenario, *, runs: int | None = None, seed: int | None = None,
     result directory per level (``embodied/``, ``des/``, ``ode/``). ``say``: a callable for
     progress messages.
     Bad input raises :class:`ScenarioError` before any simulation.
+
+    ``checkpoint_every`` (simulated seconds; None: off): the study's arguments and, once
+    done, the calibrated scenario go to ``out/.checkpoint/``, and the embodied runs
+    checkpoint there (see :func:`_run_levels`). ``resume``: continue such a comparison: a
+    finished calibration and finished embodied runs are read back, not run again.
     """
+    from lmms import checkpoint as ckp
+
     t0 = time.perf_counter()
     sc = _prepare(sc, runs, seed, threads)
-    sc, calibration = _calibrated(sc, calibration_runs, calibration_duration, progress, say)
-    results = _run_levels(sc, progress, say)
+    out = Path(out)
+    ck_root = out / ckp.CHECKPOINT_DIR
+    calibrated = ck_root / "calibrated.json"
+    if resume and calibrated.is_file():
+        saved = ckp.read_json(calibrated)
+        sc, calibration = loads_toml(saved["scenario"], str(calibrated)), saved["calibration"]
+    else:
+        if checkpoint_every is not None:
+            ckp.write_study(ck_root, {"command": "compare", "scenario": dumps_toml(sc),
+                                      "calibration_runs": calibration_runs,
+                                      "calibration_duration": calibration_duration,
+                                      "checkpoint_every": float(checkpoint_every)})
+        sc, calibration = _calibrated(sc, calibration_runs, calibration_duration, progress,
+                                      say)
+        if checkpoint_every is not None:
+            atomic_write(calibrated, json_text(jsonable({
+                "format": ckp.FORMAT, "scenario": dumps_toml(sc),
+                "calibration": calibration})))
+    results = _run_levels(sc, progress, say, out, checkpoint_every, resume)
     data = _compare_data(sc, calibration, results)
     rms = data["rms"]
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files = [atomic_write(out / "scenario.toml", dumps_toml(sc))]
     for name, res in results.items():
@@ -207,6 +247,7 @@ def compare(sc: Scenario, *, runs: int | None = None, seed: int | None = None,
     files.append(plot_compare(results, out / "compare.png", rms))
     data["wall_seconds"] = time.perf_counter() - t0
     files.append(atomic_write(out / "compare.json", json_text(jsonable(data))))
+    ckp.remove(ck_root)
     return CompareReport(out=out, scenario=sc, results=results, data=data, files=files)
 
 
