@@ -45,9 +45,9 @@ class ControllerMixin:
         if self.alive[e, i] == ACTIVE:
             if self.odo[e, i] >= self.obs_dist:
                 if ti.static(robot_parallel):
-                    self.observe_grid(e, i, x, y, c, s)
+                    self.observe_grid(e, i, t, x, y, c, s)
                 else:
-                    self.observe_scan(e, i, x, y, c, s)
+                    self.observe_scan(e, i, t, x, y, c, s)
                 task = self.decide(e, i, t, task)
                 self.odo[e, i] = 0.0
                 self.count_interval(e, i, t)

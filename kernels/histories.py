@@ -5,8 +5,10 @@ slot, ``*_len`` the entries held, at most H) with running counts per colour (``*
 (E, N, K)), so a push and the shares the rule needs are O(1). H may differ per environment
 (``hp``, ``hr``), in buffers as wide as the largest H of the batch.
 
-An observation pushes every puck in the camera cone, then every beacon, each in index order
-(by robot id for beacons): :meth:`HistoriesMixin.observe_scan` tests every object
+An observation pushes every puck the camera records, then every beacon, each in index order
+(by robot id for beacons), with the colour the camera reports (with the paper's perfect
+camera: every object in the cone, in its true colour; see :mod:`lmms.kernels.sensors` for
+occlusion, detection and misclassification): :meth:`HistoriesMixin.observe_scan` tests every object
 (env-parallel driver); :meth:`HistoriesMixin.observe_grid` takes the candidates from the grids
 in arbitrary order and writes each sighting to the slot its index rank gives it, which leaves
 the buffers exactly as the ordered pushes would.
@@ -14,6 +16,7 @@ the buffers exactly as the ordered pushes would.
 
 import taichi as ti
 
+from lmms.kernels import rng
 from lmms.kernels.status import ACTIVE
 
 
@@ -57,38 +60,48 @@ class HistoriesMixin:
             cnt[e, i, ti.cast(buf[e, i, k], ti.i32)] += 1
 
     @ti.func
-    def observe_scan(self, e, i, x, y, c, s):
-        """Observing (env-parallel): push every puck, then every beacon, in the camera cone
-        into the histories, each in index order."""
+    def observe_scan(self, e, i, t, x, y, c, s):
+        """Observing (env-parallel) at tick t: push every puck, then every beacon, that the
+        camera records (:meth:`~lmms.kernels.sensors.SensorsMixin.sees_puck`,
+        ``sees_robot``: the cone, and occlusion and detection where the scenario models
+        them) into the histories, each in index order, with the colour it reports."""
         npk = 0
         for p in range(self.P):
             tp = self.ptype[e, p]
             if tp >= 0:
-                if self.in_cone(self.px[e, p] - x, self.py[e, p] - y, c, s):
+                if self.sees_puck(e, i, t, x, y, c, s, p, self.px[e, p] - x, self.py[e, p] - y,
+                                  False):
+                    v = self.reported_colour(e, i, t, p, rng.MISCLASSIFY_PUCK, tp)
                     self.push(self.ph_buf, self.ph_head, self.ph_len, self.ph_cnt, self.hp[e],
-                              e, i, tp)
+                              e, i, v)
                     npk += 1
         nrb = 0
         for j in range(self.N):
             if j != i and self.alive[e, j] == ACTIVE:  # a stopped robot's beacon is dark
-                if self.in_cone(self.rx[e, j] - x, self.ry[e, j] - y, c, s):
+                if self.sees_robot(e, i, t, x, y, c, s, j, self.rx[e, j] - x,
+                                   self.ry[e, j] - y, False):
+                    v = self.reported_colour(e, i, t, self.rid[e, j], rng.MISCLASSIFY_ROBOT,
+                                             self.task[e, j])
                     self.push(self.rh_buf, self.rh_head, self.rh_len, self.rh_cnt, self.hr[e],
-                              e, i, self.task[e, j])
+                              e, i, v)
                     nrb += 1
         self.count_observation(e, npk, nrb)
 
     @ti.func
-    def observe_grid(self, e, i, x, y, c, s):
+    def observe_grid(self, e, i, t, x, y, c, s):
         """Observing (robot-parallel): the same result as :meth:`observe_scan`, with the
         candidates taken from the grids in arbitrary order. Each sighting's rank by index
-        among the m sightings fixes its ring-buffer slot, as if pushed in index order."""
+        among the m sightings fixes its ring-buffer slot, as if pushed in index order.
+        Whether the camera records an object is a pure function of the world and the keyed
+        draws, so every pass over the candidates agrees with the others."""
         ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
         m = 0
         for tk in ti.static(range(self.K)):
             for cy in range(iy0, iy1 + 1):
                 lo, hi = self.puck_row(e, tk, cy, ix0, ix1)
                 for k in range(lo, hi):
-                    if self.in_cone(self.g_x[e, k] - x, self.g_y[e, k] - y, c, s):
+                    if self.sees_puck(e, i, t, x, y, c, s, self.g_idx[e, k], self.g_x[e, k] - x,
+                                      self.g_y[e, k] - y, True):
                         m += 1
         if m > 0:
             H = self.hp[e]
@@ -97,19 +110,23 @@ class HistoriesMixin:
                 for cy in range(iy0, iy1 + 1):
                     lo, hi = self.puck_row(e, tk, cy, ix0, ix1)
                     for k in range(lo, hi):
-                        if self.in_cone(self.g_x[e, k] - x, self.g_y[e, k] - y, c, s):
-                            p = self.g_idx[e, k]
+                        p = self.g_idx[e, k]
+                        if self.sees_puck(e, i, t, x, y, c, s, p, self.g_x[e, k] - x,
+                                          self.g_y[e, k] - y, True):
                             r = 0
                             if m > 1:
                                 for tk2 in ti.static(range(self.K)):
                                     for cy2 in range(iy0, iy1 + 1):
                                         lo2, hi2 = self.puck_row(e, tk2, cy2, ix0, ix1)
                                         for k2 in range(lo2, hi2):
-                                            if self.g_idx[e, k2] < p and self.in_cone(
+                                            p2 = self.g_idx[e, k2]
+                                            if p2 < p and self.sees_puck(
+                                                    e, i, t, x, y, c, s, p2,
                                                     self.g_x[e, k2] - x, self.g_y[e, k2] - y,
-                                                    c, s):
+                                                    True):
                                                 r += 1
-                            self.push_ranked(self.ph_buf, H, h, e, i, r, m, tk)
+                            v = self.reported_colour(e, i, t, p, rng.MISCLASSIFY_PUCK, tk)
+                            self.push_ranked(self.ph_buf, H, h, e, i, r, m, v)
             self.finish_ranked(self.ph_buf, self.ph_head, self.ph_len, self.ph_cnt, H, h, e,
                                i, m)
         jx0, jx1, jy0, jy1 = self.cone_box(x, y, c, s, self.rcell, self.RG)
@@ -118,8 +135,8 @@ class HistoriesMixin:
             lo, hi = self.robot_row(e, cy, jx0, jx1)
             for k in range(lo, hi):
                 j = self.rg_idx[e, k]
-                if j != i and self.alive[e, j] == ACTIVE and self.in_cone(
-                        self.rx[e, j] - x, self.ry[e, j] - y, c, s):
+                if j != i and self.alive[e, j] == ACTIVE and self.sees_robot(
+                        e, i, t, x, y, c, s, j, self.rx[e, j] - x, self.ry[e, j] - y, True):
                     n += 1
         if n > 0:
             H = self.hr[e]
@@ -128,8 +145,9 @@ class HistoriesMixin:
                 lo, hi = self.robot_row(e, cy, jx0, jx1)
                 for k in range(lo, hi):
                     j = self.rg_idx[e, k]
-                    if j != i and self.alive[e, j] == ACTIVE and self.in_cone(
-                            self.rx[e, j] - x, self.ry[e, j] - y, c, s):
+                    if j != i and self.alive[e, j] == ACTIVE and self.sees_robot(
+                            e, i, t, x, y, c, s, j, self.rx[e, j] - x, self.ry[e, j] - y,
+                            True):
                         r = 0
                         if n > 1:
                             for cy2 in range(jy0, jy1 + 1):
@@ -137,10 +155,13 @@ class HistoriesMixin:
                                 for k2 in range(lo2, hi2):
                                     j2 = self.rg_idx[e, k2]
                                     if self.rid[e, j2] < self.rid[e, j] and j2 != i and \
-                                            self.alive[e, j2] == ACTIVE and self.in_cone(
-                                            self.rx[e, j2] - x, self.ry[e, j2] - y, c, s):
+                                            self.alive[e, j2] == ACTIVE and self.sees_robot(
+                                            e, i, t, x, y, c, s, j2, self.rx[e, j2] - x,
+                                            self.ry[e, j2] - y, True):
                                         r += 1
-                        self.push_ranked(self.rh_buf, H, h, e, i, r, n, self.task[e, j])
+                        v = self.reported_colour(e, i, t, self.rid[e, j], rng.MISCLASSIFY_ROBOT,
+                                                 self.task[e, j])
+                        self.push_ranked(self.rh_buf, H, h, e, i, r, n, v)
             self.finish_ranked(self.rh_buf, self.rh_head, self.rh_len, self.rh_cnt, H, h, e,
                                i, n)
         self.count_observation(e, m, n)

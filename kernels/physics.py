@@ -4,11 +4,18 @@ As in Stage, a move that would overlap the wall or another robot is refused (the
 stalls; it may still turn). The test is against every other robot's old *and* candidate
 position, so any mix of accepted and refused moves is overlap-free and the outcome does not
 depend on the order robots are visited.
+
+Odometry is the distance actually moved; with ``sensors.odometry_noise`` the odometer scales
+it by a factor drawn once per observation interval (:meth:`PhysicsMixin.odometer_scale`).
 """
 
 import math
 
 import taichi as ti
+
+from lmms.kernels import rng
+
+_SQRT3 = math.sqrt(3.0)
 
 
 class PhysicsMixin:
@@ -90,13 +97,26 @@ class PhysicsMixin:
         return ax * ax + ay * ay < d2min or bx * bx + by * by < d2min
 
     @ti.func
+    def odometer_scale(self, e, i):
+        """The factor 1 + s*z by which robot i's odometer over-counts (z > 0) or under-counts
+        the distance it moves, s = ``sensors.odometry_noise``: one z ~ U(-sqrt 3, sqrt 3)
+        (mean 0, variance 1) per observation interval, keyed by (robot id, tick of its last
+        observation), so it is the same at every tick of the interval and needs no state."""
+        u = rng.uniform(self.seed, self.run_id[e], self.rid[e, i], self.last_obs[e, i],
+                        rng.ODOMETRY_SCALE)
+        return 1.0 + self.odo_noise * _SQRT3 * (2.0 * u - 1.0)
+
+    @ti.func
     def commit(self, e, i):
         """Phase 3: the new pose (position only if accepted), task and odometry (the
-        distance actually moved)."""
+        distance actually moved, times :meth:`odometer_scale` with odometry noise)."""
         if self.accept[e, i] != 0:
             dx = self.cand_x[e, i] - self.rx[e, i]
             dy = self.cand_y[e, i] - self.ry[e, i]
-            self.odo[e, i] += ti.sqrt(dx * dx + dy * dy)
+            d = ti.sqrt(dx * dx + dy * dy)
+            if ti.static(self.odo_noise > 0.0):
+                d *= self.odometer_scale(e, i)
+            self.odo[e, i] += d
             self.rx[e, i] = self.cand_x[e, i]
             self.ry[e, i] = self.cand_y[e, i]
         self.head_cos[e, i] = self.cand_cos[e, i]

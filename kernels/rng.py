@@ -17,6 +17,14 @@ OBSERVE_SWITCH = 1
 WANDER_DURATION = 2
 WANDER_RATE = 3
 WANDER_SIGN = 4
+# 5: behaviours.AVOID_SIGN
+# Noisy sensing (draws keyed also by the object seen: :func:`uniform_of`); none of them is
+# drawn with the paper's perfect sensors, whose kernels compile without them.
+DETECT_PUCK = 6  # is puck `other` in the cone recorded at this observation?
+DETECT_ROBOT = 7  # is the beacon of robot `other` recorded?
+MISCLASSIFY_PUCK = 8  # is the recorded puck's colour misread (and as which)?
+MISCLASSIFY_ROBOT = 9  # is the recorded beacon's colour misread (and as which)?
+ODOMETRY_SCALE = 10  # the odometer's scale error over one observation interval (hash5)
 RESPAWN_BASE = 16  # RESPAWN_BASE + 2 * attempt (+1 for the second coordinate)
 
 _M1 = 0x7FEB352D
@@ -52,6 +60,16 @@ def uniform(seed: ti.u32, run: ti.i32, entity: ti.i32, tick: ti.i32, purpose: ti
     return ti.cast(h >> ti.u32(8), ti.f32) * ti.f32(1.0 / 16777216.0)
 
 
+@ti.func
+def uniform_of(seed: ti.u32, run: ti.i32, entity: ti.i32, tick: ti.i32, purpose: ti.i32,
+               other: ti.i32) -> ti.f32:
+    """Uniform float in [0, 1) keyed by a sixth word ``other``: a draw about a pair of
+    entities (robot ``entity`` observing object ``other`` at ``tick``), so each pair gets its
+    own stream without packing two indices into one 32-bit word."""
+    h = _mix(hash5(seed, run, entity, tick, purpose) ^ ti.cast(other, ti.u32))
+    return ti.cast(h >> ti.u32(8), ti.f32) * ti.f32(1.0 / 16777216.0)
+
+
 def _mix_np(h: np.ndarray) -> np.ndarray:
     h = h.astype(np.uint64) & 0xFFFFFFFF
     h ^= h >> 16
@@ -74,3 +92,10 @@ def hash_np(seed, run, entity, tick, purpose) -> np.ndarray:
 def uniform_np(seed, run, entity, tick, purpose) -> np.ndarray:
     """NumPy reference of :func:`uniform` (float64 holding the same f32 value)."""
     return (hash_np(seed, run, entity, tick, purpose) >> 8).astype(np.float64) / 16777216.0
+
+
+def uniform_of_np(seed, run, entity, tick, purpose, other) -> np.ndarray:
+    """NumPy reference of :func:`uniform_of` (float64 holding the same f32 value)."""
+    h = _mix_np(hash_np(seed, run, entity, tick, purpose)
+                ^ (np.asarray(other, dtype=np.int64).astype(np.uint64) & 0xFFFFFFFF))
+    return (h >> 8).astype(np.float64) / 16777216.0

@@ -7,7 +7,14 @@ anything. Geometry (SI units, radians, headings as unit vectors (c, s)):
   covers it without gaps; the reading is the nearest echo (wall or robot body, pucks are
   invisible) as the distance from the body surface and its bearing, positive to the left.
 - **Camera**: a cone of half-angle ``cam_half`` and range ``cam_r`` from the robot's centre
-  to the object's centre; no occlusion.
+  to the object's centre. Visual servoing uses the cone as it is (the paper's ideal camera).
+  An *observation* (what goes into the histories) may also model, as the scenario's
+  ``[sensors]`` fields say: occlusion by robot bodies (and, optionally, pucks), a detection
+  probability that falls with range, a fixed miss probability and colour misclassification
+  (:meth:`SensorsMixin.camera_records`, :meth:`SensorsMixin.reported_colour`). Occlusion is
+  geometry; the other three are draws from :mod:`lmms.kernels.rng` keyed by (observer id,
+  tick, object), so they are the same in both drivers and for any thread count. With the
+  paper's perfect camera (the defaults) none of this is compiled in.
 - **Break-beam**: the jaws, a ``gripper_depth`` x ``gripper_width`` box in front of the body.
 """
 
@@ -15,10 +22,21 @@ import math
 
 import taichi as ti
 
-from lmms.kernels import fastmath
+from lmms.kernels import fastmath, rng
 
 #: "nothing in range" distance, m
 FAR = 1.0e9
+
+#: ``sensors.camera_occlusion`` codes
+OCCLUSION_NONE = 0
+OCCLUSION_CENTRE = 1
+OCCLUSION_MAJORITY = 2
+OCCLUSIONS = {"none": OCCLUSION_NONE, "centre": OCCLUSION_CENTRE,
+              "majority": OCCLUSION_MAJORITY}
+#: ``sensors.camera_falloff`` codes
+FALLOFF_LINEAR = 0
+FALLOFF_APPARENT_SIZE = 1
+FALLOFFS = {"linear": FALLOFF_LINEAR, "apparent_size": FALLOFF_APPARENT_SIZE}
 
 
 class SensorsMixin:
@@ -47,6 +65,222 @@ class SensorsMixin:
         # every point of the jaws is within this distance of the centre
         self.grip_far2 = self.grip_far ** 2 + self.grip_half ** 2
         self.grip_reach = math.sqrt(self.grip_far2)
+        self._configure_camera_noise(sen)
+
+    def _configure_camera_noise(self, sen) -> None:
+        """What an observation's camera records beyond the ideal cone (compile-time
+        constants; each feature is compiled in only when its fields leave the paper's
+        perfect camera): occlusion, the detection probability (fixed and range falloff),
+        colour misclassification, and odometry noise (:mod:`lmms.kernels.physics`)."""
+        self.cam_occlusion = OCCLUSIONS[sen.camera_occlusion]
+        self.cam_pucks_occlude = bool(sen.camera_pucks_occlude) and (
+            self.cam_occlusion != OCCLUSION_NONE)
+        self.cam_detect = float(sen.camera_detect_probability)
+        self.cam_near = float(sen.camera_near_range)
+        self.cam_far_p = float(sen.camera_far_detect_probability)
+        self.cam_falloff = FALLOFFS[sen.camera_falloff]
+        # the falloff's denominators: (R - n) for linear, (1 - n/R) for apparent size
+        self.cam_falloff_on = self.cam_far_p < 1.0 and self.cam_near < self.cam_r
+        self.cam_falloff_span = (self.cam_r - self.cam_near if self.cam_falloff == FALLOFF_LINEAR
+                                 else 1.0 - self.cam_near / self.cam_r)
+        #: detection draws at observations (a miss probability or a range falloff)
+        self.cam_random = self.cam_detect < 1.0 or self.cam_falloff_on
+        self.cam_misclass = float(sen.camera_misclassify_probability)
+        self.odo_noise = float(sen.odometry_noise)
+        # occluders are found in the cone's grid cells widened by one cell: the cells must be
+        # wider than any occluder's reach beyond the cone (an occluder radius plus a target
+        # radius, for the "majority" lines of sight to the target's edges)
+        self.puck_r = 0.5 * float(self.sc.pucks.diameter)
+        self.occl_reach = self.RR + max(self.RR, self.puck_r)
+
+    # ------------------------------------------------------------------ observations
+
+    @ti.func
+    def detect_probability(self, d2):
+        """Probability that an object whose centre is sqrt(d2) m from the observer's is
+        recorded (before occlusion): ``camera_detect_probability`` times the range falloff,
+        1 up to ``camera_near_range`` and ``camera_far_detect_probability`` at the camera's
+        range, linear in distance or in apparent size (1/d) between."""
+        p = ti.cast(self.cam_detect, ti.f32)
+        if ti.static(self.cam_falloff_on):
+            d = ti.sqrt(d2)
+            if d > self.cam_near:
+                f = 0.0
+                if ti.static(self.cam_falloff == FALLOFF_LINEAR):
+                    f = (d - self.cam_near) / self.cam_falloff_span
+                else:
+                    f = (1.0 - self.cam_near / d) / self.cam_falloff_span
+                p *= 1.0 - (1.0 - self.cam_far_p) * ti.min(1.0, f)
+        return p
+
+    @ti.func
+    def camera_records(self, e, i, t, other, purpose: ti.template(), dx, dy, c, s):
+        """Is an object at (dx, dy) from observer slot i, inside the cone, recorded at this
+        observation (tick t)? The detection draw is keyed by (observer id, tick, ``other``:
+        the puck index or the robot id) and ``purpose`` (DETECT_PUCK or DETECT_ROBOT).
+        Only called when detection is random (``cam_random``)."""
+        u = rng.uniform_of(self.seed, self.run_id[e], self.rid[e, i], t, purpose, other)
+        return u < self.detect_probability(dx * dx + dy * dy)
+
+    @ti.func
+    def reported_colour(self, e, i, t, other, purpose: ti.template(), v):
+        """The colour recorded for an object of true colour v: with probability
+        ``camera_misclassify_probability`` uniformly one of the other K - 1 colours (one draw,
+        keyed like :meth:`camera_records`: its value below the probability also picks the
+        colour), else v."""
+        out = v
+        if ti.static(self.cam_misclass > 0.0):
+            u = rng.uniform_of(self.seed, self.run_id[e], self.rid[e, i], t, purpose, other)
+            if u < self.cam_misclass:
+                if ti.static(self.K == 2):
+                    out = 1 - v
+                else:
+                    k = ti.min(self.K - 2, ti.cast(u / self.cam_misclass * (self.K - 1),
+                                                   ti.i32))
+                    out = (v + 1 + k) % self.K
+        return out
+
+    @ti.func
+    def sight_hits(self, qx, qy, rad2, ax, ay):
+        """Does a disc of squared radius rad2 centred at (qx, qy) touch the line of sight
+        from the observer (the origin) to the point (ax, ay)?"""
+        a2 = ax * ax + ay * ay
+        lam = ti.max(0.0, ti.min(1.0, (qx * ax + qy * ay) / ti.max(a2, 1e-12)))
+        ex = qx - lam * ax
+        ey = qy - lam * ay
+        return ex * ex + ey * ey < rad2
+
+    @ti.func
+    def occluder_blocks(self, qx, qy, rad2, ax, ay, nx, ny):
+        """Which of the observation's lines of sight a disc of squared radius rad2 at
+        (qx, qy) covers: to the target's centre (ax, ay) and, for "majority", to its edges
+        (ax, ay) +- (nx, ny). Returns three 0/1 flags (centre, one edge, the other)."""
+        b0 = 0
+        b1 = 0
+        b2 = 0
+        if self.sight_hits(qx, qy, rad2, ax, ay):
+            b0 = 1
+        if ti.static(self.cam_occlusion == OCCLUSION_MAJORITY):
+            if self.sight_hits(qx, qy, rad2, ax + nx, ay + ny):
+                b1 = 1
+            if self.sight_hits(qx, qy, rad2, ax - nx, ay - ny):
+                b2 = 1
+        return b0, b1, b2
+
+    @ti.func
+    def occluded(self, e, i, x, y, c, s, ax, ay, r_t, robot_j, puck_p,
+                 robot_parallel: ti.template()):
+        """Is the object at (ax, ay) from observer slot i (at (x, y), heading (c, s)), of
+        radius r_t, hidden by robot bodies (or, with ``camera_pucks_occlude``, by pucks)?
+        ``robot_j`` / ``puck_p``: the target's own robot slot / puck index (-1 if it is not
+        one), which never hides itself. Occluders: every robot but the observer that is not
+        GONE (a stopped robot's body still blocks the view), and with
+        ``camera_pucks_occlude`` every other puck when the target is a puck, except pucks
+        under the observer's own body. Robot-parallel: the candidates come from the grid
+        cells under the cone widened by one cell on each side, a superset of every disc that
+        can touch a line of sight, so both drivers give the same answer."""
+        b0 = 0
+        b1 = 0
+        b2 = 0
+        a = ti.sqrt(ax * ax + ay * ay)
+        nx = -ay / ti.max(a, 1e-6) * r_t
+        ny = ax / ti.max(a, 1e-6) * r_t
+        rr2 = self.RR * self.RR
+        if ti.static(robot_parallel):
+            jx0, jx1, jy0, jy1 = self.cone_box(x, y, c, s, self.rcell, self.RG)
+            jx0 = ti.max(0, jx0 - 1)
+            jx1 = ti.min(self.RG - 1, jx1 + 1)
+            jy0 = ti.max(0, jy0 - 1)
+            jy1 = ti.min(self.RG - 1, jy1 + 1)
+            for cy in range(jy0, jy1 + 1):
+                lo, hi = self.robot_row(e, cy, jx0, jx1)
+                for k in range(lo, hi):
+                    j = self.rg_idx[e, k]
+                    if j != i and j != robot_j and self.alive[e, j] != 0:
+                        h0, h1, h2 = self.occluder_blocks(self.rx[e, j] - x,
+                                                          self.ry[e, j] - y, rr2, ax, ay,
+                                                          nx, ny)
+                        b0 |= h0
+                        b1 |= h1
+                        b2 |= h2
+        else:
+            for j in range(self.N):
+                if j != i and j != robot_j and self.alive[e, j] != 0:
+                    h0, h1, h2 = self.occluder_blocks(self.rx[e, j] - x, self.ry[e, j] - y,
+                                                      rr2, ax, ay, nx, ny)
+                    b0 |= h0
+                    b1 |= h1
+                    b2 |= h2
+        if ti.static(self.cam_pucks_occlude):
+            if puck_p >= 0:
+                pr2 = self.puck_r * self.puck_r
+                if ti.static(robot_parallel):
+                    ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
+                    ix0 = ti.max(0, ix0 - 1)
+                    ix1 = ti.min(self.G - 1, ix1 + 1)
+                    iy0 = ti.max(0, iy0 - 1)
+                    iy1 = ti.min(self.G - 1, iy1 + 1)
+                    for tk in ti.static(range(self.K)):
+                        for cy in range(iy0, iy1 + 1):
+                            lo, hi = self.puck_row(e, tk, cy, ix0, ix1)
+                            for k in range(lo, hi):
+                                if self.g_idx[e, k] != puck_p:
+                                    qx = self.g_x[e, k] - x
+                                    qy = self.g_y[e, k] - y
+                                    if qx * qx + qy * qy >= rr2:
+                                        h0, h1, h2 = self.occluder_blocks(
+                                            qx, qy, pr2, ax, ay, nx, ny)
+                                        b0 |= h0
+                                        b1 |= h1
+                                        b2 |= h2
+                else:
+                    for q in range(self.P):
+                        if q != puck_p and self.ptype[e, q] >= 0:
+                            qx = self.px[e, q] - x
+                            qy = self.py[e, q] - y
+                            if qx * qx + qy * qy >= rr2:
+                                h0, h1, h2 = self.occluder_blocks(qx, qy, pr2, ax, ay, nx,
+                                                                  ny)
+                                b0 |= h0
+                                b1 |= h1
+                                b2 |= h2
+        hidden = False
+        if ti.static(self.cam_occlusion == OCCLUSION_MAJORITY):
+            hidden = b0 + b1 + b2 >= 2
+        else:
+            hidden = b0 != 0
+        return hidden
+
+    @ti.func
+    def sees_puck(self, e, i, t, x, y, c, s, p, dx, dy, robot_parallel: ti.template()):
+        """Observation: is puck p, at (dx, dy) from observer slot i, recorded? In the cone,
+        not occluded (if occlusion is on) and detected (if detection is random)."""
+        ok = self.in_cone(dx, dy, c, s)
+        if ti.static(self.cam_occlusion != OCCLUSION_NONE):
+            if ok:
+                if self.occluded(e, i, x, y, c, s, dx, dy, self.puck_r, -1, p,
+                                 robot_parallel):
+                    ok = False
+        if ti.static(self.cam_random):
+            if ok:
+                ok = self.camera_records(e, i, t, p, rng.DETECT_PUCK, dx, dy, c, s)
+        return ok
+
+    @ti.func
+    def sees_robot(self, e, i, t, x, y, c, s, j, dx, dy, robot_parallel: ti.template()):
+        """Observation: is the beacon of robot slot j, at (dx, dy) from observer slot i,
+        recorded? In the cone, not occluded (if occlusion is on) and detected (if detection
+        is random; the draw is keyed by robot j's id)."""
+        ok = self.in_cone(dx, dy, c, s)
+        if ti.static(self.cam_occlusion != OCCLUSION_NONE):
+            if ok:
+                if self.occluded(e, i, x, y, c, s, dx, dy, self.RR, j, -1, robot_parallel):
+                    ok = False
+        if ti.static(self.cam_random):
+            if ok:
+                ok = self.camera_records(e, i, t, self.rid[e, j], rng.DETECT_ROBOT, dx, dy,
+                                         c, s)
+        return ok
 
     # ------------------------------------------------------------------ camera, jaws
 

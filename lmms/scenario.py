@@ -114,6 +114,44 @@ class SensorsConfig:
     gripper_depth: float = 0.10
     #: Width between the gripper's jaws, metres (assumption: twice the puck diameter).
     gripper_width: float = 0.16
+    # -- noisy sensing (paper: perfect sensors; the defaults reproduce them exactly). The
+    # camera fields below act on the *observations* (what goes into the histories every
+    # ``controller.observation_distance``), not on visual servoing, which keeps the ideal cone.
+    #: Probability that an object (puck or robot beacon) inside the camera cone is recorded at
+    #: all at an observation, independently per object and observation (paper: 1).
+    camera_detect_probability: float = 1.0
+    #: Probability that a recorded object's colour is reported as another type: uniformly one
+    #: of the other K - 1 types (K = 2: the other one), independently per object and
+    #: observation (paper: 0).
+    camera_misclassify_probability: float = 0.0
+    #: Multiplicative odometry noise s (paper: 0). At each observation the robot draws
+    #: z ~ U(-sqrt 3, sqrt 3) (mean 0, variance 1); until its next observation its odometer
+    #: counts every metre moved as 1 + s*z metres, so the next observation comes after a true
+    #: distance of observation_distance / (1 + s*z). One draw per interval, not per tick:
+    #: independent per-tick errors would average out over a 2-m interval and depend on
+    #: run.dt. Must be < 1/sqrt(3) (0.577) so the odometer never runs backwards.
+    odometry_noise: float = 0.0
+    #: Occlusion at observations by robot bodies (discs of robots.diameter, moving or
+    #: stopped): "none" (paper's ideal camera: it sees through robots); "centre": an object is
+    #: not recorded when a body covers the line of sight from the observer's centre to the
+    #: object's centre; "majority": when bodies cover at least two of the three lines of
+    #: sight to its centre and to the two ends of its apparent width (the points one object
+    #: radius to either side, across the line of sight).
+    camera_occlusion: str = "none"
+    #: With occlusion on: pucks, too, hide the pucks behind them (8-cm pucks on the floor
+    #: never hide a robot's beacon). False: only robot bodies occlude.
+    camera_pucks_occlude: bool = False
+    #: Range falloff at observations: an object's detection probability is 1 up to
+    #: camera_near_range metres (centre to centre) and falls to camera_far_detect_probability
+    #: at camera_range, as camera_falloff says; it multiplies camera_detect_probability.
+    #: With camera_far_detect_probability = 1 (default) there is no falloff.
+    camera_near_range: float = 2.0
+    #: Detection probability of an object at camera_range (paper: 1, no falloff).
+    camera_far_detect_probability: float = 1.0
+    #: Shape of the falloff between camera_near_range (n) and camera_range (R) at distance d:
+    #: "linear" in d, or "apparent_size": linear in the object's apparent size 1/d, i.e. the
+    #: fraction (1 - n/d) / (1 - n/R) of the way from 1 to the far probability.
+    camera_falloff: str = "linear"
 
 
 @dataclass
@@ -569,8 +607,19 @@ def _check_tasks(t: TasksConfig, r: RobotsConfig) -> None:
     _fractions("tasks.initial_puck_fractions", t.initial_puck_fractions, k)
 
 
+#: ``sensors.camera_occlusion`` choices (see :class:`SensorsConfig`).
+CAMERA_OCCLUSIONS = ("none", "centre", "majority")
+#: ``sensors.camera_falloff`` choices.
+CAMERA_FALLOFFS = ("linear", "apparent_size")
+#: ``sensors.odometry_noise`` must stay below 1/sqrt(3): the odometer's scale 1 + s*z with
+#: z ~ U(-sqrt 3, sqrt 3) stays positive.
+ODOMETRY_NOISE_LIMIT = 1.0 / math.sqrt(3.0)
+
+
 def _check_sensors(s: SensorsConfig) -> None:
-    """Sonar ring, camera cone (degrees; a full-circle camera is refused) and gripper."""
+    """Sonar ring, camera cone (degrees; a full-circle camera is refused), gripper, and the
+    noisy-sensing fields: probabilities in [0, 1], odometry noise in [0, 1/sqrt 3), the
+    occlusion and falloff choices, a near range inside the camera range when it matters."""
     _at_least("sensors.sonar_count", s.sonar_count, 1)
     _require(
         0 < s.sonar_fov_deg <= 360,
@@ -584,6 +633,36 @@ def _check_sensors(s: SensorsConfig) -> None:
     _positive("sensors.camera_range", s.camera_range)
     _positive("sensors.gripper_depth", s.gripper_depth)
     _positive("sensors.gripper_width", s.gripper_width)
+    for key in ("camera_detect_probability", "camera_misclassify_probability",
+                "camera_far_detect_probability"):
+        v = getattr(s, key)
+        _require(0.0 <= v <= 1.0, f"sensors.{key} must be in [0, 1], got {v!r}")
+    _require(
+        0.0 <= s.odometry_noise < ODOMETRY_NOISE_LIMIT,
+        f"sensors.odometry_noise must be >= 0 and < 1/sqrt(3) ({ODOMETRY_NOISE_LIMIT:.4f}; "
+        f"the odometer would run backwards), got {s.odometry_noise!r}",
+    )
+    _require(
+        s.camera_occlusion in CAMERA_OCCLUSIONS,
+        f"sensors.camera_occlusion must be one of "
+        f"{', '.join(map(repr, CAMERA_OCCLUSIONS))}, got {s.camera_occlusion!r}",
+    )
+    _require(
+        not s.camera_pucks_occlude or s.camera_occlusion != "none",
+        "sensors.camera_pucks_occlude=true needs sensors.camera_occlusion 'centre' or "
+        "'majority', got 'none'",
+    )
+    _require(
+        s.camera_falloff in CAMERA_FALLOFFS,
+        f"sensors.camera_falloff must be one of {', '.join(map(repr, CAMERA_FALLOFFS))}, "
+        f"got {s.camera_falloff!r}",
+    )
+    _positive("sensors.camera_near_range", s.camera_near_range)
+    _require(
+        s.camera_far_detect_probability == 1.0 or s.camera_near_range < s.camera_range,
+        f"sensors.camera_near_range must be < sensors.camera_range ({s.camera_range!r}) when "
+        f"sensors.camera_far_detect_probability < 1, got {s.camera_near_range!r}",
+    )
 
 
 def _check_pucks(p: PucksConfig, a: ArenaConfig, s: SensorsConfig) -> None:
