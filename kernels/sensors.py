@@ -30,9 +30,9 @@ FAR = 1.0e9
 #: ``sensors.camera_occlusion`` codes
 OCCLUSION_NONE = 0
 OCCLUSION_CENTRE = 1
-OCCLUSION_MAJORITY = 2
+OCCLUSION_FULL = 2
 OCCLUSIONS = {"none": OCCLUSION_NONE, "centre": OCCLUSION_CENTRE,
-              "majority": OCCLUSION_MAJORITY}
+              "full": OCCLUSION_FULL}
 #: ``sensors.camera_falloff`` codes
 FALLOFF_LINEAR = 0
 FALLOFF_APPARENT_SIZE = 1
@@ -89,7 +89,7 @@ class SensorsMixin:
         self.odo_noise = float(sen.odometry_noise)
         # occluders are found in the cone's grid cells widened by one cell: the cells must be
         # wider than any occluder's reach beyond the cone (an occluder radius plus a target
-        # radius, for the "majority" lines of sight to the target's edges)
+        # radius, for the "full" lines of sight to the target's edges)
         self.puck_r = 0.5 * float(self.sc.pucks.diameter)
         self.occl_reach = self.RR + max(self.RR, self.puck_r)
 
@@ -153,14 +153,14 @@ class SensorsMixin:
     @ti.func
     def occluder_blocks(self, qx, qy, rad2, ax, ay, nx, ny):
         """Which of the observation's lines of sight a disc of squared radius rad2 at
-        (qx, qy) covers: to the target's centre (ax, ay) and, for "majority", to its edges
+        (qx, qy) covers: to the target's centre (ax, ay) and, for "full", to its edges
         (ax, ay) +- (nx, ny). Returns three 0/1 flags (centre, one edge, the other)."""
         b0 = 0
         b1 = 0
         b2 = 0
         if self.sight_hits(qx, qy, rad2, ax, ay):
             b0 = 1
-        if ti.static(self.cam_occlusion == OCCLUSION_MAJORITY):
+        if ti.static(self.cam_occlusion == OCCLUSION_FULL):
             if self.sight_hits(qx, qy, rad2, ax + nx, ay + ny):
                 b1 = 1
             if self.sight_hits(qx, qy, rad2, ax - nx, ay - ny):
@@ -245,8 +245,8 @@ class SensorsMixin:
                                 b1 |= h1
                                 b2 |= h2
         hidden = False
-        if ti.static(self.cam_occlusion == OCCLUSION_MAJORITY):
-            hidden = b0 + b1 + b2 >= 2
+        if ti.static(self.cam_occlusion == OCCLUSION_FULL):
+            hidden = b0 + b1 + b2 == 3
         else:
             hidden = b0 != 0
         return hidden

@@ -134,9 +134,11 @@ class SensorsConfig:
     #: Occlusion at observations by robot bodies (discs of robots.diameter, moving or
     #: stopped): "none" (paper's ideal camera: it sees through robots); "centre": an object is
     #: not recorded when a body covers the line of sight from the observer's centre to the
-    #: object's centre; "majority": when bodies cover at least two of the three lines of
-    #: sight to its centre and to the two ends of its apparent width (the points one object
-    #: radius to either side, across the line of sight).
+    #: object's centre (for one body: when it covers at least half the object's apparent
+    #: width); "full": only when bodies cover all three lines of sight, to its centre and to
+    #: the two ends of its apparent width (the points one object radius to either side,
+    #: across the line of sight), so that an object showing at its centre or either end is
+    #: recorded, as a ray-traced blob finder (Stage's) records any object one ray reaches.
     camera_occlusion: str = "none"
     #: With occlusion on: pucks, too, hide the pucks behind them (8-cm pucks on the floor
     #: never hide a robot's beacon). False: only robot bodies occlude.
@@ -608,7 +610,7 @@ def _check_tasks(t: TasksConfig, r: RobotsConfig) -> None:
 
 
 #: ``sensors.camera_occlusion`` choices (see :class:`SensorsConfig`).
-CAMERA_OCCLUSIONS = ("none", "centre", "majority")
+CAMERA_OCCLUSIONS = ("none", "centre", "full")
 #: ``sensors.camera_falloff`` choices.
 CAMERA_FALLOFFS = ("linear", "apparent_size")
 #: ``sensors.odometry_noise`` must stay below 1/sqrt(3): the odometer's scale 1 + s*z with
@@ -650,7 +652,7 @@ def _check_sensors(s: SensorsConfig) -> None:
     _require(
         not s.camera_pucks_occlude or s.camera_occlusion != "none",
         "sensors.camera_pucks_occlude=true needs sensors.camera_occlusion 'centre' or "
-        "'majority', got 'none'",
+        "'full', got 'none'",
     )
     _require(
         s.camera_falloff in CAMERA_FALLOFFS,
