@@ -1,19 +1,19 @@
-"""Command line: ``lmms run``, ``reproduce``, ``plot``, ``scale``, ``calibrate``, ``compare``
-and ``tradeoff``, one module each (``add_parser`` registers the subcommand, ``command`` runs
-it); :mod:`lmms.cli.common` holds what they share. Bad input exits with status 2 and one
-line."""
+"""Command line: ``lmms run``, ``render``, ``reproduce``, ``plot``, ``scale``, ``calibrate``,
+``compare`` and ``tradeoff``, one module each (``add_parser`` registers the subcommand,
+``command`` runs it); :mod:`lmms.cli.common` holds what they share. Bad input exits with
+status 2 and one line."""
 
 from __future__ import annotations
 
 import argparse
 
-from lmms.cli import calibrate, compare, plot, reproduce, run, scale, tradeoff
+from lmms.cli import calibrate, compare, plot, render, reproduce, run, scale, tradeoff
 from lmms.cli.common import Parser, run_guarded
 from lmms.runner import set_taichi_environment
 from lmms.version import __version__
 
 #: The subcommands' modules, in the order ``lmms --help`` lists them.
-COMMANDS = (run, reproduce, scale, plot, calibrate, compare, tradeoff)
+COMMANDS = (run, render, reproduce, scale, plot, calibrate, compare, tradeoff)
 
 
 def build_parser() -> argparse.ArgumentParser:
