@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib import colors as mcolors
+from matplotlib.cm import ScalarMappable
 from matplotlib.collections import LineCollection, PatchCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
@@ -266,30 +267,27 @@ def _density_scale(maps: np.ndarray) -> float:
 
 
 def draw_density(axes: Sequence, frame: Frame, sc: Scenario, *, bins: int | None = None,
-                 scales: tuple[float, float] | None = None) -> tuple[list, list]:
+                 scales: tuple[float, float] | None = None) -> None:
     """Draw ``frame`` as density maps on ``axes`` (2K of them: robots on each task, then
     pucks of each type). ``scales``: tops of the robot and puck colour scales (per m^2;
-    default from this frame). Returns the images of robots and of pucks (for colour bars)."""
+    default from this frame)."""
     R = arena_radius(sc)
     names = list(sc.tasks.names)
     cols = task_colours(names)
     robots, pucks, edges = density_maps(frame, sc, bins)
     vr, vp = scales or (_density_scale(robots), _density_scale(pucks))
-    ims: tuple[list, list] = ([], [])
-    panels = [(robots[k], vr, c, f"robots on {n}", 0) for k, (n, c) in
+    panels = [(robots[k], vr, c, f"robots on {n}") for k, (n, c) in
               enumerate(zip(names, cols, strict=True))]
-    panels += [(pucks[k], vp, c, f"{n} pucks", 1) for k, (n, c) in
+    panels += [(pucks[k], vp, c, f"{n} pucks") for k, (n, c) in
                enumerate(zip(names, cols, strict=True))]
-    for ax, (m, vmax, c, label, which) in zip(axes, panels, strict=True):
+    for ax, (m, vmax, c, label) in zip(axes, panels, strict=True):
         _arena_axes(ax, R)
         cmap = mcolors.LinearSegmentedColormap.from_list(label, ["white", _shade(c, 0.35)])
         cmap.set_bad(alpha=0.0)
         im = ax.imshow(m, origin="lower", extent=(edges[0], edges[-1], edges[0], edges[-1]),
                        cmap=cmap, vmin=0.0, vmax=vmax, interpolation="nearest", zorder=1)
         im.set_clip_path(ax.patches[0])
-        ims[which].append(im)
         ax.set_title(label, fontsize=8.5)
-    return ims
 
 
 # ------------------------------------------------------------------------------ figures
@@ -334,22 +332,49 @@ def build_snapshot(frames: Sequence[Frame], sc: Scenario, *, cones: bool = False
 def _density_figure(frames: Sequence[Frame], sc: Scenario) -> Figure:
     """Density view: a row of 2K maps per frame, one colour scale for robots and one for
     pucks over the whole figure."""
-    K = len(sc.tasks.names)
     n = len(frames)
-    fig = new_figure(DENSITY_PANEL_IN * 2 * K + 0.9, (DENSITY_PANEL_IN + 0.45) * n + 0.1)
+    fig = new_figure(*density_size(sc, n))
     allr, allp = zip(*[density_maps(f, sc)[:2] for f in frames], strict=True)
     scales = (_density_scale(np.stack(allr)), _density_scale(np.stack(allp)))
     subs = fig.subfigures(n, 1, squeeze=False)[:, 0]
     for sub, f in zip(subs, frames, strict=True):
-        axes = sub.subplots(1, 2 * K)
-        ims = draw_density(axes, f, sc, scales=scales)
-        sub.suptitle(shares_title(f, sc), fontsize=9)
-        for group, label in zip(ims, ("robots / m²", "pucks / m²"), strict=True):
-            cb = sub.colorbar(group[-1], ax=list(axes[:K] if group is ims[0] else axes[K:]),
-                              shrink=0.75, pad=0.02, aspect=18)
-            cb.set_label(label, fontsize=7)
-            cb.ax.tick_params(labelsize=6)
+        density_row(sub, f, sc, scales)
     return fig
+
+
+def density_size(sc: Scenario, rows: int = 1) -> tuple[float, float]:
+    """Figure size (inches) of the density view with ``rows`` frames."""
+    K = len(sc.tasks.names)
+    return DENSITY_PANEL_IN * 2 * K + 1.3, (DENSITY_PANEL_IN + 0.55) * rows
+
+
+def density_row(container, frame: Frame, sc: Scenario,
+                scales: tuple[float, float] | None = None) -> None:
+    """One frame's density maps on ``container`` (a Figure or SubFigure): robots on each
+    task, a colour bar, pucks of each type, a colour bar; the time and shares above. The
+    bars are grey (darker: denser) because each map has its own task's colour on the same
+    scale."""
+    K = len(sc.tasks.names)
+    gs = container.add_gridspec(1, 2 * K + 3, width_ratios=[1] * K + [0.07, 0.30] + [1] * K
+                                + [0.07], left=0.05, right=0.94, top=0.84, bottom=0.04,
+                                wspace=0.06)
+    robots_ax = [container.add_subplot(gs[0, k]) for k in range(K)]
+    pucks_ax = [container.add_subplot(gs[0, K + 2 + k]) for k in range(K)]
+    if scales is None:
+        r, p, _ = density_maps(frame, sc)
+        scales = (_density_scale(r), _density_scale(p))
+    draw_density(robots_ax + pucks_ax, frame, sc, scales=scales)
+    for ax in robots_ax[1:] + pucks_ax[1:]:
+        ax.tick_params(labelleft=False, left=False)
+    grey = mcolors.LinearSegmentedColormap.from_list("density", ["white", "0.2"])
+    for col, vmax, label in ((K, scales[0], "robots / m²"), (2 * K + 2, scales[1],
+                                                              "pucks / m²")):
+        cax = container.add_subplot(gs[0, col])
+        sm = ScalarMappable(norm=mcolors.Normalize(0.0, vmax), cmap=grey)
+        cb = container.colorbar(sm, cax=cax)
+        cb.set_label(label, fontsize=7)
+        cb.ax.tick_params(labelsize=6)
+    container.suptitle(shares_title(frame, sc), fontsize=9)
 
 
 def save_figure(fig: Figure, path: str | os.PathLike[str]) -> Path:
@@ -386,8 +411,7 @@ class GifRenderer:
         self._scales = density_scales
         self._recent: deque[Frame] = deque()
         if self.view == "density":
-            K = len(sc.tasks.names)
-            self.fig = new_figure(DENSITY_PANEL_IN * 2 * K, DENSITY_PANEL_IN + 0.6)
+            self.fig = new_figure(*density_size(sc))
         else:
             self.fig = new_figure(PANEL_IN + 0.8, PANEL_IN + 0.8)
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -412,14 +436,10 @@ class GifRenderer:
         fig = self.fig
         fig.clear()
         if self.view == "density":
-            K = len(self.sc.tasks.names)
-            fig.subplots_adjust(left=0.02, right=0.98, top=0.80, bottom=0.04, wspace=0.08)
-            axes = fig.subplots(1, 2 * K)
             if self._scales is None:  # one colour scale for the whole animation: no flicker
                 r, p, _ = density_maps(frame, self.sc)
                 self._scales = (_density_scale(r), _density_scale(p))
-            draw_density(axes, frame, self.sc, scales=self._scales)
-            fig.suptitle(shares_title(frame, self.sc), fontsize=9)
+            density_row(fig, frame, self.sc, self._scales)
             return
         fig.subplots_adjust(left=0.08, right=0.98, top=0.93, bottom=0.15)
         ax = fig.subplots()
