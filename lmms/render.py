@@ -282,8 +282,8 @@ def draw_density(axes: Sequence, frame: Frame, sc: Scenario, *, bins: int | None
                enumerate(zip(names, cols, strict=True))]
     for ax, (m, vmax, c, label) in zip(axes, panels, strict=True):
         _arena_axes(ax, R)
-        cmap = mcolors.LinearSegmentedColormap.from_list(label, ["white", _shade(c, 0.35)])
-        cmap.set_bad(alpha=0.0)
+        cmap = mcolors.LinearSegmentedColormap.from_list(
+            label, ["white", _shade(c, 0.35)]).with_extremes(bad=(0.0, 0.0, 0.0, 0.0))
         im = ax.imshow(m, origin="lower", extent=(edges[0], edges[-1], edges[0], edges[-1]),
                        cmap=cmap, vmin=0.0, vmax=vmax, interpolation="nearest", zorder=1)
         im.set_clip_path(ax.patches[0])

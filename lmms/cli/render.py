@@ -101,12 +101,12 @@ def span_times(start: float, end: float, step: float) -> list[float]:
 def check_out(path: Path, allowed: tuple[str, ...], flag: str) -> None:
     """Fail (ScenarioError) unless ``path`` has one of the ``allowed`` suffixes, is not a
     directory, and its folder (or the nearest existing one above it) is writable."""
+    if path.is_dir():
+        raise ScenarioError(f"--out {path}: is a directory; give a file name")
     suffix = path.suffix.lower()
     if suffix not in allowed:
         raise ScenarioError(f"--out {path}: {flag} writes {', '.join(allowed)} files, not "
                             f"{suffix or 'a file without a suffix'}")
-    if path.is_dir():
-        raise ScenarioError(f"--out {path}: is a directory; give a file name")
     folder = path.parent.resolve()
     while not folder.exists():
         folder = folder.parent
