@@ -287,7 +287,8 @@ def draw_density(axes: Sequence, frame: Frame, sc: Scenario, *, bins: int | None
         im = ax.imshow(m, origin="lower", extent=(edges[0], edges[-1], edges[0], edges[-1]),
                        cmap=cmap, vmin=0.0, vmax=vmax, interpolation="nearest", zorder=1)
         im.set_clip_path(ax.patches[0])
-        ax.set_title(label, fontsize=8.5)
+        ax.set_title(label, fontsize=10)
+        ax.tick_params(labelsize=8)
 
 
 # ------------------------------------------------------------------------------ figures
@@ -314,7 +315,7 @@ def build_snapshot(frames: Sequence[Frame], sc: Scenario, *, cones: bool = False
     ncol = min(n, 3)
     nrow = math.ceil(n / ncol)
     fig = new_figure(PANEL_IN * ncol, PANEL_IN * nrow + 0.55)
-    fig.subplots_adjust(left=0.04, right=0.98, top=1 - 0.30 / (PANEL_IN * nrow + 0.55),
+    fig.subplots_adjust(left=0.06, right=0.98, top=1 - 0.30 / (PANEL_IN * nrow + 0.55),
                         bottom=0.55 / (PANEL_IN * nrow + 0.55), wspace=0.12, hspace=0.15)
     axes = fig.subplots(nrow, ncol, squeeze=False).ravel()
     for ax, f in zip(axes, frames, strict=False):
@@ -355,8 +356,8 @@ def density_row(container, frame: Frame, sc: Scenario,
     bars are grey (darker: denser) because each map has its own task's colour on the same
     scale."""
     K = len(sc.tasks.names)
-    gs = container.add_gridspec(1, 2 * K + 3, width_ratios=[1] * K + [0.07, 0.30] + [1] * K
-                                + [0.07], left=0.05, right=0.94, top=0.84, bottom=0.04,
+    gs = container.add_gridspec(1, 2 * K + 3, width_ratios=[1] * K + [0.07, 0.62] + [1] * K
+                                + [0.07], left=0.06, right=0.94, top=0.84, bottom=0.05,
                                 wspace=0.06)
     robots_ax = [container.add_subplot(gs[0, k]) for k in range(K)]
     pucks_ax = [container.add_subplot(gs[0, K + 2 + k]) for k in range(K)]
@@ -372,9 +373,9 @@ def density_row(container, frame: Frame, sc: Scenario,
         cax = container.add_subplot(gs[0, col])
         sm = ScalarMappable(norm=mcolors.Normalize(0.0, vmax), cmap=grey)
         cb = container.colorbar(sm, cax=cax)
-        cb.set_label(label, fontsize=7)
-        cb.ax.tick_params(labelsize=6)
-    container.suptitle(shares_title(frame, sc), fontsize=9)
+        cb.set_label(label, fontsize=9)
+        cb.ax.tick_params(labelsize=7.5)
+    container.suptitle(shares_title(frame, sc), fontsize=11)
 
 
 def save_figure(fig: Figure, path: str | os.PathLike[str]) -> Path:
