@@ -10,6 +10,7 @@ frames it costs nothing, and a simulation without a recorder runs no extra proce
 
     sc = Scenario.paper(history=30)
     sc.run.duration = 600.0
+    sc.schedule.events = []                       # the paper's changes come after 600 s
     rec = Recorder([0.0, 300.0, 600.0], run=0)
     res = simulate(sc, runs=1, processes=[rec])   # the Result is the same as without rec
     f = rec.frames[-1]                            # Frame at 600 s
