@@ -36,6 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lmms.kernels.status import ACTIVE
 from lmms.scenario import Scenario, ScenarioError
 
 
@@ -70,8 +71,6 @@ class Frame:
         """(share of ACTIVE robots on each task, share of pucks of each type), each
         ``(n_tasks,)``; zeros where there are none. The same shares as the Result's
         ``robot_fraction`` and ``puck_fraction`` at this tick."""
-        from lmms.kernels.status import ACTIVE
-
         active = self.status == ACTIVE
         robots = np.bincount(self.task[active], minlength=n_tasks)[:n_tasks].astype(float)
         pt = self.puck_type[self.puck_type >= 0]

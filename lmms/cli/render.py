@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from lmms.cli.common import add_common, add_overrides, finite_arg
+from lmms.cli.common import TAICHI_THREADS_HELP, add_common, add_overrides, finite_arg
 from lmms.recorder import Recorder, time_to_tick
 from lmms.render import (
     ANIMATION_SUFFIXES,
@@ -57,7 +57,7 @@ def add_parser(sub) -> None:
                    help=f"discs, density maps, or auto (density above {DENSITY_ABOVE} robots)")
     p.add_argument("--fps", type=float, default=10.0, help="GIF frames per second (default 10)")
     add_overrides(p)
-    add_common(p, out=False)
+    add_common(p, threads_help=TAICHI_THREADS_HELP, out=False)
     p.add_argument("--out", type=Path, required=True, metavar="FILE",
                    help="output file: .png/.svg/.pdf with --at, .gif with --gif")
 
