@@ -467,6 +467,9 @@ def _run_timeline(world, sc: Scenario, processes, on_advance, start_tick: int = 
                 if on_advance is not None:
                     on_advance(n)
                 yield env.timeout(max(0.0, tl.tick * dt - env.now))
+            elif nxt > env.now:
+                # the next event lies within rounding of this tick: let it act, then go on
+                yield env.timeout(nxt - env.now)
 
     env.process(_schedule_process(tl))
     for proc in processes:

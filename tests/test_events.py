@@ -344,3 +344,10 @@ def test_puck_fraction_schedules_give_the_bytes_of_the_code_before_events(driver
     for name in ("timeseries.csv", "switches.csv", "observations.csv"):
         h.update((tmp_path / name).read_bytes())
     assert h.hexdigest() == PINNED_PUCK_FRACTIONS
+
+
+def test_an_event_a_hair_after_a_tick_does_not_stall_the_timeline():
+    sc = short(300.0)
+    sc.schedule.events = [FailRobots(100.0 + 1e-10, count=2)]
+    res = simulate(sc, runs=1, seed=1, progress=False)
+    assert res.alive[0, -1] == 18
