@@ -28,6 +28,7 @@ import numpy as np
 import simpy
 
 from lmms.kernels.status import ACTIVE
+from lmms.resources import check_fits
 from lmms.result import Result
 from lmms.scenario import (
     RANDOM_TASK,
@@ -101,6 +102,7 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
     identical to one process, because every random draw is keyed by (seed, run, ...).
     """
     validate(sc)
+    check_fits(sc, histories, choose_driver(sc, len(histories) * sc.run.runs))
     R = sc.run.runs
     hp = np.repeat([h[0] for h in histories], R).astype(np.int32)
     hr = np.repeat([h[1] for h in histories], R).astype(np.int32)

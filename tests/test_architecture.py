@@ -4,7 +4,7 @@ dependencies point down the layers:
 
     spec (scenario, rule, schedule, metrics, result, io, tables, version)
       <- levels (lmms.kernels, lmms.models; never each other)
-      <- runner <- plots <- studies <- cli <- the top-level package ``lmms`` (the facade)
+      <- runner (runner, resources) <- plots <- studies <- cli <- the top-level package ``lmms`` (the facade)
 
 An edge may stay within a layer or point to a lower one. Imports inside functions (lazy
 imports) and under ``if TYPE_CHECKING:`` count like any other: a cycle is a cycle. Importing
@@ -33,7 +33,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("spec", ("lmms.scenario", "lmms.rule", "lmms.schedule", "lmms.metrics", "lmms.result",
               "lmms.io", "lmms.tables", "lmms.version")),
     ("levels", ("lmms.kernels", "lmms.models")),
-    ("runner", ("lmms.runner",)),
+    ("runner", ("lmms.runner", "lmms.resources")),
     ("plots", ("lmms.plots",)),
     ("studies", ("lmms.studies",)),
     ("cli", ("lmms.cli",)),

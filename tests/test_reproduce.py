@@ -190,8 +190,8 @@ def test_study_events_scale_only_below_the_papers_duration():
 def test_plan_batches_splits_only_when_memory_runs_short():
     sc = common.study_scenario()
     assert ex.plan_batches(sc, [10, 30, 50, 100]) == [[10, 30, 50, 100]]
-    one = ex.batch_bytes(sc, [100])
-    assert ex.plan_batches(sc, [10, 30, 50, 100], limit=int(1.5 * one)) == [
+    one = ex.batch_bytes(sc, [100])  # the longest history alone fits, no two lengths do
+    assert ex.plan_batches(sc, [10, 30, 50, 100], limit=one) == [
         [10], [30], [50], [100]]
 
 

@@ -1,6 +1,6 @@
 """What the studies share: the paper's study settings and its schedule rule for any run
 length, command-line integer lists, the names of result directories inside a study's output,
-the machine's memory, and the checks and series the three-level studies have in common.
+and the checks and series the three-level studies have in common.
 
 Shortened studies: a ``duration`` below the paper's 30 000 s keeps three phases, with the two
 proportion changes moved to ``duration / 3`` and ``2 * duration / 3`` (rounded to the nearest
@@ -157,19 +157,6 @@ def find_result_dirs(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
                 f"(no H<history>/ result directories)")
         found.extend(d for _, d in sorted(subs))
     return found
-
-
-# --------------------------------------------------------------------------------------------
-# Memory
-# --------------------------------------------------------------------------------------------
-
-
-def physical_memory() -> int:
-    """Bytes of physical memory of this machine; 0 where it cannot be read."""
-    try:
-        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
-    except (ValueError, OSError, AttributeError):
-        return 0
 
 
 # --------------------------------------------------------------------------------------------

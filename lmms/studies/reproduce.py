@@ -38,6 +38,7 @@ import numpy as np
 
 from lmms import metrics, tables
 from lmms.io import atomic_write, finite
+from lmms.resources import check_fits, footprint, physical_memory
 from lmms.result import Result
 from lmms.scenario import Scenario, ScenarioError
 from lmms.studies.common import (
@@ -47,7 +48,6 @@ from lmms.studies.common import (
     find_result_dirs,
     history_dir_name,
     parse_int_list,
-    physical_memory,
     study_scenario,
 )
 
@@ -92,16 +92,13 @@ def parse_histories(text: str) -> list[int]:
 
 
 def batch_bytes(sc: Scenario, histories: Sequence[int]) -> int:
-    """Rough memory of one batched world over ``histories`` plus its Result arrays, bytes."""
-    e = len(histories) * sc.run.runs
-    n, p, k = sc.robots.count, sc.pucks.count, sc.n_tasks
-    s = int(round(sc.run.duration / sc.run.sample_interval)) + 1
-    w = int(round(sc.run.duration / sc.run.switch_window))
-    hmax = max(histories)
-    world = e * (s * (3 * k + 1) * 4 + w * 4 + n * (2 * hmax + 2 * k * 4 + 30 * 4)
-                 + p * 30 + 64 * 64 * 8)
-    arrays = e * (s * (3 * k * 8 + 8) + w * 8)  # robot/puck fractions, collected, alive
-    return int(world + 2 * arrays)
+    """Memory of one batched world over ``histories`` (puck = robot history lengths) plus its
+    host arrays, bytes: :func:`lmms.resources.footprint`, the guard's own count, for the driver
+    :func:`lmms.runner.simulate_batch` will pick."""
+    from lmms.runner import choose_driver
+
+    pairs = [(int(h), int(h)) for h in histories]
+    return footprint(sc, pairs, choose_driver(sc, len(pairs) * sc.run.runs)).total
 
 
 def memory_limit() -> int:
@@ -562,7 +559,7 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
     ``report.md``, each atomically. Returns a :class:`ReproduceReport`.
     """
     from lmms import plots
-    from lmms.runner import simulate_batch
+    from lmms.runner import choose_driver, simulate_batch
 
     t0 = time.perf_counter()
     hs = sorted(int(h) for h in histories)
@@ -570,6 +567,8 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
         raise ScenarioError(f"history lengths must be distinct, got {list(histories)}")
     sc = study_scenario(hs, runs, duration, seed, threads, backend)
     groups = plan_batches(sc, hs)
+    for g in groups:  # every batch must fit before the first one starts
+        check_fits(sc, [(h, h) for h in g], choose_driver(sc, len(g) * sc.run.runs))
     results: list[Result] = []
     sim_s = step_s = 0.0
     env_ticks = 0.0

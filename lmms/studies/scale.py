@@ -38,11 +38,20 @@ from typing import Any
 
 import numpy as np
 
-from lmms import metrics, tables
+from lmms import metrics, resources, tables
 from lmms.io import atomic_write, finite, json_text
+from lmms.resources import check_fits
 from lmms.result import Result
-from lmms.scenario import BACKENDS, DRIVERS, Scenario, ScenarioError, validate
-from lmms.studies.common import parse_int_list, physical_memory, study_scenario, swarm_dir_name
+from lmms.scenario import (
+    BACKENDS,
+    DRIVERS,
+    Scenario,
+    ScenarioError,
+    puck_capacity,
+    robot_capacity,
+    validate,
+)
+from lmms.studies.common import parse_int_list, study_scenario, swarm_dir_name
 from lmms.version import __version__
 
 #: Ways of growing the swarm.
@@ -59,8 +68,6 @@ DEFAULT_RUNS: int = 2
 DEFAULT_HISTORY: int = 10
 #: From this many robots up, each N is simulated in one run.
 LARGE_N: int = 200_000
-#: A study is refused when one N's world would need more than this share of physical memory.
-MEMORY_SHARE: float = 0.8
 
 #: Leading columns of ``scale.csv``; the per-phase convergence times and the rest follow
 #: (:func:`scale_columns`).
@@ -140,15 +147,6 @@ def scale_scenario(n: int, mode: str = "constant-density", history: int = DEFAUL
     return sc
 
 
-def estimate_bytes(sc: Scenario) -> int:
-    """A generous estimate of the memory one world of ``sc`` takes while it is placed and
-    run (fields, placement k-d trees, state copies), bytes. Used to refuse a study that would
-    not fit before it starts; the measured field memory is ``bytes_per_robot``."""
-    n, p = sc.robots.count, sc.pucks.count
-    h = sc.controller.puck_history + sc.controller.robot_history
-    return int(sc.run.runs * (n * (h + 1000) + p * 150))
-
-
 def gpu_available() -> bool:
     """Is a CUDA device usable here? Probed through the CUDA driver library (ctypes), without
     initialising Taichi (whose fallback warnings would clutter the output)."""
@@ -175,9 +173,13 @@ def plan_study(robots: Sequence[int], mode: str = "constant-density",
     """The validated scenario of every swarm size, in ascending N, before anything runs.
 
     Raises :class:`ScenarioError` (one line, naming the N where one is at fault) for bad
-    input, for an N whose world would need more than :data:`MEMORY_SHARE` of the physical
-    memory (``memory_limit`` bytes overrides), and for ``backend="gpu"`` without a CUDA device.
+    input, for an N whose world does not fit (:func:`lmms.resources.check_fits`: more memory
+    than :data:`lmms.resources.MEMORY_SHARE` of this machine's, ``memory_limit`` bytes
+    overriding, or a field beyond Taichi's 32-bit index range), and for ``backend="gpu"``
+    without a CUDA device.
     """
+    from lmms.runner import choose_driver
+
     if not robots:
         raise ScenarioError("--robots must name at least one swarm size")
     if len(set(robots)) != len(robots):
@@ -189,15 +191,11 @@ def plan_study(robots: Sequence[int], mode: str = "constant-density",
                             f"got {history!r}")
     scs = [scale_scenario(int(n), mode, int(history), duration, int(runs), seed, threads,
                           backend, driver) for n in sorted(robots)]
-    limit = (MEMORY_SHARE * physical_memory()) if memory_limit is None else memory_limit
-    if limit:
-        for sc in scs:
-            need = estimate_bytes(sc)
-            if need > limit:
-                raise ScenarioError(
-                    f"--robots {sc.robots.count}: {sc.run.runs} run(s) of this swarm need "
-                    f"about {need / 2**30:.1f} GiB of memory, more than the "
-                    f"{limit / 2**30:.1f} GiB allowed here")
+    for sc in scs:
+        try:
+            check_fits(sc, driver=choose_driver(sc, sc.run.runs), limit=memory_limit)
+        except ScenarioError as err:
+            raise ScenarioError(f"--robots {sc.robots.count} ({mode}): {err}") from None
     if backend == "gpu" and not gpu_available():
         raise ScenarioError(
             "--backend gpu needs Taichi's CUDA backend, but no CUDA device or driver was "
@@ -418,19 +416,12 @@ class ScaleReport:
 
 
 def world_bytes(sc: Scenario, driver: str) -> int:
-    """Taichi field bytes of a world of ``sc`` (``sc.run.runs`` environments) with
-    ``driver``: built without placing anything and freed at once (Taichi is started for
-    ``sc.run`` if it is not running: the simulation may have run in worker processes)."""
-    from lmms.kernels.runtime import ensure_init
-    from lmms.kernels.world import World
-
-    ensure_init(sc.run.backend, sc.run.threads)
-
-    w = World(sc, sc.run.runs, seed=sc.run.seed, driver=driver)
-    try:
-        return int(w.nbytes())
-    finally:
-        w.close()
+    """Taichi field bytes of the world :func:`lmms.runner.simulate_batch` builds for ``sc``
+    (``sc.run.runs`` environments) with ``driver``: :func:`lmms.resources.world_bytes`, exact
+    (no world is built)."""
+    h = sc.controller
+    return resources.world_bytes(sc, sc.run.runs, h.puck_history, h.robot_history, driver,
+                                 robot_capacity(sc), puck_capacity(sc))
 
 
 def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-density",

@@ -1,0 +1,413 @@
+"""The one resource guard: will a batched world of a scenario fit on this machine?
+
+Every path that builds an embodied world (:func:`lmms.runner.simulate_batch`, hence
+:func:`lmms.runner.simulate`, every CLI command and study) asks :func:`check_fits` first,
+before any Taichi field exists, so an impossible request is refused with one line that names
+the fields to reduce and by how much, instead of dying in a Taichi allocation (or the OOM
+killer) hours into a study.
+
+What is counted (bytes):
+
+- **Taichi fields**, exactly: :func:`world_fields` lists every field
+  :mod:`lmms.kernels.state` allocates, with the shapes it gives them (robots ``(E, N)``,
+  pucks ``(E, P)``, histories ``(E, N, H)``, grids, scratch, metric buffers ``(E, S, 3K+1)``
+  and ``(E, W)``), from the same scenario fields and the same arithmetic as the kernels'
+  ``_configure_*`` methods; a test pins the sum to :meth:`World.nbytes` for both drivers and
+  for capacities beyond the initial counts.
+- **Host arrays**, an upper estimate: the metric read-out (three copies when the batch is
+  split over worker processes: each worker's, the pickled one, the joined one), every
+  :class:`~lmms.result.Result`'s arrays, the state copies a reset or an event makes, and the
+  text of the largest ``timeseries.csv`` while it is written.
+
+Taichi indexes a field with 32-bit integers, so no field may hold more than
+:data:`TAICHI_MAX_ELEMENTS` elements, whatever the memory.
+
+This module is plain arithmetic (no Taichi import): the studies plan with it too.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from lmms.scenario import Scenario, ScenarioError, puck_capacity, robot_capacity
+
+#: A simulation may use at most this share of the machine's memory (the rest: the Python
+#: process, Taichi's runtime and compiled kernels, the operating system).
+MEMORY_SHARE: float = 0.8
+#: Taichi indexes fields with 32-bit signed integers: elements per field at most this.
+TAICHI_MAX_ELEMENTS: int = 2**31 - 1
+
+# The kernels' constants that shape fields (kernels/grids.py, kernels/sampling.py): the
+# env-parallel neighbour-list length, the grid tile, the prefix-sum blocks, the metric totals.
+_NEIGHBOURS_ENV = 16
+_NEIGHBOURS_ROBOT = 1
+_TILE = 8
+_SCAN_BLOCKS = 64
+_N_TOTALS = 4
+_N_INTERVAL_STATS = 3
+_ITEMSIZE = {"f32": 4, "i32": 4, "i8": 1, "i64": 8}
+
+#: Per-robot fields of a state copy (:meth:`World.state`: 7 float and 7 int fields, 4 bytes
+#: each), and how many copies of it a reset or an event holds at once (packed arrays, the
+#: dict's copies, the arrays handed to :meth:`World.load_state`, with slack).
+_STATE_ROBOT_BYTES = 14 * 4
+_STATE_PUCK_BYTES = 3 * 4
+_STATE_COPIES = 4
+#: Peak Python memory per ``timeseries.csv`` row while :meth:`Result.save` writes it: seven
+#: token lists of ``str`` objects (about 55 bytes each) plus the joined text and its UTF-8
+#: copy (about 70 bytes each); measured at about 500 bytes with full-precision
+#: fractions, counted with headroom.
+CSV_BYTES_PER_ROW = 600
+
+
+@dataclass(frozen=True)
+class FieldSize:
+    """One Taichi field of a world: its attribute name, shape and bytes per element."""
+
+    name: str
+    shape: tuple[int, ...]
+    itemsize: int
+
+    @property
+    def elements(self) -> int:
+        """Number of elements (the product of the shape)."""
+        return math.prod(self.shape)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the field."""
+        return self.elements * self.itemsize
+
+
+def _dims(sc: Scenario, n_robots: int, n_pucks: int) -> dict[str, int]:
+    """The grid and metric dimensions the kernels derive from ``sc`` (the same expressions
+    as ``World._configure_grids`` / ``_configure_sampling``) for ``n_robots`` robot slots and
+    ``n_pucks`` puck slots."""
+    run = sc.run
+    radius = float(sc.arena.radius)
+    rr = 0.5 * float(sc.robots.diameter)
+    dt = float(run.dt)
+    nb_r = max(float(sc.sensors.sonar_range) + 2 * rr,
+               2 * rr + 2 * float(sc.robots.max_speed) * dt) + 1e-3
+    cell = float(max(sc.sensors.camera_range / 4.0,
+                     math.sqrt(sc.arena.area / max(n_pucks, 1))))
+    rcell = float(max(nb_r, math.sqrt(sc.arena.area / (4.0 * max(n_robots, 1)))))
+    ticks = int(round(run.duration / dt))
+    per_sample = int(round(run.sample_interval / dt))
+    per_window = int(round(run.switch_window / dt))
+    g = int(math.ceil(2.0 * radius / cell))
+    return {
+        "G2": g * g,
+        "RG": int(math.ceil(2.0 * radius / rcell / _TILE)) * _TILE,
+        "S": ticks // per_sample + 1,
+        "W": max(1, ticks // per_window),
+    }
+
+
+def world_fields(sc: Scenario, n_envs: int, puck_history: int, robot_history: int,
+                 driver: str, robot_capacity: int | None = None,
+                 puck_capacity: int | None = None) -> list[FieldSize]:
+    """Every Taichi field :class:`lmms.kernels.world.World` allocates for ``n_envs``
+    environments of ``sc`` with the longest histories ``puck_history`` / ``robot_history``
+    (the ring buffers are sized to the longest of the batch), driver ``"env"`` or
+    ``"robot"``, and ``robot_capacity`` / ``puck_capacity`` slots (default and minimum: the
+    scenario's counts), in allocation order (mirrors :mod:`lmms.kernels.state`)."""
+    if driver not in ("env", "robot"):
+        raise ValueError(f"driver must be 'env' or 'robot', got {driver!r}")
+    E = int(n_envs)
+    N = max(int(sc.robots.count), int(robot_capacity or 0))
+    P = max(int(sc.pucks.count), int(puck_capacity or 0))
+    K = len(sc.tasks.names)
+    HP, HR = int(puck_history), int(robot_history)
+    d = _dims(sc, N, P)
+    env, robot = driver == "env", driver == "robot"
+    NB = _NEIGHBOURS_ENV if env else _NEIGHBOURS_ROBOT
+    out: list[FieldSize] = []
+
+    def f(kind: str, shape: tuple[int, ...], *names: str) -> None:
+        out.extend(FieldSize(n, tuple(int(s) for s in shape), _ITEMSIZE[kind]) for n in names)
+
+    # environments
+    f("i32", (E,), "run_id", "hp", "hr", "tick")
+    # robots
+    f("f32", (E, N), "rx", "ry", "head_cos", "head_sin", "cand_x", "cand_y", "cand_cos",
+      "cand_sin")
+    f("i32", (E, N), "task", "next_task", "alive", "rid", "perm")
+    f("f32", (E, N), "odo")
+    f("i32", (E, N), "accept")
+    f("i32", (E, N) if env else (1, 1), "nb_cnt")
+    f("i32", (E, N, NB) if env else (1, 1, 1), "nb_list")
+    f("i32", (E, N), "beh", "avoid_dir", "wphase")
+    f("f32", (E, N), "wtimer", "wrate")
+    f("i32", (E, N), "last_obs")
+    # histories
+    f("i8", (E, N, HP), "ph_buf")
+    f("i32", (E, N), "ph_head", "ph_len")
+    f("i32", (E, N, K), "ph_cnt")
+    f("i8", (E, N, HR), "rh_buf")
+    f("i32", (E, N), "rh_head", "rh_len")
+    f("i32", (E, N, K), "rh_cnt")
+    # pucks
+    f("f32", (E, P), "px", "py")
+    f("i32", (E, P), "ptype", "pclaim")
+    # grids
+    f("i32", (E, K * d["G2"] + 1), "g_start")
+    f("i32", (E, K * d["G2"]), "g_fill")
+    f("i32", (E, P), "g_idx")
+    f("f32", (E, P), "g_x", "g_y")
+    f("i32", (E, P), "g_type")
+    f("i32", (E,), "g_dirty")
+    f("i32", (E, d["RG"] * d["RG"] + 1), "rg_start")
+    f("i32", (E, d["RG"] * d["RG"]), "rg_fill")
+    f("i32", (E, N), "rg_idx")
+    f("i32", (E,), "rg_on")
+    f("i32", (E, _SCAN_BLOCKS), "scan_sum")
+    # scratch for permuting robots (robot-parallel driver)
+    shp = (E, N) if robot else (1, 1)
+    f("f32", shp, "tmp_f")
+    f("i32", shp, "tmp_i")
+    f("i8", shp + (max(HP, HR),) if robot else (1, 1, 1), "tmp_h")
+    f("i32", shp + (K,) if robot else (1, 1, 1), "tmp_k")
+    # metrics
+    f("i32", (E, d["S"], 3 * K + 1), "m_samp")
+    f("i32", (E, K), "acc_collected")
+    f("i32", (E, d["W"]), "m_switches")
+    f("i64", (E, _N_TOTALS), "m_totals")
+    f("i64", (E, _N_INTERVAL_STATS), "m_intervals")
+    return out
+
+
+def world_bytes(sc: Scenario, n_envs: int, puck_history: int, robot_history: int,
+                driver: str, robot_capacity: int | None = None,
+                puck_capacity: int | None = None) -> int:
+    """Bytes of Taichi field memory of that world: exactly :meth:`World.nbytes` (see
+    :func:`world_fields` for the arguments)."""
+    return sum(x.nbytes for x in world_fields(sc, n_envs, puck_history, robot_history, driver,
+                                              robot_capacity, puck_capacity))
+
+
+def host_bytes(sc: Scenario, n_envs: int, runs: int | None = None) -> int:
+    """An upper estimate of the NumPy and Python memory a batch of ``n_envs`` environments
+    holds at its peak besides the Taichi fields, bytes: the metric read-out (three copies),
+    the :class:`~lmms.result.Result` arrays of every environment (float64 / int64 fractions,
+    alive counts, collections, switch counts and their intermediate copies), the state
+    copies a reset or an event makes, and the text of one result's ``timeseries.csv``
+    (``runs`` runs, default ``sc.run.runs``) while it is written."""
+    E = int(n_envs)
+    R = int(sc.run.runs if runs is None else runs)
+    N, P, K = robot_capacity(sc), puck_capacity(sc), len(sc.tasks.names)
+    d = _dims(sc, N, P)
+    S, W = d["S"], d["W"]
+    readout = 3 * (S * (3 * K + 1) * 4 + W * 4)
+    # Result: robots, pucks (float64 casts), robot and puck fractions, collected (S, K);
+    # alive, the puck total (S); switches and their cast (W)
+    result = S * (5 * K * 8 + 2 * 8) + W * 2 * 8
+    state = _STATE_COPIES * (N * _STATE_ROBOT_BYTES + P * _STATE_PUCK_BYTES)
+    csv = R * S * K * CSV_BYTES_PER_ROW
+    return E * (readout + result + state) + csv
+
+
+def _driver_bytes(sc: Scenario, n_envs: int, hp: int, hr: int, driver: str | None) -> tuple:
+    """(fields, bytes) of the world for ``driver``; ``None`` or ``"auto"``: the larger of
+    the two drivers' worlds."""
+    if driver in (None, "auto"):
+        options = [world_fields(sc, n_envs, hp, hr, d, robot_capacity(sc), puck_capacity(sc))
+                   for d in ("env", "robot")]
+        fields = max(options, key=lambda fs: sum(x.nbytes for x in fs))
+    else:
+        fields = world_fields(sc, n_envs, hp, hr, driver, robot_capacity(sc),
+                              puck_capacity(sc))
+    return fields, sum(x.nbytes for x in fields)
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """What one batched world of a scenario needs: its Taichi fields (exact) and the host
+    arrays around it (:func:`host_bytes`), bytes."""
+
+    fields: tuple[FieldSize, ...]
+    world: int
+    host: int
+
+    @property
+    def total(self) -> int:
+        """Bytes in all: fields plus host arrays."""
+        return self.world + self.host
+
+    def oversized(self) -> list[FieldSize]:
+        """Fields beyond Taichi's 32-bit index range (:data:`TAICHI_MAX_ELEMENTS`)."""
+        return [x for x in self.fields if x.elements > TAICHI_MAX_ELEMENTS]
+
+    def fits(self, limit: int) -> bool:
+        """Within ``limit`` bytes (0: memory unknown, not checked) and the index range."""
+        return (limit <= 0 or self.total <= limit) and not self.oversized()
+
+
+def _pairs(sc: Scenario, histories: Sequence[tuple[int, int]] | None) -> list[tuple[int, int]]:
+    if histories is None:
+        return [(int(sc.controller.puck_history), int(sc.controller.robot_history))]
+    return [(int(h[0]), int(h[1])) for h in histories]
+
+
+def footprint(sc: Scenario, histories: Sequence[tuple[int, int]] | None = None,
+              driver: str | None = None) -> Footprint:
+    """The :class:`Footprint` of :func:`lmms.runner.simulate_batch` for ``sc`` (validated)
+    and ``histories`` (puck, robot) pairs (default: the scenario's own pair): ``len(histories)
+    x sc.run.runs`` environments with robot and puck slots for the whole schedule
+    (:func:`~lmms.scenario.robot_capacity`, :func:`~lmms.scenario.puck_capacity`).
+    ``driver``: "env" or "robot"; ``None`` / "auto": the larger of the two."""
+    pairs = _pairs(sc, histories)
+    if not pairs:
+        raise ValueError("histories must name at least one (puck, robot) pair")
+    E = len(pairs) * int(sc.run.runs)
+    hp = max(p[0] for p in pairs)
+    hr = max(p[1] for p in pairs)
+    fields, world = _driver_bytes(sc, E, hp, hr, driver)
+    return Footprint(tuple(fields), world, host_bytes(sc, E))
+
+
+# --------------------------------------------------------------------------------------------
+# Memory of this machine
+# --------------------------------------------------------------------------------------------
+
+
+def _cgroup_limit() -> int:
+    """The memory limit of this process's cgroup (v2 ``memory.max`` or v1
+    ``memory.limit_in_bytes``), bytes; 0 when there is none or it cannot be read."""
+    for path in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            with open(path, encoding="ascii") as fh:
+                text = fh.read().strip()
+        except OSError:
+            continue
+        if text.isdigit() and 0 < int(text) < 2**60:  # "max" or a huge number: no limit
+            return int(text)
+    return 0
+
+
+def physical_memory() -> int:
+    """Bytes of memory this process can have: the machine's physical memory, or its
+    container's (cgroup) limit where that is smaller; 0 where neither can be read."""
+    try:
+        phys = int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        phys = 0
+    cg = _cgroup_limit()
+    if phys > 0 and cg > 0:
+        return min(phys, cg)
+    return phys or cg
+
+
+def memory_limit() -> int:
+    """Bytes one simulation may use here: :data:`MEMORY_SHARE` of :func:`physical_memory`
+    (0: unknown, then only the index range is checked)."""
+    return int(MEMORY_SHARE * physical_memory())
+
+
+# --------------------------------------------------------------------------------------------
+# The guard
+# --------------------------------------------------------------------------------------------
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.1f} GiB" if n >= 2**27 else f"{n / 2**20:.1f} MiB"
+
+
+def _largest_fit(current: int, low: int, fits: Callable[[int], bool]) -> int | None:
+    """The largest v in [low, current) with ``fits(v)`` (monotone: fits for small v), or
+    ``None`` when not even ``low`` fits."""
+    if current <= low or not fits(low):
+        return None
+    lo, hi = low, current  # fits(lo), not fits(hi)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if fits(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def _remedies(sc: Scenario, pairs: list[tuple[int, int]], driver: str | None,
+              limit: int) -> list[str]:
+    """One "FIELD to at most VALUE" per scenario field that, reduced on its own, makes the
+    batch fit: history lengths, runs, robots, pucks, duration."""
+    out = []
+
+    def ok(s: Scenario, ps: list[tuple[int, int]]) -> bool:
+        return footprint(s, ps, driver).fits(limit)
+
+    hp, hr = max(p[0] for p in pairs), max(p[1] for p in pairs)
+    v = _largest_fit(max(hp, hr), 1,
+                     lambda h: ok(sc, [(min(a, h), min(b, h)) for a, b in pairs]))
+    if v is not None:
+        which = [n for n, h in (("controller.puck_history", hp), ("controller.robot_history", hr))
+                 if h > v]
+        out.append(f"{' and '.join(which)} to at most {v}")
+
+    def with_(section: str, key: str, value) -> Scenario:
+        s = sc.copy()
+        setattr(getattr(s, section), key, value)
+        return s
+
+    for section, key in (("run", "runs"), ("robots", "count"), ("pucks", "count")):
+        cur = int(getattr(getattr(sc, section), key))
+        v = _largest_fit(cur, 1, lambda n, s=section, k=key: ok(with_(s, k, n), pairs))
+        if v is not None:
+            out.append(f"{section}.{key} to at most {v}")
+    si = float(sc.run.sample_interval)
+    k_now = int(round(sc.run.duration / si))
+    v = _largest_fit(k_now, 1, lambda k: ok(with_("run", "duration", k * si), pairs))
+    if v is not None:
+        out.append(f"run.duration to at most {v * si:g} s")
+    return out
+
+
+def check_fits(sc: Scenario, histories: Sequence[tuple[int, int]] | None = None,
+               driver: str | None = None, *, limit: int | None = None) -> Footprint:
+    """Refuse, before anything is allocated, a batch that cannot run here; return its
+    :class:`Footprint` when it can.
+
+    ``sc``: a validated scenario; ``histories``: the (puck, robot) history pairs of the batch
+    (default: the scenario's); ``driver``: "env" / "robot" (``None``: the larger); ``limit``:
+    bytes allowed (default :func:`memory_limit`; 0: memory not checked). Raises
+    :class:`~lmms.scenario.ScenarioError` with one line: what the batch needs, what is
+    allowed, and each scenario field that, reduced alone to the value given, makes it fit.
+    """
+    pairs = _pairs(sc, histories)
+    fp = footprint(sc, pairs, driver)
+    machine = limit is None
+    limit = memory_limit() if machine else int(limit)
+    if fp.fits(limit):
+        return fp
+    E = len(pairs) * sc.run.runs
+    envs = f"{sc.run.runs} runs" if len(pairs) == 1 else (
+        f"{E} runs ({len(pairs)} history pairs x {sc.run.runs})")
+    h = max(max(p) for p in pairs)
+    samples = _dims(sc, robot_capacity(sc), puck_capacity(sc))["S"]
+    what = (f"{envs} x {robot_capacity(sc)} robots x history {h}, {puck_capacity(sc)} pucks, "
+            f"{samples} samples")
+    problems = []
+    if limit > 0 and fp.total > limit:
+        top = sorted(fp.fields, key=lambda x: -x.nbytes)[:2]
+        problems.append(
+            f"needs {_gib(fp.total)} (Taichi fields {_gib(fp.world)}, most in "
+            + " and ".join(f"{x.name} {_gib(x.nbytes)}" for x in top)
+            + f"; host arrays {_gib(fp.host)}) for {what}; "
+            + (f"this machine allows {_gib(limit)} ({MEMORY_SHARE:.0%} of "
+               f"{_gib(physical_memory())})" if machine else f"the limit is {_gib(limit)}"))
+    big = fp.oversized()
+    if big:
+        names = ", ".join(f"{x.name} {'x'.join(map(str, x.shape))} = {x.elements:.3g}"
+                          for x in big)
+        lead = "" if problems else f"for {what}, "
+        problems.append(f"{lead}Taichi field(s) {names} elements exceed the 32-bit index "
+                        f"limit of {TAICHI_MAX_ELEMENTS}")
+    fixes = _remedies(sc, pairs, driver, limit)
+    fix = ("reduce " + " or ".join(fixes)) if fixes else (
+        "no one of controller.puck_history, run.runs, robots.count, pucks.count and "
+        "run.duration alone is enough: reduce several")
+    raise ScenarioError("; ".join(problems) + ": " + fix)
