@@ -20,7 +20,8 @@ What is counted (bytes):
   text of the largest ``timeseries.csv`` while it is written.
 
 Taichi indexes a field with 32-bit integers, so no field may hold more than
-:data:`TAICHI_MAX_ELEMENTS` elements, whatever the memory.
+:data:`TAICHI_MAX_ELEMENTS` elements, whatever the memory; the kernels count ticks in 32-bit
+integers too, so a run has at most that many ticks (``run.duration / run.dt``).
 
 This module is plain arithmetic (no Taichi import): the studies plan with it too.
 """
@@ -226,11 +227,13 @@ def _driver_bytes(sc: Scenario, n_envs: int, hp: int, hr: int, driver: str | Non
 @dataclass(frozen=True)
 class Footprint:
     """What one batched world of a scenario needs: its Taichi fields (exact) and the host
-    arrays around it (:func:`host_bytes`), bytes."""
+    arrays around it (:func:`host_bytes`), bytes, and the ticks of a run (the kernels count
+    them in 32-bit integers)."""
 
     fields: tuple[FieldSize, ...]
     world: int
     host: int
+    ticks: int = 0
 
     @property
     def total(self) -> int:
@@ -242,8 +245,10 @@ class Footprint:
         return [x for x in self.fields if x.elements > TAICHI_MAX_ELEMENTS]
 
     def fits(self, limit: int) -> bool:
-        """Within ``limit`` bytes (0: memory unknown, not checked) and the index range."""
-        return (limit <= 0 or self.total <= limit) and not self.oversized()
+        """Within ``limit`` bytes (0: memory unknown, not checked), the index range and the
+        tick counter's range."""
+        return ((limit <= 0 or self.total <= limit) and not self.oversized()
+                and self.ticks <= TAICHI_MAX_ELEMENTS)
 
 
 def _pairs(sc: Scenario, histories: Sequence[tuple[int, int]] | None) -> list[tuple[int, int]]:
@@ -266,7 +271,8 @@ def footprint(sc: Scenario, histories: Sequence[tuple[int, int]] | None = None,
     hp = max(p[0] for p in pairs)
     hr = max(p[1] for p in pairs)
     fields, world = _driver_bytes(sc, E, hp, hr, driver)
-    return Footprint(tuple(fields), world, host_bytes(sc, E))
+    ticks = int(round(sc.run.duration / sc.run.dt))
+    return Footprint(tuple(fields), world, host_bytes(sc, E), ticks)
 
 
 # --------------------------------------------------------------------------------------------
@@ -366,6 +372,31 @@ def _remedies(sc: Scenario, pairs: list[tuple[int, int]], driver: str | None,
     return out
 
 
+#: Relative spacing of 32-bit floats (2**-23): the kernels hold positions in f32, so a
+#: position at distance r from the centre is resolved to about r * F32_EPS metres.
+F32_EPS: float = 2.0**-23
+#: A robot's step per tick (cruise speed x dt) must span at least this many f32 spacings at
+#: the wall, or motion near the wall is rounded away.
+STEP_RESOLUTION: int = 10
+
+
+def check_precision(sc: Scenario) -> None:
+    """Refuse an arena so large that the kernels' 32-bit positions cannot resolve a robot's
+    step per tick (``robots.cruise_speed * run.dt`` metres) at the wall to within
+    1/:data:`STEP_RESOLUTION` (paper: a 0.03-m step against 1.2e-6 m of resolution at a
+    10-m radius; the bound is a radius of about 25 km, 2e9 m^2)."""
+    step = float(sc.robots.cruise_speed) * float(sc.run.dt)
+    r_max = step / STEP_RESOLUTION / F32_EPS
+    if sc.arena.radius > r_max:
+        area_max = math.pi * r_max * r_max
+        raise ScenarioError(
+            f"arena.area={sc.arena.area!r} m^2 is too large for the kernels' 32-bit positions:"
+            f" at its radius ({sc.arena.radius:.4g} m) they resolve "
+            f"{sc.arena.radius * F32_EPS:.3g} m, more than 1/{STEP_RESOLUTION} of a robot's "
+            f"step per tick (robots.cruise_speed x run.dt = {step:.3g} m): reduce arena.area "
+            f"to at most {area_max:.4g} m^2 or increase the step")
+
+
 def check_fits(sc: Scenario, histories: Sequence[tuple[int, int]] | None = None,
                driver: str | None = None, *, limit: int | None = None) -> Footprint:
     """Refuse, before anything is allocated, a batch that cannot run here; return its
@@ -376,7 +407,9 @@ def check_fits(sc: Scenario, histories: Sequence[tuple[int, int]] | None = None,
     bytes allowed (default :func:`memory_limit`; 0: memory not checked). Raises
     :class:`~lmms.scenario.ScenarioError` with one line: what the batch needs, what is
     allowed, and each scenario field that, reduced alone to the value given, makes it fit.
+    An arena too large for 32-bit positions is refused first (:func:`check_precision`).
     """
+    check_precision(sc)
     pairs = _pairs(sc, histories)
     fp = footprint(sc, pairs, driver)
     machine = limit is None
@@ -406,6 +439,9 @@ def check_fits(sc: Scenario, histories: Sequence[tuple[int, int]] | None = None,
         lead = "" if problems else f"for {what}, "
         problems.append(f"{lead}Taichi field(s) {names} elements exceed the 32-bit index "
                         f"limit of {TAICHI_MAX_ELEMENTS}")
+    if fp.ticks > TAICHI_MAX_ELEMENTS:
+        problems.append(f"run.duration / run.dt = {fp.ticks} ticks exceed the kernels' 32-bit "
+                        f"tick counter ({TAICHI_MAX_ELEMENTS})")
     fixes = _remedies(sc, pairs, driver, limit)
     fix = ("reduce " + " or ".join(fixes)) if fixes else (
         "no one of controller.puck_history, run.runs, robots.count, pucks.count and "

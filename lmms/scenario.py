@@ -337,12 +337,23 @@ class Scenario:
 # --------------------------------------------------------------------------------------------
 
 
+def one_line(text: object) -> str:
+    """``str(text)`` with every character that is not printable escaped the way ``repr``
+    escapes it (``\\n``, ``\\r``, ``\\x1c``, ``\\u2028``, ...), so that it prints as
+    exactly one line whatever a user put into a key, a value or a file name."""
+    return "".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in str(text))
+
+
 class ScenarioError(ValueError):
     """Bad scenario input (a file, a dict, an override or a value out of range).
 
     The message is one line meant for users: it names the field (or file and line), the value
-    and what is allowed.
+    and what is allowed. Line breaks and other unprintable characters that come from the input
+    itself (a TOML key, a file name) are escaped (:func:`one_line`), so it stays one line.
     """
+
+    def __init__(self, message: object = "") -> None:
+        super().__init__(one_line(message))
 
 
 @functools.cache
@@ -617,7 +628,7 @@ def _fractions(name: str, values: list[float], k: int) -> None:
 def _multiple(name: str, value: float, unit_name: str, unit: float) -> None:
     """``value`` is a positive whole multiple of ``unit`` (within 1e-9 relative)."""
     ratio = value / unit
-    k = round(ratio)
+    k = round(ratio) if math.isfinite(ratio) else 0  # 1e300 / 1e-300 overflows: no multiple
     _require(
         k >= 1 and abs(ratio - k) <= 1e-9 * k,
         f"{name} must be a whole multiple of {unit_name} ({unit!r}), got {value!r}",
@@ -626,10 +637,20 @@ def _multiple(name: str, value: float, unit_name: str, unit: float) -> None:
 
 #: Clearance added to a body's radius when checking that the bodies fit in the arena, metres.
 _FIT_CLEARANCE = 0.05
+
+
+def _footprint(diameter: float) -> float:
+    """Floor area, m^2, a body of ``diameter`` m takes with :data:`_FIT_CLEARANCE` around it
+    (``inf`` rather than an OverflowError for absurd diameters)."""
+    r = diameter / 2 + _FIT_CLEARANCE
+    return math.pi * r * r
 #: At most this share of the arena's floor may be taken by the bodies (with clearance).
 _FIT_SHARE = 0.5
 
 BACKENDS = ("cpu", "gpu")
+#: Most CPU threads a run may ask for (Taichi starts a thread pool of that size; far more
+#: threads than cores only slows a run down, and a huge pool fails to start).
+MAX_THREADS = 1024
 DRIVERS = ("auto", "env", "robot")
 
 
@@ -782,7 +803,8 @@ def _check_run(run: RunConfig) -> None:
         run.driver in DRIVERS,
         f"run.driver must be one of {', '.join(map(repr, DRIVERS))}, got {run.driver!r}",
     )
-    _at_least("run.threads", run.threads, 0)
+    _require(0 <= run.threads <= MAX_THREADS,
+             f"run.threads must be in [0, {MAX_THREADS}] (0: all cores), got {run.threads!r}")
 
 
 def _check_schedule(sc: Scenario) -> None:
@@ -848,18 +870,18 @@ def _check_event(ev: Event, where: str, names: list[str], alive_before: int,
         _check_task_name(f"{where}.task", ev.task, names, (RANDOM_TASK,))
         slots = after[2]
         free = _FIT_SHARE * sc.arena.area
-        fp = math.pi * (sc.robots.diameter / 2 + _FIT_CLEARANCE) ** 2
+        fp = _footprint(sc.robots.diameter)
         _require(slots * fp <= free,
                  f"{where}.count={ev.count} brings the robots in the arena to up to {slots}, "
                  f"which do not fit in an arena of area {sc.arena.area!r} m^2 (at most "
-                 f"{math.floor(free / fp)})")
+                 f"{_at_most(free, fp)})")
     else:
         _at_least(f"{where}.count", ev.count, 1)
         free = _FIT_SHARE * sc.arena.area
-        fp = math.pi * (sc.pucks.diameter / 2 + _FIT_CLEARANCE) ** 2
+        fp = _footprint(sc.pucks.diameter)
         _require(ev.count * fp <= free,
                  f"{where}.count={ev.count} pucks of diameter {sc.pucks.diameter!r} do not fit "
-                 f"in an arena of area {sc.arena.area!r} m^2 (at most {math.floor(free / fp)})")
+                 f"in an arena of area {sc.arena.area!r} m^2 (at most {_at_most(free, fp)})")
 
 
 def swarm_bounds(sc: Scenario) -> list[tuple[int, int, int]]:
@@ -913,23 +935,30 @@ def _check_model(m: ModelConfig) -> None:
         _require(v is None or v >= 0, f"model.{key} must be >= 0, got {v!r}")
 
 
+def _at_most(free: float, footprint: float) -> int | str:
+    """How many bodies of ``footprint`` m^2 fit in ``free`` m^2, for a message (the text
+    "any number" where the quotient overflows, e.g. for an arena of 1e308 m^2)."""
+    q = free / footprint
+    return math.floor(q) if math.isfinite(q) else "any number"
+
+
 def _check_bodies_fit(a: ArenaConfig, r: RobotsConfig, p: PucksConfig) -> None:
     """The robots, and separately the pucks, each with :data:`_FIT_CLEARANCE` around them,
     cover at most :data:`_FIT_SHARE` of the floor (m^2), so that placing them at random can
     succeed."""
     free = _FIT_SHARE * a.area
-    robot_fp = math.pi * (r.diameter / 2 + _FIT_CLEARANCE) ** 2
+    robot_fp = _footprint(r.diameter)
     _require(
         r.count * robot_fp <= free,
         f"robots.count={r.count} robots of diameter {r.diameter!r} do not fit in an arena of "
-        f"area {a.area!r} m^2 (at most {math.floor(free / robot_fp)})",
+        f"area {a.area!r} m^2 (at most {_at_most(free, robot_fp)})",
     )
     # The pucks get the same test on their own (the robots' share is not tightly packed).
-    puck_fp = math.pi * (p.diameter / 2 + _FIT_CLEARANCE) ** 2
+    puck_fp = _footprint(p.diameter)
     _require(
         p.count * puck_fp <= free,
         f"pucks.count={p.count} pucks of diameter {p.diameter!r} do not fit in an arena of "
-        f"area {a.area!r} m^2 (at most {math.floor(free / puck_fp)})",
+        f"area {a.area!r} m^2 (at most {_at_most(free, puck_fp)})",
     )
 
 

@@ -4,7 +4,8 @@ dependencies point down the layers:
 
     spec (scenario, rule, schedule, metrics, result, io, tables, version)
       <- levels (lmms.kernels, lmms.models; never each other)
-      <- runner (runner, resources) <- plots <- studies <- cli <- the top-level package ``lmms`` (the facade)
+      <- runner (runner, resources) <- plots <- studies <- cli
+      <- the top-level package ``lmms`` (the facade)
 
 An edge may stay within a layer or point to a lower one. Imports inside functions (lazy
 imports) and under ``if TYPE_CHECKING:`` count like any other: a cycle is a cycle. Importing

@@ -146,7 +146,8 @@ def test_modes_and_runs():
 def test_plan_checks_every_size_first_and_memory():
     with pytest.raises(ScenarioError, match="--robots 2000 "):
         scale.plan_study([20, 2000], "fixed-arena")
-    with pytest.raises(ScenarioError, match=r"--robots 20000 \(constant-density\): needs .* the limit is"):
+    with pytest.raises(ScenarioError,
+                       match=r"--robots 20000 \(constant-density\): needs .* the limit is"):
         scale.plan_study([20, 20000], memory_limit=10**7)
     assert [s.robots.count for s in scale.plan_study([200, 20])] == [20, 200]
 

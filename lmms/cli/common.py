@@ -11,7 +11,7 @@ import sys
 import time
 from pathlib import Path
 
-from lmms.scenario import Scenario, ScenarioError
+from lmms.scenario import Scenario, ScenarioError, one_line
 
 #: ``--threads`` of the commands that run the embodied model through the runner.
 THREADS_HELP = ("CPU cores to use (default: all): many small runs are split over that many "
@@ -26,7 +26,7 @@ class Parser(argparse.ArgumentParser):
     """An argument parser whose errors are one line and exit status 2 (no usage dump)."""
 
     def error(self, message: str):  # one line, status 2, no usage dump
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(2, f"{self.prog}: error: {one_line(message)}\n")
 
 
 def add_common(p: argparse.ArgumentParser, *, threads_help: str = THREADS_HELP,
@@ -74,15 +74,16 @@ def say_on_stderr(quiet: bool):
 
 
 def run_guarded(fn, args) -> int:
-    """Run one subcommand and return its exit status: bad input (a scenario error, a missing
-    or unreadable file) prints one line on stderr and gives 2, Ctrl-C gives 130."""
+    """Run one subcommand and return its exit status: bad input (a scenario error, a missing,
+    unreadable or unwritable path: any ``OSError``) prints one line on stderr and gives 2,
+    Ctrl-C gives 130."""
     try:
         return fn(args)
     except ScenarioError as err:
         print(f"lmms: error: {err}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
-        print(f"lmms: error: {err}", file=sys.stderr)
+    except OSError as err:  # a missing, unreadable or unwritable path (or disk full)
+        print(f"lmms: error: {one_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("lmms: interrupted", file=sys.stderr)

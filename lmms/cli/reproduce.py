@@ -6,7 +6,7 @@ import sys
 
 from lmms.cli.common import add_common, default_out
 from lmms.studies import reproduce as ex
-from lmms.studies.common import PAPER_DURATION, PAPER_HISTORIES, PAPER_RUNS, study_scenario
+from lmms.studies.common import PAPER_DURATION, PAPER_HISTORIES, PAPER_RUNS
 
 NAME = "reproduce"
 
@@ -37,10 +37,9 @@ def add_parser(sub) -> None:
 def command(args) -> int:
     """``lmms reproduce``: the paper's study, its figures, summary and claims report."""
     histories = ex.parse_histories(args.histories)
-    # Validate everything before the (long) simulation starts.
-    study_scenario(histories, args.runs, args.duration,
-                   0 if args.seed is None else args.seed,
-                   0 if args.threads is None else args.threads)
+    # Validate everything, memory included, before the (long) simulation starts.
+    ex.plan_study(histories, args.runs, args.duration, 0 if args.seed is None else args.seed,
+                  0 if args.threads is None else args.threads)
     out = args.out or default_out("reproduce")
     if not args.quiet:
         print(f"{len(histories)} history lengths ({','.join(map(str, histories))}) x "

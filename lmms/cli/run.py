@@ -50,9 +50,11 @@ def scenario_from_args(args) -> tuple[Scenario, list[str]]:
 
 def command(args) -> int:
     """``lmms run``: simulate and save a result directory."""
-    from lmms.runner import simulate
+    from lmms.resources import check_fits
+    from lmms.runner import choose_driver, simulate
 
     sc, notes = scenario_from_args(args)
+    check_fits(sc, driver=choose_driver(sc, sc.run.runs))  # before any note is printed
     if not args.quiet:
         for n in notes:
             print(f"note: {n}", file=sys.stderr)

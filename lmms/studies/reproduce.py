@@ -539,6 +539,23 @@ class ReproduceReport:
     files: list[Path]
 
 
+def plan_study(histories: Sequence[int], runs: int = PAPER_RUNS,
+               duration: float = PAPER_DURATION, seed: int = 0, threads: int = 0,
+               backend: str = "cpu") -> tuple[Scenario, list[list[int]]]:
+    """The validated study scenario (:func:`lmms.studies.common.study_scenario`) and its
+    batches (:func:`plan_batches`), every batch checked by the resource guard
+    (:func:`lmms.resources.check_fits`), so a study that cannot run is refused before its
+    first batch starts. Raises :class:`ScenarioError` (one line)."""
+    from lmms.runner import choose_driver
+
+    hs = [int(h) for h in histories]
+    sc = study_scenario(hs, runs, duration, seed, threads, backend)
+    groups = plan_batches(sc, hs)
+    for g in groups:
+        check_fits(sc, [(h, h) for h in g], choose_driver(sc, len(g) * sc.run.runs))
+    return sc, groups
+
+
 def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS,
               duration: float = PAPER_DURATION, seed: int = 0, threads: int = 0,
               out: str | os.PathLike[str] = "lmms-results/reproduce",
@@ -559,16 +576,13 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
     ``report.md``, each atomically. Returns a :class:`ReproduceReport`.
     """
     from lmms import plots
-    from lmms.runner import choose_driver, simulate_batch
+    from lmms.runner import simulate_batch
 
     t0 = time.perf_counter()
     hs = sorted(int(h) for h in histories)
     if len(set(hs)) != len(hs):
         raise ScenarioError(f"history lengths must be distinct, got {list(histories)}")
-    sc = study_scenario(hs, runs, duration, seed, threads, backend)
-    groups = plan_batches(sc, hs)
-    for g in groups:  # every batch must fit before the first one starts
-        check_fits(sc, [(h, h) for h in g], choose_driver(sc, len(g) * sc.run.runs))
+    sc, groups = plan_study(hs, runs, duration, seed, threads, backend)
     results: list[Result] = []
     sim_s = step_s = 0.0
     env_ticks = 0.0
