@@ -49,7 +49,7 @@ from lmms.scenario import (
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-FUZZ = settings(max_examples=250, deadline=None, derandomize=True,
+FUZZ = settings(max_examples=250, deadline=None, derandomize=True, database=None,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
                                        HealthCheck.function_scoped_fixture])
 
@@ -218,9 +218,9 @@ def _subcommands() -> dict[str, argparse.ArgumentParser]:
 SUBCOMMANDS = _subcommands()
 
 #: Option values that keep a command small when it is valid (workers: no process pools).
-_SMALL = {"runs": ["1", "2"], "duration": ["10", "60", "150"], "workers": ["1"],
+_SMALL = {"runs": ["1", "2"], "duration": ["150", "10", "300"], "workers": ["1"],
           "threads": ["1", "2"], "robots": ["20", "5", "20,30"], "histories": ["10", "1:3"],
-          "calibration_runs": ["1"], "calibration_duration": ["10"], "des_runs": ["1"],
+          "calibration_runs": ["1"], "calibration_duration": ["20"], "des_runs": ["1"],
           "points": ["2", "3"], "history": ["1", "10"], "seed": ["0", "7"]}
 _BAD_INT = ["-1", "0", "x", "", "1.5", "1e3", "99999999999999999999", "-2147483649", " 7",
             "0x10", "٣"]
@@ -270,7 +270,7 @@ class Files:
         _result(small).save(f["no-csv"])
         (f["no-csv"] / "observations.csv").unlink()
         f["missing"] = root / "missing" / "nothing.toml"
-        self.inputs = list(f.values())
+        self.inputs = [*f.values(), f["result"], f["scenario"]]
         self.count = 0
 
     def fresh_out(self) -> Path:
@@ -319,10 +319,12 @@ def files(tmp_path_factory):
         yield fs
 
 
-def _values(action: argparse.Action, files: Files):
-    """Values for one option or positional: the small valid ones, bad ones of its type."""
+def _values(action: argparse.Action, files: Files, bad: bool):
+    """Values for one option or positional: a small valid one, or (``bad``) one of the
+    wrong type or out of range (options without small valid values always get those)."""
     if action.choices is not None and not isinstance(action, argparse._SubParsersAction):
-        return st.sampled_from([*map(str, action.choices), "nope", "", "CPU"])
+        good = [str(c) for c in action.choices if str(c) != "gpu"]  # no CUDA probing
+        return st.sampled_from(["nope", "", "CPU", "gpu"] if bad else good)
     if action.dest == "out":
         return st.sampled_from(files.outs())
     if action.type is Path:
@@ -333,36 +335,40 @@ def _values(action: argparse.Action, files: Files):
                                           "controller.puck_history=100000000",
                                           "tasks.names=['a','a']", "run.backend=tpu",
                                           "run.threads=99999999999", "run.dt=1e-9",
-                                          "robots.count=100000", "arena.area=1e30"]),
+                                          "robots.count=100000", "arena.area=1e30",
+                                          "arena.area=40.0", "pucks.count=5",
+                                          "run.sample_interval=5.0", "run.driver=robot"]),
                          st.text(max_size=8))
     small = _SMALL.get(action.dest, [])
-    bad = {int: _BAD_INT, float: _BAD_FLOAT}.get(action.type, _BAD_TEXT)
-    return st.sampled_from(small + bad) if small else st.sampled_from(bad)
+    wrong = {int: _BAD_INT, float: _BAD_FLOAT}.get(action.type, _BAD_TEXT)
+    return st.sampled_from(wrong if bad or not small else small)
 
 
 @st.composite
 def command_line(draw, name: str, files: Files) -> list[str]:
     """A random argument list for subcommand ``name``: each of its options with probability
-    1/2 (with a small valid or a bad value), its positionals sometimes, junk tokens rarely,
-    then the size caps (``_SMALL``) where the option exists and was not drawn."""
+    1/3 (a small valid value, or a wrong one a quarter of the time), its positionals often,
+    a junk token rarely; the size caps (``_SMALL``) go first where an option exists, so a
+    valid command stays small."""
     parser = SUBCOMMANDS[name]
     argv: list[str] = []
     drawn = set()
     for a in parser._actions:
         if isinstance(a, argparse._HelpAction) or not a.option_strings:
             continue
-        if not draw(st.booleans()):
+        if not a.required and draw(st.integers(0, 2)):  # each option with probability 1/3
             continue
         drawn.add(a.dest)
         flag = draw(st.sampled_from(a.option_strings))
         if a.nargs == 0:
             argv.append(flag)
         else:
-            argv += [flag, str(draw(_values(a, files)))]
+            bad = draw(st.integers(0, 3)) == 0  # a quarter of the values are wrong
+            argv += [flag, str(draw(_values(a, files, bad)))]
     for a in parser._actions:
         if not a.option_strings and draw(st.integers(0, 3)):
             n = 1 if a.nargs in (None, "?") else draw(st.integers(1, 2))
-            argv += [str(draw(_values(a, files))) for _ in range(n)]
+            argv += [str(draw(_values(a, files, True))) for _ in range(n)]
     if draw(st.integers(0, 5)) == 0:
         argv.insert(draw(st.integers(0, len(argv))), draw(st.sampled_from(_JUNK)))
     caps = []
@@ -402,6 +408,8 @@ def check_command(argv: list[str], files: Files) -> object:
     fuzzing folder as it was; anything else must be 0 or reach a simulation."""
     before = _snapshot(files.root)
     rc, out, err = run_cli(argv)
+    if os.environ.get("FUZZ_SHOW"):
+        print("FZERR", rc, err.strip()[:150].replace("\n", " | "))
     assert "Traceback" not in err, (argv, err)
     assert rc in (0, 2, "reached"), (argv, rc, err)
     if rc == 2:
@@ -415,12 +423,14 @@ def check_command(argv: list[str], files: Files) -> object:
 def test_random_command_lines_exit_0_or_2_with_one_line(files, name):
     outcomes = []
 
-    @settings(max_examples=40, deadline=None, derandomize=True,
+    @settings(max_examples=40, deadline=None, derandomize=True, database=None,
               suppress_health_check=list(HealthCheck))
     @given(st.data())
     def fuzz(data):
         argv = data.draw(command_line(name, files))
         outcomes.append(check_command(argv, files))
+        if os.environ.get("FUZZ_SHOW"):
+            print("FZ", name, outcomes[-1], argv)
 
     fuzz()
     assert 2 in outcomes  # the generator does reach the refusals

@@ -13,6 +13,8 @@ from lmms.cli.common import (
     finite_arg,
     say_on_stderr,
 )
+from lmms.resources import check_fits
+from lmms.runner import choose_driver
 from lmms.scenario import Scenario, load_scenario, validate
 from lmms.studies import calibrate as cal_
 from lmms.studies.common import check_well_mixed, study_events
@@ -54,8 +56,9 @@ def compare_scenario(path: Path | None, *, history: int | None = None,
                      runs: int | None = None, robots: int | None = None,
                      duration: float | None = None, seed: int | None = None,
                      threads: int | None = None) -> tuple[Scenario, list[str]]:
-    """The validated scenario ``lmms compare`` runs, and notes for the user (see its
-    description: --duration moves the paper preset's changes, drops a file's late events)."""
+    """The validated scenario ``lmms compare`` runs (its embodied world checked against this
+    machine's memory), and notes for the user (see its description: --duration moves the
+    paper preset's changes, drops a file's late events)."""
     notes: list[str] = []
     sc = load_scenario(path) if path is not None else Scenario.paper()
     sc = sc.copy()
@@ -77,7 +80,9 @@ def compare_scenario(path: Path | None, *, history: int | None = None,
         else:
             notes += drop_late_events(sc, d)
         sc.run.duration = d
-    return validate(sc), notes
+    validate(sc)
+    check_fits(sc, driver=choose_driver(sc, sc.run.runs))  # memory, before any note
+    return sc, notes
 
 
 def command(args) -> int:

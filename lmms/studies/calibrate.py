@@ -42,7 +42,9 @@ from typing import Any
 
 import numpy as np
 
+from lmms.resources import check_fits
 from lmms.result import Result
+from lmms.runner import choose_driver
 from lmms.scenario import ModelConfig, Scenario, ScenarioError, validate
 
 #: Default number of embodied runs of a calibration.
@@ -109,7 +111,8 @@ def calibration_scenario(sc: Scenario, runs: int = DEFAULT_RUNS,
                          threads: int | None = None) -> Scenario:
     """The validated scenario of the calibration runs: a copy of ``sc`` with ``runs``,
     ``duration`` (s), ``seed`` (default: ``sc``'s) and ``threads`` set and the schedule events
-    at or after ``duration`` dropped. Raises :class:`ScenarioError` on bad input."""
+    at or after ``duration`` dropped. Raises :class:`ScenarioError` on bad input, a world that
+    does not fit here included (:func:`lmms.resources.check_fits`)."""
     cal = sc.copy()
     for name, value in (("runs", runs), ("seed", seed), ("threads", threads)):
         if value is None:
@@ -123,7 +126,9 @@ def calibration_scenario(sc: Scenario, runs: int = DEFAULT_RUNS,
     cal.run.duration = float(duration)
     cal.schedule.events = [e for e in cal.schedule.events if e.time < cal.run.duration]
     try:
-        return validate(cal)
+        validate(cal)
+        check_fits(cal, driver=choose_driver(cal, cal.run.runs))
+        return cal
     except ScenarioError as err:
         raise ScenarioError(f"calibration: {err}") from None
 

@@ -32,7 +32,9 @@ import numpy as np
 
 from lmms import metrics
 from lmms.io import atomic_write, finite, json_text, jsonable
+from lmms.resources import check_fits
 from lmms.result import Result
+from lmms.runner import choose_driver
 from lmms.scenario import Scenario, dumps_toml, validate
 from lmms.studies import calibrate as cal_
 from lmms.studies.common import check_well_mixed, mean_red_share, notify
@@ -92,10 +94,12 @@ def level_summary(res: Result) -> dict[str, Any]:
 def _prepare(sc: Scenario, runs: int | None, seed: int | None,
              threads: int | None) -> Scenario:
     """A validated copy of ``sc`` with ``runs``, ``seed`` and ``threads`` set where given, that
-    the well-mixed models can run."""
+    the well-mixed models can run and whose embodied world fits here
+    (:func:`lmms.resources.check_fits`)."""
     sc = sc.with_run(runs, seed, threads)
     validate(sc)
     check_well_mixed(sc)
+    check_fits(sc, driver=choose_driver(sc, sc.run.runs))  # the embodied run
     return sc
 
 
