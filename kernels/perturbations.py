@@ -49,8 +49,9 @@ class PerturbationsMixin:
     def add_robots(self, e: int, tasks, g: np.random.Generator) -> np.ndarray:
         """New ACTIVE robots in environment ``e``, one per entry of ``tasks`` (their task
         indices), in the lowest empty slots, at uniform random spots clear of every robot
-        body and puck, with a uniform heading, empty histories and a fresh wander timer.
-        Returns their robot ids. Raises ValueError when the slots run out."""
+        body (the new ones' included) and puck, with a uniform heading, empty histories and
+        a fresh wander timer. Returns their robot ids. Raises ValueError when the slots run
+        out."""
         tasks = np.asarray(tasks, dtype=np.int32)
         st = self.state()
         free = np.flatnonzero(st["alive"][e] == GONE)[:len(tasks)]
@@ -58,9 +59,11 @@ class PerturbationsMixin:
             raise ValueError(f"no room for {len(tasks)} more robots: capacity {self.N}")
         present = st["alive"][e] != GONE
         pucks = st["ptype"][e] >= 0
+        # clear of every body in the arena, of every puck, and of each other
         x, y = placement.place_free(
             g, len(tasks), self.R - self.RR, st["rx"][e, present], st["ry"][e, present],
-            2.0 * self.RR, more=((st["px"][e, pucks], st["py"][e, pucks], self.RR + self.PR),))
+            2.0 * self.RR, 2.0 * self.RR,
+            more=((st["px"][e, pucks], st["py"][e, pucks], self.RR + self.PR),))
         th = g.uniform(-math.pi, math.pi, len(tasks))
         st["rx"][e, free], st["ry"][e, free] = x, y
         st["hc"][e, free], st["hs"][e, free] = np.cos(th), np.sin(th)

@@ -408,8 +408,6 @@ def check_command(argv: list[str], files: Files) -> object:
     fuzzing folder as it was; anything else must be 0 or reach a simulation."""
     before = _snapshot(files.root)
     rc, out, err = run_cli(argv)
-    if os.environ.get("FUZZ_SHOW"):
-        print("FZERR", rc, err.strip()[:150].replace("\n", " | "))
     assert "Traceback" not in err, (argv, err)
     assert rc in (0, 2, "reached"), (argv, rc, err)
     if rc == 2:
@@ -429,8 +427,6 @@ def test_random_command_lines_exit_0_or_2_with_one_line(files, name):
     def fuzz(data):
         argv = data.draw(command_line(name, files))
         outcomes.append(check_command(argv, files))
-        if os.environ.get("FUZZ_SHOW"):
-            print("FZ", name, outcomes[-1], argv)
 
     fuzz()
     assert 2 in outcomes  # the generator does reach the refusals

@@ -161,6 +161,28 @@ def test_fail_add_and_puck_count_keep_the_world_legal(ti_runtime):
             np.testing.assert_array_equal(a[part][k], b[part][k], err_msg=k)
 
 
+def test_robots_added_together_do_not_overlap_each_other(ti_runtime):
+    """Regression (found by tests/test_invariants.py): the new robots were placed clear of
+    the robots already there but not of each other; in a crowded arena some overlapped."""
+    from lmms.kernels.world import GONE, World
+
+    sc = small_scenario(robots=5, pucks=10)
+    sc.arena.area = 12.0
+    sc.pucks.wall_clearance = 0.0
+    w = World(sc, 1, seed=3, robot_capacity=40)
+    try:
+        w.reset()
+        w.add_robots(0, [0] * 35, np.random.default_rng(1))
+        st = w.state()
+        body = st["alive"][0] != GONE
+        x, y = st["rx"][0, body].astype(float), st["ry"][0, body].astype(float)
+        d = np.hypot(x[:, None] - x[None, :], y[:, None] - y[None, :])
+        np.fill_diagonal(d, np.inf)
+        assert body.sum() == 40 and d.min() >= 2 * w.RR - 1e-5
+    finally:
+        w.close()
+
+
 def test_default_capacity_is_the_scenario_count(ti_runtime):
     from lmms.kernels.world import World
 
