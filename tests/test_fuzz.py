@@ -421,7 +421,7 @@ def check_command(argv: list[str], files: Files) -> object:
 def test_random_command_lines_exit_0_or_2_with_one_line(files, name):
     outcomes = []
 
-    @settings(max_examples=40, deadline=None, derandomize=True, database=None,
+    @settings(max_examples=60, deadline=None, derandomize=True, database=None,
               suppress_health_check=list(HealthCheck))
     @given(st.data())
     def fuzz(data):
@@ -443,6 +443,8 @@ def test_random_command_lines_exit_0_or_2_with_one_line(files, name):
     ["reproduce", "--duration", "inf"], ["plot", "missing"], ["calibrate", "--out", "a-dir"],
     ["tradeoff", "--ratios", "nan"], ["compare", "--robots", "0"],
     ["plot", "bad-meta"], ["plot", "bad-csv-bytes"],
+    ["scale", "--robots", "20", "--out", "small.toml"],
+    ["compare", "--out", "small.toml/x"], ["tradeoff", "--out", "small.toml"],
 ])
 def test_known_mistakes_exit_2_with_one_line(files, argv):
     assert check_command(argv, files) == 2, argv

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -49,6 +50,25 @@ def default_out(prefix: str) -> Path:
     """``lmms-results/<prefix>-<YYYYmmdd-HHMMSS>``: the output directory when ``--out`` is
     not given."""
     return Path("lmms-results") / f"{prefix}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def check_out_dir(path: Path, flag: str = "--out") -> Path:
+    """Fail (ScenarioError) unless ``path`` is a directory or can be created as one and
+    written to, so that a command finds out before it simulates; creates nothing. Returns
+    ``path``."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ScenarioError(f"{flag} {path}: exists and is not a directory")
+    probe = path
+    while not probe.exists():  # the nearest existing ancestor must be a writable directory
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise ScenarioError(f"{flag} {path}: {probe} is not a directory")
+    if probe.exists() and not os.access(probe, os.W_OK | os.X_OK):
+        raise ScenarioError(f"{flag} {path}: {probe} is not writable")
+    return path
 
 
 def finite_arg(name: str, value: float | None) -> None:

@@ -8,6 +8,7 @@ from pathlib import Path
 from lmms.cli.common import (
     TAICHI_THREADS_HELP,
     add_common,
+    check_out_dir,
     default_out,
     drop_late_events,
     finite_arg,
@@ -95,11 +96,11 @@ def command(args) -> int:
         cal_.calibration_scenario(sc, args.calibration_runs, args.calibration_duration,
                                   (sc.run.seed + 1) % 2**32)
     check_well_mixed(sc)
+    out = check_out_dir(args.out or default_out("compare"))
     say = say_on_stderr(args.quiet)
     for n in notes:
         if say:
             say(f"note: {n}")
-    out = args.out or default_out("compare")
     rep = compare(sc, out=out, calibration_runs=args.calibration_runs,
                   calibration_duration=args.calibration_duration,
                   progress=None if not args.quiet else False, say=say)

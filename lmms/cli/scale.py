@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from lmms.cli.common import add_common, default_out
+from lmms.cli.common import add_common, check_out_dir, default_out
 from lmms.studies import scale as sc_
 
 NAME = "scale"
@@ -49,7 +49,7 @@ def command(args) -> int:
               threads=0 if args.threads is None else args.threads, backend=args.backend,
               driver=args.driver)
     scs = sc_.plan_study(robots, **kw)  # everything is checked before the first simulation
-    out = args.out or default_out("scale")
+    out = check_out_dir(args.out or default_out("scale"))
     say = (lambda msg: None) if args.quiet else (lambda msg: print(msg, file=sys.stderr))
     say(f"{len(scs)} swarm sizes ({','.join(map(str, robots))}), {args.mode}, H={args.history},"
         f" {args.duration:g} s ...")

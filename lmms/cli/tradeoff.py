@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-from lmms.cli.common import default_out, say_on_stderr
+from lmms.cli.common import check_out_dir, default_out, say_on_stderr
 from lmms.scenario import ScenarioError, load_scenario
 from lmms.studies import tradeoff as tr_
 
@@ -77,7 +77,7 @@ def command(args) -> int:
     if args.reproduce is not None and not args.reproduce.is_dir():
         raise ScenarioError(f"--reproduce {args.reproduce}: no such directory")
     say = say_on_stderr(args.quiet)
-    out = args.out or default_out("tradeoff")
+    out = check_out_dir(args.out or default_out("tradeoff"))
     rep = tr_.tradeoff(sc, hs, out=out, points=args.points, ratios=ratios,
                        reproduce=args.reproduce, des_runs=args.des_runs, seed=args.seed,
                        workers=args.workers, say=say)
