@@ -877,11 +877,14 @@ def _check_event(ev: Event, where: str, names: list[str], alive_before: int,
                  f"{_at_most(free, fp)})")
     else:
         _at_least(f"{where}.count", ev.count, 1)
-        free = _FIT_SHARE * sc.arena.area
+        floor = _puck_floor(sc.arena, sc.pucks)
+        free = _FIT_SHARE * floor
         fp = _footprint(sc.pucks.diameter)
         _require(ev.count * fp <= free,
                  f"{where}.count={ev.count} pucks of diameter {sc.pucks.diameter!r} do not fit "
-                 f"in an arena of area {sc.arena.area!r} m^2 (at most {_at_most(free, fp)})")
+                 f"in the {floor:.4g} m^2 of floor pucks may use (arena.area="
+                 f"{sc.arena.area!r}, pucks.wall_clearance={sc.pucks.wall_clearance!r}; at most "
+                 f"{_at_most(free, fp)})")
 
 
 def swarm_bounds(sc: Scenario) -> list[tuple[int, int, int]]:
@@ -944,8 +947,9 @@ def _at_most(free: float, footprint: float) -> int | str:
 
 def _check_bodies_fit(a: ArenaConfig, r: RobotsConfig, p: PucksConfig) -> None:
     """The robots, and separately the pucks, each with :data:`_FIT_CLEARANCE` around them,
-    cover at most :data:`_FIT_SHARE` of the floor (m^2), so that placing them at random can
-    succeed."""
+    cover at most :data:`_FIT_SHARE` of the floor they are placed on (m^2: the arena for the
+    robots, the disc inside the wall clearance for the pucks), so that placing them at
+    random can succeed."""
     free = _FIT_SHARE * a.area
     robot_fp = _footprint(r.diameter)
     _require(
@@ -953,13 +957,24 @@ def _check_bodies_fit(a: ArenaConfig, r: RobotsConfig, p: PucksConfig) -> None:
         f"robots.count={r.count} robots of diameter {r.diameter!r} do not fit in an arena of "
         f"area {a.area!r} m^2 (at most {_at_most(free, robot_fp)})",
     )
-    # The pucks get the same test on their own (the robots' share is not tightly packed).
+    # The pucks get the same test on their own (the robots' share is not tightly packed), on
+    # the floor they may use: inside the wall clearance.
+    floor = _puck_floor(a, p)
+    free = _FIT_SHARE * floor
     puck_fp = _footprint(p.diameter)
     _require(
         p.count * puck_fp <= free,
-        f"pucks.count={p.count} pucks of diameter {p.diameter!r} do not fit in an arena of "
-        f"area {a.area!r} m^2 (at most {_at_most(free, puck_fp)})",
+        f"pucks.count={p.count} pucks of diameter {p.diameter!r} do not fit in the "
+        f"{floor:.4g} m^2 of floor pucks may use (arena.area={a.area!r}, "
+        f"pucks.wall_clearance={p.wall_clearance!r}; at most {_at_most(free, puck_fp)})",
     )
+
+
+def _puck_floor(a: ArenaConfig, p: PucksConfig) -> float:
+    """Floor area pucks are placed on, m^2: the disc inside ``pucks.wall_clearance`` (and at
+    least a puck radius) of the wall, as the kernels place them."""
+    r = a.radius - max(p.diameter / 2, p.wall_clearance)
+    return math.pi * r * r if r > 0 else 0.0
 
 
 # --------------------------------------------------------------------------------------------

@@ -43,6 +43,7 @@ from lmms.scenario import (
     FailRobots,
     ProportionChange,
     Scenario,
+    ScenarioError,
     SetPuckCount,
     swarm_bounds,
     validate,
@@ -54,7 +55,6 @@ SHARES = (0.0, 0.2, 0.3, 0.5, 0.8, 1.0)
 #: Floor area a robot of the default 0.3-m diameter takes in validation's fit rule (m^2,
 #: with its 5-cm clearance), and at most half the floor may be taken.
 ROBOT_FOOTPRINT = math.pi * (0.15 + 0.05) ** 2
-PUCK_FOOTPRINT = math.pi * (0.04 + 0.05) ** 2
 
 
 def fits(n: int, footprint: float, area: float) -> bool:
@@ -203,6 +203,48 @@ def check_scenario(sc: Scenario, pairs: list[tuple[int, int]]) -> None:
         for s, t in enumerate(res.times):
             _, (lo, hi, _) = spy.expected(t)
             assert np.all((res.alive[:, s] >= lo) & (res.alive[:, s] <= hi)), (t, lo, hi)
+
+
+def most_accepted(sc: Scenario, section: str) -> int:
+    """The largest ``<section>.count`` validation accepts for ``sc`` (bisection)."""
+    lo, hi = 1, 10**6
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        getattr(sc, section).count = mid
+        try:
+            validate(sc)
+            lo = mid
+        except ScenarioError:
+            hi = mid
+    return lo
+
+
+@settings(max_examples=40, deadline=None, derandomize=True, database=None)
+@given(st.floats(4.0, 200.0), st.sampled_from([0.3, 0.8, 1.0]),
+       st.sampled_from([0.3, 0.8, 1.0]), st.sampled_from([0.0, 0.25, 0.49]),
+       st.integers(0, 2**32 - 1))
+def test_what_validation_accepts_can_be_placed(area, robots, pucks, clearance, seed):
+    """Regression (pucks were checked against the whole floor, not the disc inside their wall
+    clearance, so a valid scenario could fail at reset with "could not place"): scenarios at
+    and below validation's limits (robots and pucks: 30, 80 or 100 % of the most it accepts)
+    place their robots and pucks as :meth:`World.reset` does."""
+    from lmms.kernels import placement
+
+    sc = Scenario.paper()
+    sc.arena.area = area
+    r = sc.arena.radius
+    sc.pucks.wall_clearance = clearance * r
+    sc.pucks.count = 1
+    sc.robots.count = max(1, int(robots * most_accepted(sc, "robots")))
+    sc.pucks.count = max(1, int(pucks * most_accepted(sc, "pucks")))
+    validate(sc)
+    rr, pr = sc.robots.diameter / 2, sc.pucks.diameter / 2
+    g = placement.placement_rng(seed, 0, placement.ROBOTS)
+    x, y = placement.place_discs(g, sc.robots.count, r - rr, rr)
+    gp = placement.placement_rng(seed, 0, placement.PUCKS)
+    qx, _ = placement.place_free(gp, sc.pucks.count, r - max(pr, sc.pucks.wall_clearance), x, y,
+                                 rr + pr, 2 * pr)
+    assert len(x) == sc.robots.count and len(qx) == sc.pucks.count
 
 
 #: Each example builds and compiles a world of its own (a few seconds: the scenario's numbers
