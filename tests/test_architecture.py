@@ -2,9 +2,9 @@
 modules has no cycle, no module imports another's private (underscore) names, and
 dependencies point down the layers:
 
-    spec (scenario, rule, schedule, metrics, result, io, tables, version)
+    spec (scenario, rule, schedule, metrics, result, io, tables, version, checkpoint)
       <- levels (lmms.kernels, lmms.models; never each other)
-      <- runner (runner, resources) <- plots <- studies <- cli
+      <- runner (runner, recorder, resources) <- plots (plots, render) <- studies <- cli
       <- the top-level package ``lmms`` (the facade)
 
 An edge may stay within a layer or point to a lower one. Imports inside functions (lazy
@@ -32,10 +32,10 @@ ROOT = Path(__file__).resolve().parents[1]
 #: prefix equal to it or a package prefix of it.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("spec", ("lmms.scenario", "lmms.rule", "lmms.schedule", "lmms.metrics", "lmms.result",
-              "lmms.io", "lmms.tables", "lmms.version")),
+              "lmms.io", "lmms.tables", "lmms.version", "lmms.checkpoint")),
     ("levels", ("lmms.kernels", "lmms.models")),
-    ("runner", ("lmms.runner", "lmms.resources")),
-    ("plots", ("lmms.plots",)),
+    ("runner", ("lmms.runner", "lmms.recorder", "lmms.resources")),
+    ("plots", ("lmms.plots", "lmms.render")),
     ("studies", ("lmms.studies",)),
     ("cli", ("lmms.cli",)),
     ("facade", ("lmms",)),

@@ -17,6 +17,14 @@ Definitions (all on the across-run mean of the red robot share; times in seconds
   of the phase) and :func:`lmms.metrics.phase_convergence` (mean-series version: 200-s
   trailing average within +-0.05 of the steady state for good).
 - Switches per robot-hour: :func:`lmms.metrics.switches_per_robot_hour` (whole run).
+
+Schedules with swarm events (``fail``, ``add``, ``pucks``): every level applies them (the
+embodied kernels to their robots and pucks, the DES to its robot processes, the ODE to its
+state distribution), the red share is over the *alive* robots at every level (0 when none is
+alive), and each level's phases (one per event) report their mean alive count
+(``alive_mean``: integers at the embodied and DES levels, the expected count at the ODE's).
+The calibration runs the initial swarm only (:mod:`lmms.studies.calibrate`), and the two
+well-mixed levels rescale the calibrated model by density after each swarm event.
 """
 
 from __future__ import annotations
@@ -35,7 +43,7 @@ from lmms.io import atomic_write, finite, json_text, jsonable
 from lmms.resources import check_fits
 from lmms.result import Result
 from lmms.runner import choose_driver
-from lmms.scenario import Scenario, dumps_toml, validate
+from lmms.scenario import EVENT_ACTIONS, Scenario, dumps_toml, loads_toml, validate
 from lmms.studies import calibrate as cal_
 from lmms.studies.common import check_well_mixed, mean_red_share, notify
 
@@ -82,6 +90,7 @@ def level_summary(res: Result) -> dict[str, Any]:
         "steady_state": [finite(s["robot_fraction_mean"][red]) for s in stats],
         "steady_state_std": [finite(s["robot_fraction_std"][red]) for s in stats],
         "convergence_time": [c["convergence_time"] for c in conv],
+        "alive_mean": [finite(s.get("alive_mean")) for s in stats],
         "objects_per_observation": metrics.objects_per_observation(res),
     }
     if "observation_model" in res.meta:
@@ -126,16 +135,32 @@ def _calibrated(sc: Scenario, calibration_runs: int | None,
 
 
 def _run_levels(sc: Scenario, progress: bool | None,
-                say: Callable[[str], None] | None) -> dict[str, Result]:
-    """One Result per level of :data:`LEVELS`, in that order."""
+                say: Callable[[str], None] | None, out: Path | None = None,
+                checkpoint_every: float | None = None, resume: bool = False
+                ) -> dict[str, Result]:
+    """One Result per level of :data:`LEVELS`, in that order. With ``checkpoint_every``, the
+    embodied runs checkpoint into ``out/.checkpoint/embodied/`` and are saved to
+    ``out/embodied/`` as soon as they finish; ``resume`` reads them back from there."""
+    from lmms import checkpoint as ckp
     from lmms.models.des import simulate_des
     from lmms.models.ode import simulate_ode
     from lmms.runner import simulate
 
     n, dur = sc.run.runs, sc.run.duration
     results: dict[str, Result] = {}
-    notify(say, f"embodied: {n} runs x {dur:g} s ...")
-    results["embodied"] = simulate(sc, progress=progress)
+    done = None if out is None else out / "embodied"
+    if resume and done is not None and (done / "summary.json").is_file():
+        notify(say, f"embodied: read back from {done}")
+        results["embodied"] = Result.load(done)
+    else:
+        notify(say, f"embodied: {n} runs x {dur:g} s ...")
+        ck = None if checkpoint_every is None or out is None else ckp.Checkpointing(
+            out / ckp.CHECKPOINT_DIR / "embodied", checkpoint_every,
+            extra={"command": "compare"})
+        results["embodied"] = simulate(sc, progress=progress, checkpoint=ck)
+        if ck is not None:
+            results["embodied"].save(done)
+            ckp.remove(ck.directory)
     notify(say, f"embodied: {results['embodied'].meta['wall_seconds']:.1f} s; DES: {n} runs ...")
     results["des"] = simulate_des(sc)
     notify(say, f"DES: {results['des'].meta['wall_seconds']:.1f} s; ODE ...")
@@ -160,6 +185,8 @@ def _compare_data(sc: Scenario, calibration: dict[str, Any],
             "duration": sc.run.duration, "runs": sc.run.runs, "seed": sc.run.seed,
             "phases": [{"start": s, "end": e, "target_red": tg[0]}
                        for s, e, tg in metrics.phases(sc)],
+            "events": [{"time": ev.time, "action": EVENT_ACTIONS[type(ev)]}
+                       for ev in sc.schedule.events],
         },
         "calibration": calibration,
         "levels": levels,
@@ -173,7 +200,8 @@ def compare(sc: Scenario, *, runs: int | None = None, seed: int | None = None,
             out: str | os.PathLike[str] = "lmms-results/compare",
             calibration_runs: int | None = None, calibration_duration: float | None = None,
             threads: int | None = None, progress: bool | None = None,
-            say: Callable[[str], None] | None = None) -> CompareReport:
+            say: Callable[[str], None] | None = None,
+            checkpoint_every: float | None = None, resume: bool = False) -> CompareReport:
     """Run ``sc`` at the three levels and write ``compare.json`` and ``compare.png`` to ``out``.
 
     ``runs`` and ``seed`` (default: the scenario's) apply to the embodied and DES levels (the
@@ -185,14 +213,37 @@ def compare(sc: Scenario, *, runs: int | None = None, seed: int | None = None,
     result directory per level (``embodied/``, ``des/``, ``ode/``). ``say``: a callable for
     progress messages.
     Bad input raises :class:`ScenarioError` before any simulation.
+
+    ``checkpoint_every`` (simulated seconds; None: off): the study's arguments and, once
+    done, the calibrated scenario go to ``out/.checkpoint/``, and the embodied runs
+    checkpoint there (see :func:`_run_levels`). ``resume``: continue such a comparison: a
+    finished calibration and finished embodied runs are read back, not run again.
     """
+    from lmms import checkpoint as ckp
+
     t0 = time.perf_counter()
     sc = _prepare(sc, runs, seed, threads)
-    sc, calibration = _calibrated(sc, calibration_runs, calibration_duration, progress, say)
-    results = _run_levels(sc, progress, say)
+    out = Path(out)
+    ck_root = out / ckp.CHECKPOINT_DIR
+    calibrated = ck_root / "calibrated.json"
+    if resume and calibrated.is_file():
+        saved = ckp.read_json(calibrated)
+        sc, calibration = loads_toml(saved["scenario"], str(calibrated)), saved["calibration"]
+    else:
+        if checkpoint_every is not None:
+            ckp.write_study(ck_root, {"command": "compare", "scenario": dumps_toml(sc),
+                                      "calibration_runs": calibration_runs,
+                                      "calibration_duration": calibration_duration,
+                                      "checkpoint_every": float(checkpoint_every)})
+        sc, calibration = _calibrated(sc, calibration_runs, calibration_duration, progress,
+                                      say)
+        if checkpoint_every is not None:
+            atomic_write(calibrated, json_text(jsonable({
+                "format": ckp.FORMAT, "scenario": dumps_toml(sc),
+                "calibration": calibration})))
+    results = _run_levels(sc, progress, say, out, checkpoint_every, resume)
     data = _compare_data(sc, calibration, results)
     rms = data["rms"]
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files = [atomic_write(out / "scenario.toml", dumps_toml(sc))]
     for name, res in results.items():
@@ -200,6 +251,7 @@ def compare(sc: Scenario, *, runs: int | None = None, seed: int | None = None,
     files.append(plot_compare(results, out / "compare.png", rms))
     data["wall_seconds"] = time.perf_counter() - t0
     files.append(atomic_write(out / "compare.json", json_text(jsonable(data))))
+    ckp.remove(ck_root)
     return CompareReport(out=out, scenario=sc, results=results, data=data, files=files)
 
 
