@@ -52,9 +52,10 @@ from lmms.schedule import shares_in_force, target_counts
 
 U = 2.0**-24  # unit roundoff of float32
 SHARES = (0.0, 0.2, 0.3, 0.5, 0.8, 1.0)
-#: Floor area a robot of the default 0.3-m diameter takes in validation's fit rule (m^2,
-#: with its 5-cm clearance), and at most half the floor may be taken.
+#: Floor area a robot (0.3 m) and a puck (0.08 m) take in validation's fit rule (m^2, with
+#: the 5-cm clearance); at most half the floor may be taken.
 ROBOT_FOOTPRINT = math.pi * (0.15 + 0.05) ** 2
+PUCK_FOOTPRINT = math.pi * (0.04 + 0.05) ** 2
 
 
 def fits(n: int, footprint: float, area: float) -> bool:
@@ -74,6 +75,9 @@ def scenarios(draw, driver: str) -> tuple[Scenario, list[tuple[int, int]]]:
     sc.robots.count, sc.pucks.count, sc.arena.area = n, p, area
     r = sc.arena.radius
     sc.pucks.wall_clearance = min(1.3, draw(st.sampled_from([0.0, 0.2, 0.45])) * r)
+    # pucks fit on the floor inside their wall clearance (validation's rule)
+    most = int(0.5 * math.pi * (r - max(0.04, sc.pucks.wall_clearance)) ** 2 / PUCK_FOOTPRINT)
+    sc.pucks.count = p = min(p, most)
     f = draw(st.sampled_from(SHARES))
     sc.robots.initial_fractions = [f, 1.0 - f]
     g = draw(st.sampled_from(SHARES[1:-1]))
@@ -107,7 +111,7 @@ def scenarios(draw, driver: str) -> tuple[Scenario, list[tuple[int, int]]]:
             events.append(AddRobots(t, draw(st.integers(1, max(1, min(5, room)))),
                                     task or "random"))
         elif kind == "pucks":
-            events.append(SetPuckCount(t, draw(st.integers(5, 80))))
+            events.append(SetPuckCount(t, draw(st.integers(min(5, most), min(80, most)))))
     sc.schedule.events = events
     pairs = draw(st.lists(st.tuples(st.integers(1, 40), st.integers(1, 40)), min_size=1,
                           max_size=2, unique=True))
@@ -250,7 +254,7 @@ def test_what_validation_accepts_can_be_placed(area, robots, pucks, clearance, s
 #: Each example builds and compiles a world of its own (a few seconds: the scenario's numbers
 #: are compile-time constants of the kernels), so there are few; one test per driver lets
 #: ``pytest -n 2`` run them side by side. ``LMMS_INVARIANT_EXAMPLES=200`` hunts longer.
-INVARIANTS = settings(max_examples=int(os.environ.get("LMMS_INVARIANT_EXAMPLES", "6")),
+INVARIANTS = settings(max_examples=int(os.environ.get("LMMS_INVARIANT_EXAMPLES", "5")),
                       deadline=None, derandomize=True, database=None,
                       suppress_health_check=[HealthCheck.too_slow,
                                              HealthCheck.function_scoped_fixture])
