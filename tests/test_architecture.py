@@ -4,7 +4,7 @@ dependencies point down the layers:
 
     spec (scenario, rule, schedule, metrics, result, io, tables, version, checkpoint)
       <- levels (lmms.kernels, lmms.models; never each other)
-      <- runner (runner, recorder) <- plots (plots, render) <- studies <- cli
+      <- runner (runner, recorder, resources) <- plots (plots, render) <- studies <- cli
       <- the top-level package ``lmms`` (the facade)
 
 An edge may stay within a layer or point to a lower one. Imports inside functions (lazy
@@ -34,7 +34,7 @@ LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("spec", ("lmms.scenario", "lmms.rule", "lmms.schedule", "lmms.metrics", "lmms.result",
               "lmms.io", "lmms.tables", "lmms.version", "lmms.checkpoint")),
     ("levels", ("lmms.kernels", "lmms.models")),
-    ("runner", ("lmms.runner", "lmms.recorder")),
+    ("runner", ("lmms.runner", "lmms.recorder", "lmms.resources")),
     ("plots", ("lmms.plots", "lmms.render")),
     ("studies", ("lmms.studies",)),
     ("cli", ("lmms.cli",)),

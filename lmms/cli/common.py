@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from lmms.checkpoint import CHECKPOINT_DIR
-from lmms.scenario import Scenario, ScenarioError
+from lmms.scenario import Scenario, ScenarioError, one_line
 
 #: ``--threads`` of the commands that run the embodied model through the runner.
 THREADS_HELP = ("CPU cores to use (default: all): many small runs are split over that many "
@@ -28,7 +28,7 @@ class Parser(argparse.ArgumentParser):
     """An argument parser whose errors are one line and exit status 2 (no usage dump)."""
 
     def error(self, message: str):  # one line, status 2, no usage dump
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(2, f"{self.prog}: error: {one_line(message)}\n")
 
 
 def add_common(p: argparse.ArgumentParser, *, threads_help: str = THREADS_HELP,
@@ -80,14 +80,7 @@ def check_out(out: Path, force: bool) -> Path:
             raise ScenarioError(f"--out {out}: already exists and is not empty; give --force "
                                 "to overwrite its result files, or another --out")
         checkpoint.remove(out / CHECKPOINT_DIR)
-    probe = out
-    while not probe.exists():
-        probe = probe.parent
-    if not probe.is_dir():
-        raise ScenarioError(f"--out {out}: {probe} is not a directory")
-    if not os.access(probe, os.W_OK | os.X_OK):
-        raise ScenarioError(f"--out {out}: {probe} is not writable")
-    return out
+    return check_out_dir(out)
 
 
 def resume_manifest(directory: Path, command: str, args,
@@ -125,6 +118,26 @@ def default_out(prefix: str) -> Path:
     return Path("lmms-results") / f"{prefix}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
+def check_out_dir(path: Path, flag: str = "--out") -> Path:
+    """Fail (ScenarioError) unless ``path`` is a directory or can be created as one and
+    written to, so that a command finds out before it simulates; creates nothing. Returns
+    ``path``. (The path checks of :func:`check_out`, for commands whose output directory may
+    already hold files, such as ``lmms tradeoff``.)"""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ScenarioError(f"{flag} {path}: exists and is not a directory")
+    probe = path
+    while not probe.exists():  # the nearest existing ancestor must be a writable directory
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        raise ScenarioError(f"{flag} {path}: {probe} is not a directory")
+    if probe.exists() and not os.access(probe, os.W_OK | os.X_OK):
+        raise ScenarioError(f"{flag} {path}: {probe} is not writable")
+    return path
+
+
 def finite_arg(name: str, value: float | None) -> None:
     """Fail (ScenarioError) unless the option ``name``'s ``value`` is ``None`` or finite."""
     if value is not None and not math.isfinite(value):
@@ -148,15 +161,16 @@ def say_on_stderr(quiet: bool):
 
 
 def run_guarded(fn, args) -> int:
-    """Run one subcommand and return its exit status: bad input (a scenario error, a missing
-    or unreadable file) prints one line on stderr and gives 2, Ctrl-C gives 130."""
+    """Run one subcommand and return its exit status: bad input (a scenario error, a missing,
+    unreadable or unwritable path: any ``OSError``) prints one line on stderr and gives 2,
+    Ctrl-C gives 130."""
     try:
         return fn(args)
     except ScenarioError as err:
         print(f"lmms: error: {err}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
-        print(f"lmms: error: {err}", file=sys.stderr)
+    except OSError as err:  # a missing, unreadable or unwritable path (or disk full)
+        print(f"lmms: error: {one_line(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("lmms: interrupted", file=sys.stderr)

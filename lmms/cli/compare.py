@@ -17,6 +17,8 @@ from lmms.cli.common import (
     resume_manifest,
     say_on_stderr,
 )
+from lmms.resources import check_fits
+from lmms.runner import choose_driver
 from lmms.scenario import Scenario, ScenarioError, load_scenario, loads_toml, validate
 from lmms.studies import calibrate as cal_
 from lmms.studies.common import check_well_mixed, study_events
@@ -63,8 +65,9 @@ def compare_scenario(path: Path | None, *, history: int | None = None,
                      runs: int | None = None, robots: int | None = None,
                      duration: float | None = None, seed: int | None = None,
                      threads: int | None = None) -> tuple[Scenario, list[str]]:
-    """The validated scenario ``lmms compare`` runs, and notes for the user (see its
-    description: --duration moves the paper preset's changes, drops a file's late events)."""
+    """The validated scenario ``lmms compare`` runs (its embodied world checked against this
+    machine's memory), and notes for the user (see its description: --duration moves the
+    paper preset's changes, drops a file's late events)."""
     notes: list[str] = []
     sc = load_scenario(path) if path is not None else Scenario.paper()
     sc = sc.copy()
@@ -86,7 +89,9 @@ def compare_scenario(path: Path | None, *, history: int | None = None,
         else:
             notes += drop_late_events(sc, d)
         sc.run.duration = d
-    return validate(sc), notes
+    validate(sc)
+    check_fits(sc, driver=choose_driver(sc, sc.run.runs))  # memory, before any note
+    return sc, notes
 
 
 def command(args) -> int:
@@ -114,11 +119,11 @@ def command(args) -> int:
         cal_.calibration_scenario(sc, args.calibration_runs, args.calibration_duration,
                                   (sc.run.seed + 1) % 2**32)
     check_well_mixed(sc)
+    out = check_out(args.out or default_out("compare"), args.force)
     say = say_on_stderr(args.quiet)
     for n in notes:
         if say:
             say(f"note: {n}")
-    out = check_out(args.out or default_out("compare"), args.force)
     rep = compare(sc, out=out, calibration_runs=args.calibration_runs,
                   calibration_duration=args.calibration_duration,
                   progress=None if not args.quiet else False, say=say,

@@ -8,7 +8,7 @@ from lmms.checkpoint import STUDY
 from lmms.cli.common import add_common, add_reliability, check_out, default_out, resume_manifest
 from lmms.scenario import ScenarioError
 from lmms.studies import reproduce as ex
-from lmms.studies.common import PAPER_DURATION, PAPER_HISTORIES, PAPER_RUNS, study_scenario
+from lmms.studies.common import PAPER_DURATION, PAPER_HISTORIES, PAPER_RUNS
 
 NAME = "reproduce"
 
@@ -53,10 +53,9 @@ def command(args) -> int:
         args.runs, args.duration, args.seed = st["runs"], st["duration"], st["seed"]
         args.checkpoint_every = st["checkpoint_every"]
     histories = ex.parse_histories(args.histories)
-    # Validate everything before the (long) simulation starts.
-    study_scenario(histories, args.runs, args.duration,
-                   0 if args.seed is None else args.seed,
-                   0 if args.threads is None else args.threads)
+    # Validate everything, memory included, before the (long) simulation starts.
+    ex.plan_study(histories, args.runs, args.duration, 0 if args.seed is None else args.seed,
+                  0 if args.threads is None else args.threads)
     every = args.checkpoint_every or None  # 0: off
     if every is not None and not every > 0:
         raise ScenarioError(f"--checkpoint-every must be > 0 seconds (0: off), got {every!r}")

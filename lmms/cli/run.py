@@ -69,7 +69,8 @@ def command(args) -> int:
     """``lmms run``: simulate and save a result directory (``--checkpoint-every``: with
     checkpoints; ``--resume DIR``: continue a killed one)."""
     from lmms import checkpoint
-    from lmms.runner import simulate
+    from lmms.resources import check_fits
+    from lmms.runner import choose_driver, simulate
 
     notes: list[str] = []
     if args.resume is not None:
@@ -85,6 +86,7 @@ def command(args) -> int:
         every = args.checkpoint_every
         if every is not None and not every > 0:
             raise ScenarioError(f"--checkpoint-every must be > 0 seconds, got {every!r}")
+    check_fits(sc, driver=choose_driver(sc, sc.run.runs))  # memory, before any note
     if not args.quiet:
         for n in notes:
             print(f"note: {n}", file=sys.stderr)

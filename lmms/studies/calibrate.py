@@ -54,7 +54,9 @@ from typing import Any
 
 import numpy as np
 
+from lmms.resources import check_fits
 from lmms.result import Result
+from lmms.runner import choose_driver
 from lmms.scenario import ModelConfig, ProportionChange, Scenario, ScenarioError, validate
 
 #: Default number of embodied runs of a calibration.
@@ -122,7 +124,8 @@ def calibration_scenario(sc: Scenario, runs: int = DEFAULT_RUNS,
     """The validated scenario of the calibration runs: a copy of ``sc`` with ``runs``,
     ``duration`` (s), ``seed`` (default: ``sc``'s) and ``threads`` set, the ``puck_fractions``
     events at or after ``duration`` and every swarm event (``fail``, ``add``, ``pucks``)
-    dropped (module docstring). Raises :class:`ScenarioError` on bad input."""
+    dropped (module docstring). Raises :class:`ScenarioError` on bad input, a world that
+    does not fit here included (:func:`lmms.resources.check_fits`)."""
     cal = sc.copy()
     for name, value in (("runs", runs), ("seed", seed), ("threads", threads)):
         if value is None:
@@ -137,7 +140,9 @@ def calibration_scenario(sc: Scenario, runs: int = DEFAULT_RUNS,
     cal.schedule.events = [e for e in cal.schedule.events
                            if isinstance(e, ProportionChange) and e.time < cal.run.duration]
     try:
-        return validate(cal)
+        validate(cal)
+        check_fits(cal, driver=choose_driver(cal, cal.run.runs))
+        return cal
     except ScenarioError as err:
         raise ScenarioError(f"calibration: {err}") from None
 

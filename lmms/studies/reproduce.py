@@ -38,6 +38,7 @@ import numpy as np
 
 from lmms import metrics, tables
 from lmms.io import atomic_write, finite
+from lmms.resources import check_fits, footprint, physical_memory
 from lmms.result import Result
 from lmms.scenario import Scenario, ScenarioError
 from lmms.studies.common import (
@@ -47,7 +48,6 @@ from lmms.studies.common import (
     find_result_dirs,
     history_dir_name,
     parse_int_list,
-    physical_memory,
     study_scenario,
 )
 
@@ -92,16 +92,13 @@ def parse_histories(text: str) -> list[int]:
 
 
 def batch_bytes(sc: Scenario, histories: Sequence[int]) -> int:
-    """Rough memory of one batched world over ``histories`` plus its Result arrays, bytes."""
-    e = len(histories) * sc.run.runs
-    n, p, k = sc.robots.count, sc.pucks.count, sc.n_tasks
-    s = int(round(sc.run.duration / sc.run.sample_interval)) + 1
-    w = int(round(sc.run.duration / sc.run.switch_window))
-    hmax = max(histories)
-    world = e * (s * (3 * k + 1) * 4 + w * 4 + n * (2 * hmax + 2 * k * 4 + 30 * 4)
-                 + p * 30 + 64 * 64 * 8)
-    arrays = e * (s * (3 * k * 8 + 8) + w * 8)  # robot/puck fractions, collected, alive
-    return int(world + 2 * arrays)
+    """Memory of one batched world over ``histories`` (puck = robot history lengths) plus its
+    host arrays, bytes: :func:`lmms.resources.footprint`, the guard's own count, for the driver
+    :func:`lmms.runner.simulate_batch` will pick."""
+    from lmms.runner import choose_driver
+
+    pairs = [(int(h), int(h)) for h in histories]
+    return footprint(sc, pairs, choose_driver(sc, len(pairs) * sc.run.runs)).total
 
 
 def memory_limit() -> int:
@@ -542,6 +539,23 @@ class ReproduceReport:
     files: list[Path]
 
 
+def plan_study(histories: Sequence[int], runs: int = PAPER_RUNS,
+               duration: float = PAPER_DURATION, seed: int = 0, threads: int = 0,
+               backend: str = "cpu") -> tuple[Scenario, list[list[int]]]:
+    """The validated study scenario (:func:`lmms.studies.common.study_scenario`) and its
+    batches (:func:`plan_batches`), every batch checked by the resource guard
+    (:func:`lmms.resources.check_fits`), so a study that cannot run is refused before its
+    first batch starts. Raises :class:`ScenarioError` (one line)."""
+    from lmms.runner import choose_driver
+
+    hs = [int(h) for h in histories]
+    sc = study_scenario(hs, runs, duration, seed, threads, backend)
+    groups = plan_batches(sc, hs)
+    for g in groups:
+        check_fits(sc, [(h, h) for h in g], choose_driver(sc, len(g) * sc.run.runs))
+    return sc, groups
+
+
 def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS,
               duration: float = PAPER_DURATION, seed: int = 0, threads: int = 0,
               out: str | os.PathLike[str] = "lmms-results/reproduce",
@@ -577,8 +591,7 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
     hs = sorted(int(h) for h in histories)
     if len(set(hs)) != len(hs):
         raise ScenarioError(f"history lengths must be distinct, got {list(histories)}")
-    sc = study_scenario(hs, runs, duration, seed, threads, backend)
-    groups = plan_batches(sc, hs)
+    sc, groups = plan_study(hs, runs, duration, seed, threads, backend)
     out = Path(out)
     ck_root = out / ckp.CHECKPOINT_DIR
     if checkpoint_every is not None:
