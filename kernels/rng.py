@@ -25,6 +25,7 @@ DETECT_ROBOT = 7  # is the beacon of robot `other` recorded?
 MISCLASSIFY_PUCK = 8  # is the recorded puck's colour misread (and as which)?
 MISCLASSIFY_ROBOT = 9  # is the recorded beacon's colour misread (and as which)?
 ODOMETRY_SCALE = 10  # the odometer's scale error over one observation interval (hash5)
+OBSERVE_TARGET = 11  # K > 2: which task a robot that leaves its task goes to
 RESPAWN_BASE = 16  # RESPAWN_BASE + 2 * attempt (+1 for the second coordinate)
 
 _M1 = 0x7FEB352D

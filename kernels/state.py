@@ -48,9 +48,11 @@ class StateMixin:
         self._alloc_grids()
         self._alloc_scratch()
         self._alloc_metrics()
+        self._alloc_rule()
         self._tree = self._fb.finalize()
         del self._fb
         self._closed = False
+        self._fill_rule()
         self.rg_on.fill(1)
         # what a permutation of the robots moves (robot-parallel driver)
         self._perm_f = [self.rx, self.ry, self.head_cos, self.head_sin, self.odo, self.wtimer,

@@ -77,17 +77,22 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
     environment. ``robot_capacity`` / ``puck_capacity``: slots for robots and pucks (default
     and minimum: the scenario's counts); the slots beyond the scenario's counts start empty
     and are for robots and pucks that perturbations add (:mod:`lmms.kernels.perturbations`).
+    ``rule_table``: a tabulated rule's probabilities (:func:`lmms.rule.rule_table` for the
+    largest histories), given by a caller whose process has the rule registered (spawned
+    workers do not have a script's :func:`lmms.rule.register_rule`); default: looked up.
     Call :meth:`reset` before :meth:`advance`, and :meth:`close` when done (frees the fields'
     SNode tree; a process has a limited number of them).
     """
 
     def __init__(self, sc, n_envs: int, *, seed: int | None = None, run_ids=None,
                  puck_histories=None, robot_histories=None, driver: str = "env",
-                 robot_capacity: int | None = None, puck_capacity: int | None = None):
+                 robot_capacity: int | None = None, puck_capacity: int | None = None,
+                 rule_table=None):
         if driver not in ("env", "robot"):
             raise ValueError(f"driver must be 'env' or 'robot', got {driver!r}")
         self.driver = driver
         self.sc = sc
+        self._rule_given = rule_table
         self._size(sc, n_envs, seed, run_ids, puck_histories, robot_histories)
         self.N = max(self.n_robots0, int(robot_capacity or 0))
         self.P = max(self.n_pucks0, int(puck_capacity or 0))

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import simpy
 
+from lmms import rule as rule_registry
 from lmms.checkpoint import (
     Checkpointing,
     prune,
@@ -198,9 +199,21 @@ def split_workers(sc: Scenario, n_envs: int, driver: str, threads: int, processe
     return min(threads, n_envs)
 
 
+def kernel_rule_table(sc: Scenario, hp, hr) -> tuple[np.ndarray, int, int] | None:
+    """The tabulated rule the kernels need for ``controller.rule`` (None for the default rule,
+    which is compiled as a formula): ``(table, hr_max, hp_max)`` from
+    :func:`lmms.rule.rule_table`. Computed in the calling process, where a script's
+    :func:`lmms.rule.register_rule` has run, and handed to spawned workers."""
+    if sc.controller.rule == rule_registry.DEFAULT_RULE:
+        return None
+    h_r, h_p = int(np.max(hr)), int(np.max(hp))
+    return (rule_registry.rule_table(sc.controller.rule, h_r, h_p, sc.tasks.task_weights()),
+            h_r, h_p)
+
+
 def _run_envs(sc: Scenario, run_ids, hp, hr, driver: str, threads: int, processes,
               on_advance, ck: _Checkpoints | None = None, worker: int = 0,
-              on_saved: Callable[[int, int], None] | None = None
+              on_saved: Callable[[int, int], None] | None = None, rule_table=None
               ) -> tuple[dict, int, float, tuple[int, int]]:
     """Build, run and free one world for these environments (in this process). Returns
     (metrics, ticks run, stepping seconds, (S, W)). With ``ck``: resume from its tick (this
@@ -215,7 +228,8 @@ def _run_envs(sc: Scenario, run_ids, hp, hr, driver: str, threads: int, processe
         raise ScenarioError(str(err)) from None
     world = World(sc, len(hp), seed=sc.run.seed, run_ids=run_ids, puck_histories=hp,
                   robot_histories=hr, driver=driver, robot_capacity=robot_capacity(sc),
-                  puck_capacity=puck_capacity(sc))
+                  puck_capacity=puck_capacity(sc),
+                  rule_table=kernel_rule_table(sc, hp, hr) if rule_table is None else rule_table)
     try:
         world.reset()
         world.compile()  # now, so that the stepping time below is pure stepping
@@ -270,7 +284,7 @@ def _die_with_parent(parent_pid: int) -> None:
 
 
 def _worker(sc: Scenario, run_ids, hp, hr, queue, ck: _Checkpoints | None = None,
-            index: int = 0, parent_pid: int | None = None) -> None:
+            index: int = 0, parent_pid: int | None = None, rule_table=None) -> None:
     """Worker process body: run a share of the environments single-threaded; report ticks
     as they pass, checkpoints as they are saved and the metrics at the end through
     ``queue``."""
@@ -279,7 +293,7 @@ def _worker(sc: Scenario, run_ids, hp, hr, queue, ck: _Checkpoints | None = None
     set_taichi_environment()
     try:
         out = _run_envs(sc, run_ids, hp, hr, "env", 1, (), lambda n: queue.put(("tick", n)),
-                        ck, index, lambda t, k: queue.put(("saved", (t, k))))
+                        ck, index, lambda t, k: queue.put(("saved", (t, k))), rule_table)
         queue.put(("done", out))
     except BaseException as err:  # noqa: BLE001 - reported to the parent, which re-raises
         queue.put(("error", f"{type(err).__name__}: {err}"))
@@ -316,8 +330,9 @@ def _run_split(sc: Scenario, run_ids, hp, hr, workers: int, bar,
     shares = np.array_split(np.arange(len(hp)), workers)
     queues = [ctx.Queue() for _ in shares]
     me = os.getpid()
+    table = kernel_rule_table(sc, hp, hr)   # here, where the rule is registered
     procs = [ctx.Process(target=_worker, args=(sc, run_ids[idx], hp[idx], hr[idx], q, ck, k,
-                                               me), daemon=True)
+                                               me, table), daemon=True)
              for k, (idx, q) in enumerate(zip(shares, queues, strict=True))]
     saved: dict[int, set[int]] = {}
     with _main_hidden():

@@ -28,6 +28,7 @@ from copy import deepcopy
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from typing import Any
 
+from lmms import rule as rule_registry
 from lmms.io import atomic_write
 
 try:
@@ -89,11 +90,34 @@ class PucksConfig:
 class TasksConfig:
     """The concurrent tasks: one puck type (colour) per task."""
 
-    #: Task / puck-type names, in index order. Only two tasks are supported by the transition
-    #: rule of the paper (Eq. 1-2); the kernels' data layout holds K types.
+    #: Task / puck-type names, in index order: K >= 2 of them (paper: two, red and green). The
+    #: transition rule generalises Eq. 1-2 to K tasks (:mod:`lmms.rule`).
     names: list[str] = field(default_factory=lambda: ["red", "green"])
     #: Share of pucks of each type at t = 0 (paper: 30 % red).
     initial_puck_fractions: list[float] = field(default_factory=lambda: [0.3, 0.7])
+    #: Weight (reward or cost) of foraging each type, K positive numbers; the rule aims at the
+    #: target division T_i = w_i P_i / sum_k w_k P_k of the puck shares P (lmms.rule). Empty
+    #: (default): all 1, T = P, the paper's rule.
+    weights: list[float] = field(default_factory=list)
+    #: Colour of each task in figures (matplotlib colour names or "#rrggbb"). Empty
+    #: (default): :data:`DEFAULT_TASK_COLOURS` in order.
+    colours: list[str] = field(default_factory=list)
+
+    def task_weights(self) -> list[float]:
+        """The K weights in force (all 1.0 when ``weights`` is empty)."""
+        return [float(w) for w in self.weights] if self.weights else [1.0] * len(self.names)
+
+    def task_colours(self) -> list[str]:
+        """The K figure colours in force (``colours``, else the defaults, cycled)."""
+        if self.colours:
+            return list(self.colours)
+        return [DEFAULT_TASK_COLOURS[i % len(DEFAULT_TASK_COLOURS)]
+                for i in range(len(self.names))]
+
+
+#: Figure colours of tasks 0, 1, 2, ... when ``tasks.colours`` is empty (cycled past the last).
+DEFAULT_TASK_COLOURS: tuple[str, ...] = ("tab:red", "tab:green", "tab:blue", "tab:orange",
+                                         "tab:purple", "tab:brown", "tab:pink", "tab:olive")
 
 
 @dataclass
@@ -183,6 +207,10 @@ class ControllerConfig:
     #: Grasping takes any puck in the jaws, whatever its colour (paper Table I: the
     #: break-beam alone activates Grasping). False: wrong-colour pucks are ignored.
     grasp_any_type: bool = True
+    #: Decision function of the transition rule, a name in the registry of :mod:`lmms.rule`:
+    #: "jones2003" (paper Eq. 1-2), "linear", "threshold", or one added with
+    #: ``lmms.rule.register_rule``.
+    rule: str = "jones2003"
 
 
 @dataclass
@@ -714,13 +742,18 @@ def _check_robots(r: RobotsConfig) -> None:
     _positive("robots.max_turn_rate_deg", r.max_turn_rate_deg)
 
 
+#: Most task types a scenario may have (the kernels unroll loops over the types).
+MAX_TASKS = 16
+
+
 def _check_tasks(t: TasksConfig, r: RobotsConfig) -> None:
-    """Exactly two distinct, non-empty task names; then one share per task for the robots
-    (``robots.initial_fractions``) and for the pucks (``tasks.initial_puck_fractions``)."""
+    """2 to :data:`MAX_TASKS` distinct, non-empty task names; then one share per task for the
+    robots (``robots.initial_fractions``) and for the pucks (``tasks.initial_puck_fractions``);
+    ``weights`` and ``colours`` empty or one per task (weights positive and finite)."""
     _require(
-        len(t.names) == 2,
-        "tasks.names must have exactly 2 entries (the transition rule of Jones & Mataric 2003 "
-        f"is defined for two tasks), got {len(t.names)}",
+        2 <= len(t.names) <= MAX_TASKS,
+        f"tasks.names must have 2 to {MAX_TASKS} entries (one per task type), "
+        f"got {len(t.names)}",
     )
     for i, task in enumerate(t.names):
         _require(task.strip() != "", f"tasks.names[{i}] must be a non-empty string, got {task!r}")
@@ -728,6 +761,17 @@ def _check_tasks(t: TasksConfig, r: RobotsConfig) -> None:
     k = len(t.names)
     _fractions("robots.initial_fractions", r.initial_fractions, k)
     _fractions("tasks.initial_puck_fractions", t.initial_puck_fractions, k)
+    if t.weights:
+        _require(len(t.weights) == k, f"tasks.weights must be empty (all 1) or have {k} "
+                 f"entries (one per task in tasks.names), got {len(t.weights)}")
+        for i, w in enumerate(t.weights):
+            _require(0 < w < math.inf, f"tasks.weights[{i}] must be > 0, got {w!r}")
+    if t.colours:
+        _require(len(t.colours) == k, f"tasks.colours must be empty (defaults) or have {k} "
+                 f"entries (one per task in tasks.names), got {len(t.colours)}")
+        for i, c in enumerate(t.colours):
+            _require(c.strip() != "", f"tasks.colours[{i}] must be a non-empty string, "
+                     f"got {c!r}")
 
 
 #: ``sensors.camera_occlusion`` choices (see :class:`SensorsConfig`).
@@ -830,6 +874,10 @@ def _check_controller(c: ControllerConfig, r: RobotsConfig) -> None:
         "controller.wander_turn_rate_max_deg must be <= robots.max_turn_rate_deg "
         f"({r.max_turn_rate_deg!r}), got {hi!r}",
     )
+    _require(c.rule in rule_registry.RULES,
+             f"controller.rule must be one of {', '.join(map(repr, rule_registry.RULES))} "
+             f"(lmms.rule.register_rule adds one), got {c.rule!r}"
+             f"{_suggest(c.rule, list(rule_registry.RULES))}")
     _positive("controller.servo_gain", c.servo_gain)
     _positive("controller.avoid_turn_rate_deg", c.avoid_turn_rate_deg)
     _require(

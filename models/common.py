@@ -40,7 +40,9 @@ not the model is calibrated.
 Schedules: the red-puck share is ``tasks.initial_puck_fractions[0]`` until the first
 ``puck_fractions`` event's ``time`` and that event's ``puck_fractions[0]`` from its ``time`` on
 (right-continuous); the other events (``fail``, ``add``, ``pucks``) keep the shares. Task
-index 0 is "red", 1 is "green"; both models support exactly two tasks (the rule of Eq. 1-2).
+index 0 is "red", 1 is "green" in the paper; both models take any number K >= 2 of tasks, the
+weights and the decision function of :mod:`lmms.rule` (K = 2: their original code, the rule
+tabulated on own-colour counts; K > 2: see each model).
 
 Swarm events (``fail``, ``add``, ``pucks``) change the densities the observation model was
 built for: the observation model of a scenario describes its *initial* swarm (``robots.count``
@@ -68,7 +70,9 @@ from functools import lru_cache
 
 import numpy as np
 
+from lmms import rule
 from lmms.scenario import Event, ProportionChange, Scenario
+from lmms.schedule import target_counts
 
 #: Default coefficient of variation of the time between two observations of one robot
 #: (assumption; see the module docstring).
@@ -194,11 +198,12 @@ def _visible_area(radius: float, cam_range: float, fov_deg: float) -> float:
 # scenario checks and schedule
 
 
-def check_two_tasks(sc: Scenario) -> None:
+def check_scenario(sc: Scenario) -> None:
     """Fail (ValueError) unless the scenario is one both models can run."""
-    if sc.n_tasks != 2:
-        raise ValueError(f"tasks.names = {sc.tasks.names!r}: the DES and ODE models support "
-                         "exactly two tasks (the transition rule of Eq. 1-2)")
+    if sc.n_tasks < 2:
+        raise ValueError(f"tasks.names = {sc.tasks.names!r}: the DES and ODE models need at "
+                         "least two tasks")
+    rule.get_rule(sc.controller.rule)
     if sc.robots.count < 1:
         raise ValueError(f"robots.count = {sc.robots.count!r}: must be >= 1")
     for name in ("puck_history", "robot_history"):
@@ -214,6 +219,25 @@ def check_two_tasks(sc: Scenario) -> None:
 def initial_red_count(sc: Scenario) -> int:
     """Robots foraging red at t = 0: ``round(robots.initial_fractions[0] * N)``."""
     return int(round(sc.robots.initial_fractions[0] * sc.robots.count))
+
+
+def initial_task_counts(sc: Scenario) -> np.ndarray:
+    """Robots foraging each task at t = 0, ``(K,)`` summing to N: the embodied level's split
+    (largest remainder of ``initial_fractions * N``, :func:`lmms.schedule.target_counts`);
+    for K = 2, ``round(f_0 N)`` on task 0 as before."""
+    n = int(sc.robots.count)
+    if sc.n_tasks == 2:
+        r = initial_red_count(sc)
+        return np.array([r, n - r], dtype=np.int64)
+    return target_counts(n, sc.robots.initial_fractions)
+
+
+def rule_kwargs(sc: Scenario, own: int) -> dict:
+    """Keyword arguments of :func:`lmms.rule.switch_probability_counts` for a robot on task
+    ``own`` of a K = 2 scenario: the rule's name, the own and the other task's weight."""
+    w = sc.tasks.task_weights()
+    return {"rule": sc.controller.rule, "own_weight": float(w[own]),
+            "other_weight": float(w[1 - own])}
 
 
 def schedule_phases(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
@@ -297,6 +321,17 @@ def detect_probability(sc: Scenario) -> float:
 def misclassify_probability(sc: Scenario) -> float:
     """``sensors.camera_misclassify_probability`` (0 = colours always right)."""
     return float(getattr(sc.sensors, "camera_misclassify_probability", 0.0))
+
+
+def observed_shares(q: np.ndarray, m: float) -> np.ndarray:
+    """Shares ``(..., K)`` recorded when objects are of each type w.p. ``q`` and a colour is
+    misreported w.p. ``m`` as one of the other ``K - 1`` types uniformly (the kernels' camera):
+    ``q (1 - m) + (1 - q) m / (K - 1)``; ``q`` itself for ``m = 0``."""
+    q = np.asarray(q, dtype=np.float64)
+    if m == 0.0:
+        return q
+    k = q.shape[-1]
+    return q * (1.0 - m) + (1.0 - q) * m / (k - 1)
 
 
 def observed_share(q, m: float):

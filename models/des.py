@@ -95,13 +95,16 @@ from simpy.exceptions import Interrupt
 from lmms import rule
 from lmms.models.common import (
     ObservationModel,
-    check_two_tasks,
+    check_scenario,
     density_scaled,
     event_apply_time,
     initial_red_count,
+    initial_task_counts,
     misclassify_probability,
     observed_share,
+    observed_shares,
     puck_fractions_at,
+    rule_kwargs,
     sample_times,
     schedule_phases,
     swarm_events,
@@ -121,19 +124,22 @@ def _stream(draw, block: int = _BLOCK) -> Iterator:
 
 
 class _RuleTable:
-    """Switch probabilities from :mod:`lmms.rule`, looked up by history red counts.
+    """Switch probabilities from :mod:`lmms.rule`, looked up by history red counts (K = 2).
 
     ``full[s][kr][kp]``: probability that a robot in state ``s`` (1 = red, 0 = green) with full
     histories holding ``kr`` red robot entries and ``kp`` red puck entries leaves its task.
     ``partial(s, kr, lr, kp, lp)``: the same for histories of lengths ``lr``, ``lp`` (cached).
-    Built per simulation call, so that a monkeypatched rule is honoured.
+    ``kw``: the rule's name and the task weights per state (:func:`~lmms.models.common.
+    rule_kwargs`; the paper's rule by default). Built per simulation call, so that a
+    monkeypatched rule is honoured.
     """
 
-    def __init__(self, hr: int, hp: int) -> None:
+    def __init__(self, hr: int, hp: int, kw: tuple[dict, dict] = ({}, {})) -> None:
         self.hr, self.hp = hr, hp
+        self.kw_red, self.kw_green = kw
         kr, kp = np.meshgrid(np.arange(hr + 1), np.arange(hp + 1), indexing="ij")
-        red = rule.switch_probability_counts(kr, hr, kp, hp)
-        green = rule.switch_probability_counts(hr - kr, hr, hp - kp, hp)
+        red = rule.switch_probability_counts(kr, hr, kp, hp, **self.kw_red)
+        green = rule.switch_probability_counts(hr - kr, hr, hp - kp, hp, **self.kw_green)
         self.full = (np.asarray(green, dtype=float).tolist(), np.asarray(red, dtype=float).tolist())
         self.cache: dict[tuple[int, int, int, int, int], float] = {}
 
@@ -142,9 +148,10 @@ class _RuleTable:
         p = self.cache.get(key)
         if p is None:
             if s:
-                p = float(rule.switch_probability_counts(kr, lr, kp, lp))
+                p = float(rule.switch_probability_counts(kr, lr, kp, lp, **self.kw_red))
             else:
-                p = float(rule.switch_probability_counts(lr - kr, lr, lp - kp, lp))
+                p = float(rule.switch_probability_counts(lr - kr, lr, lp - kp, lp,
+                                                         **self.kw_green))
             self.cache[key] = p
         return p
 
@@ -177,7 +184,7 @@ def simulate_des(sc: Scenario, runs: int | None = None, seed: int | None = None,
     about 21 s in the paper's 315 m^2 arena (33 robots per observation). SimPy's own event
     handling is 1.2-2 us of the ~2.5 us per observation, the :func:`push_bits` calls ~0.15 us.
     """
-    check_two_tasks(sc)
+    check_scenario(sc)
     runs = int(sc.run.runs if runs is None else runs)
     seed = int(sc.run.seed if seed is None else seed)
     if runs < 1:
@@ -188,9 +195,14 @@ def simulate_des(sc: Scenario, runs: int | None = None, seed: int | None = None,
         interval=obs_interval, pucks=pucks_per_obs, robots=robots_per_obs)
 
     t_wall = time.perf_counter()
+    if sc.n_tasks > 2:
+        return _simulate_k(sc, om, runs, seed, t_wall)
     times = sample_times(sc)
     wst = window_starts(sc)
-    table = _RuleTable(sc.controller.robot_history, sc.controller.puck_history)
+    default = sc.controller.rule == rule.DEFAULT_RULE and rule.is_uniform(
+        sc.tasks.task_weights())
+    table = _RuleTable(sc.controller.robot_history, sc.controller.puck_history,
+                       ({}, {}) if default else (rule_kwargs(sc, 0), rule_kwargs(sc, 1)))
     n = sc.robots.count
     s_count, w_count = len(times), len(wst)
 
@@ -612,3 +624,216 @@ def _one_run(sc: Scenario, om: ObservationModel, rng: np.random.Generator, times
     out = [swarm.red if v is None else v for v in rec]
     out_alive = [swarm.alive if v is None else v for v in rec_alive]
     return out, out_alive, swarm.switch_counts, [swarm.n_obs, swarm.n_pucks, swarm.n_robots]
+
+
+# --------------------------------------------------------------------------------------------
+# K > 2 tasks
+#
+# The same well-mixed model for any number of tasks, written plainly (the K = 2 code above is
+# tuned for speed and kept as it was, so its results stay bit for bit): each robot's histories
+# are deques of the last H colours with a count per colour; pucks seen are each of type k with
+# the schedule's (recorded) share, robots seen each on task k with the (recorded) share of the
+# other alive robots on it; the decision is :func:`lmms.rule.decision` (leave, then where to,
+# in proportion to the deficits), cached by history contents.
+
+
+class _SwarmK:
+    """The SimPy processes of one K-task replicate: robots, schedule, sampler (as
+    :class:`_Swarm`, with task counts ``cnt`` instead of the red count)."""
+
+    def __init__(self, env: simpy.Environment, sc: Scenario, om: ObservationModel,
+                 rng: np.random.Generator, w_count: int, seed: int, run: int) -> None:
+        self.env, self.sc, self.rng, self.om0 = env, sc, rng, om
+        self.seed, self.run = seed, run
+        self.k = sc.n_tasks
+        self.hp, self.hr = sc.controller.puck_history, sc.controller.robot_history
+        self.mis = misclassify_probability(sc)
+        self.rule, self.weights = sc.controller.rule, sc.tasks.task_weights()
+        self.cache: dict[tuple, tuple[float, np.ndarray | None]] = {}
+        self.cnt = [0] * self.k
+        self.alive, self.pucks = int(sc.robots.count), int(sc.pucks.count)
+        self.q_puck = np.asarray(schedule_phases(sc)[1][0], dtype=float)
+        self._set_density(om)
+        self.task: list[int] = []
+        self.procs: list[simpy.Process | None] = []
+        self.n_obs = self.n_pucks = self.n_robots = 0
+        self.switch_window = float(sc.run.switch_window)
+        self.switch_counts = [0] * w_count
+        cv = om.interval_cv
+        self.shape = 1.0 / cv**2 if cv > 0 else 0.0
+
+    def _set_density(self, om: ObservationModel) -> None:
+        self.om = om
+        self.mu_p = om.pucks_mean
+        self.mu_r = om.robots_mean if self.alive > 1 else 0.0
+        self.p_cdf = np.cumsum(observed_shares(self.q_puck, self.mis))
+
+    def interval(self) -> float:
+        """Seconds to the next observation (gamma, mean ``interval_mean``, CV as set)."""
+        om = self.om
+        if self.shape == 0.0:
+            return float(om.interval_mean)
+        return float(self.rng.gamma(self.shape, om.interval_mean / self.shape))
+
+    def start_robot(self, s: int) -> None:
+        i = len(self.task)
+        self.task.append(s)
+        self.cnt[s] += 1
+        self.procs.append(self.env.process(self.robot(i, s)))
+
+    def robot(self, i: int, s: int):
+        """Robot ``i`` on task ``s``: observe, push, decide, until it fails."""
+        from collections import deque
+        rng, k = self.rng, self.k
+        ph: deque[int] = deque(maxlen=self.hp)
+        rh: deque[int] = deque(maxlen=self.hr)
+        pc = [0] * k
+        rc = [0] * k
+        try:
+            while True:
+                mr = int(rng.poisson(self.mu_r)) if self.mu_r > 0 else 0
+                yield Timeout(self.env, self.interval())
+                self.n_obs += 1
+                mp = int(rng.poisson(self.mu_p)) if self.mu_p > 0 else 0
+                if mp:
+                    self.n_pucks += mp
+                    cols = np.searchsorted(self.p_cdf, rng.random(min(mp, self.hp)),
+                                           side="right")
+                    for c in np.minimum(cols, k - 1).tolist():
+                        if len(ph) == self.hp:
+                            pc[ph[0]] -= 1
+                        ph.append(c)
+                        pc[c] += 1
+                others = self.alive - 1
+                if mr and others > 0:
+                    self.n_robots += mr
+                    q = np.asarray(self.cnt, dtype=float)
+                    q[s] -= 1.0
+                    q = observed_shares(np.maximum(q, 0.0) / others, self.mis)
+                    cols = np.searchsorted(np.cumsum(q), rng.random(min(mr, self.hr)),
+                                           side="right")
+                    for c in np.minimum(cols, k - 1).tolist():
+                        if len(rh) == self.hr:
+                            rc[rh[0]] -= 1
+                        rh.append(c)
+                        rc[c] += 1
+                if ph and rh:
+                    key = (s, tuple(rc), tuple(pc))
+                    dec = self.cache.get(key)
+                    if dec is None:
+                        dec = self.cache[key] = rule.decision(rc, pc, s, rule=self.rule,
+                                                              weights=self.weights)
+                    p, dest = dec
+                    if p > 0.0 and rng.random() < p:
+                        new = int(rng.choice(k, p=dest))
+                        self.cnt[s] -= 1
+                        self.cnt[new] += 1
+                        s = self.task[i] = new
+                        w = int(self.env.now // self.switch_window)
+                        if w < len(self.switch_counts):
+                            self.switch_counts[w] += 1
+        except Interrupt:
+            return
+
+    def schedule(self, starts: np.ndarray, fracs: np.ndarray, duration: float):
+        """Process: puck-share changes at the phase starts, swarm events at their apply
+        times (after a sample due then), as :meth:`_Swarm.schedule`."""
+        env = self.env
+        actions: list = [(float(t), 0, j, None, np.asarray(f, dtype=float))
+                         for j, (t, f) in enumerate(zip(starts[1:], fracs[1:], strict=False))]
+        actions += [(event_apply_time(self.sc, ev.time), 1, j, ev, None)
+                    for j, ev in swarm_events(self.sc)]
+        actions.sort(key=lambda a: (a[0], a[1], a[2]))
+        for t, kind, j, ev, q in actions:
+            if t >= duration:
+                break
+            yield Timeout(env, t - env.now)
+            if kind == 0:
+                self.q_puck = q
+                self.p_cdf = np.cumsum(observed_shares(q, self.mis))
+            else:
+                yield Timeout(env, 0.0)
+                self.apply(ev, j)
+
+    def apply(self, ev: Event, j: int) -> None:
+        """Swarm event ``ev`` (schedule index ``j``), choices from
+        :func:`lmms.schedule.event_rng` as at the other levels."""
+        names = list(self.sc.tasks.names)
+        g = event_rng(self.seed, self.run, j)
+        if isinstance(ev, FailRobots):
+            want = None if ev.task is None else names.index(ev.task)
+            eligible = [i for i, p in enumerate(self.procs)
+                        if p is not None and (want is None or self.task[i] == want)]
+            m = ev.how_many(len(eligible))
+            if m:
+                for i in np.sort(g.choice(np.asarray(eligible), size=m, replace=False)).tolist():
+                    self.procs[i].interrupt()
+                    self.procs[i] = None
+                    self.cnt[self.task[i]] -= 1
+                    self.alive -= 1
+        elif isinstance(ev, AddRobots):
+            if ev.task == RANDOM_TASK:
+                idx = g.integers(0, len(names), size=ev.count).tolist()
+            else:
+                idx = [names.index(ev.task)] * int(ev.count)
+            for t in idx:
+                self.alive += 1
+                self.start_robot(int(t))
+        elif isinstance(ev, SetPuckCount):
+            self.pucks = int(ev.count)
+        else:
+            raise TypeError(f"not a swarm event: {ev!r}")
+        self._set_density(density_scaled(self.om0, self.sc, self.alive, self.pucks))
+
+    def sampler(self, times: np.ndarray, rec: list, rec_alive: list):
+        """Process: task counts and alive robots at the sample times."""
+        env = self.env
+        for j, t in enumerate(times):
+            d = t - env.now
+            if d > 0:
+                yield Timeout(env, d)
+            rec[j] = list(self.cnt)
+            rec_alive[j] = self.alive
+
+
+def _simulate_k(sc: Scenario, om: ObservationModel, runs: int, seed: int,
+                t_wall: float) -> Result:
+    """:func:`simulate_des` for K > 2 tasks (see the section comment above)."""
+    times = sample_times(sc)
+    wst = window_starts(sc)
+    k = sc.n_tasks
+    s_count, w_count = len(times), len(wst)
+    counts = np.zeros((runs, s_count, k))
+    alive = np.zeros((runs, s_count), dtype=np.int64)
+    switches = np.zeros((runs, w_count), dtype=np.int64)
+    totals = np.zeros((runs, 3), dtype=np.int64)
+    starts, fracs = schedule_phases(sc)
+    duration = float(sc.run.duration)
+    for r in range(runs):
+        rng = np.random.default_rng([seed, r])
+        env = simpy.Environment()
+        sw = _SwarmK(env, sc, om, rng, w_count, seed, r)
+        rec: list = [None] * s_count
+        rec_alive: list = [None] * s_count
+        env.process(sw.schedule(starts, fracs, duration))
+        env.process(sw.sampler(times, rec, rec_alive))
+        for t, c in enumerate(initial_task_counts(sc).tolist()):
+            for _ in range(c):
+                sw.start_robot(t)
+        env.run(until=duration)
+        counts[r] = [list(sw.cnt) if v is None else v for v in rec]
+        alive[r] = [sw.alive if v is None else v for v in rec_alive]
+        switches[r] = sw.switch_counts
+        totals[r] = [sw.n_obs, sw.n_pucks, sw.n_robots]
+    some = alive > 0
+    robot_fraction = np.zeros((runs, s_count, k))
+    robot_fraction[some] = counts[some] / alive[some][:, None]
+    puck_fraction = np.broadcast_to(puck_fractions_at(sc, times), (runs, s_count, k)).copy()
+    return Result(
+        scenario=sc, times=times, robot_fraction=robot_fraction, puck_fraction=puck_fraction,
+        alive=alive, collected=np.zeros((runs, s_count, k)), window_starts=wst,
+        switches=switches, observations=totals[:, 0].copy(), pucks_seen=totals[:, 1].copy(),
+        robots_seen=totals[:, 2].copy(),
+        meta={"level": "des", "seed": seed, "runs": runs,
+              "wall_seconds": time.perf_counter() - t_wall,
+              "observation_model": om.as_dict()})

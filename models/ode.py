@@ -189,14 +189,17 @@ from scipy.stats import poisson
 from lmms import rule
 from lmms.models.common import (
     ObservationModel,
-    check_two_tasks,
+    check_scenario,
     density_scaled,
     event_apply_time,
     initial_red_count,
+    initial_task_counts,
     misclassify_probability,
     observed_share,
+    observed_shares,
     puck_fractions_at,
     red_share_mean,
+    rule_kwargs,
     sample_times,
     schedule_phases,
     single_threaded_blas,
@@ -261,9 +264,11 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     is agreement within noise.) Steady shares, 500 robots, 30 % red: DES 0.336 / 0.324 / 0.317
     for H = 10 / 30 / 100, mean-field 0.339 / 0.327 / 0.316, rate 0.315 / 0.297 / 0.303.
         """
-    check_two_tasks(sc)
+    check_scenario(sc)
     if method not in METHODS:
         raise ValueError(f"method = {method!r}: must be one of {', '.join(METHODS)}")
+    if sc.n_tasks > 2:
+        return _simulate_k(sc, obs_model)
     if method == "rate" and swarm_events(sc):
         k, ev = swarm_events(sc)[0]
         raise ValueError(
@@ -377,16 +382,26 @@ def _expected_totals(sc: Scenario, om: ObservationModel, marks: list[_Mark]
 # shared pieces
 
 
-def _rule_tables(hr: int, lr: int, hp: int, lp: int) -> np.ndarray:
+def _rule_kw(sc: Scenario) -> tuple[dict, dict]:
+    """Rule arguments for a red and a green robot (K = 2): empty for the paper's rule with
+    equal weights (the original calls), else :func:`~lmms.models.common.rule_kwargs`."""
+    if sc.controller.rule == rule.DEFAULT_RULE and rule.is_uniform(sc.tasks.task_weights()):
+        return {}, {}
+    return rule_kwargs(sc, 0), rule_kwargs(sc, 1)
+
+
+def _rule_tables(hr: int, lr: int, hp: int, lp: int, kw: tuple[dict, dict] = ({}, {})
+                 ) -> np.ndarray:
     """Switch probabilities ``T[s, k_p, k_r]`` on the ``(H_p+1) x (H_r+1)`` grid for history
     lengths ``lp``, ``lr``: ``s = 0`` a red robot leaving red, ``s = 1`` a green one leaving
-    green (from :func:`lmms.rule.switch_probability_counts`); 0 where ``k > L``."""
+    green (from :func:`lmms.rule.switch_probability_counts`, with the rule and weights ``kw``
+    of :func:`_rule_kw`); 0 where ``k > L``."""
     kp = np.arange(hp + 1)[:, None]
     kr = np.arange(hr + 1)[None, :]
     valid = (kp <= lp) & (kr <= lr)
     kpv, krv = np.minimum(kp, lp), np.minimum(kr, lr)
-    red = rule.switch_probability_counts(krv, lr, kpv, lp)
-    green = rule.switch_probability_counts(lr - krv, lr, lp - kpv, lp)
+    red = rule.switch_probability_counts(krv, lr, kpv, lp, **kw[0])
+    green = rule.switch_probability_counts(lr - krv, lr, lp - kpv, lp, **kw[1])
     return np.stack([np.where(valid, red, 0.0), np.where(valid, green, 0.0)])
 
 
@@ -631,6 +646,7 @@ class _MeanFieldChain:
         self.kk_p, self.kk_r = np.arange(hp + 1) / hp, np.arange(hr + 1) / hr
         self.push_cache: dict[tuple, np.ndarray] = {}
         self.table_cache: dict[tuple[int, int], np.ndarray] = {}
+        self.rule_kw = _rule_kw(sc)
         self._set_density(om, 0)
         n_red = self.n_red = initial_red_count(sc) / n
         # every robot starts with empty histories: all mass at k_p = k_r = 0
@@ -867,7 +883,8 @@ class _MeanFieldChain:
         key = (c.lp, c.lr)
         tab = self.table_cache.get(key)
         if tab is None:
-            tab = _rule_tables(self.hr, key[1], self.hp, key[0]).astype(self.dtype)
+            tab = _rule_tables(self.hr, key[1], self.hp, key[0],
+                               self.rule_kw).astype(self.dtype)
             self.table_cache[key] = tab
         w = c.w
         out = w * tab[:, c.pl:c.ph, c.rl:c.rh]
@@ -1044,6 +1061,7 @@ class _RateRHS:
         self.starts, fracs = schedule_phases(sc)
         self.red = fracs[:, 0]
         self.mis = misclassify_probability(sc)
+        self.rule_kw = _rule_kw(sc)
         self.tables: dict[tuple[int, int], np.ndarray] = {}
         self.segments: list[tuple[float, float, object]] = []   # (t0, t1, OdeSolution)
         self.seg_starts: list[float] = []
@@ -1055,8 +1073,9 @@ class _RateRHS:
         if t is None:
             kr = np.arange(lr + 1)[:, None]
             kp = np.arange(lp + 1)[None, :]
-            t = np.stack([rule.switch_probability_counts(kr, lr, kp, lp),
-                          rule.switch_probability_counts(lr - kr, lr, lp - kp, lp)])
+            t = np.stack([rule.switch_probability_counts(kr, lr, kp, lp, **self.rule_kw[0]),
+                          rule.switch_probability_counts(lr - kr, lr, lp - kp, lp,
+                                                         **self.rule_kw[1])])
             self.tables[key] = t
         return t
 
@@ -1144,3 +1163,199 @@ def _rate(sc: Scenario, om: ObservationModel) -> tuple[np.ndarray, np.ndarray, n
         y_out.extend(sol.sol(ts).T)
     ys = np.asarray(y_out)
     return np.asarray(t_out), ys[:, 0], ys[:, 2]
+
+
+# --------------------------------------------------------------------------------------------
+# K > 2 tasks: the rate equation with per-type marginals
+#
+# The mean-field chain's state, (task, history contents), grows as H^(2(K-1)) with K types;
+# for K > 2 the model is the rate equation of the module docstring generalised to K shares:
+# each decision draws fresh histories, and each type's count is taken on its own (marginal)
+# binomial, Bin(L, share of that type), which is exact for each marginal but drops the
+# correlations between the counts of different types (they are multinomial). With
+# x_i = share on task i, the leave rate is
+#
+#     lambda_i = sum_{a, b} Bin(a; L_r, r_i^(i)) Bin(b; L_p, pbar_i) f(a / L_r, T_i(b))
+#
+# (``r_j^(i)``: task j's share among the robots a robot on i sees, itself excluded;
+# ``pbar``: the window-mean puck shares as at K = 2; ``T_i(b) = w_i b / (w_i b + wbar_i
+# (L_p - b))``, ``wbar_i`` the mean weight of a non-i puck under ``pbar``: exact for equal
+# weights), and a leaver goes to ``j`` with probability proportional to its *expected* deficit
+# ``E[max(T_j - R_j, 0)]`` over the same marginals (not the deficit of the very histories that
+# made it leave: the closure's second approximation). Then
+#
+#     dx_j/dt = eps [ sum_{i != j} x_i lambda_i pi_{i->j} - x_j lambda_j ].
+#
+# What it gives up, beyond the K = 2 rate equation's (fresh histories at every decision: about
+# twice the DES's switching rate and more overshoot): the multinomial correlations, and the
+# link between why a robot left and where it goes. At K = 2 it is the K = 2 rate equation
+# (tests/test_ode.py compares them). Swarm events are refused (as by method="rate").
+
+
+class _RateRHSK:
+    """Right-hand side of the K-task rate equation, state ``y = (x_0..x_{K-1}, C_0..C_{K-1},
+    S)``: task shares, their integrals (window means) and the cumulative expected switches."""
+
+    def __init__(self, sc: Scenario, om: ObservationModel) -> None:
+        self.k = sc.n_tasks
+        self.n = sc.robots.count
+        self.hp, self.hr = sc.controller.puck_history, sc.controller.robot_history
+        self.eps = 1.0 / om.interval_mean
+        self.mu_p = om.pucks_mean
+        self.mu_r = om.robots_mean if self.n > 1 else 0.0
+        self.tp = self.hp / (self.mu_p * self.eps) if self.mu_p > 0 else math.inf
+        self.tr = self.hr / (self.mu_r * self.eps) if self.mu_r > 0 else math.inf
+        self.starts, self.fracs = schedule_phases(sc)
+        self.mis = misclassify_probability(sc)
+        self.fn = rule.get_rule(sc.controller.rule)
+        self.w = np.asarray(sc.tasks.task_weights(), dtype=float)
+        self.uniform = rule.is_uniform(self.w)
+        self.segments: list[tuple[float, float, object]] = []
+        self.seg_starts: list[float] = []
+
+    def c_at(self, t: float) -> np.ndarray:
+        """``C(t)`` (K,) from the segments already solved."""
+        i = max(bisect_right(self.seg_starts, t) - 1, 0)
+        return np.asarray(self.segments[i][2](t)[self.k:2 * self.k], dtype=float)
+
+    def target(self, lp: int, j: int, pbar: np.ndarray) -> np.ndarray:
+        """``T_j(b)`` for ``b = 0..lp`` puck entries of type j (weights: marginal closure)."""
+        b = np.arange(lp + 1, dtype=float)
+        if self.uniform:
+            return b / lp
+        rest = np.delete(pbar, j)
+        wr = np.delete(self.w, j)
+        wbar = float(np.dot(wr, rest) / rest.sum()) if rest.sum() > 0 else float(wr.mean())
+        num = self.w[j] * b
+        return num / (num + wbar * (lp - b))
+
+    def rates(self, t: float, x: np.ndarray, c_now: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """``(lambda (K,), pi (K, K))`` at time ``t``: leave rates per observation and
+        destination probabilities (rows: from)."""
+        k = self.k
+        lam = np.zeros(k)
+        pi = np.zeros((k, k))
+        if self.mu_p <= 0 or self.mu_r <= 0:
+            return lam, pi
+        t0p = max(t - self.tp, 0.0)
+        pbar = np.array([red_share_mean(self.starts, self.fracs[:, j], t0p, t)
+                         for j in range(k)])
+        if t <= 0:
+            rbar = x
+        elif t <= self.tr:
+            rbar = c_now / t
+        else:
+            rbar = (c_now - self.c_at(t - self.tr)) / self.tr
+        n = self.n
+        if n < 2:
+            return lam, pi
+        # share of task j among the others seen by a robot on task i
+        seen = np.clip((n * rbar[None, :] - np.eye(k)) / (n - 1), 0.0, 1.0)
+        p_obs = observed_shares(pbar, self.mis)
+        seen = observed_shares(seen, self.mis)
+        for lp, wp in _RateRHS._lengths(self.mu_p * self.eps * t, self.hp):
+            if lp == 0:
+                continue
+            bp = [_binom_pmf(lp, p_obs[j]) for j in range(k)]
+            tj = [self.target(lp, j, p_obs) for j in range(k)]
+            for lr, wr in _RateRHS._lengths(self.mu_r * self.eps * t, self.hr):
+                if lr == 0:
+                    continue
+                a = np.arange(lr + 1, dtype=float) / lr
+                for i in range(k):
+                    br = [_binom_pmf(lr, seen[i, j]) for j in range(k)]
+                    f = np.asarray(self.fn(a[:, None], tj[i][None, :]), dtype=float)
+                    f = np.broadcast_to(f, (lr + 1, lp + 1))
+                    lam_i = float(br[i] @ f @ bp[i])
+                    dfc = np.array([0.0 if j == i else float(
+                        br[j] @ np.maximum(tj[j][None, :] - a[:, None], 0.0) @ bp[j])
+                        for j in range(k)])
+                    tot = dfc.sum()
+                    row = dfc / tot if tot > 0 else np.where(np.arange(k) == i, 0.0,
+                                                             1.0 / (k - 1))
+                    lam[i] += wp * wr * lam_i
+                    pi[i] += wp * wr * row
+        wsum = sum(wp for lp, wp in _RateRHS._lengths(self.mu_p * self.eps * t, self.hp)
+                   if lp > 0) * sum(wr for lr, wr in _RateRHS._lengths(
+                       self.mu_r * self.eps * t, self.hr) if lr > 0)
+        if wsum > 0:
+            pi /= wsum
+        return lam, pi
+
+    def __call__(self, t: float, y: np.ndarray) -> np.ndarray:
+        k = self.k
+        x = np.clip(y[:k], 0.0, 1.0)
+        lam, pi = self.rates(t, x, y[k:2 * k])
+        out = x * lam
+        dx = self.eps * (out @ pi - out)
+        return np.concatenate([dx, x, [self.n * self.eps * out.sum()]])
+
+
+def _rate_k(sc: Scenario, om: ObservationModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Integrate the K-task rate equation (method of steps as :func:`_rate`); return a time
+    grid (s), the shares ``(T, K)`` and the cumulative expected switches."""
+    rhs = _RateRHSK(sc, om)
+    k = rhs.k
+    duration = float(sc.run.duration)
+    cuts = {0.0, duration}
+    step = min(rhs.tr, duration)
+    if math.isfinite(step) and step > 0:
+        cuts.update(np.arange(0.0, duration, step).tolist())
+    for t in list(rhs.starts[1:]) + [rhs.tp, rhs.tr]:
+        for u in (t, t + rhs.tp):
+            if math.isfinite(u) and 0 < u < duration:
+                cuts.add(float(u))
+    cuts = sorted(cuts)
+    x0 = initial_task_counts(sc) / sc.robots.count
+    y = np.concatenate([x0, np.zeros(k), [0.0]])
+    t_out, y_out = [0.0], [y.copy()]
+    fill_end = max(rhs.tp, rhs.tr) if math.isfinite(max(rhs.tp, rhs.tr)) else duration
+    for t0, t1 in zip(cuts[:-1], cuts[1:], strict=True):
+        max_step = om.interval_mean if t0 < fill_end else np.inf
+        sol = solve_ivp(rhs, (t0, t1), y, method="RK45", rtol=1e-7, atol=1e-10,
+                        dense_output=True, max_step=max_step)
+        if not sol.success:
+            raise RuntimeError(f"rate equation: solve_ivp failed on [{t0}, {t1}]: {sol.message}")
+        rhs.segments.append((t0, t1, sol.sol))
+        rhs.seg_starts.append(t0)
+        y = sol.y[:, -1]
+        ts = np.linspace(t0, t1, max(int(math.ceil((t1 - t0) / 5.0)), 1) + 1)[1:]
+        t_out.extend(ts.tolist())
+        y_out.extend(sol.sol(ts).T)
+    ys = np.asarray(y_out)
+    return np.asarray(t_out), ys[:, :k], ys[:, 2 * k]
+
+
+def _simulate_k(sc: Scenario, obs_model: ObservationModel | None) -> Result:
+    """:func:`simulate_ode` for K > 2 tasks: the K-task rate equation (section comment
+    above); ``meta["method"]`` is ``"rate-marginal"``. Swarm events are refused."""
+    if swarm_events(sc):
+        k, ev = swarm_events(sc)[0]
+        raise ValueError(
+            f"schedule.events[{k}] ({EVENT_ACTIONS[type(ev)]} at t = {ev.time!r} s): the ODE "
+            f"for {sc.n_tasks} tasks is a rate equation, which draws every robot's histories "
+            "afresh and cannot hold robots with histories of different ages; swarm events "
+            "need K = 2 at this level (the embodied and DES levels take them)")
+    om = obs_model or ObservationModel.from_scenario(sc)
+    t_wall = time.perf_counter()
+    times = sample_times(sc)
+    wst = window_starts(sc)
+    n, k = sc.robots.count, sc.n_tasks
+    tg, xg, cg = _rate_k(sc, om)
+    frac = np.stack([np.interp(times, tg, xg[:, j]) for j in range(k)], axis=-1)
+    frac = np.clip(frac, 0.0, 1.0)
+    edges = np.append(wst, wst[-1] + sc.run.switch_window) if len(wst) else np.zeros(1)
+    cum = np.interp(edges, tg, cg)
+    switches = np.diff(cum)[None, :] if len(wst) else np.zeros((1, 0))
+    n_obs = n * sc.run.duration / om.interval_mean
+    return Result(
+        scenario=sc, times=times, robot_fraction=frac[None].copy(),
+        puck_fraction=puck_fractions_at(sc, times)[None].copy(),
+        alive=np.full((1, len(times)), n, dtype=np.int64),
+        collected=np.zeros((1, len(times), k)), window_starts=wst, switches=switches,
+        observations=np.array([n_obs]), pucks_seen=np.array([n_obs * om.pucks_mean]),
+        robots_seen=np.array([n_obs * (om.robots_mean if n > 1 else 0.0)]),
+        meta={"level": "ode", "method": "rate-marginal", "seed": None,
+              "wall_seconds": time.perf_counter() - t_wall,
+              "observation_model": om.as_dict()})

@@ -190,9 +190,9 @@ def mean_red_share(res: Result) -> np.ndarray:
 
 def check_well_mixed(sc: Scenario) -> None:
     """Fail (ScenarioError) unless the well-mixed models (DES, ODE) can run ``sc``."""
-    from lmms.models.common import check_two_tasks
+    from lmms.models.common import check_scenario
 
     try:
-        check_two_tasks(sc)
+        check_scenario(sc)
     except ValueError as err:
         raise ScenarioError(str(err)) from None
