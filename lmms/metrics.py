@@ -7,10 +7,13 @@ arrays (:class:`ResultLike`); this module never imports :mod:`lmms.result`, whic
 
 Phases
     A scenario's run is cut into phases at every schedule event (of any kind): the boundaries
-    are 0, each ``sc.schedule.events[i].time`` and ``sc.run.duration``. Phase 0's target shares
-    are ``sc.tasks.initial_puck_fractions``; phase i >= 1 has the shares in force after event
-    i-1 (``puck_fractions`` events set them, the others keep them). A phase's *recovery time*
-    is its convergence time (below): how long the swarm takes to settle after the event.
+    are 0, each ``sc.schedule.events[i].time`` and ``sc.run.duration``. A phase's target is the
+    *target division* of the puck shares in force (:func:`target_shares`:
+    ``T_i = w_i P_i / sum_k w_k P_k`` with ``tasks.weights``, the puck shares themselves for
+    equal weights): phase 0's from ``sc.tasks.initial_puck_fractions``, phase i >= 1's from the
+    shares in force after event i-1 (``puck_fractions`` events set them, the others keep them).
+    A phase's *recovery time* is its convergence time (below): how long the swarm takes to
+    settle after the event.
 
 Steady state
     The division of labour a phase settles to is measured over the phase's *last quarter*
@@ -43,6 +46,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from lmms.io import jsonable
+from lmms.rule import target_division
 from lmms.scenario import EVENT_ACTIONS
 from lmms.schedule import shares_in_force
 
@@ -74,13 +78,20 @@ RUN_TOL = 0.1
 _EPS = 1e-12
 
 
+def target_shares(sc: Scenario, puck_shares) -> list[float]:
+    """The division of labour the rule aims at for ``puck_shares`` under the scenario's task
+    weights (:func:`lmms.rule.target_division`; the shares unchanged for equal weights)."""
+    return target_division(puck_shares, sc.tasks.task_weights())
+
+
 def phases(sc: Scenario) -> list[tuple[float, float, list[float]]]:
     """Cut a scenario's run into phases at its schedule events (of any kind).
 
     Returns ``(start_s, end_s, target_shares)`` per phase, in time order. Boundaries are 0,
-    each event time and ``sc.run.duration``; a phase's target is the puck shares in force
-    (:func:`lmms.schedule.shares_in_force`: the initial fractions, then each
-    ``puck_fractions`` event's; a failure, an addition or a new puck count keeps them).
+    each event time and ``sc.run.duration``; a phase's target is the target division
+    (:func:`target_shares`) of the puck shares in force (:func:`lmms.schedule.shares_in_force`:
+    the initial fractions, then each ``puck_fractions`` event's; a failure, an addition or a
+    new puck count keeps them).
     Phases of zero (or negative) length, from an event at t = 0 or at/after the end of the
     run, are dropped: they hold no samples to measure.
     """
@@ -95,7 +106,7 @@ def _phases(sc: Scenario) -> list[tuple[float, float, list[float], str]]:
     bounds = [0.0] + [float(e.time) for e in events] + [duration]
     sc_sorted = sc.copy()
     sc_sorted.schedule.events = events
-    targets = shares_in_force(sc_sorted)
+    targets = [target_shares(sc, p) for p in shares_in_force(sc_sorted)]
     kinds = ["start"] + [EVENT_ACTIONS[type(e)] for e in events]
     out: list[tuple[float, float, list[float], str]] = []
     for i, target in enumerate(targets):

@@ -211,8 +211,15 @@ RULES: list[tuple[str, Callable[[Scenario], None], str]] = [
     ("pucks.count", _set("pucks.count", 0), "pucks.count"),
     ("pucks.diameter", _set("pucks.diameter", 0.0), "pucks.diameter"),
     ("puck>gripper", _set("pucks.diameter", 0.16), "pucks.diameter must be < sensors.gripper"),
-    ("3 tasks", _three_tasks, "tasks.names must have exactly 2 entries (the transition rule"),
-    ("1 task", _set("tasks.names", ["red"]), "tasks.names must have exactly 2 entries"),
+    ("3 tasks, 2 shares", _three_tasks, "robots.initial_fractions must have 3 entries"),
+    ("1 task", _set("tasks.names", ["red"]), "tasks.names must have 2 to 16 entries"),
+    ("17 tasks", _set("tasks.names", [f"t{i}" for i in range(17)]),
+     "tasks.names must have 2 to 16 entries"),
+    ("weights length", _set("tasks.weights", [1.0, 2.0, 3.0]), "tasks.weights must be empty"),
+    ("weight <= 0", _set("tasks.weights", [1.0, 0.0]), "tasks.weights[1] must be > 0"),
+    ("colours length", _set("tasks.colours", ["red"]), "tasks.colours must be empty"),
+    ("colour empty", _set("tasks.colours", ["red", " "]), "tasks.colours[1]"),
+    ("unknown rule", _set("controller.rule", "jones2004"), "controller.rule must be one of"),
     ("same names", _set("tasks.names", ["red", "red"]), "tasks.names must be distinct"),
     ("empty name", _set("tasks.names", ["red", ""]), "tasks.names[1]"),
     ("sonar_count", _set("sensors.sonar_count", 0), "sensors.sonar_count"),
@@ -280,8 +287,7 @@ def test_exact_messages() -> None:
     with pytest.raises(ScenarioError) as info:
         validate(sc)
     assert str(info.value) == (
-        "tasks.names must have exactly 2 entries (the transition rule of Jones & Mataric 2003 "
-        "is defined for two tasks), got 3"
+        "robots.initial_fractions must have 3 entries (one per task in tasks.names), got 2"
     )
     sc = Scenario.paper()
     sc.controller.puck_history = 0

@@ -9,10 +9,13 @@ calibrating the two well-mixed levels' observation model on a short embodied run
 time per phase; RMS differences of the mean red share between the levels) and
 ``compare.png``.
 
-Definitions (all on the across-run mean of the red robot share; times in seconds):
+Definitions (all on the across-run mean of the robot shares; times in seconds):
 
-- RMS difference between two levels: ``sqrt(mean((a(t) - b(t))^2))`` over the sample times
-  the two share (all of them for one scenario: ``0, sample_interval, ..., duration``).
+- RMS difference between two levels: ``sqrt(mean((a_k(t) - b_k(t))^2))`` over the sample times
+  the two share (all of them for one scenario: ``0, sample_interval, ..., duration``) and over
+  *every task* k. With two tasks the green share's difference is minus the red one's, so this
+  is the red share's RMS, which is what is computed then (the numbers of two-task scenarios
+  are unchanged); with K > 2 no single task stands for the others.
 - Steady state and convergence time per phase: :func:`lmms.metrics.phase_stats` (last quarter
   of the phase) and :func:`lmms.metrics.phase_convergence` (mean-series version: 200-s
   trailing average within +-0.05 of the steady state for good).
@@ -65,14 +68,20 @@ class CompareReport:
 
 
 def rms_difference(a: Result, b: Result) -> float:
-    """RMS difference of the across-run mean red share of two Results, over the sample times
-    they share (seconds, matched to 1e-6 s). NaN when they share none."""
+    """RMS difference of the across-run mean robot shares of two Results, over the sample
+    times they share (seconds, matched to 1e-6 s) and every task (module docstring; the red
+    share alone for two tasks, the same value). NaN when they share none."""
     ta = np.round(np.asarray(a.times, dtype=np.float64), 6)
     tb = np.round(np.asarray(b.times, dtype=np.float64), 6)
     _, ia, ib = np.intersect1d(ta, tb, assume_unique=True, return_indices=True)
     if ia.size == 0:
         return float("nan")
-    d = mean_red_share(a)[ia] - mean_red_share(b)[ib]
+    if a.scenario.n_tasks == 2:
+        d = mean_red_share(a)[ia] - mean_red_share(b)[ib]
+        return float(np.sqrt(np.mean(d * d)))
+    ra = np.asarray(a.robot_fraction, dtype=np.float64).mean(axis=0)[ia]
+    rb = np.asarray(b.robot_fraction, dtype=np.float64).mean(axis=0)[ib]
+    d = ra - rb
     return float(np.sqrt(np.mean(d * d)))
 
 
@@ -87,6 +96,8 @@ def level_summary(res: Result) -> dict[str, Any]:
         "switches_per_robot_hour": finite(metrics.switches_per_robot_hour(res)),
         "steady_state": [finite(s["robot_fraction_mean"][red]) for s in stats],
         "steady_state_std": [finite(s["robot_fraction_std"][red]) for s in stats],
+        "steady_state_tasks": [{k: finite(v) for k, v in s["robot_fraction_mean"].items()}
+                               for s in stats],
         "convergence_time": [c["convergence_time"] for c in conv],
         "alive_mean": [finite(s.get("alive_mean")) for s in stats],
         "objects_per_observation": metrics.objects_per_observation(res),
@@ -179,7 +190,8 @@ def _compare_data(sc: Scenario, calibration: dict[str, Any],
             "puck_history": sc.controller.puck_history,
             "robot_history": sc.controller.robot_history,
             "duration": sc.run.duration, "runs": sc.run.runs, "seed": sc.run.seed,
-            "phases": [{"start": s, "end": e, "target_red": tg[0]}
+            "phases": [{"start": s, "end": e, "target_red": tg[0],
+                        "target": dict(zip(sc.tasks.names, tg, strict=True))}
                        for s, e, tg in metrics.phases(sc)],
             "events": [{"time": ev.time, "action": EVENT_ACTIONS[type(ev)]}
                        for ev in sc.schedule.events],
@@ -258,7 +270,9 @@ _LABELS = {"embodied": "embodied", "des": "stochastic (DES)", "ode": "macroscopi
 def plot_compare(results: dict[str, Result], path: str | os.PathLike[str],
                  rms: dict[str, float | None] | None = None) -> Path:
     """``compare.png``: top, the red puck share and each level's mean red robot share with a
-    +-1 std band across runs (where a level has several runs); bottom, each level's mean
+    +-1 std band across runs (where a level has several runs) - with K > 2 tasks, every
+    task's target share (dashed, in its colour, ``tasks.colours``) and each level's mean share
+    of every task (solid embodied, dashed DES, dotted ODE); bottom, each level's mean
     switches per ``switch_window``."""
     from lmms.plots import new_figure, save_png
 
@@ -267,18 +281,26 @@ def plot_compare(results: dict[str, Result], path: str | os.PathLike[str],
     first = next(iter(results.values()))
     red = first.scenario.tasks.names[0]
     t = np.asarray(first.times, dtype=np.float64)
-    ax.plot(t, np.asarray(first.puck_fraction)[:, :, 0].mean(axis=0), color="tab:red",
-            linestyle="--", linewidth=1.5, label=f"{red} pucks")
+    many = first.scenario.n_tasks > 2
+    if many:
+        _plot_tasks(ax, results)
+    else:
+        ax.plot(t, np.asarray(first.puck_fraction)[:, :, 0].mean(axis=0), color="tab:red",
+                linestyle="--", linewidth=1.5, label=f"{red} pucks")
     for name, res in results.items():
         tt = np.asarray(res.times, dtype=np.float64)
         rf = np.asarray(res.robot_fraction, dtype=np.float64)[:, :, 0]
         mean, std = metrics.mean_std(rf)
         c = _COLOURS.get(name)
         lab = f"{_LABELS.get(name, name)}"
-        if res.runs > 1:
+        if many:
+            pass
+        elif res.runs > 1:
             ax.fill_between(tt, mean - std, mean + std, color=c, alpha=0.15, linewidth=0)
             lab += f" (mean ± 1 std, {res.runs} runs)"
-        ax.plot(tt, mean, color=c, linewidth=1.0, label=lab)
+            ax.plot(tt, mean, color=c, linewidth=1.0, label=lab)
+        else:
+            ax.plot(tt, mean, color=c, linewidth=1.0, label=lab)
         w = float(res.scenario.run.switch_window)
         x = np.asarray(res.window_starts, dtype=np.float64) + w
         sw, _ = metrics.mean_std(np.asarray(res.switches, dtype=np.float64))
@@ -289,12 +311,46 @@ def plot_compare(results: dict[str, Result], path: str | os.PathLike[str],
         title += "; RMS " + ", ".join(f"{k} {v:.3f}" for k, v in rms.items() if v is not None)
     ax.set_title(title, fontsize="medium")
     ax.set_ylim(0.0, 1.0)
-    ax.set_ylabel(f"Fraction {red}")
+    ax.set_ylabel("Fraction of robots per task" if many else f"Fraction {red}")
     ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper left", fontsize="small")
+    if not many:
+        ax.legend(loc="upper left", fontsize="small")
     ax2.set_ylabel(f"State changes per {sc.run.switch_window:g} s")
     ax2.set_xlabel("Simulation Time (seconds)")
     ax2.set_ylim(bottom=0.0)
     ax2.grid(True, alpha=0.3)
     fig.tight_layout()
     return save_png(fig, path)
+
+
+_STYLES = {"embodied": "-", "des": "--", "ode": ":"}
+
+
+def _plot_tasks(ax, results: dict[str, Result]) -> None:
+    """K > 2: the target division of every task (wide, pale: :func:`lmms.rule.
+    target_division` of the puck shares) and each level's mean share of every task, one
+    colour per task (``tasks.colours``) and one line style per level; the legend names the
+    colours and the styles once each."""
+    from matplotlib.lines import Line2D
+
+    from lmms.rule import target_division
+
+    first = next(iter(results.values()))
+    sc = first.scenario
+    colours = sc.tasks.task_colours()
+    t = np.asarray(first.times, dtype=np.float64)
+    pf = np.asarray(first.puck_fraction, dtype=np.float64).mean(axis=0)
+    target = np.array([target_division(row, sc.tasks.task_weights()) for row in pf])
+    handles = []
+    for k, name in enumerate(sc.tasks.names):
+        ax.plot(t, target[:, k], color=colours[k], linewidth=4.0, alpha=0.25)
+        for lvl, res in results.items():
+            rf = np.asarray(res.robot_fraction, dtype=np.float64)[:, :, k].mean(axis=0)
+            ax.plot(np.asarray(res.times, dtype=np.float64), rf, color=colours[k],
+                    linestyle=_STYLES.get(lvl, "-"), linewidth=1.0)
+        handles.append(Line2D([], [], color=colours[k], linewidth=4.0, alpha=0.5,
+                              label=f"{name} (wide: target)"))
+    for lvl in results:
+        handles.append(Line2D([], [], color="0.2", linestyle=_STYLES.get(lvl, "-"),
+                              label=f"{_LABELS.get(lvl, lvl)}, mean over runs"))
+    ax.legend(handles=handles, loc="upper left", fontsize="small", ncol=2)
