@@ -30,6 +30,7 @@ from matplotlib.figure import Figure
 from lmms.io import atomic_write
 from lmms.metrics import mean_std
 from lmms.result import Result
+from lmms.rule import is_uniform, target_division
 from lmms.scenario import EVENT_ACTIONS, ProportionChange
 
 #: Error bars are drawn every this many seconds so that they stay readable (paper: sparse bars).
@@ -74,6 +75,10 @@ def build_fig1(results: Sequence[Result], errorbar_every: float = ERRORBAR_EVERY
     ``controller.puck_history``) and shows the across-run mean fraction of red (task 0) pucks as
     a line and the fraction of alive robots foraging red as a mean line with +- 1 std error bars
     (across runs) every ``errorbar_every`` seconds. Shared x axis in seconds; y in [0, 1].
+    With unequal ``tasks.weights`` the target division of red (:func:`lmms.rule.
+    target_division`) is drawn too (dotted). With K > 2 tasks, one line per task instead
+    (:func:`_fig1_tasks`): each task's target division and its robot share with error bars,
+    in the task's colour (``tasks.colours``).
     """
     if not results:
         raise ValueError("build_fig1 needs at least one Result")
@@ -83,11 +88,20 @@ def build_fig1(results: Sequence[Result], errorbar_every: float = ERRORBAR_EVERY
     for ax, res in zip(axes, results, strict=True):
         t = np.asarray(res.times, dtype=np.float64)
         red = res.scenario.tasks.names[0]
+        if res.scenario.n_tasks > 2:
+            _fig1_tasks(ax, res, t, errorbar_every)
+            continue
         pucks, _ = mean_std(np.asarray(res.puck_fraction)[:, :, 0])
         robots, robots_std = mean_std(np.asarray(res.robot_fraction)[:, :, 0])
         idx = _thin(t, errorbar_every)
         runs = f"{res.runs} run" + ("" if res.runs == 1 else "s")
         ax.plot(t, pucks, color="tab:red", linestyle="--", linewidth=1.5, label=f"{red} pucks")
+        weights = res.scenario.tasks.task_weights()
+        if not is_uniform(weights):
+            pf = np.asarray(res.puck_fraction, dtype=np.float64).mean(axis=0)
+            tg = [target_division(row, weights)[0] for row in pf]
+            ax.plot(t, tg, color="tab:red", linestyle=":", linewidth=1.5,
+                    label=f"target {red} (weights {', '.join(f'{w:g}' for w in weights)})")
         ax.plot(t, robots, color="tab:blue", linewidth=0.8, alpha=0.7)
         ax.errorbar(
             t[idx],
@@ -113,6 +127,37 @@ def build_fig1(results: Sequence[Result], errorbar_every: float = ERRORBAR_EVERY
     axes[-1].set_xlabel("Simulation Time (seconds)")
     fig.tight_layout()
     return fig
+
+
+def _fig1_tasks(ax, res: Result, t: np.ndarray, errorbar_every: float) -> None:
+    """Fig. 1 panel for K > 2 tasks: per task, its target division (dashed; the puck shares
+    for equal weights) and the across-run mean share of robots foraging it with +- 1 std error
+    bars, in the task's colour."""
+    sc = res.scenario
+    colours = sc.tasks.task_colours()
+    pf = np.asarray(res.puck_fraction, dtype=np.float64).mean(axis=0)
+    target = np.array([target_division(row, sc.tasks.task_weights()) for row in pf])
+    idx = _thin(t, errorbar_every)
+    runs = f"{res.runs} run" + ("" if res.runs == 1 else "s")
+    for k, name in enumerate(sc.tasks.names):
+        robots, robots_std = mean_std(np.asarray(res.robot_fraction)[:, :, k])
+        ax.plot(t, target[:, k], color=colours[k], linestyle="--", linewidth=1.2,
+                label=f"target {name}")
+        ax.plot(t, robots, color=colours[k], linewidth=0.8, alpha=0.7)
+        ax.errorbar(t[idx], robots[idx], yerr=robots_std[idx], fmt="o", markersize=3,
+                    capsize=3, color=colours[k], label=f"robots on {name}")
+    ax.set_title(f"Puck and Robot History Length = {sc.controller.puck_history}; "
+                 f"{sc.n_tasks} tasks (mean ± 1 std, {runs})")
+    ax.set_ylim(0.0, 1.0)
+    ax.set_ylabel("Fraction of robots")
+    ax.grid(True, alpha=0.3)
+    handles, labels = ax.get_legend_handles_labels()
+    right = _swarm_events(ax, res, t)
+    if right is None:
+        ax.legend(loc="upper left", fontsize="small", ncol=2)
+    else:
+        h2, l2 = right.get_legend_handles_labels()
+        right.legend(handles + h2, labels + l2, loc="upper left", fontsize="small", ncol=2)
 
 
 def _swarm_events(ax, res: Result, t: np.ndarray) -> Any:
