@@ -245,3 +245,31 @@ def test_three_tasks_embodied_settles_near_targets(ti_runtime) -> None:
     got = rf[:, m, :].mean(axis=(0, 1))
     assert np.all(np.abs(got - [0.2, 0.3, 0.5]) < 0.07), got
     assert res.switches.sum() > 0
+
+
+def test_custom_rule_runs_in_the_kernels_and_matches_the_des(ti_runtime, monkeypatch) -> None:
+    """A rule registered in this process runs at the embodied level (tabulated; spawned
+    workers get the table) and settles where the DES puts it (4 + 8 runs x 4000 s, H = 10:
+    SE of the difference ~0.015; the levels' gap ~0.02)."""
+    from lmms import runner
+    from lmms.models.des import simulate_des
+    from lmms.runner import simulate
+
+    monkeypatch.setattr(runner, "SPLIT_MIN_ENV_TICKS", 0)   # two spawned workers
+    name = rule.register_rule("test-kernel-sqrt", lambda r, t: np.where(
+        np.asarray(r) > np.asarray(t),
+        np.sqrt(np.clip(np.asarray(r, float) - t, 0, 1)) * (1.0 - np.asarray(t, float)), 0.0))
+    try:
+        sc = Scenario.paper(10)
+        sc.controller.rule = name
+        sc.schedule.events = []
+        sc.run.duration, sc.run.runs, sc.run.threads = 4000.0, 4, 2
+        emb = simulate(sc, progress=False)
+        des = simulate_des(sc, runs=8, seed=9)
+        m = emb.times >= 3000.0
+        e_red = float(np.asarray(emb.robot_fraction)[:, m, 0].mean())
+        d_red = float(np.asarray(des.robot_fraction)[:, m, 0].mean())
+        assert abs(e_red - d_red) < 0.06, (e_red, d_red)
+        assert abs(e_red - 0.3) < 0.1
+    finally:
+        rule.RULES.pop(name, None)

@@ -258,3 +258,34 @@ def test_ode_tables_unchanged_for_the_default_rule() -> None:
     b = simulate_ode(sc)
     assert np.array_equal(a.robot_fraction, b.robot_fraction)
     assert math.isfinite(float(a.switches.sum()))
+
+
+def test_figures_and_compare_for_three_tasks(tmp_path) -> None:
+    """Fig. 1 draws one target and one robot line per task in the task's colour; the compare
+    plot is written; the RMS over every task's share is the documented formula, and at K = 2
+    it is the red share's."""
+    from matplotlib.colors import to_rgba
+
+    from lmms import plots
+    from lmms.studies import compare as cmp_
+
+    sc = three_tasks(10, 1500.0)
+    sc.tasks.colours = ["#aa0000", "#00aa00", "#0000aa"]
+    des = simulate_des(sc, runs=2, seed=1)
+    ode = simulate_ode(sc)
+    fig = plots.build_fig1([des])
+    ax = fig.axes[0]
+    colours = {to_rgba(c) for c in sc.tasks.colours}
+    assert {to_rgba(line.get_color()) for line in ax.get_lines()} >= colours
+    assert len([x for x in ax.get_legend().get_texts() if "target" in x.get_text()]) == 3
+    path = cmp_.plot_compare({"des": des, "ode": ode}, tmp_path / "compare.png")
+    assert path.stat().st_size > 1000
+    d = des.robot_fraction.mean(axis=0) - ode.robot_fraction[0]
+    assert cmp_.rms_difference(des, ode) == pytest.approx(float(np.sqrt(np.mean(d * d))))
+    s2 = Scenario.paper(10)
+    s2.run.duration, s2.schedule.events = 1500.0, []
+    a, b = simulate_des(s2, runs=2, seed=1), simulate_ode(s2)
+    d2 = a.robot_fraction.mean(axis=0) - b.robot_fraction[0]
+    assert cmp_.rms_difference(a, b) == pytest.approx(float(np.sqrt(np.mean(d2 * d2))))
+    summary = metrics.phase_stats(des)[0]
+    assert set(summary["robot_fraction_mean"]) == {"red", "green", "blue"}
