@@ -177,7 +177,8 @@ def switch_probability_counts(robot_own: np.ndarray, robot_len: np.ndarray,
     ok = (rl > 0) & (pl > 0)
     r = np.divide(robot_own, rl, out=np.zeros(np.broadcast(robot_own, rl).shape), where=rl > 0)
     p = own_target_share(puck_own, pl, own_weight, other_weight)
-    return np.where(ok, switch_probability(r, p, rule), 0.0)
+    prob = switch_probability(r, p) if rule == DEFAULT_RULE else switch_probability(r, p, rule)
+    return np.where(ok, prob, 0.0)
 
 
 def weighted_shares(counts: np.ndarray, weights: Sequence[float] | None = None) -> np.ndarray:

@@ -203,6 +203,11 @@ def check_scenario(sc: Scenario) -> None:
     if sc.n_tasks < 2:
         raise ValueError(f"tasks.names = {sc.tasks.names!r}: the DES and ODE models need at "
                          "least two tasks")
+    for name, values in (("robots.initial_fractions", sc.robots.initial_fractions),
+                         ("tasks.initial_puck_fractions", sc.tasks.initial_puck_fractions)):
+        if len(values) != sc.n_tasks:
+            raise ValueError(f"tasks.names = {sc.tasks.names!r} has {sc.n_tasks} tasks but "
+                             f"{name} has {len(values)} entries")
     rule.get_rule(sc.controller.rule)
     if sc.robots.count < 1:
         raise ValueError(f"robots.count = {sc.robots.count!r}: must be >= 1")
