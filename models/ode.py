@@ -268,7 +268,7 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     if method not in METHODS:
         raise ValueError(f"method = {method!r}: must be one of {', '.join(METHODS)}")
     if sc.n_tasks > 2:
-        return _simulate_k(sc, obs_model)
+        return _simulate_k(sc, obs_model, method)
     if method == "rate" and swarm_events(sc):
         k, ev = swarm_events(sc)[0]
         raise ValueError(
@@ -1327,9 +1327,11 @@ def _rate_k(sc: Scenario, om: ObservationModel) -> tuple[np.ndarray, np.ndarray,
     return np.asarray(t_out), ys[:, :k], ys[:, 2 * k]
 
 
-def _simulate_k(sc: Scenario, obs_model: ObservationModel | None) -> Result:
-    """:func:`simulate_ode` for K > 2 tasks: the K-task rate equation (section comment
-    above); ``meta["method"]`` is ``"rate-marginal"``. Swarm events are refused."""
+def _simulate_k(sc: Scenario, obs_model: ObservationModel | None,
+                method: str = "mean-field") -> Result:
+    """:func:`simulate_ode` for K > 2 tasks: ``method="mean-field"`` the own-count chain
+    (:class:`_MeanFieldK`, ``meta["method"]`` ``"mean-field-own"``), ``"rate"`` the K-task
+    rate equation (``"rate-marginal"``). Swarm events are refused."""
     if swarm_events(sc):
         k, ev = swarm_events(sc)[0]
         raise ValueError(
@@ -1342,7 +1344,11 @@ def _simulate_k(sc: Scenario, obs_model: ObservationModel | None) -> Result:
     times = sample_times(sc)
     wst = window_starts(sc)
     n, k = sc.robots.count, sc.n_tasks
-    tg, xg, cg = _rate_k(sc, om)
+    if method == "mean-field":
+        with single_threaded_blas():
+            tg, xg, cg = _MeanFieldK(sc, om).run()
+    else:
+        tg, xg, cg = _rate_k(sc, om)
     frac = np.stack([np.interp(times, tg, xg[:, j]) for j in range(k)], axis=-1)
     frac = np.clip(frac, 0.0, 1.0)
     edges = np.append(wst, wst[-1] + sc.run.switch_window) if len(wst) else np.zeros(1)
@@ -1356,6 +1362,154 @@ def _simulate_k(sc: Scenario, obs_model: ObservationModel | None) -> Result:
         collected=np.zeros((1, len(times), k)), window_starts=wst, switches=switches,
         observations=np.array([n_obs]), pucks_seen=np.array([n_obs * om.pucks_mean]),
         robots_seen=np.array([n_obs * (om.robots_mean if n > 1 else 0.0)]),
-        meta={"level": "ode", "method": "rate-marginal", "seed": None,
+        meta={"level": "ode",
+              "method": "mean-field-own" if method == "mean-field" else "rate-marginal",
+              "seed": None,
               "wall_seconds": time.perf_counter() - t_wall,
               "observation_model": om.as_dict()})
+
+
+# --------------------------------------------------------------------------------------------
+# K > 2 tasks: the mean-field chain over the own type's counts (default)
+#
+# The K = 2 chain's state per robot is (task s, own-colour puck count, own-colour robot
+# count); a robot's leave decision needs nothing else (the rule is of its own task's shares).
+# For K > 2 the same state is kept per task - ``w[s, a_p, a_r]``, the mass of robots on s
+# with a_p entries of colour s in the puck history and a_r in the robot history - and each
+# step is an observation as at K = 2 (urn pushes of the own colour with the current shares;
+# filling histories take their expected entries), then the decision: mass ``w f_s`` leaves s.
+# What the state cannot say is a leaver's counts of the task it goes to. The closure: the
+# ``L - a`` other entries of its histories are split among the other types binomially with
+# their shares over the history's span (the puck shares, and the robot shares seen), and the
+# destination j is taken with probability proportional to j's deficit ``max(T_j - R_j, 0)``
+# *of those counts* - so the arriving mass lands on j's grid where j's deficit was large, as
+# at K = 2 (where the split is exact: b = L - a, and this is the K = 2 chain without its
+# FIFO-aware drift). The deficits' normaliser sums the other tasks' expected deficits given
+# ``a``. Given up: the counts of the non-own, non-destination types are not carried (each
+# decision re-draws them binomially), the FIFO-aware drop (the urn's exponential memory),
+# and, as at K = 2, spatial and finite-N correlations. Swarm events are refused.
+
+
+def _split_matrix(h: int, length: int, q: float) -> np.ndarray:
+    """``B[a, b] = Bin(b; length - a, q)`` for ``a, b = 0..h`` (0 where ``a > length``)."""
+    out = np.zeros((h + 1, h + 1))
+    q = min(max(q, 0.0), 1.0)
+    for a in range(min(length, h) + 1):
+        out[a, :length - a + 1] = _binom_pmf(length - a, q)
+    return out
+
+
+class _MeanFieldK:
+    """The K-task own-count chain (section comment above); :meth:`run` returns the step
+    times (s), the shares ``(steps + 1, K)`` and the cumulative expected switches."""
+
+    def __init__(self, sc: Scenario, om: ObservationModel) -> None:
+        self.sc, self.k, self.n = sc, sc.n_tasks, sc.robots.count
+        self.hp, self.hr = sc.controller.puck_history, sc.controller.robot_history
+        self.tau = om.interval_mean
+        self.mu_p = om.pucks_mean
+        self.mu_r = om.robots_mean if self.n > 1 else 0.0
+        self.mis = misclassify_probability(sc)
+        self.fn = rule.get_rule(sc.controller.rule)
+        self.w_task = np.asarray(sc.tasks.task_weights(), dtype=float)
+        self.uniform = rule.is_uniform(self.w_task)
+        self.steps = int(math.floor(sc.run.duration / self.tau + 1e-9))
+        self.t_grid = np.arange(self.steps + 1) * self.tau
+        self.p_now = observed_shares(puck_fractions_at(sc, self.t_grid), self.mis)
+        self.cp = _push_poly(self.hp, self.mu_p) if self.mu_p > 0 else None
+        self.cr = _push_poly(self.hr, self.mu_r) if self.mu_r > 0 else None
+        self.span_p = self.hp / self.mu_p if self.mu_p > 0 else math.inf
+        self.span_r = self.hr / self.mu_r if self.mu_r > 0 else math.inf
+
+    def seen(self, x: np.ndarray) -> np.ndarray:
+        """``(K, K)``: share of task j among the others, as recorded by a robot on task s."""
+        n, k = self.n, self.k
+        if n < 2:
+            return np.zeros((k, k))
+        return observed_shares(np.clip((n * x[None, :] - np.eye(k)) / (n - 1), 0.0, 1.0),
+                               self.mis)
+
+    def target(self, length: int, j: int, p_bar: np.ndarray) -> np.ndarray:
+        """``T_j(b)``, ``b = 0..H_p`` (0 past ``length``), weights by the marginal closure."""
+        b = np.arange(self.hp + 1, dtype=float)
+        if self.uniform:
+            t = b / length
+        else:
+            rest, wr = np.delete(p_bar, j), np.delete(self.w_task, j)
+            wbar = float(np.dot(wr, rest) / rest.sum()) if rest.sum() > 0 else float(wr.mean())
+            num = self.w_task[j] * b
+            den = num + wbar * (length - b)
+            t = np.divide(num, den, out=np.zeros_like(num), where=den > 0)
+        return np.where(b <= length, t, 0.0)
+
+    @staticmethod
+    def _window(values: list[np.ndarray], span: float) -> np.ndarray:
+        """Mean of the last ``span`` (observations) entries of ``values``."""
+        m = max(1, min(len(values), int(round(span)) if math.isfinite(span) else len(values)))
+        return np.mean(values[-m:], axis=0)
+
+    def run(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        k, hp, hr = self.k, self.hp, self.hr
+        x0 = initial_task_counts(self.sc) / self.n
+        w = np.zeros((k, hp + 1, hr + 1))
+        w[:, 0, 0] = x0
+        xs, cums = [x0.copy()], [0.0]
+        seen_hist: list[np.ndarray] = []
+        p_hist: list[np.ndarray] = []
+        lp = lr = 0
+        cum = 0.0
+        ap = np.arange(hp + 1, dtype=float)
+        for j in range(1, self.steps + 1):
+            x = xs[-1]
+            q_p = self.p_now[j]
+            seen = self.seen(x)
+            p_hist.append(q_p)
+            seen_hist.append(seen)
+            lp_new = min(hp, round(j * self.mu_p))
+            lr_new = min(hr, round(j * self.mu_r))
+            for s in range(k):
+                if lp == hp and self.cp is not None:
+                    w[s] = np.tensordot(q_p[s] ** np.arange(len(self.cp)), self.cp, 1) @ w[s]
+                elif lp_new > lp:
+                    w[s] = _fill_matrix(hp, lp_new - lp, q_p[s]) @ w[s]
+                if lr == hr and self.cr is not None:
+                    m_r = np.tensordot(seen[s, s] ** np.arange(len(self.cr)), self.cr, 1)
+                    w[s] = w[s] @ m_r.T
+                elif lr_new > lr:
+                    w[s] = w[s] @ _fill_matrix(hr, lr_new - lr, seen[s, s]).T
+            lp, lr = lp_new, lr_new
+            if lp > 0 and lr > 0:
+                p_bar = self._window(p_hist, self.span_p)
+                s_bar = self._window(seen_hist, self.span_r)
+                ar = np.arange(hr + 1, dtype=float) / lr
+                valid = (ap[:, None] <= lp) & (ar[None, :] <= 1.0)
+                tj = [self.target(lp, i, p_bar) for i in range(k)]
+                g = [np.where(valid, np.maximum(tj[i][:, None] - ar[None, :], 0.0), 0.0)
+                     for i in range(k)]
+                arrive = np.zeros_like(w)
+                for s in range(k):
+                    f = np.asarray(self.fn(ar[None, :], tj[s][:, None]), dtype=float)
+                    leave = w[s] * np.where(valid, np.broadcast_to(f, w[s].shape), 0.0)
+                    w[s] -= leave
+                    cum += self.n * float(leave.sum())
+                    others = [i for i in range(k) if i != s]
+                    rest_p = max(1.0 - p_bar[s], 1e-12)
+                    rest_r = max(1.0 - s_bar[s, s], 1e-12)
+                    bp = {i: _split_matrix(hp, lp, p_bar[i] / rest_p) for i in others}
+                    br = {i: _split_matrix(hr, lr, s_bar[s, i] / rest_r) for i in others}
+                    e = {i: bp[i] @ g[i] @ br[i].T for i in others}
+                    tot = sum(e.values())
+                    ok = tot > 1e-15
+                    m = np.divide(leave, tot, out=np.zeros_like(leave), where=ok)
+                    flat = np.where(ok, 0.0, leave) / (k - 1)
+                    for i in others:
+                        arrive[i] += g[i] * (bp[i].T @ m @ br[i])
+                        if flat.any():
+                            arrive[i] += bp[i].T @ flat @ br[i]
+                w += arrive
+            total = float(w.sum())
+            if total > 0:
+                w /= total
+            xs.append(w.sum(axis=(1, 2)))
+            cums.append(cum)
+        return self.t_grid, np.asarray(xs), np.asarray(cums)

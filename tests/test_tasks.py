@@ -181,7 +181,27 @@ def test_three_tasks_des_and_ode_settle_near_targets() -> None:
     assert np.all(np.abs(d - [0.2, 0.3, 0.5]) < 0.06), d
     # the closure's steady state: within 0.03 of the DES (6 runs: SE ~0.008)
     assert np.all(np.abs(d - o) < 0.03), (d, o)
-    assert ode.meta["method"] == "rate-marginal"
+    assert ode.meta["method"] == "mean-field-own"
+    rate = simulate_ode(sc, method="rate")
+    assert rate.meta["method"] == "rate-marginal"
+    assert np.all(np.abs(last_quarter(rate) - d) < 0.03)
+
+
+def test_own_count_chain_is_the_two_task_chain_at_k2() -> None:
+    """At K = 2 the K-task chain's split is exact (b = L - a): it is the K = 2 mean-field
+    chain without the FIFO-aware drift, so the two agree closely (measured: 0.009 at most,
+    H = 10, while the histories fill and the robot shares move; switch totals within 0.1 %)."""
+    from lmms.models.ode import _mean_field, _MeanFieldK
+
+    sc = Scenario.paper(10)
+    sc.run.duration, sc.schedule.events = 4000.0, []
+    om = ObservationModel.from_scenario(sc)
+    t1, n1, c1 = _mean_field(sc, om)
+    t2, x2, c2 = _MeanFieldK(sc, om).run()
+    assert np.array_equal(t1, t2)
+    assert np.max(np.abs(n1 - x2[:, 0])) < 0.015
+    assert np.allclose(x2.sum(axis=1), 1.0)
+    assert c2[-1] == pytest.approx(c1[-1], rel=0.01)
 
 
 def test_three_tasks_des_follows_a_change_and_swarm_events() -> None:
