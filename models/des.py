@@ -52,6 +52,12 @@ model (:mod:`lmms.models.common`); ``sensors.camera_misclassify_probability`` ``
 share ``q`` into the recorded ``q (1 - m) + (1 - q) m``, for pucks and beacons
 (:func:`lmms.models.common.observed_share`; exactly ``q`` for ``m = 0``).
 
+More than two tasks (``tasks.names`` with K > 2): a plain path (:class:`_SwarmK`, the same
+observation model and events) with deque histories and count vectors per robot, colours drawn
+from the K shares, and the decision of :func:`lmms.rule.decision` (leave, then where to, in
+proportion to the deficits). The two-task code below is kept as it was (bit for bit); it takes
+task weights and other decision functions through its rule tables.
+
 Not modelled: puck collection (``collected`` is all zeros - the DES has no pucks to grasp; the
 puck shares are imposed by the schedule), travel, occlusion. Switches are counted into
 ``run.switch_window`` windows by their time.

@@ -168,6 +168,15 @@ Noisy sensing
     through ``q -> q (1 - m) + (1 - q) m`` (:func:`~lmms.models.common.observed_share`), in
     both methods; the FIFO-aware drop uses the mapped shares of the past too.
 
+More than two tasks
+    ``tasks.names`` with K > 2: the state above grows as H^(2(K-1)), so ``method="mean-field"``
+    is an own-count chain (per task s, the robots on s over their own colour's puck and
+    robot counts) with a split closure for where a leaver goes and with which counts
+    (:class:`_MeanFieldK`, section "K > 2 tasks: the mean-field chain over the own type's
+    counts" below), and ``method="rate"`` the rate equation with per-type binomial marginals
+    (:class:`_RateRHSK`). Both refuse swarm events. Task weights and any registered decision
+    function (:mod:`lmms.rule`) apply at every K; for K = 2 the tables above take them.
+
 Which agrees better with the DES: on the paper scenario (20 robots, 30 000 s, 30 DES runs)
 the mean-field method, for every history length (numbers in ``simulate_ode``'s docstring); it
 is therefore the default.
