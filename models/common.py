@@ -37,6 +37,14 @@ w.p. ``q`` is recorded red w.p. ``q (1 - m) + (1 - q) m`` (:func:`observed_share
 for robot beacons alike. Calibration measures counts, not colours, so ``m`` applies whether or
 not the model is calibrated.
 
+Odometry noise (``sensors.odometry_noise`` ``s``, the kernels' definition): at each observation
+a robot draws z ~ U(-sqrt 3, sqrt 3) and its next observation comes after a true distance of
+``observation_distance / (1 + s z)``. The geometric interval is therefore scaled by the factor
+F = 1 / (1 + s z), independent of the rest of the interval's variation, with
+E[F] = ln((1 + sqrt3 s) / (1 - sqrt3 s)) / (2 sqrt3 s) and E[F^2] = 1 / (1 - 3 s^2)
+(:func:`odometry_factors`): mean x E[F], and (1 + CV^2) x E[F^2] / E[F]^2 - 1 for the squared
+CV. A calibrated interval is measured with the noise, so it is taken as it is.
+
 Schedules: the red-puck share is ``tasks.initial_puck_fractions[0]`` until the first
 ``puck_fractions`` event's ``time`` and that event's ``puck_fractions[0]`` from its ``time`` on
 (right-continuous); the other events (``fail``, ``add``, ``pucks``) keep the shares. Task
@@ -139,6 +147,12 @@ class ObservationModel:
             "pucks_mean": area * sc.pucks.count / sc.arena.area,
             "robots_mean": area * max(sc.robots.count - 1, 0) / sc.arena.area,
         }
+        s_odo = float(getattr(sc.sensors, "odometry_noise", 0.0))
+        if s_odo != 0.0:  # a noisy odometer stretches and spreads the intervals
+            m1, m2 = odometry_factors(s_odo)
+            cv2 = (1.0 + geo["interval_cv"] ** 2) * m2 / (m1 * m1) - 1.0
+            geo["interval_mean"] *= m1
+            geo["interval_cv"] = math.sqrt(max(cv2, 0.0))
         p_d = detect_probability(sc)
         if p_d != 1.0:  # objects the camera misses (not applied to calibrated values)
             geo["pucks_mean"] *= p_d
@@ -316,6 +330,15 @@ def event_apply_time(sc: Scenario, t: float) -> float:
     sample time it falls on. A sample due at that instant still sees the state before."""
     dt = float(sc.run.dt)
     return round(math.ceil(float(t) / dt - 1e-9) * dt, 9)
+
+
+def odometry_factors(s: float) -> tuple[float, float]:
+    """E[F] and E[F^2] of the interval factor F = 1 / (1 + s z), z ~ U(-sqrt 3, sqrt 3), of
+    odometry noise ``s`` in [0, 1/sqrt 3) (module docstring); (1, 1) at ``s`` = 0."""
+    if s == 0.0:
+        return 1.0, 1.0
+    a = math.sqrt(3.0) * s
+    return math.log((1.0 + a) / (1.0 - a)) / (2.0 * a), 1.0 / (1.0 - a * a)
 
 
 def detect_probability(sc: Scenario) -> float:

@@ -477,3 +477,37 @@ def test_calibration_drops_swarm_events() -> None:
     assert [type(e) for e in cal.schedule.events] == [ProportionChange]
     assert cal.schedule.events[0].time == 500.0
 
+
+
+# -- odometry noise in the geometric observation interval ------------------------------------
+
+
+def test_odometry_factors_match_a_monte_carlo_of_the_kernels_draw():
+    from lmms.models.common import odometry_factors
+
+    s = 0.3
+    z = np.random.default_rng(12).uniform(-np.sqrt(3), np.sqrt(3), 400_000)
+    f = 1.0 / (1.0 + s * z)
+    m1, m2 = odometry_factors(s)
+    se1 = f.std() / np.sqrt(f.size)
+    se2 = (f * f).std() / np.sqrt(f.size)
+    assert abs(f.mean() - m1) < 5 * se1
+    assert abs((f * f).mean() - m2) < 5 * se2
+    assert odometry_factors(0.0) == (1.0, 1.0)
+
+
+def test_geometric_interval_follows_odometry_noise_and_calibration_wins():
+    from lmms.models.common import DEFAULT_INTERVAL_CV, ObservationModel, odometry_factors
+
+    sc = Scenario.paper(10)
+    base = ObservationModel.from_scenario(sc)
+    sc.sensors.odometry_noise = 0.3
+    noisy = ObservationModel.from_scenario(sc)
+    m1, m2 = odometry_factors(0.3)
+    assert noisy.interval_mean == pytest.approx(base.interval_mean * m1, rel=1e-12)
+    cv2 = (1 + DEFAULT_INTERVAL_CV ** 2) * m2 / m1 ** 2 - 1
+    assert noisy.interval_cv == pytest.approx(np.sqrt(cv2), rel=1e-12)
+    assert noisy.interval_cv > base.interval_cv
+    sc.model.interval_mean, sc.model.interval_cv = 8.0, 0.35  # measured with the noise
+    cal = ObservationModel.from_scenario(sc)
+    assert (cal.interval_mean, cal.interval_cv) == (8.0, 0.35)
