@@ -22,16 +22,14 @@ from __future__ import annotations
 
 import contextlib
 import json
-import os
 import re
-import secrets
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from lmms.io import atomic_write, json_text
+from lmms.io import atomic_write, atomic_write_with, json_text
 from lmms.scenario import ScenarioError
 from lmms.version import __version__
 
@@ -67,20 +65,8 @@ def share_name(worker: int, tick: int) -> str:
 
 def write_share(directory: Path, worker: int, tick: int, snap: dict[str, np.ndarray]) -> Path:
     """Write one world snapshot atomically (temp file, fsync, rename); returns its path."""
-    directory = Path(directory)
-    path = directory / share_name(worker, tick)
-    tmp = directory / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, **snap)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write_with(Path(directory) / share_name(worker, tick),
+                             lambda f: np.savez(f, **snap))
 
 
 def read_share(directory: Path, worker: int, tick: int) -> dict[str, np.ndarray]:

@@ -10,8 +10,9 @@ import json
 import math
 import os
 import secrets
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -19,18 +20,25 @@ import numpy as np
 def atomic_write(path: str | os.PathLike[str], data: str | bytes) -> Path:
     """Write ``data`` to ``path`` via a temp file in the same directory and ``os.replace``.
 
-    Text is encoded as UTF-8 and written with '\\n' newlines as given (no platform
+    Text is encoded as UTF-8 and written with '\n' newlines as given (no platform
     translation), so identical data gives identical bytes. A reader never sees a half-written
     file, and a crash leaves the old file in place. Returns the path.
     """
-    path = Path(path)
     raw = data.encode("utf-8") if isinstance(data, str) else bytes(data)
+    return atomic_write_with(path, lambda f: f.write(raw))
+
+
+def atomic_write_with(path: str | os.PathLike[str], write: Callable[[BinaryIO], Any]) -> Path:
+    """Like :func:`atomic_write`, but ``write(f)`` streams the content into the open binary
+    temp file ``f`` (for large arrays: no copy of them in memory). Flushed to disk, then
+    renamed over ``path``; on any error the temp file is removed. Returns the path."""
+    path = Path(path)
     tmp = path.parent / f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
     # os.open with 0o666 (not mkstemp's 0o600): the file gets the usual umask permissions.
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(raw)
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)

@@ -112,6 +112,21 @@ def resume_manifest(directory: Path, command: str, args,
     return man
 
 
+def flag_overrides(args) -> list[str]:
+    """The ``section.key=value`` overrides that the common scenario flags stand for
+    (``--history`` both history lengths, ``--runs``, ``--seed``, ``--threads``; a flag a
+    command lacks or that is unset adds nothing), then the ``--set`` items in order."""
+    items = []
+    history = getattr(args, "history", None)
+    if history is not None:
+        items += [f"controller.puck_history={history}", f"controller.robot_history={history}"]
+    for flag, key in (("runs", "run.runs"), ("seed", "run.seed"), ("threads", "run.threads")):
+        value = getattr(args, flag, None)
+        if value is not None:
+            items.append(f"{key}={value}")
+    return items + list(getattr(args, "overrides", []))
+
+
 def default_out(prefix: str) -> Path:
     """``lmms-results/<prefix>-<YYYYmmdd-HHMMSS>``: the output directory when ``--out`` is
     not given."""

@@ -9,7 +9,13 @@ import sys
 import time
 from pathlib import Path
 
-from lmms.cli.common import TAICHI_THREADS_HELP, add_common, add_overrides, finite_arg
+from lmms.cli.common import (
+    TAICHI_THREADS_HELP,
+    add_common,
+    add_overrides,
+    finite_arg,
+    flag_overrides,
+)
 from lmms.recorder import Recorder, time_to_tick
 from lmms.render import (
     ANIMATION_SUFFIXES,
@@ -117,15 +123,7 @@ def check_out(path: Path, allowed: tuple[str, ...], flag: str) -> None:
 def render_scenario(args) -> Scenario:
     """The scenario from file/preset + --history/--seed/--threads + --set, validated."""
     sc = load_scenario(args.scenario) if args.scenario else Scenario.paper()
-    items = []
-    if args.history is not None:
-        items += [f"controller.puck_history={args.history}",
-                  f"controller.robot_history={args.history}"]
-    if args.seed is not None:
-        items.append(f"run.seed={args.seed}")
-    if args.threads is not None:
-        items.append(f"run.threads={args.threads}")
-    items += list(args.overrides)
+    items = flag_overrides(args)
     return apply_overrides(sc, items) if items else validate(sc)
 
 

@@ -13,6 +13,7 @@ from lmms.cli.common import (
     check_out,
     default_out,
     drop_late_events,
+    flag_overrides,
     resume_manifest,
 )
 from lmms.scenario import (
@@ -45,17 +46,7 @@ def scenario_from_args(args) -> tuple[Scenario, list[str]]:
     """Scenario from file/preset + flags + --set overrides, validated. Returns notes."""
     notes = []
     sc = load_scenario(args.scenario) if args.scenario else Scenario.paper()
-    items = []
-    if args.history is not None:
-        items += [f"controller.puck_history={args.history}",
-                  f"controller.robot_history={args.history}"]
-    if args.runs is not None:
-        items.append(f"run.runs={args.runs}")
-    if args.seed is not None:
-        items.append(f"run.seed={args.seed}")
-    if args.threads is not None:
-        items.append(f"run.threads={args.threads}")
-    items += list(args.overrides)
+    items = flag_overrides(args)
     if args.duration is not None:
         d = float(args.duration)
         sc = sc.copy()
