@@ -316,8 +316,12 @@ def test_phases_start_at_every_event_with_alive_and_recovery():
     assert all(p["target"] == {"red": 0.3, "green": 0.7} for p in ph)
     assert ph[1]["alive_mean"] == 10.0
     assert ph[3]["alive_mean"] == float(res.alive[:, -1].mean())
-    for p in ph:
-        assert p["recovery_time"] is None or 0 <= p["recovery_time"] <= p["end"] - p["start"]
+    from lmms.metrics import phase_convergence
+
+    for p, c in zip(ph, phase_convergence(res), strict=True):
+        assert p["recovery_time"] == c["convergence_time"]
+        assert p["recovered_runs"] == c["converged_runs"]
+    assert ph[2]["recovery_time"] is not None and ph[2]["recovery_time"] > 0  # red all gone
 
 
 #: sha256 of timeseries.csv + switches.csv + observations.csv of the run below, written by
