@@ -52,6 +52,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import logging
 import math
 import os
 import platform
@@ -883,7 +884,27 @@ def _run_dask(todo: list[Point], scheduler: str | None, workers: int | None, ret
                                   f"after {retries} retries: {type(err).__name__}: {err}") \
                     from err
             finish(task, results, where)
+        if not scheduler:
+            # Every result is in; closing the LocalCluster next races the workers' heartbeats
+            # against the scheduler's shutdown, and distributed logs the lost heartbeat as an
+            # error with a traceback on stderr. Silence just that message, just now.
+            with contextlib.suppress(Exception):
+                client.run(_quiet_teardown_heartbeats)
     return cluster_info
+
+
+#: What distributed's worker logs when a heartbeat meets a closing scheduler.
+_HEARTBEAT_LOST = "Failed to communicate with scheduler during heartbeat"
+
+
+def _drop_lost_heartbeat(record: logging.LogRecord) -> bool:
+    """Logging filter: False for the lost-heartbeat record of a closing cluster."""
+    return not str(record.msg).startswith(_HEARTBEAT_LOST)
+
+
+def _quiet_teardown_heartbeats() -> None:
+    """Run on each LocalCluster worker just before the cluster closes (see _run_dask)."""
+    logging.getLogger("distributed.worker").addFilter(_drop_lost_heartbeat)
 
 
 __all__ = [
