@@ -116,11 +116,13 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
     the same random streams (common random numbers).
 
     Parallelism: Taichi's CPU thread pool keeps the launching thread spinning while its
-    workers run, which on a two-core machine leaves one core for the work. So with the
-    env-parallel driver, ``run.threads`` > 1 (0: all cores), at least two environments, no
-    user ``processes`` and enough work (``SPLIT_MIN_ENV_TICKS``), the environments are split
-    over that many worker processes (spawned, each single-threaded); the results are
-    identical to one process, because every random draw is keyed by (seed, run, ...).
+    workers run, which on a two-core machine leaves one core for the work. So with
+    ``run.threads`` > 1 (0: all cores), at least two environments, no user ``processes`` and
+    enough work (``SPLIT_MIN_ENV_TICKS`` env-ticks for the env-parallel driver,
+    ``SPLIT_MIN_ROBOT_TICKS`` robot-ticks for the robot-parallel one), the environments are
+    split over that many worker processes (spawned, each single-threaded, each running the
+    batch's driver); the results are identical to one process, because every random draw
+    is keyed by (seed, run, ...) and every environment is simulated on its own.
 
     Checkpoints (``checkpoint``): every ``checkpoint.every`` simulated seconds each process
     writes its world's fields, then the manifest names them (:mod:`lmms.checkpoint`); when
@@ -147,7 +149,7 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
         bar.update(ck.tick)
     try:
         if workers > 1:
-            out = _run_split(sc, run_ids, hp, hr, workers, bar, ck)
+            out = _run_split(sc, run_ids, hp, hr, workers, bar, ck, driver)
         else:
             out = _run_envs(sc, run_ids, hp, hr, driver, threads, processes,
                             None if bar is None else bar.update, ck, 0,
@@ -186,17 +188,27 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
     return results
 
 
-#: Below this many env-ticks a batch is not worth spawning worker processes for (each costs
-#: about two seconds of start-up: imports, Taichi init, kernels from the on-disk cache).
+#: Below this many env-ticks a batch of the env-parallel driver is not worth spawning worker
+#: processes for (each costs about two seconds of start-up: imports, Taichi init, kernels
+#: from the on-disk cache).
 SPLIT_MIN_ENV_TICKS = 3_000_000
+
+#: The same bound for the robot-parallel driver, in robot-ticks (3 000 000 env-ticks of the
+#: paper's 20 robots: a few seconds of work).
+SPLIT_MIN_ROBOT_TICKS = 60_000_000
 
 
 def split_workers(sc: Scenario, n_envs: int, driver: str, threads: int, processes) -> int:
     """How many worker processes a batch of ``n_envs`` environments is split over (1: run
-    in this process). See :func:`simulate_batch`."""
-    work = n_envs * round(sc.run.duration / sc.run.dt)
-    if (driver != "env" or processes or sc.run.backend != "cpu" or threads < 2
-            or n_envs < 2 or work < SPLIT_MIN_ENV_TICKS):
+    in this process). See :func:`simulate_batch`. Either driver splits when there are at
+    least two environments and enough work; a single environment (one run of one history)
+    stays in this process with Taichi's ``threads``."""
+    ticks = round(sc.run.duration / sc.run.dt)
+    if driver == "env":
+        enough = n_envs * ticks >= SPLIT_MIN_ENV_TICKS
+    else:
+        enough = n_envs * ticks * sc.robots.count >= SPLIT_MIN_ROBOT_TICKS
+    if processes or sc.run.backend != "cpu" or threads < 2 or n_envs < 2 or not enough:
         return 1
     return min(threads, n_envs)
 
@@ -286,7 +298,8 @@ def _die_with_parent(parent_pid: int) -> None:
 
 
 def _worker(sc: Scenario, run_ids, hp, hr, queue, ck: _Checkpoints | None = None,
-            index: int = 0, parent_pid: int | None = None, rule_table=None) -> None:
+            index: int = 0, parent_pid: int | None = None, rule_table=None,
+            driver: str = "env") -> None:
     """Worker process body: run a share of the environments single-threaded; report ticks
     as they pass, checkpoints as they are saved and the metrics at the end through
     ``queue``."""
@@ -294,7 +307,7 @@ def _worker(sc: Scenario, run_ids, hp, hr, queue, ck: _Checkpoints | None = None
         _die_with_parent(parent_pid)
     set_taichi_environment()
     try:
-        out = _run_envs(sc, run_ids, hp, hr, "env", 1, (), lambda n: queue.put(("tick", n)),
+        out = _run_envs(sc, run_ids, hp, hr, driver, 1, (), lambda n: queue.put(("tick", n)),
                         ck, index, lambda t, k: queue.put(("saved", (t, k))), rule_table)
         queue.put(("done", out))
     except BaseException as err:  # noqa: BLE001 - reported to the parent, which re-raises
@@ -322,7 +335,7 @@ def _main_hidden():
 
 
 def _run_split(sc: Scenario, run_ids, hp, hr, workers: int, bar,
-               ck: _Checkpoints | None = None):
+               ck: _Checkpoints | None = None, driver: str = "env"):
     """Split the environments into ``workers`` contiguous shares, run each in a spawned
     process, and join their metrics in environment order. With ``ck``, a checkpoint's
     manifest is written once every worker has saved its share for that tick."""
@@ -334,7 +347,7 @@ def _run_split(sc: Scenario, run_ids, hp, hr, workers: int, bar,
     me = os.getpid()
     table = kernel_rule_table(sc, hp, hr)   # here, where the rule is registered
     procs = [ctx.Process(target=_worker, args=(sc, run_ids[idx], hp[idx], hr[idx], q, ck, k,
-                                               me, table), daemon=True)
+                                               me, table, driver), daemon=True)
              for k, (idx, q) in enumerate(zip(shares, queues, strict=True))]
     saved: dict[int, set[int]] = {}
     with _main_hidden():

@@ -126,6 +126,42 @@ def test_red_share_of_robots_approaches_red_share_of_pucks(ti_runtime):
     assert mean < 0.5 - 3 * se  # it moved away from the even start toward the target
 
 
+def test_robot_driver_runs_split_over_worker_processes_identically(ti_runtime, monkeypatch):
+    """Several runs of the robot-parallel driver are split over spawned single-threaded
+    workers too, with the same result as one process; a single run is never split."""
+    from lmms import runner
+
+    monkeypatch.setattr(runner, "SPLIT_MIN_ROBOT_TICKS", 0)
+    sc = short_paper(duration=300.0)
+    sc.run.driver = "robot"
+    a = runner.simulate(sc, runs=3, seed=5, threads=2)
+    b = runner.simulate(sc, runs=3, seed=5, threads=1)
+    assert a.meta["driver"] == b.meta["driver"] == "robot"
+    assert a.meta["processes"] == 2 and b.meta["processes"] == 1
+    for name in ("robot_fraction", "puck_fraction", "collected", "switches", "observations",
+                 "pucks_seen", "robots_seen"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.meta["observation_interval_cv"] == b.meta["observation_interval_cv"]
+    assert runner.split_workers(sc.with_run(runs=1), 1, "robot", 2, ()) == 1
+
+
+def test_split_thresholds_count_the_work_of_each_driver():
+    """The env driver's bound counts env-ticks, the robot driver's robot-ticks."""
+    from lmms import runner
+
+    sc = Scenario.paper()
+    sc.robots.count = 2000
+    sc.run.duration = 2000.0           # 20 000 ticks x 2 envs x 2 000 robots = 8e7
+    assert runner.split_workers(sc, 2, "robot", 2, ()) == 2
+    assert runner.split_workers(sc, 2, "env", 2, ()) == 1            # 4e4 env-ticks
+    sc.run.duration = 1000.0           # 4e7 robot-ticks: not worth two start-ups
+    assert runner.split_workers(sc, 2, "robot", 2, ()) == 1
+    sc.run.duration = 30000.0          # 300 000 ticks x 2 envs x 2 000 = 1.2e9
+    assert runner.split_workers(sc, 4, "robot", 2, ()) == 2          # capped at threads
+    assert runner.split_workers(sc, 4, "robot", 1, ()) == 1          # one thread: no split
+    assert runner.split_workers(sc, 2, "robot", 2, (lambda tl: iter(()),)) == 1  # processes
+
+
 def test_split_over_worker_processes_is_identical(ti_runtime, monkeypatch):
     """Environments split over spawned worker processes give the same result as one
     process (every draw is keyed by seed and run id, not by position in a batch)."""
