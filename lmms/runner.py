@@ -188,9 +188,10 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
     return results
 
 
-#: Below this many env-ticks a batch of the env-parallel driver is not worth spawning worker
-#: processes for (each costs about two seconds of start-up: imports, Taichi init, kernels
-#: from the on-disk cache).
+#: Below this many env-ticks (of 20 robots or fewer; a larger swarm's tick counts N / 20
+#: times) a batch of the env-parallel driver is not worth spawning worker processes for
+#: (each costs about two seconds of start-up: imports, Taichi init, kernels from the
+#: on-disk cache).
 SPLIT_MIN_ENV_TICKS = 3_000_000
 
 #: The same bound for the robot-parallel driver, in robot-ticks (3 000 000 env-ticks of the
@@ -205,7 +206,8 @@ def split_workers(sc: Scenario, n_envs: int, driver: str, threads: int, processe
     stays in this process with Taichi's ``threads``."""
     ticks = round(sc.run.duration / sc.run.dt)
     if driver == "env":
-        enough = n_envs * ticks >= SPLIT_MIN_ENV_TICKS
+        # in env-ticks of the paper's 20 robots: a larger swarm's tick is more work
+        enough = n_envs * ticks * max(sc.robots.count, 20) >= SPLIT_MIN_ENV_TICKS * 20
     else:
         enough = n_envs * ticks * sc.robots.count >= SPLIT_MIN_ROBOT_TICKS
     if processes or sc.run.backend != "cpu" or threads < 2 or n_envs < 2 or not enough:

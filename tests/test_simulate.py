@@ -146,19 +146,25 @@ def test_robot_driver_runs_split_over_worker_processes_identically(ti_runtime, m
 
 
 def test_split_thresholds_count_the_work_of_each_driver():
-    """The env driver's bound counts env-ticks, the robot driver's robot-ticks."""
+    """The env driver's bound counts env-ticks of 20 robots (a larger swarm's tick counts
+    N / 20 times), the robot driver's robot-ticks."""
     from lmms import runner
 
-    sc = Scenario.paper()
+    sc = Scenario.paper()              # 20 robots
+    sc.run.duration = 15000.0          # 150 000 ticks x 20 envs = 3e6 env-ticks: split
+    assert runner.split_workers(sc, 20, "env", 2, ()) == 2
+    assert runner.split_workers(sc, 19, "env", 2, ()) == 1
     sc.robots.count = 2000
     sc.run.duration = 2000.0           # 20 000 ticks x 2 envs x 2 000 robots = 8e7
     assert runner.split_workers(sc, 2, "robot", 2, ()) == 2
-    assert runner.split_workers(sc, 2, "env", 2, ()) == 1            # 4e4 env-ticks
+    assert runner.split_workers(sc, 2, "env", 2, ()) == 2            # 8e7 / 20 env-ticks
     sc.run.duration = 1000.0           # 4e7 robot-ticks: not worth two start-ups
     assert runner.split_workers(sc, 2, "robot", 2, ()) == 1
-    sc.run.duration = 30000.0          # 300 000 ticks x 2 envs x 2 000 = 1.2e9
+    assert runner.split_workers(sc, 2, "env", 2, ()) == 1
+    sc.run.duration = 30000.0
     assert runner.split_workers(sc, 4, "robot", 2, ()) == 2          # capped at threads
     assert runner.split_workers(sc, 4, "robot", 1, ()) == 1          # one thread: no split
+    assert runner.split_workers(sc, 1, "robot", 2, ()) == 1          # one run: Taichi threads
     assert runner.split_workers(sc, 2, "robot", 2, (lambda tl: iter(()),)) == 1  # processes
 
 
