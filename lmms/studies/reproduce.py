@@ -38,16 +38,20 @@ import numpy as np
 
 from lmms import metrics, tables
 from lmms.io import atomic_write, finite
-from lmms.resources import check_fits, footprint, physical_memory
+from lmms.resources import check_fits
 from lmms.result import Result
 from lmms.scenario import Scenario, ScenarioError
 from lmms.studies.common import (
+    MAX_BATCH_BYTES,  # noqa: F401 - part of this module's API since before it moved
     PAPER_DURATION,
     PAPER_HISTORIES,
     PAPER_RUNS,
+    batch_bytes,
     find_result_dirs,
     history_dir_name,
+    memory_limit,
     parse_int_list,
+    phase_switch_rates,
     study_scenario,
 )
 
@@ -69,11 +73,6 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
 )
 _INT_COLUMNS = {"history", "phase", "converged_runs"}
 
-#: Upper bound on the memory one batched world (and its Result arrays) may take, bytes. A
-#: study that needs more is split into several batches of whole history lengths (the default
-#: study needs about 30 MB). The bound is also kept below half the physical memory.
-MAX_BATCH_BYTES: int = 4 * 2**30
-
 #: Where the README defines the measures (report.md points there).
 README_DEFINITIONS = "README.md, section \"Reproduce the paper\" -> \"Definitions\""
 
@@ -89,23 +88,6 @@ def parse_histories(text: str) -> list[int]:
     return parse_int_list(text, "--histories", "10,30,50,100", "history lengths",
                           "history length must be >= 1 (controller.puck_history and "
                           "controller.robot_history)")
-
-
-def batch_bytes(sc: Scenario, histories: Sequence[int]) -> int:
-    """Memory of one batched world over ``histories`` (puck = robot history lengths) plus its
-    host arrays, bytes: :func:`lmms.resources.footprint`, the guard's own count, for the driver
-    :func:`lmms.runner.simulate_batch` will pick."""
-    from lmms.runner import choose_driver
-
-    pairs = [(int(h), int(h)) for h in histories]
-    return footprint(sc, pairs, choose_driver(sc, len(pairs) * sc.run.runs)).total
-
-
-def memory_limit() -> int:
-    """Bytes one batched world may take here: :data:`MAX_BATCH_BYTES`, or half the physical
-    memory if that is less."""
-    phys = physical_memory()
-    return min(MAX_BATCH_BYTES, phys // 2) if phys > 0 else MAX_BATCH_BYTES
 
 
 def plan_batches(sc: Scenario, histories: Sequence[int],
@@ -132,36 +114,6 @@ def plan_batches(sc: Scenario, histories: Sequence[int],
 # --------------------------------------------------------------------------------------------
 # Measures
 # --------------------------------------------------------------------------------------------
-
-
-def phase_switch_rates(result: Result) -> list[float | None]:
-    """Foraging-state changes per alive robot per hour within each phase, mean over runs.
-
-    Per run and phase: the switches counted in the 50-s windows that lie inside the phase
-    (``start <= window_start`` and ``window_start + window <= end``), divided by the mean alive
-    robots over the phase's samples times the windows' total length in hours. ``None`` for a
-    phase with no whole window. Why: the paper's Fig. 2 cost of adaptation, per phase, so that
-    the switching after each change can be compared between history lengths.
-    """
-    sc = result.scenario
-    w = float(sc.run.switch_window)
-    ws = np.asarray(result.window_starts, dtype=np.float64)
-    sw = np.asarray(result.switches, dtype=np.float64)
-    t = np.asarray(result.times, dtype=np.float64)
-    alive = np.asarray(result.alive, dtype=np.float64)
-    out: list[float | None] = []
-    for start, end, _ in metrics.phases(sc):
-        inw = (ws >= start - 1e-9) & (ws + w <= end + 1e-9)
-        ins = (t >= start) & (t <= end)
-        hours = inw.sum() * w / 3600.0
-        rates = []
-        if hours > 0 and ins.any():
-            for r in range(sw.shape[0]):
-                robot_hours = alive[r, ins].mean() * hours
-                if robot_hours > 0:
-                    rates.append(sw[r, inw].sum() / robot_hours)
-        out.append(float(np.mean(rates)) if rates else None)
-    return out
 
 
 def summary_rows(results: Sequence[Result]) -> list[dict[str, Any]]:

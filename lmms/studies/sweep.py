@@ -80,8 +80,7 @@ from lmms.scenario import (
     to_dict,
     validate,
 )
-from lmms.studies.common import study_events
-from lmms.studies.reproduce import batch_bytes, memory_limit, phase_switch_rates
+from lmms.studies.common import batch_bytes, memory_limit, phase_switch_rates, study_events
 from lmms.version import __version__
 
 try:
@@ -415,7 +414,7 @@ def plan_tasks(points: Sequence[Point], workers: int = 1,
                limit: int | None = None) -> list[list[Point]]:
     """Group ``points`` into batches, each one batched world: points with the same
     :func:`batch_key`, in sweep order, split where one world would exceed ``limit`` bytes
-    (default :func:`lmms.studies.reproduce.memory_limit`); then the largest batch is halved
+    (default :func:`lmms.studies.common.memory_limit`); then the largest batch is halved
     until there are at least ``workers`` batches or none has two points left (so every Dask
     worker gets one)."""
     limit = memory_limit() if limit is None else int(limit)
@@ -500,7 +499,7 @@ def point_rows(point: Point, result: Result, wall_seconds: float | None) -> list
       the steady state for good; s from the phase's start; empty: never);
       ``convergence_time_mean``, ``converged_runs``: the per-run version (500 s, +-0.1).
       (:func:`lmms.metrics.phase_convergence`).
-    - ``switches_per_robot_hour`` (:func:`lmms.studies.reproduce.phase_switch_rates`) and
+    - ``switches_per_robot_hour`` (:func:`lmms.studies.common.phase_switch_rates`) and
       ``pucks_per_robot_hour`` (:func:`phase_pucks_rates`), within the phase.
     - ``wall_seconds``: the point's share of its batch's wall time (batch wall x the point's
       runs / the batch's environments); the same on every phase row. The only column that
