@@ -50,10 +50,12 @@ from lmms.studies.common import (
     find_result_dirs,
     history_dir_name,
     memory_limit,
+    notify,
     parse_int_list,
     phase_switch_rates,
     study_scenario,
 )
+from lmms.studies.sweep import Piece, check_executor, halve, run_batch, run_pieces
 
 #: Columns of ``summary.csv``, in order.
 SUMMARY_COLUMNS: tuple[str, ...] = (
@@ -72,6 +74,11 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
     "switches_per_robot_hour",
 )
 _INT_COLUMNS = {"history", "phase", "converged_runs"}
+
+#: Why ``checkpoint_every`` and ``executor="dask"`` do not combine (one line).
+CHECKPOINTS_ARE_LOCAL = ("--checkpoint-every is for --executor local: Dask workers take no "
+                         "in-simulation checkpoints; with --executor dask a study resumes "
+                         "from its finished pieces (--resume DIR), so drop it")
 
 #: Where the README defines the measures (report.md points there).
 README_DEFINITIONS = "README.md, section \"Reproduce the paper\" -> \"Definitions\""
@@ -398,7 +405,9 @@ def report_markdown(rows: Sequence[dict[str, Any]], cl: Sequence[Claim], *,
     evidence, the per-(history, phase) table, the run's wall time and speed, and the
     definitions. ``run_info`` keys (all optional): ``wall_seconds`` (whole reproduce),
     ``simulation_seconds``, ``step_seconds``, ``env_ticks_per_second``,
-    ``robot_ticks_per_second``, ``environments``, ``threads``, ``batches``."""
+    ``robot_ticks_per_second``, ``environments``, ``threads``, ``batches``, ``processes``;
+    with ``executor`` = "dask": ``dask_pieces`` and ``cluster`` (``workers``, ``threads``,
+    ``address``)."""
     info = dict(run_info or {})
     out = ["# Reproduction of Jones & Mataric (IROS 2003), section V", ""]
     if scenario is not None:
@@ -433,7 +442,12 @@ def report_markdown(rows: Sequence[dict[str, Any]], cl: Sequence[Claim], *,
         if "environments" in info:
             parts.append(f"{info['environments']} environments in "
                          f"{info.get('batches', 1)} batch(es)")
-        if info.get("processes", 1) > 1:
+        if info.get("executor") == "dask":
+            cl = info.get("cluster") or {}
+            parts.append(f"{info.get('dask_pieces', 0)} Dask piece(s) on "
+                         f"{cl.get('workers', 0)} worker(s), {cl.get('threads', 0)} "
+                         f"thread(s) in all, at {cl.get('address', '-')}")
+        elif info.get("processes", 1) > 1:
             parts.append(f"{info['processes']} single-threaded worker processes")
         elif "threads" in info:
             parts.append(f"{info['threads']} CPU threads")
@@ -508,12 +522,70 @@ def plan_study(histories: Sequence[int], runs: int = PAPER_RUNS,
     return sc, groups
 
 
+def dask_pieces(sc: Scenario, groups: Sequence[Sequence[int]], threads: int) -> list[Piece]:
+    """The Dask pieces of a study: its batches (``groups`` of history lengths, ascending)
+    halved until there are at least ``threads`` (the cluster's worker threads) or each is one
+    history length; each piece runs :func:`lmms.studies.sweep.run_batch` on ``sc`` made
+    single-threaded. Every draw is keyed by (seed, run, ...), so a history length's Result
+    does not depend on the piece it is in."""
+    one = sc.with_run(threads=1)
+    return [Piece("H=" + ",".join(map(str, g)), run_batch, (one, [(h, h) for h in g]),
+                  tag=list(g)) for g in halve(groups, threads)]
+
+
+def _reproduce_on_dask(sc: Scenario, groups: Sequence[Sequence[int]], out: Path, resume: bool,
+                       scheduler: str | None, workers: int | None,
+                       say: Callable[[str], None] | None
+                       ) -> tuple[list[list[Result]], dict[str, Any]]:
+    """Run the study's history lengths as Dask pieces (:func:`dask_pieces`); with ``resume``,
+    those whose result directory is complete are read back instead. Each piece's result
+    directories are written as it finishes. Returns the batches (one list of Results per
+    piece or read-back length, in no particular order) and what ran where."""
+    done: dict[int, list[Result]] = {}
+    if resume:
+        for g in groups:
+            for h in g:
+                if (out / history_dir_name(h) / "summary.json").is_file():
+                    done[h] = [Result.load(out / history_dir_name(h))]
+    todo = [[h for h in g if h not in done] for g in groups]
+    todo = [g for g in todo if g]
+    got: dict[int, list[Result]] = {}
+    count = {"planned": 0, "done": 0}
+
+    def plan(threads: int) -> list[Piece]:
+        pieces = dask_pieces(sc, todo, threads)
+        count["planned"] = len(pieces)
+        notify(say, f"Dask: {len(pieces)} piece(s) ({'; '.join(p.label for p in pieces)})"
+               + (f", {len(done)} history length(s) read back" if done else ""))
+        return pieces
+
+    def finished(piece: Piece, value: tuple[list[Result], dict[str, Any]]) -> None:
+        batch, where = value
+        for h, res in zip(piece.tag, batch, strict=True):
+            res.scenario.run.threads = sc.run.threads  # as the local executor records it
+            res.save(out / history_dir_name(h))  # the unit a resumed study starts from
+        got[piece.tag[0]] = batch
+        count["done"] += 1
+        notify(say, f"[{count['done']}/{count['planned']}] {piece.label}: "
+               f"{float(batch[0].meta['wall_seconds']):.1f} s on {where['host']} "
+               f"(pid {where['pid']})")
+
+    cluster: dict[str, Any] = {}
+    if todo:
+        _, cluster = run_pieces(plan, scheduler=scheduler, workers=workers,
+                                on_done=finished)
+    info = {"executor": "dask", "cluster": cluster, "dask_pieces": count["planned"]}
+    return list(got.values()) + list(done.values()), info
+
+
 def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS,
               duration: float = PAPER_DURATION, seed: int = 0, threads: int = 0,
               out: str | os.PathLike[str] = "lmms-results/reproduce",
               progress: bool | None = None, backend: str = "cpu",
               on_batch: Callable[[list[int]], None] | None = None,
-              checkpoint_every: float | None = None, resume: bool = False
+              checkpoint_every: float | None = None, resume: bool = False,
+              executor: str = "local", scheduler: str | None = None,
+              workers: int | None = None, say: Callable[[str], None] | None = None,
               ) -> ReproduceReport:
     """Run the paper's history-length study and write its outputs into ``out``.
 
@@ -534,6 +606,15 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
     the study's arguments go to ``out/.checkpoint/study.json``. ``resume``: continue such a
     study: finished batches (their result directories complete) are read back, the batch it
     was in resumes from its last checkpoint; the outputs are those of an uninterrupted study.
+
+    ``executor="dask"``: the history lengths are pieces (:func:`dask_pieces`) run as tasks
+    on the Dask scheduler at ``scheduler`` or on a LocalCluster of ``workers`` single-threaded
+    processes (:func:`lmms.studies.sweep.run_pieces`); every outcome but the timings is that
+    of the local executor. Each piece's result directories are written as it comes back and
+    the study's arguments go to ``out/.checkpoint/study.json``, so ``resume`` runs only the
+    history lengths not finished (whichever executor started the study); in-simulation
+    checkpoints are not taken (``checkpoint_every`` must be None). ``say``: the Dask path's
+    progress lines (the pieces, then each as it finishes).
     """
     from lmms import checkpoint as ckp
     from lmms import plots
@@ -543,22 +624,30 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
     hs = sorted(int(h) for h in histories)
     if len(set(hs)) != len(hs):
         raise ScenarioError(f"history lengths must be distinct, got {list(histories)}")
+    if executor != "local":
+        check_executor(executor, scheduler, workers)
+        if checkpoint_every is not None:
+            raise ScenarioError(CHECKPOINTS_ARE_LOCAL)
     sc, groups = plan_study(hs, runs, duration, seed, threads, backend)
     out = Path(out)
     ck_root = out / ckp.CHECKPOINT_DIR
-    if checkpoint_every is not None:
+    batches: list[list[Result]] = []
+    dask_info: dict[str, Any] = {}
+    if executor == "dask":
+        if not resume:
+            ckp.write_study(ck_root, {
+                "command": "reproduce", "histories": hs, "runs": int(runs),
+                "duration": float(duration), "seed": int(seed), "backend": backend,
+                "checkpoint_every": None, "executor": executor})
+        batches, dask_info = _reproduce_on_dask(sc, groups, out, resume, scheduler, workers,
+                                                say)
+    elif checkpoint_every is not None:
         study = {"command": "reproduce", "histories": hs, "runs": int(runs),
                  "duration": float(duration), "seed": int(seed), "backend": backend,
                  "checkpoint_every": float(checkpoint_every)}
         if not resume:
             ckp.write_study(ck_root, study)
-    results: list[Result] = []
-    sim_s = step_s = 0.0
-    env_ticks = 0.0
-    envs = 0
-    threads_used = None
-    processes_used = 1
-    for i, g in enumerate(groups):
+    for i, g in enumerate(groups if executor == "local" else []):
         dirs = [out / history_dir_name(h) for h in g]
         if resume and all((d / "summary.json").is_file() for d in dirs):  # a finished piece
             batch = [Result.load(d) for d in dirs]
@@ -574,6 +663,14 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
                 for d, res in zip(dirs, batch, strict=True):
                     res.save(d)
                 ckp.remove(ck.directory)
+        batches.append(batch)
+    results: list[Result] = []
+    sim_s = step_s = 0.0
+    env_ticks = 0.0
+    envs = 0
+    threads_used = None
+    processes_used = 1
+    for batch in batches:
         m = batch[0].meta
         sim_s += float(m["wall_seconds"])
         step_s += float(m["step_seconds"])
@@ -582,6 +679,7 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
         threads_used = m.get("threads", threads_used)
         processes_used = m.get("processes", 1)
         results.extend(batch)
+    results.sort(key=lambda r: int(r.scenario.controller.puck_history))  # Dask: any order
     out.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
     for h, res in zip(hs, results, strict=True):
@@ -598,9 +696,10 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
         "robot_ticks_per_second": (env_ticks * sc.robots.count / step_s if step_s > 0
                                    else math.nan),
         "environments": envs,
-        "batches": len(groups),
+        "batches": len(batches),
         "threads": threads_used,
         "processes": processes_used,
+        **dask_info,
     }
     info = {"wall_seconds": time.perf_counter() - t0, **info}
     files.append(write_report(out / "report.md", rows, cl, scenario=sc, histories=hs,

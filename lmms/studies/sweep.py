@@ -33,7 +33,8 @@ does; ``executor="dask"`` submits them as tasks to a Dask distributed cluster (a
 address, or a ``LocalCluster`` of single-threaded worker processes), splitting batches until
 every worker has one, with ``retries`` for a task that fails and Dask's rescheduling for a
 worker that dies. Results come back to this process, which writes them: the workers need no
-shared file system.
+shared file system. The Dask path is :func:`run_pieces` (any picklable :class:`Piece` of
+work), which ``lmms reproduce``, ``lmms scale`` and ``lmms tradeoff`` use too.
 
 Outputs (in ``out``): ``points/<name>/``, one result directory per point (the ``lmms run``
 format plus ``point.json``: the swept values, the content hash of the point's scenario, its
@@ -49,6 +50,7 @@ Times are in seconds, fractions are shares of alive robots (red = the first task
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import itertools
 import json
@@ -61,7 +63,7 @@ import secrets
 import shutil
 import socket
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -120,7 +122,8 @@ class ExecutorUnavailable(ScenarioError):
 
 
 class SweepFailed(RuntimeError):
-    """A batch failed even after its retries; the points finished before it are kept."""
+    """A batch (or a study's piece, :func:`run_pieces`) failed even after its retries; the
+    points (pieces) finished before it are kept."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -432,7 +435,15 @@ def plan_tasks(points: Sequence[Point], workers: int = 1,
                 cur = []
             cur.append(p)
         tasks.append(cur)
-    while len(tasks) < workers:
+    return halve(tasks, workers)
+
+
+def halve(groups: Sequence[Sequence[Any]], count: int) -> list[list[Any]]:
+    """``groups`` (lists of work, in order) with the largest halved (first half first, in
+    its place) until there are at least ``count`` groups or none has two items left: how
+    work is split so that every one of ``count`` Dask worker threads gets some."""
+    tasks = [list(g) for g in groups]
+    while len(tasks) < count:
         big = max(range(len(tasks)), key=lambda i: len(tasks[i]))
         if len(tasks[big]) < 2:
             break
@@ -834,11 +845,52 @@ def _run_dask(todo: list[Point], scheduler: str | None, workers: int | None, ret
               finish: Callable[[list[Point], list[Result], dict[str, Any]], None]
               ) -> dict[str, Any]:
     """Submit the batches of ``todo`` to a Dask cluster (``scheduler``, or a LocalCluster of
-    ``workers`` single-threaded processes) and call ``finish`` as each completes. Returns
-    what the cluster was (address, workers, threads, hosts)."""
-    import contextlib
+    ``workers`` single-threaded processes) as :func:`run_pieces`, and call ``finish`` as each
+    completes. Returns what the cluster was (address, workers, threads, hosts)."""
+    def plan(threads: int) -> list[Piece]:
+        pieces = []
+        for task in plan_tasks(todo, threads):
+            hist = [(p.scenario.controller.puck_history, p.scenario.controller.robot_history)
+                    for p in task]
+            pieces.append(Piece(f"batch of {len(task)} point(s) ({task[0].name}, ...)",
+                                run_batch, (task[0].scenario.with_run(threads=1), hist),
+                                tag=task))
+        return pieces
 
-    from dask.distributed import Client, LocalCluster, as_completed
+    _, cluster_info = run_pieces(plan, scheduler=scheduler, workers=workers, retries=retries,
+                                 on_done=lambda piece, value: finish(piece.tag, *value))
+    return cluster_info
+
+
+# --------------------------------------------------------------------------------------------
+# Pieces on Dask: the sweep's batches and the studies' pieces
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Piece:
+    """One unit of work for a Dask worker: ``fn(*args)``. ``fn`` must be a top-level function
+    of an installed module (it is pickled by name; the workers need lmms installed) and
+    ``args`` picklable values; what it returns comes back to this process. ``label`` names the
+    piece in messages (``"H=10"``, ``"N=2000"``); ``tag`` is the caller's own (what the piece
+    stands for: its points, history lengths, map keys)."""
+
+    label: str
+    fn: Callable[..., Any]
+    args: tuple[Any, ...] = ()
+    tag: Any = None
+
+
+@contextlib.contextmanager
+def dask_client(scheduler: str | None = None, workers: int | None = None
+                ) -> Iterator[tuple[Any, dict[str, Any]]]:
+    """A ``dask.distributed.Client`` of the scheduler at ``scheduler`` (its workers must have
+    joined within :data:`WORKER_WAIT_S` seconds), or of a ``LocalCluster`` of ``workers``
+    (default: all cores) single-threaded worker processes started here and closed on exit;
+    yields ``(client, cluster)``, ``cluster`` being what the cluster is (``address``,
+    ``workers``, ``threads``: worker threads in all, ``hosts``). Raises
+    :class:`ExecutorUnavailable` when the scheduler cannot be reached or has no worker."""
+    from dask.distributed import Client, LocalCluster
 
     with contextlib.ExitStack() as stack:
         if scheduler:
@@ -859,37 +911,60 @@ def _run_dask(todo: list[Point], scheduler: str | None, workers: int | None, ret
             client = stack.enter_context(Client(cluster))
             client.wait_for_workers(n, timeout=WORKER_WAIT_S)
         winfo = client.scheduler_info()["workers"]
-        threads = sum(int(w.get("nthreads", 1)) for w in winfo.values())
         cluster_info = {"address": client.scheduler.address, "workers": len(winfo),
-                        "threads": threads,
+                        "threads": sum(int(w.get("nthreads", 1)) for w in winfo.values()),
                         "hosts": sorted({str(w.get("host", "")) for w in winfo.values()})}
-        tasks = plan_tasks(todo, threads)
-        futures = {}
-        for i, task in enumerate(tasks):
-            sc = task[0].scenario.with_run(threads=1)
-            hist = [(p.scenario.controller.puck_history, p.scenario.controller.robot_history)
-                    for p in task]
-            fut = client.submit(run_batch, sc, hist, key=f"lmms-sweep-{i}-{secrets.token_hex(4)}",
-                                pure=False, retries=retries)
-            futures[fut] = task
+        try:
+            yield client, cluster_info
+        finally:
+            if not scheduler:
+                # The work is done (or given up); closing the LocalCluster next races the
+                # workers' heartbeats against the scheduler's shutdown, and distributed logs
+                # the lost heartbeat as an error with a traceback on stderr. Silence just that
+                # message, just now.
+                with contextlib.suppress(Exception):
+                    client.run(_quiet_teardown_heartbeats)
+
+
+def run_pieces(plan: Sequence[Piece] | Callable[[int], Sequence[Piece]], *,
+               scheduler: str | None = None, workers: int | None = None, retries: int = 2,
+               on_done: Callable[[Piece, Any], None] | None = None
+               ) -> tuple[list[Any], dict[str, Any]]:
+    """Run pieces of work as tasks on a Dask cluster (:func:`dask_client`: the scheduler at
+    ``scheduler``, or a LocalCluster of ``workers`` single-threaded processes) and return
+    what each returned, in piece order, and what the cluster was.
+
+    ``plan``: the pieces, or a function of the cluster's worker threads that gives them (so
+    that work can be split until every worker has some). Each task is retried ``retries``
+    times when it fails; a worker that dies has its task rescheduled by Dask. ``on_done(piece,
+    value)`` is called here as each piece finishes, in the order they finish (to write its
+    files at once: a piece is the unit an interrupted study resumes from). Raises
+    :class:`ExecutorUnavailable` (bad options, Dask missing, no cluster) before anything runs,
+    and :class:`SweepFailed` when a piece fails after its retries (the others are cancelled;
+    ``on_done`` has been called for those finished before). This is the path of
+    ``lmms sweep``'s batches and of the pieces of ``lmms reproduce``, ``lmms scale`` and
+    ``lmms tradeoff`` with ``--executor dask``."""
+    from dask.distributed import as_completed
+
+    check_executor("dask", scheduler, workers)
+    with dask_client(scheduler, workers) as (client, cluster_info):
+        pieces = list(plan(cluster_info["threads"]) if callable(plan) else plan)
+        token = secrets.token_hex(4)
+        futures = {client.submit(p.fn, *p.args, key=f"lmms-piece-{i}-{token}", pure=False,
+                                 retries=retries): i for i, p in enumerate(pieces)}
+        values: list[Any] = [None] * len(pieces)
         for fut in as_completed(list(futures)):
-            task = futures[fut]
+            i = futures[fut]
             try:
-                results, where = fut.result()
-            except Exception as err:  # noqa: BLE001 - reported as one failed batch
+                values[i] = fut.result()
+            except Exception as err:  # noqa: BLE001 - reported as one failed piece
                 for f in futures:
                     f.cancel()
-                raise SweepFailed(f"batch of {len(task)} point(s) ({task[0].name}, ...) failed "
-                                  f"after {retries} retries: {type(err).__name__}: {err}") \
-                    from err
-            finish(task, results, where)
-        if not scheduler:
-            # Every result is in; closing the LocalCluster next races the workers' heartbeats
-            # against the scheduler's shutdown, and distributed logs the lost heartbeat as an
-            # error with a traceback on stderr. Silence just that message, just now.
-            with contextlib.suppress(Exception):
-                client.run(_quiet_teardown_heartbeats)
-    return cluster_info
+                raise SweepFailed(f"{pieces[i].label} failed after {retries} retries: "
+                                  f"{type(err).__name__}: {err}") from err
+            if on_done is not None:
+                on_done(pieces[i], values[i])
+    return values, cluster_info
 
 
 #: What distributed's worker logs when a heartbeat meets a closing scheduler.
@@ -902,14 +977,14 @@ def _drop_lost_heartbeat(record: logging.LogRecord) -> bool:
 
 
 def _quiet_teardown_heartbeats() -> None:
-    """Run on each LocalCluster worker just before the cluster closes (see _run_dask)."""
+    """Run on each LocalCluster worker just before the cluster closes (see dask_client)."""
     logging.getLogger("distributed.worker").addFilter(_drop_lost_heartbeat)
 
 
 __all__ = [
-    "DASK_HINT", "EXECUTORS", "METRICS", "ExecutorUnavailable", "Point", "Sweep", "SweepFailed",
-    "SweepReport", "batch_key", "build_sweep_figure", "check_executor", "csv_columns",
-    "load_sweep", "parse_sweep", "phase_pucks_rates", "plan_tasks", "point_name", "point_rows",
-    "point_status", "read_point", "run_batch", "run_sweep", "scenario_digest", "sweep_csv",
-    "write_point",
+    "DASK_HINT", "EXECUTORS", "METRICS", "ExecutorUnavailable", "Piece", "Point", "Sweep",
+    "SweepFailed", "SweepReport", "batch_key", "build_sweep_figure", "check_executor",
+    "csv_columns", "dask_client", "halve", "load_sweep", "parse_sweep", "phase_pucks_rates",
+    "plan_tasks", "point_name", "point_rows", "point_status", "read_point", "run_batch",
+    "run_pieces", "run_sweep", "scenario_digest", "sweep_csv", "write_point",
 ]
