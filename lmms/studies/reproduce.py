@@ -443,10 +443,10 @@ def report_markdown(rows: Sequence[dict[str, Any]], cl: Sequence[Claim], *,
             parts.append(f"{info['environments']} environments in "
                          f"{info.get('batches', 1)} batch(es)")
         if info.get("executor") == "dask":
-            cl = info.get("cluster") or {}
+            where = info.get("cluster") or {}
             parts.append(f"{info.get('dask_pieces', 0)} Dask piece(s) on "
-                         f"{cl.get('workers', 0)} worker(s), {cl.get('threads', 0)} "
-                         f"thread(s) in all, at {cl.get('address', '-')}")
+                         f"{where.get('workers', 0)} worker(s), {where.get('threads', 0)} "
+                         f"thread(s) in all, at {where.get('address', '-')}")
         elif info.get("processes", 1) > 1:
             parts.append(f"{info['processes']} single-threaded worker processes")
         elif "threads" in info:

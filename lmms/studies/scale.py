@@ -52,6 +52,7 @@ from lmms.scenario import (
     validate,
 )
 from lmms.studies.common import parse_int_list, study_scenario, swarm_dir_name
+from lmms.studies.sweep import Piece, check_executor, run_batch, run_pieces
 from lmms.version import __version__
 
 #: Ways of growing the swarm.
@@ -68,6 +69,10 @@ DEFAULT_RUNS: int = 2
 DEFAULT_HISTORY: int = 10
 #: From this many robots up, each N is simulated in one run.
 LARGE_N: int = 200_000
+#: Why ``checkpoint_every`` and ``executor="dask"`` do not combine (one line).
+CHECKPOINTS_ARE_LOCAL = ("--checkpoint-every is for --executor local: Dask workers take no "
+                         "in-simulation checkpoints; with --executor dask a study resumes "
+                         "from its finished swarm sizes (--resume DIR), so drop it")
 
 #: Leading columns of ``scale.csv``; the per-phase convergence times and the rest follow
 #: (:func:`scale_columns`).
@@ -433,6 +438,8 @@ def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-dens
               on_start: Callable[[Scenario, int, int], None] | None = None,
               on_done: Callable[[dict[str, Any], int, int], None] | None = None,
               checkpoint_every: float | None = None, resume: bool = False,
+              executor: str = "local", scheduler: str | None = None,
+              workers: int | None = None,
               ) -> ScaleReport:
     """Run a scaling study and write its outputs into ``out``.
 
@@ -451,11 +458,24 @@ def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-dens
     ``out/.checkpoint/study.json``. ``resume``: continue such a study: the sizes whose result
     directories are complete are read back (not run again), the one it was in resumes from
     its last checkpoint.
+
+    ``executor="dask"``: each swarm size is one piece (largest first), run as a task on the
+    Dask scheduler at ``scheduler`` or on a LocalCluster of ``workers`` single-threaded
+    processes (:func:`lmms.studies.sweep.run_pieces`); ``on_start`` is called for every size
+    as it is submitted, ``on_done`` as each finishes, and the files are those of the local
+    executor but for the timings. Each size's result directory is written as it comes back
+    and the study's arguments go to ``out/.checkpoint/study.json``, so ``resume`` runs only
+    the sizes not finished; in-simulation checkpoints are not taken (``checkpoint_every``
+    must be None).
     """
     from lmms import checkpoint as ckp
     from lmms.runner import choose_driver, simulate_batch
 
     t0 = time.perf_counter()
+    if executor != "local":
+        check_executor(executor, scheduler, workers)
+        if checkpoint_every is not None:
+            raise ScenarioError(CHECKPOINTS_ARE_LOCAL)
     scs = plan_study(robots, mode, history, duration, runs, seed, threads, backend, driver)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -479,21 +499,65 @@ def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-dens
     }
     info["version"] = __version__
     ck_root = out / ckp.CHECKPOINT_DIR
-    if checkpoint_every is not None and not resume:
+    if (checkpoint_every is not None or executor == "dask") and not resume:
         ckp.write_study(ck_root, {
             "command": "scale", "robots": [int(r) for r in robots], "mode": mode,
             "history": int(history), "duration": float(duration), "runs": int(runs),
             "seed": int(seed), "backend": backend, "driver": driver,
-            "checkpoint_every": float(checkpoint_every)})
-    results: list[Result] = []
-    rows: list[dict[str, Any]] = []
+            "checkpoint_every": None if checkpoint_every is None else float(checkpoint_every),
+            **({"executor": executor} if executor != "local" else {})})
+    got: dict[int, tuple[Result, dict[str, Any]]] = {}
     files: list[Path] = []
-    for i, sc in enumerate(scs):
+
+    def finish(i: int, res: Result) -> None:
+        """Measure, save and tabulate swarm size i (scale.csv and .png in ascending N)."""
+        sc = scs[i]
+        drv = res.meta.get("driver", choose_driver(sc, sc.run.runs))
+        nbytes = world_bytes(sc, drv)
+        row = scale_row(res, nbytes / (sc.run.runs * sc.robots.count), mode)
+        got[i] = (res, row)
+        files.append(res.save(out / swarm_dir_name(sc.robots.count)))
+        rows_now = [got[k][1] for k in sorted(got)]
+        atomic_write(out / "scale.csv", scale_csv(rows_now, columns))
+        scale_figure(rows_now, out / "scale.png")
+        if on_done is not None:
+            on_done(row, i, len(scs))
+
+    def finished_before(sc: Scenario) -> bool:
+        return resume and (out / swarm_dir_name(sc.robots.count) / "summary.json").is_file()
+
+    if executor == "dask":
+        info["executor"] = executor
+        info["threads"] = 1  # per task: every Dask task runs single-threaded
+        todo = []
+        for i, sc in enumerate(scs):
+            if finished_before(sc):  # read back, as the local path does
+                if on_start is not None:
+                    on_start(sc, i, len(scs))
+                finish(i, Result.load(out / swarm_dir_name(sc.robots.count)))
+            else:
+                todo.append(i)
+        # largest first: the biggest swarm sets the study's length
+        pieces = [Piece(f"N={scs[i].robots.count}", run_batch,
+                        (scs[i].with_run(threads=1), [(int(history), int(history))]), tag=i)
+                  for i in sorted(todo, key=lambda i: -scs[i].robots.count)]
+        for piece in pieces:
+            if on_start is not None:
+                on_start(scs[piece.tag], piece.tag, len(scs))
+
+        def piece_done(piece: Piece, value: tuple[list[Result], dict[str, Any]]) -> None:
+            res = value[0][0]
+            res.scenario.run.threads = scs[piece.tag].run.threads  # as recorded locally
+            finish(piece.tag, res)
+
+        info["cluster"] = (run_pieces(pieces, scheduler=scheduler, workers=workers,
+                                      on_done=piece_done)[1] if pieces else None)
+    for i, sc in enumerate(scs if executor == "local" else []):
         if on_start is not None:
             on_start(sc, i, len(scs))
         n = sc.robots.count
         piece = out / swarm_dir_name(n)
-        if resume and (piece / "summary.json").is_file():  # finished before the kill
+        if finished_before(sc):  # finished before the kill
             res = Result.load(piece)
         else:
             ck = None if checkpoint_every is None else ckp.Checkpointing(
@@ -503,16 +567,9 @@ def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-dens
             if ck is not None:
                 res.save(piece)
                 ckp.remove(ck.directory)
-        drv = res.meta.get("driver", choose_driver(sc, sc.run.runs))
-        nbytes = world_bytes(sc, drv)
-        row = scale_row(res, nbytes / (sc.run.runs * n), mode)
-        results.append(res)
-        rows.append(row)
-        files.append(res.save(out / swarm_dir_name(n)))
-        atomic_write(out / "scale.csv", scale_csv(rows, columns))
-        scale_figure(rows, out / "scale.png")
-        if on_done is not None:
-            on_done(row, i, len(scs))
+        finish(i, res)
+    results = [got[k][0] for k in sorted(got)]
+    rows = [got[k][1] for k in sorted(got)]
     info["wall_seconds"] = time.perf_counter() - t0
     files.append(out / "scale.csv")
     files.append(out / "scale.png")

@@ -910,12 +910,8 @@ def dask_client(scheduler: str | None = None, workers: int | None = None
                 n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None))
             client = stack.enter_context(Client(cluster))
             client.wait_for_workers(n, timeout=WORKER_WAIT_S)
-        winfo = client.scheduler_info()["workers"]
-        cluster_info = {"address": client.scheduler.address, "workers": len(winfo),
-                        "threads": sum(int(w.get("nthreads", 1)) for w in winfo.values()),
-                        "hosts": sorted({str(w.get("host", "")) for w in winfo.values()})}
         try:
-            yield client, cluster_info
+            yield client, cluster_of(client)
         finally:
             if not scheduler:
                 # The work is done (or given up); closing the LocalCluster next races the
@@ -926,9 +922,18 @@ def dask_client(scheduler: str | None = None, workers: int | None = None
                     client.run(_quiet_teardown_heartbeats)
 
 
+def cluster_of(client: Any) -> dict[str, Any]:
+    """What the cluster of a Dask ``client`` is now: scheduler ``address``, ``workers``,
+    ``threads`` (worker threads in all) and ``hosts``."""
+    winfo = client.scheduler_info()["workers"]
+    return {"address": client.scheduler.address, "workers": len(winfo),
+            "threads": sum(int(w.get("nthreads", 1)) for w in winfo.values()),
+            "hosts": sorted({str(w.get("host", "")) for w in winfo.values()})}
+
+
 def run_pieces(plan: Sequence[Piece] | Callable[[int], Sequence[Piece]], *,
                scheduler: str | None = None, workers: int | None = None, retries: int = 2,
-               on_done: Callable[[Piece, Any], None] | None = None
+               on_done: Callable[[Piece, Any], None] | None = None, client: Any = None
                ) -> tuple[list[Any], dict[str, Any]]:
     """Run pieces of work as tasks on a Dask cluster (:func:`dask_client`: the scheduler at
     ``scheduler``, or a LocalCluster of ``workers`` single-threaded processes) and return
@@ -943,11 +948,18 @@ def run_pieces(plan: Sequence[Piece] | Callable[[int], Sequence[Piece]], *,
     and :class:`SweepFailed` when a piece fails after its retries (the others are cancelled;
     ``on_done`` has been called for those finished before). This is the path of
     ``lmms sweep``'s batches and of the pieces of ``lmms reproduce``, ``lmms scale`` and
-    ``lmms tradeoff`` with ``--executor dask``."""
+    ``lmms tradeoff`` with ``--executor dask``. ``client``: an open client
+    (:func:`dask_client`) to use instead of ``scheduler`` and ``workers``, so that several
+    rounds of pieces share one cluster."""
+    if client is None:
+        check_executor("dask", scheduler, workers)  # before Dask is imported
     from dask.distributed import as_completed
 
-    check_executor("dask", scheduler, workers)
-    with dask_client(scheduler, workers) as (client, cluster_info):
+    with contextlib.ExitStack() as stack:
+        if client is None:
+            client, cluster_info = stack.enter_context(dask_client(scheduler, workers))
+        else:
+            cluster_info = cluster_of(client)
         pieces = list(plan(cluster_info["threads"]) if callable(plan) else plan)
         token = secrets.token_hex(4)
         futures = {client.submit(p.fn, *p.args, key=f"lmms-piece-{i}-{token}", pure=False,
@@ -984,7 +996,7 @@ def _quiet_teardown_heartbeats() -> None:
 __all__ = [
     "DASK_HINT", "EXECUTORS", "METRICS", "ExecutorUnavailable", "Piece", "Point", "Sweep",
     "SweepFailed", "SweepReport", "batch_key", "build_sweep_figure", "check_executor",
-    "csv_columns", "dask_client", "halve", "load_sweep", "parse_sweep", "phase_pucks_rates",
-    "plan_tasks", "point_name", "point_rows", "point_status", "read_point", "run_batch",
-    "run_pieces", "run_sweep", "scenario_digest", "sweep_csv", "write_point",
+    "cluster_of", "csv_columns", "dask_client", "halve", "load_sweep", "parse_sweep",
+    "phase_pucks_rates", "plan_tasks", "point_name", "point_rows", "point_status", "read_point",
+    "run_batch", "run_pieces", "run_sweep", "scenario_digest", "sweep_csv", "write_point",
 ]

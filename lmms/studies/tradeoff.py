@@ -27,6 +27,7 @@ Definitions (all on the across-run mean of the red robot share; times in seconds
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import time
@@ -44,6 +45,7 @@ from lmms.io import atomic_write, finite, json_text, jsonable
 from lmms.result import Result
 from lmms.scenario import Scenario, ScenarioError, validate
 from lmms.studies.common import check_well_mixed, find_result_dirs, mean_red_share, notify
+from lmms.studies.sweep import Piece, check_executor, dask_client, run_pieces
 
 if TYPE_CHECKING:
     from lmms.models.common import ObservationModel
@@ -250,9 +252,20 @@ class TradeoffReport:
     files: list[Path] = field(default_factory=list)
 
 
-def _run_tasks(fn, tasks: list[tuple], workers: int) -> list[Any]:
+def _run_tasks(fn, tasks: list[tuple], workers: int, client: Any = None) -> list[Any]:
     """``[fn(*t) for t in tasks]``, in ``workers`` spawned processes when > 1 (each task is
-    ``(scenario, history, ...)``)."""
+    ``(scenario, history, ...)``); with a Dask ``client`` (:func:`lmms.studies.sweep.
+    dask_client`), as Dask tasks on its cluster instead, longest first, each task one piece
+    (:func:`lmms.studies.sweep.run_pieces`). The values are the same either way."""
+    if client is not None:
+        order = sorted(range(len(tasks)), key=lambda i: -float(tasks[i][1]))
+        pieces = [Piece(f"{fn.__name__.strip('_').replace('_', ' ')} H={tasks[i][1]}", fn,
+                        tuple(tasks[i]), tag=i) for i in order]
+        values, _ = run_pieces(pieces, client=client)
+        out: list[Any] = [None] * len(tasks)
+        for piece, v in zip(pieces, values, strict=True):
+            out[piece.tag] = v
+        return out
     if workers <= 1 or len(tasks) < 2:
         return [fn(*t) for t in tasks]
     # Longest first (the cost grows with the history length, task[1]): a short tail.
@@ -382,16 +395,18 @@ def _plan_sweep(om: ObservationModel, hs: list[int], ratios: list[float]) -> _Sw
                   pucks_mean=mu_p, robots_mean=mu_r)
 
 
-def _ode_sweep(sc: Scenario, plan: _Sweep, workers: int, say: Callable[[str], None] | None
+def _ode_sweep(sc: Scenario, plan: _Sweep, workers: int, say: Callable[[str], None] | None,
+               client: Any = None
                ) -> tuple[dict[tuple[int, float, float], dict[str, Any]], float]:
     """The ODE's transient metrics at every point of ``plan`` (:func:`_ode_point`, on
-    ``workers`` processes) by (H, pucks, robots), and the sweep's wall time (s)."""
+    ``workers`` processes, or on the Dask ``client``'s cluster) by (H, pucks, robots), and
+    the sweep's wall time (s)."""
     keys = plan.keys()
     notify(say, f"ODE: {len(keys)} points ({len(plan.hs)} history lengths, map "
            f"{len(plan.heat_h)} x {len(plan.ratios)}) on {min(workers, len(keys))} "
            "worker(s) ...")
     t_ode = time.perf_counter()
-    vals = _run_tasks(_ode_point, [(sc, *k) for k in keys], workers)
+    vals = _run_tasks(_ode_point, [(sc, *k) for k in keys], workers, client)
     return dict(zip(keys, vals, strict=True)), time.perf_counter() - t_ode
 
 
@@ -413,12 +428,13 @@ def _des_check_points(plan: _Sweep, heat: list[list[float | None]]) -> list[tupl
 
 def _des_checks(sc: Scenario, plan: _Sweep, table: dict[tuple[int, float, float], Any],
                 checks_at: list[tuple[int, float]], des_runs: int, seed: int, workers: int,
-                say: Callable[[str], None] | None) -> list[dict[str, Any]]:
+                say: Callable[[str], None] | None, client: Any = None
+                ) -> list[dict[str, Any]]:
     """Run the DES at ``checks_at`` and compare each with the ODE's prediction there."""
     notify(say, f"DES check at {len(checks_at)} points x {des_runs} runs ...")
     des_vals = _run_tasks(_des_point,
                           [(sc, h, *plan.mus(r), des_runs, seed) for h, r in checks_at],
-                          workers if len(checks_at) > 1 else 1)
+                          workers if len(checks_at) > 1 else 1, client)
     checks = []
     for (h, r), dv in zip(checks_at, des_vals, strict=True):
         ov = table[(h, *plan.mus(r))]
@@ -447,7 +463,8 @@ def tradeoff(sc: Scenario | None, histories: Sequence[int], *,
              reproduce: str | os.PathLike[str] | None = None,
              des_runs: int = DEFAULT_DES_RUNS, seed: int | None = None,
              workers: int | None = None,
-             say: Callable[[str], None] | None = None) -> TradeoffReport:
+             say: Callable[[str], None] | None = None, executor: str = "local",
+             scheduler: str | None = None) -> TradeoffReport:
     """The history-length trade-off from the ODE, with DES checks and embodied overlays.
 
     ``sc``: the base scenario (its histories are replaced; default: the scenario of the first
@@ -460,10 +477,18 @@ def tradeoff(sc: Scenario | None, histories: Sequence[int], *,
     are overlaid. ``des_runs``, ``seed``: the DES check (two map points). ``workers``:
     processes for the ODE sweep (default: CPU count). Writes ``tradeoff.json`` and
     ``tradeoff.png`` to ``out``.
+
+    ``executor="dask"``: every ODE point and DES check is a piece run as a Dask task
+    (:func:`lmms.studies.sweep.run_pieces`), on the scheduler at ``scheduler`` or on a
+    LocalCluster of ``workers`` single-threaded processes (default: all cores), both rounds on
+    one cluster; the numbers are those of the local executor (``tradeoff.json`` adds
+    ``executor`` and ``cluster``).
     """
     from lmms.models.common import ObservationModel
 
     t0 = time.perf_counter()
+    if executor != "local" or scheduler:
+        check_executor(executor, scheduler, workers)  # before anything runs
     notes: list[str] = []
     embodied = load_embodied(reproduce) if reproduce is not None else []
     sc = _base_scenario(sc, embodied, reproduce, notes)
@@ -476,14 +501,20 @@ def tradeoff(sc: Scenario | None, histories: Sequence[int], *,
                          "(robots, duration or schedule) differs from the sweep's")
     om = ObservationModel.from_scenario(sc)
     plan = _plan_sweep(om, hs, ratios)
+    cluster_workers = workers  # a LocalCluster's size with executor="dask"
     workers = int(workers if workers is not None else min(os.cpu_count() or 1, 8))
 
-    table, ode_wall = _ode_sweep(sc, plan, workers, say)
-    sweep = [table[(h, plan.pucks_mean, plan.robots_mean)] for h in hs]
-    heat = [[table[(h, *plan.mus(r))]["overshoot_ratio"] for h in plan.heat_h]
-            for r in plan.ratios]
-    checks = _des_checks(sc, plan, table, _des_check_points(plan, heat), des_runs, seed,
-                         workers, say)
+    with contextlib.ExitStack() as stack:
+        client = cluster = None
+        if executor == "dask":
+            client, cluster = stack.enter_context(dask_client(scheduler, cluster_workers))
+            workers = int(cluster["threads"])
+        table, ode_wall = _ode_sweep(sc, plan, workers, say, client)
+        sweep = [table[(h, plan.pucks_mean, plan.robots_mean)] for h in hs]
+        heat = [[table[(h, *plan.mus(r))]["overshoot_ratio"] for h in plan.heat_h]
+                for r in plan.ratios]
+        checks = _des_checks(sc, plan, table, _des_check_points(plan, heat), des_runs, seed,
+                             workers, say, client)
 
     emb = [dict(_brief(transient_metrics(res)), source=str(res.meta.get("level", "embodied")))
            for res in sorted(embodied, key=lambda r: r.scenario.controller.puck_history)]
@@ -510,6 +541,8 @@ def tradeoff(sc: Scenario | None, histories: Sequence[int], *,
         "ode_wall_seconds": ode_wall,
         "wall_seconds": None,
     }
+    if executor == "dask":
+        data.update(executor=executor, cluster=cluster)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files = [plot_tradeoff(data, out / "tradeoff.png")]
