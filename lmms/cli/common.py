@@ -88,14 +88,17 @@ def resume_manifest(directory: Path, command: str, args,
                     ) -> dict:
     """The checkpoint file ``name`` (a simulation's manifest, or a study's ``study.json``) of
     ``command``'s output directory ``directory`` (``--resume``), after checking that no
-    setting was given besides ``--threads`` and ``--quiet`` (a flag counts as given when it
+    setting was given besides ``--threads``, ``--quiet`` and the executor's flags
+    (``--executor``, ``--scheduler``, ``--workers``) (a flag counts as given when it
     differs from its default in ``defaults``, else from unset): a resumed command keeps the
     settings it started with."""
     from lmms import checkpoint
 
     defaults = defaults or {}
     for dest, value in vars(args).items():
-        if dest in ("command", "resume", "threads", "quiet"):
+        # where and how it runs is not a setting of the study: a resume may change it
+        if dest in ("command", "resume", "threads", "quiet", "executor", "scheduler",
+                    "workers"):
             continue
         if value == defaults.get(dest) or value in (None, False, [], ()):
             continue
@@ -110,6 +113,57 @@ def resume_manifest(directory: Path, command: str, args,
     if (man.get("extra") or man).get("command") != command:
         raise ScenarioError(f"--resume {d}: the checkpoint there is not of `lmms {command}`")
     return man
+
+
+def add_executor(p: argparse.ArgumentParser, *, workers: bool = True) -> None:
+    """Add ``--executor local|dask``, ``--scheduler ADDRESS`` and (unless ``workers`` is
+    false: the command has its own) ``--workers N``, the flags of a study whose pieces can
+    run on a Dask cluster (:func:`lmms.studies.sweep.run_pieces`)."""
+    from lmms.studies.sweep import DASK_HINT, EXECUTORS
+
+    p.add_argument("--executor", choices=EXECUTORS, default="local",
+                   help="local (default): this machine; dask: run the study's pieces as tasks "
+                        f"on a Dask cluster (needs {DASK_HINT}); the results are the same")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="Dask scheduler address, e.g. tcp://10.0.0.5:8786 (default with "
+                        "--executor dask: a LocalCluster here)")
+    if workers:
+        p.add_argument("--workers", type=int,
+                       help="with --executor dask and no --scheduler: the LocalCluster's "
+                            "single-threaded worker processes (default: all cores)")
+
+
+def check_executor_flags(args, checkpoints_are_local: str | None = None) -> None:
+    """Fail (ScenarioError, one line) before anything runs unless the executor flags of
+    :func:`add_executor` combine with the others: Dask must be installed for ``--executor
+    dask``, ``--scheduler`` needs it and excludes ``--workers``; a study with ``--threads``
+    (``args.threads``) takes ``--workers`` only with Dask and ``--threads`` only locally
+    (each Dask task runs single-threaded); ``checkpoints_are_local``: the message refusing
+    ``--checkpoint-every`` with Dask (a study whose unit of resume there is a piece)."""
+    from lmms.studies.sweep import check_executor
+
+    check_executor(args.executor, args.scheduler, args.workers)
+    threads = getattr(args, "threads", None)
+    if hasattr(args, "threads") and args.executor == "local" and args.workers is not None:
+        raise ScenarioError("--workers sizes the Dask LocalCluster of --executor dask; "
+                            "locally, --threads sets the cores")
+    if args.executor == "dask" and threads is not None:
+        raise ScenarioError("--threads is for --executor local: each Dask task runs "
+                            "single-threaded (--workers sizes a LocalCluster)")
+    if (args.executor == "dask" and checkpoints_are_local is not None
+            and getattr(args, "checkpoint_every", None)):
+        raise ScenarioError(checkpoints_are_local)
+
+
+def executor_note(args) -> str:
+    """What a study's first progress line adds about where it runs: ``" on the Dask
+    scheduler ADDRESS"`` or ``" on a Dask LocalCluster of N worker(s)"`` with ``--executor
+    dask``, else nothing."""
+    if args.executor != "dask":
+        return ""
+    if args.scheduler:
+        return f" on the Dask scheduler {args.scheduler}"
+    return f" on a Dask LocalCluster of {args.workers or os.cpu_count() or 1} worker(s)"
 
 
 def flag_overrides(args) -> list[str]:

@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 
-from lmms.cli.common import check_out_dir, default_out, say_on_stderr
+from lmms.cli.common import (
+    add_executor,
+    check_executor_flags,
+    check_out_dir,
+    default_out,
+    executor_note,
+    say_on_stderr,
+)
 from lmms.scenario import ScenarioError, load_scenario
 from lmms.studies import tradeoff as tr_
+from lmms.studies.sweep import SweepFailed
 
 NAME = "tradeoff"
 
@@ -23,7 +32,8 @@ def add_parser(sub) -> None:
         "check two map points against the DES; overlay embodied points from a saved lmms "
         "reproduce output (--reproduce DIR). The observation model is the scenario's [model] "
         "table where set, else the geometry. A range with more than --points lengths is "
-        "subsampled, log-spaced (the ODE's cost grows with H).")
+        "subsampled, log-spaced (the ODE's cost grows with H). --executor dask runs every "
+        "ODE point and DES check as a task on a Dask cluster, with the same numbers.")
     t.add_argument("scenario", nargs="?", type=Path,
                    help="scenario TOML file (default: the --reproduce results' scenario, "
                         "else the paper preset)")
@@ -43,10 +53,13 @@ def add_parser(sub) -> None:
     t.add_argument("--reproduce", type=Path, metavar="DIR",
                    help="a saved lmms reproduce output (DIR/H*/ result directories) to overlay")
     t.add_argument("--workers", type=int,
-                   help="processes for the ODE sweep (default: the CPU count)")
+                   help="processes for the ODE sweep (default: the CPU count); with "
+                        "--executor dask and no --scheduler: the LocalCluster's "
+                        "single-threaded worker processes (default: all cores)")
     t.add_argument("--seed", type=int, help="DES seed (default: the scenario's)")
     t.add_argument("--out", type=Path, help="output directory")
     t.add_argument("--quiet", action="store_true", help="no progress messages")
+    add_executor(t, workers=False)
 
 
 def parse_ratios(text: str) -> list[float]:
@@ -73,14 +86,22 @@ def command(args) -> int:
         raise ScenarioError(f"--workers must be >= 1, got {args.workers}")
     if args.seed is not None and not 0 <= args.seed < 2**32:
         raise ScenarioError(f"--seed must be in [0, 2**32), got {args.seed}")
+    check_executor_flags(args)
     sc = load_scenario(args.scenario) if args.scenario else None
     if args.reproduce is not None and not args.reproduce.is_dir():
         raise ScenarioError(f"--reproduce {args.reproduce}: no such directory")
     say = say_on_stderr(args.quiet)
     out = check_out_dir(args.out or default_out("tradeoff"))
-    rep = tr_.tradeoff(sc, hs, out=out, points=args.points, ratios=ratios,
-                       reproduce=args.reproduce, des_runs=args.des_runs, seed=args.seed,
-                       workers=args.workers, say=say)
+    if say and args.executor == "dask":
+        say(f"trade-off{executor_note(args)} ...")
+    try:
+        rep = tr_.tradeoff(sc, hs, out=out, points=args.points, ratios=ratios,
+                           reproduce=args.reproduce, des_runs=args.des_runs, seed=args.seed,
+                           workers=args.workers, say=say, executor=args.executor,
+                           scheduler=args.scheduler)
+    except SweepFailed as err:  # a Dask piece failed after its retries
+        print(f"lmms: error: {err}", file=sys.stderr)
+        return 1
     if say:
         for n in rep.data["notes"]:
             say(f"note: {n}")

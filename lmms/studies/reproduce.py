@@ -535,11 +535,12 @@ def dask_pieces(sc: Scenario, groups: Sequence[Sequence[int]], threads: int) -> 
 
 def _reproduce_on_dask(sc: Scenario, groups: Sequence[Sequence[int]], out: Path, resume: bool,
                        scheduler: str | None, workers: int | None,
-                       say: Callable[[str], None] | None
+                       say: Callable[[str], None] | None, started: Callable[[], None]
                        ) -> tuple[list[list[Result]], dict[str, Any]]:
     """Run the study's history lengths as Dask pieces (:func:`dask_pieces`); with ``resume``,
-    those whose result directory is complete are read back instead. Each piece's result
-    directories are written as it finishes. Returns the batches (one list of Results per
+    those whose result directory is complete are read back instead. ``started()`` is called
+    once the cluster is up, before any piece runs; each piece's result directories are
+    written as it finishes. Returns the batches (one list of Results per
     piece or read-back length, in no particular order) and what ran where."""
     done: dict[int, list[Result]] = {}
     if resume:
@@ -553,6 +554,7 @@ def _reproduce_on_dask(sc: Scenario, groups: Sequence[Sequence[int]], out: Path,
     count = {"planned": 0, "done": 0}
 
     def plan(threads: int) -> list[Piece]:
+        started()
         pieces = dask_pieces(sc, todo, threads)
         count["planned"] = len(pieces)
         notify(say, f"Dask: {len(pieces)} piece(s) ({'; '.join(p.label for p in pieces)})"
@@ -634,13 +636,15 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
     batches: list[list[Result]] = []
     dask_info: dict[str, Any] = {}
     if executor == "dask":
-        if not resume:
-            ckp.write_study(ck_root, {
-                "command": "reproduce", "histories": hs, "runs": int(runs),
-                "duration": float(duration), "seed": int(seed), "backend": backend,
-                "checkpoint_every": None, "executor": executor})
+        def started() -> None:  # the cluster is up: from now on there is something to resume
+            if not resume:
+                ckp.write_study(ck_root, {
+                    "command": "reproduce", "histories": hs, "runs": int(runs),
+                    "duration": float(duration), "seed": int(seed), "backend": backend,
+                    "checkpoint_every": None, "executor": executor})
+
         batches, dask_info = _reproduce_on_dask(sc, groups, out, resume, scheduler, workers,
-                                                say)
+                                                say, started)
     elif checkpoint_every is not None:
         study = {"command": "reproduce", "histories": hs, "runs": int(runs),
                  "duration": float(duration), "seed": int(seed), "backend": backend,

@@ -499,13 +499,17 @@ def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-dens
     }
     info["version"] = __version__
     ck_root = out / ckp.CHECKPOINT_DIR
-    if (checkpoint_every is not None or executor == "dask") and not resume:
+
+    def write_study() -> None:
         ckp.write_study(ck_root, {
             "command": "scale", "robots": [int(r) for r in robots], "mode": mode,
             "history": int(history), "duration": float(duration), "runs": int(runs),
             "seed": int(seed), "backend": backend, "driver": driver,
             "checkpoint_every": None if checkpoint_every is None else float(checkpoint_every),
             **({"executor": executor} if executor != "local" else {})})
+
+    if checkpoint_every is not None and not resume:
+        write_study()
     got: dict[int, tuple[Result, dict[str, Any]]] = {}
     files: list[Path] = []
 
@@ -541,16 +545,21 @@ def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-dens
         pieces = [Piece(f"N={scs[i].robots.count}", run_batch,
                         (scs[i].with_run(threads=1), [(int(history), int(history))]), tag=i)
                   for i in sorted(todo, key=lambda i: -scs[i].robots.count)]
-        for piece in pieces:
-            if on_start is not None:
-                on_start(scs[piece.tag], piece.tag, len(scs))
+
+        def plan(threads: int) -> list[Piece]:
+            if not resume:  # the cluster is up: from now on there is something to resume
+                write_study()
+            for piece in pieces:
+                if on_start is not None:
+                    on_start(scs[piece.tag], piece.tag, len(scs))
+            return pieces
 
         def piece_done(piece: Piece, value: tuple[list[Result], dict[str, Any]]) -> None:
             res = value[0][0]
             res.scenario.run.threads = scs[piece.tag].run.threads  # as recorded locally
             finish(piece.tag, res)
 
-        info["cluster"] = (run_pieces(pieces, scheduler=scheduler, workers=workers,
+        info["cluster"] = (run_pieces(plan, scheduler=scheduler, workers=workers,
                                       on_done=piece_done)[1] if pieces else None)
     for i, sc in enumerate(scs if executor == "local" else []):
         if on_start is not None:
