@@ -101,4 +101,3 @@ def command(args) -> int:
             say(f"claim {c.number}: {c.verdict}: {c.numbers}")
     print(f"wrote {out}")
     return 0
-
