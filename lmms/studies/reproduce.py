@@ -18,6 +18,10 @@ environment of one Taichi world), then writes into its output directory:
 Verdicts are computed, never tuned for: a claim that the simulation does not support is
 reported as FAIL with its numbers.
 
+On a Dask cluster (``executor="dask"``) the history lengths are pieces (:func:`dask_pieces`)
+run by :func:`lmms.studies.sweep.run_pieces`; the outputs are those of the local run but for
+the timings.
+
 Shortened studies: a ``duration`` below the paper's 30 000 s keeps three phases, the two
 proportion changes moved to about ``duration / 3`` and ``2 * duration / 3``
 (:func:`lmms.studies.common.study_events`). Times are in seconds throughout; fractions are

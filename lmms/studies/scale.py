@@ -19,7 +19,9 @@ over as many robots as 10 000 runs of the paper's swarm, and it costs as much).
 Outputs (in ``out``): ``scale.csv`` (one row per N, columns :func:`scale_columns`, defined in
 :func:`scale_row`), ``scale.png`` (throughput, convergence time and steady-state fluctuation
 against N; :func:`build_scale_figure`), ``scale.json`` (the study's parameters and timing) and
-``N<n>/``, one result directory per N (the ``lmms run`` format).
+``N<n>/``, one result directory per N (the ``lmms run`` format). On a Dask cluster
+(``executor="dask"``) each N is one piece (:func:`lmms.studies.sweep.run_pieces`), with the
+same outputs but for the timings.
 
 Times are in seconds, areas in m^2, fractions are shares of alive robots.
 """
