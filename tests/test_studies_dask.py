@@ -225,6 +225,7 @@ BAD_FLAGS = [
      "--workers sizes the LocalCluster"),
     (["--executor", "dask", "--workers", "0"], "--workers must be >= 1"),
     (["--executor", "spark"], "invalid choice"),
+    (["--executor", "dask", "--scheduler", "no-port"], "--scheduler no-port: not a scheduler"),
 ]
 BAD_EMBODIED_FLAGS = [
     (["--executor", "dask", "--threads", "2"], "--threads is for --executor local"),

@@ -480,7 +480,8 @@ def run_scale(robots: Sequence[int] = DEFAULT_ROBOTS, mode: str = "constant-dens
             raise ScenarioError(CHECKPOINTS_ARE_LOCAL)
     scs = plan_study(robots, mode, history, duration, runs, seed, threads, backend, driver)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    if executor == "local":  # Dask: made by the first result saved, once the cluster is up
+        out.mkdir(parents=True, exist_ok=True)
     columns = scale_columns(n_phases(scs[0]))
     info: dict[str, Any] = {
         "study": "scale",

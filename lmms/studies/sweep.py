@@ -899,6 +899,9 @@ def dask_client(scheduler: str | None = None, workers: int | None = None
             except (OSError, TimeoutError) as err:
                 raise ExecutorUnavailable(f"--scheduler {scheduler}: cannot connect "
                                           f"({type(err).__name__}: {err})") from None
+            except ValueError as err:  # not an address, e.g. no port
+                raise ExecutorUnavailable(f"--scheduler {scheduler}: not a scheduler address, "
+                                          f"e.g. tcp://10.0.0.5:8786 ({err})") from None
             try:
                 client.wait_for_workers(1, timeout=WORKER_WAIT_S)
             except TimeoutError:
