@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import subprocess
 import sys
 from pathlib import Path
 
@@ -177,17 +178,22 @@ def _without_timings(d):
     return d
 
 
-def test_tradeoff_on_dask_gives_the_local_numbers(cluster, tmp_path, capsys):
+def test_tradeoff_on_its_own_local_cluster_gives_the_local_numbers(tmp_path, capsys):
     (tmp_path / "sc.toml").write_text(dumps_toml(_short_scenario()))
     args = ["tradeoff", str(tmp_path / "sc.toml"), "--histories", "1,4,12", "--points", "3",
             "--ratios", "1", "--des-runs", "2"]
     assert main([*args, "--workers", "1", "--out", str(tmp_path / "local"), "--quiet"]) == 0
     capsys.readouterr()
     out = tmp_path / "dask"
-    rc = main([*args, "--executor", "dask", "--scheduler", cluster.scheduler_address,
-               "--out", str(out)])
-    err = capsys.readouterr().err
-    assert rc == 0, err
+    # a command of its own, so that what the LocalCluster's processes print is seen
+    p = subprocess.run([sys.executable, "-m", "lmms.cli", *args, "--executor", "dask",
+                        "--workers", "2", "--out", str(out)], capture_output=True, text=True,
+                       timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == f"wrote {out}"
+    assert "Traceback" not in p.stderr  # nor the lost heartbeat of a closing cluster
+    err = p.stderr
+    assert "on a Dask LocalCluster of 2 worker(s)" in err
     assert "ODE: 6 points" in err and "DES check at 2 points" in err
     a = json.loads((tmp_path / "local" / "tradeoff.json").read_text())
     b = json.loads((out / "tradeoff.json").read_text())
