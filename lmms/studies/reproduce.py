@@ -18,6 +18,10 @@ environment of one Taichi world), then writes into its output directory:
 Verdicts are computed, never tuned for: a claim that the simulation does not support is
 reported as FAIL with its numbers.
 
+On a Dask cluster (``executor="dask"``) the history lengths are pieces (:func:`dask_pieces`)
+run by :func:`lmms.studies.sweep.run_pieces`; the outputs are those of the local run but for
+the timings.
+
 Shortened studies: a ``duration`` below the paper's 30 000 s keeps three phases, the two
 proportion changes moved to about ``duration / 3`` and ``2 * duration / 3``
 (:func:`lmms.studies.common.study_events`). Times are in seconds throughout; fractions are
@@ -38,18 +42,24 @@ import numpy as np
 
 from lmms import metrics, tables
 from lmms.io import atomic_write, finite
-from lmms.resources import check_fits, footprint, physical_memory
+from lmms.resources import check_fits
 from lmms.result import Result
 from lmms.scenario import Scenario, ScenarioError
 from lmms.studies.common import (
+    MAX_BATCH_BYTES,  # noqa: F401 - part of this module's API since before it moved
     PAPER_DURATION,
     PAPER_HISTORIES,
     PAPER_RUNS,
+    batch_bytes,
     find_result_dirs,
     history_dir_name,
+    memory_limit,
+    notify,
     parse_int_list,
+    phase_switch_rates,
     study_scenario,
 )
+from lmms.studies.sweep import Piece, check_executor, halve, run_batch, run_pieces
 
 #: Columns of ``summary.csv``, in order.
 SUMMARY_COLUMNS: tuple[str, ...] = (
@@ -69,10 +79,10 @@ SUMMARY_COLUMNS: tuple[str, ...] = (
 )
 _INT_COLUMNS = {"history", "phase", "converged_runs"}
 
-#: Upper bound on the memory one batched world (and its Result arrays) may take, bytes. A
-#: study that needs more is split into several batches of whole history lengths (the default
-#: study needs about 30 MB). The bound is also kept below half the physical memory.
-MAX_BATCH_BYTES: int = 4 * 2**30
+#: Why ``checkpoint_every`` and ``executor="dask"`` do not combine (one line).
+CHECKPOINTS_ARE_LOCAL = ("--checkpoint-every is for --executor local: Dask workers take no "
+                         "in-simulation checkpoints; with --executor dask a study resumes "
+                         "from its finished pieces (--resume DIR), so drop it")
 
 #: Where the README defines the measures (report.md points there).
 README_DEFINITIONS = "README.md, section \"Reproduce the paper\" -> \"Definitions\""
@@ -89,23 +99,6 @@ def parse_histories(text: str) -> list[int]:
     return parse_int_list(text, "--histories", "10,30,50,100", "history lengths",
                           "history length must be >= 1 (controller.puck_history and "
                           "controller.robot_history)")
-
-
-def batch_bytes(sc: Scenario, histories: Sequence[int]) -> int:
-    """Memory of one batched world over ``histories`` (puck = robot history lengths) plus its
-    host arrays, bytes: :func:`lmms.resources.footprint`, the guard's own count, for the driver
-    :func:`lmms.runner.simulate_batch` will pick."""
-    from lmms.runner import choose_driver
-
-    pairs = [(int(h), int(h)) for h in histories]
-    return footprint(sc, pairs, choose_driver(sc, len(pairs) * sc.run.runs)).total
-
-
-def memory_limit() -> int:
-    """Bytes one batched world may take here: :data:`MAX_BATCH_BYTES`, or half the physical
-    memory if that is less."""
-    phys = physical_memory()
-    return min(MAX_BATCH_BYTES, phys // 2) if phys > 0 else MAX_BATCH_BYTES
 
 
 def plan_batches(sc: Scenario, histories: Sequence[int],
@@ -132,36 +125,6 @@ def plan_batches(sc: Scenario, histories: Sequence[int],
 # --------------------------------------------------------------------------------------------
 # Measures
 # --------------------------------------------------------------------------------------------
-
-
-def phase_switch_rates(result: Result) -> list[float | None]:
-    """Foraging-state changes per alive robot per hour within each phase, mean over runs.
-
-    Per run and phase: the switches counted in the 50-s windows that lie inside the phase
-    (``start <= window_start`` and ``window_start + window <= end``), divided by the mean alive
-    robots over the phase's samples times the windows' total length in hours. ``None`` for a
-    phase with no whole window. Why: the paper's Fig. 2 cost of adaptation, per phase, so that
-    the switching after each change can be compared between history lengths.
-    """
-    sc = result.scenario
-    w = float(sc.run.switch_window)
-    ws = np.asarray(result.window_starts, dtype=np.float64)
-    sw = np.asarray(result.switches, dtype=np.float64)
-    t = np.asarray(result.times, dtype=np.float64)
-    alive = np.asarray(result.alive, dtype=np.float64)
-    out: list[float | None] = []
-    for start, end, _ in metrics.phases(sc):
-        inw = (ws >= start - 1e-9) & (ws + w <= end + 1e-9)
-        ins = (t >= start) & (t <= end)
-        hours = inw.sum() * w / 3600.0
-        rates = []
-        if hours > 0 and ins.any():
-            for r in range(sw.shape[0]):
-                robot_hours = alive[r, ins].mean() * hours
-                if robot_hours > 0:
-                    rates.append(sw[r, inw].sum() / robot_hours)
-        out.append(float(np.mean(rates)) if rates else None)
-    return out
 
 
 def summary_rows(results: Sequence[Result]) -> list[dict[str, Any]]:
@@ -446,7 +409,9 @@ def report_markdown(rows: Sequence[dict[str, Any]], cl: Sequence[Claim], *,
     evidence, the per-(history, phase) table, the run's wall time and speed, and the
     definitions. ``run_info`` keys (all optional): ``wall_seconds`` (whole reproduce),
     ``simulation_seconds``, ``step_seconds``, ``env_ticks_per_second``,
-    ``robot_ticks_per_second``, ``environments``, ``threads``, ``batches``."""
+    ``robot_ticks_per_second``, ``environments``, ``threads``, ``batches``, ``processes``;
+    with ``executor`` = "dask": ``dask_pieces`` and ``cluster`` (``workers``, ``threads``,
+    ``address``)."""
     info = dict(run_info or {})
     out = ["# Reproduction of Jones & Mataric (IROS 2003), section V", ""]
     if scenario is not None:
@@ -481,7 +446,12 @@ def report_markdown(rows: Sequence[dict[str, Any]], cl: Sequence[Claim], *,
         if "environments" in info:
             parts.append(f"{info['environments']} environments in "
                          f"{info.get('batches', 1)} batch(es)")
-        if info.get("processes", 1) > 1:
+        if info.get("executor") == "dask":
+            where = info.get("cluster") or {}
+            parts.append(f"{info.get('dask_pieces', 0)} Dask piece(s) on "
+                         f"{where.get('workers', 0)} worker(s), {where.get('threads', 0)} "
+                         f"thread(s) in all, at {where.get('address', '-')}")
+        elif info.get("processes", 1) > 1:
             parts.append(f"{info['processes']} single-threaded worker processes")
         elif "threads" in info:
             parts.append(f"{info['threads']} CPU threads")
@@ -556,12 +526,72 @@ def plan_study(histories: Sequence[int], runs: int = PAPER_RUNS,
     return sc, groups
 
 
+def dask_pieces(sc: Scenario, groups: Sequence[Sequence[int]], threads: int) -> list[Piece]:
+    """The Dask pieces of a study: its batches (``groups`` of history lengths, ascending)
+    halved until there are at least ``threads`` (the cluster's worker threads) or each is one
+    history length; each piece runs :func:`lmms.studies.sweep.run_batch` on ``sc`` made
+    single-threaded. Every draw is keyed by (seed, run, ...), so a history length's Result
+    does not depend on the piece it is in."""
+    one = sc.with_run(threads=1)
+    return [Piece("H=" + ",".join(map(str, g)), run_batch, (one, [(h, h) for h in g]),
+                  tag=list(g)) for g in halve(groups, threads)]
+
+
+def _reproduce_on_dask(sc: Scenario, groups: Sequence[Sequence[int]], out: Path, resume: bool,
+                       scheduler: str | None, workers: int | None,
+                       say: Callable[[str], None] | None, started: Callable[[], None]
+                       ) -> tuple[list[list[Result]], dict[str, Any]]:
+    """Run the study's history lengths as Dask pieces (:func:`dask_pieces`); with ``resume``,
+    those whose result directory is complete are read back instead. ``started()`` is called
+    once the cluster is up, before any piece runs; each piece's result directories are
+    written as it finishes. Returns the batches (one list of Results per
+    piece or read-back length, in no particular order) and what ran where."""
+    done: dict[int, list[Result]] = {}
+    if resume:
+        for g in groups:
+            for h in g:
+                if (out / history_dir_name(h) / "summary.json").is_file():
+                    done[h] = [Result.load(out / history_dir_name(h))]
+    todo = [[h for h in g if h not in done] for g in groups]
+    todo = [g for g in todo if g]
+    got: dict[int, list[Result]] = {}
+    count = {"planned": 0, "done": 0}
+
+    def plan(threads: int) -> list[Piece]:
+        started()
+        pieces = dask_pieces(sc, todo, threads)
+        count["planned"] = len(pieces)
+        notify(say, f"Dask: {len(pieces)} piece(s) ({'; '.join(p.label for p in pieces)})"
+               + (f", {len(done)} history length(s) read back" if done else ""))
+        return pieces
+
+    def finished(piece: Piece, value: tuple[list[Result], dict[str, Any]]) -> None:
+        batch, where = value
+        for h, res in zip(piece.tag, batch, strict=True):
+            res.scenario.run.threads = sc.run.threads  # as the local executor records it
+            res.save(out / history_dir_name(h))  # the unit a resumed study starts from
+        got[piece.tag[0]] = batch
+        count["done"] += 1
+        notify(say, f"[{count['done']}/{count['planned']}] {piece.label}: "
+               f"{float(batch[0].meta['wall_seconds']):.1f} s on {where['host']} "
+               f"(pid {where['pid']})")
+
+    cluster: dict[str, Any] = {}
+    if todo:
+        _, cluster = run_pieces(plan, scheduler=scheduler, workers=workers,
+                                on_done=finished)
+    info = {"executor": "dask", "cluster": cluster, "dask_pieces": count["planned"]}
+    return list(got.values()) + list(done.values()), info
+
+
 def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS,
               duration: float = PAPER_DURATION, seed: int = 0, threads: int = 0,
               out: str | os.PathLike[str] = "lmms-results/reproduce",
               progress: bool | None = None, backend: str = "cpu",
               on_batch: Callable[[list[int]], None] | None = None,
-              checkpoint_every: float | None = None, resume: bool = False
+              checkpoint_every: float | None = None, resume: bool = False,
+              executor: str = "local", scheduler: str | None = None,
+              workers: int | None = None, say: Callable[[str], None] | None = None,
               ) -> ReproduceReport:
     """Run the paper's history-length study and write its outputs into ``out``.
 
@@ -582,6 +612,15 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
     the study's arguments go to ``out/.checkpoint/study.json``. ``resume``: continue such a
     study: finished batches (their result directories complete) are read back, the batch it
     was in resumes from its last checkpoint; the outputs are those of an uninterrupted study.
+
+    ``executor="dask"``: the history lengths are pieces (:func:`dask_pieces`) run as tasks
+    on the Dask scheduler at ``scheduler`` or on a LocalCluster of ``workers`` single-threaded
+    processes (:func:`lmms.studies.sweep.run_pieces`); every outcome but the timings is that
+    of the local executor. Each piece's result directories are written as it comes back and
+    the study's arguments go to ``out/.checkpoint/study.json``, so ``resume`` runs only the
+    history lengths not finished (whichever executor started the study); in-simulation
+    checkpoints are not taken (``checkpoint_every`` must be None). ``say``: the Dask path's
+    progress lines (the pieces, then each as it finishes).
     """
     from lmms import checkpoint as ckp
     from lmms import plots
@@ -591,22 +630,32 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
     hs = sorted(int(h) for h in histories)
     if len(set(hs)) != len(hs):
         raise ScenarioError(f"history lengths must be distinct, got {list(histories)}")
+    if executor != "local":
+        check_executor(executor, scheduler, workers)
+        if checkpoint_every is not None:
+            raise ScenarioError(CHECKPOINTS_ARE_LOCAL)
     sc, groups = plan_study(hs, runs, duration, seed, threads, backend)
     out = Path(out)
     ck_root = out / ckp.CHECKPOINT_DIR
-    if checkpoint_every is not None:
+    batches: list[list[Result]] = []
+    dask_info: dict[str, Any] = {}
+    if executor == "dask":
+        def started() -> None:  # the cluster is up: from now on there is something to resume
+            if not resume:
+                ckp.write_study(ck_root, {
+                    "command": "reproduce", "histories": hs, "runs": int(runs),
+                    "duration": float(duration), "seed": int(seed), "backend": backend,
+                    "checkpoint_every": None, "executor": executor})
+
+        batches, dask_info = _reproduce_on_dask(sc, groups, out, resume, scheduler, workers,
+                                                say, started)
+    elif checkpoint_every is not None:
         study = {"command": "reproduce", "histories": hs, "runs": int(runs),
                  "duration": float(duration), "seed": int(seed), "backend": backend,
                  "checkpoint_every": float(checkpoint_every)}
         if not resume:
             ckp.write_study(ck_root, study)
-    results: list[Result] = []
-    sim_s = step_s = 0.0
-    env_ticks = 0.0
-    envs = 0
-    threads_used = None
-    processes_used = 1
-    for i, g in enumerate(groups):
+    for i, g in enumerate(groups if executor == "local" else []):
         dirs = [out / history_dir_name(h) for h in g]
         if resume and all((d / "summary.json").is_file() for d in dirs):  # a finished piece
             batch = [Result.load(d) for d in dirs]
@@ -622,6 +671,14 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
                 for d, res in zip(dirs, batch, strict=True):
                     res.save(d)
                 ckp.remove(ck.directory)
+        batches.append(batch)
+    results: list[Result] = []
+    sim_s = step_s = 0.0
+    env_ticks = 0.0
+    envs = 0
+    threads_used = None
+    processes_used = 1
+    for batch in batches:
         m = batch[0].meta
         sim_s += float(m["wall_seconds"])
         step_s += float(m["step_seconds"])
@@ -630,6 +687,7 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
         threads_used = m.get("threads", threads_used)
         processes_used = m.get("processes", 1)
         results.extend(batch)
+    results.sort(key=lambda r: int(r.scenario.controller.puck_history))  # Dask: any order
     out.mkdir(parents=True, exist_ok=True)
     files: list[Path] = []
     for h, res in zip(hs, results, strict=True):
@@ -646,9 +704,10 @@ def reproduce(histories: Sequence[int] = PAPER_HISTORIES, runs: int = PAPER_RUNS
         "robot_ticks_per_second": (env_ticks * sc.robots.count / step_s if step_s > 0
                                    else math.nan),
         "environments": envs,
-        "batches": len(groups),
+        "batches": len(batches),
         "threads": threads_used,
         "processes": processes_used,
+        **dask_info,
     }
     info = {"wall_seconds": time.perf_counter() - t0, **info}
     files.append(write_report(out / "report.md", rows, cl, scenario=sc, histories=hs,
