@@ -65,7 +65,9 @@ class HistoriesMixin:
         camera records (:meth:`~lmms.kernels.sensors.SensorsMixin.sees_puck`,
         ``sees_robot``: the cone, and occlusion and detection where the scenario models
         them) into the histories, each in index order, with the colour it reports."""
+        own = self.task[e, i]
         npk = 0
+        nown = 0
         for p in range(self.P):
             tp = self.ptype[e, p]
             if tp >= 0:
@@ -75,7 +77,10 @@ class HistoriesMixin:
                     self.push(self.ph_buf, self.ph_head, self.ph_len, self.ph_cnt, self.hp[e],
                               e, i, v)
                     npk += 1
+                    if tp == own:
+                        nown += 1
         nrb = 0
+        rown = 0
         for j in range(self.N):
             if j != i and self.alive[e, j] == ACTIVE:  # a stopped robot's beacon is dark
                 if self.sees_robot(e, i, t, x, y, c, s, j, self.rx[e, j] - x,
@@ -85,7 +90,9 @@ class HistoriesMixin:
                     self.push(self.rh_buf, self.rh_head, self.rh_len, self.rh_cnt, self.hr[e],
                               e, i, v)
                     nrb += 1
-        self.count_observation(e, npk, nrb)
+                    if self.task[e, j] == own:
+                        rown += 1
+        self.count_observation(e, npk, nrb, own, nown, rown)
 
     @ti.func
     def observe_grid(self, e, i, t, x, y, c, s):
@@ -95,7 +102,9 @@ class HistoriesMixin:
         Whether the camera records an object is a pure function of the world and the keyed
         draws, so every pass over the candidates agrees with the others."""
         ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
+        own = self.task[e, i]
         m = 0
+        mown = 0
         for tk in ti.static(range(self.K)):
             for cy in range(iy0, iy1 + 1):
                 lo, hi = self.puck_row(e, tk, cy, ix0, ix1)
@@ -103,6 +112,8 @@ class HistoriesMixin:
                     if self.sees_puck(e, i, t, x, y, c, s, self.g_idx[e, k], self.g_x[e, k] - x,
                                       self.g_y[e, k] - y, True):
                         m += 1
+                        if tk == own:
+                            mown += 1
         if m > 0:
             H = self.hp[e]
             h = self.ph_head[e, i]
@@ -131,6 +142,7 @@ class HistoriesMixin:
                                i, m)
         jx0, jx1, jy0, jy1 = self.cone_box(x, y, c, s, self.rcell, self.RG)
         n = 0
+        nown = 0
         for cy in range(jy0, jy1 + 1):
             lo, hi = self.robot_row(e, cy, jx0, jx1)
             for k in range(lo, hi):
@@ -138,6 +150,8 @@ class HistoriesMixin:
                 if j != i and self.alive[e, j] == ACTIVE and self.sees_robot(
                         e, i, t, x, y, c, s, j, self.rx[e, j] - x, self.ry[e, j] - y, True):
                     n += 1
+                    if self.task[e, j] == own:
+                        nown += 1
         if n > 0:
             H = self.hr[e]
             h = self.rh_head[e, i]
@@ -164,4 +178,4 @@ class HistoriesMixin:
                         self.push_ranked(self.rh_buf, H, h, e, i, r, n, v)
             self.finish_ranked(self.rh_buf, self.rh_head, self.rh_len, self.rh_cnt, H, h, e,
                                i, n)
-        self.count_observation(e, m, n)
+        self.count_observation(e, m, n, own, mown, nown)

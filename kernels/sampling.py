@@ -18,7 +18,19 @@ OBSERVATIONS = 0
 PUCKS_SEEN = 1
 ROBOTS_SEEN = 2
 RESPAWN_FAILURES = 3
-N_TOTALS = 4
+# Sightings by the observer's task (the task-conditional observation model of the well-mixed
+# levels, ``lmms calibrate``): for each task k < MAX_TASKS a block of BY_TASK_STATS slots from
+# BY_TASK_BASE + k * BY_TASK_STATS: observations by robots on k, pucks they saw, pucks of type k
+# they saw, robots they saw, robots on task k they saw (true types, before misclassification).
+MAX_TASKS = 16
+BY_TASK_BASE = 4
+BT_OBS = 0
+BT_PUCKS = 1
+BT_OWN_PUCKS = 2
+BT_ROBOTS = 3
+BT_OWN_ROBOTS = 4
+BY_TASK_STATS = 5
+N_TOTALS = BY_TASK_BASE + MAX_TASKS * BY_TASK_STATS
 # m_intervals slots: intervals between a robot's consecutive observations, in ticks
 INTERVAL_COUNT = 0
 INTERVAL_SUM = 1
@@ -46,11 +58,19 @@ class SamplingMixin:
         self.N_SLOTS = 3 * K + 1
 
     @ti.func
-    def count_observation(self, e, pucks_seen, robots_seen):
-        """One observation that saw ``pucks_seen`` pucks and ``robots_seen`` beacons."""
+    def count_observation(self, e, pucks_seen, robots_seen, task, own_pucks, own_robots):
+        """One observation by a robot on ``task`` that saw ``pucks_seen`` pucks
+        (``own_pucks`` of them of type ``task``) and ``robots_seen`` beacons (``own_robots``
+        of them on ``task``)."""
         self.m_totals[e, OBSERVATIONS] += 1
         self.m_totals[e, PUCKS_SEEN] += pucks_seen
         self.m_totals[e, ROBOTS_SEEN] += robots_seen
+        b = BY_TASK_BASE + task * BY_TASK_STATS
+        self.m_totals[e, b + BT_OBS] += 1
+        self.m_totals[e, b + BT_PUCKS] += pucks_seen
+        self.m_totals[e, b + BT_OWN_PUCKS] += own_pucks
+        self.m_totals[e, b + BT_ROBOTS] += robots_seen
+        self.m_totals[e, b + BT_OWN_ROBOTS] += own_robots
 
     @ti.func
     def count_interval(self, e, i, t):

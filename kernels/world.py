@@ -48,6 +48,8 @@ from lmms.kernels.perturbations import PerturbationsMixin
 from lmms.kernels.physics import PhysicsMixin
 from lmms.kernels.pucks import PucksMixin
 from lmms.kernels.sampling import (
+    BY_TASK_BASE,
+    BY_TASK_STATS,
     INTERVAL_COUNT,
     INTERVAL_SUM,
     INTERVAL_SUM_SQUARES,
@@ -210,6 +212,8 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
             "rseen": totals[:, ROBOTS_SEEN], "respawn_fail": totals[:, RESPAWN_FAILURES],
             "interval_ticks": intervals[:, [INTERVAL_COUNT, INTERVAL_SUM,
                                             INTERVAL_SUM_SQUARES]],
+            "by_task": totals[:, BY_TASK_BASE:BY_TASK_BASE + K * BY_TASK_STATS].reshape(
+                -1, K, BY_TASK_STATS),
         }
 
     def compile(self) -> None:

@@ -12,6 +12,11 @@ Arrays have a leading run axis (R), then time samples (S) and tasks (K):
   ``[start, start + switch_window)`` (paper Fig. 2 uses 50 s).
 - ``observations``, ``pucks_seen``, ``robots_seen`` (R,): totals over the run, for the mean
   number of objects seen per observation.
+- ``sightings`` (R, K, 5) or ``None``: the same totals split by the *observer's* task k
+  (embodied level only): observations by robots on k, pucks they saw, pucks of type k they
+  saw, robots they saw, robots on task k they saw (true types). ``lmms calibrate`` measures
+  the task-conditional observation model of the well-mixed levels from it; on disk
+  ``sightings.csv`` (``run,task,`` then :data:`SIGHTINGS_COLUMNS`), written only when set.
 
 On disk (:meth:`Result.save` / :meth:`Result.load`) a Result is a directory of
 ``scenario.toml``, ``meta.json``, tidy ``timeseries.csv`` (run, time, task),
@@ -55,6 +60,7 @@ class Result:
     pucks_seen: np.ndarray
     robots_seen: np.ndarray
     meta: dict[str, Any] = field(default_factory=dict)
+    sightings: np.ndarray | None = None
 
     @property
     def runs(self) -> int:
@@ -81,6 +87,8 @@ class Result:
         atomic_write(out / "timeseries.csv", self._timeseries_csv())
         atomic_write(out / "switches.csv", self._switches_csv())
         atomic_write(out / "observations.csv", self._observations_csv())
+        if self.sightings is not None:
+            atomic_write(out / "sightings.csv", self._sightings_csv())
         atomic_write(out / "summary.json", json_text(metrics.summary(self)))
         return out
 
@@ -142,6 +150,7 @@ class Result:
             pucks_seen=_parse(obs[2]),
             robots_seen=_parse(obs[3]),
             meta=meta,
+            sightings=_read_sightings(d / "sightings.csv", names, runs),
         )
 
     def summary(self) -> dict[str, Any]:
@@ -165,6 +174,8 @@ class Result:
             "pucks_seen": (r,),
             "robots_seen": (r,),
         }
+        if self.sightings is not None:
+            expected["sightings"] = (r, k, len(SIGHTINGS_COLUMNS))
         for name, shape in expected.items():
             got = tuple(np.shape(getattr(self, name)))
             if got != shape:
@@ -212,6 +223,14 @@ class Result:
         ]
         return _csv_text(OBSERVATIONS_HEADER, cols)
 
+    def _sightings_csv(self) -> str:
+        a = np.asarray(self.sightings)
+        r, k, c = a.shape
+        names = list(self.scenario.tasks.names)
+        cols = [[str(i) for i in range(r) for _ in range(k)], names * r]
+        cols += [_tokens(a[:, :, j]) for j in range(c)]
+        return _csv_text(("run", "task") + SIGHTINGS_COLUMNS, cols)
+
 
 TIMESERIES_HEADER = (
     "run",
@@ -224,6 +243,21 @@ TIMESERIES_HEADER = (
 )
 SWITCHES_HEADER = ("run", "window_start", "switches")
 OBSERVATIONS_HEADER = ("run", "observations", "pucks_seen", "robots_seen")
+#: Columns of ``Result.sightings`` (last axis) and of ``sightings.csv`` after run and task.
+SIGHTINGS_COLUMNS = ("observations", "pucks_seen", "own_pucks_seen", "robots_seen",
+                     "own_robots_seen")
+
+
+def _read_sightings(path: Path, names: list[str], runs: int) -> np.ndarray | None:
+    """``Result.sightings`` from ``sightings.csv`` (None when the file is absent)."""
+    if not path.exists():
+        return None
+    cols = _read_csv(path, ("run", "task") + SIGHTINGS_COLUMNS)
+    k = len(names)
+    if len(cols[0]) != runs * k or list(cols[1]) != names * runs:
+        raise ValueError(f"{path}: expected {runs} runs x the tasks {names}, one row each")
+    _check_runs(path, cols[0], runs, k)
+    return np.stack([_parse(c) for c in cols[2:]], axis=-1).reshape(runs, k, -1)
 
 
 def concat(results: list[Result]) -> Result:
@@ -269,6 +303,8 @@ def concat(results: list[Result]) -> Result:
         pucks_seen=cat("pucks_seen"),
         robots_seen=cat("robots_seen"),
         meta=copy.deepcopy(first.meta),
+        sightings=(cat("sightings") if all(res.sightings is not None for res in results)
+                   else None),
     )
 
 

@@ -582,6 +582,7 @@ def _to_result(sc: Scenario, dims: tuple[int, int], m: dict, sel: slice, meta: d
         pucks_seen=m["pseen"][sel].astype(np.int64),
         robots_seen=m["rseen"][sel].astype(np.int64),
         meta=meta,
+        sightings=m["by_task"][sel].astype(np.int64) if "by_task" in m else None,
     )
 
 
