@@ -344,6 +344,21 @@ class ModelConfig:
     pucks_mean: float | None = None
     #: Mean number of other robots seen per observation (>= 0).
     robots_mean: float | None = None
+    #: Task-conditional sightings (``lmms calibrate``; the three together or none, which
+    #: leaves the plain well-mixed model): pucks of a type the observer does not forage seen
+    #: per observation, per unit share of that type (>= 0) ...
+    pucks_other_rate: float | None = None
+    #: ... the extra pucks of its own type it sees, beta in ``alpha q + beta (1 - exp(-alpha
+    #: q))`` own-type pucks per observation at own-type share q (>= 0; servoing) ...
+    pucks_own_extra: float | None = None
+    #: ... and how much likelier a robot on the observer's own task is seen than one on
+    #: another task, per robot (> 0; 1 = no bias).
+    robots_own_bias: float | None = None
+    #: With them, optional: the probability that a puck (robot) history entry repeats the
+    #: colour of the entry before it instead of being a fresh draw (the same object seen in
+    #: successive observations), in [0, 1); unset = 0.
+    pucks_repeat: float | None = None
+    robots_repeat: float | None = None
 
     def is_empty(self) -> bool:
         """True when every field is ``None`` (nothing calibrated: all from geometry)."""
@@ -1062,9 +1077,23 @@ def _check_model(m: ModelConfig) -> None:
     """The calibrated observation model, where set: interval > 0 s, the rest >= 0."""
     if m.interval_mean is not None:
         _positive("model.interval_mean", m.interval_mean)
-    for key in ("interval_cv", "pucks_mean", "robots_mean"):
+    for key in ("interval_cv", "pucks_mean", "robots_mean", "pucks_other_rate",
+                "pucks_own_extra"):
         v = getattr(m, key)
         _require(v is None or v >= 0, f"model.{key} must be >= 0, got {v!r}")
+    if m.robots_own_bias is not None:
+        _positive("model.robots_own_bias", m.robots_own_bias)
+    cond = {k: getattr(m, k) for k in ("pucks_other_rate", "pucks_own_extra",
+                                       "robots_own_bias")}
+    _require(all(v is None for v in cond.values()) or all(v is not None for v in cond.values()),
+             "model.pucks_other_rate, pucks_own_extra and robots_own_bias (the task-conditional "
+             f"sighting model) must be set together or not at all, got {cond!r}")
+    for key in ("pucks_repeat", "robots_repeat"):
+        v = getattr(m, key)
+        _require(v is None or 0 <= v < 1, f"model.{key} must be in [0, 1), got {v!r}")
+        _require(v is None or m.pucks_other_rate is not None,
+                 f"model.{key} needs the task-conditional fields (model.pucks_other_rate, "
+                 "pucks_own_extra, robots_own_bias)")
 
 
 def _at_most(free: float, footprint: float) -> int | str:

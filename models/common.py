@@ -85,6 +85,10 @@ from lmms.schedule import target_counts
 #: Default coefficient of variation of the time between two observations of one robot
 #: (assumption; see the module docstring).
 DEFAULT_INTERVAL_CV = 0.2
+#: The fields of the task-conditional sighting model (set together or not at all).
+CONDITIONAL_FIELDS = ("pucks_other_rate", "pucks_own_extra", "robots_own_bias")
+#: Optional with them: the correlation of successive history entries.
+REPEAT_FIELDS = ("pucks_repeat", "robots_repeat")
 
 
 @dataclass(frozen=True)
@@ -96,15 +100,37 @@ class ObservationModel:
     stochastic model draws gamma-distributed intervals with this CV.
     ``pucks_mean``: mean number of pucks seen per observation (Poisson).
     ``robots_mean``: mean number of other robots seen per observation (Poisson).
+
+    The *task-conditional* part (all three set, or all ``None`` for the plain well-mixed
+    model; see "Task-conditional sightings" in the module docstring):
+    ``pucks_other_rate`` (alpha): pucks of a type the observer does not forage seen per
+    observation, per unit share of that type; ``pucks_own_extra`` (beta): the extra pucks of
+    its own type seen (servoing), so that a robot on task s sees
+    ``alpha q_s + beta (1 - exp(-alpha q_s))`` of type s and ``alpha q_k`` of each other type k
+    (Poisson); ``robots_own_bias``: how much likelier a robot on the observer's own task is
+    seen than one on another task (ratio of per-robot sighting rates); the count of robots
+    seen stays ``robots_mean``. Optional with them: ``pucks_repeat`` / ``robots_repeat``, the
+    probability that a puck / robot history entry repeats the colour of the entry before it
+    (the same object seen again) instead of being a fresh draw; ``None`` = 0.
     """
 
     interval_mean: float
     interval_cv: float
     pucks_mean: float
     robots_mean: float
+    pucks_other_rate: float | None = None
+    pucks_own_extra: float | None = None
+    robots_own_bias: float | None = None
+    pucks_repeat: float | None = None
+    robots_repeat: float | None = None
 
     def __post_init__(self) -> None:
-        for name in ("interval_mean", "interval_cv", "pucks_mean", "robots_mean"):
+        cond = [getattr(self, n) for n in CONDITIONAL_FIELDS]
+        if any(v is None for v in cond) and not all(v is None for v in cond):
+            raise ValueError(f"ObservationModel: {', '.join(CONDITIONAL_FIELDS)} must be set "
+                             f"together (or all None), got {cond!r}")
+        for name in ("interval_mean", "interval_cv", "pucks_mean", "robots_mean") + (
+                CONDITIONAL_FIELDS if self.conditional else ()):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v)):
                 raise ValueError(f"ObservationModel.{name} = {v!r}: must be a finite number")
@@ -112,9 +138,39 @@ class ObservationModel:
             raise ValueError(
                 f"ObservationModel.interval_mean = {self.interval_mean!r}: must be > 0 seconds"
             )
-        for name in ("interval_cv", "pucks_mean", "robots_mean"):
+        for name in REPEAT_FIELDS:
+            v = getattr(self, name)
+            if v is not None and not (self.conditional and 0.0 <= v < 1.0):
+                raise ValueError(f"ObservationModel.{name} = {v!r}: must be in [0, 1) and "
+                                 "needs the task-conditional fields")
+        for name in ("interval_cv", "pucks_mean", "robots_mean") + (
+                CONDITIONAL_FIELDS if self.conditional else ()):
             if getattr(self, name) < 0:
                 raise ValueError(f"ObservationModel.{name} = {getattr(self, name)!r}: must be >= 0")
+
+    @property
+    def conditional(self) -> bool:
+        """True when the task-conditional sighting model is set (module docstring)."""
+        return self.pucks_other_rate is not None
+
+    def puck_means(self, q: np.ndarray, s: int) -> np.ndarray:
+        """Mean pucks of each type ``(K,)`` a robot on task ``s`` sees per observation when
+        the true puck shares are ``q`` ``(K,)``: ``alpha q_k``, plus ``beta (1 - exp(-alpha
+        q_s))`` for its own type ``s`` (task-conditional model only)."""
+        a, b = float(self.pucks_other_rate), float(self.pucks_own_extra)
+        q = np.asarray(q, dtype=np.float64)
+        out = a * q
+        out[s] += b * (1.0 - math.exp(-a * float(q[s])))
+        return out
+
+    def robot_weights(self, others: np.ndarray, s: int) -> np.ndarray:
+        """Relative chance ``(K,)`` that a robot seen by a robot on task ``s`` is on each task,
+        given the other alive robots per task ``others`` ``(K,)`` (the observer excluded): the
+        counts, the own task's times ``robots_own_bias``; normalised (zeros if none)."""
+        w = np.asarray(others, dtype=np.float64).copy()
+        w[s] *= float(self.robots_own_bias)
+        tot = w.sum()
+        return w / tot if tot > 0 else w
 
     @property
     def rate(self) -> float:
@@ -123,14 +179,16 @@ class ObservationModel:
 
     @classmethod
     def from_scenario(cls, sc: Scenario, *, interval_cv: float | None = None,
-                      use_model: bool = True) -> ObservationModel:
+                      use_model: bool = True, conditional: bool = True) -> ObservationModel:
         """The observation model of scenario ``sc``: each field from its ``[model]`` table
         (``sc.model``, e.g. written by ``lmms calibrate``) where set, else the geometric
         default of the module docstring.
 
         ``interval_cv``: overrides both ``sc.model.interval_cv`` and
         :data:`DEFAULT_INTERVAL_CV`. ``use_model=False``: ignore ``sc.model`` (pure
-        geometry). The geometric ``pucks_mean`` and ``robots_mean`` are multiplied by
+        geometry). ``conditional=False``: leave out the task-conditional fields of
+        ``sc.model`` (the plain well-mixed model, today's numbers). The geometric
+        ``pucks_mean`` and ``robots_mean`` are multiplied by
         ``sensors.camera_detect_probability`` (module docstring); calibrated ones are not.
         The model is the scenario's *initial* swarm's; :func:`density_scaled` gives it for
         another alive count or puck count.
@@ -163,6 +221,10 @@ class ObservationModel:
                 v = getattr(model, name, None)
                 if v is not None:
                     geo[name] = float(v)
+            if conditional and getattr(model, "pucks_other_rate", None) is not None:
+                for name in CONDITIONAL_FIELDS + REPEAT_FIELDS:
+                    v = getattr(model, name, None)
+                    geo[name] = None if v is None else float(v)
         if interval_cv is not None:
             geo["interval_cv"] = float(interval_cv)
         return cls(**geo)
@@ -180,8 +242,12 @@ class ObservationModel:
         return replace(self, **kw)
 
     def as_dict(self) -> dict[str, float]:
-        """Plain dict, for ``Result.meta``."""
-        return asdict(self)
+        """Plain dict, for ``Result.meta`` (the task-conditional fields only when set)."""
+        d = asdict(self)
+        for name in CONDITIONAL_FIELDS + REPEAT_FIELDS:
+            if d[name] is None:
+                d.pop(name)
+        return d
 
 
 def camera_visible_area(sc: Scenario) -> float:
@@ -394,7 +460,11 @@ def density_scaled(om: ObservationModel, sc: Scenario, alive: float,
     else:
         robots_mean = (camera_visible_area(sc) / sc.arena.area * detect_probability(sc)
                        * others)
-    return replace(om, pucks_mean=om.pucks_mean * float(pucks) / p0, robots_mean=robots_mean)
+    kw = {}
+    if om.conditional:  # pucks seen per unit share scale with the puck density too
+        kw["pucks_other_rate"] = om.pucks_other_rate * float(pucks) / p0
+    return replace(om, pucks_mean=om.pucks_mean * float(pucks) / p0, robots_mean=robots_mean,
+                   **kw)
 
 
 # --------------------------------------------------------------------------------------------

@@ -348,6 +348,20 @@ def _puck_source(rng: np.random.Generator, mu_p: float, hp: int, q: float
     return blocks().__next__
 
 
+def _count_source(rng: np.random.Generator, mu: float, hp: int
+                  ) -> Callable[[], tuple[int, int]]:
+    """``next()``: ``(pucks seen, pucks kept)`` of the next observation, ``Poisson(mu)`` and
+    at most ``hp`` of them (the task-conditional model draws their colours at the
+    observation)."""
+
+    def blocks() -> Iterator[tuple[int, int]]:
+        while True:
+            m = rng.poisson(mu, _BLOCK)
+            yield from zip(m.tolist(), np.minimum(m, hp).tolist(), strict=False)
+
+    return blocks().__next__
+
+
 def _uniform_sources(rng: np.random.Generator
                      ) -> tuple[Callable[[], float], Callable[[int, float], int]]:
     """``(next_u, robot_code)``: uniforms on [0, 1), one at a time (decisions and a few robot
@@ -400,8 +414,9 @@ class _Swarm:
     misclassification, exactly the share).
     """
 
-    __slots__ = ("env", "rng", "sc", "seed", "run", "om0", "hp", "hr", "mu_p", "q_puck",
-                 "mis", "next_obs", "next_puck", "next_u", "robot_code", "table", "red",
+    __slots__ = ("env", "rng", "sc", "seed", "run", "om0", "om", "hp", "hr", "mu_p", "q_puck",
+                 "mis", "next_obs", "next_pucks", "next_u", "robot_code", "table", "red",
+                 "cond", "bias", "p_red", "c_p", "c_r",
                  "alive", "others", "q_scale", "q_off", "pucks", "task", "procs", "n_obs",
                  "n_pucks", "n_robots", "switch_window", "switch_counts")
 
@@ -419,8 +434,11 @@ class _Swarm:
         self._set_others()
         self.next_obs = _observation_source(rng, om, mu_r, self.hr)
         self.q_puck = float(schedule_phases(sc)[1][0][0])
-        self.next_puck = _puck_source(rng, self.mu_p, self.hp,
-                                      observed_share(self.q_puck, self.mis))
+        self.om, self.cond = om, om.conditional
+        self.bias = float(om.robots_own_bias) if self.cond else 1.0
+        self.c_p = float(om.pucks_repeat or 0.0) if self.cond else 0.0
+        self.c_r = float(om.robots_repeat or 0.0) if self.cond else 0.0
+        self._set_puck_sources()
         self.next_u, self.robot_code = _uniform_sources(rng)
         self.red = initial_red_count(sc)
         self.task: list[int] = []
@@ -428,6 +446,55 @@ class _Swarm:
         self.n_obs = self.n_pucks = self.n_robots = 0
         self.switch_window = float(sc.run.switch_window)
         self.switch_counts = [0] * w_count
+
+    def _set_puck_sources(self) -> None:
+        """``next_pucks[s]``: the puck source of a robot in state ``s`` (0 green, 1 red) for
+        the current red puck share and observation model. Plain model: one source shared by
+        both states (the draws of the original code, bit for bit); task-conditional: one per
+        state, with that state's counts and red share (``ObservationModel.puck_means``)."""
+        if not self.cond:
+            src = _puck_source(self.rng, self.mu_p, self.hp,
+                               observed_share(self.q_puck, self.mis))
+            self.next_pucks = (src, src)
+            return
+        q = np.array([self.q_puck, 1.0 - self.q_puck])
+        srcs, p_red = [], []
+        for task in (1, 0):                       # state 0 forages green (task 1), 1 red
+            m = self.om.puck_means(q, task)
+            mu = float(m.sum())
+            srcs.append(_count_source(self.rng, mu, self.hp))
+            p_red.append(observed_share(float(m[0]) / mu if mu > 0 else 0.0, self.mis))
+        self.next_pucks = tuple(srcs)
+        self.p_red = tuple(p_red)
+
+    def sticky_code(self, k: int, q: float, prev: int, c: float) -> int:
+        """``k`` colours (1 = red), packed as :func:`push_bits` takes them, of entries that
+        each copy the colour of the entry before them w.p. ``c`` (a repeated sighting) and
+        are otherwise red w.p. ``q``; ``prev`` is the colour of the history's newest entry
+        (-1: empty history, so the first entry is fresh)."""
+        next_u = self.next_u
+        code = 0
+        for _ in range(k):
+            if prev >= 0 and c > 0.0 and next_u() < c:
+                v = prev
+            else:
+                v = 1 if next_u() < q else 0
+            code = (code << 1) | v
+            prev = v
+        return code
+
+    def robot_q(self, s: int) -> float:
+        """Task-conditional model: the chance that a robot seen by a robot in state ``s`` is
+        recorded red (the other alive robots weighted by ``robots_own_bias`` for the
+        observer's own task; misclassification applied)."""
+        b, red, others = self.bias, self.red, self.others
+        if s:
+            own = b * (red - 1)
+            q = own / (own + others - red + 1) if own + others - red + 1 > 0 else 0.0
+        else:
+            own = b * (others - red)
+            q = red / (red + own) if red + own > 0 else 0.0
+        return observed_share(q, self.mis)
 
     def _set_others(self) -> None:
         """``others``, ``q_scale`` and ``q_off`` for the current ``alive`` count."""
@@ -440,7 +507,8 @@ class _Swarm:
         """Start a new robot process in state ``s`` (1 red, 0 green) with empty histories."""
         i = len(self.task)
         self.task.append(s)
-        self.procs.append(self.env.process(self.robot(i, s)))
+        proc = self.robot_conditional if self.cond else self.robot
+        self.procs.append(self.env.process(proc(i, s)))
 
     def switched(self, i: int, s: int) -> int:
         """Robot ``i`` in state ``s`` (1 red, 0 green) switches now: update ``red`` and
@@ -469,6 +537,7 @@ class _Swarm:
         """
         env, next_u, robot_code = self.env, self.next_u, self.robot_code
         full, partial = self.table.full, self.table.partial
+        cond = self.cond
         hp, hr = self.hp, self.hr
         ph = rh = 0      # bit-packed puck / robot history, bit 0 = newest, 1 = red
         kp = kr = 0      # red entries in the puck / robot history
@@ -478,14 +547,15 @@ class _Swarm:
                 dt, mr, kr_ = self.next_obs()
                 yield Timeout(env, dt)
                 self.n_obs += 1
-                mp, _, code = self.next_puck()
+                mp, _, code = self.next_pucks[s]()
                 if mp:
                     self.n_pucks += mp
                     ph, lp = push_bits(ph, lp, hp, mp, code)
                     kp = ph.bit_count()
                 if mr and self.others:
                     self.n_robots += mr
-                    q = (self.red - s) * self.q_scale + self.q_off   # red among the others
+                    q = self.robot_q(s) if cond else \
+                        (self.red - s) * self.q_scale + self.q_off   # red among the others
                     rh, lr = push_bits(rh, lr, hr, mr, robot_code(kr_, q))
                     kr = rh.bit_count()
                 if lp and lr:
@@ -500,14 +570,14 @@ class _Swarm:
                 dt, mr, kr_ = self.next_obs()
                 yield Timeout(env, dt)
                 self.n_obs += 1
-                mp, _, code = self.next_puck()
+                mp, _, code = self.next_pucks[s]()
                 if mp:
                     self.n_pucks += mp
                     ph, _ = push_bits(ph, hp, hp, mp, code)
                     kp = ph.bit_count()
                 if mr and self.others:
                     self.n_robots += mr
-                    q = (self.red - s) * self.q_scale + self.q_off
+                    q = self.robot_q(s) if cond else (self.red - s) * self.q_scale + self.q_off
                     # one robot seen (the usual case): its colour without a robot_code call
                     rh, _ = push_bits(rh, hr, hr, mr,
                                       next_u() < q if kr_ == 1 else robot_code(kr_, q))
@@ -516,6 +586,41 @@ class _Swarm:
                 if p and next_u() < p:
                     s = self.switched(i, s)
                     tab = full[s]
+        except Interrupt:
+            return
+
+    def robot_conditional(self, i: int, s: int):
+        """Robot ``i``'s process under the task-conditional observation model (module
+        docstring): as :meth:`robot`, with the puck count and red share of its own state
+        (``next_pucks[s]``, ``p_red[s]``), robot colours from :meth:`robot_q`, and each entry
+        a repeat of the one before it w.p. ``pucks_repeat`` / ``robots_repeat``
+        (:meth:`sticky_code`). One loop for filling and full histories (not tuned)."""
+        env, next_u = self.env, self.next_u
+        full, partial = self.table.full, self.table.partial
+        hp, hr, c_p, c_r = self.hp, self.hr, self.c_p, self.c_r
+        ph = rh = 0
+        kp = kr = 0
+        lp = lr = 0
+        try:
+            while True:
+                dt, mr, kr_ = self.next_obs()
+                yield Timeout(env, dt)
+                self.n_obs += 1
+                mp, kp_ = self.next_pucks[s]()
+                if mp:
+                    self.n_pucks += mp
+                    code = self.sticky_code(kp_, self.p_red[s], (ph & 1) if lp else -1, c_p)
+                    ph, lp = push_bits(ph, lp, hp, mp, code)
+                    kp = ph.bit_count()
+                if mr and self.others:
+                    self.n_robots += mr
+                    code = self.sticky_code(kr_, self.robot_q(s), (rh & 1) if lr else -1, c_r)
+                    rh, lr = push_bits(rh, lr, hr, mr, code)
+                    kr = rh.bit_count()
+                if lp and lr:
+                    p = full[s][kr][kp] if lp == hp and lr == hr else partial(s, kr, lr, kp, lp)
+                    if p > 0.0 and next_u() < p:
+                        s = self.switched(i, s)
         except Interrupt:
             return
 
@@ -541,8 +646,7 @@ class _Swarm:
             yield Timeout(env, t - env.now)
             if kind == 0:
                 self.q_puck = q
-                self.next_puck = _puck_source(self.rng, self.mu_p, self.hp,
-                                              observed_share(q, self.mis))
+                self._set_puck_sources()
             else:
                 yield Timeout(env, 0.0)
                 self.apply(ev, k)
@@ -579,11 +683,10 @@ class _Swarm:
             self.pucks = int(ev.count)
         else:
             raise TypeError(f"not a swarm event: {ev!r}")
-        om = density_scaled(self.om0, self.sc, self.alive, self.pucks)
+        om = self.om = density_scaled(self.om0, self.sc, self.alive, self.pucks)
         if isinstance(ev, SetPuckCount):
             self.mu_p = om.pucks_mean
-            self.next_puck = _puck_source(self.rng, self.mu_p, self.hp,
-                                          observed_share(self.q_puck, self.mis))
+            self._set_puck_sources()
         else:
             self._set_others()
             mu_r = om.robots_mean if self.alive > 1 else 0.0

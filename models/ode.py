@@ -564,12 +564,15 @@ def _trim(marg: np.ndarray, tol: float) -> tuple[int, int]:
     return int(nz[0]), int(nz[-1]) + 1
 
 
-def _schedule_per_step(sc: Scenario, t: np.ndarray, span: float
+def _schedule_per_step(sc: Scenario, t: np.ndarray, span: float, recorded=None
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Red puck share at times ``t``, at ``t - span`` and its mean over ``[t - span, t]``
-    (window clipped at 0), vectorised over ``t`` (seconds)."""
+    (window clipped at 0), vectorised over ``t`` (seconds). ``recorded``: a function of the
+    red puck share giving the red share an observer records (task-conditional model); the
+    window mean is then that of the recorded share."""
     starts, fracs = schedule_phases(sc)
-    red = fracs[:, 0]
+    red = fracs[:, 0] if recorded is None else np.array([recorded(float(x))
+                                                          for x in fracs[:, 0]])
     ends = np.append(starts[1:], np.inf)
 
     def integral(x: np.ndarray) -> np.ndarray:
@@ -656,6 +659,7 @@ class _MeanFieldChain:
         self.push_cache: dict[tuple, np.ndarray] = {}
         self.table_cache: dict[tuple[int, int], np.ndarray] = {}
         self.rule_kw = _rule_kw(sc)
+        self.cond = om.conditional
         self._set_density(om, 0)
         n_red = self.n_red = initial_red_count(sc) / n
         # every robot starts with empty histories: all mass at k_p = k_r = 0
@@ -696,12 +700,37 @@ class _MeanFieldChain:
         # push operators: the urn's M(q) as polynomial coefficients, cached per share
         self.push_cache.clear()
         self.cp = _push_poly(self.hp, mu_p)
+        if self.cond:
+            self._set_conditional_pucks(om, j)
         cr = _push_poly(self.hr, mu_r)
         self.cr_flat = cr.reshape(len(cr), -1).astype(self.dtype)
         self.qpow_r = np.arange(len(cr)).astype(self.dtype)
 
+    def _set_conditional_pucks(self, om: ObservationModel, j: int) -> None:
+        """Task-conditional model: per task (0 red, 1 green) the puck entries per observation
+        at each step's puck share, the red share it records now, a span ago and over the span
+        (its own span ``H_p / mu_s``), and its push polynomial. The rate per task is taken at
+        the current phase's share (it changes only at puck-share events)."""
+        self.om_cur = om
+        q_now = float(puck_fractions_at(self.sc, self.t_grid[j:j + 1])[0, 0])
+        self.phase_now = q_now
+        self.mu_ps, self.cps, self.qps = [], [], []
+        for task in (0, 1):
+            def recorded(q: float, task: int = task) -> float:
+                m = om.puck_means(np.array([q, 1.0 - q]), task)
+                return observed_share(float(m[0] / m.sum()) if m.sum() > 0 else 0.0, self.mis)
+            mu = float(om.puck_means(np.array([q_now, 1.0 - q_now]), task).sum())
+            span = self.hp / mu * self.tau if mu > 0 else 0.0
+            new, old, bar = _schedule_per_step(self.sc, self.t_grid, span, recorded)
+            self.mu_ps.append(mu)
+            self.cps.append(_push_poly(self.hp, mu))
+            self.qps.append((new.tolist(), old.tolist(), bar.tolist()))
+
     def step(self, j: int) -> None:
         """Observation ``j`` (``j = 1..steps``, at ``j tau`` seconds): all robots observe."""
+        if self.cond and float(puck_fractions_at(self.sc, self.t_grid[j:j + 1])[0, 0]) != \
+                self.phase_now:  # a puck-share change: the entry rates per task change
+            self._set_conditional_pucks(self.om_cur, j)
         robots = self.robot_pushes(j)
         for c in self.cohorts:
             lp, lr = c.lengths(j, self.hp, self.hr, self.mu_p, self.mu_r)
@@ -769,6 +798,13 @@ class _MeanFieldChain:
         n, inv = self.n, self.inv
         if n <= 1:
             return 0.0, 0.0
+        if self.cond:  # own-task robots weighted by robots_own_bias
+            b = float(self.om0.robots_own_bias)
+            red, green = max(n * x, 0.0), max(n * (1.0 - x), 0.0)
+            own_r, own_g = b * max(red - 1.0, 0.0), b * max(green - 1.0, 0.0)
+            q_red = own_r / (own_r + green) if own_r + green > 0 else 0.0
+            q_green = red / (red + own_g) if red + own_g > 0 else 0.0
+            return observed_share(q_red, self.mis), observed_share(q_green, self.mis)
         q_red = min(max((n * x - 1.0) * inv, 0.0), 1.0)
         q_green = min(max(n * x * inv, 0.0), 1.0)
         return observed_share(q_red, self.mis), observed_share(q_green, self.mis)
@@ -822,6 +858,9 @@ class _MeanFieldChain:
     def push_pucks(self, c: _Cohort, j: int, lp_now: int) -> None:
         """1. Puck pushes, red w.p. the schedule's share: a full history takes Poisson pushes
         with FIFO-aware drops; a filling one the ``d`` entries it gains this step."""
+        if self.cond:
+            self._push_pucks_conditional(c, j, lp_now)
+            return
         hp, w, pl, ph = self.hp, c.w, c.pl, c.ph
         q_p = self.qp_new[j]
         lp_prev = c.lp
@@ -842,6 +881,40 @@ class _MeanFieldChain:
             d = lp_now - lp_prev
             nph = min(ph + d, hp + 1)
             w = np.matmul(_fill_matrix(hp, d, q_p)[pl:nph, pl:ph].astype(self.dtype), w)
+            ph = nph
+        c.w, c.pl, c.ph = w, pl, ph
+
+    def _push_pucks_conditional(self, c: _Cohort, j: int, lp_now: int) -> None:
+        """:meth:`push_pucks` with each task's own entry rate and recorded red share
+        (:meth:`_set_conditional_pucks`): the two task rows of the cohort get their own
+        operators (a batched product)."""
+        hp, w, pl, ph = self.hp, c.w, c.pl, c.ph
+        lp_prev = c.lp
+        if lp_prev == hp:
+            npl, nph = max(pl - self.gp, 0), min(ph + self.gp, hp + 1)
+            rows = []
+            for task in (0, 1):
+                new, old, bar = (x[j] for x in self.qps[task])
+                wt = w[task:task + 1]
+                if abs(old - bar) > 1e-12:
+                    drop = _drop_red(hp, _odds_ratio(old, bar))
+                    e = (self.mu_ps[task] * (drop - self.kk_p)).astype(self.dtype)
+                    wt = _drift(wt, e[None, pl:ph], axis=1)
+                key = ("pc", task, new)
+                mp = self.push_cache.get(key)
+                if mp is None:
+                    mp = np.tensordot(new ** np.arange(len(self.cps[task])), self.cps[task],
+                                      1).astype(self.dtype)
+                    self.push_cache[key] = mp
+                rows.append(np.matmul(mp[npl:nph, pl:ph], wt[0]))
+            w = np.stack(rows)
+            pl, ph = npl, nph
+        elif lp_now > lp_prev:
+            d = lp_now - lp_prev
+            nph = min(ph + d, hp + 1)
+            mf = np.stack([_fill_matrix(hp, d, self.qps[task][0][j])[pl:nph, pl:ph]
+                           for task in (0, 1)]).astype(self.dtype)
+            w = np.matmul(mf, w)
             ph = nph
         c.w, c.pl, c.ph = w, pl, ph
 

@@ -22,7 +22,9 @@ def add_parser(sub) -> None:
         f"preset; {cal_.DEFAULT_RUNS} runs x {cal_.DEFAULT_DURATION:g} s) and measure the mean "
         "time between two observations of a robot and the mean numbers of pucks and robots "
         "seen per observation; write the scenario to FILE with these in its [model] table "
-        "(interval_cv is not measured: it keeps its default). Schedule events at or after "
+        "and, by the observer's task, the task-conditional sighting model (pucks_other_rate, "
+        "pucks_own_extra, robots_own_bias, pucks_repeat, robots_repeat). Schedule events at "
+        "or after "
         "--duration are dropped for the calibration runs only.")
     c.add_argument("scenario", nargs="?", type=Path, help="scenario TOML file")
     c.add_argument("--out", type=Path, required=True, metavar="FILE",
@@ -56,9 +58,20 @@ def command(args) -> int:
     save_scenario(cal.scenario, args.out)
     if not quiet:
         m = cal.model
-        print(f"{cal.wall_seconds:.1f} s: interval_mean {m.interval_mean:.3f} s, pucks_mean "
-              f"{m.pucks_mean:.3f}, robots_mean {m.robots_mean:.3f} per observation "
-              f"({int(cal.result.observations.sum())} observations; interval_cv not measured)",
-              file=sys.stderr)
+        print(f"{cal.wall_seconds:.1f} s: interval_mean {m.interval_mean:.3f} s, interval_cv "
+              f"{m.interval_cv}, pucks_mean {m.pucks_mean:.3f}, robots_mean "
+              f"{m.robots_mean:.3f} per observation "
+              f"({int(cal.result.observations.sum())} observations)", file=sys.stderr)
+        if m.pucks_other_rate is not None:
+            print(f"task-conditional: pucks_other_rate {m.pucks_other_rate:.3f}, "
+                  f"pucks_own_extra {m.pucks_own_extra:.3f}, robots_own_bias "
+                  f"{m.robots_own_bias:.3f}, pucks_repeat {m.pucks_repeat:.3f}, "
+                  f"robots_repeat {m.robots_repeat:.3f}", file=sys.stderr)
+            for row in cal_.sightings_table(cal.result):
+                print(f"  robots on {row['task']}: {row['own_pucks_per_obs']:.3f} own-type and "
+                      f"{row['other_pucks_per_obs']:.3f} other pucks, "
+                      f"{row['own_robots_per_obs']:.3f} own-task and "
+                      f"{row['other_robots_per_obs']:.3f} other robots per observation "
+                      f"(own puck share {row['own_puck_share']:.3f})", file=sys.stderr)
     print(f"wrote {args.out}")
     return 0

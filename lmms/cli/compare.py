@@ -46,6 +46,13 @@ def add_parser(sub) -> None:
     p.add_argument("--history", type=int, help="puck and robot history length")
     p.add_argument("--runs", type=int, help="embodied and DES runs (default: the scenario's)")
     p.add_argument("--robots", type=int, help="number of robots (robots.count)")
+    p.add_argument("--model", type=Path, metavar="FILE",
+                   help="take the [model] table of scenario FILE (e.g. written by lmms "
+                   "calibrate at another history length or swarm size at the same density) "
+                   "instead of the scenario's; kept whatever --history or --robots say")
+    p.add_argument("--plain", action="store_true",
+                   help="the plain well-mixed observation model: drop the task-conditional "
+                   "fields of the [model] table (the numbers before they existed)")
     p.add_argument("--duration", type=float,
                    help="simulated seconds per run (default: the scenario's; paper 30000)")
     p.add_argument("--calibration-runs", type=int, default=cal_.DEFAULT_RUNS,
@@ -57,6 +64,11 @@ def add_parser(sub) -> None:
     add_reliability(p, every_default=CHECKPOINT_EVERY)
 
 
+def _fmt(x, spec: str) -> str:
+    """``x`` formatted with ``spec``, or "-" for ``None``."""
+    return "-" if x is None else format(x, spec)
+
+
 #: ``--checkpoint-every`` default of ``lmms compare`` (simulated seconds).
 CHECKPOINT_EVERY = 3000.0
 
@@ -64,7 +76,8 @@ CHECKPOINT_EVERY = 3000.0
 def compare_scenario(path: Path | None, *, history: int | None = None,
                      runs: int | None = None, robots: int | None = None,
                      duration: float | None = None, seed: int | None = None,
-                     threads: int | None = None) -> tuple[Scenario, list[str]]:
+                     threads: int | None = None, model: Path | None = None,
+                     plain: bool = False) -> tuple[Scenario, list[str]]:
     """The validated scenario ``lmms compare`` runs (its embodied world checked against this
     machine's memory), and notes for the user (see its description: --duration moves the
     paper preset's changes, drops a file's late events)."""
@@ -80,6 +93,15 @@ def compare_scenario(path: Path | None, *, history: int | None = None,
                          f"--robots {robots} discards it (the run recalibrates)")
             sc.model = type(sc.model)()
         sc.robots.count = robots
+    if model is not None:
+        sc.model = load_scenario(model).model
+        if sc.model.is_empty():
+            raise ScenarioError(f"--model {model}: has no [model] table (lmms calibrate "
+                                "writes one)")
+    if plain:
+        for name in ("pucks_other_rate", "pucks_own_extra", "robots_own_bias", "pucks_repeat",
+                     "robots_repeat"):
+            setattr(sc.model, name, None)
     sc = sc.with_run(runs, seed, threads)
     if duration is not None:
         finite_arg("--duration", duration)
@@ -110,7 +132,7 @@ def command(args) -> int:
         return 0
     sc, notes = compare_scenario(args.scenario, history=args.history, runs=args.runs,
                                  robots=args.robots, duration=args.duration, seed=args.seed,
-                                 threads=args.threads)
+                                 threads=args.threads, model=args.model, plain=args.plain)
     every = args.checkpoint_every or None  # 0: off
     if every is not None and not every > 0:
         raise ScenarioError(f"--checkpoint-every must be > 0 seconds (0: off), got {every!r}")
@@ -135,5 +157,10 @@ def command(args) -> int:
         say("switches per robot-hour: " + ", ".join(
             f"{k} {v['switches_per_robot_hour']:.2f}" for k, v in d["levels"].items()
             if v["switches_per_robot_hour"] is not None))
+        for pair, e in d["errors"].items():
+            say(f"{pair}: RMS {_fmt(e['rms'], '.4f')}, steady state "
+                + " / ".join(_fmt(x, '+.3f') for x in e["steady_state_diff"])
+                + f", switch-rate ratio {_fmt(e['switch_rate_ratio'], '.2f')}, convergence "
+                + " / ".join(_fmt(x, '+.0f') for x in e["convergence_time_diff"]) + " s")
     print(f"wrote {out}")
     return 0

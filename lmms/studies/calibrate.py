@@ -80,7 +80,10 @@ class Calibration:
         sc = self.result.scenario
         return {
             "model": {k: getattr(self.model, k) for k in
-                      ("interval_mean", "interval_cv", "pucks_mean", "robots_mean")},
+                      ("interval_mean", "interval_cv", "pucks_mean", "robots_mean",
+                       "pucks_other_rate", "pucks_own_extra", "robots_own_bias",
+                       "pucks_repeat", "robots_repeat")},
+            "sightings_by_task": sightings_table(self.result),
             "runs": int(sc.run.runs),
             "duration": float(sc.run.duration),
             "seed": int(sc.run.seed),
@@ -111,7 +114,124 @@ def measure(result: Result) -> ModelConfig:
         interval_cv=_cv(result.meta.get("observation_interval_cv")),
         pucks_mean=float(np.sum(result.pucks_seen)) / obs,
         robots_mean=float(np.sum(result.robots_seen)) / obs,
+        **conditional_sightings(result),
     )
+
+
+def exposures(result: Result) -> dict[str, np.ndarray]:
+    """What a robot on each task had around it while it observed, per task ``(K,)``,
+    averaged over the samples with the number of robots on that task as weight (robots on a
+    task observe at the same rate, so this weights by its observations): ``q_own`` the share of
+    pucks of its own type, ``own_others`` the other alive robots on its task, ``other_robots``
+    the alive robots on the other tasks."""
+    rf = np.asarray(result.robot_fraction, dtype=np.float64)
+    alive = np.asarray(result.alive, dtype=np.float64)[..., None]
+    n_task = rf * alive                                       # (R, S, K) robots per task
+    pf = np.asarray(result.puck_fraction, dtype=np.float64)
+    w = n_task.sum(axis=(0, 1))
+    safe = np.where(w > 0, w, 1.0)
+    k = n_task.shape[-1]
+    # (observer task, object type): puck shares and other alive robots per task around it
+    shares = np.einsum("rts,rtk->sk", n_task, pf) / safe[:, None]
+    others = np.einsum("rts,rtk->sk", n_task, n_task) / safe[:, None] - np.eye(k)
+    return {
+        "q_own": np.diag(shares).copy(),
+        "own_others": (n_task * np.maximum(n_task - 1.0, 0.0)).sum(axis=(0, 1)) / safe,
+        "other_robots": (n_task * (alive - n_task)).sum(axis=(0, 1)) / safe,
+        "puck_shares": shares,
+        "robots_around": np.maximum(others, 0.0),
+    }
+
+
+def conditional_sightings(result: Result) -> dict[str, float]:
+    """The task-conditional sighting model (:class:`~lmms.models.common.ObservationModel`
+    ``pucks_other_rate``, ``pucks_own_extra``, ``robots_own_bias``) from the embodied
+    ``Result.sightings`` totals by observer task and the shares around the observers
+    (:func:`exposures`); ``{}`` when the Result has no sightings or too few to fit them.
+
+    ``pucks_other_rate`` alpha = pucks of other types seen / sum over observations of their
+    share (pooled over tasks); ``pucks_own_extra`` beta: the least-squares fit, over tasks
+    weighted by observations, of the own-type pucks seen per observation minus ``alpha
+    q_own`` to ``beta (1 - exp(-alpha q_own))``; ``robots_own_bias``: own-task robots seen per
+    own-task other robot around, over the same for the other tasks' robots."""
+    sig = result.sightings
+    if sig is None:
+        return {}
+    tot = np.asarray(sig, dtype=np.float64).sum(axis=0)           # (K, 5)
+    obs, pucks, own_p, robots, own_r = tot[:, :5].T
+    ex = exposures(result)
+    q = ex["q_own"]
+    other_expo = float(np.dot(obs, 1.0 - q))
+    if not (obs.sum() > 0 and other_expo > 0):
+        return {}
+    alpha = float((pucks - own_p).sum()) / other_expo
+    g = 1.0 - np.exp(-alpha * q)
+    gg = float(np.dot(obs, g * g))
+    beta = max(float(np.dot(g, own_p - alpha * q * obs)) / gg, 0.0) if gg > 0 else 0.0
+    own_expo = float(np.dot(obs, ex["own_others"]))
+    oth_expo = float(np.dot(obs, ex["other_robots"]))
+    own_rate = own_r.sum() / own_expo if own_expo > 0 else 0.0
+    oth_rate = (robots - own_r).sum() / oth_expo if oth_expo > 0 else 0.0
+    bias = float(own_rate / oth_rate) if own_rate > 0 and oth_rate > 0 else 1.0
+    out = {"pucks_other_rate": alpha, "pucks_own_extra": beta, "robots_own_bias": bias}
+    if tot.shape[1] >= 9:
+        out.update(_repeats(tot, ex, out))
+    return out
+
+
+def _repeats(tot: np.ndarray, ex: dict, cond: dict) -> dict[str, float]:
+    """``pucks_repeat`` / ``robots_repeat`` c from the pairs of successive history entries:
+    a fresh entry has the colour of the one before it w.p. ``u_s = sum_k p_sk^2`` (``p_s`` the
+    colour distribution of what an observer on task s records, from the fitted model at the
+    shares around it), a repeat always, so the share of one-colour pairs is ``c + (1 - c) u``;
+    pooled over tasks, ``c = sum (same - u pairs) / sum ((1 - u) pairs)``, clipped to
+    [0, 0.95]. Without pairs: 0."""
+    from lmms.models.common import ObservationModel
+
+    om = ObservationModel(1.0, 0.0, 0.0, 0.0, **cond)
+    k = tot.shape[0]
+    u_p = np.empty(k)
+    u_r = np.empty(k)
+    for s in range(k):
+        pm = om.puck_means(ex["puck_shares"][s], s)
+        p = pm / pm.sum() if pm.sum() > 0 else np.full(k, 1.0 / k)
+        u_p[s] = float(np.dot(p, p))
+        r = om.robot_weights(ex["robots_around"][s], s)
+        u_r[s] = float(np.dot(r, r)) if r.sum() > 0 else 1.0
+    out = {}
+    for name, pairs, same, u in (("pucks_repeat", tot[:, 5], tot[:, 6], u_p),
+                                 ("robots_repeat", tot[:, 7], tot[:, 8], u_r)):
+        den = float(np.dot(1.0 - u, pairs))
+        c = float((same - u * pairs).sum()) / den if den > 0 else 0.0
+        out[name] = min(max(c, 0.0), 0.95)
+    return out
+
+
+def sightings_table(result: Result) -> list[dict[str, float]]:
+    """Per observer task, what its robots saw per observation in the embodied Result (for a
+    person to check the task-conditional model against): observations, pucks of its own type
+    and of the other types, robots on its task and on the others, and the shares around it
+    (:func:`exposures`). Empty without ``Result.sightings``."""
+    if result.sightings is None:
+        return []
+    tot = np.asarray(result.sightings, dtype=np.float64).sum(axis=0)
+    ex = exposures(result)
+    rows = []
+    for k, name in enumerate(result.scenario.tasks.names):
+        obs, pucks, own_p, robots, own_r = tot[k, :5]
+        d = max(obs, 1.0)
+        rows.append({"task": name, "observations": int(obs),
+                     "own_pucks_per_obs": own_p / d, "other_pucks_per_obs": (pucks - own_p) / d,
+                     "own_robots_per_obs": own_r / d,
+                     "other_robots_per_obs": (robots - own_r) / d,
+                     "own_puck_share": float(ex["q_own"][k]),
+                     "own_task_others": float(ex["own_others"][k]),
+                     "other_task_robots": float(ex["other_robots"][k])})
+        if tot.shape[1] >= 9:
+            rows[-1].update({
+                "puck_pairs_same_share": tot[k, 6] / max(tot[k, 5], 1.0),
+                "robot_pairs_same_share": tot[k, 8] / max(tot[k, 7], 1.0)})
+    return rows
 
 
 def _cv(value) -> float | None:

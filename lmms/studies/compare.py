@@ -134,7 +134,9 @@ def _calibrated(sc: Scenario, calibration_runs: int | None,
     if not sc.model.is_empty():
         return sc, {"calibrated": False, "model": {
             k: getattr(sc.model, k) for k in ("interval_mean", "interval_cv", "pucks_mean",
-                                              "robots_mean")}}
+                                              "robots_mean", "pucks_other_rate",
+                                              "pucks_own_extra", "robots_own_bias",
+                                              "pucks_repeat", "robots_repeat")}}
     cal_.calibration_scenario(sc, c_runs, c_dur, c_seed)  # check before simulating
     notify(say, f"calibrating: {c_runs} embodied runs x {c_dur:g} s ...")
     cal = cal_.run_calibration(sc, c_runs, c_dur, c_seed, progress=progress)
@@ -204,8 +206,35 @@ def _compare_data(sc: Scenario, calibration: dict[str, Any],
         "levels": levels,
         "rms": rms,
         "switch_rate_max_over_min": ratio,
+        "errors": prediction_errors(levels, rms),
         "wall_seconds": None,
     }
+
+
+def prediction_errors(levels: dict[str, dict[str, Any]],
+                      rms: dict[str, float | None]) -> dict[str, dict[str, Any]]:
+    """The errors a level pair "a-b" of :data:`RMS_PAIRS` is judged by (``compare.json``
+    "errors"): ``rms`` of the mean red share; ``steady_state_diff`` per phase, a - b (share of
+    robots) and its largest magnitude ``steady_state_max_abs``; ``switch_rate_ratio`` a / b of
+    the switches per robot-hour; ``convergence_time_diff`` per phase, a - b in seconds
+    (``None`` where either never converges)."""
+    out: dict[str, dict[str, Any]] = {}
+    for a, b in RMS_PAIRS:
+        la, lb = levels[a], levels[b]
+        ss = [None if x is None or y is None else x - y
+              for x, y in zip(la["steady_state"], lb["steady_state"], strict=True)]
+        ra, rb = la["switches_per_robot_hour"], lb["switches_per_robot_hour"]
+        ct = [None if x is None or y is None else x - y
+              for x, y in zip(la["convergence_time"], lb["convergence_time"], strict=True)]
+        known = [abs(d) for d in ss if d is not None]
+        out[f"{a}-{b}"] = {
+            "rms": rms.get(f"{a}-{b}"),
+            "steady_state_diff": ss,
+            "steady_state_max_abs": max(known) if known else None,
+            "switch_rate_ratio": ra / rb if ra is not None and rb else None,
+            "convergence_time_diff": ct,
+        }
+    return out
 
 
 def compare(sc: Scenario, *, runs: int | None = None, seed: int | None = None,
