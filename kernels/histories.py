@@ -60,33 +60,12 @@ class HistoriesMixin:
             cnt[e, i, ti.cast(buf[e, i, k], ti.i32)] += 1
 
     @ti.func
-    def entry_repeats(self, buf: ti.template(), head: ti.template(), H, e, i, len_before, m):
-        """After ``m`` pushes into robot i's history ``buf`` of capacity H that held
-        ``len_before`` entries: over the new entries still held whose predecessor is still held
-        too, the number of (entry, predecessor) pairs and of pairs of one colour (a metric
-        only; the buffer is not changed)."""
-        pairs = 0
-        same = 0
-        n_new = ti.min(m, H)
-        hd = head[e, i]
-        for j in range(n_new):
-            if j > 0 or (len_before > 0 and m < H):
-                cur = (hd - n_new + j + 2 * H) % H
-                prev = (cur - 1 + H) % H
-                pairs += 1
-                if buf[e, i, cur] == buf[e, i, prev]:
-                    same += 1
-        return pairs, same
-
-    @ti.func
     def observe_scan(self, e, i, t, x, y, c, s):
         """Observing (env-parallel) at tick t: push every puck, then every beacon, that the
         camera records (:meth:`~lmms.kernels.sensors.SensorsMixin.sees_puck`,
         ``sees_robot``: the cone, and occlusion and detection where the scenario models
         them) into the histories, each in index order, with the colour it reports."""
         own = self.task[e, i]
-        lp0 = self.ph_len[e, i]
-        lr0 = self.rh_len[e, i]
         npk = 0
         nown = 0
         for p in range(self.P):
@@ -113,9 +92,7 @@ class HistoriesMixin:
                     nrb += 1
                     if self.task[e, j] == own:
                         rown += 1
-        pp, ps = self.entry_repeats(self.ph_buf, self.ph_head, self.hp[e], e, i, lp0, npk)
-        rp, rs = self.entry_repeats(self.rh_buf, self.rh_head, self.hr[e], e, i, lr0, nrb)
-        self.count_observation(e, npk, nrb, own, nown, rown, pp, ps, rp, rs)
+        self.count_observation(e, i, own, npk, nrb, nown, rown)
 
     @ti.func
     def observe_grid(self, e, i, t, x, y, c, s):
@@ -126,8 +103,6 @@ class HistoriesMixin:
         draws, so every pass over the candidates agrees with the others."""
         ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
         own = self.task[e, i]
-        lp0 = self.ph_len[e, i]
-        lr0 = self.rh_len[e, i]
         m = 0
         mown = 0
         for tk in ti.static(range(self.K)):
@@ -203,6 +178,4 @@ class HistoriesMixin:
                         self.push_ranked(self.rh_buf, H, h, e, i, r, n, v)
             self.finish_ranked(self.rh_buf, self.rh_head, self.rh_len, self.rh_cnt, H, h, e,
                                i, n)
-        pp, ps = self.entry_repeats(self.ph_buf, self.ph_head, self.hp[e], e, i, lp0, m)
-        rp, rs = self.entry_repeats(self.rh_buf, self.rh_head, self.hr[e], e, i, lr0, n)
-        self.count_observation(e, m, n, own, mown, nown, pp, ps, rp, rs)
+        self.count_observation(e, i, own, m, n, mown, nown)

@@ -22,9 +22,9 @@ RESPAWN_FAILURES = 3
 # levels, ``lmms calibrate``): for each task k < MAX_TASKS a block of BY_TASK_STATS slots from
 # BY_TASK_BASE + k * BY_TASK_STATS: observations by robots on k, pucks they saw, pucks of type k
 # they saw, robots they saw, robots on task k they saw (true types, before misclassification);
-# then, over the puck (robot) history entries they pushed that follow an entry still held, how
-# many such pairs there were and in how many the two entries have the same recorded colour
-# (the correlation of successive sightings).
+# then, after those observations that leave the puck (robot) history full, how many there
+# were and the sum and sum of squares of the entries of the observer's own colour it holds
+# (recorded colours): the spread of the history contents, i.e. how correlated its entries are.
 MAX_TASKS = 16
 BY_TASK_BASE = 4
 BT_OBS = 0
@@ -32,11 +32,13 @@ BT_PUCKS = 1
 BT_OWN_PUCKS = 2
 BT_ROBOTS = 3
 BT_OWN_ROBOTS = 4
-BT_PUCK_PAIRS = 5
-BT_PUCK_SAME = 6
-BT_ROBOT_PAIRS = 7
-BT_ROBOT_SAME = 8
-BY_TASK_STATS = 9
+BT_PUCK_FULL = 5
+BT_PUCK_OWN_SUM = 6
+BT_PUCK_OWN_SUM_SQUARES = 7
+BT_ROBOT_FULL = 8
+BT_ROBOT_OWN_SUM = 9
+BT_ROBOT_OWN_SUM_SQUARES = 10
+BY_TASK_STATS = 11
 N_TOTALS = BY_TASK_BASE + MAX_TASKS * BY_TASK_STATS
 # m_intervals slots: intervals between a robot's consecutive observations, in ticks
 INTERVAL_COUNT = 0
@@ -65,12 +67,11 @@ class SamplingMixin:
         self.N_SLOTS = 3 * K + 1
 
     @ti.func
-    def count_observation(self, e, pucks_seen, robots_seen, task, own_pucks, own_robots,
-                          puck_pairs, puck_same, robot_pairs, robot_same):
-        """One observation by a robot on ``task`` that saw ``pucks_seen`` pucks
+    def count_observation(self, e, i, task, pucks_seen, robots_seen, own_pucks, own_robots):
+        """One observation by robot i, on ``task``, that saw ``pucks_seen`` pucks
         (``own_pucks`` of them of type ``task``) and ``robots_seen`` beacons (``own_robots``
-        of them on ``task``); its new history entries formed ``puck_pairs`` (``robot_pairs``)
-        pairs with the entry before them, ``puck_same`` (``robot_same``) of one colour."""
+        of them on ``task``); called after the pushes, so it also counts what its histories
+        now hold of its own colour when they are full."""
         self.m_totals[e, OBSERVATIONS] += 1
         self.m_totals[e, PUCKS_SEEN] += pucks_seen
         self.m_totals[e, ROBOTS_SEEN] += robots_seen
@@ -80,10 +81,16 @@ class SamplingMixin:
         self.m_totals[e, b + BT_OWN_PUCKS] += own_pucks
         self.m_totals[e, b + BT_ROBOTS] += robots_seen
         self.m_totals[e, b + BT_OWN_ROBOTS] += own_robots
-        self.m_totals[e, b + BT_PUCK_PAIRS] += puck_pairs
-        self.m_totals[e, b + BT_PUCK_SAME] += puck_same
-        self.m_totals[e, b + BT_ROBOT_PAIRS] += robot_pairs
-        self.m_totals[e, b + BT_ROBOT_SAME] += robot_same
+        if self.ph_len[e, i] == self.hp[e]:
+            k = ti.cast(self.ph_cnt[e, i, task], ti.i64)
+            self.m_totals[e, b + BT_PUCK_FULL] += 1
+            self.m_totals[e, b + BT_PUCK_OWN_SUM] += k
+            self.m_totals[e, b + BT_PUCK_OWN_SUM_SQUARES] += k * k
+        if self.rh_len[e, i] == self.hr[e]:
+            k = ti.cast(self.rh_cnt[e, i, task], ti.i64)
+            self.m_totals[e, b + BT_ROBOT_FULL] += 1
+            self.m_totals[e, b + BT_ROBOT_OWN_SUM] += k
+            self.m_totals[e, b + BT_ROBOT_OWN_SUM_SQUARES] += k * k
 
     @ti.func
     def count_interval(self, e, i, t):

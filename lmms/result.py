@@ -12,11 +12,11 @@ Arrays have a leading run axis (R), then time samples (S) and tasks (K):
   ``[start, start + switch_window)`` (paper Fig. 2 uses 50 s).
 - ``observations``, ``pucks_seen``, ``robots_seen`` (R,): totals over the run, for the mean
   number of objects seen per observation.
-- ``sightings`` (R, K, 9) or ``None``: the same totals split by the *observer's* task k
+- ``sightings`` (R, K, 11) or ``None``: the same totals split by the *observer's* task k
   (embodied level only): observations by robots on k, pucks they saw, pucks of type k they
   saw, robots they saw, robots on task k they saw (true types); and, for the puck then the
-  robot history, the pairs (new entry, the entry before it, both held) and how many of them
-  are of one colour. ``lmms calibrate`` measures
+  robot history, the observations after which it was full, and the sum and sum of squares of
+  its entries of colour k then (the spread of the history contents). ``lmms calibrate`` measures
   the task-conditional observation model of the well-mixed levels from it; on disk
   ``sightings.csv`` (``run,task,`` then :data:`SIGHTINGS_COLUMNS`), written only when set.
 
@@ -247,8 +247,8 @@ SWITCHES_HEADER = ("run", "window_start", "switches")
 OBSERVATIONS_HEADER = ("run", "observations", "pucks_seen", "robots_seen")
 #: Columns of ``Result.sightings`` (last axis) and of ``sightings.csv`` after run and task.
 SIGHTINGS_COLUMNS = ("observations", "pucks_seen", "own_pucks_seen", "robots_seen",
-                     "own_robots_seen", "puck_pairs", "puck_pairs_same", "robot_pairs",
-                     "robot_pairs_same")
+                     "own_robots_seen", "puck_full", "puck_own_sum", "puck_own_sum_squares",
+                     "robot_full", "robot_own_sum", "robot_own_sum_squares")
 
 
 def _read_sightings(path: Path, names: list[str], runs: int) -> np.ndarray | None:

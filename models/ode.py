@@ -454,12 +454,40 @@ def _urn_push(h: int) -> tuple[np.ndarray, np.ndarray]:
     return a0, a1
 
 
-@lru_cache(maxsize=16)
-def _push_poly(h: int, mu: float) -> np.ndarray:
+def _clump_push(a0: np.ndarray, a1: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """One *clump* of pushes ``G(q) = G0 + q G1``: a fresh colour (red w.p. ``q``) pushed
+    ``L`` times, ``L`` geometric with mean ``1 / (1 - c)`` (``P(L = l) = (1 - c) c^(l-1)``),
+    from the single push ``A(q) = a0 + q a1`` (:func:`_urn_push`): ``G0 = sum_l P(l) A(0)^l``,
+    ``G1 = sum_l P(l) (A(1)^l - A(0)^l)``; the tail below 1e-10 is cut."""
+    up, down = a0 + a1, a0
+    pu, pd = up.copy(), down.copy()
+    g_up, g_down = np.zeros_like(a0), np.zeros_like(a0)
+    wl, total = 1.0 - c, 0.0
+    while True:
+        g_up += wl * pu
+        g_down += wl * pd
+        total += wl
+        wl *= c
+        if wl < 1e-10:
+            break
+        pu, pd = up @ pu, down @ pd
+    return g_down / total, (g_up - g_down) / total
+
+
+@lru_cache(maxsize=32)
+def _push_poly(h: int, mu: float, c: float = 0.0) -> np.ndarray:
     """Coefficients ``C[j]`` with ``M(q) = sum_j q^j C[j]``, where ``M(q) = sum_m pi_m A(q)^m``
-    is the transition matrix of Poisson(mu) pushes into a full history (:func:`_urn_push`)."""
+    is the transition matrix of Poisson(mu) pushes into a full history (:func:`_urn_push`).
+    With a repeat probability ``c > 0`` (task-conditional model: successive entries
+    correlated) the pushes come in clumps of one colour (:func:`_clump_push`),
+    Poisson(``mu (1 - c)``) clumps of mean size ``1 / (1 - c)``: still ``mu`` entries per
+    observation, and the variance of a long history's content grows by ``(1 + c)/(1 - c)``,
+    as for the DES's chain of repeats."""
     a0, a1 = _urn_push(h)
     w = _poisson_weights(mu)
+    if c > 0.0:
+        a0, a1 = _clump_push(a0, a1, c)
+        w = _poisson_weights(mu * (1.0 - c))
     b = [np.eye(h + 1)]                      # coefficients of A(q)^m, degree 0..m
     c = [w[0] * b[0]]
     for m in range(1, len(w)):
@@ -473,6 +501,33 @@ def _push_poly(h: int, mu: float) -> np.ndarray:
     c_arr = np.stack(c)
     c_arr.setflags(write=False)
     return c_arr
+
+
+def urn_inflation(h: int, mu: float, c: float) -> float:
+    """Stationary variance of a full history's red count under the clumped urn pushes of
+    :func:`_push_poly` (``h`` entries, ``mu`` per observation, clump parameter ``c``, red
+    share 1/2), over the binomial ``h / 4`` (a check of :func:`urn_repeat`)."""
+    coef = _push_poly(h, mu, c)
+    m = np.tensordot(0.5 ** np.arange(len(coef)), coef, 1)
+    a = m - np.eye(h + 1)
+    a[-1, :] = 1.0
+    b = np.zeros(h + 1)
+    b[-1] = 1.0
+    v = np.linalg.solve(a, b)
+    k = np.arange(h + 1)
+    mean = float(v @ k)
+    return (float(v @ (k * k)) - mean * mean) / (h / 4.0)
+
+
+def urn_repeat(c: float) -> float:
+    """The clump parameter the urn closure needs for a ring buffer whose entries repeat the
+    one before them w.p. ``c`` (the DES's chain): ``2 c / (1 + c)``. Why: the urn drops a
+    random entry rather than the oldest, so a clump's copies leave at different times and add
+    less spread; with clumps of geometric size ``L`` its stationary variance is about
+    ``(E[L^2]/E[L] + 1) / 2 = 1 / (1 - c')`` times binomial, the ring buffer's
+    ``E[L^2]/E[L] = (1 + c)/(1 - c)`` (long histories), and the two agree for
+    ``c' = 2c / (1 + c)`` (checked with :func:`urn_inflation`: within 2 % for H = 10..100)."""
+    return 2.0 * c / (1.0 + c) if c > 0.0 else 0.0
 
 
 def _odds_ratio(q_old: float, q_bar: float) -> float:
@@ -702,7 +757,8 @@ class _MeanFieldChain:
         self.cp = _push_poly(self.hp, mu_p)
         if self.cond:
             self._set_conditional_pucks(om, j)
-        cr = _push_poly(self.hr, mu_r)
+        cr = _push_poly(self.hr, mu_r, urn_repeat(float(om.robots_repeat or 0.0))
+                        if self.cond else 0.0)
         self.cr_flat = cr.reshape(len(cr), -1).astype(self.dtype)
         self.qpow_r = np.arange(len(cr)).astype(self.dtype)
 
@@ -723,7 +779,8 @@ class _MeanFieldChain:
             span = self.hp / mu * self.tau if mu > 0 else 0.0
             new, old, bar = _schedule_per_step(self.sc, self.t_grid, span, recorded)
             self.mu_ps.append(mu)
-            self.cps.append(_push_poly(self.hp, mu))
+            self.cps.append(_push_poly(self.hp, mu,
+                                       urn_repeat(float(om.pucks_repeat or 0.0))))
             self.qps.append((new.tolist(), old.tolist(), bar.tolist()))
 
     def step(self, j: int) -> None:

@@ -174,36 +174,103 @@ def conditional_sightings(result: Result) -> dict[str, float]:
     oth_rate = (robots - own_r).sum() / oth_expo if oth_expo > 0 else 0.0
     bias = float(own_rate / oth_rate) if own_rate > 0 and oth_rate > 0 else 1.0
     out = {"pucks_other_rate": alpha, "pucks_own_extra": beta, "robots_own_bias": bias}
-    if tot.shape[1] >= 9:
-        out.update(_repeats(tot, ex, out))
+    if tot.shape[1] >= 11:
+        out.update(_repeats(tot, result, out))
     return out
 
 
-def _repeats(tot: np.ndarray, ex: dict, cond: dict) -> dict[str, float]:
-    """``pucks_repeat`` / ``robots_repeat`` c from the pairs of successive history entries:
-    a fresh entry has the colour of the one before it w.p. ``u_s = sum_k p_sk^2`` (``p_s`` the
-    colour distribution of what an observer on task s records, from the fitted model at the
-    shares around it), a repeat always, so the share of one-colour pairs is ``c + (1 - c) u``;
-    pooled over tasks, ``c = sum (same - u pairs) / sum ((1 - u) pairs)``, clipped to
-    [0, 0.95]. Without pairs: 0."""
+def repeat_inflation(c: float, h: int) -> float:
+    """Variance of the count of one colour in ``h`` successive entries of a two-state chain
+    in which each entry repeats the one before it w.p. ``c`` (else a fresh draw), over the
+    variance for independent entries: ``(1 + c)/(1 - c) - 2 c (1 - c^h) / (h (1 - c)^2)``
+    (1 for ``c = 0``; the DES draws its entries so, and the ODE's clumped pushes have the
+    same long-history limit)."""
+    if c <= 0.0 or h <= 1:
+        return 1.0
+    return (1.0 + c) / (1.0 - c) - 2.0 * c * (1.0 - c**h) / (h * (1.0 - c) ** 2)
+
+
+def repeat_from_inflation(f: float, h: int) -> float:
+    """The repeat probability c whose :func:`repeat_inflation` at history length ``h`` is
+    ``f`` (bisection; 0 for ``f <= 1``, at most 0.95)."""
+    if not f > 1.0 or h <= 1:
+        return 0.0
+    lo, hi = 0.0, 0.95
+    if repeat_inflation(hi, h) <= f:
+        return hi
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if repeat_inflation(mid, h) < f:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def _repeats(tot: np.ndarray, result: Result, cond: dict) -> dict[str, float]:
+    """``pucks_repeat`` / ``robots_repeat``: the repeat probability c (:func:`
+    repeat_from_inflation`) that explains how much more the count of the observer's own
+    colour in its full histories varies (``Result.sightings``: count, sum, sum of squares)
+    than independent entries would make it. Independent entries give ``H p (1 - p)``, ``p``
+    the mean own share of the history; for the robot history add ``H (H - 1) V``, ``V`` the
+    variance over time of the own-task share among the robots seen (the swarm's composition
+    drifts; the well-mixed levels have that part themselves), averaged over the history's
+    span. Pooled over tasks (weights: full observations); 0 without data."""
     from lmms.models.common import ObservationModel
 
+    sc = result.scenario
     om = ObservationModel(1.0, 0.0, 0.0, 0.0, **cond)
-    k = tot.shape[0]
-    u_p = np.empty(k)
-    u_r = np.empty(k)
-    for s in range(k):
-        pm = om.puck_means(ex["puck_shares"][s], s)
-        p = pm / pm.sum() if pm.sum() > 0 else np.full(k, 1.0 / k)
-        u_p[s] = float(np.dot(p, p))
-        r = om.robot_weights(ex["robots_around"][s], s)
-        u_r[s] = float(np.dot(r, r)) if r.sum() > 0 else 1.0
     out = {}
-    for name, pairs, same, u in (("pucks_repeat", tot[:, 5], tot[:, 6], u_p),
-                                 ("robots_repeat", tot[:, 7], tot[:, 8], u_r)):
-        den = float(np.dot(1.0 - u, pairs))
-        c = float((same - u * pairs).sum()) / den if den > 0 else 0.0
-        out[name] = min(max(c, 0.0), 0.95)
+    for name, h, cols, drift in (("pucks_repeat", sc.controller.puck_history, (5, 6, 7), None),
+                                 ("robots_repeat", sc.controller.robot_history, (8, 9, 10),
+                                  _own_share_drift(result, om))):
+        n, s1, s2 = (tot[:, j] for j in cols)
+        ok = n > 1
+        if not ok.any():
+            out[name] = 0.0
+            continue
+        mean = s1[ok] / n[ok]
+        var = np.maximum(s2[ok] / n[ok] - mean * mean, 0.0)
+        p = mean / h
+        indep = h * p * (1.0 - p)
+        if drift is not None:
+            indep = indep + h * (h - 1) * drift[ok]
+        den = float(np.dot(n[ok], indep))
+        f = float(np.dot(n[ok], var)) / den if den > 0 else 1.0
+        out[name] = repeat_from_inflation(f, int(h))
+    return out
+
+
+def _own_share_drift(result: Result, om) -> np.ndarray:
+    """Per observer task ``(K,)``: the variance over time (samples weighted by the robots on
+    the task) of the chance that a robot it sees is on its own task, averaged over the robot
+    history's span first (``robot_history / robots seen per observation`` observations)."""
+    rf = np.asarray(result.robot_fraction, dtype=np.float64)
+    alive = np.asarray(result.alive, dtype=np.float64)
+    n_task = rf * alive[..., None]
+    k = n_task.shape[-1]
+    obs = float(np.sum(result.observations))
+    robots = float(np.sum(result.robots_seen)) / obs if obs > 0 else 0.0
+    duration = float(result.scenario.run.duration)
+    per_obs = duration * float(alive.mean()) / obs if obs > 0 else 0.0
+    span_s = result.scenario.controller.robot_history / robots * per_obs if robots > 0 else 0.0
+    width = max(int(round(span_s / float(result.scenario.run.sample_interval))), 1)
+    out = np.zeros(k)
+    for s in range(k):
+        own = om.robots_own_bias * np.maximum(n_task[..., s] - 1.0, 0.0)
+        other = np.maximum(alive - n_task[..., s], 0.0)
+        tot = own + other
+        share = np.where(tot > 0, own / np.where(tot > 0, tot, 1.0), 0.0)   # (R, S)
+        if share.shape[1] >= width:
+            ker = np.ones(width) / width
+            share = np.stack([np.convolve(row, ker, mode="valid") for row in share])
+            wts = np.stack([np.convolve(row, ker, mode="valid") for row in n_task[..., s]])
+        else:
+            wts = n_task[..., s]
+        wsum = wts.sum()
+        if wsum > 0:
+            m = float((wts * share).sum() / wsum)
+            out[s] = float((wts * (share - m) ** 2).sum() / wsum)
     return out
 
 
@@ -227,10 +294,14 @@ def sightings_table(result: Result) -> list[dict[str, float]]:
                      "own_puck_share": float(ex["q_own"][k]),
                      "own_task_others": float(ex["own_others"][k]),
                      "other_task_robots": float(ex["other_robots"][k])})
-        if tot.shape[1] >= 9:
-            rows[-1].update({
-                "puck_pairs_same_share": tot[k, 6] / max(tot[k, 5], 1.0),
-                "robot_pairs_same_share": tot[k, 8] / max(tot[k, 7], 1.0)})
+        if tot.shape[1] >= 11:
+            for pre, (n_, s1, s2), h in (
+                    ("puck_history", tot[k, 5:8], result.scenario.controller.puck_history),
+                    ("robot_history", tot[k, 8:11], result.scenario.controller.robot_history)):
+                m = s1 / max(n_, 1.0)
+                rows[-1][f"{pre}_own_mean"] = m / h
+                rows[-1][f"{pre}_own_var"] = max(s2 / max(n_, 1.0) - m * m, 0.0)
+                rows[-1][f"{pre}_binomial_var"] = h * (m / h) * (1.0 - m / h)
     return rows
 
 
