@@ -775,7 +775,24 @@ class _SwarmK:
         self.om = om
         self.mu_p = om.pucks_mean
         self.mu_r = om.robots_mean if self.alive > 1 else 0.0
+        self._set_pucks()
+
+    def _set_pucks(self) -> None:
+        """Puck counts and colour CDFs per observer task (``mu_ps``, ``p_cdfs``): the same
+        for every task in the plain model, the task-conditional ones otherwise."""
+        om = self.om
         self.p_cdf = np.cumsum(observed_shares(self.q_puck, self.mis))
+        if not om.conditional:
+            self.mu_ps = [self.mu_p] * self.k
+            self.p_cdfs = [self.p_cdf] * self.k
+            return
+        self.mu_ps, self.p_cdfs = [], []
+        for t in range(self.k):
+            m = om.puck_means(self.q_puck, t)
+            tot = float(m.sum())
+            self.mu_ps.append(tot)
+            self.p_cdfs.append(np.cumsum(observed_shares(m / tot, self.mis)) if tot > 0
+                               else self.p_cdf)
 
     def interval(self) -> float:
         """Seconds to the next observation (gamma, mean ``interval_mean``, CV as set)."""
@@ -794,6 +811,9 @@ class _SwarmK:
         """Robot ``i`` on task ``s``: observe, push, decide, until it fails."""
         from collections import deque
         rng, k = self.rng, self.k
+        cond = self.om.conditional
+        c_p = float(self.om.pucks_repeat or 0.0) if cond else 0.0
+        c_r = float(self.om.robots_repeat or 0.0) if cond else 0.0
         ph: deque[int] = deque(maxlen=self.hp)
         rh: deque[int] = deque(maxlen=self.hr)
         pc = [0] * k
@@ -803,11 +823,14 @@ class _SwarmK:
                 mr = int(rng.poisson(self.mu_r)) if self.mu_r > 0 else 0
                 yield Timeout(self.env, self.interval())
                 self.n_obs += 1
-                mp = int(rng.poisson(self.mu_p)) if self.mu_p > 0 else 0
+                mu_p = self.mu_ps[s]
+                mp = int(rng.poisson(mu_p)) if mu_p > 0 else 0
                 if mp:
                     self.n_pucks += mp
-                    cols = np.searchsorted(self.p_cdf, rng.random(min(mp, self.hp)),
+                    cols = np.searchsorted(self.p_cdfs[s], rng.random(min(mp, self.hp)),
                                            side="right")
+                    if c_p:
+                        cols = self._repeat(cols, ph[-1] if ph else -1, c_p)
                     for c in np.minimum(cols, k - 1).tolist():
                         if len(ph) == self.hp:
                             pc[ph[0]] -= 1
@@ -818,9 +841,15 @@ class _SwarmK:
                     self.n_robots += mr
                     q = np.asarray(self.cnt, dtype=float)
                     q[s] -= 1.0
-                    q = observed_shares(np.maximum(q, 0.0) / others, self.mis)
+                    if cond:
+                        q = observed_shares(self.om.robot_weights(np.maximum(q, 0.0), s),
+                                            self.mis)
+                    else:
+                        q = observed_shares(np.maximum(q, 0.0) / others, self.mis)
                     cols = np.searchsorted(np.cumsum(q), rng.random(min(mr, self.hr)),
                                            side="right")
+                    if c_r:
+                        cols = self._repeat(cols, rh[-1] if rh else -1, c_r)
                     for c in np.minimum(cols, k - 1).tolist():
                         if len(rh) == self.hr:
                             rc[rh[0]] -= 1
@@ -844,6 +873,17 @@ class _SwarmK:
         except Interrupt:
             return
 
+    def _repeat(self, cols: np.ndarray, prev: int, c: float) -> np.ndarray:
+        """Task-conditional model: each entry (oldest first) repeats the one before it w.p.
+        ``c`` (the first repeats ``prev``, the history's newest entry; -1: none)."""
+        out = cols.copy()
+        u = self.rng.random(len(out))
+        for j in range(len(out)):
+            if u[j] < c and prev >= 0:
+                out[j] = prev
+            prev = int(out[j])
+        return out
+
     def schedule(self, starts: np.ndarray, fracs: np.ndarray, duration: float):
         """Process: puck-share changes at the phase starts, swarm events at their apply
         times (after a sample due then), as :meth:`_Swarm.schedule`."""
@@ -859,7 +899,7 @@ class _SwarmK:
             yield Timeout(env, t - env.now)
             if kind == 0:
                 self.q_puck = q
-                self.p_cdf = np.cumsum(observed_shares(q, self.mis))
+                self._set_pucks()
             else:
                 yield Timeout(env, 0.0)
                 self.apply(ev, j)

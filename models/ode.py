@@ -1555,8 +1555,26 @@ class _MeanFieldK:
         self.steps = int(math.floor(sc.run.duration / self.tau + 1e-9))
         self.t_grid = np.arange(self.steps + 1) * self.tau
         self.p_now = observed_shares(puck_fractions_at(sc, self.t_grid), self.mis)
-        self.cp = _push_poly(self.hp, self.mu_p) if self.mu_p > 0 else None
-        self.cr = _push_poly(self.hr, self.mu_r) if self.mu_r > 0 else None
+        self.cond = om.conditional
+        c_p = c_r = 0.0
+        if self.cond:
+            # the own type's recorded share per task (diagonal of the task-conditional model)
+            self.bias = float(om.robots_own_bias)
+            true = puck_fractions_at(sc, self.t_grid)
+            own = np.empty_like(true)
+            for row in np.unique(true, axis=0):
+                at = (true == row).all(axis=1)
+                for t in range(self.k):
+                    m = om.puck_means(row, t)
+                    own[at, t] = observed_shares(m / m.sum(), self.mis)[t] if m.sum() > 0 \
+                        else 0.0
+            self.p_own = own
+            c_p = urn_repeat(float(om.pucks_repeat or 0.0))
+            c_r = urn_repeat(float(om.robots_repeat or 0.0))
+        else:
+            self.p_own = self.p_now
+        self.cp = _push_poly(self.hp, self.mu_p, c_p) if self.mu_p > 0 else None
+        self.cr = _push_poly(self.hr, self.mu_r, c_r) if self.mu_r > 0 else None
         self.span_p = self.hp / self.mu_p if self.mu_p > 0 else math.inf
         self.span_r = self.hr / self.mu_r if self.mu_r > 0 else math.inf
 
@@ -1565,6 +1583,12 @@ class _MeanFieldK:
         n, k = self.n, self.k
         if n < 2:
             return np.zeros((k, k))
+        if self.cond:  # the observer's own task weighted by robots_own_bias
+            cnt = np.clip(n * x[None, :] - np.eye(k), 0.0, None)
+            cnt = cnt * np.where(np.eye(k) > 0, self.bias, 1.0)
+            tot = cnt.sum(axis=1, keepdims=True)
+            return observed_shares(np.divide(cnt, tot, out=np.zeros_like(cnt), where=tot > 0),
+                                   self.mis)
         return observed_shares(np.clip((n * x[None, :] - np.eye(k)) / (n - 1), 0.0, 1.0),
                                self.mis)
 
@@ -1600,9 +1624,9 @@ class _MeanFieldK:
         ap = np.arange(hp + 1, dtype=float)
         for j in range(1, self.steps + 1):
             x = xs[-1]
-            q_p = self.p_now[j]
+            q_p = self.p_own[j]
             seen = self.seen(x)
-            p_hist.append(q_p)
+            p_hist.append(self.p_now[j])
             seen_hist.append(seen)
             lp_new = min(hp, round(j * self.mu_p))
             lr_new = min(hr, round(j * self.mu_r))

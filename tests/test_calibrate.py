@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -199,3 +200,155 @@ def test_run_command_ignores_unknown_commands() -> None:
         command = "no-such-command"
 
     assert cli.run_command(A()) is None
+
+
+# -- task-conditional sightings (issue 11) ------------------------------------------------
+
+
+def _with_sightings(tot: np.ndarray, red_share: float = 0.3, robots_red: float = 0.4) -> Result:
+    """A synthetic Result whose robots are ``robots_red`` red (8 of 20) and pucks
+    ``red_share`` red throughout, carrying the given per-task sighting totals (one run)."""
+    res = _synthetic([int(tot[:, 0].sum())], [int(tot[:, 1].sum())], [int(tot[:, 3].sum())])
+    res.robot_fraction[..., 0] = robots_red
+    res.robot_fraction[..., 1] = 1.0 - robots_red
+    res.puck_fraction[..., 0] = red_share
+    res.puck_fraction[..., 1] = 1.0 - red_share
+    res.sightings = np.asarray(tot, dtype=np.int64)[None]
+    return res
+
+
+def test_conditional_sightings_recover_a_known_model() -> None:
+    # alpha 2, beta 0.7, bias 1.25: build exact expected totals for 10^5 observations per task
+    a, b, bias = 2.0, 0.7, 1.25
+    q = np.array([0.3, 0.7])                    # own-type share for red, green observers
+    n_task = np.array([8.0, 12.0])               # robots on red, green (20 alive)
+    obs = np.array([100000.0, 100000.0])
+    own = obs * (a * q + b * (1 - np.exp(-a * q)))
+    other = obs * a * (1 - q)
+    # per other robot rates: own task bias x r, other task r; r = 0.04
+    own_r = obs * bias * 0.04 * (n_task - 1)
+    oth_r = obs * 0.04 * (20 - n_task)
+    tot = np.zeros((2, 11))
+    tot[:, 0], tot[:, 1], tot[:, 2] = obs, own + other, own
+    tot[:, 3], tot[:, 4] = own_r + oth_r, own_r
+    m = cal_.conditional_sightings(_with_sightings(np.round(tot)))
+    assert m["pucks_other_rate"] == pytest.approx(a, rel=1e-4)
+    assert m["pucks_own_extra"] == pytest.approx(b, rel=1e-3)
+    assert m["robots_own_bias"] == pytest.approx(bias, rel=1e-3)
+    assert m["pucks_repeat"] == 0.0 and m["robots_repeat"] == 0.0   # no full histories
+
+
+def test_repeat_from_the_spread_of_full_histories() -> None:
+    # puck histories (H = 10 by default) with own share 0.4 and 1.5 x the binomial variance
+    h, c = 10, 0.25
+    f = cal_.repeat_inflation(c, h)
+    assert cal_.repeat_from_inflation(f, h) == pytest.approx(c, abs=1e-9)
+    assert cal_.repeat_from_inflation(0.9, h) == 0.0
+    n, p = 1e6, 0.4
+    mean = h * p
+    var = f * h * p * (1 - p)
+    tot = np.zeros((2, 11))
+    tot[:, 0] = 1000
+    tot[:, 1] = 2000
+    tot[:, 2] = 800
+    tot[:, 5], tot[:, 6], tot[:, 7] = n, n * mean, n * (var + mean * mean)
+    m = cal_.conditional_sightings(_with_sightings(tot))
+    assert m["pucks_repeat"] == pytest.approx(c, abs=1e-4)
+
+
+def test_repeat_inflation_matches_a_simulated_chain() -> None:
+    rng = np.random.default_rng(5)
+    h, c, q, n = 30, 0.3, 0.4, 20000
+    x = np.empty((n, h), dtype=np.int8)
+    x[:, 0] = rng.random(n) < q
+    for j in range(1, h):
+        fresh = rng.random(n) < q
+        x[:, j] = np.where(rng.random(n) < c, x[:, j - 1], fresh)
+    got = x.sum(axis=1).var() / (h * q * (1 - q))
+    # the variance of a sample variance of n draws: about 2 / n relative, 3 standard errors
+    assert got == pytest.approx(cal_.repeat_inflation(c, h), rel=3 * math.sqrt(2 / n) * 1.5)
+
+
+@pytest.mark.parametrize(("d", "message"), [
+    ({"model": {"pucks_other_rate": 2.0}}, "set together"),
+    ({"model": {"pucks_other_rate": 2.0, "pucks_own_extra": 0.5, "robots_own_bias": 0.0}},
+     "robots_own_bias must be > 0"),
+    ({"model": {"pucks_repeat": 0.2}}, "needs the task-conditional"),
+    ({"model": {"pucks_other_rate": 2.0, "pucks_own_extra": 0.5, "robots_own_bias": 1.0,
+                "robots_repeat": 1.0}}, "robots_repeat must be in [0, 1)"),
+])
+def test_conditional_model_table_is_checked(d: dict, message: str) -> None:
+    with pytest.raises(ScenarioError, match=re.escape(message)):
+        from_dict(d)
+
+
+def test_conditional_model_round_trips_and_can_be_switched_off() -> None:
+    sc = Scenario.paper(30)
+    sc.model = ModelConfig(interval_mean=7.4, pucks_mean=2.5, robots_mean=0.75,
+                           pucks_other_rate=2.04, pucks_own_extra=0.68, robots_own_bias=1.03,
+                           pucks_repeat=0.2, robots_repeat=0.02)
+    assert loads_toml(dumps_toml(sc)) == sc
+    om = ObservationModel.from_scenario(sc)
+    assert om.conditional and om.pucks_repeat == 0.2
+    plain = ObservationModel.from_scenario(sc, conditional=False)
+    assert not plain.conditional and plain.pucks_repeat is None
+    assert "pucks_other_rate" not in plain.as_dict()
+    # own-type pucks: alpha q + beta (1 - exp(-alpha q)); other types alpha q
+    m = om.puck_means(np.array([0.3, 0.7]), 0)
+    assert m[0] == pytest.approx(2.04 * 0.3 + 0.68 * (1 - math.exp(-2.04 * 0.3)))
+    assert m[1] == pytest.approx(2.04 * 0.7)
+    w = om.robot_weights(np.array([5.0, 14.0]), 0)
+    assert w[0] == pytest.approx(5 * 1.03 / (5 * 1.03 + 14))
+
+
+def test_kernel_sightings_add_up_and_agree_between_drivers(ti_runtime) -> None:
+    from lmms.runner import simulate
+
+    sc = Scenario.paper(10)
+    sc.run.runs, sc.run.duration, sc.run.seed = 2, 300.0, 4
+    sc.schedule.events = []
+    out = {}
+    for driver in ("env", "robot"):
+        sc.run.driver = driver
+        res = simulate(sc, progress=False)
+        sig = res.sightings
+        assert sig.shape == (2, 2, 11)
+        assert (sig[:, :, 0].sum(axis=1) == res.observations).all()
+        assert (sig[:, :, 1].sum(axis=1) == res.pucks_seen).all()
+        assert (sig[:, :, 3].sum(axis=1) == res.robots_seen).all()
+        assert (sig[:, :, 2] <= sig[:, :, 1]).all() and (sig[:, :, 4] <= sig[:, :, 3]).all()
+        assert (sig[:, :, 5] <= sig[:, :, 0]).all()                 # full after at most all
+        assert (sig[:, :, 6] <= 10 * sig[:, :, 5]).all()            # at most H own entries
+        out[driver] = sig
+    assert np.array_equal(out["env"], out["robot"])
+
+
+def test_sightings_survive_save_load_and_concat(ti_runtime, tmp_path) -> None:
+    from lmms.result import concat
+    from lmms.runner import simulate
+
+    sc = Scenario.paper(10)
+    sc.run.runs, sc.run.duration = 1, 200.0
+    sc.schedule.events = []
+    res = simulate(sc, progress=False)
+    back = Result.load(res.save(tmp_path / "r"))
+    assert np.array_equal(back.sightings, res.sightings)
+    assert (tmp_path / "r" / "sightings.csv").read_text().startswith(
+        "run,task,observations,pucks_seen,own_pucks_seen")
+    both = concat([res, back])
+    assert both.sightings.shape == (2, 2, 11)
+
+
+def test_calibration_measures_an_own_colour_bias(ti_runtime) -> None:
+    sc = Scenario.paper(30)
+    cal = cal_.run_calibration(sc, runs=2, duration=1000.0, seed=1, progress=False)
+    m = cal.model
+    # servoing: robots see more pucks of their own colour than of another at the same share
+    assert m.pucks_other_rate > 0 and m.pucks_own_extra > 0.2
+    assert 0.5 < m.robots_own_bias < 2.0
+    assert 0.0 <= m.pucks_repeat < 0.95 and 0.0 <= m.robots_repeat < 0.95
+    rows = cal.as_dict()["sightings_by_task"]
+    assert [r["task"] for r in rows] == ["red", "green"]
+    red = rows[0]
+    assert red["own_pucks_per_obs"] / red["own_puck_share"] > \
+        red["other_pucks_per_obs"] / (1 - red["own_puck_share"])

@@ -19,6 +19,7 @@ from lmms.scenario import (
     Scenario,
     ScenarioError,
     dumps_toml,
+    save_scenario,
 )
 from lmms.studies import compare as cmp_
 from lmms.studies import tradeoff as tr_
@@ -272,3 +273,50 @@ def test_compare_accepts_swarm_events_and_alive_agrees(ti_runtime, tmp_path) -> 
     for lv in d["levels"].values():
         assert lv["alive_mean"] == [8.0, 4.0, 6.0]
     assert all(math.isfinite(v) for v in d["rms"].values())
+
+
+def test_prediction_errors_per_pair() -> None:
+    levels = {
+        "embodied": {"steady_state": [0.34, 0.75], "switches_per_robot_hour": 4.0,
+                     "convergence_time": [100.0, None]},
+        "des": {"steady_state": [0.33, 0.76], "switches_per_robot_hour": 3.2,
+                "convergence_time": [120.0, 500.0]},
+        "ode": {"steady_state": [0.335, 0.755], "switches_per_robot_hour": 2.0,
+                "convergence_time": [60.0, 400.0]},
+    }
+    e = cmp_.prediction_errors(levels, {"embodied-ode": 0.02, "des-ode": 0.01,
+                                        "embodied-des": 0.03})
+    assert set(e) == {"embodied-ode", "des-ode", "embodied-des"}
+    ed = e["embodied-des"]
+    assert ed["rms"] == 0.03
+    assert ed["steady_state_diff"] == pytest.approx([0.01, -0.01])
+    assert ed["steady_state_max_abs"] == pytest.approx(0.01)
+    assert ed["switch_rate_ratio"] == pytest.approx(1.25)
+    assert ed["convergence_time_diff"] == [-20.0, None]
+    assert e["des-ode"]["switch_rate_ratio"] == pytest.approx(1.6)
+
+
+def test_compare_keeps_or_takes_a_model_table(tmp_path) -> None:
+    from lmms.cli.compare import compare_scenario
+
+    sc = Scenario.paper(30)
+    sc.model = ModelConfig(interval_mean=7.4, pucks_mean=2.5, robots_mean=0.75,
+                           pucks_other_rate=2.0, pucks_own_extra=0.7, robots_own_bias=1.0,
+                           pucks_repeat=0.2, robots_repeat=0.0)
+    cal = tmp_path / "cal.toml"
+    save_scenario(sc, cal)
+    got, _ = compare_scenario(cal, history=10)            # another H: the table stays
+    assert got.model == sc.model and got.controller.puck_history == 10
+    big = Scenario.paper(30)
+    big.robots.count, big.arena.area, big.pucks.count = 200, 3150.0, 500
+    save_scenario(big, tmp_path / "big.toml")
+    got, _ = compare_scenario(tmp_path / "big.toml", model=cal)
+    assert got.model == sc.model and got.robots.count == 200
+    got, notes = compare_scenario(cal, robots=40, model=cal)   # --model wins over --robots
+    assert got.model == sc.model
+    plain, _ = compare_scenario(cal, plain=True)
+    assert plain.model.pucks_other_rate is None and plain.model.pucks_repeat is None
+    assert plain.model.pucks_mean == 2.5
+    save_scenario(Scenario.paper(), tmp_path / "none.toml")
+    with pytest.raises(ScenarioError, match="no \\[model\\] table"):
+        compare_scenario(cal, model=tmp_path / "none.toml")

@@ -244,3 +244,83 @@ def test_constant_shares_settle_at_the_mean_field_fixed_point() -> None:
     # and it is the robots' mechanism, not the start, that sets it: settled a few hundredths
     # toward an even split (DESIGN.md's modelling notes)
     assert 0.31 < share.mean() < 0.36
+
+
+# -- task-conditional observation model (issue 11) ----------------------------------------
+
+
+def _conditional(sc: Scenario, alpha: float, beta: float, bias: float, c_p: float = 0.0,
+                 c_r: float = 0.0) -> ObservationModel:
+    om = ObservationModel.from_scenario(sc)
+    return ObservationModel(om.interval_mean, om.interval_cv, om.pucks_mean, om.robots_mean,
+                            pucks_other_rate=alpha, pucks_own_extra=beta,
+                            robots_own_bias=bias, pucks_repeat=c_p, robots_repeat=c_r)
+
+
+def _steady(res) -> np.ndarray:
+    """Per-run mean red share over the second half of the run."""
+    half = res.times >= res.times[-1] / 2
+    return res.robot_fraction[:, half, 0].mean(axis=1)
+
+
+def _short_paper(h: int = 10, duration: float = 4000.0) -> Scenario:
+    sc = Scenario.paper(h)
+    sc.run.duration = duration
+    sc.schedule.events = []
+    return sc
+
+
+def test_neutral_conditional_model_matches_the_plain_one() -> None:
+    # alpha = pucks_mean, no servo extra, no bias, no repeats: the same model, other draws
+    sc = _short_paper()
+    neutral = _conditional(sc, ObservationModel.from_scenario(sc).pucks_mean, 0.0, 1.0)
+    a = _steady(des.simulate_des(sc, runs=20, seed=3))
+    b = _steady(des.simulate_des(sc, runs=20, seed=3, obs_model=neutral))
+    se = np.hypot(a.std(ddof=1), b.std(ddof=1)) / np.sqrt(20)
+    assert abs(a.mean() - b.mean()) < 3 * se
+    # the plain model is untouched by the conditional code (same seed, same numbers)
+    again = des.simulate_des(sc, runs=2, seed=3)
+    assert np.array_equal(again.robot_fraction, des.simulate_des(sc, runs=2, seed=3)
+                          .robot_fraction)
+
+
+def test_own_colour_bias_makes_robots_keep_their_task() -> None:
+    # robots that see more of their own colour find their histories backing their task, so
+    # they switch less (per-run switch totals; 3 standard errors of the difference)
+    sc = _short_paper()
+    mu = ObservationModel.from_scenario(sc).pucks_mean
+    plain = des.simulate_des(sc, runs=20, seed=4).switches.sum(axis=1)
+    biased = des.simulate_des(sc, runs=20, seed=4, obs_model=_conditional(sc, mu, 1.5, 1.0)
+                              ).switches.sum(axis=1)
+    se = np.hypot(plain.std(ddof=1), biased.std(ddof=1)) / np.sqrt(20)
+    assert plain.mean() - biased.mean() > 3 * se
+
+
+def test_sticky_code_repeats_the_entry_before_with_probability_c() -> None:
+    import simpy
+
+    sc = _short_paper()
+    om = _conditional(sc, 2.0, 0.5, 1.0, 0.3, 0.0)
+    rng = np.random.default_rng(8)
+    sw = des._Swarm(simpy.Environment(), sc, om, rng, des._RuleTable(10, 10), 1)
+    c, q, k, n = 0.3, 0.4, 20, 4000
+    codes = [sw.sticky_code(k, q, -1, c) for _ in range(n)]
+    bits = np.array([[(code >> j) & 1 for j in range(k)] for code in codes])
+    same = (bits[:, 1:] == bits[:, :-1]).mean()
+    expect = c + (1 - c) * (q * q + (1 - q) ** 2)
+    # pairs along a chain are correlated: a generous 4 binomial standard errors of n chains
+    assert same == pytest.approx(expect, abs=4 * np.sqrt(expect * (1 - expect) / n))
+    assert bits.mean() == pytest.approx(q, abs=4 * np.sqrt(q * (1 - q) / n * 2))
+
+
+def test_conditional_model_with_three_tasks_runs_and_biases() -> None:
+    sc = _short_paper(duration=3000.0)
+    sc.tasks.names = ["red", "green", "blue"]
+    sc.tasks.initial_puck_fractions = [0.2, 0.3, 0.5]
+    sc.robots.initial_fractions = [1 / 3, 1 / 3, 1 / 3]
+    mu = ObservationModel.from_scenario(sc).pucks_mean
+    res = des.simulate_des(sc, runs=4, seed=1, obs_model=_conditional(sc, mu, 1.0, 1.1, 0.2,
+                                                                      0.1))
+    assert res.robot_fraction.shape[2] == 3
+    assert np.allclose(res.robot_fraction.sum(axis=2), 1.0)
+    assert res.meta["observation_model"]["pucks_repeat"] == 0.2

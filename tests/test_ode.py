@@ -200,3 +200,58 @@ def test_float32_path_matches_float64() -> None:
     _, n64, c64 = ode._mean_field(sc, om, precise=True)
     assert np.abs(n32 - n64).max() < 1e-5
     assert abs(c32[-1] / c64[-1] - 1) < 1e-5
+
+
+# -- task-conditional observation model (issue 11) ----------------------------------------
+
+
+def _conditional(sc: Scenario, alpha: float, beta: float, bias: float, c_p: float = 0.0,
+                 c_r: float = 0.0) -> ObservationModel:
+    om = ObservationModel.from_scenario(sc)
+    return ObservationModel(om.interval_mean, om.interval_cv, om.pucks_mean, om.robots_mean,
+                            pucks_other_rate=alpha, pucks_own_extra=beta,
+                            robots_own_bias=bias, pucks_repeat=c_p, robots_repeat=c_r)
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_neutral_conditional_model_reproduces_the_plain_chain(k: int) -> None:
+    sc = Scenario.paper(10)
+    sc.run.duration = 6000.0
+    sc.schedule.events = [ProportionChange(time=3000.0, puck_fractions=(
+        [0.8, 0.2] if k == 2 else [0.5, 0.3, 0.2]))]
+    if k == 3:
+        sc.tasks.names = ["red", "green", "blue"]
+        sc.tasks.initial_puck_fractions = [0.2, 0.3, 0.5]
+        sc.robots.initial_fractions = [1 / 3, 1 / 3, 1 / 3]
+    mu = ObservationModel.from_scenario(sc).pucks_mean
+    plain = ode.simulate_ode(sc)
+    neutral = ode.simulate_ode(sc, obs_model=_conditional(sc, mu, 0.0, 1.0))
+    assert np.allclose(neutral.robot_fraction, plain.robot_fraction, atol=1e-6)
+    assert np.allclose(neutral.switches, plain.switches, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("h", [10, 30, 100])
+@pytest.mark.parametrize("c", [0.1, 0.2, 0.4])
+def test_clumped_urn_spreads_like_the_repeat_chain(h: int, c: float) -> None:
+    from lmms.studies.calibrate import repeat_inflation
+
+    got = ode.urn_inflation(h, 2.4, ode.urn_repeat(c))
+    assert got == pytest.approx(repeat_inflation(c, h), rel=0.03)
+    assert ode.urn_inflation(h, 2.4, 0.0) == pytest.approx(1.0, rel=1e-9)
+
+
+def test_conditional_ode_agrees_with_the_conditional_des() -> None:
+    from lmms.models.des import simulate_des
+
+    sc = Scenario.paper(10)
+    sc.run.duration = 6000.0
+    sc.schedule.events = [ProportionChange(time=3000.0, puck_fractions=[0.8, 0.2])]
+    om = _conditional(sc, 2.0, 0.7, 1.03, 0.2, 0.05)
+    d = simulate_des(sc, runs=20, seed=2, obs_model=om)
+    o = ode.simulate_ode(sc, obs_model=om)
+    for t0, t1 in ((1500.0, 3000.0), (4500.0, 6000.0)):
+        m = (d.times >= t0) & (d.times <= t1)
+        runs = d.robot_fraction[:, m, 0].mean(axis=1)
+        se = runs.std(ddof=1) / np.sqrt(len(runs))
+        # 3 standard errors of the DES mean plus the closure's known few thousandths
+        assert abs(runs.mean() - o.robot_fraction[0, m, 0].mean()) < 3 * se + 0.01
