@@ -22,9 +22,11 @@ RESPAWN_FAILURES = 3
 # levels, ``lmms calibrate``): for each task k < MAX_TASKS a block of BY_TASK_STATS slots from
 # BY_TASK_BASE + k * BY_TASK_STATS: observations by robots on k, pucks they saw, pucks of type k
 # they saw, robots they saw, robots on task k they saw (true types, before misclassification);
-# then, after those observations that leave the puck (robot) history full, how many there
-# were and the sum and sum of squares of the entries of the observer's own colour it holds
-# (recorded colours): the spread of the history contents, i.e. how correlated its entries are.
+# then, after those observations that leave the puck (robot) history full, for each window of
+# its newest w entries (w in SPREAD_WINDOWS and below H, then the whole history): how many
+# there were and the sum and sum of squares of the entries of the observer's own colour in it
+# (recorded colours) - how the spread of history contents grows with their length, i.e. how
+# correlated the entries are.
 MAX_TASKS = 16
 BY_TASK_BASE = 4
 BT_OBS = 0
@@ -32,13 +34,11 @@ BT_PUCKS = 1
 BT_OWN_PUCKS = 2
 BT_ROBOTS = 3
 BT_OWN_ROBOTS = 4
-BT_PUCK_FULL = 5
-BT_PUCK_OWN_SUM = 6
-BT_PUCK_OWN_SUM_SQUARES = 7
-BT_ROBOT_FULL = 8
-BT_ROBOT_OWN_SUM = 9
-BT_ROBOT_OWN_SUM_SQUARES = 10
-BY_TASK_STATS = 11
+SPREAD_WINDOWS = (5, 10, 20, 50)
+N_SPREAD = len(SPREAD_WINDOWS) + 1          # the windows, then the whole history
+BT_PUCK_SPREAD = 5
+BT_ROBOT_SPREAD = BT_PUCK_SPREAD + 3 * N_SPREAD
+BY_TASK_STATS = BT_ROBOT_SPREAD + 3 * N_SPREAD
 N_TOTALS = BY_TASK_BASE + MAX_TASKS * BY_TASK_STATS
 # m_intervals slots: intervals between a robot's consecutive observations, in ticks
 INTERVAL_COUNT = 0
@@ -82,15 +82,34 @@ class SamplingMixin:
         self.m_totals[e, b + BT_ROBOTS] += robots_seen
         self.m_totals[e, b + BT_OWN_ROBOTS] += own_robots
         if self.ph_len[e, i] == self.hp[e]:
-            k = ti.cast(self.ph_cnt[e, i, task], ti.i64)
-            self.m_totals[e, b + BT_PUCK_FULL] += 1
-            self.m_totals[e, b + BT_PUCK_OWN_SUM] += k
-            self.m_totals[e, b + BT_PUCK_OWN_SUM_SQUARES] += k * k
+            self.count_spread(self.ph_buf, self.ph_head, self.ph_cnt, self.hp[e], e, i, task,
+                              b + BT_PUCK_SPREAD)
         if self.rh_len[e, i] == self.hr[e]:
-            k = ti.cast(self.rh_cnt[e, i, task], ti.i64)
-            self.m_totals[e, b + BT_ROBOT_FULL] += 1
-            self.m_totals[e, b + BT_ROBOT_OWN_SUM] += k
-            self.m_totals[e, b + BT_ROBOT_OWN_SUM_SQUARES] += k * k
+            self.count_spread(self.rh_buf, self.rh_head, self.rh_cnt, self.hr[e], e, i, task,
+                              b + BT_ROBOT_SPREAD)
+
+    @ti.func
+    def count_spread(self, buf: ti.template(), head: ti.template(), cnt: ti.template(), H, e,
+                     i, task, base):
+        """Robot i's full history (``buf``, capacity H): add its own-colour count over each
+        window of its newest entries (:data:`SPREAD_WINDOWS` below H, then all H) to the
+        count / sum / sum-of-squares slots from ``base``. Reads only."""
+        hd = head[e, i]
+        for wi in ti.static(range(N_SPREAD - 1)):
+            w = ti.static(SPREAD_WINDOWS[wi])
+            if w < H:
+                k = ti.i64(0)
+                for j in range(w):
+                    if ti.cast(buf[e, i, (hd - 1 - j + H) % H], ti.i32) == task:
+                        k += 1
+                self.m_totals[e, base + 3 * wi] += 1
+                self.m_totals[e, base + 3 * wi + 1] += k
+                self.m_totals[e, base + 3 * wi + 2] += k * k
+        kf = ti.cast(cnt[e, i, task], ti.i64)
+        full = base + 3 * (N_SPREAD - 1)
+        self.m_totals[e, full] += 1
+        self.m_totals[e, full + 1] += kf
+        self.m_totals[e, full + 2] += kf * kf
 
     @ti.func
     def count_interval(self, e, i, t):

@@ -47,7 +47,7 @@ _NEIGHBOURS_ENV = 16
 _NEIGHBOURS_ROBOT = 1
 _TILE = 8
 _SCAN_BLOCKS = 64
-_N_TOTALS = 180  # kernels/sampling.py N_TOTALS
+_N_TOTALS = 564  # kernels/sampling.py N_TOTALS
 _N_INTERVAL_STATS = 3
 _ITEMSIZE = {"f32": 4, "i32": 4, "i8": 1, "i64": 8}
 

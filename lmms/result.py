@@ -12,13 +12,15 @@ Arrays have a leading run axis (R), then time samples (S) and tasks (K):
   ``[start, start + switch_window)`` (paper Fig. 2 uses 50 s).
 - ``observations``, ``pucks_seen``, ``robots_seen`` (R,): totals over the run, for the mean
   number of objects seen per observation.
-- ``sightings`` (R, K, 11) or ``None``: the same totals split by the *observer's* task k
+- ``sightings`` (R, K, 35) or ``None``: the same totals split by the *observer's* task k
   (embodied level only): observations by robots on k, pucks they saw, pucks of type k they
   saw, robots they saw, robots on task k they saw (true types); and, for the puck then the
-  robot history, the observations after which it was full, and the sum and sum of squares of
-  its entries of colour k then (the spread of the history contents). ``lmms calibrate`` measures
-  the task-conditional observation model of the well-mixed levels from it; on disk
-  ``sightings.csv`` (``run,task,`` then :data:`SIGHTINGS_COLUMNS`), written only when set.
+  robot history, after each observation that leaves it full, for its newest 5, 10, 20, 50
+  entries (where fewer than H) and all H: how many, and the sum and sum of squares of its
+  entries of colour k (the spread of the history contents and how it grows with length).
+  ``lmms calibrate`` measures the task-conditional observation model of the well-mixed
+  levels from it; on disk ``sightings.csv`` (``run,task,`` then :data:`SIGHTINGS_COLUMNS`),
+  written only when set.
 
 On disk (:meth:`Result.save` / :meth:`Result.load`) a Result is a directory of
 ``scenario.toml``, ``meta.json``, tidy ``timeseries.csv`` (run, time, task),
@@ -247,8 +249,9 @@ SWITCHES_HEADER = ("run", "window_start", "switches")
 OBSERVATIONS_HEADER = ("run", "observations", "pucks_seen", "robots_seen")
 #: Columns of ``Result.sightings`` (last axis) and of ``sightings.csv`` after run and task.
 SIGHTINGS_COLUMNS = ("observations", "pucks_seen", "own_pucks_seen", "robots_seen",
-                     "own_robots_seen", "puck_full", "puck_own_sum", "puck_own_sum_squares",
-                     "robot_full", "robot_own_sum", "robot_own_sum_squares")
+                     "own_robots_seen") + tuple(
+    f"{h}_{w}_{stat}" for h in ("puck", "robot") for w in ("w5", "w10", "w20", "w50", "full")
+    for stat in ("n", "own_sum", "own_sum_squares"))
 
 
 def _read_sightings(path: Path, names: list[str], runs: int) -> np.ndarray | None:

@@ -354,11 +354,15 @@ class ModelConfig:
     #: ... and how much likelier a robot on the observer's own task is seen than one on
     #: another task, per robot (> 0; 1 = no bias).
     robots_own_bias: float | None = None
-    #: With them, optional: the probability that a puck (robot) history entry repeats the
-    #: colour of the entry before it instead of being a fresh draw (the same object seen in
-    #: successive observations), in [0, 1); unset = 0.
+    #: With them, optional: the correlation of two successive puck (robot) history entries
+    #: (the same object seen in successive observations, patches of one colour), in [0, 1);
+    #: unset = 0 ...
     pucks_repeat: float | None = None
     robots_repeat: float | None = None
+    #: ... and how that correlation decays: entries k apart are correlated repeat * decay^(k-1)
+    #: (in [0, 1); unset: decay = repeat, each entry repeating the one before w.p. repeat).
+    pucks_repeat_decay: float | None = None
+    robots_repeat_decay: float | None = None
 
     def is_empty(self) -> bool:
         """True when every field is ``None`` (nothing calibrated: all from geometry)."""
@@ -1088,7 +1092,7 @@ def _check_model(m: ModelConfig) -> None:
     _require(all(v is None for v in cond.values()) or all(v is not None for v in cond.values()),
              "model.pucks_other_rate, pucks_own_extra and robots_own_bias (the task-conditional "
              f"sighting model) must be set together or not at all, got {cond!r}")
-    for key in ("pucks_repeat", "robots_repeat"):
+    for key in ("pucks_repeat", "robots_repeat", "pucks_repeat_decay", "robots_repeat_decay"):
         v = getattr(m, key)
         _require(v is None or 0 <= v < 1, f"model.{key} must be in [0, 1), got {v!r}")
         _require(v is None or m.pucks_other_rate is not None,

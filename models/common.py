@@ -88,7 +88,7 @@ DEFAULT_INTERVAL_CV = 0.2
 #: The fields of the task-conditional sighting model (set together or not at all).
 CONDITIONAL_FIELDS = ("pucks_other_rate", "pucks_own_extra", "robots_own_bias")
 #: Optional with them: the correlation of successive history entries.
-REPEAT_FIELDS = ("pucks_repeat", "robots_repeat")
+REPEAT_FIELDS = ("pucks_repeat", "robots_repeat", "pucks_repeat_decay", "robots_repeat_decay")
 
 
 @dataclass(frozen=True)
@@ -110,8 +110,11 @@ class ObservationModel:
     (Poisson); ``robots_own_bias``: how much likelier a robot on the observer's own task is
     seen than one on another task (ratio of per-robot sighting rates); the count of robots
     seen stays ``robots_mean``. Optional with them: ``pucks_repeat`` / ``robots_repeat``, the
-    probability that a puck / robot history entry repeats the colour of the entry before it
-    (the same object seen again) instead of being a fresh draw; ``None`` = 0.
+    correlation of two successive puck / robot history entries (the same object seen again,
+    a robot in a patch of one colour), and ``*_repeat_decay`` r: entries ``k`` apart are
+    correlated ``repeat * r^(k-1)`` (``None``: ``r = repeat``, the chain in which each entry
+    repeats the one before it w.p. ``repeat``); ``None`` = uncorrelated.
+    :meth:`repeat_chain` turns them into the chain both models draw for a history length.
     """
 
     interval_mean: float
@@ -123,6 +126,8 @@ class ObservationModel:
     robots_own_bias: float | None = None
     pucks_repeat: float | None = None
     robots_repeat: float | None = None
+    pucks_repeat_decay: float | None = None
+    robots_repeat_decay: float | None = None
 
     def __post_init__(self) -> None:
         cond = [getattr(self, n) for n in CONDITIONAL_FIELDS]
@@ -140,13 +145,28 @@ class ObservationModel:
             )
         for name in REPEAT_FIELDS:
             v = getattr(self, name)
-            if v is not None and not (self.conditional and 0.0 <= v < 1.0):
+            if v is not None and not (self.conditional and 0.0 <= v < 1.0 and
+                                      math.isfinite(v)):
                 raise ValueError(f"ObservationModel.{name} = {v!r}: must be in [0, 1) and "
                                  "needs the task-conditional fields")
         for name in ("interval_cv", "pucks_mean", "robots_mean") + (
                 CONDITIONAL_FIELDS if self.conditional else ()):
             if getattr(self, name) < 0:
                 raise ValueError(f"ObservationModel.{name} = {getattr(self, name)!r}: must be >= 0")
+
+    def repeat_chain(self, kind: str, h: int) -> float:
+        """The repeat probability c of the chain (each entry repeats the one before it w.p.
+        c) whose own-colour count over ``h`` entries spreads as the measured correlations
+        say (:func:`correlated_inflation`, :func:`chain_repeat`) for the ``"pucks"`` or
+        ``"robots"`` history of length ``h``; 0 without correlations. With no decay set it is
+        the ``repeat`` itself, at any ``h``."""
+        rho = getattr(self, f"{kind}_repeat") if self.conditional else None
+        if not rho:
+            return 0.0
+        decay = getattr(self, f"{kind}_repeat_decay")
+        if decay is None:
+            return float(rho)
+        return chain_repeat(correlated_inflation(float(rho), float(decay), int(h)), int(h))
 
     @property
     def conditional(self) -> bool:
@@ -231,12 +251,19 @@ class ObservationModel:
 
     def with_overrides(self, *, interval: float | None = None, pucks: float | None = None,
                        robots: float | None = None) -> ObservationModel:
-        """A copy with the given means replaced (``None`` keeps the current value)."""
+        """A copy with the given means replaced (``None`` keeps the current value). Under the
+        task-conditional model a new ``pucks`` mean scales ``pucks_other_rate`` and
+        ``pucks_own_extra`` by ``pucks / pucks_mean`` too (the puck sightings, own-colour bias
+        kept), so a sweep over the pucks seen per observation (``lmms tradeoff``) moves them."""
         kw = {}
         if interval is not None:
             kw["interval_mean"] = float(interval)
         if pucks is not None:
             kw["pucks_mean"] = float(pucks)
+            if self.conditional and self.pucks_mean > 0:
+                f = float(pucks) / self.pucks_mean
+                kw["pucks_other_rate"] = self.pucks_other_rate * f
+                kw["pucks_own_extra"] = self.pucks_own_extra * f
         if robots is not None:
             kw["robots_mean"] = float(robots)
         return replace(self, **kw)
@@ -248,6 +275,42 @@ class ObservationModel:
             if d[name] is None:
                 d.pop(name)
         return d
+
+
+def chain_inflation(c: float, h: int) -> float:
+    """Variance of the count of one colour in ``h`` successive entries of a two-state chain
+    in which each entry repeats the one before it w.p. ``c`` (else a fresh draw), over the
+    variance for independent entries: ``(1 + c)/(1 - c) - 2 c (1 - c^h) / (h (1 - c)^2)``
+    (1 for ``c = 0``)."""
+    if c <= 0.0 or h <= 1:
+        return 1.0
+    return (1.0 + c) / (1.0 - c) - 2.0 * c * (1.0 - c**h) / (h * (1.0 - c) ** 2)
+
+
+def chain_repeat(f: float, h: int) -> float:
+    """The ``c`` whose :func:`chain_inflation` at ``h`` entries is ``f`` (bisection; 0 for
+    ``f <= 1``, at most 0.95)."""
+    if not f > 1.0 or h <= 1:
+        return 0.0
+    lo, hi = 0.0, 0.95
+    if chain_inflation(hi, h) <= f:
+        return hi
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if chain_inflation(mid, h) < f:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def correlated_inflation(rho: float, decay: float, h: int) -> float:
+    """Variance factor of the own-colour count over ``h`` entries whose correlation at lag
+    ``k`` is ``rho * decay^(k-1)``: ``1 + 2 sum_{k=1}^{h-1} (1 - k/h) rho decay^(k-1)``."""
+    if h <= 1 or rho == 0.0:
+        return 1.0
+    k = np.arange(1, h, dtype=np.float64)
+    return float(1.0 + 2.0 * np.sum((1.0 - k / h) * rho * decay ** (k - 1.0)))
 
 
 def camera_visible_area(sc: Scenario) -> float:

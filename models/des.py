@@ -436,8 +436,8 @@ class _Swarm:
         self.q_puck = float(schedule_phases(sc)[1][0][0])
         self.om, self.cond = om, om.conditional
         self.bias = float(om.robots_own_bias) if self.cond else 1.0
-        self.c_p = float(om.pucks_repeat or 0.0) if self.cond else 0.0
-        self.c_r = float(om.robots_repeat or 0.0) if self.cond else 0.0
+        self.c_p = om.repeat_chain("pucks", self.hp)
+        self.c_r = om.repeat_chain("robots", self.hr)
         self._set_puck_sources()
         self.next_u, self.robot_code = _uniform_sources(rng)
         self.red = initial_red_count(sc)
@@ -592,9 +592,10 @@ class _Swarm:
     def robot_conditional(self, i: int, s: int):
         """Robot ``i``'s process under the task-conditional observation model (module
         docstring): as :meth:`robot`, with the puck count and red share of its own state
-        (``next_pucks[s]``, ``p_red[s]``), robot colours from :meth:`robot_q`, and each entry
-        a repeat of the one before it w.p. ``pucks_repeat`` / ``robots_repeat``
-        (:meth:`sticky_code`). One loop for filling and full histories (not tuned)."""
+        (``next_pucks[s]``, ``p_red[s]``), robot colours from :meth:`robot_q`, and each
+        entry a repeat of the one before it w.p. :meth:`ObservationModel.repeat_chain` of
+        its history length (:meth:`sticky_code`). One loop for filling and full histories
+        (not tuned)."""
         env, next_u = self.env, self.next_u
         full, partial = self.table.full, self.table.partial
         hp, hr, c_p, c_r = self.hp, self.hr, self.c_p, self.c_r
@@ -812,8 +813,8 @@ class _SwarmK:
         from collections import deque
         rng, k = self.rng, self.k
         cond = self.om.conditional
-        c_p = float(self.om.pucks_repeat or 0.0) if cond else 0.0
-        c_r = float(self.om.robots_repeat or 0.0) if cond else 0.0
+        c_p = self.om.repeat_chain("pucks", self.hp)
+        c_r = self.om.repeat_chain("robots", self.hr)
         ph: deque[int] = deque(maxlen=self.hp)
         rh: deque[int] = deque(maxlen=self.hr)
         pc = [0] * k

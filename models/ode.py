@@ -757,7 +757,7 @@ class _MeanFieldChain:
         self.cp = _push_poly(self.hp, mu_p)
         if self.cond:
             self._set_conditional_pucks(om, j)
-        cr = _push_poly(self.hr, mu_r, urn_repeat(float(om.robots_repeat or 0.0))
+        cr = _push_poly(self.hr, mu_r, urn_repeat(om.repeat_chain("robots", self.hr))
                         if self.cond else 0.0)
         self.cr_flat = cr.reshape(len(cr), -1).astype(self.dtype)
         self.qpow_r = np.arange(len(cr)).astype(self.dtype)
@@ -780,7 +780,7 @@ class _MeanFieldChain:
             new, old, bar = _schedule_per_step(self.sc, self.t_grid, span, recorded)
             self.mu_ps.append(mu)
             self.cps.append(_push_poly(self.hp, mu,
-                                       urn_repeat(float(om.pucks_repeat or 0.0))))
+                                       urn_repeat(om.repeat_chain("pucks", self.hp))))
             self.qps.append((new.tolist(), old.tolist(), bar.tolist()))
 
     def step(self, j: int) -> None:
@@ -1569,8 +1569,8 @@ class _MeanFieldK:
                     own[at, t] = observed_shares(m / m.sum(), self.mis)[t] if m.sum() > 0 \
                         else 0.0
             self.p_own = own
-            c_p = urn_repeat(float(om.pucks_repeat or 0.0))
-            c_r = urn_repeat(float(om.robots_repeat or 0.0))
+            c_p = urn_repeat(om.repeat_chain("pucks", self.hp))
+            c_r = urn_repeat(om.repeat_chain("robots", self.hr))
         else:
             self.p_own = self.p_now
         self.cp = _push_poly(self.hp, self.mu_p, c_p) if self.mu_p > 0 else None

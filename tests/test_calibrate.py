@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from lmms import cli
-from lmms.models.common import DEFAULT_INTERVAL_CV, ObservationModel
+from lmms.models.common import DEFAULT_INTERVAL_CV, ObservationModel, correlated_inflation
 from lmms.result import Result
 from lmms.scenario import (
     ModelConfig,
@@ -228,7 +228,7 @@ def test_conditional_sightings_recover_a_known_model() -> None:
     # per other robot rates: own task bias x r, other task r; r = 0.04
     own_r = obs * bias * 0.04 * (n_task - 1)
     oth_r = obs * 0.04 * (20 - n_task)
-    tot = np.zeros((2, 11))
+    tot = np.zeros((2, 35))
     tot[:, 0], tot[:, 1], tot[:, 2] = obs, own + other, own
     tot[:, 3], tot[:, 4] = own_r + oth_r, own_r
     m = cal_.conditional_sightings(_with_sightings(np.round(tot)))
@@ -239,21 +239,23 @@ def test_conditional_sightings_recover_a_known_model() -> None:
 
 
 def test_repeat_from_the_spread_of_full_histories() -> None:
-    # puck histories (H = 10 by default) with own share 0.4 and 1.5 x the binomial variance
+    # puck histories (H = 10 by default) whose own share 0.4 spreads as a chain with c = 0.25
+    # over the newest 5 entries and over all 10: the fit gives that chain at any length
     h, c = 10, 0.25
-    f = cal_.repeat_inflation(c, h)
-    assert cal_.repeat_from_inflation(f, h) == pytest.approx(c, abs=1e-9)
+    assert cal_.repeat_from_inflation(cal_.repeat_inflation(c, h), h) == pytest.approx(c)
     assert cal_.repeat_from_inflation(0.9, h) == 0.0
+    assert correlated_inflation(c, c, h) == pytest.approx(cal_.repeat_inflation(c, h))
     n, p = 1e6, 0.4
-    mean = h * p
-    var = f * h * p * (1 - p)
-    tot = np.zeros((2, 11))
-    tot[:, 0] = 1000
-    tot[:, 1] = 2000
-    tot[:, 2] = 800
-    tot[:, 5], tot[:, 6], tot[:, 7] = n, n * mean, n * (var + mean * mean)
+    tot = np.zeros((2, 35))
+    tot[:, 0], tot[:, 1], tot[:, 2] = 1000, 2000, 800
+    for col, w in ((5, 5), (17, 10)):           # window of 5, then the full history
+        mean, var = w * p, cal_.repeat_inflation(c, w) * w * p * (1 - p)
+        tot[:, col], tot[:, col + 1], tot[:, col + 2] = n, n * mean, n * (var + mean * mean)
     m = cal_.conditional_sightings(_with_sightings(tot))
-    assert m["pucks_repeat"] == pytest.approx(c, abs=1e-4)
+    om = ObservationModel(7.0, 0.1, 2.0, 0.7, **m)
+    for length in (10, 30):
+        assert om.repeat_chain("pucks", length) == pytest.approx(c, abs=0.01)
+    assert om.repeat_chain("robots", 10) == 0.0
 
 
 def test_repeat_inflation_matches_a_simulated_chain() -> None:
@@ -276,6 +278,8 @@ def test_repeat_inflation_matches_a_simulated_chain() -> None:
     ({"model": {"pucks_repeat": 0.2}}, "needs the task-conditional"),
     ({"model": {"pucks_other_rate": 2.0, "pucks_own_extra": 0.5, "robots_own_bias": 1.0,
                 "robots_repeat": 1.0}}, "robots_repeat must be in [0, 1)"),
+    ({"model": {"pucks_other_rate": 2.0, "pucks_own_extra": 0.5, "robots_own_bias": 1.0,
+                "pucks_repeat_decay": -0.1}}, "pucks_repeat_decay must be in [0, 1)"),
 ])
 def test_conditional_model_table_is_checked(d: dict, message: str) -> None:
     with pytest.raises(ScenarioError, match=re.escape(message)):
@@ -286,10 +290,13 @@ def test_conditional_model_round_trips_and_can_be_switched_off() -> None:
     sc = Scenario.paper(30)
     sc.model = ModelConfig(interval_mean=7.4, pucks_mean=2.5, robots_mean=0.75,
                            pucks_other_rate=2.04, pucks_own_extra=0.68, robots_own_bias=1.03,
-                           pucks_repeat=0.2, robots_repeat=0.02)
+                           pucks_repeat=0.2, robots_repeat=0.02, pucks_repeat_decay=0.8)
     assert loads_toml(dumps_toml(sc)) == sc
     om = ObservationModel.from_scenario(sc)
     assert om.conditional and om.pucks_repeat == 0.2
+    # entries k apart correlated 0.2 x 0.8^(k-1): a longer history needs a stronger chain
+    assert 0.2 < om.repeat_chain("pucks", 10) < om.repeat_chain("pucks", 100) < 0.8
+    assert om.repeat_chain("robots", 30) == 0.02         # no decay: the chain itself
     plain = ObservationModel.from_scenario(sc, conditional=False)
     assert not plain.conditional and plain.pucks_repeat is None
     assert "pucks_other_rate" not in plain.as_dict()
@@ -299,6 +306,11 @@ def test_conditional_model_round_trips_and_can_be_switched_off() -> None:
     assert m[1] == pytest.approx(2.04 * 0.7)
     w = om.robot_weights(np.array([5.0, 14.0]), 0)
     assert w[0] == pytest.approx(5 * 1.03 / (5 * 1.03 + 14))
+    # a sweep over pucks seen per observation scales the conditional puck rates with it
+    o2 = om.with_overrides(pucks=5.0)
+    assert o2.pucks_other_rate == pytest.approx(2.04 * 2) and o2.pucks_own_extra == \
+        pytest.approx(0.68 * 2)
+    assert o2.robots_own_bias == om.robots_own_bias
 
 
 def test_kernel_sightings_add_up_and_agree_between_drivers(ti_runtime) -> None:
@@ -312,13 +324,17 @@ def test_kernel_sightings_add_up_and_agree_between_drivers(ti_runtime) -> None:
         sc.run.driver = driver
         res = simulate(sc, progress=False)
         sig = res.sightings
-        assert sig.shape == (2, 2, 11)
+        assert sig.shape == (2, 2, 35)
         assert (sig[:, :, 0].sum(axis=1) == res.observations).all()
         assert (sig[:, :, 1].sum(axis=1) == res.pucks_seen).all()
         assert (sig[:, :, 3].sum(axis=1) == res.robots_seen).all()
         assert (sig[:, :, 2] <= sig[:, :, 1]).all() and (sig[:, :, 4] <= sig[:, :, 3]).all()
-        assert (sig[:, :, 5] <= sig[:, :, 0]).all()                 # full after at most all
-        assert (sig[:, :, 6] <= 10 * sig[:, :, 5]).all()            # at most H own entries
+        assert (sig[:, :, 17] <= sig[:, :, 0]).all()                # full after at most all
+        assert (sig[:, :, 5] == sig[:, :, 17]).all()                # window 5 < H = 10 too
+        assert (sig[:, :, 18] <= 10 * sig[:, :, 17]).all()          # at most H own entries
+        assert (sig[:, :, 6] <= 5 * sig[:, :, 5]).all()
+        assert (sig[:, :, 6] <= sig[:, :, 18]).all()
+        assert (sig[:, :, 8:17] == 0).all()                         # windows 10, 20, 50 >= H
         out[driver] = sig
     assert np.array_equal(out["env"], out["robot"])
 
@@ -336,7 +352,7 @@ def test_sightings_survive_save_load_and_concat(ti_runtime, tmp_path) -> None:
     assert (tmp_path / "r" / "sightings.csv").read_text().startswith(
         "run,task,observations,pucks_seen,own_pucks_seen")
     both = concat([res, back])
-    assert both.sightings.shape == (2, 2, 11)
+    assert both.sightings.shape == (2, 2, 35)
 
 
 def test_calibration_measures_an_own_colour_bias(ti_runtime) -> None:

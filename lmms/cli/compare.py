@@ -100,7 +100,7 @@ def compare_scenario(path: Path | None, *, history: int | None = None,
                                 "writes one)")
     if plain:
         for name in ("pucks_other_rate", "pucks_own_extra", "robots_own_bias", "pucks_repeat",
-                     "robots_repeat"):
+                     "robots_repeat", "pucks_repeat_decay", "robots_repeat_decay"):
             setattr(sc.model, name, None)
     sc = sc.with_run(runs, seed, threads)
     if duration is not None:

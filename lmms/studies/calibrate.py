@@ -54,6 +54,7 @@ from typing import Any
 
 import numpy as np
 
+from lmms.models.common import chain_inflation, chain_repeat, correlated_inflation
 from lmms.resources import check_fits
 from lmms.result import Result
 from lmms.runner import choose_driver
@@ -82,7 +83,8 @@ class Calibration:
             "model": {k: getattr(self.model, k) for k in
                       ("interval_mean", "interval_cv", "pucks_mean", "robots_mean",
                        "pucks_other_rate", "pucks_own_extra", "robots_own_bias",
-                       "pucks_repeat", "robots_repeat")},
+                       "pucks_repeat", "robots_repeat", "pucks_repeat_decay",
+                       "robots_repeat_decay")},
             "sightings_by_task": sightings_table(self.result),
             "runs": int(sc.run.runs),
             "duration": float(sc.run.duration),
@@ -174,77 +176,87 @@ def conditional_sightings(result: Result) -> dict[str, float]:
     oth_rate = (robots - own_r).sum() / oth_expo if oth_expo > 0 else 0.0
     bias = float(own_rate / oth_rate) if own_rate > 0 and oth_rate > 0 else 1.0
     out = {"pucks_other_rate": alpha, "pucks_own_extra": beta, "robots_own_bias": bias}
-    if tot.shape[1] >= 11:
+    if tot.shape[1] >= 35:
         out.update(_repeats(tot, result, out))
     return out
 
 
-def repeat_inflation(c: float, h: int) -> float:
-    """Variance of the count of one colour in ``h`` successive entries of a two-state chain
-    in which each entry repeats the one before it w.p. ``c`` (else a fresh draw), over the
-    variance for independent entries: ``(1 + c)/(1 - c) - 2 c (1 - c^h) / (h (1 - c)^2)``
-    (1 for ``c = 0``; the DES draws its entries so, and the ODE's clumped pushes have the
-    same long-history limit)."""
-    if c <= 0.0 or h <= 1:
-        return 1.0
-    return (1.0 + c) / (1.0 - c) - 2.0 * c * (1.0 - c**h) / (h * (1.0 - c) ** 2)
+#: The window lengths of ``Result.sightings``' spread counts (kernels/sampling.py), then H.
+SPREAD_WINDOWS: tuple[int, ...] = (5, 10, 20, 50)
 
-
-def repeat_from_inflation(f: float, h: int) -> float:
-    """The repeat probability c whose :func:`repeat_inflation` at history length ``h`` is
-    ``f`` (bisection; 0 for ``f <= 1``, at most 0.95)."""
-    if not f > 1.0 or h <= 1:
-        return 0.0
-    lo, hi = 0.0, 0.95
-    if repeat_inflation(hi, h) <= f:
-        return hi
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        if repeat_inflation(mid, h) < f:
-            lo = mid
-        else:
-            hi = mid
-    return 0.5 * (lo + hi)
+repeat_inflation = chain_inflation
+repeat_from_inflation = chain_repeat
 
 
 def _repeats(tot: np.ndarray, result: Result, cond: dict) -> dict[str, float]:
-    """``pucks_repeat`` / ``robots_repeat``: the repeat probability c (:func:`
-    repeat_from_inflation`) that explains how much more the count of the observer's own
-    colour in its full histories varies (``Result.sightings``: count, sum, sum of squares)
-    than independent entries would make it. Independent entries give ``H p (1 - p)``, ``p``
-    the mean own share of the history; for the robot history add ``H (H - 1) V``, ``V`` the
-    variance over time of the own-task share among the robots seen (the swarm's composition
-    drifts; the well-mixed levels have that part themselves), averaged over the history's
-    span. Pooled over tasks (weights: full observations); 0 without data."""
+    """``pucks_repeat`` / ``robots_repeat`` rho and ``*_repeat_decay`` r of the correlation
+    ``rho r^(k-1)`` of history entries ``k`` apart, fitted to how much more the count of the
+    observer's own colour varies than independent entries would make it, over each window of
+    the newest w entries of its full histories (``Result.sightings``: w = 5, 10, 20, 50 below
+    H, and H): the factor ``F(w) = var / (w p (1 - p))``, ``p`` the window's mean own share,
+    pooled over tasks (weights: full observations), is fitted by
+    :func:`~lmms.models.common.correlated_inflation` (least squares on ``F - 1``; a grid
+    over r, rho in closed form). For the robot history the part the swarm's drifting
+    composition explains, ``w (w - 1) V_w`` (:func:`_own_share_drift`; the well-mixed levels
+    have it themselves), is taken off first. One window only (H <= 5): r = rho, the chain
+    (:func:`~lmms.models.common.chain_repeat`). Without data: 0."""
     from lmms.models.common import ObservationModel
 
     sc = result.scenario
     om = ObservationModel(1.0, 0.0, 0.0, 0.0, **cond)
-    out = {}
-    for name, h, cols, drift in (("pucks_repeat", sc.controller.puck_history, (5, 6, 7), None),
-                                 ("robots_repeat", sc.controller.robot_history, (8, 9, 10),
-                                  _own_share_drift(result, om))):
-        n, s1, s2 = (tot[:, j] for j in cols)
-        ok = n > 1
-        if not ok.any():
-            out[name] = 0.0
-            continue
-        mean = s1[ok] / n[ok]
-        var = np.maximum(s2[ok] / n[ok] - mean * mean, 0.0)
-        p = mean / h
-        indep = h * p * (1.0 - p)
-        if drift is not None:
-            indep = indep + h * (h - 1) * drift[ok]
-        den = float(np.dot(n[ok], indep))
-        f = float(np.dot(n[ok], var)) / den if den > 0 else 1.0
-        out[name] = repeat_from_inflation(f, int(h))
+    n_win = len(SPREAD_WINDOWS) + 1
+    out: dict[str, float] = {}
+    for kind, h, base in (("pucks", sc.controller.puck_history, 5),
+                          ("robots", sc.controller.robot_history, 5 + 3 * n_win)):
+        ws, fs = [], []
+        for wi, w in enumerate(list(SPREAD_WINDOWS) + [h]):
+            if wi < len(SPREAD_WINDOWS) and w >= h:
+                continue
+            n, s1, s2 = (tot[:, base + 3 * wi + j] for j in range(3))
+            ok = n > 1
+            if not ok.any():
+                continue
+            mean = s1[ok] / n[ok]
+            var = np.maximum(s2[ok] / n[ok] - mean * mean, 0.0)
+            p = mean / w
+            indep = w * p * (1.0 - p)
+            if kind == "robots":
+                indep = indep + w * (w - 1) * _own_share_drift(result, om, w)[ok]
+            den = float(np.dot(n[ok], indep))
+            if den > 0:
+                ws.append(int(w))
+                fs.append(float(np.dot(n[ok], var)) / den)
+        rho, decay = _fit_correlation(ws, fs)
+        out[f"{kind}_repeat"] = rho
+        out[f"{kind}_repeat_decay"] = decay
     return out
 
 
-def _own_share_drift(result: Result, om) -> np.ndarray:
+def _fit_correlation(ws: list[int], fs: list[float]) -> tuple[float, float]:
+    """(rho, decay) of :func:`~lmms.models.common.correlated_inflation` fitted to the
+    factors ``fs`` measured over windows ``ws`` (see :func:`_repeats`)."""
+    if not ws:
+        return 0.0, 0.0
+    if len(ws) == 1:
+        c = chain_repeat(fs[0], ws[0])
+        return c, c
+    y = np.asarray(fs) - 1.0
+    best = (np.inf, 0.0, 0.0)
+    for r in np.linspace(0.0, 0.995, 400):
+        g = np.array([correlated_inflation(1.0, float(r), w) - 1.0 for w in ws])
+        gg = float(g @ g)
+        rho = min(max(float(g @ y) / gg, 0.0), 0.95) if gg > 0 else 0.0
+        err = float(np.sum((rho * g - y) ** 2))
+        if err < best[0]:
+            best = (err, rho, float(r))
+    return best[1], best[2]
+
+
+def _own_share_drift(result: Result, om, entries: int | None = None) -> np.ndarray:
     """Per observer task ``(K,)``: the variance over time (samples weighted by the robots on
-    the task) of the chance that a robot it sees is on its own task, averaged over the robot
-    history's span first (``robot_history / robots seen per observation`` observations)."""
+    the task) of the chance that a robot it sees is on its own task, averaged first over the
+    span of ``entries`` robot history entries (default the whole history; ``entries / robots
+    seen per observation`` observations)."""
     rf = np.asarray(result.robot_fraction, dtype=np.float64)
     alive = np.asarray(result.alive, dtype=np.float64)
     n_task = rf * alive[..., None]
@@ -253,7 +265,8 @@ def _own_share_drift(result: Result, om) -> np.ndarray:
     robots = float(np.sum(result.robots_seen)) / obs if obs > 0 else 0.0
     duration = float(result.scenario.run.duration)
     per_obs = duration * float(alive.mean()) / obs if obs > 0 else 0.0
-    span_s = result.scenario.controller.robot_history / robots * per_obs if robots > 0 else 0.0
+    h = result.scenario.controller.robot_history if entries is None else entries
+    span_s = h / robots * per_obs if robots > 0 else 0.0
     width = max(int(round(span_s / float(result.scenario.run.sample_interval))), 1)
     out = np.zeros(k)
     for s in range(k):
@@ -294,10 +307,12 @@ def sightings_table(result: Result) -> list[dict[str, float]]:
                      "own_puck_share": float(ex["q_own"][k]),
                      "own_task_others": float(ex["own_others"][k]),
                      "other_task_robots": float(ex["other_robots"][k])})
-        if tot.shape[1] >= 11:
-            for pre, (n_, s1, s2), h in (
-                    ("puck_history", tot[k, 5:8], result.scenario.controller.puck_history),
-                    ("robot_history", tot[k, 8:11], result.scenario.controller.robot_history)):
+        if tot.shape[1] >= 35:
+            full = 3 * len(SPREAD_WINDOWS)
+            for pre, base, h in (
+                    ("puck_history", 5, result.scenario.controller.puck_history),
+                    ("robot_history", 5 + full + 3, result.scenario.controller.robot_history)):
+                n_, s1, s2 = tot[k, base + full:base + full + 3]
                 m = s1 / max(n_, 1.0)
                 rows[-1][f"{pre}_own_mean"] = m / h
                 rows[-1][f"{pre}_own_var"] = max(s2 / max(n_, 1.0) - m * m, 0.0)

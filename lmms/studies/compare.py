@@ -136,7 +136,8 @@ def _calibrated(sc: Scenario, calibration_runs: int | None,
             k: getattr(sc.model, k) for k in ("interval_mean", "interval_cv", "pucks_mean",
                                               "robots_mean", "pucks_other_rate",
                                               "pucks_own_extra", "robots_own_bias",
-                                              "pucks_repeat", "robots_repeat")}}
+                                              "pucks_repeat", "robots_repeat",
+                                              "pucks_repeat_decay", "robots_repeat_decay")}}
     cal_.calibration_scenario(sc, c_runs, c_dur, c_seed)  # check before simulating
     notify(say, f"calibrating: {c_runs} embodied runs x {c_dur:g} s ...")
     cal = cal_.run_calibration(sc, c_runs, c_dur, c_seed, progress=progress)
