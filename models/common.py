@@ -45,6 +45,24 @@ E[F] = ln((1 + sqrt3 s) / (1 - sqrt3 s)) / (2 sqrt3 s) and E[F^2] = 1 / (1 - 3 s
 (:func:`odometry_factors`): mean x E[F], and (1 + CV^2) x E[F^2] / E[F]^2 - 1 for the squared
 CV. A calibrated interval is measured with the noise, so it is taken as it is.
 
+Task-conditional sightings (``[model]`` ``pucks_other_rate`` alpha, ``pucks_own_extra`` beta,
+``robots_own_bias`` b, set together by ``lmms calibrate``; without them everything above holds
+unchanged): what a robot sees depends on its own task, because it servos towards pucks of its
+colour and robots on one task gather near the same pucks. A robot on task s sees, per
+observation, Poisson-many pucks of each type k with mean ``alpha q_k`` (``q`` the current true
+puck shares), plus ``beta (1 - exp(-alpha q_s))`` of its own type (the extra the servoing
+brings: it grows with the chance that a puck of its colour is in view and saturates),
+:meth:`ObservationModel.puck_means`; of the robots it sees (``robots_mean`` per
+observation) each is on task k in proportion to the other alive robots on k, those on its own
+task weighted by b (:meth:`ObservationModel.robot_weights`). Both follow the shares after a
+change, a failure or an addition (alpha scales with the puck count, :func:`density_scaled`).
+Optional correlations (``pucks_repeat`` rho, ``pucks_repeat_decay`` r; the same for robots):
+history entries k apart are correlated ``rho r^(k-1)``, so the own-colour count of a history
+of H entries varies :func:`correlated_inflation` times more than independent draws; both
+models draw (DES) or push (ODE) a chain in which each entry repeats the one before it w.p.
+c, with c chosen per H to give that spread (:meth:`ObservationModel.repeat_chain`,
+:func:`chain_inflation`).
+
 Schedules: the red-puck share is ``tasks.initial_puck_fractions[0]`` until the first
 ``puck_fractions`` event's ``time`` and that event's ``puck_fractions[0]`` from its ``time`` on
 (right-continuous); the other events (``fail``, ``add``, ``pucks``) keep the shares. Task

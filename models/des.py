@@ -47,6 +47,13 @@ observation sees is drawn when the robot starts waiting for it, so an observatio
 interval spans a swarm event still sees the old density (one interval, a few seconds; robots
 seen when no other robot is alive are dropped).
 
+Task-conditional model (``[model]`` with ``pucks_other_rate``, ``pucks_own_extra``,
+``robots_own_bias``; :mod:`lmms.models.common`): a robot's pucks are drawn with the count and
+colours of its own task at the current shares, its robots with the own-task bias, and each
+entry repeats the one before it w.p. the chain's c for its history length
+(:meth:`_Swarm.robot_conditional`, a separate, untuned process: ~1.5x slower); without those
+fields the code and draws below are exactly the plain model's.
+
 Noisy sensing: ``sensors.camera_detect_probability`` thins the counts through the observation
 model (:mod:`lmms.models.common`); ``sensors.camera_misclassify_probability`` ``m`` turns a red
 share ``q`` into the recorded ``q (1 - m) + (1 - q) m``, for pucks and beacons

@@ -161,6 +161,16 @@ Schedule events (mean-field method)
     ``method="rate"`` refuses swarm events: it draws every robot's histories afresh from one
     window-averaged share and cannot hold robots whose histories have different ages.
 
+Task-conditional model
+    With ``[model]`` ``pucks_other_rate``, ``pucks_own_extra``, ``robots_own_bias``
+    (:mod:`lmms.models.common`), each task's rows get their own puck operator: the entries per
+    observation and the recorded red share of a robot on that task at each step's puck share
+    (its own FIFO span and drift), and the robot shares seen weight the own task by the bias.
+    Correlated entries are pushed as clumps of one colour (:func:`_clump_push`; urn-equivalent
+    parameter :func:`urn_repeat`). The K-task chain takes the own type's recorded share and
+    the biased robot shares the same way (one entry rate for all tasks). Without those fields
+    the chain is exactly the plain one.
+
 Noisy sensing
     ``sensors.camera_detect_probability`` thins the counts through the observation model
     (:mod:`lmms.models.common`); ``sensors.camera_misclassify_probability`` ``m`` maps every

@@ -28,6 +28,13 @@ What is measured, from the totals every embodied :class:`~lmms.result.Result` ho
   i.e. the default :data:`~lmms.models.common.DEFAULT_INTERVAL_CV` = 0.2. Only the DES uses
   it.
 
+- the task-conditional sighting model (:func:`conditional_sightings`), from the kernels'
+  totals by observer task (``Result.sightings``): ``pucks_other_rate``, ``pucks_own_extra``,
+  ``robots_own_bias``, and the correlation of history entries ``pucks_repeat``,
+  ``pucks_repeat_decay`` (and for robots) from how the spread of the own-colour count grows
+  over windows of 5, 10, 20, 50 and H entries (:func:`_repeats`). :func:`sightings_table`
+  lists what each task's robots saw, for a person to check.
+
 Defaults: :data:`DEFAULT_RUNS` = 4 runs x :data:`DEFAULT_DURATION` = 2000 s (about 20 000
 observations for the paper's 20 robots: standard errors well below 1 %); ``puck_fractions``
 events at or after the calibration's duration are dropped for the calibration run only (the
