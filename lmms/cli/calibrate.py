@@ -23,7 +23,8 @@ def add_parser(sub) -> None:
         "time between two observations of a robot and the mean numbers of pucks and robots "
         "seen per observation; write the scenario to FILE with these in its [model] table "
         "and, by the observer's task, the task-conditional sighting model (pucks_other_rate, "
-        "pucks_own_extra, robots_own_bias, pucks_repeat, robots_repeat). Schedule events at "
+        "pucks_own_extra, robots_own_bias, pucks_repeat, robots_repeat and their decays). "
+        "Schedule events at "
         "or after "
         "--duration are dropped for the calibration runs only.")
     c.add_argument("scenario", nargs="?", type=Path, help="scenario TOML file")
@@ -65,8 +66,9 @@ def command(args) -> int:
         if m.pucks_other_rate is not None:
             print(f"task-conditional: pucks_other_rate {m.pucks_other_rate:.3f}, "
                   f"pucks_own_extra {m.pucks_own_extra:.3f}, robots_own_bias "
-                  f"{m.robots_own_bias:.3f}, pucks_repeat {m.pucks_repeat:.3f}, "
-                  f"robots_repeat {m.robots_repeat:.3f}", file=sys.stderr)
+                  f"{m.robots_own_bias:.3f}, pucks_repeat {m.pucks_repeat:.3f} (decay "
+                  f"{m.pucks_repeat_decay:.3f}), robots_repeat {m.robots_repeat:.3f} (decay "
+                  f"{m.robots_repeat_decay:.3f})", file=sys.stderr)
             for row in cal_.sightings_table(cal.result):
                 print(f"  robots on {row['task']}: {row['own_pucks_per_obs']:.3f} own-type and "
                       f"{row['other_pucks_per_obs']:.3f} other pucks, "
