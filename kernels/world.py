@@ -193,17 +193,18 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
         self.hr.from_numpy(self.hr_np)
         self._clear_kernel(mask)
 
-    def metrics(self) -> dict:
+    def metrics(self, sightings: bool = False) -> dict:
         """In-kernel metrics as NumPy arrays: ``robots``, ``pucks``, ``collected`` (E, S, K),
         ``alive`` (E, S), ``switches`` (E, W), totals ``obs``, ``pseen``, ``rseen``,
         ``respawn_fail`` (E,), and ``interval_ticks`` (E, 3): count, sum and sum of squares
-        of the intervals between consecutive observations of a robot, in ticks. See
-        :mod:`lmms.result` for their meaning."""
+        of the intervals between consecutive observations of a robot, in ticks; with
+        ``sightings``, also ``by_task`` (E, K, BY_TASK_STATS): the totals by observer task
+        (``Result.sightings``). See :mod:`lmms.result` for their meaning."""
         K = self.K
         samp = self.m_samp.to_numpy()
         totals = self.m_totals.to_numpy()
         intervals = self.m_intervals.to_numpy()
-        return {
+        out = {
             "robots": samp[..., :K], "pucks": samp[..., self.SLOT_PUCKS:self.SLOT_COLLECTED],
             "collected": samp[..., self.SLOT_COLLECTED:self.SLOT_ALIVE],
             "alive": samp[..., self.SLOT_ALIVE],
@@ -212,9 +213,11 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
             "rseen": totals[:, ROBOTS_SEEN], "respawn_fail": totals[:, RESPAWN_FAILURES],
             "interval_ticks": intervals[:, [INTERVAL_COUNT, INTERVAL_SUM,
                                             INTERVAL_SUM_SQUARES]],
-            "by_task": totals[:, BY_TASK_BASE:BY_TASK_BASE + K * BY_TASK_STATS].reshape(
-                -1, K, BY_TASK_STATS),
         }
+        if sightings:  # asked for by the runner only: the digest of the keys above is pinned
+            out["by_task"] = totals[:, BY_TASK_BASE:BY_TASK_BASE + K * BY_TASK_STATS].reshape(
+                -1, K, BY_TASK_STATS)
+        return out
 
     def compile(self) -> None:
         """Compile this world's stepping kernels now (a few seconds the first time; Taichi

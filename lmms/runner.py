@@ -250,7 +250,7 @@ def _run_envs(sc: Scenario, run_ids, hp, hr, driver: str, threads: int, processe
         t_step = time.perf_counter()
         tl = _run_timeline(world, sc, processes, on_advance, start, first_event, every, save)
         step_s = time.perf_counter() - t_step
-        m = world.metrics()
+        m = world.metrics(sightings=True)
     finally:
         world.close()
     return m, tl.tick, step_s, (world.S, world.W)
