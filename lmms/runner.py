@@ -264,7 +264,7 @@ def _run_envs(sc: Scenario, run_ids, hp, hr, driver: str, threads: int, processe
         t_step = time.perf_counter()
         tl = _run_timeline(world, sc, processes, on_advance, start, first_event, every, save)
         step_s = time.perf_counter() - t_step
-        m = world.metrics()
+        m = world.metrics(sightings=True)
     finally:
         world.close()
     return m, tl.tick, step_s, (world.S, world.W)
@@ -597,6 +597,7 @@ def _to_result(sc: Scenario, dims: tuple[int, int], m: dict, sel: slice, meta: d
         pucks_seen=m["pseen"][sel].astype(np.int64),
         robots_seen=m["rseen"][sel].astype(np.int64),
         meta=meta,
+        sightings=m["by_task"][sel].astype(np.int64) if "by_task" in m else None,
     )
 
 

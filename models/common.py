@@ -45,6 +45,24 @@ E[F] = ln((1 + sqrt3 s) / (1 - sqrt3 s)) / (2 sqrt3 s) and E[F^2] = 1 / (1 - 3 s
 (:func:`odometry_factors`): mean x E[F], and (1 + CV^2) x E[F^2] / E[F]^2 - 1 for the squared
 CV. A calibrated interval is measured with the noise, so it is taken as it is.
 
+Task-conditional sightings (``[model]`` ``pucks_other_rate`` alpha, ``pucks_own_extra`` beta,
+``robots_own_bias`` b, set together by ``lmms calibrate``; without them everything above holds
+unchanged): what a robot sees depends on its own task, because it servos towards pucks of its
+colour and robots on one task gather near the same pucks. A robot on task s sees, per
+observation, Poisson-many pucks of each type k with mean ``alpha q_k`` (``q`` the current true
+puck shares), plus ``beta (1 - exp(-alpha q_s))`` of its own type (the extra the servoing
+brings: it grows with the chance that a puck of its colour is in view and saturates),
+:meth:`ObservationModel.puck_means`; of the robots it sees (``robots_mean`` per
+observation) each is on task k in proportion to the other alive robots on k, those on its own
+task weighted by b (:meth:`ObservationModel.robot_weights`). Both follow the shares after a
+change, a failure or an addition (alpha scales with the puck count, :func:`density_scaled`).
+Optional correlations (``pucks_repeat`` rho, ``pucks_repeat_decay`` r; the same for robots):
+history entries k apart are correlated ``rho r^(k-1)``, so the own-colour count of a history
+of H entries varies :func:`correlated_inflation` times more than independent draws; both
+models draw (DES) or push (ODE) a chain in which each entry repeats the one before it w.p.
+c, with c chosen per H to give that spread (:meth:`ObservationModel.repeat_chain`,
+:func:`chain_inflation`).
+
 Schedules: the red-puck share is ``tasks.initial_puck_fractions[0]`` until the first
 ``puck_fractions`` event's ``time`` and that event's ``puck_fractions[0]`` from its ``time`` on
 (right-continuous); the other events (``fail``, ``add``, ``pucks``) keep the shares. Task
@@ -85,6 +103,10 @@ from lmms.schedule import target_counts
 #: Default coefficient of variation of the time between two observations of one robot
 #: (assumption; see the module docstring).
 DEFAULT_INTERVAL_CV = 0.2
+#: The fields of the task-conditional sighting model (set together or not at all).
+CONDITIONAL_FIELDS = ("pucks_other_rate", "pucks_own_extra", "robots_own_bias")
+#: Optional with them: the correlation of successive history entries.
+REPEAT_FIELDS = ("pucks_repeat", "robots_repeat", "pucks_repeat_decay", "robots_repeat_decay")
 
 
 @dataclass(frozen=True)
@@ -96,15 +118,42 @@ class ObservationModel:
     stochastic model draws gamma-distributed intervals with this CV.
     ``pucks_mean``: mean number of pucks seen per observation (Poisson).
     ``robots_mean``: mean number of other robots seen per observation (Poisson).
+
+    The *task-conditional* part (all three set, or all ``None`` for the plain well-mixed
+    model; see "Task-conditional sightings" in the module docstring):
+    ``pucks_other_rate`` (alpha): pucks of a type the observer does not forage seen per
+    observation, per unit share of that type; ``pucks_own_extra`` (beta): the extra pucks of
+    its own type seen (servoing), so that a robot on task s sees
+    ``alpha q_s + beta (1 - exp(-alpha q_s))`` of type s and ``alpha q_k`` of each other type k
+    (Poisson); ``robots_own_bias``: how much likelier a robot on the observer's own task is
+    seen than one on another task (ratio of per-robot sighting rates); the count of robots
+    seen stays ``robots_mean``. Optional with them: ``pucks_repeat`` / ``robots_repeat``, the
+    correlation of two successive puck / robot history entries (the same object seen again,
+    a robot in a patch of one colour), and ``*_repeat_decay`` r: entries ``k`` apart are
+    correlated ``repeat * r^(k-1)`` (``None``: ``r = repeat``, the chain in which each entry
+    repeats the one before it w.p. ``repeat``); ``None`` = uncorrelated.
+    :meth:`repeat_chain` turns them into the chain both models draw for a history length.
     """
 
     interval_mean: float
     interval_cv: float
     pucks_mean: float
     robots_mean: float
+    pucks_other_rate: float | None = None
+    pucks_own_extra: float | None = None
+    robots_own_bias: float | None = None
+    pucks_repeat: float | None = None
+    robots_repeat: float | None = None
+    pucks_repeat_decay: float | None = None
+    robots_repeat_decay: float | None = None
 
     def __post_init__(self) -> None:
-        for name in ("interval_mean", "interval_cv", "pucks_mean", "robots_mean"):
+        cond = [getattr(self, n) for n in CONDITIONAL_FIELDS]
+        if any(v is None for v in cond) and not all(v is None for v in cond):
+            raise ValueError(f"ObservationModel: {', '.join(CONDITIONAL_FIELDS)} must be set "
+                             f"together (or all None), got {cond!r}")
+        for name in ("interval_mean", "interval_cv", "pucks_mean", "robots_mean") + (
+                CONDITIONAL_FIELDS if self.conditional else ()):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v)):
                 raise ValueError(f"ObservationModel.{name} = {v!r}: must be a finite number")
@@ -112,9 +161,54 @@ class ObservationModel:
             raise ValueError(
                 f"ObservationModel.interval_mean = {self.interval_mean!r}: must be > 0 seconds"
             )
-        for name in ("interval_cv", "pucks_mean", "robots_mean"):
+        for name in REPEAT_FIELDS:
+            v = getattr(self, name)
+            if v is not None and not (self.conditional and 0.0 <= v < 1.0 and
+                                      math.isfinite(v)):
+                raise ValueError(f"ObservationModel.{name} = {v!r}: must be in [0, 1) and "
+                                 "needs the task-conditional fields")
+        for name in ("interval_cv", "pucks_mean", "robots_mean") + (
+                CONDITIONAL_FIELDS if self.conditional else ()):
             if getattr(self, name) < 0:
                 raise ValueError(f"ObservationModel.{name} = {getattr(self, name)!r}: must be >= 0")
+
+    def repeat_chain(self, kind: str, h: int) -> float:
+        """The repeat probability c of the chain (each entry repeats the one before it w.p.
+        c) whose own-colour count over ``h`` entries spreads as the measured correlations
+        say (:func:`correlated_inflation`, :func:`chain_repeat`) for the ``"pucks"`` or
+        ``"robots"`` history of length ``h``; 0 without correlations. With no decay set it is
+        the ``repeat`` itself, at any ``h``."""
+        rho = getattr(self, f"{kind}_repeat") if self.conditional else None
+        if not rho:
+            return 0.0
+        decay = getattr(self, f"{kind}_repeat_decay")
+        if decay is None:
+            return float(rho)
+        return chain_repeat(correlated_inflation(float(rho), float(decay), int(h)), int(h))
+
+    @property
+    def conditional(self) -> bool:
+        """True when the task-conditional sighting model is set (module docstring)."""
+        return self.pucks_other_rate is not None
+
+    def puck_means(self, q: np.ndarray, s: int) -> np.ndarray:
+        """Mean pucks of each type ``(K,)`` a robot on task ``s`` sees per observation when
+        the true puck shares are ``q`` ``(K,)``: ``alpha q_k``, plus ``beta (1 - exp(-alpha
+        q_s))`` for its own type ``s`` (task-conditional model only)."""
+        a, b = float(self.pucks_other_rate), float(self.pucks_own_extra)
+        q = np.asarray(q, dtype=np.float64)
+        out = a * q
+        out[s] += b * (1.0 - math.exp(-a * float(q[s])))
+        return out
+
+    def robot_weights(self, others: np.ndarray, s: int) -> np.ndarray:
+        """Relative chance ``(K,)`` that a robot seen by a robot on task ``s`` is on each task,
+        given the other alive robots per task ``others`` ``(K,)`` (the observer excluded): the
+        counts, the own task's times ``robots_own_bias``; normalised (zeros if none)."""
+        w = np.asarray(others, dtype=np.float64).copy()
+        w[s] *= float(self.robots_own_bias)
+        tot = w.sum()
+        return w / tot if tot > 0 else w
 
     @property
     def rate(self) -> float:
@@ -123,14 +217,16 @@ class ObservationModel:
 
     @classmethod
     def from_scenario(cls, sc: Scenario, *, interval_cv: float | None = None,
-                      use_model: bool = True) -> ObservationModel:
+                      use_model: bool = True, conditional: bool = True) -> ObservationModel:
         """The observation model of scenario ``sc``: each field from its ``[model]`` table
         (``sc.model``, e.g. written by ``lmms calibrate``) where set, else the geometric
         default of the module docstring.
 
         ``interval_cv``: overrides both ``sc.model.interval_cv`` and
         :data:`DEFAULT_INTERVAL_CV`. ``use_model=False``: ignore ``sc.model`` (pure
-        geometry). The geometric ``pucks_mean`` and ``robots_mean`` are multiplied by
+        geometry). ``conditional=False``: leave out the task-conditional fields of
+        ``sc.model`` (the plain well-mixed model, today's numbers). The geometric
+        ``pucks_mean`` and ``robots_mean`` are multiplied by
         ``sensors.camera_detect_probability`` (module docstring); calibrated ones are not.
         The model is the scenario's *initial* swarm's; :func:`density_scaled` gives it for
         another alive count or puck count.
@@ -163,25 +259,76 @@ class ObservationModel:
                 v = getattr(model, name, None)
                 if v is not None:
                     geo[name] = float(v)
+            if conditional and getattr(model, "pucks_other_rate", None) is not None:
+                for name in CONDITIONAL_FIELDS + REPEAT_FIELDS:
+                    v = getattr(model, name, None)
+                    geo[name] = None if v is None else float(v)
         if interval_cv is not None:
             geo["interval_cv"] = float(interval_cv)
         return cls(**geo)
 
     def with_overrides(self, *, interval: float | None = None, pucks: float | None = None,
                        robots: float | None = None) -> ObservationModel:
-        """A copy with the given means replaced (``None`` keeps the current value)."""
+        """A copy with the given means replaced (``None`` keeps the current value). Under the
+        task-conditional model a new ``pucks`` mean scales ``pucks_other_rate`` and
+        ``pucks_own_extra`` by ``pucks / pucks_mean`` too (the puck sightings, own-colour bias
+        kept), so a sweep over the pucks seen per observation (``lmms tradeoff``) moves them."""
         kw = {}
         if interval is not None:
             kw["interval_mean"] = float(interval)
         if pucks is not None:
             kw["pucks_mean"] = float(pucks)
+            if self.conditional and self.pucks_mean > 0:
+                f = float(pucks) / self.pucks_mean
+                kw["pucks_other_rate"] = self.pucks_other_rate * f
+                kw["pucks_own_extra"] = self.pucks_own_extra * f
         if robots is not None:
             kw["robots_mean"] = float(robots)
         return replace(self, **kw)
 
     def as_dict(self) -> dict[str, float]:
-        """Plain dict, for ``Result.meta``."""
-        return asdict(self)
+        """Plain dict, for ``Result.meta`` (the task-conditional fields only when set)."""
+        d = asdict(self)
+        for name in CONDITIONAL_FIELDS + REPEAT_FIELDS:
+            if d[name] is None:
+                d.pop(name)
+        return d
+
+
+def chain_inflation(c: float, h: int) -> float:
+    """Variance of the count of one colour in ``h`` successive entries of a two-state chain
+    in which each entry repeats the one before it w.p. ``c`` (else a fresh draw), over the
+    variance for independent entries: ``(1 + c)/(1 - c) - 2 c (1 - c^h) / (h (1 - c)^2)``
+    (1 for ``c = 0``)."""
+    if c <= 0.0 or h <= 1:
+        return 1.0
+    return (1.0 + c) / (1.0 - c) - 2.0 * c * (1.0 - c**h) / (h * (1.0 - c) ** 2)
+
+
+def chain_repeat(f: float, h: int) -> float:
+    """The ``c`` whose :func:`chain_inflation` at ``h`` entries is ``f`` (bisection; 0 for
+    ``f <= 1``, at most 0.95)."""
+    if not f > 1.0 or h <= 1:
+        return 0.0
+    lo, hi = 0.0, 0.95
+    if chain_inflation(hi, h) <= f:
+        return hi
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if chain_inflation(mid, h) < f:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def correlated_inflation(rho: float, decay: float, h: int) -> float:
+    """Variance factor of the own-colour count over ``h`` entries whose correlation at lag
+    ``k`` is ``rho * decay^(k-1)``: ``1 + 2 sum_{k=1}^{h-1} (1 - k/h) rho decay^(k-1)``."""
+    if h <= 1 or rho == 0.0:
+        return 1.0
+    k = np.arange(1, h, dtype=np.float64)
+    return float(1.0 + 2.0 * np.sum((1.0 - k / h) * rho * decay ** (k - 1.0)))
 
 
 def camera_visible_area(sc: Scenario) -> float:
@@ -394,7 +541,11 @@ def density_scaled(om: ObservationModel, sc: Scenario, alive: float,
     else:
         robots_mean = (camera_visible_area(sc) / sc.arena.area * detect_probability(sc)
                        * others)
-    return replace(om, pucks_mean=om.pucks_mean * float(pucks) / p0, robots_mean=robots_mean)
+    kw = {}
+    if om.conditional:  # pucks seen per unit share scale with the puck density too
+        kw["pucks_other_rate"] = om.pucks_other_rate * float(pucks) / p0
+    return replace(om, pucks_mean=om.pucks_mean * float(pucks) / p0, robots_mean=robots_mean,
+                   **kw)
 
 
 # --------------------------------------------------------------------------------------------

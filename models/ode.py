@@ -161,6 +161,16 @@ Schedule events (mean-field method)
     ``method="rate"`` refuses swarm events: it draws every robot's histories afresh from one
     window-averaged share and cannot hold robots whose histories have different ages.
 
+Task-conditional model
+    With ``[model]`` ``pucks_other_rate``, ``pucks_own_extra``, ``robots_own_bias``
+    (:mod:`lmms.models.common`), each task's rows get their own puck operator: the entries per
+    observation and the recorded red share of a robot on that task at each step's puck share
+    (its own FIFO span and drift), and the robot shares seen weight the own task by the bias.
+    Correlated entries are pushed as clumps of one colour (:func:`_clump_push`; urn-equivalent
+    parameter :func:`urn_repeat`). The K-task chain takes the own type's recorded share and
+    the biased robot shares the same way (one entry rate for all tasks). Without those fields
+    the chain is exactly the plain one.
+
 Noisy sensing
     ``sensors.camera_detect_probability`` thins the counts through the observation model
     (:mod:`lmms.models.common`); ``sensors.camera_misclassify_probability`` ``m`` maps every
@@ -454,12 +464,40 @@ def _urn_push(h: int) -> tuple[np.ndarray, np.ndarray]:
     return a0, a1
 
 
-@lru_cache(maxsize=16)
-def _push_poly(h: int, mu: float) -> np.ndarray:
+def _clump_push(a0: np.ndarray, a1: np.ndarray, c: float) -> tuple[np.ndarray, np.ndarray]:
+    """One *clump* of pushes ``G(q) = G0 + q G1``: a fresh colour (red w.p. ``q``) pushed
+    ``L`` times, ``L`` geometric with mean ``1 / (1 - c)`` (``P(L = l) = (1 - c) c^(l-1)``),
+    from the single push ``A(q) = a0 + q a1`` (:func:`_urn_push`): ``G0 = sum_l P(l) A(0)^l``,
+    ``G1 = sum_l P(l) (A(1)^l - A(0)^l)``; the tail below 1e-10 is cut."""
+    up, down = a0 + a1, a0
+    pu, pd = up.copy(), down.copy()
+    g_up, g_down = np.zeros_like(a0), np.zeros_like(a0)
+    wl, total = 1.0 - c, 0.0
+    while True:
+        g_up += wl * pu
+        g_down += wl * pd
+        total += wl
+        wl *= c
+        if wl < 1e-10:
+            break
+        pu, pd = up @ pu, down @ pd
+    return g_down / total, (g_up - g_down) / total
+
+
+@lru_cache(maxsize=32)
+def _push_poly(h: int, mu: float, c: float = 0.0) -> np.ndarray:
     """Coefficients ``C[j]`` with ``M(q) = sum_j q^j C[j]``, where ``M(q) = sum_m pi_m A(q)^m``
-    is the transition matrix of Poisson(mu) pushes into a full history (:func:`_urn_push`)."""
+    is the transition matrix of Poisson(mu) pushes into a full history (:func:`_urn_push`).
+    With a repeat probability ``c > 0`` (task-conditional model: successive entries
+    correlated) the pushes come in clumps of one colour (:func:`_clump_push`),
+    Poisson(``mu (1 - c)``) clumps of mean size ``1 / (1 - c)``: still ``mu`` entries per
+    observation, and the variance of a long history's content grows by ``(1 + c)/(1 - c)``,
+    as for the DES's chain of repeats."""
     a0, a1 = _urn_push(h)
     w = _poisson_weights(mu)
+    if c > 0.0:
+        a0, a1 = _clump_push(a0, a1, c)
+        w = _poisson_weights(mu * (1.0 - c))
     b = [np.eye(h + 1)]                      # coefficients of A(q)^m, degree 0..m
     c = [w[0] * b[0]]
     for m in range(1, len(w)):
@@ -473,6 +511,33 @@ def _push_poly(h: int, mu: float) -> np.ndarray:
     c_arr = np.stack(c)
     c_arr.setflags(write=False)
     return c_arr
+
+
+def urn_inflation(h: int, mu: float, c: float) -> float:
+    """Stationary variance of a full history's red count under the clumped urn pushes of
+    :func:`_push_poly` (``h`` entries, ``mu`` per observation, clump parameter ``c``, red
+    share 1/2), over the binomial ``h / 4`` (a check of :func:`urn_repeat`)."""
+    coef = _push_poly(h, mu, c)
+    m = np.tensordot(0.5 ** np.arange(len(coef)), coef, 1)
+    a = m - np.eye(h + 1)
+    a[-1, :] = 1.0
+    b = np.zeros(h + 1)
+    b[-1] = 1.0
+    v = np.linalg.solve(a, b)
+    k = np.arange(h + 1)
+    mean = float(v @ k)
+    return (float(v @ (k * k)) - mean * mean) / (h / 4.0)
+
+
+def urn_repeat(c: float) -> float:
+    """The clump parameter the urn closure needs for a ring buffer whose entries repeat the
+    one before them w.p. ``c`` (the DES's chain): ``2 c / (1 + c)``. Why: the urn drops a
+    random entry rather than the oldest, so a clump's copies leave at different times and add
+    less spread; with clumps of geometric size ``L`` its stationary variance is about
+    ``(E[L^2]/E[L] + 1) / 2 = 1 / (1 - c')`` times binomial, the ring buffer's
+    ``E[L^2]/E[L] = (1 + c)/(1 - c)`` (long histories), and the two agree for
+    ``c' = 2c / (1 + c)`` (checked with :func:`urn_inflation`: within 2 % for H = 10..100)."""
+    return 2.0 * c / (1.0 + c) if c > 0.0 else 0.0
 
 
 def _odds_ratio(q_old: float, q_bar: float) -> float:
@@ -564,12 +629,15 @@ def _trim(marg: np.ndarray, tol: float) -> tuple[int, int]:
     return int(nz[0]), int(nz[-1]) + 1
 
 
-def _schedule_per_step(sc: Scenario, t: np.ndarray, span: float
+def _schedule_per_step(sc: Scenario, t: np.ndarray, span: float, recorded=None
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Red puck share at times ``t``, at ``t - span`` and its mean over ``[t - span, t]``
-    (window clipped at 0), vectorised over ``t`` (seconds)."""
+    (window clipped at 0), vectorised over ``t`` (seconds). ``recorded``: a function of the
+    red puck share giving the red share an observer records (task-conditional model); the
+    window mean is then that of the recorded share."""
     starts, fracs = schedule_phases(sc)
-    red = fracs[:, 0]
+    red = fracs[:, 0] if recorded is None else np.array([recorded(float(x))
+                                                          for x in fracs[:, 0]])
     ends = np.append(starts[1:], np.inf)
 
     def integral(x: np.ndarray) -> np.ndarray:
@@ -656,6 +724,7 @@ class _MeanFieldChain:
         self.push_cache: dict[tuple, np.ndarray] = {}
         self.table_cache: dict[tuple[int, int], np.ndarray] = {}
         self.rule_kw = _rule_kw(sc)
+        self.cond = om.conditional
         self._set_density(om, 0)
         n_red = self.n_red = initial_red_count(sc) / n
         # every robot starts with empty histories: all mass at k_p = k_r = 0
@@ -696,12 +765,39 @@ class _MeanFieldChain:
         # push operators: the urn's M(q) as polynomial coefficients, cached per share
         self.push_cache.clear()
         self.cp = _push_poly(self.hp, mu_p)
-        cr = _push_poly(self.hr, mu_r)
+        if self.cond:
+            self._set_conditional_pucks(om, j)
+        cr = _push_poly(self.hr, mu_r, urn_repeat(om.repeat_chain("robots", self.hr))
+                        if self.cond else 0.0)
         self.cr_flat = cr.reshape(len(cr), -1).astype(self.dtype)
         self.qpow_r = np.arange(len(cr)).astype(self.dtype)
 
+    def _set_conditional_pucks(self, om: ObservationModel, j: int) -> None:
+        """Task-conditional model: per task (0 red, 1 green) the puck entries per observation
+        at each step's puck share, the red share it records now, a span ago and over the span
+        (its own span ``H_p / mu_s``), and its push polynomial. The rate per task is taken at
+        the current phase's share (it changes only at puck-share events)."""
+        self.om_cur = om
+        q_now = float(puck_fractions_at(self.sc, self.t_grid[j:j + 1])[0, 0])
+        self.phase_now = q_now
+        self.mu_ps, self.cps, self.qps = [], [], []
+        for task in (0, 1):
+            def recorded(q: float, task: int = task) -> float:
+                m = om.puck_means(np.array([q, 1.0 - q]), task)
+                return observed_share(float(m[0] / m.sum()) if m.sum() > 0 else 0.0, self.mis)
+            mu = float(om.puck_means(np.array([q_now, 1.0 - q_now]), task).sum())
+            span = self.hp / mu * self.tau if mu > 0 else 0.0
+            new, old, bar = _schedule_per_step(self.sc, self.t_grid, span, recorded)
+            self.mu_ps.append(mu)
+            self.cps.append(_push_poly(self.hp, mu,
+                                       urn_repeat(om.repeat_chain("pucks", self.hp))))
+            self.qps.append((new.tolist(), old.tolist(), bar.tolist()))
+
     def step(self, j: int) -> None:
         """Observation ``j`` (``j = 1..steps``, at ``j tau`` seconds): all robots observe."""
+        if self.cond and float(puck_fractions_at(self.sc, self.t_grid[j:j + 1])[0, 0]) != \
+                self.phase_now:  # a puck-share change: the entry rates per task change
+            self._set_conditional_pucks(self.om_cur, j)
         robots = self.robot_pushes(j)
         for c in self.cohorts:
             lp, lr = c.lengths(j, self.hp, self.hr, self.mu_p, self.mu_r)
@@ -769,6 +865,13 @@ class _MeanFieldChain:
         n, inv = self.n, self.inv
         if n <= 1:
             return 0.0, 0.0
+        if self.cond:  # own-task robots weighted by robots_own_bias
+            b = float(self.om0.robots_own_bias)
+            red, green = max(n * x, 0.0), max(n * (1.0 - x), 0.0)
+            own_r, own_g = b * max(red - 1.0, 0.0), b * max(green - 1.0, 0.0)
+            q_red = own_r / (own_r + green) if own_r + green > 0 else 0.0
+            q_green = red / (red + own_g) if red + own_g > 0 else 0.0
+            return observed_share(q_red, self.mis), observed_share(q_green, self.mis)
         q_red = min(max((n * x - 1.0) * inv, 0.0), 1.0)
         q_green = min(max(n * x * inv, 0.0), 1.0)
         return observed_share(q_red, self.mis), observed_share(q_green, self.mis)
@@ -822,6 +925,9 @@ class _MeanFieldChain:
     def push_pucks(self, c: _Cohort, j: int, lp_now: int) -> None:
         """1. Puck pushes, red w.p. the schedule's share: a full history takes Poisson pushes
         with FIFO-aware drops; a filling one the ``d`` entries it gains this step."""
+        if self.cond:
+            self._push_pucks_conditional(c, j, lp_now)
+            return
         hp, w, pl, ph = self.hp, c.w, c.pl, c.ph
         q_p = self.qp_new[j]
         lp_prev = c.lp
@@ -842,6 +948,40 @@ class _MeanFieldChain:
             d = lp_now - lp_prev
             nph = min(ph + d, hp + 1)
             w = np.matmul(_fill_matrix(hp, d, q_p)[pl:nph, pl:ph].astype(self.dtype), w)
+            ph = nph
+        c.w, c.pl, c.ph = w, pl, ph
+
+    def _push_pucks_conditional(self, c: _Cohort, j: int, lp_now: int) -> None:
+        """:meth:`push_pucks` with each task's own entry rate and recorded red share
+        (:meth:`_set_conditional_pucks`): the two task rows of the cohort get their own
+        operators (a batched product)."""
+        hp, w, pl, ph = self.hp, c.w, c.pl, c.ph
+        lp_prev = c.lp
+        if lp_prev == hp:
+            npl, nph = max(pl - self.gp, 0), min(ph + self.gp, hp + 1)
+            rows = []
+            for task in (0, 1):
+                new, old, bar = (x[j] for x in self.qps[task])
+                wt = w[task:task + 1]
+                if abs(old - bar) > 1e-12:
+                    drop = _drop_red(hp, _odds_ratio(old, bar))
+                    e = (self.mu_ps[task] * (drop - self.kk_p)).astype(self.dtype)
+                    wt = _drift(wt, e[None, pl:ph], axis=1)
+                key = ("pc", task, new)
+                mp = self.push_cache.get(key)
+                if mp is None:
+                    mp = np.tensordot(new ** np.arange(len(self.cps[task])), self.cps[task],
+                                      1).astype(self.dtype)
+                    self.push_cache[key] = mp
+                rows.append(np.matmul(mp[npl:nph, pl:ph], wt[0]))
+            w = np.stack(rows)
+            pl, ph = npl, nph
+        elif lp_now > lp_prev:
+            d = lp_now - lp_prev
+            nph = min(ph + d, hp + 1)
+            mf = np.stack([_fill_matrix(hp, d, self.qps[task][0][j])[pl:nph, pl:ph]
+                           for task in (0, 1)]).astype(self.dtype)
+            w = np.matmul(mf, w)
             ph = nph
         c.w, c.pl, c.ph = w, pl, ph
 
@@ -1425,8 +1565,26 @@ class _MeanFieldK:
         self.steps = int(math.floor(sc.run.duration / self.tau + 1e-9))
         self.t_grid = np.arange(self.steps + 1) * self.tau
         self.p_now = observed_shares(puck_fractions_at(sc, self.t_grid), self.mis)
-        self.cp = _push_poly(self.hp, self.mu_p) if self.mu_p > 0 else None
-        self.cr = _push_poly(self.hr, self.mu_r) if self.mu_r > 0 else None
+        self.cond = om.conditional
+        c_p = c_r = 0.0
+        if self.cond:
+            # the own type's recorded share per task (diagonal of the task-conditional model)
+            self.bias = float(om.robots_own_bias)
+            true = puck_fractions_at(sc, self.t_grid)
+            own = np.empty_like(true)
+            for row in np.unique(true, axis=0):
+                at = (true == row).all(axis=1)
+                for t in range(self.k):
+                    m = om.puck_means(row, t)
+                    own[at, t] = observed_shares(m / m.sum(), self.mis)[t] if m.sum() > 0 \
+                        else 0.0
+            self.p_own = own
+            c_p = urn_repeat(om.repeat_chain("pucks", self.hp))
+            c_r = urn_repeat(om.repeat_chain("robots", self.hr))
+        else:
+            self.p_own = self.p_now
+        self.cp = _push_poly(self.hp, self.mu_p, c_p) if self.mu_p > 0 else None
+        self.cr = _push_poly(self.hr, self.mu_r, c_r) if self.mu_r > 0 else None
         self.span_p = self.hp / self.mu_p if self.mu_p > 0 else math.inf
         self.span_r = self.hr / self.mu_r if self.mu_r > 0 else math.inf
 
@@ -1435,6 +1593,12 @@ class _MeanFieldK:
         n, k = self.n, self.k
         if n < 2:
             return np.zeros((k, k))
+        if self.cond:  # the observer's own task weighted by robots_own_bias
+            cnt = np.clip(n * x[None, :] - np.eye(k), 0.0, None)
+            cnt = cnt * np.where(np.eye(k) > 0, self.bias, 1.0)
+            tot = cnt.sum(axis=1, keepdims=True)
+            return observed_shares(np.divide(cnt, tot, out=np.zeros_like(cnt), where=tot > 0),
+                                   self.mis)
         return observed_shares(np.clip((n * x[None, :] - np.eye(k)) / (n - 1), 0.0, 1.0),
                                self.mis)
 
@@ -1470,9 +1634,9 @@ class _MeanFieldK:
         ap = np.arange(hp + 1, dtype=float)
         for j in range(1, self.steps + 1):
             x = xs[-1]
-            q_p = self.p_now[j]
+            q_p = self.p_own[j]
             seen = self.seen(x)
-            p_hist.append(q_p)
+            p_hist.append(self.p_now[j])
             seen_hist.append(seen)
             lp_new = min(hp, round(j * self.mu_p))
             lr_new = min(hr, round(j * self.mu_r))
