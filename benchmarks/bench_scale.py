@@ -44,6 +44,26 @@ def maxrss_bytes() -> int:
     return int(r) * (1 if sys.platform == "darwin" else 1024)
 
 
+def print_profile(n: int, ticks: int) -> None:
+    """Each profiled task's (kernel's parallel loop's) share of the timed ticks, biggest
+    first, from Taichi's kernel profiler."""
+
+    from taichi.lang import impl
+
+    rows = {}
+    for r in impl.get_runtime().prog.get_kernel_profiler_records():
+        rows.setdefault(r.name, [0.0, 0])
+        rows[r.name][0] += r.kernel_time
+        rows[r.name][1] += 1
+    total = sum(v[0] for v in rows.values())
+    print(f"profile N={n}: {total / ticks:.3f} ms per tick in {len(rows)} tasks, "
+          f"{sum(v[1] for v in rows.values()) / ticks:.1f} launches per tick")
+    for name, (ms, cnt) in sorted(rows.items(), key=lambda kv: -kv[1][0]):
+        if ms / total >= 0.005:
+            print(f"  {100 * ms / total:5.1f} %  {ms / ticks:8.3f} ms/tick  x{cnt / ticks:4.1f}  "
+                  f"{name}")
+
+
 def bench_one(n: int, args) -> dict:
     import numpy as np
 
@@ -67,10 +87,15 @@ def bench_one(n: int, args) -> dict:
         w.advance(args.warmup)
         t4 = time.perf_counter()
         rates = []
+        if args.profile:
+            import taichi as ti
+            ti.profiler.clear_kernel_profiler_info()
         for _ in range(args.repeats):
             a = time.perf_counter()
             w.advance(args.ticks)
             rates.append(n * args.ticks / (time.perf_counter() - a))
+        if args.profile:
+            print_profile(n, args.repeats * args.ticks)
         nbytes = w.nbytes()
         m = w.metrics()
         obs_per_tick = float(m["obs"].sum()) / (args.warmup + args.ticks * args.repeats)
@@ -100,6 +125,9 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=5, help="ticks after compile, untimed")
     ap.add_argument("--threads", type=int, default=0, help="0: all cores")
     ap.add_argument("--driver", choices=("robot", "env"), default="robot")
+    ap.add_argument("--profile", action="store_true",
+                    help="Taichi's kernel profiler: print each parallel loop's share of the "
+                         "timed ticks (slows every launch; rates then mean little)")
     ap.add_argument("--out", type=Path,
                     default=Path(__file__).parent / "results" / "bench_scale.json")
     args = ap.parse_args()
@@ -109,7 +137,8 @@ def main() -> None:
     from lmms.studies.scale import parse_robots
 
     sizes = parse_robots(args.robots)
-    ensure_init("cpu", args.threads)
+    # (the keyword only when asked for: the same script then times older checkouts too)
+    ensure_init("cpu", args.threads, **({"profile": True} if args.profile else {}))
     t_all = time.perf_counter()
     out = {
         "benchmark": "bench_scale", "version": __version__,

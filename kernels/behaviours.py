@@ -53,7 +53,14 @@ class BehavioursMixin:
             beam_p, found, sf, sl = self.puck_scan(e, i, x, y, c, s, task)
             if beam_p >= 0:
                 beh = GRASPING
-                ti.atomic_min(self.pclaim[e, beam_p], self.rid[e, i])
+                old = ti.atomic_min(self.pclaim[e, beam_p], self.rid[e, i])
+                if ti.static(robot_parallel):
+                    # the puck's first claimant lists it (exactly one sees N), so the tick's
+                    # consume loop runs over the claimed pucks only
+                    if old == self.N:
+                        n = ti.atomic_add(self.n_claims[e], 1)
+                        self.claims[e, n] = beam_p
+                        ti.atomic_max(self.tick_flags[0], n + 1)
             elif found != 0:
                 beh = VISUAL_SERVOING
                 v = self.cruise

@@ -13,8 +13,11 @@ of the tick, then all act. Its phases, in both drivers:
 
 ``advance_env`` (env-parallel: environments in parallel, many ticks per launch, for many
 small runs) and ``tick_robot`` (robot-parallel: one tick per launch, every phase a parallel
-loop over (environment, robot) or (environment, puck), for large swarms) call the same
-per-robot and per-puck ``ti.func``s, so their results are bit-identical.
+loop over (environment, robot) or (environment, claimed puck), for large swarms) call the
+same per-robot and per-puck ``ti.func``s, so their results are bit-identical. The
+robot-parallel driver keeps its indices between ticks (robot-grid counts taken in the commit
+loop, the puck grid patched through an overflow grid: :mod:`lmms.kernels.grids`), lists the
+claimed pucks as they are claimed, and counts a sample only in the ticks that take one.
 """
 
 import taichi as ti
@@ -68,36 +71,63 @@ class DriversMixin:
             self.sample(e, s)
 
     @ti.kernel
-    def tick_robot(self, go: ti.i32):
-        """Robot-parallel driver: one tick of every environment, each phase a parallel
-        loop over (environment, robot) or (environment, puck), all in one launch.
+    def tick_robot(self, go: ti.i32, samp: ti.template()):
+        """Robot-parallel driver: one tick of every environment, all in one launch, as few
+        parallel loops over (environment, robot) or (environment, claimed puck) as the
+        tick's barriers allow (7 at the defaults, 8 with a sample: ``samp`` compiles the
+        sample's counting in; :meth:`World.advance` picks the variant by tick).
         ``go`` = 0 runs nothing (used to compile the kernel ahead of timing)."""
         ne = self.E * go
+        # 0. the robot grid, from the counts the previous tick's commit loop took
         self.rebuild_robot_grids_parallel(ne)
+        # 1-2. sense-act, then resolve (each needs every robot's result of the one before)
         for e, i in ti.ndrange(ne, self.N):
             self.sense_act(e, i, self.tick[e], True)
         for e, i in ti.ndrange(ne, self.N):
             self.resolve(e, i, True)
+        # 3. commit, counting each robot into the next tick's robot grid (and the sample)
         for e, i in ti.ndrange(ne, self.N):
             self.commit(e, i)
-        for e, p in ti.ndrange(ne, self.P):
-            if self.pclaim[e, p] < self.N:
-                self.consume(e, p, self.tick[e], True)
-        for e, p in ti.ndrange(ne, self.P):
-            self.pclaim[e, p] = self.N
-        self.rebuild_puck_grids_parallel(ne)
+            self.count_robot(e, i)
+            if ti.static(samp):
+                self.sample_robot_acc(e, i)
+        if ti.static(samp):
+            for e, p in ti.ndrange(ne, self.P):
+                self.sample_puck_acc(e, p)
+        # 4. the claimed pucks (listed by their claimants) are consumed and respawn; the
+        # puck grid is patched (a full sort only where the overflow list ran full)
+        for e, c in ti.ndrange(ne, self.tick_flags[0]):
+            if c < self.n_claims[e]:
+                self.consume(e, self.claims[e, c], self.tick[e], True)
+        self.rebuild_puck_grids_parallel(ne * self.tick_flags[1])
+        # 5. per environment: the overflow grid, claims released, the sample, tick + 1
         for e in range(ne):
-            self.g_dirty[e] = 0
-            s = self.sample_index(self.tick[e] + 1)
-            if s >= 0:
-                self.sample_begin(e, s)
-        for e, i in ti.ndrange(ne, self.N):
-            s = self.sample_index(self.tick[e] + 1)
-            if s >= 0:
-                self.sample_robot(e, s, i)
-        for e, p in ti.ndrange(ne, self.P):
-            s = self.sample_index(self.tick[e] + 1)
-            if s >= 0:
-                self.sample_puck(e, s, p)
-        for e in range(ne):
+            if self.g_dirty[e] != 0:
+                self.g_dirty[e] = 0
+                self.o_n[e] = 0
+                self.o_changed[e] = 1
+            if self.o_changed[e] != 0:
+                self.build_overflow(e)
+            for c in range(self.n_claims[e]):
+                self.pclaim[e, self.claims[e, c]] = self.N
+            self.n_claims[e] = 0
+            if ti.static(samp):
+                s = self.sample_index(self.tick[e] + 1)
+                if s >= 0:
+                    self.sample_from_acc(e, s)
+                for k in range(2 * self.K + 1):
+                    self.s_acc[e, k] = 0
             self.tick[e] += 1
+        self.tick_flags[0] = 0
+        self.tick_flags[1] = 0
+
+    @ti.kernel
+    def _rebuild_dirty_robot(self):
+        """Robot-parallel driver: the full puck-grid sort, in parallel, of every environment
+        marked ``g_dirty`` (after a perturbation or state load), and its empty overflow."""
+        self.rebuild_puck_grids_parallel(self.E)
+        for e in range(self.E):
+            if self.g_dirty[e] != 0:
+                self.g_dirty[e] = 0
+                self.o_n[e] = 0
+                self.build_overflow(e)

@@ -6,11 +6,20 @@ never changes a result (the property the drivers' bit-identity rests on).
 
 - **Puck grid** (both drivers): the pucks of each environment sorted by (type, cell) with a
   counting sort, stable in puck index, so the pucks of one type in one grid row are
-  contiguous (:meth:`GridsMixin.puck_row`). Pucks are static; the grid is rebuilt only in an
-  environment where a puck moved or changed type (``g_dirty``).
+  contiguous (:meth:`GridsMixin.puck_row`). Pucks are static; the env-parallel driver
+  re-sorts an environment where a puck moved or changed type (``g_dirty``).
+- **Overflow grid** (robot-parallel driver): the puck grid is kept between ticks and patched.
+  A respawned puck's slot in the sorted arrays is voided (its copy moved to ``VOID``, where
+  no exact test can match it) and the puck goes on the overflow list (``o_list``, at most
+  ``OL`` pucks), which is sorted every tick it changes into a coarse grid of ``OF`` x ``OF``
+  puck cells (:meth:`GridsMixin.build_overflow`); every query scans both grids
+  (:meth:`GridsMixin.puck_src`). A full list, a perturbation or a reset re-sorts the whole
+  grid and empties the list. Both grids together hold every puck once with its current
+  position, so the queries still return supersets.
 - **Robot grid** (robot-parallel driver): the alive robots by cell, rebuilt every tick
-  (counting sort; order inside a cell arbitrary). Its cells are at least the sonar reach, so
-  the 3 x 3 cells around a robot hold every robot it can hear, bump into or respawn on.
+  (counting sort; order inside a cell arbitrary) from counts taken in the previous tick's
+  commit loop (``rg_cnt``). Its cells are at least the sonar reach, so the 3 x 3 cells
+  around a robot hold every robot it can hear, bump into or respawn on.
 - **Tile order** (robot-parallel driver): every ``reorder_every`` ticks the robots are
   re-sorted in memory tile by tile, for cache locality.
 - **Neighbour lists** (env-parallel driver): per robot, the robots within ``nb_r`` at the
@@ -21,9 +30,17 @@ import math
 
 import taichi as ti
 
+#: where a voided slot of the puck grid puts its copy of the position, m: far outside any
+#: arena, so that no exact test (cone, jaws, sight line, overlap) can match it, and its square
+#: (1e18) still a finite float32
+VOID = 1.0e9
+
 
 class GridsMixin:
     """Grid constants, grid queries and grid (re)builds. Mixed into :class:`World`."""
+
+    #: the overflow list holds at least this many pucks (tests lower it to force full sorts)
+    overflow_min = 64
 
     def _configure_grids(self, sc) -> None:
         """Cell sizes and grid dimensions (compile-time constants)."""
@@ -46,6 +63,19 @@ class GridsMixin:
         self.SCAN_BLOCKS = 64
         #: ticks between spatial re-sorts of the robots (robot-parallel driver)
         self.reorder_every = 100
+        # robot-parallel driver: the puck grid is patched, not re-sorted, every tick
+        self.incremental = self.driver == "robot"
+        #: overflow grid: OF x OF puck cells per coarse cell; at most OL pucks on the list
+        #: (then a full sort: about every OL / (respawns per tick) ticks)
+        self.OF = 4
+        self.OG = (self.G + self.OF - 1) // self.OF
+        self.OG2 = self.OG * self.OG
+        self.OL = max(self.overflow_min, P // 16)
+        #: claims per tick: at most one per robot and one per puck
+        self.CL = max(1, min(N, P))
+        #: the robot grid's prefix sum runs serially per environment (one loop, no
+        #: thread-pool dispatches) up to this many cells, in SCAN_BLOCKS parallel blocks above
+        self.serial_scan = self.RG * self.RG <= (1 << 16)
 
     # ------------------------------------------------------------------ cell arithmetic
 
@@ -94,6 +124,25 @@ class GridsMixin:
         columns ix0..ix1."""
         base = k * self.G2 + cy * self.G
         return self.g_start[e, base + ix0], self.g_start[e, base + ix1 + 1]
+
+    def puck_src(self, src: int):
+        """The fields (index, x, y, start) and cell factor of puck source ``src``: 0 the
+        sorted puck grid, 1 the overflow grid (robot-parallel driver). For ``ti.static``."""
+        if src == 0:
+            return self.g_idx, self.g_x, self.g_y, self.g_start, 1, self.G, self.G2
+        return self.o_idx, self.o_x, self.o_y, self.o_start, self.OF, self.OG, self.OG2
+
+    def n_puck_src(self) -> int:
+        """How many puck sources a query scans: 2 with the overflow grid, else 1."""
+        return 2 if self.incremental else 1
+
+    @ti.func
+    def src_row(self, src: ti.template(), e, k, cy, ix0, ix1):
+        """Range [lo, hi) of puck source ``src`` holding type-k pucks of its row cy,
+        columns ix0..ix1 (in that source's cells: puck cells divided by its factor)."""
+        _i, _x, _y, start, _f, G, G2 = ti.static(self.puck_src(src))
+        base = k * G2 + cy * G
+        return start[e, base + ix0], start[e, base + ix1 + 1]
 
     @ti.func
     def robot_row(self, e, cy, ix0, ix1):
@@ -182,14 +231,68 @@ class GridsMixin:
     @ti.func
     def puck_grid_scatter(self, e, p):
         """Scatter pass of the puck grid's sort: puck p takes the next slot of its cell and
-        a copy of its position and type (the queries read these contiguous copies)."""
-        tp = self.ptype[e, p]
-        if tp >= 0:
+        a copy of its position (the queries read these contiguous copies); ``g_slot``
+        remembers the slot (robot-parallel driver: to void it when the puck moves)."""
+        if self.ptype[e, p] >= 0:
             k = ti.atomic_add(self.g_fill[e, self.key_of(e, p)], 1)
             self.g_idx[e, k] = p
             self.g_x[e, k] = self.px[e, p]
             self.g_y[e, k] = self.py[e, p]
-            self.g_type[e, k] = tp
+            self.g_slot[e, p] = k
+        else:
+            self.g_slot[e, p] = -1
+
+    @ti.func
+    def puck_moved(self, e, p):
+        """Robot-parallel driver: puck p (on the grid) has a new position. Void its slot in
+        the sorted arrays and put it on the overflow list; a full list marks the
+        environment for a full sort (``g_dirty``, ``tick_flags[1]``). Called in parallel, once per
+        moved puck; :meth:`build_overflow` then sorts the list."""
+        k = self.g_slot[e, p]
+        if k >= 0:  # else the puck is on the list already, which reads its position afresh
+            self.g_x[e, k] = VOID
+            self.g_y[e, k] = VOID
+            self.g_slot[e, p] = -1
+            n = ti.atomic_add(self.o_n[e], 1)
+            if n < self.OL:
+                self.o_list[e, n] = p
+            else:
+                self.g_dirty[e] = 1
+                self.tick_flags[1] = 1
+        self.o_changed[e] = 1
+
+    @ti.func
+    def okey_of(self, e, p):
+        """Overflow-grid key of puck p: type * OG^2 + coarse cell."""
+        return (self.ptype[e, p] * self.OG2 + (self.cell_index(self.py[e, p]) // self.OF)
+                * self.OG + self.cell_index(self.px[e, p]) // self.OF)
+
+    @ti.func
+    def build_overflow(self, e):
+        """Counting sort of environment e's overflow list by (type, coarse cell), serially
+        (the list is short), with copies of the positions; empty after a full sort."""
+        n = ti.min(self.o_n[e], self.OL)
+        KC = self.K * self.OG2
+        for c in range(KC):
+            self.o_fill[e, c] = 0
+        for j in range(n):
+            self.o_fill[e, self.okey_of(e, self.o_list[e, j])] += 1
+        acc = 0
+        for c in range(KC):
+            v = self.o_fill[e, c]
+            self.o_start[e, c] = acc
+            self.o_fill[e, c] = acc
+            acc += v
+        self.o_start[e, KC] = acc
+        for j in range(n):
+            p = self.o_list[e, j]
+            c = self.okey_of(e, p)
+            k = self.o_fill[e, c]
+            self.o_fill[e, c] = k + 1
+            self.o_idx[e, k] = p
+            self.o_x[e, k] = self.px[e, p]
+            self.o_y[e, k] = self.py[e, p]
+        self.o_changed[e] = 0
 
     @ti.func
     def rebuild_grid(self, e):
@@ -209,6 +312,9 @@ class GridsMixin:
         for p in range(self.P):
             self.puck_grid_scatter(e, p)
         self.g_dirty[e] = 0
+        if ti.static(self.incremental):
+            self.o_n[e] = 0
+            self.build_overflow(e)
 
     @ti.func
     def rebuild_puck_grids_parallel(self, ne):
@@ -227,15 +333,42 @@ class GridsMixin:
                 self.puck_grid_scatter(e, p)
 
     @ti.func
+    def count_robot(self, e, i):
+        """Robot i, if alive, adds one to the count of its robot-grid cell (``rg_cnt``: the
+        next robot-grid sort's counts, taken where the robot's position is final)."""
+        if self.alive[e, i] != 0:
+            ti.atomic_add(self.rg_cnt[e, self.rcell_of(self.rx[e, i], self.ry[e, i])], 1)
+
+    @ti.kernel
+    def _count_robots(self):
+        """``rg_cnt`` from scratch (before a run of ticks: robots may have been moved, added
+        or removed from Python since the last tick's counts)."""
+        for e, c in self.rg_cnt:
+            self.rg_cnt[e, c] = 0
+        for e, i in ti.ndrange(self.E, self.N):
+            self.count_robot(e, i)
+
+    @ti.func
     def rebuild_robot_grids_parallel(self, ne):
         """Counting sort of the alive robots by robot-grid cell, for the first ``ne``
-        environments. Top level of a kernel only."""
-        for e, c in ti.ndrange(ne, self.RG * self.RG):
-            self.rg_fill[e, c] = 0
-        for e, i in ti.ndrange(ne, self.N):
-            if self.alive[e, i] != 0:
-                ti.atomic_add(self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])], 1)
-        self.scan_cells(self.rg_fill, self.rg_start, self.RG * self.RG, self.rg_on, ne)
+        environments, from the counts in ``rg_cnt`` (zeroed here for the next tick's counts).
+        Top level of a kernel only: one or three loops for the prefix sum, one to scatter."""
+        NC = self.RG * self.RG
+        if ti.static(self.serial_scan):
+            for e in range(ne):
+                acc = 0
+                for c in range(NC):
+                    v = self.rg_cnt[e, c]
+                    self.rg_start[e, c] = acc
+                    self.rg_fill[e, c] = acc
+                    self.rg_cnt[e, c] = 0
+                    acc += v
+                self.rg_start[e, NC] = acc
+        else:
+            for e, c in ti.ndrange(ne, NC):
+                self.rg_fill[e, c] = self.rg_cnt[e, c]
+                self.rg_cnt[e, c] = 0
+            self.scan_cells(self.rg_fill, self.rg_start, NC, self.rg_on, ne)
         for e, i in ti.ndrange(ne, self.N):
             if self.alive[e, i] != 0:
                 k = ti.atomic_add(self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])],

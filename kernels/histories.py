@@ -88,6 +88,23 @@ class HistoriesMixin:
         self.count_observation(e, npk, nrb)
 
     @ti.func
+    def puck_rank(self, e, i, t, x, y, c, s, p, ix0, ix1, iy0, iy1):
+        """How many pucks of index below p, in the puck cells ix0..ix1 x iy0..iy1 of both
+        puck sources, observer slot i records (the rank of puck p's sighting)."""
+        r = 0
+        for src in ti.static(range(self.n_puck_src())):
+            gi, gx, gy, _st, F, _G, _G2 = ti.static(self.puck_src(src))
+            for tk in ti.static(range(self.K)):
+                for cy in range(iy0 // F, iy1 // F + 1):
+                    lo, hi = self.src_row(src, e, tk, cy, ix0 // F, ix1 // F)
+                    for k in range(lo, hi):
+                        p2 = gi[e, k]
+                        if p2 < p and self.sees_puck(e, i, t, x, y, c, s, p2, gx[e, k] - x,
+                                                     gy[e, k] - y, True):
+                            r += 1
+        return r
+
+    @ti.func
     def observe_grid(self, e, i, t, x, y, c, s):
         """Observing (robot-parallel): the same result as :meth:`observe_scan`, with the
         candidates taken from the grids in arbitrary order. Each sighting's rank by index
@@ -96,37 +113,33 @@ class HistoriesMixin:
         draws, so every pass over the candidates agrees with the others."""
         ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
         m = 0
-        for tk in ti.static(range(self.K)):
-            for cy in range(iy0, iy1 + 1):
-                lo, hi = self.puck_row(e, tk, cy, ix0, ix1)
-                for k in range(lo, hi):
-                    if self.sees_puck(e, i, t, x, y, c, s, self.g_idx[e, k], self.g_x[e, k] - x,
-                                      self.g_y[e, k] - y, True):
-                        m += 1
+        for src in ti.static(range(self.n_puck_src())):
+            gi, gx, gy, _st, F, _G, _G2 = ti.static(self.puck_src(src))
+            for tk in ti.static(range(self.K)):
+                for cy in range(iy0 // F, iy1 // F + 1):
+                    lo, hi = self.src_row(src, e, tk, cy, ix0 // F, ix1 // F)
+                    for k in range(lo, hi):
+                        if self.sees_puck(e, i, t, x, y, c, s, gi[e, k], gx[e, k] - x,
+                                          gy[e, k] - y, True):
+                            m += 1
         if m > 0:
             H = self.hp[e]
             h = self.ph_head[e, i]
-            for tk in ti.static(range(self.K)):
-                for cy in range(iy0, iy1 + 1):
-                    lo, hi = self.puck_row(e, tk, cy, ix0, ix1)
-                    for k in range(lo, hi):
-                        p = self.g_idx[e, k]
-                        if self.sees_puck(e, i, t, x, y, c, s, p, self.g_x[e, k] - x,
-                                          self.g_y[e, k] - y, True):
-                            r = 0
-                            if m > 1:
-                                for tk2 in ti.static(range(self.K)):
-                                    for cy2 in range(iy0, iy1 + 1):
-                                        lo2, hi2 = self.puck_row(e, tk2, cy2, ix0, ix1)
-                                        for k2 in range(lo2, hi2):
-                                            p2 = self.g_idx[e, k2]
-                                            if p2 < p and self.sees_puck(
-                                                    e, i, t, x, y, c, s, p2,
-                                                    self.g_x[e, k2] - x, self.g_y[e, k2] - y,
-                                                    True):
-                                                r += 1
-                            v = self.reported_colour(e, i, t, p, rng.MISCLASSIFY_PUCK, tk)
-                            self.push_ranked(self.ph_buf, H, h, e, i, r, m, v)
+            for src in ti.static(range(self.n_puck_src())):
+                gi, gx, gy, _st, F, _G, _G2 = ti.static(self.puck_src(src))
+                for tk in ti.static(range(self.K)):
+                    for cy in range(iy0 // F, iy1 // F + 1):
+                        lo, hi = self.src_row(src, e, tk, cy, ix0 // F, ix1 // F)
+                        for k in range(lo, hi):
+                            p = gi[e, k]
+                            if self.sees_puck(e, i, t, x, y, c, s, p, gx[e, k] - x,
+                                              gy[e, k] - y, True):
+                                r = 0
+                                if m > 1:
+                                    r = self.puck_rank(e, i, t, x, y, c, s, p, ix0, ix1, iy0,
+                                                       iy1)
+                                v = self.reported_colour(e, i, t, p, rng.MISCLASSIFY_PUCK, tk)
+                                self.push_ranked(self.ph_buf, H, h, e, i, r, m, v)
             self.finish_ranked(self.ph_buf, self.ph_head, self.ph_len, self.ph_cnt, H, h, e,
                                i, m)
         jx0, jx1, jy0, jy1 = self.cone_box(x, y, c, s, self.rcell, self.RG)

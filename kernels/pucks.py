@@ -30,7 +30,10 @@ class PucksMixin:
         """A claimed puck is consumed and respawned, same type, at a random free spot."""
         self.acc_collected[e, self.ptype[e, p]] += 1
         self.respawn(e, p, t, robot_parallel)
-        self.g_dirty[e] = 1
+        if ti.static(self.incremental):
+            self.puck_moved(e, p)  # patch the puck grid (robot-parallel driver)
+        else:
+            self.g_dirty[e] = 1  # re-sort it after the tick
 
     @ti.func
     def respawn(self, e, p, t, robot_parallel: ti.template()):
@@ -75,17 +78,24 @@ class PucksMixin:
                         free = False
             hx = self.cell_index(nx)
             hy = self.cell_index(ny)
-            for tk in ti.static(range(self.K)):
-                for cy in range(ti.max(0, hy - 1), ti.min(self.G - 1, hy + 1) + 1):
-                    lo, hi = self.puck_row(e, tk, cy, ti.max(0, hx - 1),
-                                           ti.min(self.G - 1, hx + 1))
-                    for k in range(lo, hi):
-                        q = self.g_idx[e, k]
-                        if q != p and self.pclaim[e, q] == self.N:
-                            dx = self.g_x[e, k] - nx
-                            dy = self.g_y[e, k] - ny
-                            if dx * dx + dy * dy < pp2:
-                                free = False
+            hx0 = ti.max(0, hx - 1)
+            hx1 = ti.min(self.G - 1, hx + 1)
+            hy0 = ti.max(0, hy - 1)
+            hy1 = ti.min(self.G - 1, hy + 1)
+            # both puck sources; a puck being respawned this tick (claimed) does not count,
+            # wherever its copy is
+            for src in ti.static(range(self.n_puck_src())):
+                gi, gx, gy, _st, F, _G, _G2 = ti.static(self.puck_src(src))
+                for tk in ti.static(range(self.K)):
+                    for cy in range(hy0 // F, hy1 // F + 1):
+                        lo, hi = self.src_row(src, e, tk, cy, hx0 // F, hx1 // F)
+                        for k in range(lo, hi):
+                            q = gi[e, k]
+                            if q != p and self.pclaim[e, q] == self.N:
+                                dx = gx[e, k] - nx
+                                dy = gy[e, k] - ny
+                                if dx * dx + dy * dy < pp2:
+                                    free = False
         else:
             for j in range(self.N):
                 if self.alive[e, j] != 0:

@@ -10,28 +10,30 @@ import os
 
 import taichi as ti
 
-_current: tuple[str, int] | None = None
+_current: tuple | None = None
 
 
 class BackendUnavailable(RuntimeError):
     """The requested Taichi backend cannot be used on this machine."""
 
 
-def ensure_init(backend: str = "cpu", threads: int = 0) -> None:
+def ensure_init(backend: str = "cpu", threads: int = 0, *, profile: bool = False) -> None:
     """Initialise Taichi for ``backend`` ("cpu" or "gpu") with ``threads`` CPU threads
-    (0: all cores), unless it already is. Raises :class:`BackendUnavailable` when CUDA is
-    asked for and absent."""
+    (0: all cores), unless it already is. ``profile`` turns on Taichi's kernel profiler
+    (per-loop times, for benchmarks; it slows every launch). Raises
+    :class:`BackendUnavailable` when CUDA is asked for and absent."""
     global _current
     os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
     if backend not in ("cpu", "gpu"):
         raise ValueError(f"unknown backend {backend!r}; allowed: 'cpu', 'gpu'")
     n = int(threads) if threads and threads > 0 else (os.cpu_count() or 1)
-    want = (backend, n)
+    want = (backend, n) if not profile else (backend, n, "profile")
     if _current == want:
         return
     if _current is not None:
         ti.reset()
-    common = dict(log_level=ti.WARN, random_seed=0, offline_cache=True, fast_math=False)
+    common = dict(log_level=ti.WARN, random_seed=0, offline_cache=True, fast_math=False,
+                  kernel_profiler=bool(profile))
     # ti.init prints "[Taichi] Starting on arch=..." to stdout, which is for results; the
     # backend is recorded in every result's meta.json instead.
     with open(os.devnull, "w") as devnull, contextlib.redirect_stdout(devnull):
@@ -51,7 +53,7 @@ def ensure_init(backend: str = "cpu", threads: int = 0) -> None:
 
 def current() -> tuple[str, int] | None:
     """(backend, threads) of the live Taichi runtime, or None before the first init."""
-    return _current
+    return None if _current is None else (_current[0], _current[1])
 
 
 def reset() -> None:

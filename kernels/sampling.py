@@ -9,6 +9,7 @@ robot's consecutive observations (integers: exact in any summation order, so the
 not depend on threads or drivers). :meth:`lmms.kernels.world.World.metrics` reads them out.
 """
 
+import numpy as np
 import taichi as ti
 
 from lmms.kernels.status import ACTIVE
@@ -105,6 +106,39 @@ class SamplingMixin:
         """Count puck p into sample s."""
         if self.ptype[e, p] >= 0:
             ti.atomic_add(self.m_samp[e, s, self.SLOT_PUCKS + self.ptype[e, p]], 1)
+
+    @ti.func
+    def sample_robot_acc(self, e, i):
+        """Robot-parallel driver, in a tick that takes a sample: count robot i (if ACTIVE)
+        into the sample's scratch counts ``s_acc`` (robots per task [0, K), alive 2K)."""
+        if self.alive[e, i] == ACTIVE:
+            ti.atomic_add(self.s_acc[e, self.task[e, i]], 1)
+            ti.atomic_add(self.s_acc[e, 2 * self.K], 1)
+
+    @ti.func
+    def sample_puck_acc(self, e, p):
+        """Like :meth:`sample_robot_acc` for puck p (pucks per type [K, 2K))."""
+        if self.ptype[e, p] >= 0:
+            ti.atomic_add(self.s_acc[e, self.K + self.ptype[e, p]], 1)
+
+    @ti.func
+    def sample_from_acc(self, e, s):
+        """Record sample s from the scratch counts and the pucks collected since the last
+        sample (what :meth:`sample` records); the driver then empties the scratch."""
+        for k in range(self.K):
+            self.m_samp[e, s, k] = self.s_acc[e, k]
+            self.m_samp[e, s, self.SLOT_PUCKS + k] = self.s_acc[e, self.K + k]
+            self.m_samp[e, s, self.SLOT_COLLECTED + k] = self.acc_collected[e, k]
+            self.acc_collected[e, k] = 0
+        self.m_samp[e, s, self.SLOT_ALIVE] = self.s_acc[e, 2 * self.K]
+
+    def samples_due(self, ticks, n: int):
+        """For each of the next ``n`` ticks of environments now at ``ticks`` (E,): does any
+        environment take a sample at its end? (NumPy bool array (n,); see
+        :meth:`sample_index`.)"""
+        t1 = np.asarray(ticks, np.int64)[None, :] + np.arange(1, n + 1, dtype=np.int64)[:, None]
+        due = (t1 % self.ticks_per_sample == 0) & (t1 // self.ticks_per_sample < self.S)
+        return due.any(axis=1)
 
     @ti.func
     def sample(self, e, s):

@@ -220,19 +220,21 @@ class SensorsMixin:
                     ix1 = ti.min(self.G - 1, ix1 + 1)
                     iy0 = ti.max(0, iy0 - 1)
                     iy1 = ti.min(self.G - 1, iy1 + 1)
-                    for tk in ti.static(range(self.K)):
-                        for cy in range(iy0, iy1 + 1):
-                            lo, hi = self.puck_row(e, tk, cy, ix0, ix1)
-                            for k in range(lo, hi):
-                                if self.g_idx[e, k] != puck_p:
-                                    qx = self.g_x[e, k] - x
-                                    qy = self.g_y[e, k] - y
-                                    if qx * qx + qy * qy >= rr2:
-                                        h0, h1, h2 = self.occluder_blocks(
-                                            qx, qy, pr2, ax, ay, nx, ny)
-                                        b0 |= h0
-                                        b1 |= h1
-                                        b2 |= h2
+                    for src in ti.static(range(self.n_puck_src())):
+                        gi, gx, gy, _st, F, _G, _G2 = ti.static(self.puck_src(src))
+                        for tk in ti.static(range(self.K)):
+                            for cy in range(iy0 // F, iy1 // F + 1):
+                                lo, hi = self.src_row(src, e, tk, cy, ix0 // F, ix1 // F)
+                                for k in range(lo, hi):
+                                    if gi[e, k] != puck_p:
+                                        qx = gx[e, k] - x
+                                        qy = gy[e, k] - y
+                                        if qx * qx + qy * qy >= rr2:
+                                            h0, h1, h2 = self.occluder_blocks(
+                                                qx, qy, pr2, ax, ay, nx, ny)
+                                            b0 |= h0
+                                            b1 |= h1
+                                            b2 |= h2
                 else:
                     for q in range(self.P):
                         if q != puck_p and self.ptype[e, q] >= 0:
@@ -318,37 +320,41 @@ class SensorsMixin:
         by1 = self.cell_index(y + self.grip_reach)
         # the desired type's jaws are checked in the servo loop below (the jaws lie inside
         # the camera cone); here only the other types, if any colour can be grasped
-        for tk in ti.static(range(self.K)):
-            if ti.static(self.grasp_any) and tk != task:
-                for cy in range(by0, by1 + 1):
-                    lo, hi = self.puck_row(e, tk, cy, bx0, bx1)
-                    for k in range(lo, hi):
-                        if self.in_jaws(self.g_x[e, k] - x, self.g_y[e, k] - y, c, s):
-                            beam_p = ti.min(beam_p, self.g_idx[e, k])
+        for src in ti.static(range(self.n_puck_src())):
+            gi, gx, gy, _st, F, _G, _G2 = ti.static(self.puck_src(src))
+            for tk in ti.static(range(self.K)):
+                if ti.static(self.grasp_any) and tk != task:
+                    for cy in range(by0 // F, by1 // F + 1):
+                        lo, hi = self.src_row(src, e, tk, cy, bx0 // F, bx1 // F)
+                        for k in range(lo, hi):
+                            if self.in_jaws(gx[e, k] - x, gy[e, k] - y, c, s):
+                                beam_p = ti.min(beam_p, gi[e, k])
         ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
         best = FAR
         best_p = self.P
         bf = 0.0
         bl = 0.0
         found = 0
-        for cy in range(iy0, iy1 + 1):
-            # the desired type's pucks of one grid row are contiguous in the sorted arrays
-            lo, hi = self.puck_row(e, task, cy, ix0, ix1)
-            for k in range(lo, hi):
-                dx = self.g_x[e, k] - x
-                dy = self.g_y[e, k] - y
-                d2 = dx * dx + dy * dy
-                if d2 <= self.grip_far2:
-                    if self.in_jaws(dx, dy, c, s):
-                        beam_p = ti.min(beam_p, self.g_idx[e, k])
-                if d2 <= self.cam_r2 and d2 <= best:
-                    p = self.g_idx[e, k]
-                    if (d2 < best or p < best_p) and self.in_cone(dx, dy, c, s):
-                        best = d2
-                        best_p = p
-                        bf = dx * c + dy * s
-                        bl = c * dy - s * dx
-                        found = 1
+        for src in ti.static(range(self.n_puck_src())):
+            gi, gx, gy, _st, F, _G, _G2 = ti.static(self.puck_src(src))
+            for cy in range(iy0 // F, iy1 // F + 1):
+                # the desired type's pucks of one grid row are contiguous in the sorted arrays
+                lo, hi = self.src_row(src, e, task, cy, ix0 // F, ix1 // F)
+                for k in range(lo, hi):
+                    dx = gx[e, k] - x
+                    dy = gy[e, k] - y
+                    d2 = dx * dx + dy * dy
+                    if d2 <= self.grip_far2:
+                        if self.in_jaws(dx, dy, c, s):
+                            beam_p = ti.min(beam_p, gi[e, k])
+                    if d2 <= self.cam_r2 and d2 <= best:
+                        p = gi[e, k]
+                        if (d2 < best or p < best_p) and self.in_cone(dx, dy, c, s):
+                            best = d2
+                            best_p = p
+                            bf = dx * c + dy * s
+                            bl = c * dy - s * dx
+                            found = 1
         if beam_p == self.P:
             beam_p = -1
         return beam_p, found, bf, bl

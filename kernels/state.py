@@ -129,7 +129,7 @@ class StateMixin:
         self.g_fill = f(ti.i32, (E, self.K * self.G2))
         self.g_idx = f(ti.i32, (E, P))
         self.g_x, self.g_y = f(ti.f32, (E, P)), f(ti.f32, (E, P))
-        self.g_type = f(ti.i32, (E, P))
+        self.g_slot = f(ti.i32, (E, P))  # each puck's slot in g_idx; -1: none (overflow)
         self.g_dirty = f(ti.i32, (E,))
         # robot grid (robot-parallel driver)
         self.rg_start = f(ti.i32, (E, self.RG * self.RG + 1))
@@ -137,6 +137,26 @@ class StateMixin:
         self.rg_idx = f(ti.i32, (E, N))
         self.rg_on = f(ti.i32, (E,))  # always 1: "rebuild this environment's robot grid"
         self.scan_sum = f(ti.i32, (E, self.SCAN_BLOCKS))
+        # robot-parallel driver only (else one slot each): the next tick's robot-grid
+        # counts, the overflow grid, the tick's claimed pucks, flags for the whole tick
+        robot = self.driver == "robot"
+        er = E if robot else 1
+        self.rg_cnt = f(ti.i32, (er, self.RG * self.RG if robot else 1))
+        ol, kc = (self.OL, self.K * self.OG2) if robot else (1, 1)
+        self.o_list = f(ti.i32, (er, ol))
+        self.o_n = f(ti.i32, (er,))  # pucks put on the list (may exceed OL: then full sort)
+        self.o_changed = f(ti.i32, (er,))  # the list changed since build_overflow
+        self.o_start = f(ti.i32, (er, kc + 1))
+        self.o_fill = f(ti.i32, (er, kc))
+        self.o_idx = f(ti.i32, (er, ol))
+        self.o_x, self.o_y = f(ti.f32, (er, ol)), f(ti.f32, (er, ol))
+        cl = self.CL if robot else 1
+        self.claims = f(ti.i32, (er, cl))  # pucks claimed this tick, in arbitrary order
+        self.n_claims = f(ti.i32, (er,))
+        # [0]: the most claims of any environment this tick; [1]: some environment needs a
+        # full puck-grid sort this tick (the bounds of the consume and sort loops)
+        self.tick_flags = f(ti.i32, (2,))
+        self.s_acc = f(ti.i32, (er, 2 * self.K + 1 if robot else 1))  # a sample's counts
 
     def _alloc_scratch(self) -> None:
         """Scratch for permuting robot data (robot-parallel driver only)."""

@@ -220,7 +220,9 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
             return
         self._perm_spatial()
         self._permute()
-        self.tick_robot(0)
+        self._count_robots()
+        self.tick_robot(0, False)
+        self.tick_robot(0, True)
 
     def advance(self, n_ticks: int) -> None:
         """Advance every environment by ``n_ticks`` ticks with this world's driver."""
@@ -230,9 +232,12 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
             self.advance_env(int(n_ticks))
         else:
             if self.g_dirty.to_numpy().any():
-                self._rebuild_dirty()
-            for _ in range(int(n_ticks)):
+                self._rebuild_dirty_robot()
+            # the robots may have moved, come or gone since the last tick's grid counts
+            self._count_robots()
+            due = self.samples_due(self.tick.to_numpy(), int(n_ticks))
+            for k in range(int(n_ticks)):
                 if self._ticks_since_sort % self.reorder_every == 0:
                     self._sort_spatially()
                 self._ticks_since_sort += 1
-                self.tick_robot(1)
+                self.tick_robot(1, bool(due[k]))

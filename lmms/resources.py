@@ -47,6 +47,8 @@ _NEIGHBOURS_ENV = 16
 _NEIGHBOURS_ROBOT = 1
 _TILE = 8
 _SCAN_BLOCKS = 64
+#: coarse overflow-grid cells per puck cell and side (kernels/grids.py: OF)
+_OVERFLOW_F = 4
 _N_TOTALS = 4
 _N_INTERVAL_STATS = 3
 _ITEMSIZE = {"f32": 4, "i32": 4, "i8": 1, "i64": 8}
@@ -102,6 +104,7 @@ def _dims(sc: Scenario, n_robots: int, n_pucks: int) -> dict[str, int]:
     g = int(math.ceil(2.0 * radius / cell))
     return {
         "G2": g * g,
+        "OG2": ((g + _OVERFLOW_F - 1) // _OVERFLOW_F) ** 2,
         "RG": int(math.ceil(2.0 * radius / rcell / _TILE)) * _TILE,
         "S": ticks // per_sample + 1,
         "W": max(1, ticks // per_window),
@@ -159,13 +162,27 @@ def world_fields(sc: Scenario, n_envs: int, puck_history: int, robot_history: in
     f("i32", (E, K * d["G2"]), "g_fill")
     f("i32", (E, P), "g_idx")
     f("f32", (E, P), "g_x", "g_y")
-    f("i32", (E, P), "g_type")
+    f("i32", (E, P), "g_slot")
     f("i32", (E,), "g_dirty")
     f("i32", (E, d["RG"] * d["RG"] + 1), "rg_start")
     f("i32", (E, d["RG"] * d["RG"]), "rg_fill")
     f("i32", (E, N), "rg_idx")
     f("i32", (E,), "rg_on")
     f("i32", (E, _SCAN_BLOCKS), "scan_sum")
+    # robot-parallel driver: robot-grid counts, overflow grid, claims, flags, sample scratch
+    er = E if robot else 1
+    f("i32", (er, d["RG"] * d["RG"] if robot else 1), "rg_cnt")
+    ol, kc = (max(64, P // 16), K * d["OG2"]) if robot else (1, 1)
+    f("i32", (er, ol), "o_list")
+    f("i32", (er,), "o_n", "o_changed")
+    f("i32", (er, kc + 1), "o_start")
+    f("i32", (er, kc), "o_fill")
+    f("i32", (er, ol), "o_idx")
+    f("f32", (er, ol), "o_x", "o_y")
+    f("i32", (er, max(1, min(N, P)) if robot else 1), "claims")
+    f("i32", (er,), "n_claims")
+    f("i32", (2,), "tick_flags")
+    f("i32", (er, 2 * K + 1 if robot else 1), "s_acc")
     # scratch for permuting robots (robot-parallel driver)
     shp = (E, N) if robot else (1, 1)
     f("f32", shp, "tmp_f")

@@ -46,3 +46,40 @@ def test_env_and_robot_drivers_identical(ti_runtime, n_robots, area, seed):
     finally:
         for w in worlds.values():
             w.close()
+
+
+def test_robot_driver_overflow_full_sorts_identical(ti_runtime, monkeypatch):
+    """With an overflow list of a few pucks the robot driver re-sorts its puck grid inside the
+    tick again and again (whenever the list runs full) and still gives the env driver's
+    results bit for bit, across spatial re-sorts, a recolouring and a checkpoint-style
+    restore in the middle."""
+    from lmms.kernels.world import World
+    from lmms.runner import recolour
+
+    monkeypatch.setattr(World, "overflow_min", 2)
+    sc = crowded(60, 315.0)
+    worlds = {d: World(sc, 2, seed=5, driver=d) for d in ("env", "robot")}
+    try:
+        rw = worlds["robot"]
+        assert rw.OL == 9  # max(2, 150 // 16)
+        for w in worlds.values():
+            w.reset()
+        for chunk in range(4):
+            for w in worlds.values():
+                w.advance(137)
+                if chunk == 1:
+                    recolour(w, [0.8, 0.2], event_index=0)
+            if chunk == 2:
+                rw.restore(rw.snapshot())
+            a, b = worlds["env"].state(), rw.state()
+            for k in a:
+                assert np.array_equal(a[k], b[k]), (chunk, k)
+        ma, mb = worlds["env"].metrics(), rw.metrics()
+        for k in ma:
+            assert np.array_equal(ma[k], mb[k]), k
+        # many more pucks moved than the list holds: the list ran full and was sorted in
+        assert ma["collected"].sum(axis=(1, 2)).min() > 3 * rw.OL
+        assert (rw.o_n.to_numpy() <= rw.OL).all()
+    finally:
+        for w in worlds.values():
+            w.close()
