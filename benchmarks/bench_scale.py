@@ -13,8 +13,13 @@ ascending order, so each delta is that size's extra peak). Prints one line per s
 issue's targets, and writes JSON (default ``benchmarks/results/bench_scale.json``). Not part
 of the test run.
 
-    python benchmarks/bench_scale.py [--robots 1000,10000,100000,1000000] [--history 100]
-        [--ticks 10] [--repeats 3] [--warmup 5] [--threads 0] [--driver robot] [--out FILE]
+    python benchmarks/bench_scale.py [--robots 1000,2000,5000,10000,100000,1000000]
+        [--runs 1] [--history 100] [--ticks 10] [--repeats 3] [--warmup 5] [--threads 0]
+        [--driver robot] [--profile] [--out FILE]
+
+``--runs 1,2`` also times two runs (environments) in one world per size below 200 000
+robots (robot-ticks counted over both); ``--profile`` prints each parallel loop's share of a
+tick (Taichi's kernel profiler).
 """
 
 from __future__ import annotations
@@ -59,22 +64,22 @@ def print_profile(n: int, ticks: int) -> None:
     print(f"profile N={n}: {total / ticks:.3f} ms per tick in {len(rows)} tasks, "
           f"{sum(v[1] for v in rows.values()) / ticks:.1f} launches per tick")
     for name, (ms, cnt) in sorted(rows.items(), key=lambda kv: -kv[1][0]):
-        if ms / total >= 0.005:
+        if ms / total >= 0.005 or cnt >= ticks / 2:
             print(f"  {100 * ms / total:5.1f} %  {ms / ticks:8.3f} ms/tick  x{cnt / ticks:4.1f}  "
                   f"{name}")
 
 
-def bench_one(n: int, args) -> dict:
+def bench_one(n: int, runs: int, args) -> dict:
     import numpy as np
 
     from lmms.kernels.world import World
     from lmms.studies.scale import scale_scenario
 
-    sc = scale_scenario(n, "constant-density", history=args.history, duration=3000.0, runs=1,
-                        threads=args.threads)
+    sc = scale_scenario(n, "constant-density", history=args.history, duration=3000.0,
+                        runs=runs, threads=args.threads)
     rss0 = maxrss_bytes()
     t0 = time.perf_counter()
-    w = World(sc, 1, seed=0, driver=args.driver)
+    w = World(sc, runs, seed=0, driver=args.driver)
     try:
         t1 = time.perf_counter()
         w.reset()
@@ -83,7 +88,7 @@ def bench_one(n: int, args) -> dict:
         t3 = time.perf_counter()
         g = np.random.default_rng(1)
         w.load_state({"odo": g.uniform(0.0, sc.controller.observation_distance,
-                                       (1, n)).astype(np.float32)})
+                                       (runs, n)).astype(np.float32)})
         w.advance(args.warmup)
         t4 = time.perf_counter()
         rates = []
@@ -93,17 +98,17 @@ def bench_one(n: int, args) -> dict:
         for _ in range(args.repeats):
             a = time.perf_counter()
             w.advance(args.ticks)
-            rates.append(n * args.ticks / (time.perf_counter() - a))
+            rates.append(runs * n * args.ticks / (time.perf_counter() - a))
         if args.profile:
             print_profile(n, args.repeats * args.ticks)
         nbytes = w.nbytes()
         m = w.metrics()
-        obs_per_tick = float(m["obs"].sum()) / (args.warmup + args.ticks * args.repeats)
+        obs_per_tick = float(m["obs"].sum()) / (args.warmup + args.ticks * args.repeats) / runs
     finally:
         w.close()
     rate = statistics.median(rates)
     return {
-        "robots": n, "pucks": sc.pucks.count, "area_m2": sc.arena.area,
+        "robots": n, "runs": runs, "pucks": sc.pucks.count, "area_m2": sc.arena.area,
         "robot_grid_cells": w.RG * w.RG, "puck_grid_cells": w.G * w.G,
         "build_seconds": t1 - t0, "reset_seconds": t2 - t1, "compile_seconds": t3 - t2,
         "warmup_seconds": t4 - t3,
@@ -111,14 +116,17 @@ def bench_one(n: int, args) -> dict:
         "robot_ticks_per_second_all": rates,
         "ns_per_robot_tick": 1e9 / rate,
         "observations_per_tick": obs_per_tick,
-        "nbytes": nbytes, "bytes_per_robot": nbytes / n,
+        "nbytes": nbytes, "bytes_per_robot": nbytes / (n * runs),
         "maxrss_delta_bytes": maxrss_bytes() - rss0, "maxrss_bytes": maxrss_bytes(),
     }
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--robots", default="1000,10000,100000,1000000")
+    ap.add_argument("--robots", default="1000,2000,5000,10000,100000,1000000")
+    ap.add_argument("--runs", default="1",
+                    help="comma-separated runs (environments of one world) per size, e.g. 1,2; "
+                         "sizes from 200 000 robots up always run once")
     ap.add_argument("--history", type=int, default=100)
     ap.add_argument("--ticks", type=int, default=10, help="ticks per timed repeat")
     ap.add_argument("--repeats", type=int, default=3)
@@ -134,7 +142,7 @@ def main() -> None:
 
     from lmms import __version__
     from lmms.kernels.runtime import ensure_init
-    from lmms.studies.scale import parse_robots
+    from lmms.studies.scale import parse_robots, runs_for
 
     sizes = parse_robots(args.robots)
     # (the keyword only when asked for: the same script then times older checkouts too)
@@ -150,16 +158,18 @@ def main() -> None:
         "dt": 0.1, "ticks_per_repeat": args.ticks, "repeats": args.repeats,
         "warmup_ticks": args.warmup, "sizes": [],
     }
-    for n in sizes:
-        r = bench_one(n, args)
+    runs_list = sorted({int(v) for v in args.runs.split(",") if v.strip()})
+    plan = [(n, r) for n in sizes for r in sorted({runs_for(n, r) for r in runs_list})]
+    for n, runs in plan:
+        r = bench_one(n, runs, args)
         out["sizes"].append(r)
-        print(f"N={n:>8,}: {r['robot_ticks_per_second_median']:>12,.0f} robot-ticks/s "
+        print(f"N={n:>8,} x{runs}: {r['robot_ticks_per_second_median']:>12,.0f} robot-ticks/s "
               f"({r['ns_per_robot_tick']:6.0f} ns/robot-tick), {r['bytes_per_robot']:5.0f} "
               f"B/robot of fields, peak RSS +{r['maxrss_delta_bytes'] / 2**20:7.0f} MiB; "
               f"reset {r['reset_seconds']:.1f} s, compile {r['compile_seconds']:.1f} s",
               flush=True)
     out["total_seconds"] = time.perf_counter() - t_all
-    by_n = {r["robots"]: r for r in out["sizes"]}
+    by_n = {r["robots"]: r for r in out["sizes"] if r["runs"] == 1}
     targets = {}
     if 10**6 in by_n:
         v = by_n[10**6]["robot_ticks_per_second_median"]

@@ -44,6 +44,48 @@ def f32_cell(v, R, cell, G):
     return np.clip(np.floor(q).astype(np.int64), 0, G - 1)
 
 
+def check_puck_grids(w, now, e):
+    """Environment e's puck grid and overflow grid against the pucks in state ``now``."""
+    g_start, g_idx = w.g_start.to_numpy(), w.g_idx.to_numpy()
+    g_x, g_y, g_slot = w.g_x.to_numpy(), w.g_y.to_numpy(), w.g_slot.to_numpy()
+    o_start, o_idx = w.o_start.to_numpy(), w.o_idx.to_numpy()
+    o_x, o_y, o_n = w.o_x.to_numpy(), w.o_y.to_numpy(), w.o_n.to_numpy()
+    # the puck grid: as sorted at its last full sort, the pucks live then, each under
+    # its own key (cell, or type and cell); the slots of pucks moved since are voided
+    # (position VOID) and those pucks are in the overflow grid instead, under their
+    # coarse (type, cell) key with their current position: together, exactly the live
+    # pucks, each once, with its position
+    G = w.G
+    live = now["ptype"][e] >= 0
+    n_keys = g_start.shape[1] - 1
+    assert n_keys in (G * G, w.K * G * G)
+    n_sorted = g_start[e, n_keys]
+    assert g_start[e, 0] == 0
+    assert np.all(np.diff(g_start[e]) >= 0)
+    held = g_idx[e, :n_sorted]
+    void = g_x[e, :n_sorted] == np.float32(VOID)
+    assert np.array_equal(void, g_y[e, :n_sorted] == np.float32(VOID))
+    kept = held[~void]
+    over = o_idx[e, :o_start[e, -1]]
+    assert o_start[e, -1] == o_n[e] == void.sum() and o_n[e] <= w.OL
+    assert sorted(np.concatenate([kept, over])) == list(np.flatnonzero(live))
+    assert np.array_equal(g_slot[e, kept], np.flatnonzero(~void))
+    assert np.all(g_slot[e, over] == -1)
+    fx = f32_cell(now["px"][e], w.R, w.cell, G)
+    fy = f32_cell(now["py"][e], w.R, w.cell, G)
+    key = fy * G + fx if n_keys == G * G else now["ptype"][e] * G * G + fy * G + fx
+    key_of_slot = np.repeat(np.arange(n_keys), np.diff(g_start[e]))
+    assert np.array_equal(key_of_slot[~void], key[kept])
+    assert np.array_equal(g_x[e, :n_sorted][~void], now["px"][e][kept])
+    assert np.array_equal(g_y[e, :n_sorted][~void], now["py"][e][kept])
+    OG = w.OG
+    okey = now["ptype"][e] * OG * OG + (fy // w.OF) * OG + fx // w.OF
+    okey_of_slot = np.repeat(np.arange(o_start.shape[1] - 1), np.diff(o_start[e]))
+    assert np.array_equal(okey_of_slot, okey[over])
+    assert np.array_equal(o_x[e, :len(over)], now["px"][e][over])
+    assert np.array_equal(o_y[e, :len(over)], now["py"][e][over])
+
+
 # ---- layouts: uniform, on cell edges and corners, at the wall, just inside nb_r of another
 
 def _layout(draw, w, n, cell, grid, body_r):
@@ -113,10 +155,6 @@ def test_grids_hold_what_brute_force_finds(robot_world, data):
     rid = w.rid.to_numpy()
     rg_start = w.rg_start.to_numpy()
     rg_idx = w.rg_idx.to_numpy()
-    g_start, g_idx = w.g_start.to_numpy(), w.g_idx.to_numpy()
-    g_x, g_y, g_slot = w.g_x.to_numpy(), w.g_y.to_numpy(), w.g_slot.to_numpy()
-    o_start, o_idx = w.o_start.to_numpy(), w.o_idx.to_numpy()
-    o_x, o_y, o_n = w.o_x.to_numpy(), w.o_y.to_numpy(), w.o_n.to_numpy()
     now = w.state()  # pucks after the tick (the puck grid is kept up to date)
     RG = w.RG
     for e in range(w.E):
@@ -154,40 +192,7 @@ def test_grids_hold_what_brute_force_finds(robot_world, data):
                 f"{math.sqrt(d2[i, j])!r} m from robot {i} at ({x[i]!r}, {y[i]!r}), cell "
                 f"({cx[i]}, {cy[i]}), but not among its 3 x 3 cells (rcell {w.rcell!r}, "
                 f"nb_r {w.nb_r!r})" for j in miss)
-        # the puck grid: as sorted at its last full sort, the pucks live then, each under
-        # its own key (cell, or type and cell); the slots of pucks moved since are voided
-        # (position VOID) and those pucks are in the overflow grid instead, under their
-        # coarse (type, cell) key with their current position: together, exactly the live
-        # pucks, each once, with its position
-        G = w.G
-        live = now["ptype"][e] >= 0
-        n_keys = g_start.shape[1] - 1
-        assert n_keys in (G * G, w.K * G * G)
-        n_sorted = g_start[e, n_keys]
-        assert g_start[e, 0] == 0
-        assert np.all(np.diff(g_start[e]) >= 0)
-        held = g_idx[e, :n_sorted]
-        void = g_x[e, :n_sorted] == np.float32(VOID)
-        assert np.array_equal(void, g_y[e, :n_sorted] == np.float32(VOID))
-        kept = held[~void]
-        over = o_idx[e, :o_start[e, -1]]
-        assert o_start[e, -1] == o_n[e] == void.sum() and o_n[e] <= w.OL
-        assert sorted(np.concatenate([kept, over])) == list(np.flatnonzero(live))
-        assert np.array_equal(g_slot[e, kept], np.flatnonzero(~void))
-        assert np.all(g_slot[e, over] == -1)
-        fx = f32_cell(now["px"][e], w.R, w.cell, G)
-        fy = f32_cell(now["py"][e], w.R, w.cell, G)
-        key = fy * G + fx if n_keys == G * G else now["ptype"][e] * G * G + fy * G + fx
-        key_of_slot = np.repeat(np.arange(n_keys), np.diff(g_start[e]))
-        assert np.array_equal(key_of_slot[~void], key[kept])
-        assert np.array_equal(g_x[e, :n_sorted][~void], now["px"][e][kept])
-        assert np.array_equal(g_y[e, :n_sorted][~void], now["py"][e][kept])
-        OG = w.OG
-        okey = now["ptype"][e] * OG * OG + (fy // w.OF) * OG + fx // w.OF
-        okey_of_slot = np.repeat(np.arange(o_start.shape[1] - 1), np.diff(o_start[e]))
-        assert np.array_equal(okey_of_slot, okey[over])
-        assert np.array_equal(o_x[e, :len(over)], now["px"][e][over])
-        assert np.array_equal(o_y[e, :len(over)], now["py"][e][over])
+        check_puck_grids(w, now, e)
 
 
 def test_env_driver_neighbour_overflow_matches_robot_driver(ti_runtime):
@@ -233,3 +238,20 @@ def test_env_driver_neighbour_overflow_matches_robot_driver(ti_runtime):
     finally:
         for w in worlds.values():
             w.close()
+
+
+def test_puck_grids_stay_exact_over_many_ticks(robot_world):
+    """After hundreds of ticks of collecting (pucks respawning into the overflow grid, again
+    and again) both puck grids still hold exactly the live pucks. (Full sorts when the list
+    runs full: tests/test_drivers.py.)"""
+    w = robot_world
+    w.reset()
+    collected = 0
+    for _ in range(6):
+        w.advance(100)
+        now = w.state()
+        for e in range(w.E):
+            check_puck_grids(w, now, e)
+        collected = int(w.metrics()["collected"].sum())
+    assert collected > w.E * w.P  # more respawns than pucks: many pucks moved twice
+    assert (w.o_n.to_numpy() > 0).all()
