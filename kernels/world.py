@@ -115,7 +115,12 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
         self.n_robots0 = int(sc.robots.count)
         self.n_pucks0 = int(sc.pucks.count)
         self.K = int(len(sc.tasks.names))
-        self.seed = int(sc.run.seed if seed is None else seed) & 0xFFFFFFFF
+        #: the run seed as an unsigned 32-bit word, for the host-side NumPy streams
+        self.host_seed = int(sc.run.seed if seed is None else seed) & 0xFFFFFFFF
+        # the kernels take the seed as a compile-time literal, which Taichi types as i32
+        # before casting it to the u32 the hash wants: pass the same 32 bits as a signed
+        # value, so seeds from 2**31 up compile (and hash exactly as the NumPy twins do)
+        self.seed = self.host_seed - (1 << 32) if self.host_seed >= 1 << 31 else self.host_seed
         self.run_ids = np.arange(E, dtype=np.int32) if run_ids is None else np.asarray(
             run_ids, dtype=np.int32)
         hp = np.full(E, sc.controller.puck_history) if puck_histories is None else np.asarray(
@@ -153,7 +158,7 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
         n, p = self.n_robots0, self.n_pucks0
         for e in envs:
             run = int(self.run_ids[e])
-            g = placement.placement_rng(self.seed, run, placement.ROBOTS)
+            g = placement.placement_rng(self.host_seed, run, placement.ROBOTS)
             x, y = placement.place_discs(g, n, self.R - self.RR, self.RR)
             st["rx"][e], st["ry"][e] = 0.0, 0.0
             st["rx"][e, :n], st["ry"][e, :n] = x, y
@@ -167,7 +172,7 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
             st["alive"][e, :n] = ACTIVE
             st["wtimer"][e] = 0.0
             st["wtimer"][e, :n] = g.uniform(self.ws_min, self.ws_max, n)
-            gp = placement.placement_rng(self.seed, run, placement.PUCKS)
+            gp = placement.placement_rng(self.host_seed, run, placement.PUCKS)
             qx, qy = placement.place_free(gp, p, self.puck_lim, x, y, self.RR + self.PR,
                                           2.0 * self.PR)
             st["px"][e], st["py"][e] = 0.0, 0.0

@@ -542,7 +542,7 @@ def apply_event(world, sc: Scenario, ev: Event, event_index: int,
     if isinstance(ev, FailRobots):
         st = world.state()
         for e in range(world.E):
-            g = event_rng(world.seed, world.run_ids[e], event_index)
+            g = event_rng(world.host_seed, world.run_ids[e], event_index)
             ok = st["alive"][e] == ACTIVE
             if ev.task is not None:
                 ok &= st["task"][e] == names.index(ev.task)
@@ -551,7 +551,7 @@ def apply_event(world, sc: Scenario, ev: Event, event_index: int,
             world.fail_robots(e, np.sort(g.choice(eligible, size=n, replace=False)), ev.mode)
     elif isinstance(ev, AddRobots):
         for e in range(world.E):
-            g = event_rng(world.seed, world.run_ids[e], event_index)
+            g = event_rng(world.host_seed, world.run_ids[e], event_index)
             if ev.task == RANDOM_TASK:
                 tasks = g.integers(0, len(names), size=ev.count)
             else:
@@ -559,7 +559,7 @@ def apply_event(world, sc: Scenario, ev: Event, event_index: int,
             world.add_robots(e, tasks, g)
     elif isinstance(ev, SetPuckCount):
         for e in range(world.E):
-            g = event_rng(world.seed, world.run_ids[e], event_index)
+            g = event_rng(world.host_seed, world.run_ids[e], event_index)
             world.set_puck_count(e, ev.count, g, shares)
     else:
         raise TypeError(f"not a schedule event: {ev!r}")
@@ -571,7 +571,7 @@ def recolour(world, fractions, event_index: int = 0) -> None:
     st = world.state()
     types = st["ptype"]
     for e in range(world.E):
-        g = event_rng(world.seed, world.run_ids[e], event_index, RECOLOUR_TAG)
+        g = event_rng(world.host_seed, world.run_ids[e], event_index, RECOLOUR_TAG)
         types[e] = recolour_plan(types[e], fractions, g)
     world.load_state({"ptype": types})
 

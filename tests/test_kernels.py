@@ -362,3 +362,31 @@ def test_beam_sees_a_puck_at_the_far_corner_of_the_jaws_across_a_cell_edge(world
     load(w, st)
     beh = step(w)["beh"]
     assert (beh[:len(edges), 0] == GRASPING).all()
+
+
+def test_seeds_from_2_to_the_31_compile_and_hash_like_numpy(ti_runtime):
+    """A run seed of 2**31 or more (validation allows [0, 2**32)) reaches the kernels as the
+    same 32 bits: the world builds, steps, and its first wander draw is the NumPy twin's."""
+    from lmms.kernels import rng
+    from lmms.kernels.world import World
+    from lmms.scenario import Scenario
+
+    sc = Scenario.paper()
+    sc.run.duration = 10.0
+    sc.schedule.events = []
+    big = 2654430649
+    w = World(sc, 1, seed=big)
+    try:
+        w.reset()
+        w.advance(20)
+        assert w.host_seed == big and (w.seed & 0xFFFFFFFF) == big
+        assert int(w.metrics()["obs"].sum()) >= 0
+    finally:
+        w.close()
+
+    @ti.kernel
+    def draw(seed: ti.i32) -> ti.f32:
+        return rng.uniform(seed, 3, 5, 7, rng.WANDER_SIGN)
+
+    signed = big - (1 << 32)
+    assert draw(signed) == rng.uniform_np(big, 3, 5, 7, rng.WANDER_SIGN)

@@ -293,7 +293,7 @@ def test_kernel_switching_step_draw_for_draw(probe):
     from lmms.rule import switch_probability_counts
 
     w = probe
-    seed, ticks = w.seed, 900
+    seed, ticks = w.host_seed, 900
     envs = range(S0, w.E)
     n = w.E - S0
     assert list(w.run_ids[S0:]) == list(envs)  # the default run ids: the env index

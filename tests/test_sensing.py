@@ -255,8 +255,8 @@ def test_misclassification_is_keyed_per_object(noisy):
     f32 = np.float32
     for pre, other, colour, det, mis in (("ph", 5, 1, rng.DETECT_PUCK, rng.MISCLASSIFY_PUCK),
                                          ("rh", 3, 1, rng.DETECT_ROBOT, rng.MISCLASSIFY_ROBOT)):
-        u_det = rng.uniform_of_np(w.seed, run, 0, t, det, other)
-        u_mis = rng.uniform_of_np(w.seed, run, 0, t, mis, other)
+        u_det = rng.uniform_of_np(w.host_seed, run, 0, t, det, other)
+        u_mis = rng.uniform_of_np(w.host_seed, run, 0, t, mis, other)
         seen = u_det.astype(f32) < f32(P_DETECT)
         shown = np.where(u_mis.astype(f32) < f32(P_MISCLASS), 1 - colour, colour)
         assert np.array_equal(h[f"{pre}_len"][:, 0], seen.astype(int)), pre
