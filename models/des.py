@@ -402,6 +402,30 @@ def _uniform_sources(rng: np.random.Generator
     return next_u, robot_code
 
 
+def _run_schedule(swarm, starts: np.ndarray, fracs: np.ndarray, duration: float,
+                  share: Callable, set_pucks: Callable[[], None]):
+    """The schedule process both swarms run (see :meth:`_Swarm.schedule`): at each phase
+    start after the first, ``swarm.q_puck = share(phase fractions)`` then ``set_pucks()``;
+    each swarm event at its apply time, after a zero wait, through ``swarm.apply``. Puck
+    changes go before swarm events at the same instant, each in schedule order."""
+    env = swarm.env
+    actions: list = [(float(t), 0, j, None, share(f))
+                     for j, (t, f) in enumerate(zip(starts[1:], fracs[1:], strict=False))]
+    actions += [(event_apply_time(swarm.sc, ev.time), 1, k, ev, None)
+                for k, ev in swarm_events(swarm.sc)]
+    actions.sort(key=lambda a: (a[0], a[1], a[2]))
+    for t, kind, k, ev, q in actions:
+        if t >= duration:
+            break
+        yield Timeout(env, t - env.now)
+        if kind == 0:
+            swarm.q_puck = q
+            set_pucks()
+        else:
+            yield Timeout(env, 0.0)
+            swarm.apply(ev, k)
+
+
 class _Swarm:
     """What the SimPy processes of one replicate share: the random sources, the rule table,
     the robots' tasks and processes, the number of robots on red and alive, and the running
@@ -641,23 +665,8 @@ class _Swarm:
         ``pucks``) at its :func:`~lmms.models.common.event_apply_time`, after a zero wait that
         lets a sample due at that instant record the state before it (:meth:`apply`).
         """
-        env = self.env
-        actions: list[tuple[float, int, int, Event | None, float]] = [
-            (float(t), 0, j, None, float(f[0]))
-            for j, (t, f) in enumerate(zip(starts[1:], fracs[1:], strict=False))]
-        actions += [(event_apply_time(self.sc, ev.time), 1, k, ev, 0.0)
-                    for k, ev in swarm_events(self.sc)]
-        actions.sort(key=lambda a: (a[0], a[1], a[2]))
-        for t, kind, k, ev, q in actions:
-            if t >= duration:
-                break
-            yield Timeout(env, t - env.now)
-            if kind == 0:
-                self.q_puck = q
-                self._set_puck_sources()
-            else:
-                yield Timeout(env, 0.0)
-                self.apply(ev, k)
+        yield from _run_schedule(self, starts, fracs, duration, lambda f: float(f[0]),
+                                 self._set_puck_sources)
 
     def apply(self, ev: Event, k: int) -> None:
         """Apply swarm event ``ev`` (schedule index ``k``) now: see the module docstring. The
@@ -895,22 +904,8 @@ class _SwarmK:
     def schedule(self, starts: np.ndarray, fracs: np.ndarray, duration: float):
         """Process: puck-share changes at the phase starts, swarm events at their apply
         times (after a sample due then), as :meth:`_Swarm.schedule`."""
-        env = self.env
-        actions: list = [(float(t), 0, j, None, np.asarray(f, dtype=float))
-                         for j, (t, f) in enumerate(zip(starts[1:], fracs[1:], strict=False))]
-        actions += [(event_apply_time(self.sc, ev.time), 1, j, ev, None)
-                    for j, ev in swarm_events(self.sc)]
-        actions.sort(key=lambda a: (a[0], a[1], a[2]))
-        for t, kind, j, ev, q in actions:
-            if t >= duration:
-                break
-            yield Timeout(env, t - env.now)
-            if kind == 0:
-                self.q_puck = q
-                self._set_pucks()
-            else:
-                yield Timeout(env, 0.0)
-                self.apply(ev, j)
+        yield from _run_schedule(self, starts, fracs, duration,
+                                 lambda f: np.asarray(f, dtype=float), self._set_pucks)
 
     def apply(self, ev: Event, j: int) -> None:
         """Swarm event ``ev`` (schedule index ``j``), choices from
