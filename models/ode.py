@@ -1283,8 +1283,19 @@ class _RateRHS:
 def _rate(sc: Scenario, om: ObservationModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Integrate the rate equation; return a time grid, red share and cumulative switches."""
     rhs = _RateRHS(sc, om)
-    duration = float(sc.run.duration)
-    # segment boundaries: <= T_r apart (method of steps) and at every kink of pbar / lengths
+    y0 = np.array([initial_red_count(sc) / sc.robots.count, 0.0, 0.0])
+    t, ys = _integrate_rate(rhs, y0, float(sc.run.duration), om.interval_mean)
+    return t, ys[:, 0], ys[:, 2]
+
+
+def _integrate_rate(rhs, y0: np.ndarray, duration: float, interval_mean: float
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Integrate a rate equation ``rhs`` (:class:`_RateRHS` or :class:`_RateRHSK`) from
+    ``y0`` over [0, ``duration``] s by the method of steps: segments at most T_r apart and
+    cut at every kink of the delayed terms (phase starts, history fill times), each
+    segment's dense solution kept in ``rhs.segments`` for the delays; steps no longer than
+    one observation interval while the histories fill. Returns the output times (every
+    ~5 s) and the states there."""
     cuts = {0.0, duration}
     step = min(rhs.tr, duration)
     if math.isfinite(step) and step > 0:
@@ -1294,12 +1305,12 @@ def _rate(sc: Scenario, om: ObservationModel) -> tuple[np.ndarray, np.ndarray, n
             if math.isfinite(u) and 0 < u < duration:
                 cuts.add(float(u))
     cuts = sorted(cuts)
-    y = np.array([initial_red_count(sc) / sc.robots.count, 0.0, 0.0])
+    y = y0
     t_out = [0.0]
     y_out = [y.copy()]
     fill_end = max(rhs.tp, rhs.tr) if math.isfinite(max(rhs.tp, rhs.tr)) else duration
     for t0, t1 in zip(cuts[:-1], cuts[1:], strict=True):
-        max_step = om.interval_mean if t0 < fill_end else np.inf
+        max_step = interval_mean if t0 < fill_end else np.inf
         sol = solve_ivp(rhs, (t0, t1), y, method="RK45", rtol=1e-7, atol=1e-10,
                         dense_output=True, max_step=max_step)
         if not sol.success:
@@ -1310,8 +1321,7 @@ def _rate(sc: Scenario, om: ObservationModel) -> tuple[np.ndarray, np.ndarray, n
         ts = np.linspace(t0, t1, max(int(math.ceil((t1 - t0) / 5.0)), 1) + 1)[1:]
         t_out.extend(ts.tolist())
         y_out.extend(sol.sol(ts).T)
-    ys = np.asarray(y_out)
-    return np.asarray(t_out), ys[:, 0], ys[:, 2]
+    return np.asarray(t_out), np.asarray(y_out)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1446,34 +1456,10 @@ def _rate_k(sc: Scenario, om: ObservationModel) -> tuple[np.ndarray, np.ndarray,
     grid (s), the shares ``(T, K)`` and the cumulative expected switches."""
     rhs = _RateRHSK(sc, om)
     k = rhs.k
-    duration = float(sc.run.duration)
-    cuts = {0.0, duration}
-    step = min(rhs.tr, duration)
-    if math.isfinite(step) and step > 0:
-        cuts.update(np.arange(0.0, duration, step).tolist())
-    for t in list(rhs.starts[1:]) + [rhs.tp, rhs.tr]:
-        for u in (t, t + rhs.tp):
-            if math.isfinite(u) and 0 < u < duration:
-                cuts.add(float(u))
-    cuts = sorted(cuts)
     x0 = initial_task_counts(sc) / sc.robots.count
-    y = np.concatenate([x0, np.zeros(k), [0.0]])
-    t_out, y_out = [0.0], [y.copy()]
-    fill_end = max(rhs.tp, rhs.tr) if math.isfinite(max(rhs.tp, rhs.tr)) else duration
-    for t0, t1 in zip(cuts[:-1], cuts[1:], strict=True):
-        max_step = om.interval_mean if t0 < fill_end else np.inf
-        sol = solve_ivp(rhs, (t0, t1), y, method="RK45", rtol=1e-7, atol=1e-10,
-                        dense_output=True, max_step=max_step)
-        if not sol.success:
-            raise RuntimeError(f"rate equation: solve_ivp failed on [{t0}, {t1}]: {sol.message}")
-        rhs.segments.append((t0, t1, sol.sol))
-        rhs.seg_starts.append(t0)
-        y = sol.y[:, -1]
-        ts = np.linspace(t0, t1, max(int(math.ceil((t1 - t0) / 5.0)), 1) + 1)[1:]
-        t_out.extend(ts.tolist())
-        y_out.extend(sol.sol(ts).T)
-    ys = np.asarray(y_out)
-    return np.asarray(t_out), ys[:, :k], ys[:, 2 * k]
+    y0 = np.concatenate([x0, np.zeros(k), [0.0]])
+    t, ys = _integrate_rate(rhs, y0, float(sc.run.duration), om.interval_mean)
+    return t, ys[:, :k], ys[:, 2 * k]
 
 
 def _simulate_k(sc: Scenario, obs_model: ObservationModel | None,
