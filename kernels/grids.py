@@ -13,9 +13,9 @@ never changes a result (the property the drivers' bit-identity rests on).
   no exact test can match it) and the puck goes on the overflow list (``o_list``, at most
   ``OL`` pucks), which is sorted every tick it changes into a coarse grid of ``OF`` x ``OF``
   puck cells (:meth:`GridsMixin.build_overflow`); every query scans both grids
-  (:meth:`GridsMixin.puck_src`). A full list, a perturbation or a reset re-sorts the whole
-  grid and empties the list. Both grids together hold every puck once with its current
-  position, so the queries still return supersets.
+  (:meth:`GridsMixin.src_row`, :meth:`GridsMixin.src_item`). A full list, a perturbation or
+  a reset re-sorts the whole grid and empties the list. Both grids together hold every puck
+  once with its current position, so the queries still return supersets.
 - **Robot grid** (robot-parallel driver): the alive robots by cell, rebuilt every tick
   (counting sort; order inside a cell arbitrary) from counts taken in the previous tick's
   commit loop (``rg_cnt``). Its cells are at least the sonar reach, so the 3 x 3 cells
@@ -65,6 +65,12 @@ class GridsMixin:
         self.reorder_every = 100
         # robot-parallel driver: the puck grid is patched, not re-sorted, every tick
         self.incremental = self.driver == "robot"
+        #: puck sources a query scans: 2 with the overflow grid (0 the sorted puck grid, 1 the
+        #: overflow grid), else 1. Queries loop over the sources, and over the types, at run
+        #: time (``for src in range(self.NSRC)``): unrolled (``ti.static``), every nested query
+        #: (an observation's ranks, its occlusion tests) multiplied the compiled code, and the
+        #: kernel with every sensing option took minutes and ~6 GB to compile
+        self.NSRC = 2 if self.incremental else 1
         #: overflow grid: OF x OF puck cells per coarse cell; at most OL pucks on the list
         #: (then a full sort: about every OL / (respawns per tick) ticks)
         self.OF = 4
@@ -125,24 +131,48 @@ class GridsMixin:
         base = k * self.G2 + cy * self.G
         return self.g_start[e, base + ix0], self.g_start[e, base + ix1 + 1]
 
-    def puck_src(self, src: int):
-        """The fields (index, x, y, start) and cell factor of puck source ``src``: 0 the
-        sorted puck grid, 1 the overflow grid (robot-parallel driver). For ``ti.static``."""
-        if src == 0:
-            return self.g_idx, self.g_x, self.g_y, self.g_start, 1, self.G, self.G2
-        return self.o_idx, self.o_x, self.o_y, self.o_start, self.OF, self.OG, self.OG2
-
-    def n_puck_src(self) -> int:
-        """How many puck sources a query scans: 2 with the overflow grid, else 1."""
-        return 2 if self.incremental else 1
+    @ti.func
+    def src_factor(self, src):
+        """Puck cells per cell of puck source ``src`` (along each axis): 1 for the sorted
+        grid, ``OF`` for the overflow grid."""
+        f = 1
+        if ti.static(self.incremental):
+            if src != 0:
+                f = self.OF
+        return f
 
     @ti.func
-    def src_row(self, src: ti.template(), e, k, cy, ix0, ix1):
+    def src_row(self, src, e, k, cy, ix0, ix1):
         """Range [lo, hi) of puck source ``src`` holding type-k pucks of its row cy,
         columns ix0..ix1 (in that source's cells: puck cells divided by its factor)."""
-        _i, _x, _y, start, _f, G, G2 = ti.static(self.puck_src(src))
-        base = k * G2 + cy * G
-        return start[e, base + ix0], start[e, base + ix1 + 1]
+        lo = 0
+        hi = 0
+        if src == 0:
+            lo, hi = self.puck_row(e, k, cy, ix0, ix1)
+        else:
+            if ti.static(self.incremental):
+                base = k * self.OG2 + cy * self.OG
+                lo = self.o_start[e, base + ix0]
+                hi = self.o_start[e, base + ix1 + 1]
+        return lo, hi
+
+    @ti.func
+    def src_item(self, src, e, k):
+        """Slot k of puck source ``src``: (puck index, x, y), the position as the source's
+        copy holds it (``VOID`` for a voided slot of the sorted grid)."""
+        p = 0
+        x = 0.0
+        y = 0.0
+        if src == 0:
+            p = self.g_idx[e, k]
+            x = self.g_x[e, k]
+            y = self.g_y[e, k]
+        else:
+            if ti.static(self.incremental):
+                p = self.o_idx[e, k]
+                x = self.o_x[e, k]
+                y = self.o_y[e, k]
+        return p, x, y
 
     @ti.func
     def robot_row(self, e, cy, ix0, ix1):

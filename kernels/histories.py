@@ -99,15 +99,15 @@ class HistoriesMixin:
         """How many pucks of index below p, in the puck cells ix0..ix1 x iy0..iy1 of both
         puck sources, observer slot i records (the rank of puck p's sighting)."""
         r = 0
-        for src in ti.static(range(self.n_puck_src())):
-            gi, gx, gy, _st, F, _G, _G2 = ti.static(self.puck_src(src))
-            for tk in ti.static(range(self.K)):
+        for src in range(self.NSRC):
+            F = self.src_factor(src)
+            for tk in range(self.K):
                 for cy in range(iy0 // F, iy1 // F + 1):
                     lo, hi = self.src_row(src, e, tk, cy, ix0 // F, ix1 // F)
                     for k in range(lo, hi):
-                        p2 = gi[e, k]
-                        if p2 < p and self.sees_puck(e, i, t, x, y, c, s, p2, gx[e, k] - x,
-                                                     gy[e, k] - y, True):
+                        p2, gxk, gyk = self.src_item(src, e, k)
+                        if p2 < p and self.sees_puck(e, i, t, x, y, c, s, p2, gxk - x,
+                                                     gyk - y, True):
                             r += 1
         return r
 
@@ -122,29 +122,30 @@ class HistoriesMixin:
         own = self.task[e, i]
         m = 0
         mown = 0
-        for src in ti.static(range(self.n_puck_src())):
-            gi, gx, gy, _st, F, _G, _G2 = ti.static(self.puck_src(src))
-            for tk in ti.static(range(self.K)):
+        for src in range(self.NSRC):
+            F = self.src_factor(src)
+            for tk in range(self.K):
                 for cy in range(iy0 // F, iy1 // F + 1):
                     lo, hi = self.src_row(src, e, tk, cy, ix0 // F, ix1 // F)
                     for k in range(lo, hi):
-                        if self.sees_puck(e, i, t, x, y, c, s, gi[e, k], gx[e, k] - x,
-                                          gy[e, k] - y, True):
+                        gp, gxk, gyk = self.src_item(src, e, k)
+                        if self.sees_puck(e, i, t, x, y, c, s, gp, gxk - x,
+                                          gyk - y, True):
                             m += 1
                             if tk == own:
                                 mown += 1
         if m > 0:
             H = self.hp[e]
             h = self.ph_head[e, i]
-            for src in ti.static(range(self.n_puck_src())):
-                gi, gx, gy, _st, F, _G, _G2 = ti.static(self.puck_src(src))
-                for tk in ti.static(range(self.K)):
+            for src in range(self.NSRC):
+                F = self.src_factor(src)
+                for tk in range(self.K):
                     for cy in range(iy0 // F, iy1 // F + 1):
                         lo, hi = self.src_row(src, e, tk, cy, ix0 // F, ix1 // F)
                         for k in range(lo, hi):
-                            p = gi[e, k]
-                            if self.sees_puck(e, i, t, x, y, c, s, p, gx[e, k] - x,
-                                              gy[e, k] - y, True):
+                            p, gxk, gyk = self.src_item(src, e, k)
+                            if self.sees_puck(e, i, t, x, y, c, s, p, gxk - x,
+                                              gyk - y, True):
                                 r = 0
                                 if m > 1:
                                     r = self.puck_rank(e, i, t, x, y, c, s, p, ix0, ix1, iy0,

@@ -84,16 +84,16 @@ class PucksMixin:
             hy1 = ti.min(self.G - 1, hy + 1)
             # both puck sources; a puck being respawned this tick (claimed) does not count,
             # wherever its copy is
-            for src in ti.static(range(self.n_puck_src())):
-                gi, gx, gy, _st, F, _G, _G2 = ti.static(self.puck_src(src))
-                for tk in ti.static(range(self.K)):
+            for src in range(self.NSRC):
+                F = self.src_factor(src)
+                for tk in range(self.K):
                     for cy in range(hy0 // F, hy1 // F + 1):
                         lo, hi = self.src_row(src, e, tk, cy, hx0 // F, hx1 // F)
                         for k in range(lo, hi):
-                            q = gi[e, k]
+                            q, gxk, gyk = self.src_item(src, e, k)
                             if q != p and self.pclaim[e, q] == self.N:
-                                dx = gx[e, k] - nx
-                                dy = gy[e, k] - ny
+                                dx = gxk - nx
+                                dy = gyk - ny
                                 if dx * dx + dy * dy < pp2:
                                     free = False
         else:

@@ -220,15 +220,16 @@ class SensorsMixin:
                     ix1 = ti.min(self.G - 1, ix1 + 1)
                     iy0 = ti.max(0, iy0 - 1)
                     iy1 = ti.min(self.G - 1, iy1 + 1)
-                    for src in ti.static(range(self.n_puck_src())):
-                        gi, gx, gy, _st, F, _G, _G2 = ti.static(self.puck_src(src))
-                        for tk in ti.static(range(self.K)):
+                    for src in range(self.NSRC):
+                        F = self.src_factor(src)
+                        for tk in range(self.K):
                             for cy in range(iy0 // F, iy1 // F + 1):
                                 lo, hi = self.src_row(src, e, tk, cy, ix0 // F, ix1 // F)
                                 for k in range(lo, hi):
-                                    if gi[e, k] != puck_p:
-                                        qx = gx[e, k] - x
-                                        qy = gy[e, k] - y
+                                    gp, gxk, gyk = self.src_item(src, e, k)
+                                    if gp != puck_p:
+                                        qx = gxk - x
+                                        qy = gyk - y
                                         if qx * qx + qy * qy >= rr2:
                                             h0, h1, h2 = self.occluder_blocks(
                                                 qx, qy, pr2, ax, ay, nx, ny)
@@ -320,35 +321,38 @@ class SensorsMixin:
         by1 = self.cell_index(y + self.grip_reach)
         # the desired type's jaws are checked in the servo loop below (the jaws lie inside
         # the camera cone); here only the other types, if any colour can be grasped
-        for src in ti.static(range(self.n_puck_src())):
-            gi, gx, gy, _st, F, _G, _G2 = ti.static(self.puck_src(src))
-            for tk in ti.static(range(self.K)):
-                if ti.static(self.grasp_any) and tk != task:
-                    for cy in range(by0 // F, by1 // F + 1):
-                        lo, hi = self.src_row(src, e, tk, cy, bx0 // F, bx1 // F)
-                        for k in range(lo, hi):
-                            if self.in_jaws(gx[e, k] - x, gy[e, k] - y, c, s):
-                                beam_p = ti.min(beam_p, gi[e, k])
+        if ti.static(self.grasp_any):
+            for src in range(self.NSRC):
+                F = self.src_factor(src)
+                for tk in range(self.K):
+                    if tk != task:
+                        for cy in range(by0 // F, by1 // F + 1):
+                            lo, hi = self.src_row(src, e, tk, cy, bx0 // F, bx1 // F)
+                            for k in range(lo, hi):
+                                gp, gxk, gyk = self.src_item(src, e, k)
+                                if self.in_jaws(gxk - x, gyk - y, c, s):
+                                    beam_p = ti.min(beam_p, gp)
         ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
         best = FAR
         best_p = self.P
         bf = 0.0
         bl = 0.0
         found = 0
-        for src in ti.static(range(self.n_puck_src())):
-            gi, gx, gy, _st, F, _G, _G2 = ti.static(self.puck_src(src))
+        for src in range(self.NSRC):
+            F = self.src_factor(src)
             for cy in range(iy0 // F, iy1 // F + 1):
                 # the desired type's pucks of one grid row are contiguous in the sorted arrays
                 lo, hi = self.src_row(src, e, task, cy, ix0 // F, ix1 // F)
                 for k in range(lo, hi):
-                    dx = gx[e, k] - x
-                    dy = gy[e, k] - y
+                    gp, gxk, gyk = self.src_item(src, e, k)
+                    dx = gxk - x
+                    dy = gyk - y
                     d2 = dx * dx + dy * dy
                     if d2 <= self.grip_far2:
                         if self.in_jaws(dx, dy, c, s):
-                            beam_p = ti.min(beam_p, gi[e, k])
+                            beam_p = ti.min(beam_p, gp)
                     if d2 <= self.cam_r2 and d2 <= best:
-                        p = gi[e, k]
+                        p = gp
                         if (d2 < best or p < best_p) and self.in_cone(dx, dy, c, s):
                             best = d2
                             best_p = p
