@@ -8,7 +8,10 @@ R >= 2 runs and enough work the runs are split over single-threaded worker proce
 either driver). The figure compared is robot-ticks per second of *stepping*
 (``Result.meta["robot_ticks_per_second"]``, compile and start-up excluded); the wall time,
 which includes them, is printed beside it. Drivers alternate within each repeat, so a busy
-machine slows both alike; the median of ``--repeats`` is reported. Prints a table and writes
+machine slows both alike; the median of ``--repeats`` is reported. With R >= 2 the robot
+driver is also run with its split over worker processes forced on and off ("split" and "one"
+columns: wall seconds, start-up included), the table behind
+``lmms.runner.SPLIT_MIN_ROBOT_TICKS``. Prints a table and writes
 JSON (default ``benchmarks/results/bench_drivers.json``). Not part of the test run.
 
     python benchmarks/bench_drivers.py [--robots 500,1000,1500,2000,3000] [--runs 1,2]
@@ -29,15 +32,26 @@ os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
 
 
-def measure(n: int, runs: int, driver: str, duration: float) -> dict:
-    """One simulation of ``runs`` runs of an ``n``-robot swarm with ``driver``; its rates."""
+def measure(n: int, runs: int, driver: str, duration: float, split: bool | None = None
+            ) -> dict:
+    """One simulation of ``runs`` runs of an ``n``-robot swarm with ``driver``; its rates.
+    ``split`` True / False forces the robot driver's split over worker processes on / off
+    (by setting ``runner.SPLIT_MIN_ROBOT_TICKS`` for this call); None keeps the runner's
+    own choice."""
     from lmms import runner
     from lmms.studies.scale import scale_scenario
+
+    saved = runner.SPLIT_MIN_ROBOT_TICKS
+    if split is not None:
+        runner.SPLIT_MIN_ROBOT_TICKS = 0 if split else 1 << 62
 
     sc = scale_scenario(n, "constant-density", history=30, duration=duration, runs=runs,
                         driver=driver)
     t = time.perf_counter()
-    res = runner.simulate(sc, runs=runs, seed=0, threads=0, progress=False)
+    try:
+        res = runner.simulate(sc, runs=runs, seed=0, threads=0, progress=False)
+    finally:
+        runner.SPLIT_MIN_ROBOT_TICKS = saved
     return {"wall_s": time.perf_counter() - t,
             "robot_ticks_per_s": float(res.meta["robot_ticks_per_second"]),
             "processes": int(res.meta["processes"])}
@@ -55,13 +69,17 @@ def main() -> None:
     run_counts = [int(x) for x in args.runs.split(",")]
     rows = []
     print(f"{'robots':>7} {'runs':>4} | {'env Mrt/s':>9} {'robot Mrt/s':>11} {'robot/env':>9} | "
-          f"{'env wall':>8} {'robot wall':>10} | procs env/robot", flush=True)
+          f"{'env wall':>8} {'robot wall':>10} | procs env/robot | "
+          f"{'split wall':>10} {'one wall':>8}", flush=True)
     for n in sizes:
         for r in run_counts:
-            got: dict[str, list[dict]] = {"env": [], "robot": []}
+            variants = {"env": ("env", None), "robot": ("robot", None)}
+            if r >= 2:
+                variants.update({"split": ("robot", True), "one": ("robot", False)})
+            got: dict[str, list[dict]] = {v: [] for v in variants}
             for _ in range(args.repeats):
-                for d in ("env", "robot"):
-                    got[d].append(measure(n, r, d, args.duration))
+                for v, (d, split) in variants.items():
+                    got[v].append(measure(n, r, d, args.duration, split))
             med = {d: {k: statistics.median(x[k] for x in got[d])
                        for k in ("wall_s", "robot_ticks_per_s")} for d in got}
             flat = {f"{d}_{k}": v for d in med for k, v in med[d].items()}
@@ -74,7 +92,9 @@ def main() -> None:
             print(f"{n:>7} {r:>4} | {med['env']['robot_ticks_per_s'] / 1e6:>9.2f} "
                   f"{med['robot']['robot_ticks_per_s'] / 1e6:>11.2f} {ratio:>9.2f} | "
                   f"{med['env']['wall_s']:>7.1f}s {med['robot']['wall_s']:>9.1f}s | "
-                  f"{row['env_processes']}/{row['robot_processes']}", flush=True)
+                  f"{row['env_processes']}/{row['robot_processes']} | "
+                  + (f"{med['split']['wall_s']:>9.1f}s {med['one']['wall_s']:>7.1f}s"
+                     if "split" in med else ""), flush=True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"date": time.strftime("%Y-%m-%d %H:%M"),

@@ -2,33 +2,71 @@
 
 ``ti.init`` is process-wide; re-initialising destroys every existing field. Library code calls
 :func:`ensure_init` right before it builds a world, and it only re-initialises when the backend
-or thread count asked for differs from the current one.
+or thread count asked for differs from the current one, or, with ``fresh=True``, when no world
+is alive (:func:`track`): then a new Taichi program starts, so that the kernels of the next
+world are found in Taichi's offline cache.
+
+Why ``fresh``: Taichi keys a compiled kernel by its code *and the ids of the fields it
+touches*, which a program hands out in creation order. The second world of a process gets
+new ids, misses the on-disk cache and compiles its kernels again (measured: a 2 000-robot
+robot-parallel run, 100 s simulated, took 15 s in a process that had built a world before,
+10 s of it compiling; 3.5 s with a fresh program, whose ids repeat those of every earlier
+process). The runner asks for it before each world it builds.
 """
 
 import contextlib
 import os
+import weakref
 
 import taichi as ti
 
 _current: tuple | None = None
+
+#: ``fresh=True`` inits happen only while this is True. A fresh program also frees Taichi
+#: fields that are not a world's (a script's own ``ti.field``s): a script that keeps such
+#: fields across ``lmms.simulate`` calls sets this to False (its kernels then compile anew for
+#: each world, as before).
+fresh_programs = True
+
+#: the worlds whose Taichi fields are alive (a world leaves at ``close()`` or when it is
+#: garbage-collected, after which nothing can touch its fields)
+_live: "weakref.WeakSet" = weakref.WeakSet()
+
+
+def track(world) -> None:
+    """Record that ``world`` holds live Taichi fields (``fresh`` inits wait for it)."""
+    _live.add(world)
+
+
+def untrack(world) -> None:
+    """``world``'s fields are gone (it was closed)."""
+    _live.discard(world)
+
+
+def live_worlds() -> int:
+    """How many worlds hold live Taichi fields in this process."""
+    return len(_live)
 
 
 class BackendUnavailable(RuntimeError):
     """The requested Taichi backend cannot be used on this machine."""
 
 
-def ensure_init(backend: str = "cpu", threads: int = 0, *, profile: bool = False) -> None:
+def ensure_init(backend: str = "cpu", threads: int = 0, *, profile: bool = False,
+                fresh: bool = False) -> None:
     """Initialise Taichi for ``backend`` ("cpu" or "gpu") with ``threads`` CPU threads
     (0: all cores), unless it already is. ``profile`` turns on Taichi's kernel profiler
-    (per-loop times, for benchmarks; it slows every launch). Raises
-    :class:`BackendUnavailable` when CUDA is asked for and absent."""
+    (per-loop times, for benchmarks; it slows every launch). ``fresh``: start a new Taichi
+    program even if the current one fits, provided no world is alive (module docstring:
+    the next world's kernels then load from the offline cache instead of compiling).
+    Raises :class:`BackendUnavailable` when CUDA is asked for and absent."""
     global _current
     os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
     if backend not in ("cpu", "gpu"):
         raise ValueError(f"unknown backend {backend!r}; allowed: 'cpu', 'gpu'")
     n = int(threads) if threads and threads > 0 else (os.cpu_count() or 1)
     want = (backend, n) if not profile else (backend, n, "profile")
-    if _current == want:
+    if _current == want and not (fresh and fresh_programs and not _live):
         return
     if _current is not None:
         ti.reset()

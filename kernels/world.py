@@ -31,7 +31,7 @@ import math
 import numpy as np
 import taichi as ti
 
-from lmms.kernels import placement
+from lmms.kernels import placement, runtime
 from lmms.kernels.behaviours import (  # noqa: F401  (the behaviour codes, re-exported)
     AVOIDING,
     BEHAVIOURS,
@@ -108,6 +108,7 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
         self._configure_grids(sc)
         self._configure_sampling(sc)
         self._allocate()
+        runtime.track(self)
 
     def _size(self, sc, n_envs, seed, run_ids, puck_histories, robot_histories) -> None:
         """Initial counts, the seed, run ids and the per-environment history lengths."""
@@ -143,6 +144,7 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
         if not self._closed:
             self._tree.destroy()
             self._closed = True
+            runtime.untrack(self)
 
     def reset(self, env_index=None) -> None:
         """Random initial layout for environments ``env_index`` (None: all).

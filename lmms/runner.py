@@ -239,7 +239,9 @@ def _run_envs(sc: Scenario, run_ids, hp, hr, driver: str, threads: int, processe
     from lmms.kernels.world import World
 
     try:
-        ensure_init(sc.run.backend, threads)
+        # a fresh Taichi program when no world is alive: the kernels then load from the
+        # offline cache (kernels.runtime: a second world would otherwise compile anew)
+        ensure_init(sc.run.backend, threads, fresh=True)
     except BackendUnavailable as err:
         raise ScenarioError(str(err)) from None
     world = World(sc, len(hp), seed=sc.run.seed, run_ids=run_ids, puck_histories=hp,
