@@ -122,6 +122,51 @@ class DriversMixin:
         self.tick_flags[1] = 0
 
     @ti.kernel
+    def advance_grid_env(self, n: ti.i32):
+        """Robot-parallel driver, grid-serial mode (several environments): environments in
+        parallel, ``n`` ticks serially in each, every phase a serial loop over the robots
+        using the same grids and per-robot ``ti.func``s as :meth:`tick_robot`. Results are
+        bit-identical to it (no query depends on the order inside a grid cell); what it
+        saves is the ~7 thread-pool dispatches and barriers per tick, which at a few
+        thousand robots cost as much as the work."""
+        # one environment per task: Taichi's CPU loops hand out blocks of up to 32
+        # iterations, which would put two or three environments on one thread
+        ti.loop_config(block_dim=1)
+        for e in range(self.E):
+            for _ in range(n):
+                self.tick_grid_env(e)
+        # puck_moved / arbitrate raise these for tick_robot's loops; nothing reads them here
+        self.tick_flags[0] = 0
+        self.tick_flags[1] = 0
+
+    @ti.func
+    def tick_grid_env(self, e):
+        """One tick of environment e, serially, with the robot-parallel driver's grids."""
+        t = self.tick[e]
+        self.rebuild_robot_grid(e)
+        for i in range(self.N):
+            self.sense_act(e, i, t, True)
+        for i in range(self.N):
+            self.resolve(e, i, True)
+        for i in range(self.N):
+            self.commit(e, i)
+            self.count_robot(e, i)
+        for c in range(self.n_claims[e]):
+            self.consume(e, self.claims[e, c], t, True)
+        if self.g_dirty[e] != 0:  # the overflow list ran full: a full sort (and its list)
+            self.rebuild_grid(e)
+        elif self.o_changed[e] != 0:
+            self.build_overflow(e)
+        for c in range(self.n_claims[e]):
+            self.pclaim[e, self.claims[e, c]] = self.N
+        self.n_claims[e] = 0
+        t1 = t + 1
+        self.tick[e] = t1
+        s = self.sample_index(t1)
+        if s >= 0:
+            self.sample(e, s)
+
+    @ti.kernel
     def _rebuild_dirty_robot(self):
         """Robot-parallel driver: the full puck-grid sort, in parallel, of every environment
         marked ``g_dirty`` (after a perturbation or state load), and its empty overflow."""

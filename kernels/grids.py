@@ -405,6 +405,26 @@ class GridsMixin:
                                   1)
                 self.rg_idx[e, k] = i
 
+    @ti.func
+    def rebuild_robot_grid(self, e):
+        """The same counting sort as :meth:`rebuild_robot_grids_parallel`, serially for
+        environment e (the grid-serial tick, :meth:`DriversMixin.tick_grid_env`)."""
+        NC = self.RG * self.RG
+        acc = 0
+        for c in range(NC):
+            v = self.rg_cnt[e, c]
+            self.rg_start[e, c] = acc
+            self.rg_fill[e, c] = acc
+            self.rg_cnt[e, c] = 0
+            acc += v
+        self.rg_start[e, NC] = acc
+        for i in range(self.N):
+            if self.alive[e, i] != 0:
+                c = self.rcell_of(self.rx[e, i], self.ry[e, i])
+                k = self.rg_fill[e, c]
+                self.rg_fill[e, c] = k + 1
+                self.rg_idx[e, k] = i
+
     @ti.kernel
     def _rebuild_dirty(self):
         for e in range(self.E):

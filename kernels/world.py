@@ -72,8 +72,13 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
     """E independent environments of one scenario, on the Taichi runtime already initialised.
 
     ``driver``: "env" (environments in parallel, many ticks per launch: small swarms, many
-    runs) or "robot" (one tick per launch, parallel over every robot and puck, neighbours
-    from uniform grids: large swarms); both give identical results.
+    runs) or "robot" (neighbours from uniform grids: large swarms); both give identical
+    results. The robot driver runs in one of two modes, with identical results:
+    ``grid_serial`` False: one tick per launch, every phase parallel over (environment,
+    robot) (one large swarm on several threads); True: environments in parallel, many ticks
+    per launch, the robots of each environment serially (several runs, or one thread:
+    :meth:`DriversMixin.advance_grid_env`). None (default) picks True when there are at least
+    as many environments as Taichi threads.
     ``run_ids`` (E,) label each environment's random streams (default 0..E-1);
     ``puck_histories`` / ``robot_histories`` (E,) override the scenario's history lengths per
     environment. ``robot_capacity`` / ``puck_capacity``: slots for robots and pucks (default
@@ -89,10 +94,11 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
     def __init__(self, sc, n_envs: int, *, seed: int | None = None, run_ids=None,
                  puck_histories=None, robot_histories=None, driver: str = "env",
                  robot_capacity: int | None = None, puck_capacity: int | None = None,
-                 rule_table=None):
+                 rule_table=None, grid_serial: bool | None = None):
         if driver not in ("env", "robot"):
             raise ValueError(f"driver must be 'env' or 'robot', got {driver!r}")
         self.driver = driver
+        self._grid_serial = grid_serial
         self.sc = sc
         self._rule_given = rule_table
         self._size(sc, n_envs, seed, run_ids, puck_histories, robot_histories)
@@ -226,6 +232,15 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
                 -1, K, BY_TASK_STATS)
         return out
 
+    @property
+    def grid_serial(self) -> bool:
+        """Does the robot driver run in its grid-serial mode (class docstring)?"""
+        if self._grid_serial is not None:
+            return bool(self._grid_serial)
+        cur = runtime.current()
+        threads = cur[1] if cur is not None and cur[0] == "cpu" else 1 << 30
+        return self.E >= threads
+
     def compile(self) -> None:
         """Compile this world's stepping kernels now (a few seconds the first time; Taichi
         caches them on disk), so that timing :meth:`advance` measures stepping only."""
@@ -235,8 +250,11 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
         self._perm_spatial()
         self._permute()
         self._count_robots()
-        self.tick_robot(0, False)
-        self.tick_robot(0, True)
+        if self.grid_serial:
+            self.advance_grid_env(0)
+        else:
+            self.tick_robot(0, False)
+            self.tick_robot(0, True)
 
     def advance(self, n_ticks: int) -> None:
         """Advance every environment by ``n_ticks`` ticks with this world's driver."""
@@ -249,6 +267,18 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
                 self._rebuild_dirty_robot()
             # the robots may have moved, come or gone since the last tick's grid counts
             self._count_robots()
+            if self.grid_serial:
+                # many ticks per launch, up to each spatial re-sort
+                done = 0
+                while done < n_ticks:
+                    if self._ticks_since_sort % self.reorder_every == 0:
+                        self._sort_spatially()
+                    m = min(int(n_ticks) - done,
+                            self.reorder_every - self._ticks_since_sort % self.reorder_every)
+                    self.advance_grid_env(m)
+                    self._ticks_since_sort += m
+                    done += m
+                return
             due = self.samples_due(self.tick.to_numpy(), int(n_ticks))
             for k in range(int(n_ticks)):
                 if self._ticks_since_sort % self.reorder_every == 0:

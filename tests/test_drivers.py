@@ -18,13 +18,24 @@ def crowded(n_robots: int, area: float, seed_events=True) -> Scenario:
     return sc
 
 
-@pytest.mark.parametrize("n_robots,area,seed", [(20, 315.0, 3), (60, 315.0, 8)])
-def test_env_and_robot_drivers_identical(ti_runtime, n_robots, area, seed):
+def both_drivers(sc, seed: int, grid_serial: bool) -> dict:
+    """Two-environment worlds of each driver; the robot driver in the mode asked for."""
     from lmms.kernels.world import World
+
+    return {"env": World(sc, 2, seed=seed, driver="env"),
+            "robot": World(sc, 2, seed=seed, driver="robot", grid_serial=grid_serial)}
+
+
+@pytest.mark.parametrize("grid_serial", [False, True])
+@pytest.mark.parametrize("n_robots,area,seed", [(20, 315.0, 3), (60, 315.0, 8)])
+def test_env_and_robot_drivers_identical(ti_runtime, n_robots, area, seed, grid_serial):
+    """Both modes of the robot driver (parallel per tick; grid-serial, many ticks per launch)
+    give the env driver's state, histories and metrics bit for bit."""
     from lmms.runner import recolour
 
     sc = crowded(n_robots, area)
-    worlds = {d: World(sc, 2, seed=seed, driver=d) for d in ("env", "robot")}
+    worlds = both_drivers(sc, seed, grid_serial)
+    assert worlds["robot"].grid_serial is grid_serial
     try:
         for w in worlds.values():
             w.reset()
@@ -48,7 +59,8 @@ def test_env_and_robot_drivers_identical(ti_runtime, n_robots, area, seed):
             w.close()
 
 
-def test_robot_driver_overflow_full_sorts_identical(ti_runtime, monkeypatch):
+@pytest.mark.parametrize("grid_serial", [False, True])
+def test_robot_driver_overflow_full_sorts_identical(ti_runtime, monkeypatch, grid_serial):
     """With an overflow list of a few pucks the robot driver re-sorts its puck grid inside the
     tick again and again (whenever the list runs full) and still gives the env driver's
     results bit for bit, across spatial re-sorts, a recolouring and a checkpoint-style
@@ -58,7 +70,7 @@ def test_robot_driver_overflow_full_sorts_identical(ti_runtime, monkeypatch):
 
     monkeypatch.setattr(World, "overflow_min", 2)
     sc = crowded(60, 315.0)
-    worlds = {d: World(sc, 2, seed=5, driver=d) for d in ("env", "robot")}
+    worlds = both_drivers(sc, 5, grid_serial)
     try:
         rw = worlds["robot"]
         assert rw.OL == 9  # max(2, 150 // 16)
