@@ -63,6 +63,8 @@ def main() -> None:
     ap.add_argument("--runs", default="1,2")
     ap.add_argument("--duration", type=float, default=100.0, help="simulated s per run")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--variants", default="env,robot,split,one",
+                    help="which of env, robot (the runner's choice), split, one to run")
     ap.add_argument("--out", default="benchmarks/results/bench_drivers.json")
     args = ap.parse_args()
     sizes = [int(x) for x in args.robots.split(",")]
@@ -76,6 +78,7 @@ def main() -> None:
             variants = {"env": ("env", None), "robot": ("robot", None)}
             if r >= 2:
                 variants.update({"split": ("robot", True), "one": ("robot", False)})
+            variants = {k: v for k, v in variants.items() if k in args.variants.split(",")}
             got: dict[str, list[dict]] = {v: [] for v in variants}
             for _ in range(args.repeats):
                 for v, (d, split) in variants.items():
@@ -83,16 +86,16 @@ def main() -> None:
             med = {d: {k: statistics.median(x[k] for x in got[d])
                        for k in ("wall_s", "robot_ticks_per_s")} for d in got}
             flat = {f"{d}_{k}": v for d in med for k, v in med[d].items()}
-            row = {"robots": n, "runs": r, **flat,
-                   "env_processes": got["env"][0]["processes"],
-                   "robot_processes": got["robot"][0]["processes"],
-                   "samples": got}
+            row = {"robots": n, "runs": r, **flat, "samples": got,
+                   **{f"{v}_processes": got[v][0]["processes"] for v in got}}
             rows.append(row)
-            ratio = med["robot"]["robot_ticks_per_s"] / med["env"]["robot_ticks_per_s"]
-            print(f"{n:>7} {r:>4} | {med['env']['robot_ticks_per_s'] / 1e6:>9.2f} "
-                  f"{med['robot']['robot_ticks_per_s'] / 1e6:>11.2f} {ratio:>9.2f} | "
-                  f"{med['env']['wall_s']:>7.1f}s {med['robot']['wall_s']:>9.1f}s | "
-                  f"{row['env_processes']}/{row['robot_processes']} | "
+            nan = {"robot_ticks_per_s": float("nan"), "wall_s": float("nan")}
+            env, rob = med.get("env", nan), med.get("robot", nan)
+            ratio = rob["robot_ticks_per_s"] / env["robot_ticks_per_s"]
+            print(f"{n:>7} {r:>4} | {env['robot_ticks_per_s'] / 1e6:>9.2f} "
+                  f"{rob['robot_ticks_per_s'] / 1e6:>11.2f} {ratio:>9.2f} | "
+                  f"{env['wall_s']:>7.1f}s {rob['wall_s']:>9.1f}s | "
+                  f"{row.get('env_processes', '-')}/{row.get('robot_processes', '-')} | "
                   + (f"{med['split']['wall_s']:>9.1f}s {med['one']['wall_s']:>7.1f}s"
                      if "split" in med else ""), flush=True)
     out = Path(args.out)

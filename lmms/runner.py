@@ -194,9 +194,14 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
 #: on-disk cache).
 SPLIT_MIN_ENV_TICKS = 3_000_000
 
-#: The same bound for the robot-parallel driver, in robot-ticks (3 000 000 env-ticks of the
-#: paper's 20 robots: a few seconds of work).
-SPLIT_MIN_ROBOT_TICKS = 60_000_000
+#: The same bound for the robot-parallel driver, in robot-ticks. Measured with
+#: ``benchmarks/bench_drivers.py --runs 2 --variants split,one`` (benchmarks/README.md): two
+#: runs in two single-threaded workers against one process with both threads, wall time
+#: start-up included, break even at 5-6e6 robot-ticks (2 000 robots x 150 s: 4.6 / 3.9 s split
+#: against 4.3 / 4.0 s) and split wins above (5 000 x 150 s: 5.0 s against 6.4 s; 20 000:
+#: 11.5 s against 19.6 s); below, the split costs up to 0.3 s (1 000 x 150 s: 3.2 s against
+#: 2.9 s) for twice the stepping rate.
+SPLIT_MIN_ROBOT_TICKS = 5_000_000
 
 
 def split_workers(sc: Scenario, n_envs: int, driver: str, threads: int, processes) -> int:

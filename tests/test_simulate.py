@@ -158,9 +158,11 @@ def test_split_thresholds_count_the_work_of_each_driver():
     sc.run.duration = 2000.0           # 20 000 ticks x 2 envs x 2 000 robots = 8e7
     assert runner.split_workers(sc, 2, "robot", 2, ()) == 2
     assert runner.split_workers(sc, 2, "env", 2, ()) == 2            # 8e7 / 20 env-ticks
-    sc.run.duration = 1000.0           # 4e7 robot-ticks: not worth two start-ups
+    sc.run.duration = 150.0            # 6e6 robot-ticks: above the robot bound (5e6)
+    assert runner.split_workers(sc, 2, "robot", 2, ()) == 2
+    assert runner.split_workers(sc, 2, "env", 2, ()) == 1            # 3e5 env-ticks
+    sc.run.duration = 100.0            # 4e6 robot-ticks: not worth two start-ups
     assert runner.split_workers(sc, 2, "robot", 2, ()) == 1
-    assert runner.split_workers(sc, 2, "env", 2, ()) == 1
     sc.run.duration = 30000.0
     assert runner.split_workers(sc, 4, "robot", 2, ()) == 2          # capped at threads
     assert runner.split_workers(sc, 4, "robot", 1, ()) == 1          # one thread: no split
