@@ -123,15 +123,13 @@ class DriversMixin:
 
     @ti.kernel
     def advance_grid_env(self, n: ti.i32):
-        """Robot-parallel driver, grid-serial mode (several environments): environments in
-        parallel, ``n`` ticks serially in each, every phase a serial loop over the robots
+        """Robot-parallel driver, grid-serial mode (several environments, or one thread): a
+        loop over the environments, ``n`` ticks serially in each, every phase a serial loop
+        over the robots
         using the same grids and per-robot ``ti.func``s as :meth:`tick_robot`. Results are
         bit-identical to it (no query depends on the order inside a grid cell); what it
         saves is the ~7 thread-pool dispatches and barriers per tick, which at a few
         thousand robots cost as much as the work."""
-        # one environment per task: Taichi's CPU loops hand out blocks of up to 32
-        # iterations, which would put two or three environments on one thread
-        ti.loop_config(block_dim=1)
         for e in range(self.E):
             for _ in range(n):
                 self.tick_grid_env(e)

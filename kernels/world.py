@@ -75,10 +75,11 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
     runs) or "robot" (neighbours from uniform grids: large swarms); both give identical
     results. The robot driver runs in one of two modes, with identical results:
     ``grid_serial`` False: one tick per launch, every phase parallel over (environment,
-    robot) (one large swarm on several threads); True: environments in parallel, many ticks
-    per launch, the robots of each environment serially (several runs, or one thread:
-    :meth:`DriversMixin.advance_grid_env`). None (default) picks True when there are at least
-    as many environments as Taichi threads.
+    robot) (one large swarm on several threads); True: one loop over the environments, many
+    ticks per launch, the robots of each environment serially (several runs, or one thread:
+    :meth:`DriversMixin.advance_grid_env`; Taichi runs a loop of fewer than ~1 000 iterations
+    on one thread, so a few environments share one). None (default) picks True when there
+    are at least as many environments as Taichi threads.
     ``run_ids`` (E,) label each environment's random streams (default 0..E-1);
     ``puck_histories`` / ``robot_histories`` (E,) override the scenario's history lengths per
     environment. ``robot_capacity`` / ``puck_capacity``: slots for robots and pucks (default
