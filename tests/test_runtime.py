@@ -1,0 +1,67 @@
+"""Taichi runtime management (lmms.kernels.runtime): a fresh program only when no world is
+alive, so that a world's kernels load from the offline cache without killing live fields."""
+
+import numpy as np
+import taichi as ti
+from taichi.lang import impl
+
+from lmms.scenario import Scenario
+
+
+def small() -> Scenario:
+    sc = Scenario.paper(history=5)
+    sc.robots.count = 6
+    sc.pucks.count = 10
+    sc.run.duration = 20.0
+    sc.schedule.events = []
+    return sc
+
+
+def test_fresh_init_waits_for_live_worlds(ti_runtime):
+    from lmms.kernels import runtime
+    from lmms.kernels.world import World
+
+    runtime.ensure_init("cpu", 2)
+    w = World(small(), 1, seed=3)
+    w.reset()
+    assert runtime.live_worlds() >= 1
+    before = impl.get_runtime()
+    runtime.ensure_init("cpu", 2, fresh=True)  # a world is alive: the program stays
+    assert impl.get_runtime() is before
+    w.advance(20)  # its fields still work
+    assert int(w.tick.to_numpy()[0]) == 20
+    w.close()
+    assert runtime.live_worlds() == 0
+    runtime.ensure_init("cpu", 2, fresh=True)  # none alive: a new program
+    assert impl.get_runtime() is not before
+    assert runtime.current() == ("cpu", 2)
+    runtime.ensure_init("cpu", 2)  # without fresh: kept
+    after = impl.get_runtime()
+    runtime.ensure_init("cpu", 2)
+    assert impl.get_runtime() is after
+
+
+def test_fresh_programs_switch_keeps_the_program(ti_runtime, monkeypatch):
+    """A script that keeps Taichi fields of its own turns fresh programs off; its fields then
+    survive the runner's inits."""
+    from lmms import runner
+    from lmms.kernels import runtime
+
+    monkeypatch.setattr(runtime, "fresh_programs", False)
+    runtime.ensure_init("cpu", 2)
+    mine = ti.field(ti.i32, shape=4)
+    mine.fill(7)
+    res = runner.simulate(small(), runs=1, seed=1, threads=2, progress=False)
+    assert res.robot_fraction.size > 0
+    assert mine.to_numpy().tolist() == [7, 7, 7, 7]
+
+
+def test_runner_results_do_not_depend_on_fresh_programs(ti_runtime, monkeypatch):
+    from lmms import runner
+    from lmms.kernels import runtime
+
+    a = runner.simulate(small(), runs=2, seed=4, threads=2, progress=False)
+    monkeypatch.setattr(runtime, "fresh_programs", False)
+    b = runner.simulate(small(), runs=2, seed=4, threads=2, progress=False)
+    for name in ("robot_fraction", "switches", "observations", "collected"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
