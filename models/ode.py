@@ -237,6 +237,10 @@ from lmms.scenario import (
 )
 
 METHODS = ("mean-field", "rate")
+#: History closures of the mean-field chain (module docstring): ``"slots"`` (default) carries
+#: the expected colour of every ring-buffer slot, ``"urn"`` drops a random entry (plus the
+#: FIFO-aware drift of the mean; the closure before issue 11's switching-rate fix).
+CLOSURES = ("slots", "urn")
 
 #: Mass below which a grid cell at the edge of the occupied window is dropped (mean-field).
 _TOL = 1e-13
@@ -244,10 +248,12 @@ _TOL = 1e-13
 #: drops edge cells below this mass instead (its rounding noise is ~1e-9): results move by
 #: ~1e-6 and H = 100 runs ~1.5x faster.
 _TOL32 = 1e-9
+#: Slot closure: the largest push probability of one sub-step (:func:`_slot_pushes`).
+_SUB_P = 0.5
 
 
 def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
-                 method: str = "mean-field") -> Result:
+                 method: str = "mean-field", closure: str = "slots") -> Result:
     """Expected time course of the division of labour for scenario ``sc`` (one "run").
 
     ``obs_model``: observation statistics (default :meth:`ObservationModel.from_scenario`,
@@ -302,7 +308,7 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     marks: list[_Mark] = []
     if method == "mean-field":
         with single_threaded_blas():
-            tg, ng, cg, marks = _run_chain(sc, om)
+            tg, ng, cg, marks = _run_chain(sc, om, closure=closure)
     else:
         tg, ng, cg = _rate(sc, om)
     frac_red = np.clip(_red_at(times, tg, ng, marks), 0.0, 1.0)
@@ -621,6 +627,150 @@ def _fill_matrix(h: int, d: int, q: float) -> np.ndarray:
     return m
 
 
+# -- the slot closure (default): a first moment per ring-buffer slot ---------------------------
+
+
+def _pad(w: np.ndarray, axis: int, before: int, after: int) -> np.ndarray:
+    """``w`` with ``before`` / ``after`` zero cells added on ``axis``."""
+    if before == 0 and after == 0:
+        return w
+    shape = list(w.shape)
+    shape[axis] += before + after
+    out = np.zeros(shape, dtype=w.dtype)
+    idx = [slice(None)] * w.ndim
+    idx[axis] = slice(before, before + w.shape[axis])
+    out[tuple(idx)] = w
+    return out
+
+
+def _slot_pushes(w: np.ndarray, v: np.ndarray, axis: int, lo: int, h: int, q: np.ndarray,
+                 mu: np.ndarray, rep: float = 0.0, exact: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """One observation's pushes into *full* ring buffers of ``h`` entries under the slot
+    closure (module docstring): returns the joint mass and the slot profile after them.
+
+    ``w`` ``(S, A, B)``: the joint mass of the rows ``s`` (one per task, ``S`` 1 or 2), this
+    history's red count on ``axis`` (1 pucks, 2 robots) over the cells ``lo, lo + 1, ...``
+    (already padded by the cells the pushes may reach; mass pushed past them is dropped).
+    ``v`` ``(S, n, h)``: the profile ``v[s, k, i] = E[slot i red; task s, count k]`` of this
+    history, slot 0 the newest, ``n`` the cells on ``axis``. ``q`` ``(S,)``: red share of a
+    new entry per row; ``mu`` ``(S,)``: entries per observation per row; ``rep``: the entry
+    repeats the newest one w.p. ``rep`` (else a fresh draw; task-conditional model).
+
+    Each push drops slot ``h - 1``, red w.p. ``d = v[., h-1] / mass`` (the oldest slot's
+    expected colour in that cell), and shifts the slots; the other ``h - 1`` slots keep their
+    means rescaled to the count left, ``(k - x) / (k - d)`` for a dropped colour ``x`` (the
+    closure), which keeps every slot's expectation exact over the two branches.
+
+    The Poisson(``mu``) number of pushes: ``exact=True`` mixes the results of ``m = 0..M``
+    successive pushes with the Poisson weights (tail below 1e-10 cut); by default
+    :func:`_substeps` sub-steps, each pushing w.p. ``mu / K`` (:data:`_SUB_P` at most), i.e.
+    a Binomial(``K``, ``mu / K``) count with the closure applied after every sub-step: ~4x
+    fewer pushes for 1e-2 of the switching rate (module docstring).
+    """
+    dt = w.dtype
+    n = v.shape[1]
+    kk = (lo + np.arange(n, dtype=dt))[None, :]
+    d_lo = np.maximum(kk - (h - 1), 0.0)                   # a full history must drop red
+    d_hi = np.minimum(kk, 1.0)                             # an all-green one cannot
+    m = w.sum(axis=3 - axis)
+    qs = np.asarray(q, dtype=dt)[:, None]
+    mu = np.asarray(mu, dtype=np.float64)
+    if exact:   # Poisson weights per row, padded to one length: (S, M + 1)
+        ws = [_poisson_weights(float(x)) for x in mu]
+        pis = np.zeros((len(ws), max(len(x) for x in ws)))
+        for i, x in enumerate(ws):
+            pis[i, :len(x)] = x
+        pis = pis.astype(dt)
+        acc_w = w * pis[:, 0, None, None]
+        acc_v = v * pis[:, 0, None, None]
+        seq = list(pis.T[1:])
+    else:
+        k_sub = _substeps(float(mu.max()))
+        p_sub = (mu / k_sub).astype(dt)[:, None]
+        p_w, p_v = p_sub[:, :, None], p_sub[:, :, None]
+        seq = [None] * k_sub
+    for pi in seq:
+        msafe = np.maximum(m, 1e-30)
+        d = np.clip(v[:, :, -1] / msafe, d_lo, d_hi)
+        if rep > 0.0:   # the new entry repeats the newest w.p. rep
+            qz = rep * np.clip(v[:, :, 0] / msafe, 0.0, 1.0) + (1.0 - rep) * qs
+        else:
+            qz = qs
+        qd = qz * d
+        up = qz - qd                                       # red in, green out: k -> k + 1
+        dn = d - qd                                        # green in, red out: k -> k - 1
+        st = 1.0 - up - dn
+        if axis == 1:
+            nw = st[:, :, None] * w
+            nw[:, 1:, :] += up[:, :-1, None] * w[:, :-1, :]
+            nw[:, :-1, :] += dn[:, 1:, None] * w[:, 1:, :]
+        else:
+            nw = st[:, None, :] * w
+            nw[:, :, 1:] += up[:, None, :-1] * w[:, :, :-1]
+            nw[:, :, :-1] += dn[:, None, 1:] * w[:, :, 1:]
+        # the kept slots given the dropped colour x: means m_i + (d - x) delta_i, delta_i =
+        # m_i (1 - m_i) / sum_j m_j (1 - m_j) (module docstring); as masses (times the
+        # cell's) c0 = v + d u after a green drop, c1 = v - (1 - d) u after a red one
+        rest = v[:, :, :-1]
+        mi = np.clip(rest / msafe[:, :, None], 0.0, 1.0)
+        var = mi - mi * mi
+        u = var * (m / np.maximum(var.sum(axis=2), 1e-30))[:, :, None]
+        c0 = rest + d[:, :, None] * u
+        c1 = c0 - u
+        nv = np.empty_like(v)
+        nv[:, :, 1:] = qd[:, :, None] * c1 + (st - qd)[:, :, None] * c0
+        nv[:, 1:, 1:] += up[:, :-1, None] * c0[:, :-1]
+        nv[:, :-1, 1:] += dn[:, 1:, None] * c1[:, 1:]
+        um = up * m
+        nv[:, :, 0] = qd * m
+        nv[:, 1:, 0] += um[:, :-1]
+        nm = st * m
+        nm[:, 1:] += um[:, :-1]
+        nm[:, :-1] += (dn * m)[:, 1:]
+        if exact:
+            w, v, m = nw, nv, nm
+            acc_w += pi[:, None, None] * w
+            acc_v += pi[:, None, None] * v
+        else:   # push w.p. p_sub
+            w = w + p_w * (nw - w)
+            v = v + p_v * (nv - v)
+            m = m + p_sub * (nm - m)
+    if exact:
+        return acc_w, acc_v
+    return w, v
+
+
+def _substeps(mu: float) -> int:
+    """Sub-steps ``K`` for ``mu`` entries per observation: the fewest with ``mu / K`` at most
+    :data:`_SUB_P` (at least 1)."""
+    return max(int(math.ceil(mu / _SUB_P - 1e-9)), 1)
+
+
+def _slot_fill(w: np.ndarray, v: np.ndarray, axis: int, count: int, q: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` pushes into ring buffers that do not drop yet (approximation (c)):
+    ``k -> k + Bin(count, q_s)`` per row ``s``; the slots move ``count`` places older and the
+    new slots ``0..count-1`` hold ``i / count`` of the mass that got ``i`` red. ``w``, ``v``
+    as :func:`_slot_pushes`, padded by ``count`` cells at the top of ``axis``; the last
+    ``count`` slots of ``v`` must be empty (the history holds at most ``h - count``)."""
+    dt = w.dtype
+    m = w.sum(axis=3 - axis)
+    nw = np.zeros_like(w)
+    nv = np.zeros_like(v)
+    n = v.shape[1]
+    pmf = np.stack([_binom_pmf(count, float(x)) for x in q]).astype(dt)   # (S, count + 1)
+    for i in range(count + 1):
+        p = pmf[:, i]
+        if axis == 1:
+            nw[:, i:, :] += p[:, None, None] * w[:, :n - i, :]
+        else:
+            nw[:, :, i:] += p[:, None, None] * w[:, :, :n - i]
+        nv[:, i:, count:] += p[:, None, None] * v[:, :n - i, :-count]
+        nv[:, i:, :count] += (p * (i / count))[:, None, None] * m[:, :n - i, None]
+    return nw, nv
+
+
 def _trim(marg: np.ndarray, tol: float) -> tuple[int, int]:
     """Index range ``[a, b)`` from the first to the last cell of ``marg`` above ``tol``."""
     nz = np.flatnonzero(marg > tol)
@@ -665,11 +815,16 @@ class _Cohort:
     """
 
     __slots__ = ("weight", "w", "pl", "ph", "rl", "rh", "e_p", "e_r", "j_base", "lp", "lr",
-                 "n_red")
+                 "n_red", "vp", "vr")
 
-    def __init__(self, weight: float, red_share: float, j_base: int, dtype) -> None:
+    def __init__(self, weight: float, red_share: float, j_base: int, dtype,
+                 hp: int = 0, hr: int = 0) -> None:
         self.weight = weight
         self.w = np.array([red_share, 1.0 - red_share], dtype=dtype).reshape(2, 1, 1)
+        # slot closure: the slot profiles ``vp[s, k_p - pl, i]``, ``vr[s, k_r - rl, i]``
+        # (E[slot i red; task s, count k], slot 0 newest); empty histories hold no red
+        self.vp = np.zeros((2, 1, hp), dtype=dtype)
+        self.vr = np.zeros((2, 1, hr), dtype=dtype)
         self.pl, self.ph, self.rl, self.rh = 0, 1, 0, 1
         self.e_p = self.e_r = 0.0
         self.j_base = j_base
@@ -706,7 +861,14 @@ class _MeanFieldChain:
     """
 
     def __init__(self, sc: Scenario, om: ObservationModel, margin: int, exact_pushes: bool,
-                 precise: bool | None) -> None:
+                 precise: bool | None, closure: str = "slots",
+                 exact_poisson: bool = False) -> None:
+        if closure not in CLOSURES:
+            raise ValueError(f"closure = {closure!r}: must be one of {', '.join(CLOSURES)}")
+        if exact_pushes and closure != "urn":
+            raise ValueError("exact_pushes=True is the urn closure's reference path")
+        self.slots = closure == "slots"
+        self.exact_poisson = exact_poisson
         self.sc, self.om0, self.margin = sc, om, margin
         n = self.n = sc.robots.count
         self.pucks = int(sc.pucks.count)
@@ -728,7 +890,7 @@ class _MeanFieldChain:
         self._set_density(om, 0)
         n_red = self.n_red = initial_red_count(sc) / n
         # every robot starts with empty histories: all mass at k_p = k_r = 0
-        self.cohorts = [_Cohort(n, n_red, 0, dtype)]
+        self.cohorts = [_Cohort(n, n_red, 0, dtype, hp, hr)]
         self.n_list = [n_red]
         self.csum = [0.0, n_red]
         self.cum = 0.0
@@ -764,13 +926,14 @@ class _MeanFieldChain:
         self.inv = 1.0 / (n - 1) if n > 1 else 0.0
         # push operators: the urn's M(q) as polynomial coefficients, cached per share
         self.push_cache.clear()
-        self.cp = _push_poly(self.hp, mu_p)
+        self.rep_r = urn_repeat(om.repeat_chain("robots", self.hr)) if self.cond else 0.0
         if self.cond:
             self._set_conditional_pucks(om, j)
-        cr = _push_poly(self.hr, mu_r, urn_repeat(om.repeat_chain("robots", self.hr))
-                        if self.cond else 0.0)
-        self.cr_flat = cr.reshape(len(cr), -1).astype(self.dtype)
-        self.qpow_r = np.arange(len(cr)).astype(self.dtype)
+        if not self.slots:
+            self.cp = _push_poly(self.hp, mu_p)
+            cr = _push_poly(self.hr, mu_r, self.rep_r)
+            self.cr_flat = cr.reshape(len(cr), -1).astype(self.dtype)
+            self.qpow_r = np.arange(len(cr)).astype(self.dtype)
 
     def _set_conditional_pucks(self, om: ObservationModel, j: int) -> None:
         """Task-conditional model: per task (0 red, 1 green) the puck entries per observation
@@ -781,6 +944,7 @@ class _MeanFieldChain:
         q_now = float(puck_fractions_at(self.sc, self.t_grid[j:j + 1])[0, 0])
         self.phase_now = q_now
         self.mu_ps, self.cps, self.qps = [], [], []
+        self.rep_p = urn_repeat(om.repeat_chain("pucks", self.hp))
         for task in (0, 1):
             def recorded(q: float, task: int = task) -> float:
                 m = om.puck_means(np.array([q, 1.0 - q]), task)
@@ -789,8 +953,8 @@ class _MeanFieldChain:
             span = self.hp / mu * self.tau if mu > 0 else 0.0
             new, old, bar = _schedule_per_step(self.sc, self.t_grid, span, recorded)
             self.mu_ps.append(mu)
-            self.cps.append(_push_poly(self.hp, mu,
-                                       urn_repeat(om.repeat_chain("pucks", self.hp))))
+            if not self.slots:
+                self.cps.append(_push_poly(self.hp, mu, self.rep_p))
             self.qps.append((new.tolist(), old.tolist(), bar.tolist()))
 
     def step(self, j: int) -> None:
@@ -827,16 +991,20 @@ class _MeanFieldChain:
                 for c in self.cohorts:
                     m_s = float(c.w[s].sum(dtype=np.float64))
                     c.w[s] *= self.dtype(1.0 - frac)
+                    c.vp[s] *= self.dtype(1.0 - frac)
+                    c.vr[s] *= self.dtype(1.0 - frac)
                     c.weight = c.weight * (1.0 - frac * m_s)
                     total = float(c.w.sum(dtype=np.float64))
                     if total > 0:
                         c.w = c.w * self.dtype(1.0 / total)
+                        c.vp = c.vp * self.dtype(1.0 / total)
+                        c.vr = c.vr * self.dtype(1.0 / total)
             self.n = _whole(self.n - lost)
             self.cohorts = [c for c in self.cohorts if c.weight > 1e-12]
         elif isinstance(ev, AddRobots):
             red = 1.0 / len(names) if ev.task == RANDOM_TASK else \
                 (1.0 if names.index(ev.task) == 0 else 0.0)
-            self.cohorts.append(_Cohort(int(ev.count), red, j, self.dtype))
+            self.cohorts.append(_Cohort(int(ev.count), red, j, self.dtype, self.hp, self.hr))
             self.n = _whole(self.n + int(ev.count))
         elif isinstance(ev, SetPuckCount):
             self.pucks = int(ev.count)
@@ -931,6 +1099,10 @@ class _MeanFieldChain:
         hp, w, pl, ph = self.hp, c.w, c.pl, c.ph
         q_p = self.qp_new[j]
         lp_prev = c.lp
+        if self.slots:
+            self._slot_step(c, 1, lp_prev, lp_now, np.array([q_p, q_p]),
+                            np.array([self.mu_p, self.mu_p]), 0.0)
+            return
         if lp_prev == hp:
             q_old, q_bar = self.qp_old[j], self.qp_bar[j]
             if self.exact_pushes:
@@ -957,6 +1129,11 @@ class _MeanFieldChain:
         operators (a batched product)."""
         hp, w, pl, ph = self.hp, c.w, c.pl, c.ph
         lp_prev = c.lp
+        if self.slots:
+            self._slot_step(c, 1, lp_prev, lp_now,
+                            np.array([self.qps[0][0][j], self.qps[1][0][j]]),
+                            np.array(self.mu_ps), self.rep_p)
+            return
         if lp_prev == hp:
             npl, nph = max(pl - self.gp, 0), min(ph + self.gp, hp + 1)
             rows = []
@@ -991,6 +1168,8 @@ class _MeanFieldChain:
         for a full history, the FIFO-aware drift rates (or ``None``) and the push matrices."""
         hr = self.hr
         q_red, q_green = self.seen(self.n_red)
+        if self.slots:
+            return q_red, q_green, None, None
         n_old, n_bar = self.robot_window(j)
         o_red, o_green = self.seen(n_old)
         b_red, b_green = self.seen(n_bar)
@@ -1011,6 +1190,10 @@ class _MeanFieldChain:
         hr, w, rl, rh = self.hr, c.w, c.rl, c.rh
         q_red, q_green, e, mr = robots
         lr_prev = c.lr
+        if self.slots:
+            self._slot_step(c, 2, lr_prev, lr_now, np.array([q_red, q_green]),
+                            np.array([self.mu_r, self.mu_r]), self.rep_r)
+            return
         if lr_prev == hr:
             if e is not None:
                 w = _drift(w, e[:, rl:rh], axis=2)
@@ -1026,6 +1209,39 @@ class _MeanFieldChain:
             rh = nrh
         c.w, c.rl, c.rh = w, rl, rh
 
+    def _slot_step(self, c: _Cohort, axis: int, l_prev: int, l_now: int, q: np.ndarray,
+                   mu: np.ndarray, rep: float) -> None:
+        """Slot closure, one history of cohort ``c`` (``axis`` 1 pucks, 2 robots), red share
+        ``q`` ``(2,)`` of a new entry and entries per observation ``mu`` ``(2,)`` per task:
+        the pushes into a full history (:func:`_slot_pushes`; the window grows by at most
+        ``margin`` cells a side), or the ``l_now - l_prev`` entries a filling one gains
+        (:func:`_slot_fill`)."""
+        h = self.hp if axis == 1 else self.hr
+        lo, hi = (c.pl, c.ph) if axis == 1 else (c.rl, c.rh)
+        v = c.vp if axis == 1 else c.vr
+        if l_prev == h:
+            if float(np.max(mu)) <= 0.0:
+                return
+            reach = len(_poisson_weights(float(np.max(mu)))) - 1 if self.exact_poisson else \
+                _substeps(float(np.max(mu)))
+            grow = min(reach, self.margin)
+            nlo, nhi = max(lo - grow, 0), min(hi + grow, h + 1)
+            w = _pad(c.w, axis, lo - nlo, nhi - hi)
+            v = _pad(v, 1, lo - nlo, nhi - hi)
+            w, v = _slot_pushes(w, v, axis, nlo, h, q, mu, rep, self.exact_poisson)
+        elif l_now > l_prev:
+            nlo, nhi = lo, min(hi + l_now - l_prev, h + 1)
+            w = _pad(c.w, axis, 0, nhi - hi)
+            v = _pad(v, 1, 0, nhi - hi)
+            w, v = _slot_fill(w, v, axis, l_now - l_prev, q)
+        else:
+            return
+        c.w = w
+        if axis == 1:
+            c.vp, c.pl, c.ph = v, nlo, nhi
+        else:
+            c.vr, c.rl, c.rh = v, nlo, nhi
+
     def decide(self, c: _Cohort) -> None:
         """3. Decisions: mass ``f_s * P`` moves to the other task; the cohort's expected
         robots times the moved mass is its expected number of switches this step."""
@@ -1037,6 +1253,14 @@ class _MeanFieldChain:
             self.table_cache[key] = tab
         w = c.w
         out = w * tab[:, c.pl:c.ph, c.rl:c.rh]
+        if self.slots:  # the slot profiles move with the mass (the share of each cell moved)
+            for v, ax in ((c.vp, 2), (c.vr, 1)):
+                mass = w.sum(axis=ax)
+                frac = np.divide(out.sum(axis=ax), mass, out=np.zeros_like(mass),
+                                 where=mass > 1e-30)
+                mv = v * frac[:, :, None]
+                v -= mv
+                v += mv[::-1]
         w -= out
         w += out[::-1]
         self.cum += c.weight * float(out.sum(dtype=np.float64))
@@ -1052,6 +1276,8 @@ class _MeanFieldChain:
                 c0, d0 = _trim(w.sum(axis=(0, 1)), self.tol)
                 if a0 > 0 or b0 < c.ph - c.pl or c0 > 0 or d0 < c.rh - c.rl:
                     w = w[:, a0:b0, c0:d0]
+                    if self.slots:
+                        c.vp, c.vr = c.vp[:, a0:b0], c.vr[:, c0:d0]
                     pl, rl = c.pl, c.rl
                     c.pl, c.ph, c.rl, c.rh = pl + a0, pl + b0, rl + c0, rl + d0
                     m_sp = w.sum(axis=2)
@@ -1059,6 +1285,9 @@ class _MeanFieldChain:
             c.n_red = float(m_sp[0].sum(dtype=np.float64)) / total
             if abs(total - 1.0) > 1e-12:
                 w = w * self.dtype(1.0 / total)
+                if self.slots:
+                    c.vp = c.vp * self.dtype(1.0 / total)
+                    c.vr = c.vr * self.dtype(1.0 / total)
             c.w = w
         n_red = self.n_red = self._red_share()
         self.n_list.append(n_red)
@@ -1101,7 +1330,8 @@ def expected_failures(ev: FailRobots, alive: float, share: float) -> float:
 
 
 def _mean_field(sc: Scenario, om: ObservationModel, margin: int = 3,
-                exact_pushes: bool = False, precise: bool | None = None
+                exact_pushes: bool = False, precise: bool | None = None,
+                closure: str = "slots", exact_poisson: bool = False
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Step the master equation; return step times (s), red share and cumulative switches.
 
@@ -1120,18 +1350,19 @@ def _mean_field(sc: Scenario, om: ObservationModel, margin: int = 3,
     :class:`_MeanFieldChain`; swarm events are applied as :func:`_run_chain` says (the red
     share returned jumps at them; :func:`simulate_ode` reads the jumps from there).
     """
-    tg, ng, cg, _ = _run_chain(sc, om, margin, exact_pushes, precise)
+    tg, ng, cg, _ = _run_chain(sc, om, margin, exact_pushes, precise, closure, exact_poisson)
     return tg, ng, cg
 
 
 def _run_chain(sc: Scenario, om: ObservationModel, margin: int = 3,
-               exact_pushes: bool = False, precise: bool | None = None
+               exact_pushes: bool = False, precise: bool | None = None, closure: str = "slots",
+               exact_poisson: bool = False
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[_Mark]]:
     """Step the chain through the run, applying each swarm event after the last step at or
     before its :func:`~lmms.models.common.event_apply_time` ``t'`` (step ``floor(t' / tau)``).
     Returns step times, red share after each step, cumulative switches, and one
     :class:`_Mark` per event applied (the state just after it)."""
-    chain = _MeanFieldChain(sc, om, margin, exact_pushes, precise)
+    chain = _MeanFieldChain(sc, om, margin, exact_pushes, precise, closure, exact_poisson)
     duration = float(sc.run.duration)
     pending = [(event_apply_time(sc, ev.time), k, ev) for k, ev in swarm_events(sc)]
     pending = sorted((p for p in pending if p[0] < duration), key=lambda p: (p[0], p[1]))

@@ -1,5 +1,6 @@
 """Macroscopic models (lmms.models.ode): shapes, invariants, fixed points, the rule's use, and
-the mean-field machinery (push matrices, FIFO-aware drops, windowing, fast vs reference)."""
+the mean-field machinery (push matrices, the slot closure, FIFO-aware drops, windowing, fast vs
+reference)."""
 
 from __future__ import annotations
 
@@ -98,7 +99,7 @@ def test_rate_fixed_point_is_the_root_of_the_rate_equation(p: float) -> None:
 def test_mean_field_settles_under_constant_shares() -> None:
     r = ode.simulate_ode(_constant(10, 0.3, 8000.0))
     f = r.robot_fraction[0, :, 0]
-    assert abs(f[-1] - f[-200]) < 1e-6
+    assert abs(f[-1] - f[-200]) < 1e-5     # the slot profiles' slowest mode: ~1e-6 / 2000 s
     assert 0.3 < f[-1] < 0.36          # a few hundredths off the target, toward an even split
 
 
@@ -164,14 +165,14 @@ def test_fifo_drop_probability() -> None:
 
 
 def test_fast_pushes_match_the_reference() -> None:
-    """The first-order splitting (urn push + FIFO drift) against the reference that puts the
-    FIFO-aware drop into every push."""
+    """Urn closure: the first-order splitting (urn push + FIFO drift) against the reference
+    that puts the FIFO-aware drop into every push."""
     sc = _short(10, 6000.0)
     sc.schedule.events = [ProportionChange(2000.0, [0.8, 0.2]),
                           ProportionChange(4000.0, [0.5, 0.5])]
     om = ObservationModel.from_scenario(sc)
-    t, n_fast, c_fast = ode._mean_field(sc, om)
-    _, n_ref, c_ref = ode._mean_field(sc, om, exact_pushes=True)
+    t, n_fast, c_fast = ode._mean_field(sc, om, closure="urn")
+    _, n_ref, c_ref = ode._mean_field(sc, om, exact_pushes=True, closure="urn")
     assert np.abs(n_fast - n_ref).max() < 0.02
     assert abs(c_fast[-1] / c_ref[-1] - 1) < 0.01
 
@@ -255,3 +256,123 @@ def test_conditional_ode_agrees_with_the_conditional_des() -> None:
         se = runs.std(ddof=1) / np.sqrt(len(runs))
         # 3 standard errors of the DES mean plus the closure's known few thousandths
         assert abs(runs.mean() - o.robot_fraction[0, m, 0].mean()) < 3 * se + 0.01
+
+
+# -- the slot closure (issue 11: the ODE's switching rate) ----------------------------------
+
+
+def _one_history(h: int, q: float) -> tuple[np.ndarray, np.ndarray]:
+    """A full history of ``h`` entries, Bin(h, q) content, flat slot profile, one row."""
+    k = np.arange(h + 1)
+    w = binom.pmf(k, h, q)[None, :, None]
+    v = np.repeat((w[0, :, 0] * k / h)[None, :, None], h, axis=2)
+    return w, v
+
+
+@pytest.mark.parametrize("exact", [True, False])
+def test_slot_profile_mean_follows_the_ring_buffer(exact: bool) -> None:
+    """Without decisions the slot profile's totals are expectations: after the share
+    of new entries jumps from 0.3 to 0.8 the mean content is that of a ring buffer, 0.8 per
+    entry pushed since and 0.3 per older one (a boxcar: all new after ``h`` pushes), for
+    the Poisson count (``exact``) and for the sub-steps' Binomial count. The urn's mean
+    relaxes exponentially and is still short of the ring buffer's there."""
+    from scipy.stats import poisson
+
+    h, mu, q0, q1 = 12, 1.7, 0.3, 0.8
+    w, v = _one_history(h, q0)
+    wu = w.copy()
+    k = np.arange(h + 1)
+    kk = ode._substeps(mu)
+    for j in range(1, 16):
+        w, v = ode._slot_pushes(w, v, 1, 0, h, np.array([q1]), np.array([mu]), 0.0, exact)
+        if exact:
+            n_new = poisson(j * mu)
+        else:
+            n_new = binom(j * kk, mu / kk)
+        e_new = sum(min(m, h) * n_new.pmf(m) for m in range(200))
+        want = q1 * e_new + q0 * (h - e_new)
+        # exact but for the clipping of d (below: a few 1e-5 of an entry)
+        assert float(w[0, :, 0] @ k) == pytest.approx(want, abs=1e-4)
+        # the slots add up to the content of each cell (to the clipping of d near the
+        # all-red and all-green cells, where the closure's slot means leave [0, 1]: a few
+        # 1e-6 of the mass)
+        np.testing.assert_allclose(v[0].sum(axis=1), k * w[0, :, 0], atol=1e-5)
+    assert w.sum() == pytest.approx(1.0, abs=1e-9)
+    urn = ode._push_poly(h, mu)
+    m_urn = np.tensordot(q1 ** np.arange(len(urn)), urn, 1)
+    pu = wu[0, :, 0]
+    for _ in range(15):
+        pu = m_urn @ pu
+    assert float(pu @ k) < want - 0.3
+
+
+@pytest.mark.parametrize("h", [10, 30])
+def test_slot_pushes_keep_the_binomial(h: int) -> None:
+    """Steady shares: Bin(h, q) with a flat profile is stationary (as for the urn and the
+    ring buffer), in both push counts."""
+    for exact in (True, False):
+        w, v = _one_history(h, 0.35)
+        w0 = w.copy()
+        for _ in range(50):
+            w, v = ode._slot_pushes(w, v, 1, 0, h, np.array([0.35]), np.array([2.4]), 0.0,
+                                    exact)
+        np.testing.assert_allclose(w, w0, atol=1e-10)
+
+
+def test_substeps_agree_with_the_poisson_mixture() -> None:
+    """The default sub-steps against the exact Poisson count (module docstring: about 1e-2
+    of the switching rate, shares within 0.02)."""
+    sc = _short(10, 3000.0)
+    om = ObservationModel.from_scenario(sc)
+    _, n_sub, c_sub = ode._mean_field(sc, om)
+    _, n_ex, c_ex = ode._mean_field(sc, om, exact_poisson=True)
+    assert np.abs(n_sub - n_ex).max() < 0.02
+    assert abs(c_sub[-1] / c_ex[-1] - 1) < 0.03
+
+
+def test_slot_closure_switches_like_the_ring_buffers_of_the_des() -> None:
+    """The point of the slot closure: the DES's ring buffers flush an entry exactly ``H``
+    pushes after it came in, the urn keeps it a geometric time, so the urn chain switches
+    ~20 % less than the DES. With 100 robots (finite-swarm effects small) at constant shares
+    the slot closure's switching rate is within 5 % (its measured closure error is 2-3 %)
+    plus 3 standard errors of the DES's; the urn's is not."""
+    from lmms.models.des import simulate_des
+
+    sc = Scenario.paper(10)
+    sc.schedule.events = []
+    sc.run.duration = 8000.0
+    om = ObservationModel.from_scenario(sc)
+    sc.robots.count = 100
+    d = simulate_des(sc, runs=4, seed=5, obs_model=om)
+    sel = d.window_starts >= 2000.0
+    hours = (sc.run.duration - 2000.0) / 3600.0
+    per_run = d.switches[:, sel].sum(axis=1) / sc.robots.count / hours
+    des_rate = per_run.mean()
+    se = per_run.std(ddof=1) / np.sqrt(len(per_run))
+    rates = {}
+    for closure in ode.CLOSURES:
+        o = ode.simulate_ode(sc, obs_model=om, closure=closure)
+        rates[closure] = o.switches[0, sel].sum() / sc.robots.count / hours
+    assert abs(rates["slots"] - des_rate) < 0.05 * des_rate + 3 * se
+    assert rates["urn"] < 0.85 * des_rate
+
+
+def test_slot_closure_keeps_working_with_swarm_events() -> None:
+    """Failures (of all and of one task), an addition and a puck-count change: the slot
+    profiles move with the mass, so the chain stays normalised and its shares agree with the
+    urn closure's (same events, a different history closure) to a few hundredths."""
+    from lmms.scenario import AddRobots, FailRobots, SetPuckCount
+
+    sc = _short(10, 4000.0)
+    sc.schedule.events = [ProportionChange(1000.0, [0.8, 0.2]),
+                          FailRobots(1500.0, fraction=0.25),
+                          FailRobots(2000.0, fraction=0.5, task="red"),
+                          AddRobots(2500.0, count=6, task="random"),
+                          SetPuckCount(3000.0, count=30)]
+    a = ode.simulate_ode(sc)
+    b = ode.simulate_ode(sc, closure="urn")
+    f = a.robot_fraction[0, :, 0]
+    assert np.all((f >= 0) & (f <= 1))
+    np.testing.assert_allclose(a.alive, b.alive, rtol=0.02)  # a task failure: E[X] differs
+    assert np.abs(f - b.robot_fraction[0, :, 0]).max() < 0.05
+    assert a.switches.sum() > b.switches.sum()
