@@ -59,31 +59,55 @@ methods differ in how they close these averages.
     3. the decision: mass ``P[s, k_p, k_r] f_s(k_r, k_p)`` moves to the other task (the switch
        count of the step is ``N`` times the total moved).
 
-    A push into a full history of ``H`` entries holding ``k`` red adds an entry red w.p. ``q``
-    and drops the oldest. A chain over ``k`` alone cannot know the oldest entry's colour; two
-    closures are combined:
+    A push into a full ring buffer of ``H`` entries holding ``k`` red adds an entry red w.p.
+    ``q`` and drops the *oldest*. A chain over ``k`` alone cannot know the oldest entry's
+    colour; the closure (``closure=``, :data:`CLOSURES`):
 
-    - *urn* ("binomial mixing"): the content is treated as exchangeable, so the dropped entry
-      is red w.p. ``k/H``. One push is the tridiagonal ``A(q) = A0 + q A1``; ``Poisson(mu)``
-      pushes are ``M(q) = sum_m pi_m A(q)^m``, a polynomial in ``q`` whose coefficient matrices
-      are computed once, so ``M(q)`` costs one small product per step. Under steady shares this
-      is exact for the content's distribution (``Bin(H, q)`` is stationary), but it gives each
-      entry a geometric lifetime instead of exactly ``H`` pushes: after a change the urn's
-      memory decays exponentially where the ring buffer's is a boxcar. That difference
-      matters: with H = 100 the robot history spans ~1100 s, the boxcar delay makes the
-      division of labour oscillate in the DES (also with 500 robots), and the pure urn model
-      damps it out (RMS error 0.13 against 0.05 with the correction below).
-    - *FIFO-aware drop*: the oldest entry was pushed a history span ago (``H/mu``
-      observations), so it is red w.p. ``q_old`` (the share then); taking the other ``H - 1``
-      as i.i.d. with the window-mean share ``q_bar`` gives
-      ``P(dropped red | k) = d_k = rho k / (rho k + H - k)``, ``rho`` the odds ratio of
-      ``q_old`` to ``q_bar`` (:func:`_drop_red`): ``k/H`` when steady, mean ``~q_old`` always,
-      so the mean content follows the ring buffer's window. It is applied as a first-order
-      split: before the urn push, mass moves ``k -> k -+ 1`` with probability
-      ``mu |d_k - k/H|`` (the expected extra red / green drops). A reference path applies
-      ``d_k`` inside every push (``_mean_field(..., exact_pushes=True)``, ~4x slower); the two
-      differ by < 0.015 in the red share for H <= 30 (tested for H = 10) and by < 0.04 RMS for
-      H = 100, with the same distance to the DES.
+    - ``"slots"`` (default; issue 11). Besides ``P`` the chain carries, per history, the
+      expected colour of every ring-buffer slot, ``V[s, k, i] = E[slot i red; task s, count
+      k]`` (slot 0 the newest; marginal over the other history's count: ``2 (H+1) H``
+      numbers). A push drops slot ``H - 1``, red w.p. ``d = V[s, k, H-1] / P[s, k]``, and
+      shifts the slots; given the dropped colour ``x`` the kept slots' means become ``m_i +
+      (d - x) delta_i``, ``delta_i = m_i (1 - m_i) / sum_j m_j (1 - m_j)`` (the first-order
+      conditioning of independent slots with means ``m_i`` on their count: the closure). That
+      keeps every slot's expectation exact over the two branches, so without decisions the
+      mean content is a ring buffer's, a boxcar over the last ``H`` pushes (to ~1e-4 of an
+      entry: ``d`` is clipped to [0, 1] where the closure's slot means leave it, near the
+      all-red and all-green cells). A decision moves each cell's slot profile with its mass
+      (slot colours taken independent of the other history's count given ``(s, k)``).
+      Schedule changes need no special treatment: the slots pushed before a change carry the
+      old share. Why it matters for switching: a robot in a cell where the rule tells it to
+      leave got there through its recent entries; a ring buffer drops the older, calmer ones
+      first and keeps the new ones ``H`` pushes, so the excursion persists and the robot
+      leaves; the urn drops a random entry, as likely a new one, so the excursion erodes at
+      once and the robot often stays. The slot profile of a (task, count) cell carries this:
+      the robots still on a task in a leave-favouring cell are mostly ones that arrived
+      recently, so their oldest slots are calm. Measured, switches per robot-hour of one robot
+      in a steady well-mixed world (plain model, paper rates, 30 % red pucks, robot share
+      fixed): ring-buffer Monte Carlo / slot chain / urn chain 12.25 / 12.11 / 10.13 for H =
+      10, 4.92 / 4.85 / 4.01 for H = 30, 1.71 / 1.69 / 1.39 for H = 100; the DES with
+      *random-replacement* histories instead of ring buffers drops from 12.9 / 5.59 / 2.74 to
+      10.3 / 4.27 / 1.65 (paper scenario; the urn chain: 9.98 / 4.09 / 2.17), which is how the
+      diagnosis was checked. The Poisson(``mu``) pushes of one observation are taken as
+      ``K = ceil(mu / 0.5)`` sub-steps, each pushing w.p. ``mu / K`` with the closure after
+      each (:func:`_slot_pushes`); ``_mean_field(..., exact_poisson=True)`` mixes ``m = 0..M``
+      successive pushes with the Poisson weights instead, ~3x slower and ~1 % (H <= 30) to
+      4 % (H = 100) fewer switches, shares within 0.02. With the task-conditional repeat chain
+      each new entry repeats the newest slot's colour w.p. ``c' =`` :func:`urn_repeat` ``(c)``
+      (its content then spreads like the DES's ring buffer, within 1 %, as the urn's does).
+    - ``"urn"`` (the chain before issue 11, for comparison): the content is treated as
+      exchangeable, the dropped entry red w.p. ``k/H``. One push is the tridiagonal ``A(q) =
+      A0 + q A1``; ``Poisson(mu)`` pushes are ``M(q) = sum_m pi_m A(q)^m``, a polynomial in
+      ``q`` whose coefficients are computed once (:func:`_push_poly`). ``Bin(H, q)`` is
+      stationary, but each entry lives a geometric number of pushes instead of exactly ``H``,
+      so the mean after a change relaxes exponentially; a *FIFO-aware drift* corrects the
+      mean: the oldest entry is red w.p. ``q_old`` (the share a span ago), so ``P(dropped red |
+      k) = d_k = rho k / (rho k + H - k)`` (:func:`_drop_red`, ``rho`` the odds ratio of
+      ``q_old`` to the window mean), applied as a first-order split before the urn push
+      (mass moves ``k -> k -+ 1`` w.p. ``mu |d_k - k/H|``; ``exact_pushes=True`` puts ``d_k``
+      in every push, the reference). The order of the entries is lost: the urn chain switches
+      15-25 % less than the ring buffers it stands for (above); with the robot coupling of
+      (b) below the paper scenario's urn chain is 20-25 % under the DES.
 
     Time: the chain advances in fixed steps of ``tau``, all robots observing together - an exact
     discrete-time Markov chain per observation, and the same as forward Euler with step ``tau``
@@ -248,8 +272,8 @@ _TOL = 1e-13
 #: drops edge cells below this mass instead (its rounding noise is ~1e-9): results move by
 #: ~1e-6 and H = 100 runs ~1.5x faster.
 _TOL32 = 1e-9
-#: Slot closure: the largest push probability of one sub-step (:func:`_slot_pushes`).
-_SUB_P = 0.5
+#: Slot closure: the most entries one sub-step pushes on average (:func:`_slot_pushes`).
+_SUB_MEAN = 1.0
 
 
 def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
@@ -643,6 +667,51 @@ def _pad(w: np.ndarray, axis: int, before: int, after: int) -> np.ndarray:
     return out
 
 
+def _slot_push(w: np.ndarray, v: np.ndarray, m: np.ndarray, axis: int, kk: np.ndarray,
+               d_lo: np.ndarray, d_hi: np.ndarray, qs: np.ndarray, rep: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One push under the slot closure (:func:`_slot_pushes`): the joint mass ``w``, slot
+    profile ``v`` and this history's marginal mass ``m`` ``(S, n)`` after it."""
+    msafe = np.maximum(m, 1e-30)
+    d = np.clip(v[:, :, -1] / msafe, d_lo, d_hi)           # the oldest slot is dropped
+    if rep > 0.0:   # the new entry repeats the newest w.p. rep
+        qz = rep * np.clip(v[:, :, 0] / msafe, 0.0, 1.0) + (1.0 - rep) * qs
+    else:
+        qz = qs
+    qd = qz * d
+    up = qz - qd                                           # red in, green out: k -> k + 1
+    dn = d - qd                                            # green in, red out: k -> k - 1
+    st = 1.0 - up - dn
+    if axis == 1:
+        nw = st[:, :, None] * w
+        nw[:, 1:, :] += up[:, :-1, None] * w[:, :-1, :]
+        nw[:, :-1, :] += dn[:, 1:, None] * w[:, 1:, :]
+    else:
+        nw = st[:, None, :] * w
+        nw[:, :, 1:] += up[:, None, :-1] * w[:, :, :-1]
+        nw[:, :, :-1] += dn[:, None, 1:] * w[:, :, 1:]
+    # the kept slots given the dropped colour x: means m_i + (d - x) delta_i, delta_i =
+    # m_i (1 - m_i) / sum_j m_j (1 - m_j) (module docstring); as masses (times the cell's)
+    # c0 = v + d u after a green drop, c1 = v - (1 - d) u after a red one
+    rest = v[:, :, :-1]
+    mi = np.clip(rest / msafe[:, :, None], 0.0, 1.0)
+    var = mi - mi * mi
+    u = var * (m / np.maximum(var.sum(axis=2), 1e-30))[:, :, None]
+    c0 = rest + d[:, :, None] * u
+    c1 = c0 - u
+    nv = np.empty_like(v)
+    nv[:, :, 1:] = qd[:, :, None] * c1 + (st - qd)[:, :, None] * c0
+    nv[:, 1:, 1:] += up[:, :-1, None] * c0[:, :-1]
+    nv[:, :-1, 1:] += dn[:, 1:, None] * c1[:, 1:]
+    um = up * m                                            # the new slot 0: red mass
+    nv[:, :, 0] = qd * m
+    nv[:, 1:, 0] += um[:, :-1]
+    nm = st * m
+    nm[:, 1:] += um[:, :-1]
+    nm[:, :-1] += (dn * m)[:, 1:]
+    return nw, nv, nm
+
+
 def _slot_pushes(w: np.ndarray, v: np.ndarray, axis: int, lo: int, h: int, q: np.ndarray,
                  mu: np.ndarray, rep: float = 0.0, exact: bool = False
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -658,15 +727,16 @@ def _slot_pushes(w: np.ndarray, v: np.ndarray, axis: int, lo: int, h: int, q: np
     repeats the newest one w.p. ``rep`` (else a fresh draw; task-conditional model).
 
     Each push drops slot ``h - 1``, red w.p. ``d = v[., h-1] / mass`` (the oldest slot's
-    expected colour in that cell), and shifts the slots; the other ``h - 1`` slots keep their
-    means rescaled to the count left, ``(k - x) / (k - d)`` for a dropped colour ``x`` (the
-    closure), which keeps every slot's expectation exact over the two branches.
+    expected colour in that cell), and shifts the slots; the kept slots are conditioned on
+    the dropped colour (module docstring: every slot's expectation stays exact).
 
     The Poisson(``mu``) number of pushes: ``exact=True`` mixes the results of ``m = 0..M``
-    successive pushes with the Poisson weights (tail below 1e-10 cut); by default
-    :func:`_substeps` sub-steps, each pushing w.p. ``mu / K`` (:data:`_SUB_P` at most), i.e.
-    a Binomial(``K``, ``mu / K``) count with the closure applied after every sub-step: ~4x
-    fewer pushes for 1e-2 of the switching rate (module docstring).
+    successive pushes with the Poisson weights (tail below 1e-10 cut). By default ``K =``
+    :func:`_substeps` sub-steps of ``lam = mu / K <= 1`` pushes on average, each a mixture of
+    no push (w.p. ``exp(-lam)``, as Poisson), one, or two successive pushes (w.p. ``(1 -
+    exp(-lam)) r``, ``r`` set so that the mean is ``lam``), the closure applied between them:
+    ``2 K`` pushes instead of ``M`` (~3x fewer), the count's mean and the probability of no
+    push exact (so ``H = 1`` is exact), its variance ``~0.8 mu`` instead of ``mu``.
     """
     dt = w.dtype
     n = v.shape[1]
@@ -676,6 +746,7 @@ def _slot_pushes(w: np.ndarray, v: np.ndarray, axis: int, lo: int, h: int, q: np
     m = w.sum(axis=3 - axis)
     qs = np.asarray(q, dtype=dt)[:, None]
     mu = np.asarray(mu, dtype=np.float64)
+    args = (axis, kk, d_lo, d_hi, qs, rep)
     if exact:   # Poisson weights per row, padded to one length: (S, M + 1)
         ws = [_poisson_weights(float(x)) for x in mu]
         pis = np.zeros((len(ws), max(len(x) for x in ws)))
@@ -684,67 +755,31 @@ def _slot_pushes(w: np.ndarray, v: np.ndarray, axis: int, lo: int, h: int, q: np
         pis = pis.astype(dt)
         acc_w = w * pis[:, 0, None, None]
         acc_v = v * pis[:, 0, None, None]
-        seq = list(pis.T[1:])
-    else:
-        k_sub = _substeps(float(mu.max()))
-        p_sub = (mu / k_sub).astype(dt)[:, None]
-        p_w, p_v = p_sub[:, :, None], p_sub[:, :, None]
-        seq = [None] * k_sub
-    for pi in seq:
-        msafe = np.maximum(m, 1e-30)
-        d = np.clip(v[:, :, -1] / msafe, d_lo, d_hi)
-        if rep > 0.0:   # the new entry repeats the newest w.p. rep
-            qz = rep * np.clip(v[:, :, 0] / msafe, 0.0, 1.0) + (1.0 - rep) * qs
-        else:
-            qz = qs
-        qd = qz * d
-        up = qz - qd                                       # red in, green out: k -> k + 1
-        dn = d - qd                                        # green in, red out: k -> k - 1
-        st = 1.0 - up - dn
-        if axis == 1:
-            nw = st[:, :, None] * w
-            nw[:, 1:, :] += up[:, :-1, None] * w[:, :-1, :]
-            nw[:, :-1, :] += dn[:, 1:, None] * w[:, 1:, :]
-        else:
-            nw = st[:, None, :] * w
-            nw[:, :, 1:] += up[:, None, :-1] * w[:, :, :-1]
-            nw[:, :, :-1] += dn[:, None, 1:] * w[:, :, 1:]
-        # the kept slots given the dropped colour x: means m_i + (d - x) delta_i, delta_i =
-        # m_i (1 - m_i) / sum_j m_j (1 - m_j) (module docstring); as masses (times the
-        # cell's) c0 = v + d u after a green drop, c1 = v - (1 - d) u after a red one
-        rest = v[:, :, :-1]
-        mi = np.clip(rest / msafe[:, :, None], 0.0, 1.0)
-        var = mi - mi * mi
-        u = var * (m / np.maximum(var.sum(axis=2), 1e-30))[:, :, None]
-        c0 = rest + d[:, :, None] * u
-        c1 = c0 - u
-        nv = np.empty_like(v)
-        nv[:, :, 1:] = qd[:, :, None] * c1 + (st - qd)[:, :, None] * c0
-        nv[:, 1:, 1:] += up[:, :-1, None] * c0[:, :-1]
-        nv[:, :-1, 1:] += dn[:, 1:, None] * c1[:, 1:]
-        um = up * m
-        nv[:, :, 0] = qd * m
-        nv[:, 1:, 0] += um[:, :-1]
-        nm = st * m
-        nm[:, 1:] += um[:, :-1]
-        nm[:, :-1] += (dn * m)[:, 1:]
-        if exact:
-            w, v, m = nw, nv, nm
+        for pi in pis.T[1:]:
+            w, v, m = _slot_push(w, v, m, *args)
             acc_w += pi[:, None, None] * w
             acc_v += pi[:, None, None] * v
-        else:   # push w.p. p_sub
-            w = w + p_w * (nw - w)
-            v = v + p_v * (nv - v)
-            m = m + p_sub * (nm - m)
-    if exact:
         return acc_w, acc_v
+    k_sub = _substeps(float(mu.max()))
+    lam = mu / k_sub
+    p0 = np.exp(-lam)
+    # P(2) = (1 - p0) r with r = lam / (1 - p0) - 1: mean lam (0 where no entries come)
+    p2 = np.where(lam > 0, lam - (1.0 - p0), 0.0)
+    p1 = 1.0 - p0 - p2
+    a0, a1, a2 = (x.astype(dt)[:, None] for x in (p0, p1, p2))
+    for _ in range(k_sub):
+        w1, v1, m1 = _slot_push(w, v, m, *args)
+        w2, v2, m2 = _slot_push(w1, v1, m1, *args)
+        w = a0[:, :, None] * w + a1[:, :, None] * w1 + a2[:, :, None] * w2
+        v = a0[:, :, None] * v + a1[:, :, None] * v1 + a2[:, :, None] * v2
+        m = a0 * m + a1 * m1 + a2 * m2
     return w, v
 
 
 def _substeps(mu: float) -> int:
     """Sub-steps ``K`` for ``mu`` entries per observation: the fewest with ``mu / K`` at most
-    :data:`_SUB_P` (at least 1)."""
-    return max(int(math.ceil(mu / _SUB_P - 1e-9)), 1)
+    :data:`_SUB_MEAN` (at least 1)."""
+    return max(int(math.ceil(mu / _SUB_MEAN - 1e-9)), 1)
 
 
 def _slot_fill(w: np.ndarray, v: np.ndarray, axis: int, count: int, q: np.ndarray

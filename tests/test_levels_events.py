@@ -82,10 +82,16 @@ PINS = {
                 "a0c81fe9034ff3d8af5b9b0817da84c6a521ec8aa72538e9010e1b520d61e4fd"),
     "des_periodic_h30": (lambda: des.simulate_des(_des_periodic()), "r",
                          "2804a4a3d226f9fd1d9aed28c007544c9866cf4e8c0170a46d2e8906c6fa57dc"),
-    "ode_mf_h10": (lambda: ode.simulate_ode(_short(10, 6000.0)), ".10g",
+    # the chain before issue 11's slot closure is kept as closure="urn", number for number
+    "ode_mf_h10": (lambda: ode.simulate_ode(_short(10, 6000.0), closure="urn"), ".10g",
                    "1a5c819e02a8dbaecb21e10e78bdeace184dc8040377857718cc035e44344c3b"),
-    "ode_mf_h50": (lambda: ode.simulate_ode(_short(50, 3000.0)), ".10g",
+    "ode_mf_h50": (lambda: ode.simulate_ode(_short(50, 3000.0), closure="urn"), ".10g",
                    "62d704f28d9ac369654065a770f0a2bb4002bdfa5fcd8985a0d12fb830c86e15"),
+    # the slot closure (the default since then), computed with its first version
+    "ode_slots_h10": (lambda: ode.simulate_ode(_short(10, 6000.0)), ".10g",
+                      "e9da60a41c59e555be352fc99681de5712bf9690ead69b814aff1f0d725ee883"),
+    "ode_slots_h50": (lambda: ode.simulate_ode(_short(50, 3000.0)), ".10g",
+                      "49e64882ab6a8fd7aa9f688585e9253021fc28323f4f634dedadbf1a986d4e91"),
     "ode_rate_h10": (lambda: ode.simulate_ode(_short(10, 3000.0), method="rate"), ".10g",
                      "1e38b3da6a4238e54b741576652b970158ca9c11cd1db50494165e5fb40926ac"),
 }

@@ -274,7 +274,7 @@ def test_slot_profile_mean_follows_the_ring_buffer(exact: bool) -> None:
     """Without decisions the slot profile's totals are expectations: after the share
     of new entries jumps from 0.3 to 0.8 the mean content is that of a ring buffer, 0.8 per
     entry pushed since and 0.3 per older one (a boxcar: all new after ``h`` pushes), for
-    the Poisson count (``exact``) and for the sub-steps' Binomial count. The urn's mean
+    the Poisson count (``exact``) and for the sub-steps' count. The urn's mean
     relaxes exponentially and is still short of the ring buffer's there."""
     from scipy.stats import poisson
 
@@ -282,14 +282,19 @@ def test_slot_profile_mean_follows_the_ring_buffer(exact: bool) -> None:
     w, v = _one_history(h, q0)
     wu = w.copy()
     k = np.arange(h + 1)
-    kk = ode._substeps(mu)
+    # the sub-steps' count per observation: K sub-steps of 0, 1 or 2 pushes (docstring)
+    lam = mu / ode._substeps(mu)
+    step = np.array([np.exp(-lam), 0.0, lam - 1.0 + np.exp(-lam)])
+    step[1] = 1.0 - step[0] - step[2]
+    obs = np.ones(1)
+    for _ in range(ode._substeps(mu)):
+        obs = np.convolve(obs, step)
+    count = np.ones(1)
     for j in range(1, 16):
         w, v = ode._slot_pushes(w, v, 1, 0, h, np.array([q1]), np.array([mu]), 0.0, exact)
-        if exact:
-            n_new = poisson(j * mu)
-        else:
-            n_new = binom(j * kk, mu / kk)
-        e_new = sum(min(m, h) * n_new.pmf(m) for m in range(200))
+        count = np.convolve(count, obs)
+        pmf = poisson(j * mu).pmf(np.arange(200)) if exact else count
+        e_new = float(np.minimum(np.arange(len(pmf)), h) @ pmf)
         want = q1 * e_new + q0 * (h - e_new)
         # exact but for the clipping of d (below: a few 1e-4 of an entry)
         assert float(w[0, :, 0] @ k) == pytest.approx(want, abs=1e-3)
@@ -320,14 +325,14 @@ def test_slot_pushes_keep_the_binomial(h: int) -> None:
 
 
 def test_substeps_agree_with_the_poisson_mixture() -> None:
-    """The default sub-steps against the exact Poisson count (module docstring: about 1e-2
-    of the switching rate, shares within 0.02)."""
+    """The default sub-steps against the exact Poisson count (module docstring: 0.2-1.3 % of
+    the switching rate, shares within 0.01)."""
     sc = _short(10, 3000.0)
     om = ObservationModel.from_scenario(sc)
     _, n_sub, c_sub = ode._mean_field(sc, om)
     _, n_ex, c_ex = ode._mean_field(sc, om, exact_poisson=True)
-    assert np.abs(n_sub - n_ex).max() < 0.02
-    assert abs(c_sub[-1] / c_ex[-1] - 1) < 0.03
+    assert np.abs(n_sub - n_ex).max() < 0.01
+    assert abs(c_sub[-1] / c_ex[-1] - 1) < 0.02
 
 
 def test_slot_closure_switches_like_the_ring_buffers_of_the_des() -> None:

@@ -189,14 +189,15 @@ def test_three_tasks_des_and_ode_settle_near_targets() -> None:
 
 def test_own_count_chain_is_the_two_task_chain_at_k2() -> None:
     """At K = 2 the K-task chain's split is exact (b = L - a): it is the K = 2 mean-field
-    chain without the FIFO-aware drift, so the two agree closely (measured: 0.009 at most,
-    H = 10, while the histories fill and the robot shares move; switch totals within 0.1 %)."""
+    chain's urn closure without the FIFO-aware drift, so the two agree closely (measured:
+    0.009 at most, H = 10, while the histories fill and the robot shares move; switch totals
+    within 0.1 %)."""
     from lmms.models.ode import _mean_field, _MeanFieldK
 
     sc = Scenario.paper(10)
     sc.run.duration, sc.schedule.events = 4000.0, []
     om = ObservationModel.from_scenario(sc)
-    t1, n1, c1 = _mean_field(sc, om)
+    t1, n1, c1 = _mean_field(sc, om, closure="urn")
     t2, x2, c2 = _MeanFieldK(sc, om).run()
     assert np.array_equal(t1, t2)
     assert np.max(np.abs(n1 - x2[:, 0])) < 0.015
