@@ -116,23 +116,35 @@ methods differ in how they close these averages.
     negligible next to the relaxation times (hundreds of seconds). Outputs at the sample times
     and window edges are linear interpolations between steps.
 
-    Approximations: (a) the history closure above: a Markov chain over the red count cannot
-    carry the order of the entries. It is exact for H = 1 (tests/test_des.py checks the fixed
-    point and switch rate against the DES), and for longer histories it under-predicts
-    switching by ~15-25 % and puts the steady share a few thousandths (0.003-0.007) off the
-    DES; (b) mean-field closure: robot colours use the expected share ``n`` rather than the
-    fluctuating ``N``-robot one, and robots are independent given ``n`` (errors O(1/N));
+    Approximations: (a) the history closure: the slot closure carries one first moment per
+    slot and cell, not the order of the entries; it is exact for H = 1 (tests/test_des.py
+    checks the fixed point and switch rate against the DES) and in the steady well-mixed
+    world above leaves 1-2 % of the ring buffers' switching rate (the urn: 15-25 %);
+    (b) mean-field closure: robot colours use the expected share ``n`` rather than the
+    fluctuating ``N``-robot one, robots are independent given ``n``, and a robot's own task
+    is taken out of a total fixed at ``N n`` (``(N n - 1)/(N - 1)``, above). With 20 robots
+    this is what is left of the switching gap to the DES: with 200 (same observation model,
+    steady, H = 30) the slot chain switches within 2 % (plain model: 5.69 vs 5.80 per
+    robot-hour) and 7 % (calibrated: 3.31 vs 3.57) of the DES, with 20 within 11 % (4.85 vs
+    5.48) and 19 % (2.74 vs 3.37). In the DES the red count varies 0.58 / 0.72 / 2.1 times as
+    much as a binomial (H = 10 / 30 / 100: regulated, then oscillating), so a robot's task
+    says less about the others' than a fixed total does; taking the others as independent of
+    it (seen share ``n``) over-corrects (+5 / +6 / +14 % switching against the DES in the
+    paper scenario, RMS 0.12 at H = 100, where it leaves the swarm's oscillation undamped),
+    so the fixed total is kept; a pair-correlation closure would be the next step.
     (c) filling: while a history is not full every robot is taken to hold the expected number
     of entries ``min(H, round(j mu))`` after ``j`` observations (the DES spreads it, Poisson);
-    (d) Poisson tails below 1e-10 are cut (weights renormalised) and grid cells with less than
-    1e-13 of the mass at the edge of the occupied window are dropped (mass renormalised); on
-    grids of more than 1000 cells per task (H ~ 30 and up) the chain runs in float32 and drops
-    cells below 1e-9 (results move by ~1e-6).
+    (d) the sub-steps' count of pushes (above); Poisson tails below 1e-10 are cut (weights
+    renormalised) and grid cells with less than 1e-13 of the mass at the edge of the occupied
+    window are dropped (mass renormalised); on grids of more than 1000 cells per task (H ~ 30
+    and up) the chain runs in float32 and drops cells below 1e-9 (results move by ~1e-6).
 
     Cost: the grid is kept only where it carries mass (a window around the occupied ``k``
     values, ~70 x 70 for H = 100), numpy's OpenBLAS is held to one thread for the small
-    products (:func:`~lmms.models.common.single_threaded_blas`), and each step is a few
-    matrix products and a dozen array operations.
+    products (:func:`~lmms.models.common.single_threaded_blas`). The slot closure costs
+    ``2 K`` pushes of ~40 array operations per history and observation (``2 (H+1) H`` slot
+    numbers per history besides the grid): 6-10x the urn closure's few matrix products
+    (numbers in ``simulate_ode``'s docstring).
 
 Schedule events (mean-field method)
     ``puck_fractions`` events change the puck share ``p(t)`` as before. The swarm events act on
@@ -160,9 +172,11 @@ Schedule events (mean-field method)
     (:func:`~lmms.models.common.density_scaled`): ``mu_p`` with the puck count, ``mu_r`` with
     ``N - 1`` other alive robots, and the push operators, Poisson weights and history spans
     with them. Entries already in a history keep their colour (the robots that failed remain
-    in their peers' robot histories until pushed out, as in the DES and the embodied world);
-    the FIFO-aware drop uses the current span (a history spanning an event has a span in
-    between: small, transient).
+    in their peers' robot histories until pushed out, as in the DES and the embodied world):
+    the slot closure carries them in the slots as they are (a new cohort's slots start
+    empty, a failure takes the same fraction of a cell's slot profile as of its mass); the
+    urn closure's FIFO-aware drift uses the current span (a history spanning an event has a
+    span in between: small, transient).
 
     The alive count ``N`` is the *expected* number of alive robots. The embodied and DES counts
     are integers: ``alive - how_many(alive)`` for a failure of all robots, which is certain
@@ -189,18 +203,19 @@ Task-conditional model
     With ``[model]`` ``pucks_other_rate``, ``pucks_own_extra``, ``robots_own_bias``
     (:mod:`lmms.models.common`), each task's rows get their own puck operator: the entries per
     observation and the recorded red share of a robot on that task at each step's puck share
-    (its own FIFO span and drift), and the robot shares seen weight the own task by the bias.
-    Correlated entries are pushed as clumps of one colour (:func:`_clump_push`; urn-equivalent
-    parameter :func:`urn_repeat`). The K-task chain takes the own type's recorded share and
-    the biased robot shares the same way (one entry rate for all tasks). Without those fields
-    the chain is exactly the plain one.
+    (for the urn closure also its own FIFO span and drift), and the robot shares seen weight
+    the own task by the bias. Correlated entries: the slot closure repeats the newest slot
+    w.p. ``c'`` (above), the urn closure pushes clumps of one colour (:func:`_clump_push`),
+    both with ``c' =`` :func:`urn_repeat` ``(c)``. The K-task chain takes the own type's
+    recorded share and the biased robot shares the same way (one entry rate for all tasks,
+    urn clumps). Without those fields the chain is exactly the plain one.
 
 Noisy sensing
     ``sensors.camera_detect_probability`` thins the counts through the observation model
     (:mod:`lmms.models.common`); ``sensors.camera_misclassify_probability`` ``m`` maps every
     red share a robot records - pucks, and the beacons seen by a red and by a green robot -
     through ``q -> q (1 - m) + (1 - q) m`` (:func:`~lmms.models.common.observed_share`), in
-    both methods; the FIFO-aware drop uses the mapped shares of the past too.
+    both methods; the slots and the urn's FIFO-aware drop hold the mapped shares of the past.
 
 More than two tasks
     ``tasks.names`` with K > 2: the state above grows as H^(2(K-1)), so ``method="mean-field"``
@@ -209,7 +224,11 @@ More than two tasks
     (:class:`_MeanFieldK`, section "K > 2 tasks: the mean-field chain over the own type's
     counts" below), and ``method="rate"`` the rate equation with per-type binomial marginals
     (:class:`_RateRHSK`). Both refuse swarm events. Task weights and any registered decision
-    function (:mod:`lmms.rule`) apply at every K; for K = 2 the tables above take them.
+    function (:mod:`lmms.rule`) apply at every K; for K = 2 the tables above take them. The
+    own-count chain shares none of the K = 2 push code and keeps the urn closure (without the
+    FIFO-aware drift): the slot closure is not carried over, so at K > 2 the ODE still
+    switches ~20 % less than the DES (carrying a slot profile of the own colour per task
+    would be the way; a leaver's profile on the task it joins needs the split closure too).
 
 Which agrees better with the DES: on the paper scenario (20 robots, 30 000 s, 30 DES runs)
 the mean-field method, for every history length (numbers in ``simulate_ode``'s docstring); it
@@ -284,7 +303,9 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     the same as the DES); only the means matter here (``interval_cv`` is ignored).
     ``method``: ``"mean-field"`` (master equation over one robot's task and history contents;
     default, it agrees better with the DES) or ``"rate"`` (the rate equation with binomially
-    sampled, window-averaged histories). See the module docstring for both derivations.
+    sampled, window-averaged histories). ``closure`` (mean-field, K = 2): ``"slots"`` (the
+    expected colour of every ring-buffer slot; default) or ``"urn"`` (the chain before issue
+    11, number for number). See the module docstring for the derivations.
 
     Returns a :class:`Result` with ``R = 1``: ``robot_fraction`` the expected shares (of the
     alive robots), ``switches`` the expected number of switches per window (all alive robots;
@@ -295,23 +316,26 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     ``observation_model`` (of the initial swarm).
 
     Measured (2-core dev machine, shared with other jobs; ``simulate_ode(Scenario.paper(H))``,
-    30 000 s, second call): mean-field 0.11-0.2 / 0.26-0.6 / 0.8-1.4 s for H = 10 / 30 / 100
-    (the first call adds ~0.05 s of cached set-up); rate 0.5-1.1 s.
+    30 000 s): slots 3.8 / 5.6 / 12.9 s for H = 10 / 30 / 100 under load 5-7 (1.7 / 2.6 /
+    4.4 s on a quieter machine), urn 0.2 / 0.6 / 1.7 s (0.15 / 0.27 / 0.85); rate 0.5-1.1 s.
 
     Agreement with the DES on the paper scenario (20 robots, 30 000 s; DES 30 runs, seed 7):
 
-    ======  =========================  ==================================
-    H       RMS of mean red share      switches per robot-hour
-            mean-field / rate          DES / mean-field / rate
-    ======  =========================  ==================================
-    10      0.015 / 0.022              12.9 / 10.0 / 20.9
-    30      0.016 / 0.101              5.56 / 4.09 / 9.91
-    100     0.052 / 0.249              2.76 / 2.17 / 4.35
-    ======  =========================  ==================================
+    ======  ==================================  ==================================
+    H       RMS of mean red share               switches per robot-hour
+            slots / urn / rate                  DES / slots / urn / rate
+    ======  ==================================  ==================================
+    10      0.015 / 0.015 / 0.022               12.9 / 12.1 / 9.98 / 20.9
+    30      0.017 / 0.016 / 0.101               5.56 / 4.96 / 4.09 / 9.91
+    100     0.052 / 0.052 / 0.249               2.76 / 2.58 / 2.18 / 4.35
+    ======  ==================================  ==================================
 
     (The DES mean of 30 runs itself has a standard error of 0.014-0.022, so an RMS near that
-    is agreement within noise.) Steady shares, 500 robots, 30 % red: DES 0.336 / 0.324 / 0.317
-    for H = 10 / 30 / 100, mean-field 0.339 / 0.327 / 0.316, rate 0.315 / 0.297 / 0.303.
+    is agreement within noise; what is left of the switching gap is the 20-robot coupling,
+    approximation (b).) Steady shares, 500 robots, 30 % red: DES 0.336 / 0.324 for H = 10 /
+    30, slots 0.332 / 0.321, urn 0.339 / 0.327, rate 0.315 / 0.297; at H = 100 the DES's
+    division of labour oscillates with a growing amplitude (0.12-0.57 by 30 000 s), the slot
+    chain's too (0.20-0.41), the urn's hardly (0.30-0.33).
         """
     check_scenario(sc)
     if method not in METHODS:
@@ -888,7 +912,8 @@ class _MeanFieldChain:
 
     State: the cohorts (:class:`_Cohort`; one at the start, one more per ``add`` event), each
     a distribution on its window of the ``(H_p+1) x (H_r+1)`` grid of each task (``s = 0``
-    red, ``1`` green) and its expected number of robots; ``n``, the expected alive count (the
+    red, ``1`` green; with the slot closure also its slot profiles) and its expected number
+    of robots; ``n``, the expected alive count (the
     sum of the cohorts' weights) and ``pucks`` the puck count; ``n_list``, the red share of
     the alive robots after every step so far, and ``csum`` its running sums (``csum[i]`` =
     sum of ``n_list[:i]``, for the robot history's window mean); ``cum``, the expected number
@@ -1370,6 +1395,9 @@ def _mean_field(sc: Scenario, om: ObservationModel, margin: int = 3,
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Step the master equation; return step times (s), red share and cumulative switches.
 
+    ``closure``: ``"slots"`` (default: the slot profiles, :func:`_slot_pushes`; with
+    ``exact_poisson=True`` the Poisson mixture of pushes instead of the sub-steps, the
+    reference the tests compare with) or ``"urn"``. For the urn closure,
     ``exact_pushes=False`` (used): a full history's Poisson pushes are the urn operator
     ``M(q)`` (cached polynomial in ``q``) preceded by a drift that moves the content by
     ``mu (d_k - k/H)``, the expected difference between the FIFO-aware drop probability
