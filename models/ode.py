@@ -89,10 +89,11 @@ methods differ in how they close these averages.
       *random-replacement* histories instead of ring buffers drops from 12.9 / 5.59 / 2.74 to
       10.3 / 4.27 / 1.65 (paper scenario; the urn chain: 9.98 / 4.09 / 2.17), which is how the
       diagnosis was checked. The Poisson(``mu``) pushes of one observation are taken as
-      ``K = ceil(mu / 0.5)`` sub-steps, each pushing w.p. ``mu / K`` with the closure after
-      each (:func:`_slot_pushes`); ``_mean_field(..., exact_poisson=True)`` mixes ``m = 0..M``
-      successive pushes with the Poisson weights instead, ~3x slower and ~1 % (H <= 30) to
-      4 % (H = 100) fewer switches, shares within 0.02. With the task-conditional repeat chain
+      ``K = ceil(mu)`` sub-steps of none, one or two successive pushes, with the Poisson
+      probability of none and the mean ``mu / K`` (:func:`_slot_pushes`; the count's variance
+      is ~0.8 ``mu``); ``_mean_field(..., exact_poisson=True)`` mixes ``m = 0..M`` successive
+      pushes with the Poisson weights instead, ~3x slower, with 0.2 / 0.5 / 1.3 % fewer
+      switches at H = 30 / 10 / 100 and shares within 0.01. With the task-conditional repeat chain
       each new entry repeats the newest slot's colour w.p. ``c' =`` :func:`urn_repeat` ``(c)``
       (its content then spreads like the DES's ring buffer, within 1 %, as the urn's does).
     - ``"urn"`` (the chain before issue 11, for comparison): the content is treated as
