@@ -59,31 +59,56 @@ methods differ in how they close these averages.
     3. the decision: mass ``P[s, k_p, k_r] f_s(k_r, k_p)`` moves to the other task (the switch
        count of the step is ``N`` times the total moved).
 
-    A push into a full history of ``H`` entries holding ``k`` red adds an entry red w.p. ``q``
-    and drops the oldest. A chain over ``k`` alone cannot know the oldest entry's colour; two
-    closures are combined:
+    A push into a full ring buffer of ``H`` entries holding ``k`` red adds an entry red w.p.
+    ``q`` and drops the *oldest*. A chain over ``k`` alone cannot know the oldest entry's
+    colour; the closure (``closure=``, :data:`CLOSURES`):
 
-    - *urn* ("binomial mixing"): the content is treated as exchangeable, so the dropped entry
-      is red w.p. ``k/H``. One push is the tridiagonal ``A(q) = A0 + q A1``; ``Poisson(mu)``
-      pushes are ``M(q) = sum_m pi_m A(q)^m``, a polynomial in ``q`` whose coefficient matrices
-      are computed once, so ``M(q)`` costs one small product per step. Under steady shares this
-      is exact for the content's distribution (``Bin(H, q)`` is stationary), but it gives each
-      entry a geometric lifetime instead of exactly ``H`` pushes: after a change the urn's
-      memory decays exponentially where the ring buffer's is a boxcar. That difference
-      matters: with H = 100 the robot history spans ~1100 s, the boxcar delay makes the
-      division of labour oscillate in the DES (also with 500 robots), and the pure urn model
-      damps it out (RMS error 0.13 against 0.05 with the correction below).
-    - *FIFO-aware drop*: the oldest entry was pushed a history span ago (``H/mu``
-      observations), so it is red w.p. ``q_old`` (the share then); taking the other ``H - 1``
-      as i.i.d. with the window-mean share ``q_bar`` gives
-      ``P(dropped red | k) = d_k = rho k / (rho k + H - k)``, ``rho`` the odds ratio of
-      ``q_old`` to ``q_bar`` (:func:`_drop_red`): ``k/H`` when steady, mean ``~q_old`` always,
-      so the mean content follows the ring buffer's window. It is applied as a first-order
-      split: before the urn push, mass moves ``k -> k -+ 1`` with probability
-      ``mu |d_k - k/H|`` (the expected extra red / green drops). A reference path applies
-      ``d_k`` inside every push (``_mean_field(..., exact_pushes=True)``, ~4x slower); the two
-      differ by < 0.015 in the red share for H <= 30 (tested for H = 10) and by < 0.04 RMS for
-      H = 100, with the same distance to the DES.
+    - ``"slots"`` (default; issue 11). Besides ``P`` the chain carries, per history, the
+      expected colour of every ring-buffer slot, ``V[s, k, i] = E[slot i red; task s, count
+      k]`` (slot 0 the newest; marginal over the other history's count: ``2 (H+1) H``
+      numbers). A push drops slot ``H - 1``, red w.p. ``d = V[s, k, H-1] / P[s, k]``, and
+      shifts the slots; given the dropped colour ``x`` the kept slots' means become ``m_i +
+      (d - x) delta_i``, ``delta_i = m_i (1 - m_i) / sum_j m_j (1 - m_j)`` (the first-order
+      conditioning of independent slots with means ``m_i`` on their count: the closure). That
+      keeps every slot's expectation exact over the two branches, so without decisions the
+      mean content is a ring buffer's, a boxcar over the last ``H`` pushes (to ~1e-4 of an
+      entry: ``d`` is clipped to [0, 1] where the closure's slot means leave it, near the
+      all-red and all-green cells). A decision moves each cell's slot profile with its mass
+      (slot colours taken independent of the other history's count given ``(s, k)``).
+      Schedule changes need no special treatment: the slots pushed before a change carry the
+      old share. Why it matters for switching: a robot in a cell where the rule tells it to
+      leave got there through its recent entries; a ring buffer drops the older, calmer ones
+      first and keeps the new ones ``H`` pushes, so the excursion persists and the robot
+      leaves; the urn drops a random entry, as likely a new one, so the excursion erodes at
+      once and the robot often stays. The slot profile of a (task, count) cell carries this:
+      the robots still on a task in a leave-favouring cell are mostly ones that arrived
+      recently, so their oldest slots are calm. Measured, switches per robot-hour of one robot
+      in a steady well-mixed world (plain model, paper rates, 30 % red pucks, robot share
+      fixed): ring-buffer Monte Carlo / slot chain / urn chain 12.25 / 12.11 / 10.13 for H =
+      10, 4.92 / 4.85 / 4.01 for H = 30, 1.71 / 1.69 / 1.39 for H = 100; the DES with
+      *random-replacement* histories instead of ring buffers drops from 12.9 / 5.59 / 2.74 to
+      10.3 / 4.27 / 1.65 (paper scenario; the urn chain: 9.98 / 4.09 / 2.17), which is how the
+      diagnosis was checked. The Poisson(``mu``) pushes of one observation are taken as
+      ``K = ceil(mu)`` sub-steps of none, one or two successive pushes, with the Poisson
+      probability of none and the mean ``mu / K`` (:func:`_slot_pushes`; the count's variance
+      is ~0.8 ``mu``); ``_mean_field(..., exact_poisson=True)`` mixes ``m = 0..M`` successive
+      pushes with the Poisson weights instead, ~3x slower, with 0.2 / 0.5 / 1.3 % fewer
+      switches at H = 30 / 10 / 100 and shares within 0.01. With the task-conditional repeat chain
+      each new entry repeats the newest slot's colour w.p. ``c' =`` :func:`urn_repeat` ``(c)``
+      (its content then spreads like the DES's ring buffer, within 1 %, as the urn's does).
+    - ``"urn"`` (the chain before issue 11, for comparison): the content is treated as
+      exchangeable, the dropped entry red w.p. ``k/H``. One push is the tridiagonal ``A(q) =
+      A0 + q A1``; ``Poisson(mu)`` pushes are ``M(q) = sum_m pi_m A(q)^m``, a polynomial in
+      ``q`` whose coefficients are computed once (:func:`_push_poly`). ``Bin(H, q)`` is
+      stationary, but each entry lives a geometric number of pushes instead of exactly ``H``,
+      so the mean after a change relaxes exponentially; a *FIFO-aware drift* corrects the
+      mean: the oldest entry is red w.p. ``q_old`` (the share a span ago), so ``P(dropped red |
+      k) = d_k = rho k / (rho k + H - k)`` (:func:`_drop_red`, ``rho`` the odds ratio of
+      ``q_old`` to the window mean), applied as a first-order split before the urn push
+      (mass moves ``k -> k -+ 1`` w.p. ``mu |d_k - k/H|``; ``exact_pushes=True`` puts ``d_k``
+      in every push, the reference). The order of the entries is lost: the urn chain switches
+      15-25 % less than the ring buffers it stands for (above); with the robot coupling of
+      (b) below the paper scenario's urn chain is 20-25 % under the DES.
 
     Time: the chain advances in fixed steps of ``tau``, all robots observing together - an exact
     discrete-time Markov chain per observation, and the same as forward Euler with step ``tau``
@@ -92,23 +117,35 @@ methods differ in how they close these averages.
     negligible next to the relaxation times (hundreds of seconds). Outputs at the sample times
     and window edges are linear interpolations between steps.
 
-    Approximations: (a) the history closure above: a Markov chain over the red count cannot
-    carry the order of the entries. It is exact for H = 1 (tests/test_des.py checks the fixed
-    point and switch rate against the DES), and for longer histories it under-predicts
-    switching by ~15-25 % and puts the steady share a few thousandths (0.003-0.007) off the
-    DES; (b) mean-field closure: robot colours use the expected share ``n`` rather than the
-    fluctuating ``N``-robot one, and robots are independent given ``n`` (errors O(1/N));
+    Approximations: (a) the history closure: the slot closure carries one first moment per
+    slot and cell, not the order of the entries; it is exact for H = 1 (tests/test_des.py
+    checks the fixed point and switch rate against the DES) and in the steady well-mixed
+    world above leaves 1-2 % of the ring buffers' switching rate (the urn: 15-25 %);
+    (b) mean-field closure: robot colours use the expected share ``n`` rather than the
+    fluctuating ``N``-robot one, robots are independent given ``n``, and a robot's own task
+    is taken out of a total fixed at ``N n`` (``(N n - 1)/(N - 1)``, above). With 20 robots
+    this is what is left of the switching gap to the DES: with 200 (same observation model,
+    steady, H = 30) the slot chain switches within 2 % (plain model: 5.69 vs 5.80 per
+    robot-hour) and 7 % (calibrated: 3.31 vs 3.57) of the DES, with 20 within 11 % (4.85 vs
+    5.48) and 19 % (2.74 vs 3.37). In the DES the red count varies 0.58 / 0.72 / 2.1 times as
+    much as a binomial (H = 10 / 30 / 100: regulated, then oscillating), so a robot's task
+    says less about the others' than a fixed total does; taking the others as independent of
+    it (seen share ``n``) over-corrects (+5 / +6 / +14 % switching against the DES in the
+    paper scenario, RMS 0.12 at H = 100, where it leaves the swarm's oscillation undamped),
+    so the fixed total is kept; a pair-correlation closure would be the next step.
     (c) filling: while a history is not full every robot is taken to hold the expected number
     of entries ``min(H, round(j mu))`` after ``j`` observations (the DES spreads it, Poisson);
-    (d) Poisson tails below 1e-10 are cut (weights renormalised) and grid cells with less than
-    1e-13 of the mass at the edge of the occupied window are dropped (mass renormalised); on
-    grids of more than 1000 cells per task (H ~ 30 and up) the chain runs in float32 and drops
-    cells below 1e-9 (results move by ~1e-6).
+    (d) the sub-steps' count of pushes (above); Poisson tails below 1e-10 are cut (weights
+    renormalised) and grid cells with less than 1e-13 of the mass at the edge of the occupied
+    window are dropped (mass renormalised); on grids of more than 1000 cells per task (H ~ 30
+    and up) the chain runs in float32 and drops cells below 1e-9 (results move by ~1e-6).
 
     Cost: the grid is kept only where it carries mass (a window around the occupied ``k``
     values, ~70 x 70 for H = 100), numpy's OpenBLAS is held to one thread for the small
-    products (:func:`~lmms.models.common.single_threaded_blas`), and each step is a few
-    matrix products and a dozen array operations.
+    products (:func:`~lmms.models.common.single_threaded_blas`). The slot closure costs
+    ``2 K`` pushes of ~40 array operations per history and observation (``2 (H+1) H`` slot
+    numbers per history besides the grid): 6-10x the urn closure's few matrix products
+    (numbers in ``simulate_ode``'s docstring).
 
 Schedule events (mean-field method)
     ``puck_fractions`` events change the puck share ``p(t)`` as before. The swarm events act on
@@ -136,9 +173,11 @@ Schedule events (mean-field method)
     (:func:`~lmms.models.common.density_scaled`): ``mu_p`` with the puck count, ``mu_r`` with
     ``N - 1`` other alive robots, and the push operators, Poisson weights and history spans
     with them. Entries already in a history keep their colour (the robots that failed remain
-    in their peers' robot histories until pushed out, as in the DES and the embodied world);
-    the FIFO-aware drop uses the current span (a history spanning an event has a span in
-    between: small, transient).
+    in their peers' robot histories until pushed out, as in the DES and the embodied world):
+    the slot closure carries them in the slots as they are (a new cohort's slots start
+    empty, a failure takes the same fraction of a cell's slot profile as of its mass); the
+    urn closure's FIFO-aware drift uses the current span (a history spanning an event has a
+    span in between: small, transient).
 
     The alive count ``N`` is the *expected* number of alive robots. The embodied and DES counts
     are integers: ``alive - how_many(alive)`` for a failure of all robots, which is certain
@@ -165,18 +204,19 @@ Task-conditional model
     With ``[model]`` ``pucks_other_rate``, ``pucks_own_extra``, ``robots_own_bias``
     (:mod:`lmms.models.common`), each task's rows get their own puck operator: the entries per
     observation and the recorded red share of a robot on that task at each step's puck share
-    (its own FIFO span and drift), and the robot shares seen weight the own task by the bias.
-    Correlated entries are pushed as clumps of one colour (:func:`_clump_push`; urn-equivalent
-    parameter :func:`urn_repeat`). The K-task chain takes the own type's recorded share and
-    the biased robot shares the same way (one entry rate for all tasks). Without those fields
-    the chain is exactly the plain one.
+    (for the urn closure also its own FIFO span and drift), and the robot shares seen weight
+    the own task by the bias. Correlated entries: the slot closure repeats the newest slot
+    w.p. ``c'`` (above), the urn closure pushes clumps of one colour (:func:`_clump_push`),
+    both with ``c' =`` :func:`urn_repeat` ``(c)``. The K-task chain takes the own type's
+    recorded share and the biased robot shares the same way (one entry rate for all tasks,
+    urn clumps). Without those fields the chain is exactly the plain one.
 
 Noisy sensing
     ``sensors.camera_detect_probability`` thins the counts through the observation model
     (:mod:`lmms.models.common`); ``sensors.camera_misclassify_probability`` ``m`` maps every
     red share a robot records - pucks, and the beacons seen by a red and by a green robot -
     through ``q -> q (1 - m) + (1 - q) m`` (:func:`~lmms.models.common.observed_share`), in
-    both methods; the FIFO-aware drop uses the mapped shares of the past too.
+    both methods; the slots and the urn's FIFO-aware drop hold the mapped shares of the past.
 
 More than two tasks
     ``tasks.names`` with K > 2: the state above grows as H^(2(K-1)), so ``method="mean-field"``
@@ -185,7 +225,11 @@ More than two tasks
     (:class:`_MeanFieldK`, section "K > 2 tasks: the mean-field chain over the own type's
     counts" below), and ``method="rate"`` the rate equation with per-type binomial marginals
     (:class:`_RateRHSK`). Both refuse swarm events. Task weights and any registered decision
-    function (:mod:`lmms.rule`) apply at every K; for K = 2 the tables above take them.
+    function (:mod:`lmms.rule`) apply at every K; for K = 2 the tables above take them. The
+    own-count chain shares none of the K = 2 push code and keeps the urn closure (without the
+    FIFO-aware drift): the slot closure is not carried over, so at K > 2 the ODE still
+    switches ~20 % less than the DES (carrying a slot profile of the own colour per task
+    would be the way; a leaver's profile on the task it joins needs the split closure too).
 
 Which agrees better with the DES: on the paper scenario (20 robots, 30 000 s, 30 DES runs)
 the mean-field method, for every history length (numbers in ``simulate_ode``'s docstring); it
@@ -237,6 +281,10 @@ from lmms.scenario import (
 )
 
 METHODS = ("mean-field", "rate")
+#: History closures of the mean-field chain (module docstring): ``"slots"`` (default) carries
+#: the expected colour of every ring-buffer slot, ``"urn"`` drops a random entry (plus the
+#: FIFO-aware drift of the mean; the closure before issue 11's switching-rate fix).
+CLOSURES = ("slots", "urn")
 
 #: Mass below which a grid cell at the edge of the occupied window is dropped (mean-field).
 _TOL = 1e-13
@@ -244,17 +292,21 @@ _TOL = 1e-13
 #: drops edge cells below this mass instead (its rounding noise is ~1e-9): results move by
 #: ~1e-6 and H = 100 runs ~1.5x faster.
 _TOL32 = 1e-9
+#: Slot closure: the most entries one sub-step pushes on average (:func:`_slot_pushes`).
+_SUB_MEAN = 1.0
 
 
 def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
-                 method: str = "mean-field") -> Result:
+                 method: str = "mean-field", closure: str = "slots") -> Result:
     """Expected time course of the division of labour for scenario ``sc`` (one "run").
 
     ``obs_model``: observation statistics (default :meth:`ObservationModel.from_scenario`,
     the same as the DES); only the means matter here (``interval_cv`` is ignored).
     ``method``: ``"mean-field"`` (master equation over one robot's task and history contents;
     default, it agrees better with the DES) or ``"rate"`` (the rate equation with binomially
-    sampled, window-averaged histories). See the module docstring for both derivations.
+    sampled, window-averaged histories). ``closure`` (mean-field, K = 2): ``"slots"`` (the
+    expected colour of every ring-buffer slot; default) or ``"urn"`` (the chain before issue
+    11, number for number). See the module docstring for the derivations.
 
     Returns a :class:`Result` with ``R = 1``: ``robot_fraction`` the expected shares (of the
     alive robots), ``switches`` the expected number of switches per window (all alive robots;
@@ -265,23 +317,26 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     ``observation_model`` (of the initial swarm).
 
     Measured (2-core dev machine, shared with other jobs; ``simulate_ode(Scenario.paper(H))``,
-    30 000 s, second call): mean-field 0.11-0.2 / 0.26-0.6 / 0.8-1.4 s for H = 10 / 30 / 100
-    (the first call adds ~0.05 s of cached set-up); rate 0.5-1.1 s.
+    30 000 s): slots 3.8 / 5.6 / 12.9 s for H = 10 / 30 / 100 under load 5-7 (1.7 / 2.6 /
+    4.4 s on a quieter machine), urn 0.2 / 0.6 / 1.7 s (0.15 / 0.27 / 0.85); rate 0.5-1.1 s.
 
     Agreement with the DES on the paper scenario (20 robots, 30 000 s; DES 30 runs, seed 7):
 
-    ======  =========================  ==================================
-    H       RMS of mean red share      switches per robot-hour
-            mean-field / rate          DES / mean-field / rate
-    ======  =========================  ==================================
-    10      0.015 / 0.022              12.9 / 10.0 / 20.9
-    30      0.016 / 0.101              5.56 / 4.09 / 9.91
-    100     0.052 / 0.249              2.76 / 2.17 / 4.35
-    ======  =========================  ==================================
+    ======  ==================================  ==================================
+    H       RMS of mean red share               switches per robot-hour
+            slots / urn / rate                  DES / slots / urn / rate
+    ======  ==================================  ==================================
+    10      0.015 / 0.015 / 0.022               12.9 / 12.1 / 9.98 / 20.9
+    30      0.017 / 0.016 / 0.101               5.56 / 4.96 / 4.09 / 9.91
+    100     0.052 / 0.052 / 0.249               2.76 / 2.58 / 2.18 / 4.35
+    ======  ==================================  ==================================
 
     (The DES mean of 30 runs itself has a standard error of 0.014-0.022, so an RMS near that
-    is agreement within noise.) Steady shares, 500 robots, 30 % red: DES 0.336 / 0.324 / 0.317
-    for H = 10 / 30 / 100, mean-field 0.339 / 0.327 / 0.316, rate 0.315 / 0.297 / 0.303.
+    is agreement within noise; what is left of the switching gap is the 20-robot coupling,
+    approximation (b).) Steady shares, 500 robots, 30 % red: DES 0.336 / 0.324 for H = 10 /
+    30, slots 0.332 / 0.321, urn 0.339 / 0.327, rate 0.315 / 0.297; at H = 100 the DES's
+    division of labour oscillates with a growing amplitude (0.12-0.57 by 30 000 s), the slot
+    chain's too (0.20-0.41), the urn's hardly (0.30-0.33).
         """
     check_scenario(sc)
     if method not in METHODS:
@@ -302,7 +357,7 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     marks: list[_Mark] = []
     if method == "mean-field":
         with single_threaded_blas():
-            tg, ng, cg, marks = _run_chain(sc, om)
+            tg, ng, cg, marks = _run_chain(sc, om, closure=closure)
     else:
         tg, ng, cg = _rate(sc, om)
     frac_red = np.clip(_red_at(times, tg, ng, marks), 0.0, 1.0)
@@ -621,6 +676,161 @@ def _fill_matrix(h: int, d: int, q: float) -> np.ndarray:
     return m
 
 
+# -- the slot closure (default): a first moment per ring-buffer slot ---------------------------
+
+
+def _pad(w: np.ndarray, axis: int, before: int, after: int) -> np.ndarray:
+    """``w`` with ``before`` / ``after`` zero cells added on ``axis``."""
+    if before == 0 and after == 0:
+        return w
+    shape = list(w.shape)
+    shape[axis] += before + after
+    out = np.zeros(shape, dtype=w.dtype)
+    idx = [slice(None)] * w.ndim
+    idx[axis] = slice(before, before + w.shape[axis])
+    out[tuple(idx)] = w
+    return out
+
+
+def _slot_push(w: np.ndarray, v: np.ndarray, m: np.ndarray, axis: int, kk: np.ndarray,
+               d_lo: np.ndarray, d_hi: np.ndarray, qs: np.ndarray, rep: float
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One push under the slot closure (:func:`_slot_pushes`): the joint mass ``w``, slot
+    profile ``v`` and this history's marginal mass ``m`` ``(S, n)`` after it."""
+    msafe = np.maximum(m, 1e-30)
+    d = np.clip(v[:, :, -1] / msafe, d_lo, d_hi)           # the oldest slot is dropped
+    if rep > 0.0:   # the new entry repeats the newest w.p. rep
+        qz = rep * np.clip(v[:, :, 0] / msafe, 0.0, 1.0) + (1.0 - rep) * qs
+    else:
+        qz = qs
+    qd = qz * d
+    up = qz - qd                                           # red in, green out: k -> k + 1
+    dn = d - qd                                            # green in, red out: k -> k - 1
+    st = 1.0 - up - dn
+    if axis == 1:
+        nw = st[:, :, None] * w
+        nw[:, 1:, :] += up[:, :-1, None] * w[:, :-1, :]
+        nw[:, :-1, :] += dn[:, 1:, None] * w[:, 1:, :]
+    else:
+        nw = st[:, None, :] * w
+        nw[:, :, 1:] += up[:, None, :-1] * w[:, :, :-1]
+        nw[:, :, :-1] += dn[:, None, 1:] * w[:, :, 1:]
+    # the kept slots given the dropped colour x: means m_i + (d - x) delta_i, delta_i =
+    # m_i (1 - m_i) / sum_j m_j (1 - m_j) (module docstring); as masses (times the cell's)
+    # c0 = v + d u after a green drop, c1 = v - (1 - d) u after a red one
+    rest = v[:, :, :-1]
+    mi = np.clip(rest / msafe[:, :, None], 0.0, 1.0)
+    var = mi - mi * mi
+    u = var * (m / np.maximum(var.sum(axis=2), 1e-30))[:, :, None]
+    c0 = rest + d[:, :, None] * u
+    c1 = c0 - u
+    nv = np.empty_like(v)
+    nv[:, :, 1:] = qd[:, :, None] * c1 + (st - qd)[:, :, None] * c0
+    nv[:, 1:, 1:] += up[:, :-1, None] * c0[:, :-1]
+    nv[:, :-1, 1:] += dn[:, 1:, None] * c1[:, 1:]
+    um = up * m                                            # the new slot 0: red mass
+    nv[:, :, 0] = qd * m
+    nv[:, 1:, 0] += um[:, :-1]
+    nm = st * m
+    nm[:, 1:] += um[:, :-1]
+    nm[:, :-1] += (dn * m)[:, 1:]
+    return nw, nv, nm
+
+
+def _slot_pushes(w: np.ndarray, v: np.ndarray, axis: int, lo: int, h: int, q: np.ndarray,
+                 mu: np.ndarray, rep: float = 0.0, exact: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """One observation's pushes into *full* ring buffers of ``h`` entries under the slot
+    closure (module docstring): returns the joint mass and the slot profile after them.
+
+    ``w`` ``(S, A, B)``: the joint mass of the rows ``s`` (one per task, ``S`` 1 or 2), this
+    history's red count on ``axis`` (1 pucks, 2 robots) over the cells ``lo, lo + 1, ...``
+    (already padded by the cells the pushes may reach; mass pushed past them is dropped).
+    ``v`` ``(S, n, h)``: the profile ``v[s, k, i] = E[slot i red; task s, count k]`` of this
+    history, slot 0 the newest, ``n`` the cells on ``axis``. ``q`` ``(S,)``: red share of a
+    new entry per row; ``mu`` ``(S,)``: entries per observation per row; ``rep``: the entry
+    repeats the newest one w.p. ``rep`` (else a fresh draw; task-conditional model).
+
+    Each push drops slot ``h - 1``, red w.p. ``d = v[., h-1] / mass`` (the oldest slot's
+    expected colour in that cell), and shifts the slots; the kept slots are conditioned on
+    the dropped colour (module docstring: every slot's expectation stays exact).
+
+    The Poisson(``mu``) number of pushes: ``exact=True`` mixes the results of ``m = 0..M``
+    successive pushes with the Poisson weights (tail below 1e-10 cut). By default ``K =``
+    :func:`_substeps` sub-steps of ``lam = mu / K <= 1`` pushes on average, each a mixture of
+    no push (w.p. ``exp(-lam)``, as Poisson), one, or two successive pushes (w.p. ``(1 -
+    exp(-lam)) r``, ``r`` set so that the mean is ``lam``), the closure applied between them:
+    ``2 K`` pushes instead of ``M`` (~3x fewer), the count's mean and the probability of no
+    push exact (so ``H = 1`` is exact), its variance ``~0.8 mu`` instead of ``mu``.
+    """
+    dt = w.dtype
+    n = v.shape[1]
+    kk = (lo + np.arange(n, dtype=dt))[None, :]
+    d_lo = np.maximum(kk - (h - 1), 0.0)                   # a full history must drop red
+    d_hi = np.minimum(kk, 1.0)                             # an all-green one cannot
+    m = w.sum(axis=3 - axis)
+    qs = np.asarray(q, dtype=dt)[:, None]
+    mu = np.asarray(mu, dtype=np.float64)
+    args = (axis, kk, d_lo, d_hi, qs, rep)
+    if exact:   # Poisson weights per row, padded to one length: (S, M + 1)
+        ws = [_poisson_weights(float(x)) for x in mu]
+        pis = np.zeros((len(ws), max(len(x) for x in ws)))
+        for i, x in enumerate(ws):
+            pis[i, :len(x)] = x
+        pis = pis.astype(dt)
+        acc_w = w * pis[:, 0, None, None]
+        acc_v = v * pis[:, 0, None, None]
+        for pi in pis.T[1:]:
+            w, v, m = _slot_push(w, v, m, *args)
+            acc_w += pi[:, None, None] * w
+            acc_v += pi[:, None, None] * v
+        return acc_w, acc_v
+    k_sub = _substeps(float(mu.max()))
+    lam = mu / k_sub
+    p0 = np.exp(-lam)
+    # P(2) = (1 - p0) r with r = lam / (1 - p0) - 1: mean lam (0 where no entries come)
+    p2 = np.where(lam > 0, lam - (1.0 - p0), 0.0)
+    p1 = 1.0 - p0 - p2
+    a0, a1, a2 = (x.astype(dt)[:, None] for x in (p0, p1, p2))
+    for _ in range(k_sub):
+        w1, v1, m1 = _slot_push(w, v, m, *args)
+        w2, v2, m2 = _slot_push(w1, v1, m1, *args)
+        w = a0[:, :, None] * w + a1[:, :, None] * w1 + a2[:, :, None] * w2
+        v = a0[:, :, None] * v + a1[:, :, None] * v1 + a2[:, :, None] * v2
+        m = a0 * m + a1 * m1 + a2 * m2
+    return w, v
+
+
+def _substeps(mu: float) -> int:
+    """Sub-steps ``K`` for ``mu`` entries per observation: the fewest with ``mu / K`` at most
+    :data:`_SUB_MEAN` (at least 1)."""
+    return max(int(math.ceil(mu / _SUB_MEAN - 1e-9)), 1)
+
+
+def _slot_fill(w: np.ndarray, v: np.ndarray, axis: int, count: int, q: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` pushes into ring buffers that do not drop yet (approximation (c)):
+    ``k -> k + Bin(count, q_s)`` per row ``s``; the slots move ``count`` places older and the
+    new slots ``0..count-1`` hold ``i / count`` of the mass that got ``i`` red. ``w``, ``v``
+    as :func:`_slot_pushes`, padded by ``count`` cells at the top of ``axis``; the last
+    ``count`` slots of ``v`` must be empty (the history holds at most ``h - count``)."""
+    dt = w.dtype
+    m = w.sum(axis=3 - axis)
+    nw = np.zeros_like(w)
+    nv = np.zeros_like(v)
+    n = v.shape[1]
+    pmf = np.stack([_binom_pmf(count, float(x)) for x in q]).astype(dt)   # (S, count + 1)
+    for i in range(count + 1):
+        p = pmf[:, i]
+        if axis == 1:
+            nw[:, i:, :] += p[:, None, None] * w[:, :n - i, :]
+        else:
+            nw[:, :, i:] += p[:, None, None] * w[:, :, :n - i]
+        nv[:, i:, count:] += p[:, None, None] * v[:, :n - i, :-count]
+        nv[:, i:, :count] += (p * (i / count))[:, None, None] * m[:, :n - i, None]
+    return nw, nv
+
+
 def _trim(marg: np.ndarray, tol: float) -> tuple[int, int]:
     """Index range ``[a, b)`` from the first to the last cell of ``marg`` above ``tol``."""
     nz = np.flatnonzero(marg > tol)
@@ -665,11 +875,16 @@ class _Cohort:
     """
 
     __slots__ = ("weight", "w", "pl", "ph", "rl", "rh", "e_p", "e_r", "j_base", "lp", "lr",
-                 "n_red")
+                 "n_red", "vp", "vr")
 
-    def __init__(self, weight: float, red_share: float, j_base: int, dtype) -> None:
+    def __init__(self, weight: float, red_share: float, j_base: int, dtype,
+                 hp: int = 0, hr: int = 0) -> None:
         self.weight = weight
         self.w = np.array([red_share, 1.0 - red_share], dtype=dtype).reshape(2, 1, 1)
+        # slot closure: the slot profiles ``vp[s, k_p - pl, i]``, ``vr[s, k_r - rl, i]``
+        # (E[slot i red; task s, count k], slot 0 newest); empty histories hold no red
+        self.vp = np.zeros((2, 1, hp), dtype=dtype)
+        self.vr = np.zeros((2, 1, hr), dtype=dtype)
         self.pl, self.ph, self.rl, self.rh = 0, 1, 0, 1
         self.e_p = self.e_r = 0.0
         self.j_base = j_base
@@ -698,7 +913,8 @@ class _MeanFieldChain:
 
     State: the cohorts (:class:`_Cohort`; one at the start, one more per ``add`` event), each
     a distribution on its window of the ``(H_p+1) x (H_r+1)`` grid of each task (``s = 0``
-    red, ``1`` green) and its expected number of robots; ``n``, the expected alive count (the
+    red, ``1`` green; with the slot closure also its slot profiles) and its expected number
+    of robots; ``n``, the expected alive count (the
     sum of the cohorts' weights) and ``pucks`` the puck count; ``n_list``, the red share of
     the alive robots after every step so far, and ``csum`` its running sums (``csum[i]`` =
     sum of ``n_list[:i]``, for the robot history's window mean); ``cum``, the expected number
@@ -706,7 +922,14 @@ class _MeanFieldChain:
     """
 
     def __init__(self, sc: Scenario, om: ObservationModel, margin: int, exact_pushes: bool,
-                 precise: bool | None) -> None:
+                 precise: bool | None, closure: str = "slots",
+                 exact_poisson: bool = False) -> None:
+        if closure not in CLOSURES:
+            raise ValueError(f"closure = {closure!r}: must be one of {', '.join(CLOSURES)}")
+        if exact_pushes and closure != "urn":
+            raise ValueError("exact_pushes=True is the urn closure's reference path")
+        self.slots = closure == "slots"
+        self.exact_poisson = exact_poisson
         self.sc, self.om0, self.margin = sc, om, margin
         n = self.n = sc.robots.count
         self.pucks = int(sc.pucks.count)
@@ -728,7 +951,7 @@ class _MeanFieldChain:
         self._set_density(om, 0)
         n_red = self.n_red = initial_red_count(sc) / n
         # every robot starts with empty histories: all mass at k_p = k_r = 0
-        self.cohorts = [_Cohort(n, n_red, 0, dtype)]
+        self.cohorts = [_Cohort(n, n_red, 0, dtype, hp, hr)]
         self.n_list = [n_red]
         self.csum = [0.0, n_red]
         self.cum = 0.0
@@ -764,13 +987,14 @@ class _MeanFieldChain:
         self.inv = 1.0 / (n - 1) if n > 1 else 0.0
         # push operators: the urn's M(q) as polynomial coefficients, cached per share
         self.push_cache.clear()
-        self.cp = _push_poly(self.hp, mu_p)
+        self.rep_r = urn_repeat(om.repeat_chain("robots", self.hr)) if self.cond else 0.0
         if self.cond:
             self._set_conditional_pucks(om, j)
-        cr = _push_poly(self.hr, mu_r, urn_repeat(om.repeat_chain("robots", self.hr))
-                        if self.cond else 0.0)
-        self.cr_flat = cr.reshape(len(cr), -1).astype(self.dtype)
-        self.qpow_r = np.arange(len(cr)).astype(self.dtype)
+        if not self.slots:
+            self.cp = _push_poly(self.hp, mu_p)
+            cr = _push_poly(self.hr, mu_r, self.rep_r)
+            self.cr_flat = cr.reshape(len(cr), -1).astype(self.dtype)
+            self.qpow_r = np.arange(len(cr)).astype(self.dtype)
 
     def _set_conditional_pucks(self, om: ObservationModel, j: int) -> None:
         """Task-conditional model: per task (0 red, 1 green) the puck entries per observation
@@ -781,6 +1005,7 @@ class _MeanFieldChain:
         q_now = float(puck_fractions_at(self.sc, self.t_grid[j:j + 1])[0, 0])
         self.phase_now = q_now
         self.mu_ps, self.cps, self.qps = [], [], []
+        self.rep_p = urn_repeat(om.repeat_chain("pucks", self.hp))
         for task in (0, 1):
             def recorded(q: float, task: int = task) -> float:
                 m = om.puck_means(np.array([q, 1.0 - q]), task)
@@ -789,8 +1014,8 @@ class _MeanFieldChain:
             span = self.hp / mu * self.tau if mu > 0 else 0.0
             new, old, bar = _schedule_per_step(self.sc, self.t_grid, span, recorded)
             self.mu_ps.append(mu)
-            self.cps.append(_push_poly(self.hp, mu,
-                                       urn_repeat(om.repeat_chain("pucks", self.hp))))
+            if not self.slots:
+                self.cps.append(_push_poly(self.hp, mu, self.rep_p))
             self.qps.append((new.tolist(), old.tolist(), bar.tolist()))
 
     def step(self, j: int) -> None:
@@ -827,16 +1052,20 @@ class _MeanFieldChain:
                 for c in self.cohorts:
                     m_s = float(c.w[s].sum(dtype=np.float64))
                     c.w[s] *= self.dtype(1.0 - frac)
+                    c.vp[s] *= self.dtype(1.0 - frac)
+                    c.vr[s] *= self.dtype(1.0 - frac)
                     c.weight = c.weight * (1.0 - frac * m_s)
                     total = float(c.w.sum(dtype=np.float64))
                     if total > 0:
                         c.w = c.w * self.dtype(1.0 / total)
+                        c.vp = c.vp * self.dtype(1.0 / total)
+                        c.vr = c.vr * self.dtype(1.0 / total)
             self.n = _whole(self.n - lost)
             self.cohorts = [c for c in self.cohorts if c.weight > 1e-12]
         elif isinstance(ev, AddRobots):
             red = 1.0 / len(names) if ev.task == RANDOM_TASK else \
                 (1.0 if names.index(ev.task) == 0 else 0.0)
-            self.cohorts.append(_Cohort(int(ev.count), red, j, self.dtype))
+            self.cohorts.append(_Cohort(int(ev.count), red, j, self.dtype, self.hp, self.hr))
             self.n = _whole(self.n + int(ev.count))
         elif isinstance(ev, SetPuckCount):
             self.pucks = int(ev.count)
@@ -931,6 +1160,10 @@ class _MeanFieldChain:
         hp, w, pl, ph = self.hp, c.w, c.pl, c.ph
         q_p = self.qp_new[j]
         lp_prev = c.lp
+        if self.slots:
+            self._slot_step(c, 1, lp_prev, lp_now, np.array([q_p, q_p]),
+                            np.array([self.mu_p, self.mu_p]), 0.0)
+            return
         if lp_prev == hp:
             q_old, q_bar = self.qp_old[j], self.qp_bar[j]
             if self.exact_pushes:
@@ -957,6 +1190,11 @@ class _MeanFieldChain:
         operators (a batched product)."""
         hp, w, pl, ph = self.hp, c.w, c.pl, c.ph
         lp_prev = c.lp
+        if self.slots:
+            self._slot_step(c, 1, lp_prev, lp_now,
+                            np.array([self.qps[0][0][j], self.qps[1][0][j]]),
+                            np.array(self.mu_ps), self.rep_p)
+            return
         if lp_prev == hp:
             npl, nph = max(pl - self.gp, 0), min(ph + self.gp, hp + 1)
             rows = []
@@ -991,6 +1229,8 @@ class _MeanFieldChain:
         for a full history, the FIFO-aware drift rates (or ``None``) and the push matrices."""
         hr = self.hr
         q_red, q_green = self.seen(self.n_red)
+        if self.slots:
+            return q_red, q_green, None, None
         n_old, n_bar = self.robot_window(j)
         o_red, o_green = self.seen(n_old)
         b_red, b_green = self.seen(n_bar)
@@ -1011,6 +1251,10 @@ class _MeanFieldChain:
         hr, w, rl, rh = self.hr, c.w, c.rl, c.rh
         q_red, q_green, e, mr = robots
         lr_prev = c.lr
+        if self.slots:
+            self._slot_step(c, 2, lr_prev, lr_now, np.array([q_red, q_green]),
+                            np.array([self.mu_r, self.mu_r]), self.rep_r)
+            return
         if lr_prev == hr:
             if e is not None:
                 w = _drift(w, e[:, rl:rh], axis=2)
@@ -1026,6 +1270,39 @@ class _MeanFieldChain:
             rh = nrh
         c.w, c.rl, c.rh = w, rl, rh
 
+    def _slot_step(self, c: _Cohort, axis: int, l_prev: int, l_now: int, q: np.ndarray,
+                   mu: np.ndarray, rep: float) -> None:
+        """Slot closure, one history of cohort ``c`` (``axis`` 1 pucks, 2 robots), red share
+        ``q`` ``(2,)`` of a new entry and entries per observation ``mu`` ``(2,)`` per task:
+        the pushes into a full history (:func:`_slot_pushes`; the window grows by at most
+        ``margin`` cells a side), or the ``l_now - l_prev`` entries a filling one gains
+        (:func:`_slot_fill`)."""
+        h = self.hp if axis == 1 else self.hr
+        lo, hi = (c.pl, c.ph) if axis == 1 else (c.rl, c.rh)
+        v = c.vp if axis == 1 else c.vr
+        if l_prev == h:
+            if float(np.max(mu)) <= 0.0:
+                return
+            reach = len(_poisson_weights(float(np.max(mu)))) - 1 if self.exact_poisson else \
+                _substeps(float(np.max(mu)))
+            grow = min(reach, self.margin)
+            nlo, nhi = max(lo - grow, 0), min(hi + grow, h + 1)
+            w = _pad(c.w, axis, lo - nlo, nhi - hi)
+            v = _pad(v, 1, lo - nlo, nhi - hi)
+            w, v = _slot_pushes(w, v, axis, nlo, h, q, mu, rep, self.exact_poisson)
+        elif l_now > l_prev:
+            nlo, nhi = lo, min(hi + l_now - l_prev, h + 1)
+            w = _pad(c.w, axis, 0, nhi - hi)
+            v = _pad(v, 1, 0, nhi - hi)
+            w, v = _slot_fill(w, v, axis, l_now - l_prev, q)
+        else:
+            return
+        c.w = w
+        if axis == 1:
+            c.vp, c.pl, c.ph = v, nlo, nhi
+        else:
+            c.vr, c.rl, c.rh = v, nlo, nhi
+
     def decide(self, c: _Cohort) -> None:
         """3. Decisions: mass ``f_s * P`` moves to the other task; the cohort's expected
         robots times the moved mass is its expected number of switches this step."""
@@ -1037,6 +1314,14 @@ class _MeanFieldChain:
             self.table_cache[key] = tab
         w = c.w
         out = w * tab[:, c.pl:c.ph, c.rl:c.rh]
+        if self.slots:  # the slot profiles move with the mass (the share of each cell moved)
+            for v, ax in ((c.vp, 2), (c.vr, 1)):
+                mass = w.sum(axis=ax)
+                frac = np.divide(out.sum(axis=ax), mass, out=np.zeros_like(mass),
+                                 where=mass > 1e-30)
+                mv = v * frac[:, :, None]
+                v -= mv
+                v += mv[::-1]
         w -= out
         w += out[::-1]
         self.cum += c.weight * float(out.sum(dtype=np.float64))
@@ -1052,6 +1337,8 @@ class _MeanFieldChain:
                 c0, d0 = _trim(w.sum(axis=(0, 1)), self.tol)
                 if a0 > 0 or b0 < c.ph - c.pl or c0 > 0 or d0 < c.rh - c.rl:
                     w = w[:, a0:b0, c0:d0]
+                    if self.slots:
+                        c.vp, c.vr = c.vp[:, a0:b0], c.vr[:, c0:d0]
                     pl, rl = c.pl, c.rl
                     c.pl, c.ph, c.rl, c.rh = pl + a0, pl + b0, rl + c0, rl + d0
                     m_sp = w.sum(axis=2)
@@ -1059,6 +1346,9 @@ class _MeanFieldChain:
             c.n_red = float(m_sp[0].sum(dtype=np.float64)) / total
             if abs(total - 1.0) > 1e-12:
                 w = w * self.dtype(1.0 / total)
+                if self.slots:
+                    c.vp = c.vp * self.dtype(1.0 / total)
+                    c.vr = c.vr * self.dtype(1.0 / total)
             c.w = w
         n_red = self.n_red = self._red_share()
         self.n_list.append(n_red)
@@ -1101,10 +1391,14 @@ def expected_failures(ev: FailRobots, alive: float, share: float) -> float:
 
 
 def _mean_field(sc: Scenario, om: ObservationModel, margin: int = 3,
-                exact_pushes: bool = False, precise: bool | None = None
+                exact_pushes: bool = False, precise: bool | None = None,
+                closure: str = "slots", exact_poisson: bool = False
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Step the master equation; return step times (s), red share and cumulative switches.
 
+    ``closure``: ``"slots"`` (default: the slot profiles, :func:`_slot_pushes`; with
+    ``exact_poisson=True`` the Poisson mixture of pushes instead of the sub-steps, the
+    reference the tests compare with) or ``"urn"``. For the urn closure,
     ``exact_pushes=False`` (used): a full history's Poisson pushes are the urn operator
     ``M(q)`` (cached polynomial in ``q``) preceded by a drift that moves the content by
     ``mu (d_k - k/H)``, the expected difference between the FIFO-aware drop probability
@@ -1120,18 +1414,19 @@ def _mean_field(sc: Scenario, om: ObservationModel, margin: int = 3,
     :class:`_MeanFieldChain`; swarm events are applied as :func:`_run_chain` says (the red
     share returned jumps at them; :func:`simulate_ode` reads the jumps from there).
     """
-    tg, ng, cg, _ = _run_chain(sc, om, margin, exact_pushes, precise)
+    tg, ng, cg, _ = _run_chain(sc, om, margin, exact_pushes, precise, closure, exact_poisson)
     return tg, ng, cg
 
 
 def _run_chain(sc: Scenario, om: ObservationModel, margin: int = 3,
-               exact_pushes: bool = False, precise: bool | None = None
+               exact_pushes: bool = False, precise: bool | None = None, closure: str = "slots",
+               exact_poisson: bool = False
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[_Mark]]:
     """Step the chain through the run, applying each swarm event after the last step at or
     before its :func:`~lmms.models.common.event_apply_time` ``t'`` (step ``floor(t' / tau)``).
     Returns step times, red share after each step, cumulative switches, and one
     :class:`_Mark` per event applied (the state just after it)."""
-    chain = _MeanFieldChain(sc, om, margin, exact_pushes, precise)
+    chain = _MeanFieldChain(sc, om, margin, exact_pushes, precise, closure, exact_poisson)
     duration = float(sc.run.duration)
     pending = [(event_apply_time(sc, ev.time), k, ev) for k, ev in swarm_events(sc)]
     pending = sorted((p for p in pending if p[0] < duration), key=lambda p: (p[0], p[1]))
