@@ -13,9 +13,6 @@ that a reorganisation of the kernels is provably behaviour-preserving:
 from __future__ import annotations
 
 import math
-import os
-import subprocess
-import sys
 import textwrap
 from collections import deque
 
@@ -484,19 +481,13 @@ _CHILD = textwrap.dedent("""
 """)
 
 
-def test_robot_driver_identical_at_1_and_4_threads(tmp_path):
+def test_robot_driver_identical_at_1_and_4_threads(tmp_path, run_children):
     """Two child processes, Taichi on the CPU with 1 and with 4 threads, run the same
     300-robot world with the robot-parallel driver (parallel loops over every robot and puck,
     atomics, spatial re-sorts) for 300 ticks: every state array, history and metric is
     bit-identical."""
-    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", ENABLE_TAICHI_HEADER_PRINT="False")
     paths = {t: tmp_path / f"t{t}.npz" for t in (1, 4)}
-    procs = {t: subprocess.Popen([sys.executable, "-c", _CHILD, str(t), str(p)], env=env,
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for t, p in paths.items()}
-    for t, p in procs.items():
-        out, err = p.communicate(timeout=600)
-        assert p.returncode == 0, (t, err[-3000:])
+    run_children(_CHILD, {t: [t, p] for t, p in paths.items()})
     a, b = (dict(np.load(paths[t])) for t in (1, 4))
     assert int(a.pop("threads")) == 1 and int(b.pop("threads")) == 4
     _assert_same(a, b, "1 vs 4 threads")

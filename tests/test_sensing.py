@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 import subprocess
 import sys
 import textwrap
@@ -374,17 +373,11 @@ _CHILD = textwrap.dedent("""
 """).format(noisy=_NOISY_ALL)
 
 
-def test_robot_driver_with_noise_identical_at_1_and_4_threads(tmp_path):
+def test_robot_driver_with_noise_identical_at_1_and_4_threads(tmp_path, run_children):
     """Child processes run a 200-robot world with every sensing option on, robot-parallel
     driver, Taichi at 1 and at 4 CPU threads: bit-identical state, histories and metrics."""
-    env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", ENABLE_TAICHI_HEADER_PRINT="False")
     paths = {t: tmp_path / f"t{t}.npz" for t in (1, 4)}
-    procs = {t: subprocess.Popen([sys.executable, "-c", _CHILD, str(t), str(p)], env=env,
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for t, p in paths.items()}
-    for t, p in procs.items():
-        _, err = p.communicate(timeout=600)
-        assert p.returncode == 0, (t, err[-3000:])
+    run_children(_CHILD, {t: [t, p] for t, p in paths.items()})
     a, b = (dict(np.load(paths[t])) for t in (1, 4))
     assert set(a) == set(b)
     for k in a:
