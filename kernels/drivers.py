@@ -125,8 +125,8 @@ class DriversMixin:
     def advance_grid_env(self, n: ti.i32):
         """Robot-parallel driver, grid-serial mode (several environments, or one thread): a
         loop over the environments, ``n`` ticks serially in each, every phase a serial loop
-        over the robots
-        using the same grids and per-robot ``ti.func``s as :meth:`tick_robot`. Results are
+        over the robots using the same grids and per-robot ``ti.func``s as
+        :meth:`tick_robot`. Results are
         bit-identical to it (no query depends on the order inside a grid cell); what it
         saves is the ~7 thread-pool dispatches and barriers per tick, which at a few
         thousand robots cost as much as the work."""

@@ -386,14 +386,7 @@ class GridsMixin:
         NC = self.RG * self.RG
         if ti.static(self.serial_scan):
             for e in range(ne):
-                acc = 0
-                for c in range(NC):
-                    v = self.rg_cnt[e, c]
-                    self.rg_start[e, c] = acc
-                    self.rg_fill[e, c] = acc
-                    self.rg_cnt[e, c] = 0
-                    acc += v
-                self.rg_start[e, NC] = acc
+                self.robot_grid_prefix(e)
         else:
             for e, c in ti.ndrange(ne, NC):
                 self.rg_fill[e, c] = self.rg_cnt[e, c]
@@ -406,9 +399,10 @@ class GridsMixin:
                 self.rg_idx[e, k] = i
 
     @ti.func
-    def rebuild_robot_grid(self, e):
-        """The same counting sort as :meth:`rebuild_robot_grids_parallel`, serially for
-        environment e (the grid-serial tick, :meth:`DriversMixin.tick_grid_env`)."""
+    def robot_grid_prefix(self, e):
+        """Serial exclusive prefix sum of environment e's robot-grid counts ``rg_cnt`` into
+        ``rg_start`` and the scatter cursors ``rg_fill``; the counts are zeroed for the next
+        tick's."""
         NC = self.RG * self.RG
         acc = 0
         for c in range(NC):
@@ -418,6 +412,12 @@ class GridsMixin:
             self.rg_cnt[e, c] = 0
             acc += v
         self.rg_start[e, NC] = acc
+
+    @ti.func
+    def rebuild_robot_grid(self, e):
+        """The same counting sort as :meth:`rebuild_robot_grids_parallel`, serially for
+        environment e (the grid-serial tick, :meth:`DriversMixin.tick_grid_env`)."""
+        self.robot_grid_prefix(e)
         for i in range(self.N):
             if self.alive[e, i] != 0:
                 c = self.rcell_of(self.rx[e, i], self.ry[e, i])
