@@ -59,6 +59,14 @@ def random_sequential_adsorption(g, n, radius, d_self, obstacles):
               if len(ox) and d > 0]
     xs = np.empty(0)
     ys = np.empty(0)
+    # The points kept so far are indexed in two trees: ``old`` over the first ``n_old`` and a
+    # small one over the rest, rebuilt each batch; ``old`` is rebuilt only when the rest
+    # outgrows a quarter of it. A candidate is tested against both, which is the same test
+    # as against one tree over all (no kept point within d_self), so the placement is
+    # unchanged; rebuilding one tree over every kept point each batch took ~60 % of placing
+    # 2.5 million pucks (14 s).
+    old = None
+    n_old = 0
     tries = 0
     while len(xs) < n:
         need = n - len(xs)
@@ -67,13 +75,20 @@ def random_sequential_adsorption(g, n, radius, d_self, obstacles):
         if tries > 200 * n + 10_000:
             raise RuntimeError(f"could not place {n} discs without overlap (arena too full)")
         cx, cy = uniform_disc(g, batch, radius)
+        # large batches query on every core (each point's answer is independent of the split)
+        workers = -1 if batch >= 50_000 else 1
         pts = np.column_stack([cx, cy])
         ok = np.ones(batch, dtype=bool)
         for tree, d_other in others:
-            ok &= np.isinf(tree.query(pts, distance_upper_bound=d_other)[0])
+            ok &= np.isinf(tree.query(pts, distance_upper_bound=d_other, workers=workers)[0])
         if d_self > 0 and len(xs):
-            kept = cKDTree(np.column_stack([xs, ys]))
-            ok &= np.isinf(kept.query(pts, distance_upper_bound=d_self)[0])
+            if 4 * (len(xs) - n_old) > n_old:
+                old = cKDTree(np.column_stack([xs, ys]))
+                n_old = len(xs)
+            ok &= np.isinf(old.query(pts, distance_upper_bound=d_self, workers=workers)[0])
+            if len(xs) > n_old:
+                recent = cKDTree(np.column_stack([xs[n_old:], ys[n_old:]]))
+                ok &= np.isinf(recent.query(pts, distance_upper_bound=d_self, workers=workers)[0])
         if d_self > 0:
             # within the batch, a candidate loses to any earlier candidate too close to it
             for a, b in sorted(cKDTree(pts).query_pairs(d_self)):
