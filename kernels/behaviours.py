@@ -50,7 +50,7 @@ class BehavioursMixin:
             w = self.avoid(e, i, t, bearing)
         else:
             self.avoid_dir[e, i] = 0
-            beam_p, found, sf, sl = self.puck_scan(e, i, x, y, c, s, task)
+            beam_p, found, sf, sl = self.puck_scan(e, i, x, y, c, s, task, robot_parallel)
             if beam_p >= 0:
                 beh = GRASPING
                 old = ti.atomic_min(self.pclaim[e, beam_p], self.rid[e, i])
