@@ -41,6 +41,9 @@ class GridsMixin:
 
     #: the overflow list holds at least this many pucks (tests lower it to force full sorts)
     overflow_min = 64
+    #: robot grids of up to this many cells take their prefix sum serially per environment,
+    #: larger ones in parallel blocks (tests set 0 to run the parallel path at small sizes)
+    serial_scan_max_cells = 1 << 16
 
     def _configure_grids(self, sc) -> None:
         """Cell sizes and grid dimensions (compile-time constants)."""
@@ -81,7 +84,7 @@ class GridsMixin:
         self.CL = max(1, min(N, P))
         #: the robot grid's prefix sum runs serially per environment (one loop, no
         #: thread-pool dispatches) up to this many cells, in SCAN_BLOCKS parallel blocks above
-        self.serial_scan = self.RG * self.RG <= (1 << 16)
+        self.serial_scan = self.RG * self.RG <= self.serial_scan_max_cells
 
     # ------------------------------------------------------------------ cell arithmetic
 
@@ -228,12 +231,22 @@ class GridsMixin:
         first ``ne`` environments with ``on[e] != 0``, in SCAN_BLOCKS parallel blocks; afterwards
         ``fill`` = ``start`` (the scatter cursors of a counting sort). Three parallel loops:
         call it at the top level of a kernel."""
+        self.scan_counts(fill, start, n, on, ne, True)
+
+    @ti.func
+    def scan_counts(self, counts: ti.template(), start: ti.template(), n: ti.template(),
+                    on: ti.template(), ne, cursors: ti.template()):
+        """Exclusive prefix sum of ``counts`` (E, n) into ``start`` (E, n + 1), in
+        SCAN_BLOCKS parallel blocks; with ``cursors`` the counts are then overwritten by
+        the sums (:meth:`scan_cells`), else left as they are (the robot grid's scatter counts
+        them back down to zero instead: :meth:`rebuild_robot_grids_parallel`). Top level of
+        a kernel only."""
         B = self.SCAN_BLOCKS
         for e, b in ti.ndrange(ne, B):
             if on[e] != 0:
                 acc = 0
                 for c in range(b * n // B, (b + 1) * n // B):
-                    acc += fill[e, c]
+                    acc += counts[e, c]
                 self.scan_sum[e, b] = acc
         for e in range(ne):
             if on[e] != 0:
@@ -247,9 +260,10 @@ class GridsMixin:
             if on[e] != 0:
                 acc = self.scan_sum[e, b]
                 for c in range(b * n // B, (b + 1) * n // B):
-                    v = fill[e, c]
+                    v = counts[e, c]
                     start[e, c] = acc
-                    fill[e, c] = acc
+                    if ti.static(cursors):
+                        counts[e, c] = acc
                     acc += v
 
     @ti.func
@@ -382,21 +396,28 @@ class GridsMixin:
     def rebuild_robot_grids_parallel(self, ne):
         """Counting sort of the alive robots by robot-grid cell, for the first ``ne``
         environments, from the counts in ``rg_cnt`` (zeroed here for the next tick's counts).
-        Top level of a kernel only: one or three loops for the prefix sum, one to scatter."""
+        Top level of a kernel only: one or three loops for the prefix sum, one to scatter.
+        The order inside a cell is arbitrary (thread timing), which no query depends on."""
         NC = self.RG * self.RG
         if ti.static(self.serial_scan):
             for e in range(ne):
                 self.robot_grid_prefix(e)
+            for e, i in ti.ndrange(ne, self.N):
+                if self.alive[e, i] != 0:
+                    k = ti.atomic_add(
+                        self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])], 1)
+                    self.rg_idx[e, k] = i
         else:
-            for e, c in ti.ndrange(ne, NC):
-                self.rg_fill[e, c] = self.rg_cnt[e, c]
-                self.rg_cnt[e, c] = 0
-            self.scan_cells(self.rg_fill, self.rg_start, NC, self.rg_on, ne)
-        for e, i in ti.ndrange(ne, self.N):
-            if self.alive[e, i] != 0:
-                k = ti.atomic_add(self.rg_fill[e, self.rcell_of(self.rx[e, i], self.ry[e, i])],
-                                  1)
-                self.rg_idx[e, k] = i
+            # a large grid (10^6 robots: 5 x 10^6 cells): the prefix sum reads the counts
+            # and writes only the starts; the scatter then counts each cell back down to
+            # zero (its slots from the top), which leaves rg_cnt zeroed for the next
+            # tick's counts without a pass of its own and without a cursor array
+            self.scan_counts(self.rg_cnt, self.rg_start, NC, self.rg_on, ne, False)
+            for e, i in ti.ndrange(ne, self.N):
+                if self.alive[e, i] != 0:
+                    c = self.rcell_of(self.rx[e, i], self.ry[e, i])
+                    k = self.rg_start[e, c] + ti.atomic_sub(self.rg_cnt[e, c], 1) - 1
+                    self.rg_idx[e, k] = i
 
     @ti.func
     def robot_grid_prefix(self, e):

@@ -59,6 +59,34 @@ def test_env_and_robot_drivers_identical(ti_runtime, n_robots, area, seed, grid_
             w.close()
 
 
+def test_robot_driver_parallel_grid_scan_identical(ti_runtime, monkeypatch):
+    """The robot grid's parallel prefix sum (grids of more than ``serial_scan_max_cells``
+    cells: 10^4 robots and up; its scatter counts each cell back down to zero) gives the env
+    driver's results bit for bit; forced here on a small world."""
+    from lmms.kernels.world import World
+
+    monkeypatch.setattr(World, "serial_scan_max_cells", 0)
+    sc = crowded(60, 315.0)
+    worlds = both_drivers(sc, 8, False)
+    try:
+        assert not worlds["robot"].serial_scan
+        for w in worlds.values():
+            w.reset()
+        for chunk in range(3):
+            for w in worlds.values():
+                w.advance(250)
+            a, b = worlds["env"].state(), worlds["robot"].state()
+            for k in a:
+                assert np.array_equal(a[k], b[k]), (chunk, k)
+        ma, mb = worlds["env"].metrics(), worlds["robot"].metrics()
+        for k in ma:
+            assert np.array_equal(ma[k], mb[k]), k
+        assert ma["collected"].sum() > 0
+    finally:
+        for w in worlds.values():
+            w.close()
+
+
 @pytest.mark.parametrize("grid_serial", [False, True])
 def test_robot_driver_overflow_full_sorts_identical(ti_runtime, monkeypatch, grid_serial):
     """With an overflow list of a few pucks the robot driver re-sorts its puck grid inside the
