@@ -294,10 +294,22 @@ _TOL = 1e-13
 _TOL32 = 1e-9
 #: Slot closure: the most entries one sub-step pushes on average (:func:`_slot_pushes`).
 _SUB_MEAN = 1.0
+#: How the chain takes the observer's own task out of the robots it sees
+#: (:data:`COUPLINGS`; module docstring, approximation (b)).
+COUPLINGS = ("lna", "fixed")
+#: Linear-noise estimate of the others' spread: the field perturbation (share of robots) and
+#: the response runs' stop rule (the task autocorrelation and the response both below this
+#: share of their start / peak) and longest run (observations).
+_LNA_DELTA = 1e-3
+_LNA_STOP = 0.03
+_LNA_MAX = 4000
+#: ... and how long the chain settles first, in spans of the two histories together.
+_LNA_SETTLE = 5.0
 
 
 def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
-                 method: str = "mean-field", closure: str = "slots") -> Result:
+                 method: str = "mean-field", closure: str = "slots",
+                 coupling: str | None = None) -> Result:
     """Expected time course of the division of labour for scenario ``sc`` (one "run").
 
     ``obs_model``: observation statistics (default :meth:`ObservationModel.from_scenario`,
@@ -357,9 +369,11 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     marks: list[_Mark] = []
     if method == "mean-field":
         with single_threaded_blas():
-            tg, ng, cg, marks = _run_chain(sc, om, closure=closure)
+            tg, ng, cg, marks, kappa = _run_chain(sc, om, closure=closure,
+                                                  coupling=coupling)
     else:
         tg, ng, cg = _rate(sc, om)
+        kappa = None
     frac_red = np.clip(_red_at(times, tg, ng, marks), 0.0, 1.0)
     edges = np.append(wst, wst[-1] + sc.run.switch_window) if len(wst) else np.zeros(1)
     cum = np.interp(edges, tg, cg)
@@ -392,7 +406,8 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
         robots_seen=np.array([n_robots]),
         meta={"level": "ode", "method": method, "seed": None,
               "wall_seconds": time.perf_counter() - t_wall,
-              "observation_model": om.as_dict()},
+              "observation_model": om.as_dict(),
+              **({} if kappa is None else {"closure": closure, "others_kappa": kappa})},
     )
 
 
@@ -948,6 +963,10 @@ class _MeanFieldChain:
         self.table_cache: dict[tuple[int, int], np.ndarray] = {}
         self.rule_kw = _rule_kw(sc)
         self.cond = om.conditional
+        # the others' red count given the observer's task (module docstring, (b)): its
+        # variance over the binomial's, and a fixed field for the linear-response runs
+        self.kappa = 0.0
+        self.field: float | None = None
         self._set_density(om, 0)
         n_red = self.n_red = initial_red_count(sc) / n
         # every robot starts with empty histories: all mass at k_p = k_r = 0
@@ -1090,19 +1109,26 @@ class _MeanFieldChain:
 
     def seen(self, x: float) -> tuple[float, float]:
         """Red share recorded for the others by a red / a green robot at mean share ``x`` (of
-        the ``n`` alive robots; misreported colours included)."""
+        the ``n`` alive robots; misreported colours included). The others' red count given
+        the observer's task is ``N x - 1 + kappa (1 - x)`` for a red observer and ``N x -
+        kappa x`` for a green one, ``kappa`` the variance of the swarm's red count over the
+        binomial's (:attr:`kappa`; 0: a total fixed at ``N x``; approximation (b))."""
         n, inv = self.n, self.inv
         if n <= 1:
             return 0.0, 0.0
+        kap = self.kappa
         if self.cond:  # own-task robots weighted by robots_own_bias
             b = float(self.om0.robots_own_bias)
             red, green = max(n * x, 0.0), max(n * (1.0 - x), 0.0)
-            own_r, own_g = b * max(red - 1.0, 0.0), b * max(green - 1.0, 0.0)
-            q_red = own_r / (own_r + green) if own_r + green > 0 else 0.0
-            q_green = red / (red + own_g) if red + own_g > 0 else 0.0
+            own_r = b * max(red - 1.0 + kap * (1.0 - x), 0.0)
+            oth_r = max(green - kap * (1.0 - x), 0.0)
+            own_g = b * max(green - 1.0 + kap * x, 0.0)
+            oth_g = max(red - kap * x, 0.0)
+            q_red = own_r / (own_r + oth_r) if own_r + oth_r > 0 else 0.0
+            q_green = oth_g / (oth_g + own_g) if oth_g + own_g > 0 else 0.0
             return observed_share(q_red, self.mis), observed_share(q_green, self.mis)
-        q_red = min(max((n * x - 1.0) * inv, 0.0), 1.0)
-        q_green = min(max(n * x * inv, 0.0), 1.0)
+        q_red = min(max((n * x - 1.0 + kap * (1.0 - x)) * inv, 0.0), 1.0)
+        q_green = min(max((n * x - kap * x) * inv, 0.0), 1.0)
         return observed_share(q_red, self.mis), observed_share(q_green, self.mis)
 
     def urn_pucks(self, q: float) -> np.ndarray:
@@ -1228,7 +1254,7 @@ class _MeanFieldChain:
         recorded by a red and a green robot (from the red share after the previous step) and,
         for a full history, the FIFO-aware drift rates (or ``None``) and the push matrices."""
         hr = self.hr
-        q_red, q_green = self.seen(self.n_red)
+        q_red, q_green = self.seen(self.n_red if self.field is None else self.field)
         if self.slots:
             return q_red, q_green, None, None
         n_old, n_bar = self.robot_window(j)
@@ -1392,7 +1418,8 @@ def expected_failures(ev: FailRobots, alive: float, share: float) -> float:
 
 def _mean_field(sc: Scenario, om: ObservationModel, margin: int = 3,
                 exact_pushes: bool = False, precise: bool | None = None,
-                closure: str = "slots", exact_poisson: bool = False
+                closure: str = "slots", exact_poisson: bool = False,
+                coupling: str | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Step the master equation; return step times (s), red share and cumulative switches.
 
@@ -1414,19 +1441,118 @@ def _mean_field(sc: Scenario, om: ObservationModel, margin: int = 3,
     :class:`_MeanFieldChain`; swarm events are applied as :func:`_run_chain` says (the red
     share returned jumps at them; :func:`simulate_ode` reads the jumps from there).
     """
-    tg, ng, cg, _ = _run_chain(sc, om, margin, exact_pushes, precise, closure, exact_poisson)
+    tg, ng, cg, _, _ = _run_chain(sc, om, margin, exact_pushes, precise, closure,
+                                  exact_poisson, coupling)
     return tg, ng, cg
+
+
+def _coupling(closure: str, coupling: str | None) -> str:
+    """The coupling in force: ``coupling``, or by default ``"lna"`` for the slot closure and
+    ``"fixed"`` for the urn (its numbers are pinned as they were); checked."""
+    if coupling is None:
+        return "lna" if closure == "slots" else "fixed"
+    if coupling not in COUPLINGS:
+        raise ValueError(f"coupling = {coupling!r}: must be one of {', '.join(COUPLINGS)}")
+    return coupling
+
+
+def lna_kappa(sc: Scenario, om: ObservationModel, margin: int = 3,
+              exact_poisson: bool = False) -> float:
+    """Linear-noise estimate of ``kappa = Var(R) / (N n (1 - n))``, the variance of the
+    swarm's red count ``R`` over the binomial's (dimensionless), from the slot chain itself
+    (module docstring, approximation (b)); 0 where no robot sees another.
+
+    The chain settles with the scenario's initial swarm and puck shares (no events) for
+    :data:`_LNA_SETTLE` spans of the two histories (``(H_r / mu_r + H_p / mu_p) tau``
+    seconds each), in float64. From there three copies
+    step with the field (the red share the robots see) frozen at its value ``n``: one as it
+    is, one with the field raised by :data:`_LNA_DELTA` for the first step (the response
+    ``chi_k``: change of a robot's chance to be red ``k`` observations later per unit of
+    field), one conditioned on being red (the task autocorrelation ``rho_k = (P(red at k |
+    red) - P(red at k)) / (1 - n)``), until both have decayed below :data:`_LNA_STOP` of
+    their start / peak (at most :data:`_LNA_MAX` observations). Robots independent given
+    the field fluctuate as ``xi`` with spectrum ``N n (1 - n) S(w)``, ``S`` the transform of
+    ``rho``; each robot responds to the others, ``dR = xi + chi * dR``, so ``kappa =
+    mean(S / |1 - chi(w)|^2) / mean(S)`` (the linear-noise, or random-phase,
+    approximation). Why: the robots regulate the red count (``kappa < 1``), so a robot's
+    own task says less about the others' than a total fixed at ``N n`` does (``kappa =
+    0``), and more than independent robots (``kappa = 1``)."""
+    import copy
+
+    n = sc.robots.count
+    if n < 2 or om.robots_mean <= 0 or om.pucks_mean <= 0:
+        return 0.0
+    pre = sc.copy()
+    span = (sc.controller.robot_history / om.robots_mean
+            + sc.controller.puck_history / om.pucks_mean) * om.interval_mean
+    pre.schedule.events = []
+    pre.run.duration = max(_LNA_SETTLE * span, 2.0 * om.interval_mean)
+    chain = _MeanFieldChain(pre, om, margin, False, True, "slots", exact_poisson)
+    for j in range(1, chain.steps + 1):
+        chain.step(j)
+    n0 = chain.n_red
+    if not 1e-6 < n0 < 1.0 - 1e-6:
+        return 0.0
+    j = chain.steps   # stepping again at the last step: its puck share, full histories
+    ref, pert, cond = (copy.deepcopy(chain) for _ in range(3))
+    ref.field = cond.field = n0
+    pert.field = n0 + _LNA_DELTA
+    for c in cond.cohorts:   # condition on being red
+        c.w[1] = 0.0
+        c.vp[1] = 0.0
+        c.vr[1] = 0.0
+    cond.trim_and_normalise()
+    chi, rho = [], []
+    for _ in range(_LNA_MAX):
+        for ch in (ref, pert, cond):
+            ch.step(j)
+        pert.field = n0
+        chi.append((pert.n_red - ref.n_red) / _LNA_DELTA)
+        rho.append((cond.n_red - ref.n_red) / (1.0 - n0))
+        peak = max(abs(x) for x in chi)
+        if abs(rho[-1]) < _LNA_STOP and abs(chi[-1]) < _LNA_STOP * peak and len(chi) > 10:
+            break
+    return _lna_ratio(np.asarray(chi), np.asarray(rho))
+
+
+def _lna_ratio(chi: np.ndarray, rho: np.ndarray) -> float:
+    """``mean(S / |1 - chi(w)|^2) / mean(S)`` over the frequencies of a zero-padded FFT:
+    ``S`` the transform of the autocorrelation ``1, rho_1, rho_2, ...`` (symmetric; clipped
+    at 0 where its truncation makes it negative), ``chi(w)`` of the response ``chi_1,
+    chi_2, ...`` (causal). See :func:`lna_kappa`."""
+    m = len(chi)
+    size = 1 << int(math.ceil(math.log2(8 * m + 2)))
+    c = np.zeros(size)
+    c[0] = 1.0
+    c[1:m + 1] = rho
+    c[size - m:] = rho[::-1]
+    spec = np.maximum(np.fft.rfft(c).real, 0.0)
+    x = np.zeros(size)
+    x[1:m + 1] = chi
+    gain = np.abs(1.0 - np.fft.rfft(x)) ** 2
+    # rfft halves: weight the interior frequencies twice (the full transform's mean)
+    wts = np.full(len(spec), 2.0)
+    wts[0] = 1.0
+    if size % 2 == 0:
+        wts[-1] = 1.0
+    return float(np.dot(wts, spec / gain) / np.dot(wts, spec))
 
 
 def _run_chain(sc: Scenario, om: ObservationModel, margin: int = 3,
                exact_pushes: bool = False, precise: bool | None = None, closure: str = "slots",
-               exact_poisson: bool = False
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[_Mark]]:
+               exact_poisson: bool = False, coupling: str | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[_Mark], float]:
     """Step the chain through the run, applying each swarm event after the last step at or
     before its :func:`~lmms.models.common.event_apply_time` ``t'`` (step ``floor(t' / tau)``).
-    Returns step times, red share after each step, cumulative switches, and one
-    :class:`_Mark` per event applied (the state just after it)."""
+    ``coupling`` (:data:`COUPLINGS`; default ``"lna"`` for the slot closure, ``"fixed"``
+    for the urn): the others' red count given the observer's task, with the spread of
+    :func:`lna_kappa` or a fixed total (approximation (b)). Returns step times, red share
+    after each step, cumulative switches, one :class:`_Mark` per event applied (the state
+    just after it) and the ``kappa`` used."""
+    coupling = _coupling(closure, coupling)
     chain = _MeanFieldChain(sc, om, margin, exact_pushes, precise, closure, exact_poisson)
+    if coupling == "lna":
+        chain.kappa = lna_kappa(sc, om, margin, exact_poisson)
     duration = float(sc.run.duration)
     pending = [(event_apply_time(sc, ev.time), k, ev) for k, ev in swarm_events(sc)]
     pending = sorted((p for p in pending if p[0] < duration), key=lambda p: (p[0], p[1]))
@@ -1449,7 +1575,7 @@ def _run_chain(sc: Scenario, om: ObservationModel, margin: int = 3,
     apply_due(chain.steps)
     n_grid = np.empty(chain.steps + 1)
     n_grid[:] = chain.n_list
-    return chain.t_grid, n_grid, c_grid, marks
+    return chain.t_grid, n_grid, c_grid, marks, chain.kappa
 
 
 @dataclass(frozen=True)

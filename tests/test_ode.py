@@ -381,3 +381,62 @@ def test_slot_closure_keeps_working_with_swarm_events() -> None:
     np.testing.assert_allclose(a.alive, b.alive, rtol=0.02)  # a task failure: E[X] differs
     assert np.abs(f - b.robot_fraction[0, :, 0]).max() < 0.05
     assert a.switches.sum() > b.switches.sum()
+
+
+# -- the others' red count given the observer's task (issue 11: approximation (b)) ----------
+
+
+def test_lna_ratio_is_the_variance_of_the_filtered_process() -> None:
+    """``_lna_ratio`` against a closed form: an AR(1) task process (``rho_k = a^k``) fed back
+    through ``chi_1 = -b`` is the AR(2) ``(1 - a L)(1 + b L) y = e``, whose variance over the
+    AR(1)'s is known; no response leaves the variance binomial (1)."""
+    a, b, m = 0.9, 0.5, 400
+    rho = a ** np.arange(1, m + 1)
+    chi = np.zeros(m)
+    chi[0] = -b
+    p1, p2 = a - b, a * b
+    want = (1 - p2) / ((1 + p2) * ((1 - p2) ** 2 - p1 ** 2)) * (1 - a * a)
+    assert ode._lna_ratio(chi, rho) == pytest.approx(want, rel=1e-6)
+    assert ode._lna_ratio(np.zeros(m), rho) == pytest.approx(1.0, rel=1e-9)
+
+
+def test_lna_kappa_is_the_spread_of_the_des_red_count() -> None:
+    """The linear-noise ``kappa`` against the DES: the variance over time of the red count
+    of 20 robots at constant shares (H = 10), over the binomial's, per run; within 3 standard
+    errors of the runs' mean plus 0.05 (the linear-noise approximation: measured 0.59
+    against 0.54). Both limits the chain could take instead, a fixed total (0) and
+    independent robots (1), are far outside."""
+    from lmms.models.des import simulate_des
+
+    sc = _constant(10, 0.3, 8000.0)
+    om = ObservationModel.from_scenario(sc)
+    d = simulate_des(sc, runs=16, seed=3, obs_model=om)
+    n = sc.robots.count
+    red = d.robot_fraction[:, d.times >= 2000.0, 0] * n
+    share = red.mean() / n
+    per_run = red.var(axis=1) / (n * share * (1 - share))
+    se = per_run.std(ddof=1) / np.sqrt(len(per_run))
+    kappa = ode.lna_kappa(sc, om)
+    assert abs(kappa - per_run.mean()) < 3 * se + 0.05
+    assert per_run.mean() - 6 * se > 0.0 and per_run.mean() + 6 * se < 1.0
+
+
+def test_coupling_fixed_is_the_fixed_total_and_lna_switches_more() -> None:
+    """``coupling="fixed"`` is the chain with ``kappa = 0`` (a red observer sees ``N n - 1``
+    red others); the default (``"lna"``) takes ``kappa`` from :func:`ode.lna_kappa`, records
+    it in ``meta``, and gives the robots' own task less weight, so they switch more (each
+    task is less sticky); a bad coupling is refused."""
+    sc = _short(10, 3000.0)
+    om = ObservationModel.from_scenario(sc)
+    fixed = ode.simulate_ode(sc, obs_model=om, coupling="fixed")
+    lna = ode.simulate_ode(sc, obs_model=om)
+    kappa = ode.lna_kappa(sc, om)
+    assert fixed.meta["others_kappa"] == 0.0
+    assert lna.meta["others_kappa"] == kappa and 0.2 < kappa < 1.0
+    assert lna.switches.sum() > 1.03 * fixed.switches.sum()
+    chain = ode._MeanFieldChain(sc, om, 3, False, None)
+    assert chain.seen(0.4) == pytest.approx(((20 * 0.4 - 1) / 19, 20 * 0.4 / 19))
+    chain.kappa = 1.0   # independent robots: every observer sees the mean share
+    assert chain.seen(0.4) == pytest.approx((0.4, 0.4))
+    with pytest.raises(ValueError, match="coupling"):
+        ode.simulate_ode(sc, coupling="pairs")
