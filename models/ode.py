@@ -407,7 +407,8 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
         meta={"level": "ode", "method": method, "seed": None,
               "wall_seconds": time.perf_counter() - t_wall,
               "observation_model": om.as_dict(),
-              **({} if kappa is None else {"closure": closure, "others_kappa": kappa})},
+              **({} if kappa is None else {"closure": closure, "others_kappa": kappa[0],
+                                           "others_kappa_lna": kappa[1]})},
     )
 
 
@@ -1541,18 +1542,23 @@ def _lna_ratio(chi: np.ndarray, rho: np.ndarray) -> float:
 def _run_chain(sc: Scenario, om: ObservationModel, margin: int = 3,
                exact_pushes: bool = False, precise: bool | None = None, closure: str = "slots",
                exact_poisson: bool = False, coupling: str | None = None
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[_Mark], float]:
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[_Mark],
+                          tuple[float, float | None]]:
     """Step the chain through the run, applying each swarm event after the last step at or
     before its :func:`~lmms.models.common.event_apply_time` ``t'`` (step ``floor(t' / tau)``).
     ``coupling`` (:data:`COUPLINGS`; default ``"lna"`` for the slot closure, ``"fixed"``
     for the urn): the others' red count given the observer's task, with the spread of
     :func:`lna_kappa` or a fixed total (approximation (b)). Returns step times, red share
     after each step, cumulative switches, one :class:`_Mark` per event applied (the state
-    just after it) and the ``kappa`` used."""
+    just after it) and ``(kappa used, linear-noise kappa or None)``."""
     coupling = _coupling(closure, coupling)
     chain = _MeanFieldChain(sc, om, margin, exact_pushes, precise, closure, exact_poisson)
+    kappa_lna = None
     if coupling == "lna":
-        chain.kappa = lna_kappa(sc, om, margin, exact_poisson)
+        kappa_lna = lna_kappa(sc, om, margin, exact_poisson)
+        # trusted for a regulated swarm only (module docstring, (b)): above 1 the red count
+        # has an amplified collective mode that a per-task offset cannot carry
+        chain.kappa = kappa_lna if kappa_lna <= 1.0 else 0.0
     duration = float(sc.run.duration)
     pending = [(event_apply_time(sc, ev.time), k, ev) for k, ev in swarm_events(sc)]
     pending = sorted((p for p in pending if p[0] < duration), key=lambda p: (p[0], p[1]))
@@ -1575,7 +1581,7 @@ def _run_chain(sc: Scenario, om: ObservationModel, margin: int = 3,
     apply_due(chain.steps)
     n_grid = np.empty(chain.steps + 1)
     n_grid[:] = chain.n_list
-    return chain.t_grid, n_grid, c_grid, marks, chain.kappa
+    return chain.t_grid, n_grid, c_grid, marks, (chain.kappa, kappa_lna)
 
 
 @dataclass(frozen=True)

@@ -94,11 +94,13 @@ PINS = {
     "ode_slots_h50": (lambda: ode.simulate_ode(_short(50, 3000.0), coupling="fixed"), ".10g",
                       "49e64882ab6a8fd7aa9f688585e9253021fc28323f4f634dedadbf1a986d4e91"),
     # the default since issue 11's second step: the slot closure with the others' spread
-    # from the linear-noise estimate (coupling="lna"), computed with its first version
+    # from the linear-noise estimate (coupling="lna"), computed with its first version (at
+    # H = 50, plain model, that estimate is above binomial, 1.16, and the chain keeps the
+    # fixed total: the digest is ode_slots_h50's)
     "ode_lna_h10": (lambda: ode.simulate_ode(_short(10, 6000.0)), ".10g",
                     "d5d7a9d101cb4bb06faf15e7e11535031a9982b9f70d9afa770d315ebca87235"),
     "ode_lna_h50": (lambda: ode.simulate_ode(_short(50, 3000.0)), ".10g",
-                    "84860f3f0198b4e34f471f9d8f92b4d25fe6cb1d8c7e238cf9ce126a2af9e6c8"),
+                    "49e64882ab6a8fd7aa9f688585e9253021fc28323f4f634dedadbf1a986d4e91"),
     "ode_rate_h10": (lambda: ode.simulate_ode(_short(10, 3000.0), method="rate"), ".10g",
                      "1e38b3da6a4238e54b741576652b970158ca9c11cd1db50494165e5fb40926ac"),
 }

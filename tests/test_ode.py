@@ -431,8 +431,9 @@ def test_coupling_fixed_is_the_fixed_total_and_lna_switches_more() -> None:
     fixed = ode.simulate_ode(sc, obs_model=om, coupling="fixed")
     lna = ode.simulate_ode(sc, obs_model=om)
     kappa = ode.lna_kappa(sc, om)
-    assert fixed.meta["others_kappa"] == 0.0
-    assert lna.meta["others_kappa"] == kappa and 0.2 < kappa < 1.0
+    assert fixed.meta["others_kappa"] == 0.0 and fixed.meta["others_kappa_lna"] is None
+    assert lna.meta["others_kappa"] == lna.meta["others_kappa_lna"] == kappa
+    assert 0.2 < kappa < 1.0
     assert lna.switches.sum() > 1.03 * fixed.switches.sum()
     chain = ode._MeanFieldChain(sc, om, 3, False, None)
     assert chain.seen(0.4) == pytest.approx(((20 * 0.4 - 1) / 19, 20 * 0.4 / 19))
@@ -440,3 +441,16 @@ def test_coupling_fixed_is_the_fixed_total_and_lna_switches_more() -> None:
     assert chain.seen(0.4) == pytest.approx((0.4, 0.4))
     with pytest.raises(ValueError, match="coupling"):
         ode.simulate_ode(sc, coupling="pairs")
+
+
+def test_an_amplified_red_count_keeps_the_fixed_total() -> None:
+    """Where the linear-noise spread is above binomial (the plain model at H = 50: the
+    red count's collective mode is amplified, kappa 1.16) the chain keeps the fixed total:
+    the default is then the ``coupling="fixed"`` chain, number for number."""
+    sc = _short(50, 3000.0)
+    om = ObservationModel.from_scenario(sc)
+    a = ode.simulate_ode(sc, obs_model=om)
+    b = ode.simulate_ode(sc, obs_model=om, coupling="fixed")
+    assert a.meta["others_kappa_lna"] > 1.0 and a.meta["others_kappa"] == 0.0
+    np.testing.assert_array_equal(a.robot_fraction, b.robot_fraction)
+    np.testing.assert_array_equal(a.switches, b.switches)
