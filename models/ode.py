@@ -252,6 +252,8 @@ from scipy.stats import poisson
 from lmms import rule
 from lmms.models.common import (
     ObservationModel,
+    chain_inflation,
+    chain_repeat,
     check_scenario,
     density_scaled,
     event_apply_time,
@@ -408,7 +410,8 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
               "wall_seconds": time.perf_counter() - t_wall,
               "observation_model": om.as_dict(),
               **({} if kappa is None else {"closure": closure, "others_kappa": kappa[0],
-                                           "others_kappa_lna": kappa[1]})},
+                                           "others_kappa_lna": kappa[1],
+                                           "others_drift_inflation": kappa[2]})},
     )
 
 
@@ -967,6 +970,7 @@ class _MeanFieldChain:
         # the others' red count given the observer's task (module docstring, (b)): its
         # variance over the binomial's, and a fixed field for the linear-response runs
         self.kappa = 0.0
+        self.drift = 1.0
         self.field: float | None = None
         self._set_density(om, 0)
         n_red = self.n_red = initial_red_count(sc) / n
@@ -1007,7 +1011,10 @@ class _MeanFieldChain:
         self.inv = 1.0 / (n - 1) if n > 1 else 0.0
         # push operators: the urn's M(q) as polynomial coefficients, cached per share
         self.push_cache.clear()
-        self.rep_r = urn_repeat(om.repeat_chain("robots", self.hr)) if self.cond else 0.0
+        c_r = om.repeat_chain("robots", self.hr) if self.cond else 0.0
+        if self.drift > 1.0:   # the others' drift spreads the robot history more
+            c_r = chain_repeat(chain_inflation(c_r, self.hr) * self.drift, self.hr)
+        self.rep_r = urn_repeat(c_r)
         if self.cond:
             self._set_conditional_pucks(om, j)
         if not self.slots:
@@ -1457,6 +1464,29 @@ def _coupling(closure: str, coupling: str | None) -> str:
     return coupling
 
 
+@dataclass(frozen=True)
+class _Lna:
+    """The linear-noise estimate of :func:`lna_kappa`: ``kappa``, and ``acf[tau]``, the
+    autocovariance of the swarm's red count at a lag of ``tau`` observations over ``N n (1 -
+    n)`` (``acf[0] = kappa``; empty when there is no estimate)."""
+
+    kappa: float
+    acf: np.ndarray
+
+    def drift_inflation(self, n: float, h: int, mu: float) -> float:
+        """How much more the red count of ``h`` robot-history entries (``mu`` per
+        observation) spreads than independent entries because the others' red count
+        drifts: ``1 + 2 sum_{k<h} (1 - k/h) corr(k)``, ``corr(k) = acf(k / mu) N / (N -
+        1)^2`` the correlation of two entries ``k`` apart (share of the ``N - 1`` others;
+        linear interpolation between lags)."""
+        if len(self.acf) < 2 or h <= 1 or mu <= 0 or n < 2:
+            return 1.0
+        k = np.arange(1, h, dtype=np.float64)
+        lag = np.minimum(k / mu, len(self.acf) - 1.0)
+        corr = np.interp(lag, np.arange(len(self.acf)), self.acf) * n / (n - 1.0) ** 2
+        return float(1.0 + 2.0 * np.sum((1.0 - k / h) * corr))
+
+
 def lna_kappa(sc: Scenario, om: ObservationModel, margin: int = 3,
               exact_poisson: bool = False) -> float:
     """Linear-noise estimate of ``kappa = Var(R) / (N n (1 - n))``, the variance of the
@@ -1478,11 +1508,18 @@ def lna_kappa(sc: Scenario, om: ObservationModel, margin: int = 3,
     approximation). Why: the robots regulate the red count (``kappa < 1``), so a robot's
     own task says less about the others' than a total fixed at ``N n`` does (``kappa =
     0``), and more than independent robots (``kappa = 1``)."""
+    return _lna(sc, om, margin, exact_poisson).kappa
+
+
+def _lna(sc: Scenario, om: ObservationModel, margin: int = 3,
+         exact_poisson: bool = False) -> _Lna:
+    """:func:`lna_kappa` with the red count's autocovariance (:class:`_Lna`)."""
     import copy
 
+    none = _Lna(0.0, np.zeros(0))
     n = sc.robots.count
     if n < 2 or om.robots_mean <= 0 or om.pucks_mean <= 0:
-        return 0.0
+        return none
     pre = sc.copy()
     span = (sc.controller.robot_history / om.robots_mean
             + sc.controller.puck_history / om.pucks_mean) * om.interval_mean
@@ -1493,7 +1530,7 @@ def lna_kappa(sc: Scenario, om: ObservationModel, margin: int = 3,
         chain.step(j)
     n0 = chain.n_red
     if not 1e-6 < n0 < 1.0 - 1e-6:
-        return 0.0
+        return none
     j = chain.steps   # stepping again at the last step: its puck share, full histories
     ref, pert, cond = (copy.deepcopy(chain) for _ in range(3))
     ref.field = cond.field = n0
@@ -1513,7 +1550,25 @@ def lna_kappa(sc: Scenario, om: ObservationModel, margin: int = 3,
         peak = max(abs(x) for x in chi)
         if abs(rho[-1]) < _LNA_STOP and abs(chi[-1]) < _LNA_STOP * peak and len(chi) > 10:
             break
-    return _lna_ratio(np.asarray(chi), np.asarray(rho))
+    chi_a, rho_a = np.asarray(chi), np.asarray(rho)
+    return _Lna(_lna_ratio(chi_a, rho_a), _lna_acf(chi_a, rho_a))
+
+
+def _lna_acf(chi: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """The autocovariance of ``dR = xi + chi * dR`` over ``N n (1 - n)`` at lags ``0..4 m``
+    observations (``m = len(chi)``), the inverse transform of ``S / |1 - chi(w)|^2`` (as
+    :func:`_lna_ratio`)."""
+    m = len(chi)
+    size = 1 << int(math.ceil(math.log2(8 * m + 2)))
+    c = np.zeros(size)
+    c[0] = 1.0
+    c[1:m + 1] = rho
+    c[size - m:] = rho[::-1]
+    spec = np.maximum(np.fft.fft(c).real, 0.0)
+    x = np.zeros(size)
+    x[1:m + 1] = chi
+    gain = np.abs(1.0 - np.fft.fft(x)) ** 2
+    return np.fft.ifft(spec / gain).real[:4 * m + 1] / spec.mean()
 
 
 def _lna_ratio(chi: np.ndarray, rho: np.ndarray) -> float:
@@ -1543,22 +1598,27 @@ def _run_chain(sc: Scenario, om: ObservationModel, margin: int = 3,
                exact_pushes: bool = False, precise: bool | None = None, closure: str = "slots",
                exact_poisson: bool = False, coupling: str | None = None
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[_Mark],
-                          tuple[float, float | None]]:
+                          tuple[float, float | None, float]]:
     """Step the chain through the run, applying each swarm event after the last step at or
     before its :func:`~lmms.models.common.event_apply_time` ``t'`` (step ``floor(t' / tau)``).
     ``coupling`` (:data:`COUPLINGS`; default ``"lna"`` for the slot closure, ``"fixed"``
     for the urn): the others' red count given the observer's task, with the spread of
     :func:`lna_kappa` or a fixed total (approximation (b)). Returns step times, red share
     after each step, cumulative switches, one :class:`_Mark` per event applied (the state
-    just after it) and ``(kappa used, linear-noise kappa or None)``."""
+    just after it) and ``(kappa used, linear-noise kappa or None, the robot history's drift
+    inflation used)``."""
     coupling = _coupling(closure, coupling)
     chain = _MeanFieldChain(sc, om, margin, exact_pushes, precise, closure, exact_poisson)
     kappa_lna = None
     if coupling == "lna":
-        kappa_lna = lna_kappa(sc, om, margin, exact_poisson)
+        est = _lna(sc, om, margin, exact_poisson)
+        kappa_lna = est.kappa
         # trusted for a regulated swarm only (module docstring, (b)): above 1 the red count
         # has an amplified collective mode that a per-task offset cannot carry
-        chain.kappa = kappa_lna if kappa_lna <= 1.0 else 0.0
+        if kappa_lna <= 1.0:
+            chain.kappa = kappa_lna
+            chain.drift = est.drift_inflation(chain.n, chain.hr, chain.mu_r)
+            chain._set_density(om, 0)
     duration = float(sc.run.duration)
     pending = [(event_apply_time(sc, ev.time), k, ev) for k, ev in swarm_events(sc)]
     pending = sorted((p for p in pending if p[0] < duration), key=lambda p: (p[0], p[1]))
@@ -1581,7 +1641,7 @@ def _run_chain(sc: Scenario, om: ObservationModel, margin: int = 3,
     apply_due(chain.steps)
     n_grid = np.empty(chain.steps + 1)
     n_grid[:] = chain.n_list
-    return chain.t_grid, n_grid, c_grid, marks, (chain.kappa, kappa_lna)
+    return chain.t_grid, n_grid, c_grid, marks, (chain.kappa, kappa_lna, chain.drift)
 
 
 @dataclass(frozen=True)

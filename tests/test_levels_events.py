@@ -98,7 +98,7 @@ PINS = {
     # H = 50, plain model, that estimate is above binomial, 1.16, and the chain keeps the
     # fixed total: the digest is ode_slots_h50's)
     "ode_lna_h10": (lambda: ode.simulate_ode(_short(10, 6000.0)), ".10g",
-                    "d5d7a9d101cb4bb06faf15e7e11535031a9982b9f70d9afa770d315ebca87235"),
+                    "4ea59b30760165accd04cdeceadc11faf8e57a4ace15049dc7da2af4d0997d6d"),
     "ode_lna_h50": (lambda: ode.simulate_ode(_short(50, 3000.0)), ".10g",
                     "49e64882ab6a8fd7aa9f688585e9253021fc28323f4f634dedadbf1a986d4e91"),
     "ode_rate_h10": (lambda: ode.simulate_ode(_short(10, 3000.0), method="rate"), ".10g",

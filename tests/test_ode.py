@@ -434,6 +434,8 @@ def test_coupling_fixed_is_the_fixed_total_and_lna_switches_more() -> None:
     assert fixed.meta["others_kappa"] == 0.0 and fixed.meta["others_kappa_lna"] is None
     assert lna.meta["others_kappa"] == lna.meta["others_kappa_lna"] == kappa
     assert 0.2 < kappa < 1.0
+    assert fixed.meta["others_drift_inflation"] == 1.0
+    assert lna.meta["others_drift_inflation"] > 1.0
     assert lna.switches.sum() > 1.03 * fixed.switches.sum()
     chain = ode._MeanFieldChain(sc, om, 3, False, None)
     assert chain.seen(0.4) == pytest.approx(((20 * 0.4 - 1) / 19, 20 * 0.4 / 19))
@@ -454,3 +456,18 @@ def test_an_amplified_red_count_keeps_the_fixed_total() -> None:
     assert a.meta["others_kappa_lna"] > 1.0 and a.meta["others_kappa"] == 0.0
     np.testing.assert_array_equal(a.robot_fraction, b.robot_fraction)
     np.testing.assert_array_equal(a.switches, b.switches)
+
+
+def test_drift_inflation_is_the_spread_of_correlated_entries() -> None:
+    """A red count that never decorrelates (``acf`` flat at ``kappa``) makes every pair of
+    the ``h`` entries correlated ``kappa N / (N - 1)^2``: the spread grows by ``1 + (h - 1)``
+    times that; no covariance (or a history of one entry) leaves it binomial; and it falls
+    as ``1/N`` with the swarm's size."""
+    est = ode._Lna(0.5, np.full(50, 0.5))
+    n, h = 20, 10
+    assert est.drift_inflation(n, h, 0.75) == pytest.approx(1 + (h - 1) * 0.5 * n / (n - 1) ** 2)
+    assert ode._Lna(0.5, np.zeros(50)).drift_inflation(n, h, 0.75) == 1.0
+    assert est.drift_inflation(n, 1, 0.75) == 1.0
+    big = est.drift_inflation(200, h, 0.75) - 1.0
+    small = est.drift_inflation(n, h, 0.75) - 1.0
+    assert big == pytest.approx(small * (200 / 199 ** 2) / (n / (n - 1) ** 2))
