@@ -53,9 +53,10 @@ methods differ in how they close these averages.
     all robots are exchangeable, so it is also the population's). One observation maps ``P`` by
 
     1. puck pushes: ``m ~ Poisson(mu_p)`` entries, each red w.p. ``p(t)`` (current schedule);
-    2. robot pushes: ``m ~ Poisson(mu_r)`` entries, each red w.p. ``(N n - 1)/(N - 1)`` for a red
-       robot and ``N n/(N - 1)`` for a green one, ``n = sum P[red]`` - the model is nonlinear
-       through this mean-field coupling;
+    2. robot pushes: ``m ~ Poisson(mu_r)`` entries, each red w.p. ``(N n - 1 + kappa (1 -
+       n))/(N - 1)`` for a red robot and ``(N n - kappa n)/(N - 1)`` for a green one, ``n =
+       sum P[red]`` (``kappa``: the spread of the others' red count, approximation (b)) - the
+       model is nonlinear through this mean-field coupling;
     3. the decision: mass ``P[s, k_p, k_r] f_s(k_r, k_p)`` moves to the other task (the switch
        count of the step is ``N`` times the total moved).
 
@@ -122,17 +123,34 @@ methods differ in how they close these averages.
     checks the fixed point and switch rate against the DES) and in the steady well-mixed
     world above leaves 1-2 % of the ring buffers' switching rate (the urn: 15-25 %);
     (b) mean-field closure: robot colours use the expected share ``n`` rather than the
-    fluctuating ``N``-robot one, robots are independent given ``n``, and a robot's own task
-    is taken out of a total fixed at ``N n`` (``(N n - 1)/(N - 1)``, above). With 20 robots
-    this is what is left of the switching gap to the DES: with 200 (same observation model,
-    steady, H = 30) the slot chain switches within 2 % (plain model: 5.69 vs 5.80 per
-    robot-hour) and 7 % (calibrated: 3.31 vs 3.57) of the DES, with 20 within 11 % (4.85 vs
-    5.48) and 19 % (2.74 vs 3.37). In the DES the red count varies 0.58 / 0.72 / 2.1 times as
-    much as a binomial (H = 10 / 30 / 100: regulated, then oscillating), so a robot's task
-    says less about the others' than a fixed total does; taking the others as independent of
-    it (seen share ``n``) over-corrects (+5 / +6 / +14 % switching against the DES in the
-    paper scenario, RMS 0.12 at H = 100, where it leaves the swarm's oscillation undamped),
-    so the fixed total is kept; a pair-correlation closure would be the next step.
+    fluctuating ``N``-robot one and robots are independent given ``n``. Two finite-``N``
+    terms are carried (``coupling="lna"``, the default with the slot closure; issue 11):
+    *the observer's own task*: for exchangeable robots ``E[R | red] = N n + Var(R) / (N
+    n)``, so a red observer sees ``N n - 1 + kappa (1 - n)`` red others and a green one ``N
+    n - kappa n``, ``kappa = Var(R) / (N n (1 - n))``; and *the others' drift*: the robot
+    history's entries are correlated through the red count's autocovariance over the
+    history's span, which spreads its count by :meth:`_Lna.drift_inflation` (folded with
+    the calibrated spatial correlation into the repeat chain, ``c = chain_repeat(F_sp F_drift,
+    H)``). Both come from the chain itself, a linear-noise estimate (:func:`lna_kappa`):
+    each robot's task autocorrelation and its response to the field, ``Var(R) = N n (1 - n)
+    mean(S / |1 - chi|^2)``. It matches the DES (20 robots, constant shares, H = 10: 0.59
+    against 0.54 +- 0.02, ``tests/test_ode.py``; in the compare runs 0.50 / 0.45 / 0.29 at
+    H = 10 / 30 / 100 against the DES's 0.50 / 0.47 / 0.33 in their first phase): the robots
+    regulate their count (``kappa < 1``), so a robot's task says less about the others' than
+    the fixed total ``N n`` (``kappa = 0``, ``coupling="fixed"``, the chain before) and more
+    than independence (``kappa = 1``). ``kappa`` is estimated once, for the initial swarm at
+    the initial shares (the DES's changes by phase within a few hundredths). Where it is
+    above 1 (the plain model at H >= 50: 1.16 at 50, 2.24 at 100, where the DES runs
+    oscillate) the red count has an amplified collective mode whose covariance with a
+    robot's task changes sign over a period, which a per-task offset cannot carry (measured,
+    plain H = 100: kappa 0.5 / 1 / 2.24 move the RMS against the DES from 0.052 to 0.083 /
+    0.11 / 0.18): the chain then keeps the fixed total (``meta["others_kappa"]`` is the value
+    used, ``"others_kappa_lna"`` the estimate). Measured against the DES (switches per
+    robot-hour, paper scenario, 30 runs): plain H = 10 / 30 12.80 / 5.62 vs 12.89 / 5.56
+    (fixed total 12.06 / 4.96); steady 20 robots, calibrated, H = 30: 3.10 vs 3.36 (fixed
+    2.74), 200 robots 3.36 vs 3.61. What is left (5-8 % under the DES in the calibrated
+    model) is mostly the repeat chain's handling: without the repeats 2.27 vs 2.39 (20
+    robots) and 2.50 vs 2.58 (200).
     (c) filling: while a history is not full every robot is taken to hold the expected number
     of entries ``min(H, round(j mu))`` after ``j`` observations (the DES spreads it, Poisson);
     (d) the sub-steps' count of pushes (above); Poisson tails below 1e-10 are cut (weights
@@ -144,8 +162,10 @@ methods differ in how they close these averages.
     values, ~70 x 70 for H = 100), numpy's OpenBLAS is held to one thread for the small
     products (:func:`~lmms.models.common.single_threaded_blas`). The slot closure costs
     ``2 K`` pushes of ~40 array operations per history and observation (``2 (H+1) H`` slot
-    numbers per history besides the grid): 6-10x the urn closure's few matrix products
-    (numbers in ``simulate_ode``'s docstring).
+    numbers per history besides the grid): 6-10x the urn closure's few matrix products;
+    the linear-noise estimate of (b) adds a float64 run over 5 history spans and three
+    response runs of a few hundred (H = 10-30) to ~2000 (H = 100) observations: 1.5-3x the
+    run itself (numbers in ``simulate_ode``'s docstring).
 
 Schedule events (mean-field method)
     ``puck_fractions`` events change the puck share ``p(t)`` as before. The swarm events act on
@@ -207,7 +227,8 @@ Task-conditional model
     (for the urn closure also its own FIFO span and drift), and the robot shares seen weight
     the own task by the bias. Correlated entries: the slot closure repeats the newest slot
     w.p. ``c'`` (above), the urn closure pushes clumps of one colour (:func:`_clump_push`),
-    both with ``c' =`` :func:`urn_repeat` ``(c)``. The K-task chain takes the own type's
+    both with ``c' =`` :func:`urn_repeat` ``(c)`` (the robot history's ``c`` includes the
+    others' drift, approximation (b)). The K-task chain takes the own type's
     recorded share and the biased robot shares the same way (one entry rate for all tasks,
     urn clumps). Without those fields the chain is exactly the plain one.
 
@@ -320,7 +341,12 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     default, it agrees better with the DES) or ``"rate"`` (the rate equation with binomially
     sampled, window-averaged histories). ``closure`` (mean-field, K = 2): ``"slots"`` (the
     expected colour of every ring-buffer slot; default) or ``"urn"`` (the chain before issue
-    11, number for number). See the module docstring for the derivations.
+    11, number for number). ``coupling`` (mean-field, K = 2; :data:`COUPLINGS`): how a
+    robot's own task is taken out of the robots it sees - ``"lna"`` (default with the slot
+    closure) with the spread of the others' red count and its drift from the chain's
+    linear-noise estimate (:func:`lna_kappa`), ``"fixed"`` (default with the urn closure; the
+    slot chain before, number for number) with a total fixed at ``N n``. See the module
+    docstring (approximation (b)) for the derivations.
 
     Returns a :class:`Result` with ``R = 1``: ``robot_fraction`` the expected shares (of the
     alive robots), ``switches`` the expected number of switches per window (all alive robots;
@@ -328,27 +354,33 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     the expected totals, ``collected`` zeros, ``alive`` the expected alive count (``N`` until a
     ``fail`` or ``add`` event; ``int64`` while every count is certain, see "Schedule events"
     in the module docstring). ``meta``: ``level="ode"``, ``method``, ``wall_seconds``,
-    ``observation_model`` (of the initial swarm).
+    ``observation_model`` (of the initial swarm); mean-field: ``closure``,
+    ``others_kappa`` (the spread used; 0 for the fixed total), ``others_kappa_lna`` (the
+    linear-noise estimate, or None) and ``others_drift_inflation`` (the robot history's
+    extra spread used, 1 for none).
 
     Measured (2-core dev machine, shared with other jobs; ``simulate_ode(Scenario.paper(H))``,
-    30 000 s): slots 3.8 / 5.6 / 12.9 s for H = 10 / 30 / 100 under load 5-7 (1.7 / 2.6 /
-    4.4 s on a quieter machine), urn 0.2 / 0.6 / 1.7 s (0.15 / 0.27 / 0.85); rate 0.5-1.1 s.
+    30 000 s): slots 2.0 / 3.2 / 10.0 s for H = 10 / 30 / 100 under load 2 (with
+    ``coupling="fixed"`` 1.9 / 2.7 / 4.4 s; the linear-noise estimate is the difference), urn
+    0.2 / 0.6 / 1.7 s under load 5-7 (0.15 / 0.27 / 0.85 quieter); rate 0.5-1.1 s.
 
-    Agreement with the DES on the paper scenario (20 robots, 30 000 s; DES 30 runs, seed 7):
+    Agreement with the DES on the paper scenario (20 robots, 30 000 s; DES 30 runs, seed 7;
+    slots: the default ``coupling="lna"``, in brackets ``"fixed"``):
 
-    ======  ==================================  ==================================
+    ======  ==================================  =========================================
     H       RMS of mean red share               switches per robot-hour
-            slots / urn / rate                  DES / slots / urn / rate
-    ======  ==================================  ==================================
-    10      0.015 / 0.015 / 0.022               12.9 / 12.1 / 9.98 / 20.9
-    30      0.017 / 0.016 / 0.101               5.56 / 4.96 / 4.09 / 9.91
-    100     0.052 / 0.052 / 0.249               2.76 / 2.58 / 2.18 / 4.35
-    ======  ==================================  ==================================
+            slots / urn / rate                  DES / slots (fixed) / urn / rate
+    ======  ==================================  =========================================
+    10      0.015 / 0.015 / 0.022               12.9 / 12.8 (12.1) / 9.98 / 20.9
+    30      0.017 / 0.016 / 0.101               5.56 / 5.62 (4.96) / 4.09 / 9.91
+    100     0.052 / 0.052 / 0.249               2.76 / 2.58 (2.58) / 2.18 / 4.35
+    ======  ==================================  =========================================
 
     (The DES mean of 30 runs itself has a standard error of 0.014-0.022, so an RMS near that
-    is agreement within noise; what is left of the switching gap is the 20-robot coupling,
-    approximation (b).) Steady shares, 500 robots, 30 % red: DES 0.336 / 0.324 for H = 10 /
-    30, slots 0.332 / 0.321, urn 0.339 / 0.327, rate 0.315 / 0.297; at H = 100 the DES's
+    is agreement within noise. At H = 100 the linear-noise spread is above binomial and the
+    fixed total is kept, approximation (b).) Steady shares, 500 robots, 30 % red (slots
+    measured with the fixed total): DES 0.336 / 0.324 for H = 10 / 30, slots 0.332 /
+    0.321, urn 0.339 / 0.327, rate 0.315 / 0.297; at H = 100 the DES's
     division of labour oscillates with a growing amplitude (0.12-0.57 by 30 000 s), the slot
     chain's too (0.20-0.41), the urn's hardly (0.30-0.33).
         """
