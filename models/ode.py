@@ -138,19 +138,22 @@ methods differ in how they close these averages.
     H = 10 / 30 / 100 against the DES's 0.50 / 0.47 / 0.33 in their first phase): the robots
     regulate their count (``kappa < 1``), so a robot's task says less about the others' than
     the fixed total ``N n`` (``kappa = 0``, ``coupling="fixed"``, the chain before) and more
-    than independence (``kappa = 1``). ``kappa`` is estimated once, for the initial swarm at
-    the initial shares (the DES's changes by phase within a few hundredths). Where it is
+    than independence (``kappa = 1``). ``kappa`` and the drift are estimated once, for the
+    initial swarm at the initial shares, and kept through the schedule's events (the DES's
+    ``kappa`` changes by phase within a few hundredths). Where it is
     above 1 (the plain model at H >= 50: 1.16 at 50, 2.24 at 100, where the DES runs
     oscillate) the red count has an amplified collective mode whose covariance with a
     robot's task changes sign over a period, which a per-task offset cannot carry (measured,
     plain H = 100: kappa 0.5 / 1 / 2.24 move the RMS against the DES from 0.052 to 0.083 /
-    0.11 / 0.18): the chain then keeps the fixed total (``meta["others_kappa"]`` is the value
-    used, ``"others_kappa_lna"`` the estimate). Measured against the DES (switches per
-    robot-hour, paper scenario, 30 runs): plain H = 10 / 30 12.80 / 5.62 vs 12.89 / 5.56
-    (fixed total 12.06 / 4.96); steady 20 robots, calibrated, H = 30: 3.10 vs 3.36 (fixed
-    2.74), 200 robots 3.36 vs 3.61. What is left (5-8 % under the DES in the calibrated
-    model) is mostly the repeat chain's handling: without the repeats 2.27 vs 2.39 (20
-    robots) and 2.50 vs 2.58 (200).
+    0.11 / 0.18): the chain then keeps the fixed total, without the drift term
+    (``meta["others_kappa"]`` is the value used, ``"others_kappa_lna"`` the estimate).
+    Measured against the DES (switches per robot-hour): paper scenario, plain, 30 runs, H =
+    10 / 30: 12.80 / 5.62 vs 12.89 / 5.56 (fixed total 12.06 / 4.96); steady, calibrated, H
+    = 30: 20 robots 3.10 vs 3.36 (fixed 2.74), 200 robots 3.36 vs 3.61. What is left (5-8 %
+    under the DES, calibrated): about 3-4 points from the repeat chain's handling (without
+    the repeats 2.27 vs 2.39 with 20 robots, 2.50 vs 2.58 with 200), and with 20 robots
+    finite-N terms beyond these two (the others' count is correlated with the observer's
+    history, not only with its task).
     (c) filling: while a history is not full every robot is taken to hold the expected number
     of entries ``min(H, round(j mu))`` after ``j`` observations (the DES spreads it, Poisson);
     (d) the sub-steps' count of pushes (above); Poisson tails below 1e-10 are cut (weights
@@ -259,6 +262,7 @@ is therefore the default.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from bisect import bisect_right
@@ -1546,8 +1550,6 @@ def lna_kappa(sc: Scenario, om: ObservationModel, margin: int = 3,
 def _lna(sc: Scenario, om: ObservationModel, margin: int = 3,
          exact_poisson: bool = False) -> _Lna:
     """:func:`lna_kappa` with the red count's autocovariance (:class:`_Lna`)."""
-    import copy
-
     none = _Lna(0.0, np.zeros(0))
     n = sc.robots.count
     if n < 2 or om.robots_mean <= 0 or om.pucks_mean <= 0:
@@ -1573,13 +1575,14 @@ def _lna(sc: Scenario, om: ObservationModel, margin: int = 3,
         c.vr[1] = 0.0
     cond.trim_and_normalise()
     chi, rho = [], []
+    peak = 0.0
     for _ in range(_LNA_MAX):
         for ch in (ref, pert, cond):
             ch.step(j)
         pert.field = n0
         chi.append((pert.n_red - ref.n_red) / _LNA_DELTA)
         rho.append((cond.n_red - ref.n_red) / (1.0 - n0))
-        peak = max(abs(x) for x in chi)
+        peak = max(peak, abs(chi[-1]))
         if abs(rho[-1]) < _LNA_STOP and abs(chi[-1]) < _LNA_STOP * peak and len(chi) > 10:
             break
     chi_a, rho_a = np.asarray(chi), np.asarray(rho)
