@@ -53,9 +53,10 @@ methods differ in how they close these averages.
     all robots are exchangeable, so it is also the population's). One observation maps ``P`` by
 
     1. puck pushes: ``m ~ Poisson(mu_p)`` entries, each red w.p. ``p(t)`` (current schedule);
-    2. robot pushes: ``m ~ Poisson(mu_r)`` entries, each red w.p. ``(N n - 1)/(N - 1)`` for a red
-       robot and ``N n/(N - 1)`` for a green one, ``n = sum P[red]`` - the model is nonlinear
-       through this mean-field coupling;
+    2. robot pushes: ``m ~ Poisson(mu_r)`` entries, each red w.p. ``(N n - 1 + kappa (1 -
+       n))/(N - 1)`` for a red robot and ``(N n - kappa n)/(N - 1)`` for a green one, ``n =
+       sum P[red]`` (``kappa``: the spread of the others' red count, approximation (b)) - the
+       model is nonlinear through this mean-field coupling;
     3. the decision: mass ``P[s, k_p, k_r] f_s(k_r, k_p)`` moves to the other task (the switch
        count of the step is ``N`` times the total moved).
 
@@ -122,17 +123,37 @@ methods differ in how they close these averages.
     checks the fixed point and switch rate against the DES) and in the steady well-mixed
     world above leaves 1-2 % of the ring buffers' switching rate (the urn: 15-25 %);
     (b) mean-field closure: robot colours use the expected share ``n`` rather than the
-    fluctuating ``N``-robot one, robots are independent given ``n``, and a robot's own task
-    is taken out of a total fixed at ``N n`` (``(N n - 1)/(N - 1)``, above). With 20 robots
-    this is what is left of the switching gap to the DES: with 200 (same observation model,
-    steady, H = 30) the slot chain switches within 2 % (plain model: 5.69 vs 5.80 per
-    robot-hour) and 7 % (calibrated: 3.31 vs 3.57) of the DES, with 20 within 11 % (4.85 vs
-    5.48) and 19 % (2.74 vs 3.37). In the DES the red count varies 0.58 / 0.72 / 2.1 times as
-    much as a binomial (H = 10 / 30 / 100: regulated, then oscillating), so a robot's task
-    says less about the others' than a fixed total does; taking the others as independent of
-    it (seen share ``n``) over-corrects (+5 / +6 / +14 % switching against the DES in the
-    paper scenario, RMS 0.12 at H = 100, where it leaves the swarm's oscillation undamped),
-    so the fixed total is kept; a pair-correlation closure would be the next step.
+    fluctuating ``N``-robot one and robots are independent given ``n``. Two finite-``N``
+    terms are carried (``coupling="lna"``, the default with the slot closure; issue 11):
+    *the observer's own task*: for exchangeable robots ``E[R | red] = N n + Var(R) / (N
+    n)``, so a red observer sees ``N n - 1 + kappa (1 - n)`` red others and a green one ``N
+    n - kappa n``, ``kappa = Var(R) / (N n (1 - n))``; and *the others' drift*: the robot
+    history's entries are correlated through the red count's autocovariance over the
+    history's span, which spreads its count by :meth:`_Lna.drift_inflation` (folded with
+    the calibrated spatial correlation into the repeat chain, ``c = chain_repeat(F_sp F_drift,
+    H)``). Both come from the chain itself, a linear-noise estimate (:func:`lna_kappa`):
+    each robot's task autocorrelation and its response to the field, ``Var(R) = N n (1 - n)
+    mean(S / |1 - chi|^2)``. It matches the DES (20 robots, constant shares, H = 10: 0.59
+    against 0.54 +- 0.02, ``tests/test_ode.py``; in the compare runs 0.50 / 0.45 / 0.29 at
+    H = 10 / 30 / 100 against the DES's 0.50 / 0.47 / 0.33 in their first phase): the robots
+    regulate their count (``kappa < 1``), so a robot's task says less about the others' than
+    the fixed total ``N n`` (``kappa = 0``, ``coupling="fixed"``, the chain before) and more
+    than independence (``kappa = 1``). ``kappa`` and the drift are estimated once, for the
+    initial swarm at the initial shares, and kept through the schedule's events (the DES's
+    ``kappa`` changes by phase within a few hundredths). Where it is
+    above 1 (the plain model at H >= 50: 1.16 at 50, 2.24 at 100, where the DES runs
+    oscillate) the red count has an amplified collective mode whose covariance with a
+    robot's task changes sign over a period, which a per-task offset cannot carry (measured,
+    plain H = 100: kappa 0.5 / 1 / 2.24 move the RMS against the DES from 0.052 to 0.083 /
+    0.11 / 0.18): the chain then keeps the fixed total, without the drift term
+    (``meta["others_kappa"]`` is the value used, ``"others_kappa_lna"`` the estimate).
+    Measured against the DES (switches per robot-hour): paper scenario, plain, 30 runs, H =
+    10 / 30: 12.80 / 5.62 vs 12.89 / 5.56 (fixed total 12.06 / 4.96); steady, calibrated, H
+    = 30: 20 robots 3.10 vs 3.36 (fixed 2.74), 200 robots 3.36 vs 3.61. What is left (5-8 %
+    under the DES, calibrated): about 3-4 points from the repeat chain's handling (without
+    the repeats 2.27 vs 2.39 with 20 robots, 2.50 vs 2.58 with 200), and with 20 robots
+    finite-N terms beyond these two (the others' count is correlated with the observer's
+    history, not only with its task).
     (c) filling: while a history is not full every robot is taken to hold the expected number
     of entries ``min(H, round(j mu))`` after ``j`` observations (the DES spreads it, Poisson);
     (d) the sub-steps' count of pushes (above); Poisson tails below 1e-10 are cut (weights
@@ -144,8 +165,10 @@ methods differ in how they close these averages.
     values, ~70 x 70 for H = 100), numpy's OpenBLAS is held to one thread for the small
     products (:func:`~lmms.models.common.single_threaded_blas`). The slot closure costs
     ``2 K`` pushes of ~40 array operations per history and observation (``2 (H+1) H`` slot
-    numbers per history besides the grid): 6-10x the urn closure's few matrix products
-    (numbers in ``simulate_ode``'s docstring).
+    numbers per history besides the grid): 6-10x the urn closure's few matrix products;
+    the linear-noise estimate of (b) adds a float64 run over 5 history spans and three
+    response runs of a few hundred (H = 10-30) to ~2000 (H = 100) observations: 1.5-3x the
+    run itself (numbers in ``simulate_ode``'s docstring).
 
 Schedule events (mean-field method)
     ``puck_fractions`` events change the puck share ``p(t)`` as before. The swarm events act on
@@ -207,7 +230,8 @@ Task-conditional model
     (for the urn closure also its own FIFO span and drift), and the robot shares seen weight
     the own task by the bias. Correlated entries: the slot closure repeats the newest slot
     w.p. ``c'`` (above), the urn closure pushes clumps of one colour (:func:`_clump_push`),
-    both with ``c' =`` :func:`urn_repeat` ``(c)``. The K-task chain takes the own type's
+    both with ``c' =`` :func:`urn_repeat` ``(c)`` (the robot history's ``c`` includes the
+    others' drift, approximation (b)). The K-task chain takes the own type's
     recorded share and the biased robot shares the same way (one entry rate for all tasks,
     urn clumps). Without those fields the chain is exactly the plain one.
 
@@ -238,6 +262,7 @@ is therefore the default.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from bisect import bisect_right
@@ -252,6 +277,8 @@ from scipy.stats import poisson
 from lmms import rule
 from lmms.models.common import (
     ObservationModel,
+    chain_inflation,
+    chain_repeat,
     check_scenario,
     density_scaled,
     event_apply_time,
@@ -294,10 +321,22 @@ _TOL = 1e-13
 _TOL32 = 1e-9
 #: Slot closure: the most entries one sub-step pushes on average (:func:`_slot_pushes`).
 _SUB_MEAN = 1.0
+#: How the chain takes the observer's own task out of the robots it sees
+#: (:data:`COUPLINGS`; module docstring, approximation (b)).
+COUPLINGS = ("lna", "fixed")
+#: Linear-noise estimate of the others' spread: the field perturbation (share of robots) and
+#: the response runs' stop rule (the task autocorrelation and the response both below this
+#: share of their start / peak) and longest run (observations).
+_LNA_DELTA = 1e-3
+_LNA_STOP = 0.03
+_LNA_MAX = 4000
+#: ... and how long the chain settles first, in spans of the two histories together.
+_LNA_SETTLE = 5.0
 
 
 def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
-                 method: str = "mean-field", closure: str = "slots") -> Result:
+                 method: str = "mean-field", closure: str = "slots",
+                 coupling: str | None = None) -> Result:
     """Expected time course of the division of labour for scenario ``sc`` (one "run").
 
     ``obs_model``: observation statistics (default :meth:`ObservationModel.from_scenario`,
@@ -306,7 +345,12 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     default, it agrees better with the DES) or ``"rate"`` (the rate equation with binomially
     sampled, window-averaged histories). ``closure`` (mean-field, K = 2): ``"slots"`` (the
     expected colour of every ring-buffer slot; default) or ``"urn"`` (the chain before issue
-    11, number for number). See the module docstring for the derivations.
+    11, number for number). ``coupling`` (mean-field, K = 2; :data:`COUPLINGS`): how a
+    robot's own task is taken out of the robots it sees - ``"lna"`` (default with the slot
+    closure) with the spread of the others' red count and its drift from the chain's
+    linear-noise estimate (:func:`lna_kappa`), ``"fixed"`` (default with the urn closure; the
+    slot chain before, number for number) with a total fixed at ``N n``. See the module
+    docstring (approximation (b)) for the derivations.
 
     Returns a :class:`Result` with ``R = 1``: ``robot_fraction`` the expected shares (of the
     alive robots), ``switches`` the expected number of switches per window (all alive robots;
@@ -314,27 +358,33 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     the expected totals, ``collected`` zeros, ``alive`` the expected alive count (``N`` until a
     ``fail`` or ``add`` event; ``int64`` while every count is certain, see "Schedule events"
     in the module docstring). ``meta``: ``level="ode"``, ``method``, ``wall_seconds``,
-    ``observation_model`` (of the initial swarm).
+    ``observation_model`` (of the initial swarm); mean-field: ``closure``,
+    ``others_kappa`` (the spread used; 0 for the fixed total), ``others_kappa_lna`` (the
+    linear-noise estimate, or None) and ``others_drift_inflation`` (the robot history's
+    extra spread used, 1 for none).
 
     Measured (2-core dev machine, shared with other jobs; ``simulate_ode(Scenario.paper(H))``,
-    30 000 s): slots 3.8 / 5.6 / 12.9 s for H = 10 / 30 / 100 under load 5-7 (1.7 / 2.6 /
-    4.4 s on a quieter machine), urn 0.2 / 0.6 / 1.7 s (0.15 / 0.27 / 0.85); rate 0.5-1.1 s.
+    30 000 s): slots 2.0 / 3.2 / 10.0 s for H = 10 / 30 / 100 under load 2 (with
+    ``coupling="fixed"`` 1.9 / 2.7 / 4.4 s; the linear-noise estimate is the difference), urn
+    0.2 / 0.6 / 1.7 s under load 5-7 (0.15 / 0.27 / 0.85 quieter); rate 0.5-1.1 s.
 
-    Agreement with the DES on the paper scenario (20 robots, 30 000 s; DES 30 runs, seed 7):
+    Agreement with the DES on the paper scenario (20 robots, 30 000 s; DES 30 runs, seed 7;
+    slots: the default ``coupling="lna"``, in brackets ``"fixed"``):
 
-    ======  ==================================  ==================================
+    ======  ==================================  =========================================
     H       RMS of mean red share               switches per robot-hour
-            slots / urn / rate                  DES / slots / urn / rate
-    ======  ==================================  ==================================
-    10      0.015 / 0.015 / 0.022               12.9 / 12.1 / 9.98 / 20.9
-    30      0.017 / 0.016 / 0.101               5.56 / 4.96 / 4.09 / 9.91
-    100     0.052 / 0.052 / 0.249               2.76 / 2.58 / 2.18 / 4.35
-    ======  ==================================  ==================================
+            slots / urn / rate                  DES / slots (fixed) / urn / rate
+    ======  ==================================  =========================================
+    10      0.015 / 0.015 / 0.022               12.9 / 12.8 (12.1) / 9.98 / 20.9
+    30      0.017 / 0.016 / 0.101               5.56 / 5.62 (4.96) / 4.09 / 9.91
+    100     0.052 / 0.052 / 0.249               2.76 / 2.58 (2.58) / 2.18 / 4.35
+    ======  ==================================  =========================================
 
     (The DES mean of 30 runs itself has a standard error of 0.014-0.022, so an RMS near that
-    is agreement within noise; what is left of the switching gap is the 20-robot coupling,
-    approximation (b).) Steady shares, 500 robots, 30 % red: DES 0.336 / 0.324 for H = 10 /
-    30, slots 0.332 / 0.321, urn 0.339 / 0.327, rate 0.315 / 0.297; at H = 100 the DES's
+    is agreement within noise. At H = 100 the linear-noise spread is above binomial and the
+    fixed total is kept, approximation (b).) Steady shares, 500 robots, 30 % red (slots
+    measured with the fixed total): DES 0.336 / 0.324 for H = 10 / 30, slots 0.332 /
+    0.321, urn 0.339 / 0.327, rate 0.315 / 0.297; at H = 100 the DES's
     division of labour oscillates with a growing amplitude (0.12-0.57 by 30 000 s), the slot
     chain's too (0.20-0.41), the urn's hardly (0.30-0.33).
         """
@@ -357,9 +407,11 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     marks: list[_Mark] = []
     if method == "mean-field":
         with single_threaded_blas():
-            tg, ng, cg, marks = _run_chain(sc, om, closure=closure)
+            tg, ng, cg, marks, kappa = _run_chain(sc, om, closure=closure,
+                                                  coupling=coupling)
     else:
         tg, ng, cg = _rate(sc, om)
+        kappa = None
     frac_red = np.clip(_red_at(times, tg, ng, marks), 0.0, 1.0)
     edges = np.append(wst, wst[-1] + sc.run.switch_window) if len(wst) else np.zeros(1)
     cum = np.interp(edges, tg, cg)
@@ -392,7 +444,10 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
         robots_seen=np.array([n_robots]),
         meta={"level": "ode", "method": method, "seed": None,
               "wall_seconds": time.perf_counter() - t_wall,
-              "observation_model": om.as_dict()},
+              "observation_model": om.as_dict(),
+              **({} if kappa is None else {"closure": closure, "others_kappa": kappa[0],
+                                           "others_kappa_lna": kappa[1],
+                                           "others_drift_inflation": kappa[2]})},
     )
 
 
@@ -948,6 +1003,11 @@ class _MeanFieldChain:
         self.table_cache: dict[tuple[int, int], np.ndarray] = {}
         self.rule_kw = _rule_kw(sc)
         self.cond = om.conditional
+        # the others' red count given the observer's task (module docstring, (b)): its
+        # variance over the binomial's, and a fixed field for the linear-response runs
+        self.kappa = 0.0
+        self.drift = 1.0
+        self.field: float | None = None
         self._set_density(om, 0)
         n_red = self.n_red = initial_red_count(sc) / n
         # every robot starts with empty histories: all mass at k_p = k_r = 0
@@ -987,7 +1047,10 @@ class _MeanFieldChain:
         self.inv = 1.0 / (n - 1) if n > 1 else 0.0
         # push operators: the urn's M(q) as polynomial coefficients, cached per share
         self.push_cache.clear()
-        self.rep_r = urn_repeat(om.repeat_chain("robots", self.hr)) if self.cond else 0.0
+        c_r = om.repeat_chain("robots", self.hr) if self.cond else 0.0
+        if self.drift > 1.0:   # the others' drift spreads the robot history more
+            c_r = chain_repeat(chain_inflation(c_r, self.hr) * self.drift, self.hr)
+        self.rep_r = urn_repeat(c_r)
         if self.cond:
             self._set_conditional_pucks(om, j)
         if not self.slots:
@@ -1090,19 +1153,26 @@ class _MeanFieldChain:
 
     def seen(self, x: float) -> tuple[float, float]:
         """Red share recorded for the others by a red / a green robot at mean share ``x`` (of
-        the ``n`` alive robots; misreported colours included)."""
+        the ``n`` alive robots; misreported colours included). The others' red count given
+        the observer's task is ``N x - 1 + kappa (1 - x)`` for a red observer and ``N x -
+        kappa x`` for a green one, ``kappa`` the variance of the swarm's red count over the
+        binomial's (:attr:`kappa`; 0: a total fixed at ``N x``; approximation (b))."""
         n, inv = self.n, self.inv
         if n <= 1:
             return 0.0, 0.0
+        kap = self.kappa
         if self.cond:  # own-task robots weighted by robots_own_bias
             b = float(self.om0.robots_own_bias)
             red, green = max(n * x, 0.0), max(n * (1.0 - x), 0.0)
-            own_r, own_g = b * max(red - 1.0, 0.0), b * max(green - 1.0, 0.0)
-            q_red = own_r / (own_r + green) if own_r + green > 0 else 0.0
-            q_green = red / (red + own_g) if red + own_g > 0 else 0.0
+            own_r = b * max(red - 1.0 + kap * (1.0 - x), 0.0)
+            oth_r = max(green - kap * (1.0 - x), 0.0)
+            own_g = b * max(green - 1.0 + kap * x, 0.0)
+            oth_g = max(red - kap * x, 0.0)
+            q_red = own_r / (own_r + oth_r) if own_r + oth_r > 0 else 0.0
+            q_green = oth_g / (oth_g + own_g) if oth_g + own_g > 0 else 0.0
             return observed_share(q_red, self.mis), observed_share(q_green, self.mis)
-        q_red = min(max((n * x - 1.0) * inv, 0.0), 1.0)
-        q_green = min(max(n * x * inv, 0.0), 1.0)
+        q_red = min(max((n * x - 1.0 + kap * (1.0 - x)) * inv, 0.0), 1.0)
+        q_green = min(max((n * x - kap * x) * inv, 0.0), 1.0)
         return observed_share(q_red, self.mis), observed_share(q_green, self.mis)
 
     def urn_pucks(self, q: float) -> np.ndarray:
@@ -1228,7 +1298,7 @@ class _MeanFieldChain:
         recorded by a red and a green robot (from the red share after the previous step) and,
         for a full history, the FIFO-aware drift rates (or ``None``) and the push matrices."""
         hr = self.hr
-        q_red, q_green = self.seen(self.n_red)
+        q_red, q_green = self.seen(self.n_red if self.field is None else self.field)
         if self.slots:
             return q_red, q_green, None, None
         n_old, n_bar = self.robot_window(j)
@@ -1392,7 +1462,8 @@ def expected_failures(ev: FailRobots, alive: float, share: float) -> float:
 
 def _mean_field(sc: Scenario, om: ObservationModel, margin: int = 3,
                 exact_pushes: bool = False, precise: bool | None = None,
-                closure: str = "slots", exact_poisson: bool = False
+                closure: str = "slots", exact_poisson: bool = False,
+                coupling: str | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Step the master equation; return step times (s), red share and cumulative switches.
 
@@ -1414,19 +1485,175 @@ def _mean_field(sc: Scenario, om: ObservationModel, margin: int = 3,
     :class:`_MeanFieldChain`; swarm events are applied as :func:`_run_chain` says (the red
     share returned jumps at them; :func:`simulate_ode` reads the jumps from there).
     """
-    tg, ng, cg, _ = _run_chain(sc, om, margin, exact_pushes, precise, closure, exact_poisson)
+    tg, ng, cg, _, _ = _run_chain(sc, om, margin, exact_pushes, precise, closure,
+                                  exact_poisson, coupling)
     return tg, ng, cg
+
+
+def _coupling(closure: str, coupling: str | None) -> str:
+    """The coupling in force: ``coupling``, or by default ``"lna"`` for the slot closure and
+    ``"fixed"`` for the urn (its numbers are pinned as they were); checked."""
+    if coupling is None:
+        return "lna" if closure == "slots" else "fixed"
+    if coupling not in COUPLINGS:
+        raise ValueError(f"coupling = {coupling!r}: must be one of {', '.join(COUPLINGS)}")
+    return coupling
+
+
+@dataclass(frozen=True)
+class _Lna:
+    """The linear-noise estimate of :func:`lna_kappa`: ``kappa``, and ``acf[tau]``, the
+    autocovariance of the swarm's red count at a lag of ``tau`` observations over ``N n (1 -
+    n)`` (``acf[0] = kappa``; empty when there is no estimate)."""
+
+    kappa: float
+    acf: np.ndarray
+
+    def drift_inflation(self, n: float, h: int, mu: float) -> float:
+        """How much more the red count of ``h`` robot-history entries (``mu`` per
+        observation) spreads than independent entries because the others' red count
+        drifts: ``1 + 2 sum_{k<h} (1 - k/h) corr(k)``, ``corr(k) = acf(k / mu) N / (N -
+        1)^2`` the correlation of two entries ``k`` apart (share of the ``N - 1`` others;
+        linear interpolation between lags)."""
+        if len(self.acf) < 2 or h <= 1 or mu <= 0 or n < 2:
+            return 1.0
+        k = np.arange(1, h, dtype=np.float64)
+        lag = np.minimum(k / mu, len(self.acf) - 1.0)
+        corr = np.interp(lag, np.arange(len(self.acf)), self.acf) * n / (n - 1.0) ** 2
+        return float(1.0 + 2.0 * np.sum((1.0 - k / h) * corr))
+
+
+def lna_kappa(sc: Scenario, om: ObservationModel, margin: int = 3,
+              exact_poisson: bool = False) -> float:
+    """Linear-noise estimate of ``kappa = Var(R) / (N n (1 - n))``, the variance of the
+    swarm's red count ``R`` over the binomial's (dimensionless), from the slot chain itself
+    (module docstring, approximation (b)); 0 where no robot sees another.
+
+    The chain settles with the scenario's initial swarm and puck shares (no events) for
+    :data:`_LNA_SETTLE` spans of the two histories (``(H_r / mu_r + H_p / mu_p) tau``
+    seconds each), in float64. From there three copies
+    step with the field (the red share the robots see) frozen at its value ``n``: one as it
+    is, one with the field raised by :data:`_LNA_DELTA` for the first step (the response
+    ``chi_k``: change of a robot's chance to be red ``k`` observations later per unit of
+    field), one conditioned on being red (the task autocorrelation ``rho_k = (P(red at k |
+    red) - P(red at k)) / (1 - n)``), until both have decayed below :data:`_LNA_STOP` of
+    their start / peak (at most :data:`_LNA_MAX` observations). Robots independent given
+    the field fluctuate as ``xi`` with spectrum ``N n (1 - n) S(w)``, ``S`` the transform of
+    ``rho``; each robot responds to the others, ``dR = xi + chi * dR``, so ``kappa =
+    mean(S / |1 - chi(w)|^2) / mean(S)`` (the linear-noise, or random-phase,
+    approximation). Why: the robots regulate the red count (``kappa < 1``), so a robot's
+    own task says less about the others' than a total fixed at ``N n`` does (``kappa =
+    0``), and more than independent robots (``kappa = 1``)."""
+    return _lna(sc, om, margin, exact_poisson).kappa
+
+
+def _lna(sc: Scenario, om: ObservationModel, margin: int = 3,
+         exact_poisson: bool = False) -> _Lna:
+    """:func:`lna_kappa` with the red count's autocovariance (:class:`_Lna`)."""
+    none = _Lna(0.0, np.zeros(0))
+    n = sc.robots.count
+    if n < 2 or om.robots_mean <= 0 or om.pucks_mean <= 0:
+        return none
+    pre = sc.copy()
+    span = (sc.controller.robot_history / om.robots_mean
+            + sc.controller.puck_history / om.pucks_mean) * om.interval_mean
+    pre.schedule.events = []
+    pre.run.duration = max(_LNA_SETTLE * span, 2.0 * om.interval_mean)
+    chain = _MeanFieldChain(pre, om, margin, False, True, "slots", exact_poisson)
+    for j in range(1, chain.steps + 1):
+        chain.step(j)
+    n0 = chain.n_red
+    if not 1e-6 < n0 < 1.0 - 1e-6:
+        return none
+    j = chain.steps   # stepping again at the last step: its puck share, full histories
+    ref, pert, cond = (copy.deepcopy(chain) for _ in range(3))
+    ref.field = cond.field = n0
+    pert.field = n0 + _LNA_DELTA
+    for c in cond.cohorts:   # condition on being red
+        c.w[1] = 0.0
+        c.vp[1] = 0.0
+        c.vr[1] = 0.0
+    cond.trim_and_normalise()
+    chi, rho = [], []
+    peak = 0.0
+    for _ in range(_LNA_MAX):
+        for ch in (ref, pert, cond):
+            ch.step(j)
+        pert.field = n0
+        chi.append((pert.n_red - ref.n_red) / _LNA_DELTA)
+        rho.append((cond.n_red - ref.n_red) / (1.0 - n0))
+        peak = max(peak, abs(chi[-1]))
+        if abs(rho[-1]) < _LNA_STOP and abs(chi[-1]) < _LNA_STOP * peak and len(chi) > 10:
+            break
+    chi_a, rho_a = np.asarray(chi), np.asarray(rho)
+    return _Lna(_lna_ratio(chi_a, rho_a), _lna_acf(chi_a, rho_a))
+
+
+def _lna_acf(chi: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """The autocovariance of ``dR = xi + chi * dR`` over ``N n (1 - n)`` at lags ``0..4 m``
+    observations (``m = len(chi)``), the inverse transform of ``S / |1 - chi(w)|^2`` (as
+    :func:`_lna_ratio`)."""
+    m = len(chi)
+    size = 1 << int(math.ceil(math.log2(8 * m + 2)))
+    c = np.zeros(size)
+    c[0] = 1.0
+    c[1:m + 1] = rho
+    c[size - m:] = rho[::-1]
+    spec = np.maximum(np.fft.fft(c).real, 0.0)
+    x = np.zeros(size)
+    x[1:m + 1] = chi
+    gain = np.abs(1.0 - np.fft.fft(x)) ** 2
+    return np.fft.ifft(spec / gain).real[:4 * m + 1] / spec.mean()
+
+
+def _lna_ratio(chi: np.ndarray, rho: np.ndarray) -> float:
+    """``mean(S / |1 - chi(w)|^2) / mean(S)`` over the frequencies of a zero-padded FFT:
+    ``S`` the transform of the autocorrelation ``1, rho_1, rho_2, ...`` (symmetric; clipped
+    at 0 where its truncation makes it negative), ``chi(w)`` of the response ``chi_1,
+    chi_2, ...`` (causal). See :func:`lna_kappa`."""
+    m = len(chi)
+    size = 1 << int(math.ceil(math.log2(8 * m + 2)))
+    c = np.zeros(size)
+    c[0] = 1.0
+    c[1:m + 1] = rho
+    c[size - m:] = rho[::-1]
+    spec = np.maximum(np.fft.rfft(c).real, 0.0)
+    x = np.zeros(size)
+    x[1:m + 1] = chi
+    gain = np.abs(1.0 - np.fft.rfft(x)) ** 2
+    # rfft halves: weight the interior frequencies twice (the full transform's mean)
+    wts = np.full(len(spec), 2.0)
+    wts[0] = 1.0
+    if size % 2 == 0:
+        wts[-1] = 1.0
+    return float(np.dot(wts, spec / gain) / np.dot(wts, spec))
 
 
 def _run_chain(sc: Scenario, om: ObservationModel, margin: int = 3,
                exact_pushes: bool = False, precise: bool | None = None, closure: str = "slots",
-               exact_poisson: bool = False
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[_Mark]]:
+               exact_poisson: bool = False, coupling: str | None = None
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[_Mark],
+                          tuple[float, float | None, float]]:
     """Step the chain through the run, applying each swarm event after the last step at or
     before its :func:`~lmms.models.common.event_apply_time` ``t'`` (step ``floor(t' / tau)``).
-    Returns step times, red share after each step, cumulative switches, and one
-    :class:`_Mark` per event applied (the state just after it)."""
+    ``coupling`` (:data:`COUPLINGS`; default ``"lna"`` for the slot closure, ``"fixed"``
+    for the urn): the others' red count given the observer's task, with the spread of
+    :func:`lna_kappa` or a fixed total (approximation (b)). Returns step times, red share
+    after each step, cumulative switches, one :class:`_Mark` per event applied (the state
+    just after it) and ``(kappa used, linear-noise kappa or None, the robot history's drift
+    inflation used)``."""
+    coupling = _coupling(closure, coupling)
     chain = _MeanFieldChain(sc, om, margin, exact_pushes, precise, closure, exact_poisson)
+    kappa_lna = None
+    if coupling == "lna":
+        est = _lna(sc, om, margin, exact_poisson)
+        kappa_lna = est.kappa
+        # trusted for a regulated swarm only (module docstring, (b)): above 1 the red count
+        # has an amplified collective mode that a per-task offset cannot carry
+        if kappa_lna <= 1.0:
+            chain.kappa = kappa_lna
+            chain.drift = est.drift_inflation(chain.n, chain.hr, chain.mu_r)
+            chain._set_density(om, 0)
     duration = float(sc.run.duration)
     pending = [(event_apply_time(sc, ev.time), k, ev) for k, ev in swarm_events(sc)]
     pending = sorted((p for p in pending if p[0] < duration), key=lambda p: (p[0], p[1]))
@@ -1449,7 +1676,7 @@ def _run_chain(sc: Scenario, om: ObservationModel, margin: int = 3,
     apply_due(chain.steps)
     n_grid = np.empty(chain.steps + 1)
     n_grid[:] = chain.n_list
-    return chain.t_grid, n_grid, c_grid, marks
+    return chain.t_grid, n_grid, c_grid, marks, (chain.kappa, kappa_lna, chain.drift)
 
 
 @dataclass(frozen=True)
