@@ -1589,43 +1589,41 @@ def _lna(sc: Scenario, om: ObservationModel, margin: int = 3,
     return _Lna(_lna_ratio(chi_a, rho_a), _lna_acf(chi_a, rho_a))
 
 
+def _lna_spectra(chi: np.ndarray, rho: np.ndarray, fft) -> tuple[np.ndarray, np.ndarray]:
+    """``(S, |1 - chi(w)|^2)`` on the frequencies of ``fft`` (``np.fft.fft`` or ``rfft``) of
+    a zero-padded array of at least ``8 m + 2`` points (``m = len(chi)``): ``S`` the
+    transform of the autocorrelation ``1, rho_1, rho_2, ...`` (symmetric; clipped at 0 where
+    its truncation makes it negative), ``chi(w)`` that of the response ``chi_1, chi_2, ...``
+    (causal)."""
+    m = len(chi)
+    size = 1 << int(math.ceil(math.log2(8 * m + 2)))
+    c = np.zeros(size)
+    c[0] = 1.0
+    c[1:m + 1] = rho
+    c[size - m:] = rho[::-1]
+    spec = np.maximum(fft(c).real, 0.0)
+    x = np.zeros(size)
+    x[1:m + 1] = chi
+    return spec, np.abs(1.0 - fft(x)) ** 2
+
+
 def _lna_acf(chi: np.ndarray, rho: np.ndarray) -> np.ndarray:
     """The autocovariance of ``dR = xi + chi * dR`` over ``N n (1 - n)`` at lags ``0..4 m``
     observations (``m = len(chi)``), the inverse transform of ``S / |1 - chi(w)|^2`` (as
     :func:`_lna_ratio`)."""
-    m = len(chi)
-    size = 1 << int(math.ceil(math.log2(8 * m + 2)))
-    c = np.zeros(size)
-    c[0] = 1.0
-    c[1:m + 1] = rho
-    c[size - m:] = rho[::-1]
-    spec = np.maximum(np.fft.fft(c).real, 0.0)
-    x = np.zeros(size)
-    x[1:m + 1] = chi
-    gain = np.abs(1.0 - np.fft.fft(x)) ** 2
-    return np.fft.ifft(spec / gain).real[:4 * m + 1] / spec.mean()
+    spec, gain = _lna_spectra(chi, rho, np.fft.fft)
+    return np.fft.ifft(spec / gain).real[:4 * len(chi) + 1] / spec.mean()
 
 
 def _lna_ratio(chi: np.ndarray, rho: np.ndarray) -> float:
-    """``mean(S / |1 - chi(w)|^2) / mean(S)`` over the frequencies of a zero-padded FFT:
-    ``S`` the transform of the autocorrelation ``1, rho_1, rho_2, ...`` (symmetric; clipped
-    at 0 where its truncation makes it negative), ``chi(w)`` of the response ``chi_1,
-    chi_2, ...`` (causal). See :func:`lna_kappa`."""
-    m = len(chi)
-    size = 1 << int(math.ceil(math.log2(8 * m + 2)))
-    c = np.zeros(size)
-    c[0] = 1.0
-    c[1:m + 1] = rho
-    c[size - m:] = rho[::-1]
-    spec = np.maximum(np.fft.rfft(c).real, 0.0)
-    x = np.zeros(size)
-    x[1:m + 1] = chi
-    gain = np.abs(1.0 - np.fft.rfft(x)) ** 2
-    # rfft halves: weight the interior frequencies twice (the full transform's mean)
+    """``mean(S / |1 - chi(w)|^2) / mean(S)`` over the frequencies of a zero-padded FFT
+    (:func:`_lna_spectra`). See :func:`lna_kappa`."""
+    spec, gain = _lna_spectra(chi, rho, np.fft.rfft)
+    # rfft halves: weight the interior frequencies twice (the full transform's mean); the
+    # padded size is even, so the last frequency (Nyquist) is counted once
     wts = np.full(len(spec), 2.0)
     wts[0] = 1.0
-    if size % 2 == 0:
-        wts[-1] = 1.0
+    wts[-1] = 1.0
     return float(np.dot(wts, spec / gain) / np.dot(wts, spec))
 
 
