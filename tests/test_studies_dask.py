@@ -38,7 +38,8 @@ TIMING_COLUMNS = ["wall_seconds", "step_seconds", "robot_ticks_per_second"]
 def cluster():
     """A real Dask LocalCluster: two single-threaded worker processes, no fixed ports."""
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as c:
+                                  dashboard_address=None,
+                                  scheduler_kwargs={"dashboard_address": ":0"}) as c:
         yield c
 
 

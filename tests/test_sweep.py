@@ -295,7 +295,8 @@ def cluster():
     """A real Dask LocalCluster: two single-threaded worker processes, no fixed ports."""
     distributed = pytest.importorskip("dask.distributed")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as c:
+                                  dashboard_address=None,
+                                  scheduler_kwargs={"dashboard_address": ":0"}) as c:
         yield c
 
 

@@ -909,8 +909,11 @@ def dask_client(scheduler: str | None = None, workers: int | None = None
                                           f"{WORKER_WAIT_S:g} s") from None
         else:
             n = workers or os.cpu_count() or 1
+            # no dashboard, and the scheduler's HTTP server (health and metrics routes, which
+            # it starts anyway) on a free port rather than 8787, which another cluster may hold
             cluster = stack.enter_context(LocalCluster(
-                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None))
+                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                scheduler_kwargs={"dashboard_address": ":0"}))
             client = stack.enter_context(Client(cluster))
             client.wait_for_workers(n, timeout=WORKER_WAIT_S)
         try:
