@@ -290,22 +290,31 @@ class SensorsMixin:
     @ti.func
     def in_cone(self, dx, dy, c, s):
         """Is the point (dx, dy) relative to the robot inside the camera cone?"""
-        d2 = dx * dx + dy * dy
-        res = False
-        if d2 <= self.cam_r2:
-            f = dx * c + dy * s
-            if ti.static(self.cam_half < 0.5 * math.pi):
-                res = f > 0.0 and f * f >= self.cam_cos2 * d2
-            else:
-                res = f >= self.cam_cos * ti.sqrt(d2)
-        return res
+        return self.cone_hit(dx * dx + dy * dy, dx * c + dy * s) != 0
 
     @ti.func
     def in_jaws(self, dx, dy, c, s):
         """Does a puck centre at (dx, dy) relative to the robot break the beam?"""
-        f = dx * c + dy * s
-        l = c * dy - s * dx
-        return f >= self.grip_near and f <= self.grip_far and ti.abs(l) <= self.grip_half
+        return self.jaws_hit(dx * c + dy * s, c * dy - s * dx) != 0
+
+    @ti.func
+    def cone_hit(self, d2, f):
+        """The cone test of a point at squared distance ``d2`` m^2 and ``f`` m ahead, as an
+        integer 0/1 computed without branches (:meth:`puck_scan`'s branch-free form selects
+        on it; :meth:`in_cone` is the same test of an offset)."""
+        res = 0
+        if ti.static(self.cam_half < 0.5 * math.pi):
+            res = (d2 <= self.cam_r2) & (f > 0.0) & (f * f >= self.cam_cos2 * d2)
+        else:
+            res = (d2 <= self.cam_r2) & (f >= self.cam_cos * ti.sqrt(d2))
+        return res
+
+    @ti.func
+    def jaws_hit(self, f, l):
+        """The break-beam test of a point ``f`` m ahead and ``l`` m to the left, as an integer
+        0/1 without branches (:meth:`in_jaws` is the same test of an offset)."""
+        return ((f >= self.grip_near) & (f <= self.grip_far)
+                & (ti.abs(l) <= self.grip_half))
 
     @ti.func
     def puck_scan(self, e, i, x, y, c, s, task, branch_free: ti.template()):
@@ -386,24 +395,6 @@ class SensorsMixin:
         if beam_p == self.P:
             beam_p = -1
         return beam_p, found, bf, bl
-
-    @ti.func
-    def jaws_hit(self, f, l):
-        """:meth:`in_jaws` of a point ``f`` m ahead and ``l`` m to the left, as an integer
-        0/1 without branches."""
-        return ((f >= self.grip_near) & (f <= self.grip_far)
-                & (ti.abs(l) <= self.grip_half))
-
-    @ti.func
-    def cone_hit(self, d2, f):
-        """:meth:`in_cone` of a point at squared distance ``d2`` and ``f`` m ahead, as an
-        integer 0/1 without branches (the same comparisons)."""
-        res = 0
-        if ti.static(self.cam_half < 0.5 * math.pi):
-            res = (d2 <= self.cam_r2) & (f > 0.0) & (f * f >= self.cam_cos2 * d2)
-        else:
-            res = (d2 <= self.cam_r2) & (f >= self.cam_cos * ti.sqrt(d2))
-        return res
 
     # ------------------------------------------------------------------ sonar
 
