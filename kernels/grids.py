@@ -53,6 +53,11 @@ class GridsMixin:
         self.NB = 16 if self.driver == "env" else 1  # the robot driver uses grids instead
         self.nb_r = max(self.sonar_range + 2 * self.RR, 2 * self.RR + 2 * self.vmax * self.dt
                         ) + 1e-3
+        # collision broad phase (robot-parallel): two bodies whose centres are at least free_r
+        # apart at a tick's start cannot overlap after it (each moves <= vmax * dt); the
+        # margin covers float32 rounding of coordinates up to the arena radius
+        self.free_r = 2 * self.RR + 2 * self.vmax * self.dt + 0.01 + 1e-5 * self.R
+        self.free_r2 = self.free_r ** 2
         # puck grid: about one puck per cell, never finer than a quarter of the camera range
         self.cell = float(max(sc.sensors.camera_range / 4.0, math.sqrt(sc.arena.area / max(P, 1))))
         self.G = int(math.ceil(2.0 * self.R / self.cell))

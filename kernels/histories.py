@@ -23,6 +23,11 @@ from lmms.kernels.status import ACTIVE
 class HistoriesMixin:
     """Ring-buffer histories and the Observing behaviour. Mixed into :class:`World`."""
 
+    #: sightings per observation (pucks, and beacons) ranked in registers by the
+    #: robot-parallel observation; more are ranked by a second pass over the candidates
+    #: (tests set 1 to run that path)
+    OBS_CAP = 16
+
     @ti.func
     def push(self, buf: ti.template(), head: ti.template(), length: ti.template(),
              cnt: ti.template(), H, e, i, v):
@@ -41,23 +46,27 @@ class HistoriesMixin:
         head[e, i] = h
 
     @ti.func
-    def push_ranked(self, buf: ti.template(), H, h, e, i, r, m, v):
+    def push_ranked(self, buf: ti.template(), cnt: ti.template(), H, h, L, e, i, r, m, v):
         """Sighting of rank r (by index) among the m sightings of one observation: write
-        colour v where the r-th of m ordered pushes from head h would leave it. Only the last
-        H ranks survive the observation; the others are skipped."""
+        colour v where the r-th of m ordered pushes from head h would leave it, into a
+        history that held L entries before the observation, and keep the counts. Only the
+        last H ranks survive the observation; the others are skipped. Each slot is written
+        at most once per observation, so the entry it replaces is the one it held before:
+        the slot r places at (h + r) mod H held one of the L entries (the slots h - 1, ...,
+        h - L) iff r mod H >= H - L."""
         if r >= m - H:
-            buf[e, i, (h + r) % H] = ti.cast(v, ti.i8)
+            q = (h + r) % H
+            if r % H >= H - L:
+                cnt[e, i, ti.cast(buf[e, i, q], ti.i32)] -= 1
+            buf[e, i, q] = ti.cast(v, ti.i8)
+            cnt[e, i, v] += 1
 
     @ti.func
-    def finish_ranked(self, buf: ti.template(), head: ti.template(), length: ti.template(),
-                      cnt: ti.template(), H, h, e, i, m):
-        """After m ranked writes from head h: move the head and length on and recount."""
+    def finish_ranked(self, head: ti.template(), length: ti.template(), H, h, L, e, i, m):
+        """After m ranked writes from head h into a history of L entries: move the head and
+        length on (the counts were kept by :meth:`push_ranked`)."""
         head[e, i] = (h + m) % H
-        length[e, i] = ti.min(H, length[e, i] + m)
-        for k in range(self.K):
-            cnt[e, i, k] = 0
-        for k in range(length[e, i]):
-            cnt[e, i, ti.cast(buf[e, i, k], ti.i32)] += 1
+        length[e, i] = ti.min(H, L + m)
 
     @ti.func
     def observe_scan(self, e, i, t, x, y, c, s):
@@ -116,12 +125,18 @@ class HistoriesMixin:
         """Observing (robot-parallel): the same result as :meth:`observe_scan`, with the
         candidates taken from the grids in arbitrary order. Each sighting's rank by index
         among the m sightings fixes its ring-buffer slot, as if pushed in index order.
-        Whether the camera records an object is a pure function of the world and the keyed
-        draws, so every pass over the candidates agrees with the others."""
+        The first pass keeps up to ``OBS_CAP`` sightings in registers and ranks them there;
+        an observation with more (a crowded cone) ranks each by a second pass over the
+        candidates instead. Whether the camera records an object is a pure function of the
+        world and the keyed draws, so every pass over the candidates agrees with the
+        others."""
+        CAP = ti.static(self.OBS_CAP)
         ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
         own = self.task[e, i]
         m = 0
         mown = 0
+        seen_p = ti.Vector([0] * CAP, dt=ti.i32)  # puck index of each kept sighting
+        seen_k = ti.Vector([0] * CAP, dt=ti.i32)  # and its true type
         for src in range(self.NSRC):
             F = self.src_factor(src)
             for tk in range(self.K):
@@ -131,53 +146,80 @@ class HistoriesMixin:
                         gp, gxk, gyk = self.src_item(src, e, k)
                         if self.sees_puck(e, i, t, x, y, c, s, gp, gxk - x,
                                           gyk - y, True):
+                            if m < CAP:
+                                seen_p[m] = gp
+                                seen_k[m] = tk
                             m += 1
                             if tk == own:
                                 mown += 1
         if m > 0:
             H = self.hp[e]
             h = self.ph_head[e, i]
-            for src in range(self.NSRC):
-                F = self.src_factor(src)
-                for tk in range(self.K):
-                    for cy in range(iy0 // F, iy1 // F + 1):
-                        lo, hi = self.src_row(src, e, tk, cy, ix0 // F, ix1 // F)
-                        for k in range(lo, hi):
-                            p, gxk, gyk = self.src_item(src, e, k)
-                            if self.sees_puck(e, i, t, x, y, c, s, p, gxk - x,
-                                              gyk - y, True):
-                                r = 0
-                                if m > 1:
-                                    r = self.puck_rank(e, i, t, x, y, c, s, p, ix0, ix1, iy0,
-                                                       iy1)
-                                v = self.reported_colour(e, i, t, p, rng.MISCLASSIFY_PUCK, tk)
-                                self.push_ranked(self.ph_buf, H, h, e, i, r, m, v)
-            self.finish_ranked(self.ph_buf, self.ph_head, self.ph_len, self.ph_cnt, H, h, e,
-                               i, m)
+            L = self.ph_len[e, i]
+            if m <= CAP:
+                for a in range(m):
+                    r = 0
+                    for b in range(m):
+                        if seen_p[b] < seen_p[a]:
+                            r += 1
+                    v = self.reported_colour(e, i, t, seen_p[a], rng.MISCLASSIFY_PUCK,
+                                             seen_k[a])
+                    self.push_ranked(self.ph_buf, self.ph_cnt, H, h, L, e, i, r, m, v)
+            else:
+                for src in range(self.NSRC):
+                    F = self.src_factor(src)
+                    for tk in range(self.K):
+                        for cy in range(iy0 // F, iy1 // F + 1):
+                            lo, hi = self.src_row(src, e, tk, cy, ix0 // F, ix1 // F)
+                            for k in range(lo, hi):
+                                p, gxk, gyk = self.src_item(src, e, k)
+                                if self.sees_puck(e, i, t, x, y, c, s, p, gxk - x,
+                                                  gyk - y, True):
+                                    r = self.puck_rank(e, i, t, x, y, c, s, p, ix0, ix1,
+                                                       iy0, iy1)
+                                    v = self.reported_colour(e, i, t, p, rng.MISCLASSIFY_PUCK,
+                                                             tk)
+                                    self.push_ranked(self.ph_buf, self.ph_cnt, H, h, L, e, i,
+                                                     r, m, v)
+            self.finish_ranked(self.ph_head, self.ph_len, H, h, L, e, i, m)
         jx0, jx1, jy0, jy1 = self.cone_box(x, y, c, s, self.rcell, self.RG)
         n = 0
         nown = 0
+        seen_j = ti.Vector([0] * CAP, dt=ti.i32)  # slot of each kept beacon sighting
         for cy in range(jy0, jy1 + 1):
             lo, hi = self.robot_row(e, cy, jx0, jx1)
             for k in range(lo, hi):
                 j = self.rg_idx[e, k]
                 if j != i and self.alive[e, j] == ACTIVE and self.sees_robot(
                         e, i, t, x, y, c, s, j, self.rx[e, j] - x, self.ry[e, j] - y, True):
+                    if n < CAP:
+                        seen_j[n] = j
                     n += 1
                     if self.task[e, j] == own:
                         nown += 1
         if n > 0:
             H = self.hr[e]
             h = self.rh_head[e, i]
-            for cy in range(jy0, jy1 + 1):
-                lo, hi = self.robot_row(e, cy, jx0, jx1)
-                for k in range(lo, hi):
-                    j = self.rg_idx[e, k]
-                    if j != i and self.alive[e, j] == ACTIVE and self.sees_robot(
-                            e, i, t, x, y, c, s, j, self.rx[e, j] - x, self.ry[e, j] - y,
-                            True):
-                        r = 0
-                        if n > 1:
+            L = self.rh_len[e, i]
+            if n <= CAP:
+                for a in range(n):
+                    j = seen_j[a]
+                    r = 0
+                    for b in range(n):
+                        if self.rid[e, seen_j[b]] < self.rid[e, j]:
+                            r += 1
+                    v = self.reported_colour(e, i, t, self.rid[e, j], rng.MISCLASSIFY_ROBOT,
+                                             self.task[e, j])
+                    self.push_ranked(self.rh_buf, self.rh_cnt, H, h, L, e, i, r, n, v)
+            else:
+                for cy in range(jy0, jy1 + 1):
+                    lo, hi = self.robot_row(e, cy, jx0, jx1)
+                    for k in range(lo, hi):
+                        j = self.rg_idx[e, k]
+                        if j != i and self.alive[e, j] == ACTIVE and self.sees_robot(
+                                e, i, t, x, y, c, s, j, self.rx[e, j] - x, self.ry[e, j] - y,
+                                True):
+                            r = 0
                             for cy2 in range(jy0, jy1 + 1):
                                 lo2, hi2 = self.robot_row(e, cy2, jx0, jx1)
                                 for k2 in range(lo2, hi2):
@@ -187,9 +229,8 @@ class HistoriesMixin:
                                             e, i, t, x, y, c, s, j2, self.rx[e, j2] - x,
                                             self.ry[e, j2] - y, True):
                                         r += 1
-                        v = self.reported_colour(e, i, t, self.rid[e, j], rng.MISCLASSIFY_ROBOT,
-                                                 self.task[e, j])
-                        self.push_ranked(self.rh_buf, H, h, e, i, r, n, v)
-            self.finish_ranked(self.rh_buf, self.rh_head, self.rh_len, self.rh_cnt, H, h, e,
-                               i, n)
+                            v = self.reported_colour(e, i, t, self.rid[e, j],
+                                                     rng.MISCLASSIFY_ROBOT, self.task[e, j])
+                            self.push_ranked(self.rh_buf, self.rh_cnt, H, h, L, e, i, r, n, v)
+            self.finish_ranked(self.rh_head, self.rh_len, H, h, L, e, i, n)
         self.count_observation(e, i, own, m, n, mown, nown)

@@ -58,7 +58,9 @@ class PhysicsMixin:
     @ti.func
     def resolve(self, e, i, robot_parallel: ti.template()):
         """Phase 2: accept robot i's candidate move unless it would leave the arena or overlap
-        another robot's old or candidate position."""
+        another robot's old or candidate position. Robot-parallel: only robots with a body
+        within ``free_r`` (found by the sonar's loop, ``move_free``) scan the grid; the
+        others' moves cannot overlap anything (no body moves more than ``vmax * dt``)."""
         x = self.cand_x[e, i]
         y = self.cand_y[e, i]
         ok = 1
@@ -68,13 +70,16 @@ class PhysicsMixin:
                 ok = 0
             else:
                 if ti.static(robot_parallel):
-                    ix0, ix1, iy0, iy1 = self.robot_cells_near(self.rx[e, i], self.ry[e, i])
-                    for cy in range(iy0, iy1 + 1):
-                        lo, hi = self.robot_row(e, cy, ix0, ix1)
-                        for k in range(lo, hi):
-                            j = self.rg_idx[e, k]
-                            if j != i and self.blocks(e, j, x, y):
-                                ok = 0
+                    # the sonar's loop found every body out of reach (move_free): no scan
+                    if self.move_free[e, i] == 0:
+                        ix0, ix1, iy0, iy1 = self.robot_cells_near(self.rx[e, i],
+                                                                   self.ry[e, i])
+                        for cy in range(iy0, iy1 + 1):
+                            lo, hi = self.robot_row(e, cy, ix0, ix1)
+                            for k in range(lo, hi):
+                                j = self.rg_idx[e, k]
+                                if j != i and self.blocks(e, j, x, y):
+                                    ok = 0
                 elif self.nb_cnt[e, i] <= self.NB:
                     for k in range(self.nb_cnt[e, i]):
                         if self.blocks(e, self.nb_list[e, i, k], x, y):

@@ -403,10 +403,16 @@ class SensorsMixin:
         """Nearest echo over the sonar ring: (distance from the body surface in m, bearing in
         rad, positive to the left). Each transducer covers an equal share of the ring's span;
         walls and robots echo, pucks do not. Returns (FAR, 0) when nothing is in range.
-        Candidate robots: the robot grid (robot-parallel) or the neighbour list."""
+        Candidate robots: the robot grid (robot-parallel) or the neighbour list.
+        Robot-parallel, as a by-product for :meth:`PhysicsMixin.resolve`: ``move_free[e, i]``
+        = 1 when no other body's centre is within ``free_r`` (collision reach plus a
+        rounding margin), so no move of this tick can make them overlap."""
         best, bear = self.sonar_wall(x, y, c, s)
         bj = -1  # the wall counts as index -1: it wins exact ties
         if ti.static(robot_parallel):
+            # the same loop is the collision broad phase: the nearest body in any direction
+            # decides whether resolve must scan the grid for this robot (``move_free``)
+            near2 = FAR
             ix0, ix1, iy0, iy1 = self.robot_cells_near(x, y)
             for cy in range(iy0, iy1 + 1):
                 lo, hi = self.robot_row(e, cy, ix0, ix1)
@@ -414,6 +420,10 @@ class SensorsMixin:
                     j = self.rg_idx[e, k]
                     if j != i:
                         best, bear, bj = self.sonar_robot(e, j, x, y, c, s, best, bear, bj)
+                        dx = self.rx[e, j] - x
+                        dy = self.ry[e, j] - y
+                        near2 = ti.min(near2, dx * dx + dy * dy)
+            self.move_free[e, i] = ti.cast(near2 >= self.free_r2, ti.i8)
         else:
             n_nb = self.nb_cnt[e, i]
             if n_nb <= self.NB:

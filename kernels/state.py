@@ -157,6 +157,9 @@ class StateMixin:
         # full puck-grid sort this tick (the bounds of the consume and sort loops)
         self.tick_flags = f(ti.i32, (2,))
         self.s_acc = f(ti.i32, (er, 2 * self.K + 1 if robot else 1))  # a sample's counts
+        # per robot, this tick: 1 if no body is within collision reach (the sonar's loop
+        # finds out; resolve then skips its own grid scan); transient, never part of state
+        self.move_free = f(ti.i8, (E, N) if robot else (1, 1))
 
     def _alloc_scratch(self) -> None:
         """Scratch for permuting robot data (robot-parallel driver only)."""

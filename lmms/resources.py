@@ -183,6 +183,7 @@ def world_fields(sc: Scenario, n_envs: int, puck_history: int, robot_history: in
     f("i32", (er,), "n_claims")
     f("i32", (2,), "tick_flags")
     f("i32", (er, 2 * K + 1 if robot else 1), "s_acc")
+    f("i8", (E, N) if robot else (1, 1), "move_free")
     # scratch for permuting robots (robot-parallel driver)
     shp = (E, N) if robot else (1, 1)
     f("f32", shp, "tmp_f")

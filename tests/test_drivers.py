@@ -87,6 +87,58 @@ def test_robot_driver_parallel_grid_scan_identical(ti_runtime, monkeypatch):
             w.close()
 
 
+def test_robot_driver_collisions_identical(ti_runtime):
+    """With a sonar too short to avoid anything, robots drive into each other and resolve
+    refuses many moves; the robot driver's broad phase (``move_free``: no grid scan for a
+    robot with no body within ``free_r``) still gives the env driver's results bit for bit."""
+    sc = crowded(60, 200.0)
+    sc.sensors.sonar_range = 0.02
+    worlds = both_drivers(sc, 4, False)
+    try:
+        refused = 0
+        for w in worlds.values():
+            w.reset()
+        for chunk in range(4):
+            for w in worlds.values():
+                w.advance(100)
+            a, b = worlds["env"].state(), worlds["robot"].state()
+            for k in a:
+                assert np.array_equal(a[k], b[k]), (chunk, k)
+            refused += int((a["accept"] == 0).sum())
+        assert refused > 20
+    finally:
+        for w in worlds.values():
+            w.close()
+
+
+@pytest.mark.parametrize("cap", [1, 3])
+def test_robot_driver_crowded_observation_ranking_identical(ti_runtime, monkeypatch, cap):
+    """An observation with more sightings than ``OBS_CAP`` ranks them by a second pass over
+    the candidates instead of in registers; both give the env driver's histories bit for bit
+    (cap 1: every observation of two or more objects takes the second pass; cap 3: both
+    paths, in one world)."""
+    from lmms.kernels.world import World
+
+    monkeypatch.setattr(World, "OBS_CAP", cap)
+    sc = crowded(60, 315.0)
+    worlds = both_drivers(sc, 5, False)
+    try:
+        for w in worlds.values():
+            w.reset()
+        for chunk in range(2):
+            for w in worlds.values():
+                w.advance(250)
+            ha, hb = worlds["env"].histories(), worlds["robot"].histories()
+            for k in ha:
+                assert np.array_equal(ha[k], hb[k]), (chunk, k)
+        ma = worlds["env"].metrics()
+        # crowded enough that many observations hold more sightings than the cap
+        assert ma["pseen"].sum() > 3 * ma["obs"].sum()
+    finally:
+        for w in worlds.values():
+            w.close()
+
+
 @pytest.mark.parametrize("grid_serial", [False, True])
 def test_robot_driver_overflow_full_sorts_identical(ti_runtime, monkeypatch, grid_serial):
     """With an overflow list of a few pucks the robot driver re-sorts its puck grid inside the
