@@ -18,8 +18,9 @@ never changes a result (the property the drivers' bit-identity rests on).
   once with its current position, so the queries still return supersets.
 - **Robot grid** (robot-parallel driver): the alive robots by cell, rebuilt every tick
   (counting sort; order inside a cell arbitrary) from counts taken in the previous tick's
-  commit loop (``rg_cnt``). Its cells are at least the sonar reach, so the 3 x 3 cells
-  around a robot hold every robot it can hear, bump into or respawn on.
+  commit loop (``rg_cnt``). Its cells are at least twice the sonar reach, so the 2 x 2
+  cells of the quadrant a robot is in hold every robot it can hear, bump into or respawn
+  on.
 - **Tile order** (robot-parallel driver): every ``reorder_every`` ticks the robots are
   re-sorted in memory tile by tile, for cache locality.
 - **Neighbour lists** (env-parallel driver): per robot, the robots within ``nb_r`` at the
@@ -62,8 +63,11 @@ class GridsMixin:
         self.cell = float(max(sc.sensors.camera_range / 4.0, math.sqrt(sc.arena.area / max(P, 1))))
         self.G = int(math.ceil(2.0 * self.R / self.cell))
         self.G2 = self.G * self.G
-        # robot grid: cells no smaller than the neighbour reach
-        self.rcell = float(max(self.nb_r, math.sqrt(sc.arena.area / (4.0 * max(N, 1)))))
+        # robot grid: cells at least twice the neighbour reach (plus a rounding margin), so
+        # that the 2 x 2 cells of the quadrant a point lies in hold every robot within reach
+        # (:meth:`robot_cells_near`)
+        self.rcell = float(max(2.0 * (self.nb_r + 0.005 + 1e-5 * self.R),
+                               math.sqrt(sc.arena.area / (4.0 * max(N, 1)))))
         # a multiple of TILE, so that the cells also tile into TILE x TILE blocks
         self.TILE = 8
         self.RG = int(math.ceil(2.0 * self.R / self.rcell / self.TILE)) * self.TILE
@@ -191,12 +195,18 @@ class GridsMixin:
 
     @ti.func
     def robot_cells_near(self, x, y):
-        """Columns and rows (ix0, ix1, iy0, iy1) of the 3 x 3 robot-grid cells around (x, y),
-        clipped to the grid: they hold every robot within one cell size of (x, y)."""
+        """Columns and rows (ix0, ix1, iy0, iy1) of the 2 x 2 robot-grid cells around (x, y):
+        the cell it lies in and, along each axis, the neighbour on the side of the nearer
+        edge (clipped to the grid). They hold every robot within half a cell size of (x, y),
+        which the cell size makes at least the neighbour reach ``nb_r``."""
+        ux = (x + self.R) / self.rcell
+        uy = (y + self.R) / self.rcell
         gx = self.grid_index(x, self.rcell, self.RG)
         gy = self.grid_index(y, self.rcell, self.RG)
-        return (ti.max(0, gx - 1), ti.min(self.RG - 1, gx + 1),
-                ti.max(0, gy - 1), ti.min(self.RG - 1, gy + 1))
+        lx = ti.cast(ux - ti.floor(ux) < 0.5, ti.i32)
+        ly = ti.cast(uy - ti.floor(uy) < 0.5, ti.i32)
+        return (ti.max(0, gx - lx), ti.min(self.RG - 1, gx + 1 - lx),
+                ti.max(0, gy - ly), ti.min(self.RG - 1, gy + 1 - ly))
 
     @ti.func
     def cone_box(self, x, y, c, s, cell: ti.template(), G: ti.template()):

@@ -66,7 +66,7 @@ class PucksMixin:
         pp2 = (2.0 * self.PR) ** 2
         if ti.static(robot_parallel):
             # grids: robots moved at most vmax*dt since theirs was built, far less
-            # than a cell, so the 3 x 3 cells around the spot hold every candidate
+            # than half a cell, so the 2 x 2 cells around the spot hold every candidate
             ix0, ix1, iy0, iy1 = self.robot_cells_near(nx, ny)
             for cy in range(iy0, iy1 + 1):
                 lo, hi = self.robot_row(e, cy, ix0, ix1)

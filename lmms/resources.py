@@ -97,7 +97,8 @@ def _dims(sc: Scenario, n_robots: int, n_pucks: int) -> dict[str, int]:
                2 * rr + 2 * float(sc.robots.max_speed) * dt) + 1e-3
     cell = float(max(sc.sensors.camera_range / 4.0,
                      math.sqrt(sc.arena.area / max(n_pucks, 1))))
-    rcell = float(max(nb_r, math.sqrt(sc.arena.area / (4.0 * max(n_robots, 1)))))
+    rcell = float(max(2.0 * (nb_r + 0.005 + 1e-5 * radius),
+                      math.sqrt(sc.arena.area / (4.0 * max(n_robots, 1)))))
     ticks = int(round(run.duration / dt))
     per_sample = int(round(run.sample_interval / dt))
     per_window = int(round(run.switch_window / dt))
