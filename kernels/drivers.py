@@ -95,11 +95,12 @@ class DriversMixin:
             for e, p in ti.ndrange(ne, self.P):
                 self.sample_puck_acc(e, p)
         # 4. the claimed pucks (listed by their claimants) are consumed and respawn; the
-        # puck grid is patched (a full sort only where the overflow list ran full)
+        # puck grid is patched (a full sort, from the sorted arrays, only where the
+        # overflow list ran full)
         for e, c in ti.ndrange(ne, self.tick_flags[0]):
             if c < self.n_claims[e]:
                 self.consume(e, self.claims[e, c], self.tick[e], True)
-        self.rebuild_puck_grids_parallel(ne * self.tick_flags[1])
+        self.merge_puck_grids_parallel(ne * self.tick_flags[1])
         # 5. per environment: the overflow grid, claims released, the sample, tick + 1
         for e in range(ne):
             if self.g_dirty[e] != 0:

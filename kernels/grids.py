@@ -392,6 +392,59 @@ class GridsMixin:
                 self.puck_grid_scatter(e, p)
 
     @ti.func
+    def merge_puck_grids_parallel(self, ne):
+        """The full sort of the first ``ne`` environments marked ``g_dirty`` because their
+        overflow list ran full (robot-parallel driver, inside the tick), merged from the
+        sorted arrays rather than sorted afresh: a slot that is not voided holds a puck that
+        has not moved, so it keeps its cell, and each cell's kept slots are copied in order
+        to the cell's new range (sequential passes over cells and slots, no atomics); then
+        the moved pucks (``g_slot`` = -1) are scattered by key from their positions. A sort
+        by puck index touches the cells at random instead. Same grid as
+        :meth:`rebuild_puck_grids_parallel` (the order inside a cell is arbitrary in both);
+        not for pucks moved from outside a tick (their slots are not voided: those take the
+        full sort). New starts and slots go to ``m_start``, ``m_idx``, ``m_x``, ``m_y`` and
+        are copied back. The caller clears ``g_dirty``. Top level of a kernel only."""
+        KG = self.K * self.G2
+        for e, c in ti.ndrange(ne, KG):
+            if self.g_dirty[e] != 0:
+                kept = 0
+                for k in range(self.g_start[e, c], self.g_start[e, c + 1]):
+                    kept += ti.cast(self.g_x[e, k] != VOID, ti.i32)
+                self.g_fill[e, c] = kept
+        for e, p in ti.ndrange(ne, self.P):
+            if self.g_dirty[e] != 0 and self.g_slot[e, p] < 0:
+                self.puck_grid_count(e, p)
+        self.scan_counts(self.g_fill, self.m_start, KG, self.g_dirty, ne, False)
+        for e, c in ti.ndrange(ne, KG):
+            if self.g_dirty[e] != 0:
+                j = self.m_start[e, c]
+                for k in range(self.g_start[e, c], self.g_start[e, c + 1]):
+                    if self.g_x[e, k] != VOID:
+                        p = self.g_idx[e, k]
+                        self.m_idx[e, j] = p
+                        self.m_x[e, j] = self.g_x[e, k]
+                        self.m_y[e, j] = self.g_y[e, k]
+                        self.g_slot[e, p] = j
+                        j += 1
+                self.g_fill[e, c] = j  # the cursor for this cell's moved pucks
+        for e, p in ti.ndrange(ne, self.P):
+            # the moved pucks: g_slot < 0 still (the loop above set only the kept ones')
+            if self.g_dirty[e] != 0 and self.g_slot[e, p] < 0 and self.ptype[e, p] >= 0:
+                j = ti.atomic_add(self.g_fill[e, self.key_of(e, p)], 1)
+                self.m_idx[e, j] = p
+                self.m_x[e, j] = self.px[e, p]
+                self.m_y[e, j] = self.py[e, p]
+                self.g_slot[e, p] = j
+        for e, k in ti.ndrange(ne, self.P):
+            if self.g_dirty[e] != 0 and k < self.m_start[e, KG]:
+                self.g_idx[e, k] = self.m_idx[e, k]
+                self.g_x[e, k] = self.m_x[e, k]
+                self.g_y[e, k] = self.m_y[e, k]
+        for e, c in ti.ndrange(ne, KG + 1):
+            if self.g_dirty[e] != 0:
+                self.g_start[e, c] = self.m_start[e, c]
+
+    @ti.func
     def count_robot(self, e, i):
         """Robot i, if alive, adds one to the count of its robot-grid cell (``rg_cnt``: the
         next robot-grid sort's counts, taken where the robot's position is final)."""

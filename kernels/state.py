@@ -157,6 +157,11 @@ class StateMixin:
         # full puck-grid sort this tick (the bounds of the consume and sort loops)
         self.tick_flags = f(ti.i32, (2,))
         self.s_acc = f(ti.i32, (er, 2 * self.K + 1 if robot else 1))  # a sample's counts
+        # the in-tick full sort's scratch (:meth:`GridsMixin.merge_puck_grids_parallel`)
+        self.m_start = f(ti.i32, (er, self.K * self.G2 + 1) if robot else (1, 1))
+        pm = (er, P) if robot else (1, 1)
+        self.m_idx = f(ti.i32, pm)
+        self.m_x, self.m_y = f(ti.f32, pm), f(ti.f32, pm)
         # per robot, this tick: 1 if no body is within collision reach (the sonar's loop
         # finds out; resolve then skips its own grid scan); transient, never part of state
         self.move_free = f(ti.i8, (E, N) if robot else (1, 1))

@@ -255,3 +255,30 @@ def test_puck_grids_stay_exact_over_many_ticks(robot_world):
         collected = int(w.metrics()["collected"].sum())
     assert collected > w.E * w.P  # more respawns than pucks: many pucks moved twice
     assert (w.o_n.to_numpy() > 0).all()
+
+
+def test_in_tick_full_sorts_keep_the_puck_grids_exact(ti_runtime, monkeypatch):
+    """The robot driver's in-tick full sort (the overflow list ran full; taken from the
+    sorted arrays and the moved pucks, :meth:`GridsMixin.merge_puck_grids_parallel`) leaves
+    both grids holding exactly the live pucks, sort after sort. A list of 3 pucks runs full
+    every few ticks."""
+    from lmms.kernels.world import World
+
+    monkeypatch.setattr(World, "overflow_min", 3)
+    w = World(crowded_scenario(), E, seed=12, driver="robot", grid_serial=False)
+    assert w.OL == 3
+    try:
+        w.reset()
+        sorts = 0
+        prev = w.o_n.to_numpy().copy()
+        for _ in range(40):
+            w.advance(5)
+            on = w.o_n.to_numpy().copy()
+            sorts += int((on < prev).sum())  # the list was emptied by a full sort
+            prev = on
+            now = w.state()
+            for e in range(w.E):
+                check_puck_grids(w, now, e)
+        assert sorts >= 10
+    finally:
+        w.close()
