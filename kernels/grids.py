@@ -84,11 +84,13 @@ class GridsMixin:
         #: kernel with every sensing option took minutes and ~6 GB to compile
         self.NSRC = 2 if self.incremental else 1
         #: overflow grid: OF x OF puck cells per coarse cell; at most OL pucks on the list
-        #: (then a full sort: about every OL / (respawns per tick) ticks)
+        #: (then a full sort: about every OL / (respawns per tick) ticks). P / 32: a longer
+        #: list costs every query and its serial sort more than the rarer full sorts save
+        #: (10^6 robots, 200 ticks: 29.2-29.5 s at P / 32, 31.2-31.9 s at P / 16)
         self.OF = 4
         self.OG = (self.G + self.OF - 1) // self.OF
         self.OG2 = self.OG * self.OG
-        self.OL = max(self.overflow_min, P // 16)
+        self.OL = max(self.overflow_min, P // 32)
         #: claims per tick: at most one per robot and one per puck
         self.CL = max(1, min(N, P))
         #: the robot grid's prefix sum runs serially per environment (one loop, no

@@ -173,7 +173,7 @@ def world_fields(sc: Scenario, n_envs: int, puck_history: int, robot_history: in
     # robot-parallel driver: robot-grid counts, overflow grid, claims, flags, sample scratch
     er = E if robot else 1
     f("i32", (er, d["RG"] * d["RG"] if robot else 1), "rg_cnt")
-    ol, kc = (max(64, P // 16), K * d["OG2"]) if robot else (1, 1)
+    ol, kc = (max(64, P // 32), K * d["OG2"]) if robot else (1, 1)
     f("i32", (er, ol), "o_list")
     f("i32", (er,), "o_n", "o_changed")
     f("i32", (er, kc + 1), "o_start")
