@@ -153,7 +153,7 @@ def test_robot_driver_overflow_full_sorts_identical(ti_runtime, monkeypatch, gri
     worlds = both_drivers(sc, 5, grid_serial)
     try:
         rw = worlds["robot"]
-        assert rw.OL == 9  # max(2, 150 // 16)
+        assert rw.OL == 4  # max(2, 150 // 32)
         for w in worlds.values():
             w.reset()
         for chunk in range(4):
