@@ -26,6 +26,13 @@ def both_drivers(sc, seed: int, grid_serial: bool) -> dict:
             "robot": World(sc, 2, seed=seed, driver="robot", grid_serial=grid_serial)}
 
 
+def assert_same(a: dict, b: dict, *where) -> None:
+    """Every array of ``a`` equals the one of ``b`` under its key, bit for bit (``where``
+    labels a failure, with the key)."""
+    for k in a:
+        assert np.array_equal(a[k], b[k]), (*where, k)
+
+
 @pytest.mark.parametrize("grid_serial", [False, True])
 @pytest.mark.parametrize("n_robots,area,seed", [(20, 315.0, 3), (60, 315.0, 8)])
 def test_env_and_robot_drivers_identical(ti_runtime, n_robots, area, seed, grid_serial):
@@ -45,14 +52,11 @@ def test_env_and_robot_drivers_identical(ti_runtime, n_robots, area, seed, grid_
                 if chunk == 1:
                     recolour(w, [0.8, 0.2], event_index=0)
             a, b = worlds["env"].state(), worlds["robot"].state()
-            for k in a:
-                assert np.array_equal(a[k], b[k]), (chunk, k)
+            assert_same(a, b, chunk)
         ha, hb = worlds["env"].histories(), worlds["robot"].histories()
-        for k in ha:
-            assert np.array_equal(ha[k], hb[k]), k
+        assert_same(ha, hb)
         ma, mb = worlds["env"].metrics(), worlds["robot"].metrics()
-        for k in ma:
-            assert np.array_equal(ma[k], mb[k]), k
+        assert_same(ma, mb)
         assert ma["obs"].sum() > 0 and ma["collected"].sum() > 0 and ma["switches"].sum() > 0
     finally:
         for w in worlds.values():
@@ -76,11 +80,9 @@ def test_robot_driver_parallel_grid_scan_identical(ti_runtime, monkeypatch):
             for w in worlds.values():
                 w.advance(250)
             a, b = worlds["env"].state(), worlds["robot"].state()
-            for k in a:
-                assert np.array_equal(a[k], b[k]), (chunk, k)
+            assert_same(a, b, chunk)
         ma, mb = worlds["env"].metrics(), worlds["robot"].metrics()
-        for k in ma:
-            assert np.array_equal(ma[k], mb[k]), k
+        assert_same(ma, mb)
         assert ma["collected"].sum() > 0
     finally:
         for w in worlds.values():
@@ -102,8 +104,7 @@ def test_robot_driver_collisions_identical(ti_runtime):
             for w in worlds.values():
                 w.advance(100)
             a, b = worlds["env"].state(), worlds["robot"].state()
-            for k in a:
-                assert np.array_equal(a[k], b[k]), (chunk, k)
+            assert_same(a, b, chunk)
             refused += int((a["accept"] == 0).sum())
         assert refused > 20
     finally:
@@ -129,11 +130,11 @@ def test_robot_driver_crowded_observation_ranking_identical(ti_runtime, monkeypa
             for w in worlds.values():
                 w.advance(250)
             ha, hb = worlds["env"].histories(), worlds["robot"].histories()
-            for k in ha:
-                assert np.array_equal(ha[k], hb[k]), (chunk, k)
+            assert_same(ha, hb, chunk)
         ma = worlds["env"].metrics()
         # crowded enough that many observations hold more sightings than the cap
         assert ma["pseen"].sum() > 3 * ma["obs"].sum()
+        assert ma["rseen"].sum() > 1.5 * ma["obs"].sum()
     finally:
         for w in worlds.values():
             w.close()
@@ -164,11 +165,9 @@ def test_robot_driver_overflow_full_sorts_identical(ti_runtime, monkeypatch, gri
             if chunk == 2:
                 rw.restore(rw.snapshot())
             a, b = worlds["env"].state(), rw.state()
-            for k in a:
-                assert np.array_equal(a[k], b[k]), (chunk, k)
+            assert_same(a, b, chunk)
         ma, mb = worlds["env"].metrics(), rw.metrics()
-        for k in ma:
-            assert np.array_equal(ma[k], mb[k]), k
+        assert_same(ma, mb)
         # many more pucks moved than the list holds: the list ran full and was sorted in
         assert ma["collected"].sum(axis=(1, 2)).min() > 3 * rw.OL
         assert (rw.o_n.to_numpy() <= rw.OL).all()
