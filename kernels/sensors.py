@@ -323,12 +323,15 @@ class SensorsMixin:
         ``grip_reach`` of the centre, so the beam looks only at the cells around the robot;
         the servo search only at the desired type's cells under the cone's bounding box.
         ``branch_free`` (compile time; the robot-parallel driver's choice): every candidate
-        is tested in full and the results selected rather than branched on - whether a puck
-        is in the jaws, in the cone or nearer is a coin toss to the branch predictor, and at
-        2 x 10^4 - 10^6 robots this form is 10-14 % faster a robot-tick; in the env driver's
-        small arenas the branches pay (the branch-free form is ~6 % slower there). Both
-        forms make the same comparisons, so their results are identical (the drivers'
-        bit-identity tests compare them).
+        is tested against the cone and the results selected rather than branched on -
+        whether a puck is in the cone or nearer is a coin toss to the branch predictor, and
+        at 2 x 10^4 - 10^6 robots this form is 10-14 % faster a robot-tick; in the env
+        driver's small arenas the branches pay (the branch-free form is ~6 % slower there).
+        In the servo loop both forms test the jaws only within ``grip_reach``: few
+        candidates are, so that branch is predictable (branching on it instead of
+        selecting: -3 % CPU a robot-tick at 2 x 10^5 robots on one thread, within the noise
+        at 10^6 on two). Both forms make the same comparisons, so their results are
+        identical (the drivers' bit-identity tests compare them).
         Returns (beam puck or -1, found flag, forward and left offsets of the target in m)."""
         beam_p = self.P
         bx0 = self.cell_index(x - self.grip_reach)
@@ -359,6 +362,8 @@ class SensorsMixin:
         best_p = self.P
         bf = 0.0
         bl = 0.0
+        bdx = 0.0  # branch-free form: the target's offset, turned into (bf, bl) at the end
+        bdy = 0.0
         for src in range(self.NSRC):
             F = self.src_factor(src)
             for cy in range(iy0 // F, iy1 // F + 1):
@@ -371,14 +376,17 @@ class SensorsMixin:
                     d2 = dx * dx + dy * dy
                     if ti.static(branch_free):
                         f = dx * c + dy * s
-                        l = c * dy - s * dx
-                        beam_p = ti.select(self.jaws_hit(f, l), ti.min(beam_p, gp), beam_p)
+                        if d2 <= self.grip_far2:
+                            # within the jaws' reach: rare (a few % of the candidates), so
+                            # this branch is predictable, unlike the cone test's outcome
+                            if self.jaws_hit(f, c * dy - s * dx) != 0:
+                                beam_p = ti.min(beam_p, gp)
                         better = (self.cone_hit(d2, f) & (d2 <= best)
                                   & ((d2 < best) | (gp < best_p)))
                         best = ti.select(better, d2, best)
                         best_p = ti.select(better, gp, best_p)
-                        bf = ti.select(better, f, bf)
-                        bl = ti.select(better, l, bl)
+                        bdx = ti.select(better, dx, bdx)
+                        bdy = ti.select(better, dy, bdy)
                     else:
                         if d2 <= self.grip_far2:
                             if self.in_jaws(dx, dy, c, s):
@@ -392,6 +400,10 @@ class SensorsMixin:
         found = 0
         if best_p < self.P:  # some puck was taken (every index is below P)
             found = 1
+            if ti.static(branch_free):
+                # the target's offsets, by the same expressions as the branching form's
+                bf = bdx * c + bdy * s
+                bl = c * bdy - s * bdx
         if beam_p == self.P:
             beam_p = -1
         return beam_p, found, bf, bl
