@@ -115,8 +115,10 @@ def simulate_batch(sc: Scenario, histories: Sequence[tuple[int, int]], *,
     set of kernel launches. Returns one Result per pair, in order; run r of every pair uses
     the same random streams (common random numbers).
 
-    Parallelism: Taichi's CPU thread pool keeps the launching thread spinning while its
-    workers run, which on a two-core machine leaves one core for the work. So with
+    Parallelism: two single-threaded processes get more out of two cores than one process
+    with two Taichi threads (those pay a thread-pool dispatch and barrier per parallel loop,
+    ~35 us each here, and sit idle through each environment's serial steps; the launching
+    thread itself waits rather than spins: benchmarks/README.md). So with
     ``run.threads`` > 1 (0: all cores), at least two environments, no user ``processes`` and
     enough work (``SPLIT_MIN_ENV_TICKS`` env-ticks for the env-parallel driver,
     ``SPLIT_MIN_ROBOT_TICKS`` robot-ticks for the robot-parallel one), the environments are
