@@ -102,8 +102,13 @@ class GridsMixin:
     @ti.func
     def grid_index(self, v, cell: ti.template(), G: ti.template()):
         """Column (or row) of coordinate v in a G x G grid of ``cell``-metre cells laid
-        over the arena's bounding square (clamped at the edges)."""
-        return ti.max(0, ti.min(G - 1, ti.cast(ti.floor((v + self.R) / cell), ti.i32)))
+        over the arena's bounding square (clamped at the edges). Multiplies by the
+        reciprocal, a compile-time constant: a division per call (kernels are compiled
+        without fast-math) cost ~4 % of a robot-tick. Which cell a point on a boundary gets
+        does not matter, only that building and querying use this same function (it is
+        monotone in v, so a box's corner cells bracket every point inside it)."""
+        inv = ti.static(1.0 / cell)
+        return ti.max(0, ti.min(G - 1, ti.cast(ti.floor((v + self.R) * inv), ti.i32)))
 
     @ti.func
     def cell_index(self, v):
@@ -201,8 +206,9 @@ class GridsMixin:
         the cell it lies in and, along each axis, the neighbour on the side of the nearer
         edge (clipped to the grid). They hold every robot within half a cell size of (x, y),
         which the cell size makes at least the neighbour reach ``nb_r``."""
-        ux = (x + self.R) / self.rcell
-        uy = (y + self.R) / self.rcell
+        # the same products as grid_index's, so that floor(ux) is the cell it returns
+        ux = (x + self.R) * ti.static(1.0 / self.rcell)
+        uy = (y + self.R) * ti.static(1.0 / self.rcell)
         gx = self.grid_index(x, self.rcell, self.RG)
         gy = self.grid_index(y, self.rcell, self.RG)
         lx = ti.cast(ux - ti.floor(ux) < 0.5, ti.i32)

@@ -39,8 +39,9 @@ def robot_world(ti_runtime):
 
 
 def f32_cell(v, R, cell, G):
-    """The kernels' ``grid_index`` in float32 arithmetic, as Taichi evaluates it."""
-    q = (np.float32(v) + np.float32(R)) / np.float32(cell)
+    """The kernels' ``grid_index`` in float32 arithmetic, as Taichi evaluates it (times the
+    float32 reciprocal of the cell size)."""
+    q = (np.float32(v) + np.float32(R)) * np.float32(1.0 / cell)
     return np.clip(np.floor(q).astype(np.int64), 0, G - 1)
 
 
