@@ -360,9 +360,7 @@ class SensorsMixin:
         ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
         best = FAR
         best_p = self.P
-        bf = 0.0
-        bl = 0.0
-        bdx = 0.0  # branch-free form: the target's offset, turned into (bf, bl) at the end
+        bdx = 0.0  # the target's offset, turned into forward and left offsets at the end
         bdy = 0.0
         for src in range(self.NSRC):
             F = self.src_factor(src)
@@ -374,36 +372,32 @@ class SensorsMixin:
                     dx = gxk - x
                     dy = gyk - y
                     d2 = dx * dx + dy * dy
+                    # the jaws, in both forms: only candidates within their reach, which
+                    # few are, so this branch is predictable (unlike the cone test's outcome)
+                    if d2 <= self.grip_far2:
+                        if self.in_jaws(dx, dy, c, s):
+                            beam_p = ti.min(beam_p, gp)
                     if ti.static(branch_free):
-                        f = dx * c + dy * s
-                        if d2 <= self.grip_far2:
-                            # within the jaws' reach: rare (a few % of the candidates), so
-                            # this branch is predictable, unlike the cone test's outcome
-                            if self.jaws_hit(f, c * dy - s * dx) != 0:
-                                beam_p = ti.min(beam_p, gp)
-                        better = (self.cone_hit(d2, f) & (d2 <= best)
+                        better = (self.cone_hit(d2, dx * c + dy * s) & (d2 <= best)
                                   & ((d2 < best) | (gp < best_p)))
                         best = ti.select(better, d2, best)
                         best_p = ti.select(better, gp, best_p)
                         bdx = ti.select(better, dx, bdx)
                         bdy = ti.select(better, dy, bdy)
                     else:
-                        if d2 <= self.grip_far2:
-                            if self.in_jaws(dx, dy, c, s):
-                                beam_p = ti.min(beam_p, gp)
                         if d2 <= self.cam_r2 and d2 <= best:
                             if (d2 < best or gp < best_p) and self.in_cone(dx, dy, c, s):
                                 best = d2
                                 best_p = gp
-                                bf = dx * c + dy * s
-                                bl = c * dy - s * dx
+                                bdx = dx
+                                bdy = dy
         found = 0
+        bf = 0.0
+        bl = 0.0
         if best_p < self.P:  # some puck was taken (every index is below P)
             found = 1
-            if ti.static(branch_free):
-                # the target's offsets, by the same expressions as the branching form's
-                bf = bdx * c + bdy * s
-                bl = c * bdy - s * bdx
+            bf = bdx * c + bdy * s
+            bl = c * bdy - s * bdx
         if beam_p == self.P:
             beam_p = -1
         return beam_p, found, bf, bl
