@@ -28,6 +28,10 @@ Convergence (the definition used throughout the project)
     ``steady +- tol`` and stays there until the end of the phase; ``None`` if never. The trailing
     moving average at sample time t is the mean of the samples with times in
     ``(t - window, t]`` intersected with ``[start, end]`` (only samples within the phase).
+    With K > 2 tasks no single task stands for the division: ``series`` and ``steady`` are
+    then per task (shape (S, K) and (K,)) and the moving average must be inside the band for
+    *every* task (its largest deviation within ``tol``). With two tasks the shares are
+    complementary, so task 0's deviation is the other's and task 0 alone is used.
 
     - Mean-series version: ``series`` is the across-run mean of the red robot fraction,
       ``window`` = 200 s, ``tol`` = 0.05.
@@ -238,7 +242,8 @@ def trailing_moving_average(
     """Trailing moving average of ``series`` within the phase ``[start, end]``.
 
     Returns ``(t, ma)`` for the samples with ``start <= t <= end``; ``ma`` at t is the mean of
-    the samples with times in ``(t - window, t]`` and in ``[start, end]`` (seconds). Samples
+    the samples with times in ``(t - window, t]`` and in ``[start, end]`` (seconds; a
+    ``series`` of shape (S, K) is averaged column by column). Samples
     before the phase are excluded so that the previous phase's level does not leak in.
     """
     t_all = np.asarray(times, dtype=np.float64)
@@ -248,10 +253,11 @@ def trailing_moving_average(
     x = x_all[inside]
     if t.size == 0:
         return t, x
-    csum = np.concatenate([[0.0], np.cumsum(x)])
+    csum = np.concatenate([np.zeros((1,) + x.shape[1:]), np.cumsum(x, axis=0)])
     hi = np.arange(1, t.size + 1)
     lo = np.searchsorted(t, t - window, side="right")
-    return t, (csum[hi] - csum[lo]) / (hi - lo)
+    n = (hi - lo).reshape((-1,) + (1,) * (x.ndim - 1))
+    return t, (csum[hi] - csum[lo]) / n
 
 
 def convergence_time(
@@ -259,24 +265,29 @@ def convergence_time(
     series: np.ndarray,
     start: float,
     end: float,
-    steady: float,
+    steady: float | np.ndarray,
     window: float,
     tol: float,
 ) -> float | None:
     """Seconds from ``start`` until ``series`` settles at ``steady +- tol`` for good.
 
     The trailing moving average (see :func:`trailing_moving_average`, ``window`` seconds) must
-    enter the band ``|ma - steady| <= tol`` and stay in it for every later sample up to ``end``;
+    enter the band ``|ma - steady| <= tol`` and stay in it for every later sample up to ``end``
+    (``series`` of shape (S, K) with ``steady`` of shape (K,): in the band for every column);
     the answer is the time of that last entry minus ``start``. ``None`` if the moving average is
     outside the band at the end of the phase (never settles) or the phase has no samples.
     Why: the paper's observation that longer histories converge more slowly after a change.
     """
-    if steady is None or not math.isfinite(steady):
+    steady_arr = None if steady is None else np.asarray(steady, dtype=np.float64)
+    if steady_arr is None or not np.all(np.isfinite(steady_arr)):
         return None
     t, ma = trailing_moving_average(times, series, start, end, window)
     if t.size == 0:
         return None
-    inside = np.abs(ma - steady) <= tol + _EPS
+    dev = np.abs(ma - steady_arr)
+    if dev.ndim == 2:  # one column per task: the largest deviation decides
+        dev = dev.max(axis=1)
+    inside = dev <= tol + _EPS
     if not inside[-1]:
         return None
     outside = np.flatnonzero(~inside)
@@ -285,7 +296,8 @@ def convergence_time(
 
 
 def phase_convergence(result: ResultLike) -> list[dict[str, Any]]:
-    """Convergence of the red (task 0) robot fraction per phase (module docstring definition).
+    """Convergence of the division of labour per phase (module docstring definition): of
+    the red (task 0) robot fraction with two tasks, of every task's fraction with K > 2.
 
     Per phase: ``convergence_time`` (mean-series version, seconds or None),
     ``convergence_time_mean`` and ``convergence_time_std`` (per-run version, over the runs that
@@ -293,12 +305,16 @@ def phase_convergence(result: ResultLike) -> list[dict[str, Any]]:
     ``converged_runs`` (their count). Also ``start`` and ``end`` of the phase, in seconds.
     """
     times = np.asarray(result.times, dtype=np.float64)
-    red = np.asarray(result.robot_fraction, dtype=np.float64)[:, :, 0]
-    mean_series = red.mean(axis=0) if red.shape[0] else np.full(times.shape, np.nan)
+    rf = np.asarray(result.robot_fraction, dtype=np.float64)
+    # two tasks: task 0 alone (the other's share is its complement); K > 2: every task
+    tasks = slice(None) if rf.shape[2] > 2 else 0
+    red = rf[:, :, tasks]
+    mean_series = red.mean(axis=0) if red.shape[0] else np.full(red.shape[1:], np.nan)
     out: list[dict[str, Any]] = []
     for start, end, _ in phases(result.scenario):
-        run_means = _run_phase_means(result, start, end)[:, 0]
-        steady = float(run_means.mean()) if run_means.size else float("nan")
+        run_means = _run_phase_means(result, start, end)[:, tasks]
+        steady = (run_means.mean(axis=0) if run_means.shape[0]
+                  else np.full(run_means.shape[1:], np.nan))
         t_mean = convergence_time(times, mean_series, start, end, steady, MEAN_WINDOW_S, MEAN_TOL)
         per_run = [
             convergence_time(times, red[r], start, end, steady, RUN_WINDOW_S, RUN_TOL)

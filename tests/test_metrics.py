@@ -230,3 +230,40 @@ def test_summary_is_plain_json():
     assert s["objects_per_observation"] == {"pucks": 1.4, "robots": 0.6}
     assert s["switches_per_robot_hour"] == 0.0
     assert json.loads(json.dumps(s, allow_nan=False)) == s
+
+
+def test_convergence_of_three_tasks_waits_for_every_task():
+    # Three tasks: task 0 sits at its steady share all along while tasks 1 and 2 swap
+    # robots until t = 1500; the division has settled only when all three have. (With two
+    # tasks the shares are complementary and task 0 alone decides; tests above.)
+    sc = make_scenario(duration=2000.0, events=(1000.0, 1900.0))
+    sc.tasks.names = ["red", "green", "blue"]
+    sc.tasks.initial_puck_fractions = [0.2, 0.4, 0.4]
+    sc.schedule.events = [ProportionChange(1000.0, [0.2, 0.4, 0.4]),
+                          ProportionChange(1900.0, [0.2, 0.4, 0.4])]
+    times = np.arange(0.0, 2001.0, 10.0)
+    late = times < 1500
+    rf = np.empty((2, times.size, 3))
+    rf[:, :, 0] = 0.2
+    rf[:, :, 1] = np.where(late, 0.7, 0.4)
+    rf[:, :, 2] = np.where(late, 0.1, 0.4)
+    res = make_result(rf[:, :, 0], sc)
+    res.robot_fraction = rf
+    res.puck_fraction = np.broadcast_to(np.array([0.2, 0.4, 0.4]), rf.shape).copy()
+    res.collected = np.zeros(rf.shape, dtype=np.int64)
+    out = metrics.phase_convergence(res)
+    # phase 0 (0-1000): tasks 1 and 2 are flat at 0.7 / 0.1: settled from the start
+    assert out[0]["convergence_time"] == 0.0
+    # phase 1 (1000-1900): steady (0.2, 0.4, 0.4); the 200-s mean series window needs
+    # (0.7 * k + 0.4 * (20 - k)) / 20 <= 0.45 for task 1: at most k = 3 late samples
+    # (1470-1490) in (t - 200, t], i.e. t = 1660
+    assert out[1]["convergence_time"] == 660.0
+    # per run (500 s, +-0.1): 0.3 k / 50 <= 0.1, k <= 16 late samples (1340-1490): t = 1830
+    assert out[1]["convergence_time_mean"] == 830.0
+    assert out[1]["converged_runs"] == 2
+    # task 0 alone would say 0 s: the old (red-only) reading
+    assert metrics.convergence_time(times, rf[:, :, 0].mean(axis=0), 1000, 1900, 0.2,
+                                    200, 0.05) == 0.0
+    # the (S, K) form of convergence_time is the same test, column by column
+    assert metrics.convergence_time(times, rf.mean(axis=0), 1000, 1900,
+                                    np.array([0.2, 0.4, 0.4]), 200, 0.05) == 660.0
