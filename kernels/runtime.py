@@ -12,6 +12,13 @@ new ids, misses the on-disk cache and compiles its kernels again (measured: a 2 
 robot-parallel run, 100 s simulated, took 15 s in a process that had built a world before,
 10 s of it compiling; 3.5 s with a fresh program, whose ids repeat those of every earlier
 process). The runner asks for it before each world it builds.
+
+The offline cache's size limit: Taichi's default is 100 MB, past which it deletes the least
+recently used quarter of the cache when a program ends. lmms compiles a kernel set per
+scenario shape (its sizes and options are compile-time constants), ~0.1 MB a kernel and tens
+of kernels a world, so a test suite or a few studies overflow 100 MB and then recompile what
+was evicted, again and again. :data:`CACHE_MAX_BYTES` raises the limit;
+``TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES`` (bytes, Taichi's own variable) overrides it.
 """
 
 import contextlib
@@ -21,6 +28,9 @@ import weakref
 import taichi as ti
 
 _current: tuple | None = None
+
+#: Taichi offline-cache size limit in bytes (module docstring)
+CACHE_MAX_BYTES = 1 << 30  # (Taichi holds it in a 32-bit int: at most 2 GiB - 1)
 
 #: ``fresh=True`` inits happen only while this is True. A fresh program also frees Taichi
 #: fields that are not a world's (a script's own ``ti.field``s): a script that keeps such
@@ -72,6 +82,8 @@ def ensure_init(backend: str = "cpu", threads: int = 0, *, profile: bool = False
         ti.reset()
     common = dict(log_level=ti.WARN, random_seed=0, offline_cache=True, fast_math=False,
                   kernel_profiler=bool(profile))
+    if not os.environ.get("TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES"):
+        common["offline_cache_max_size_of_files"] = CACHE_MAX_BYTES
     # ti.init prints "[Taichi] Starting on arch=..." to stdout, which is for results; the
     # backend is recorded in every result's meta.json instead.
     with open(os.devnull, "w") as devnull, contextlib.redirect_stdout(devnull):
