@@ -65,3 +65,27 @@ def test_runner_results_do_not_depend_on_fresh_programs(ti_runtime, monkeypatch)
     b = runner.simulate(small(), runs=2, seed=4, threads=2, progress=False)
     for name in ("robot_fraction", "switches", "observations", "collected"):
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+_CACHE_CHILD = """
+import sys
+from lmms.kernels import runtime
+import taichi as ti
+runtime.ensure_init("cpu", 1)
+print(ti.lang.impl.current_cfg().offline_cache_max_size_of_files, file=sys.stderr)
+"""
+
+
+def test_offline_cache_limit_is_raised_unless_the_user_sets_it(run_children, monkeypatch):
+    """Taichi's 100 MB offline-cache limit evicts kernels lmms compiles again (module
+    docstring of lmms.kernels.runtime): lmms asks for CACHE_MAX_BYTES, and Taichi's own
+    environment variable still overrides it."""
+    from lmms.kernels import runtime
+
+    assert runtime.CACHE_MAX_BYTES >= 1 << 30
+    monkeypatch.delenv("TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES", raising=False)
+    err = run_children(_CACHE_CHILD, {"default": []}, timeout=300)
+    assert err["default"].split()[-1] == str(runtime.CACHE_MAX_BYTES)
+    monkeypatch.setenv("TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES", "123456789")
+    err = run_children(_CACHE_CHILD, {"user": []}, timeout=300)
+    assert err["user"].split()[-1] == "123456789"
