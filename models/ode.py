@@ -1982,18 +1982,31 @@ def _rate_k(sc: Scenario, om: ObservationModel) -> tuple[np.ndarray, np.ndarray,
     return t, ys[:, :k], ys[:, 2 * k]
 
 
+def check_ode_scenario(sc: Scenario) -> None:
+    """Fail (ValueError, one line naming the event) unless the ODE level can run ``sc``:
+    what both well-mixed models need (:func:`lmms.models.common.check_scenario`) and, with
+    K > 2 tasks, no swarm events (``fail``, ``add``, ``pucks``): the K-task chain and rate
+    equation give every robot histories of the same age and keep the initial observation
+    model. Callers that run several levels (``lmms compare``, ``lmms tradeoff``) call it
+    before anything runs."""
+    check_scenario(sc)
+    if sc.n_tasks > 2 and swarm_events(sc):
+        k, ev = swarm_events(sc)[0]
+        raise ValueError(
+            f"schedule.events[{k}] ({EVENT_ACTIONS[type(ev)]} at t = {ev.time!r} s): the ODE "
+            f"for {sc.n_tasks} tasks gives every robot histories of the same age and keeps "
+            "the initial observation model, so it takes puck_fractions events only; swarm "
+            "events need K = 2 at this level (fail, add, pucks: the embodied and DES levels "
+            "take them)")
+
+
 def _simulate_k(sc: Scenario, obs_model: ObservationModel | None,
                 method: str = "mean-field") -> Result:
     """:func:`simulate_ode` for K > 2 tasks: ``method="mean-field"`` the own-count chain
     (:class:`_MeanFieldK`, ``meta["method"]`` ``"mean-field-own"``), ``"rate"`` the K-task
-    rate equation (``"rate-marginal"``). Swarm events are refused."""
-    if swarm_events(sc):
-        k, ev = swarm_events(sc)[0]
-        raise ValueError(
-            f"schedule.events[{k}] ({EVENT_ACTIONS[type(ev)]} at t = {ev.time!r} s): the ODE "
-            f"for {sc.n_tasks} tasks is a rate equation, which draws every robot's histories "
-            "afresh and cannot hold robots with histories of different ages; swarm events "
-            "need K = 2 at this level (the embodied and DES levels take them)")
+    rate equation (``"rate-marginal"``). Swarm events are refused
+    (:func:`check_ode_scenario`)."""
+    check_ode_scenario(sc)
     om = obs_model or ObservationModel.from_scenario(sc)
     t_wall = time.perf_counter()
     times = sample_times(sc)

@@ -237,10 +237,11 @@ def mean_red_share(res: Result) -> np.ndarray:
 
 
 def check_well_mixed(sc: Scenario) -> None:
-    """Fail (ScenarioError) unless the well-mixed models (DES, ODE) can run ``sc``."""
-    from lmms.models.common import check_scenario
+    """Fail (ScenarioError) unless the well-mixed models (DES, ODE) can run ``sc``: before
+    anything runs, so that a study does not die at its last level."""
+    from lmms.models.ode import check_ode_scenario
 
     try:
-        check_scenario(sc)
+        check_ode_scenario(sc)  # the DES's needs and the ODE's
     except ValueError as err:
         raise ScenarioError(str(err)) from None
