@@ -33,6 +33,7 @@ import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+from lmms import rule as rules
 from lmms.scenario import Scenario, ScenarioError, puck_capacity, robot_capacity
 
 #: A simulation may use at most this share of the machine's memory (the rest: the Python
@@ -419,6 +420,21 @@ def check_precision(sc: Scenario) -> None:
             f"to at most {area_max:.4g} m^2 or increase the step")
 
 
+def check_kernel_rule(sc: Scenario) -> None:
+    """Refuse a decision rule the kernels cannot compile: a tabulated (non-default)
+    ``controller.rule`` with unequal ``tasks.weights`` and more than two tasks. The kernels
+    look a tabulated rule up by the own type's count, which fixes the weighted target share
+    only when there is one other type (the DES and ODE levels take any combination)."""
+    weights = sc.tasks.task_weights()
+    if (sc.controller.rule != rules.DEFAULT_RULE and not rules.is_uniform(weights)
+            and sc.n_tasks != 2):
+        raise ScenarioError(
+            f"controller.rule = {sc.controller.rule!r} with tasks.weights = {list(weights)!r} "
+            f"and {sc.n_tasks} tasks: the embodied kernels tabulate a rule on the own type's "
+            "count, which decides the weighted target share only for 2 tasks (use the "
+            f"default rule {rules.DEFAULT_RULE!r}, equal weights, or the DES / ODE levels)")
+
+
 def check_fits(sc: Scenario, histories: Sequence[tuple[int, int]] | None = None,
                driver: str | None = None, *, limit: int | None = None) -> Footprint:
     """Refuse, before anything is allocated, a batch that cannot run here; return its
@@ -429,9 +445,11 @@ def check_fits(sc: Scenario, histories: Sequence[tuple[int, int]] | None = None,
     bytes allowed (default :func:`memory_limit`; 0: memory not checked). Raises
     :class:`~lmms.scenario.ScenarioError` with one line: what the batch needs, what is
     allowed, and each scenario field that, reduced alone to the value given, makes it fit.
-    An arena too large for 32-bit positions is refused first (:func:`check_precision`).
+    An arena too large for 32-bit positions (:func:`check_precision`) and a rule the kernels
+    cannot compile (:func:`check_kernel_rule`) are refused first.
     """
     check_precision(sc)
+    check_kernel_rule(sc)
     pairs = _pairs(sc, histories)
     fp = footprint(sc, pairs, driver)
     machine = limit is None

@@ -3,8 +3,11 @@
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
+
+THREE_TASKS = str(Path(__file__).resolve().parents[1] / "examples" / "three_tasks.toml")
 
 
 def lmms(*args, cwd=None):
@@ -17,6 +20,9 @@ def lmms(*args, cwd=None):
     (["--set", "robots.count=-5"], "robots.count"),
     (["--set", "robots.cont=5"], "did you mean 'robots.count'"),
     (["--runs", "0"], "run.runs"),
+    # a combination only the well-mixed levels take: refused before anything runs
+    ([THREE_TASKS, "--set", "controller.rule=threshold", "--set", "tasks.weights=[1,2,3]"],
+     "the embodied kernels tabulate a rule on the own type's count"),
 ])
 def test_bad_input_exits_2_with_one_line(args, needle):
     p = lmms("run", *args, "--quiet")

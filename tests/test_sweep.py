@@ -120,6 +120,11 @@ def test_duration_moves_the_paper_changes_and_drops_late_file_events(tmp_path):
     ('base = "nowhere.toml"\n[grid]\n"robots.count" = [20]\n', "cannot read scenario file"),
     ('[set]\n"robots.count" = -1\n[grid]\n"pucks.count" = [50]\n', "[set]: robots.count"),
     ('[grid\n', "sweep.toml"),
+    # one point the kernels cannot compile: refused before any point runs
+    (f'base = {str(Path(__file__).resolve().parents[1] / "examples" / "three_tasks.toml")!r}\n'
+     '[set]\n"tasks.weights" = [1.0, 2.0, 3.0]\n'
+     '[grid]\n"controller.rule" = ["jones2003", "threshold"]\n',
+     "point controller.rule=threshold, seed=0: controller.rule = 'threshold'"),
 ])
 def test_bad_sweep_files_exit_2_with_one_line_and_run_nothing(tmp_path, capsys, text, needle):
     f = write(tmp_path, text)

@@ -72,6 +72,7 @@ import numpy as np
 
 from lmms import metrics, tables
 from lmms.io import atomic_write, finite, json_text, jsonable
+from lmms.resources import check_kernel_rule
 from lmms.result import Result
 from lmms.scenario import (
     Scenario,
@@ -291,6 +292,7 @@ def parse_sweep(data: Mapping[str, Any], source: str = "<sweep>",
                 try:
                     sc = _assign(base, assigned).with_run(seed=seed)
                     validate(sc)
+                    check_kernel_rule(sc)  # every point, before the first one runs
                 except ScenarioError as err:
                     raise fail(f"point {label}, seed={seed}: {err}") from None
                 values = _canonical(sc, list(assigned))
