@@ -76,13 +76,17 @@ print(ti.lang.impl.current_cfg().offline_cache_max_size_of_files, file=sys.stder
 """
 
 
-def test_offline_cache_limit_is_raised_unless_the_user_sets_it(run_children, monkeypatch):
+def test_offline_cache_limit_is_raised_unless_the_user_sets_it(run_children, monkeypatch,
+                                                               tmp_path):
     """Taichi's 100 MB offline-cache limit evicts kernels lmms compiles again (module
     docstring of lmms.kernels.runtime): lmms asks for CACHE_MAX_BYTES, and Taichi's own
     environment variable still overrides it."""
     from lmms.kernels import runtime
 
     assert runtime.CACHE_MAX_BYTES >= 1 << 30
+    # the children get a cache of their own: one with a small limit, ending, would evict a
+    # quarter of the shared cache that the rest of the suite reads
+    monkeypatch.setenv("TI_OFFLINE_CACHE_FILE_PATH", str(tmp_path / "ticache"))
     monkeypatch.delenv("TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES", raising=False)
     err = run_children(_CACHE_CHILD, {"default": []}, timeout=300)
     assert err["default"].split()[-1] == str(runtime.CACHE_MAX_BYTES)
