@@ -54,12 +54,9 @@ class ControllerMixin:
         self.task_w = [float(w) for w in sc.tasks.task_weights()]
         self.weighted = not rules.is_uniform(self.task_w)
         self.tabulated = self.rule_name != rules.DEFAULT_RULE
-        if self.tabulated and self.weighted and self.K != 2:
-            raise ValueError(
-                f"controller.rule = {self.rule_name!r} with unequal tasks.weights and "
-                f"{self.K} tasks: the embodied level tabulates a rule on the own type's count, "
-                "which decides the weighted target share only for K = 2 (use the default rule, "
-                "equal weights, or the DES / ODE levels)")
+        refusal = rules.kernel_refusal(self.rule_name, self.task_w, self.K)
+        if refusal is not None:
+            raise ValueError(refusal)
 
     def _alloc_rule(self) -> None:
         """The rule's table (tabulated rules only): probabilities ``rule_tab[row, ir, ip]``

@@ -421,18 +421,12 @@ def check_precision(sc: Scenario) -> None:
 
 
 def check_kernel_rule(sc: Scenario) -> None:
-    """Refuse a decision rule the kernels cannot compile: a tabulated (non-default)
-    ``controller.rule`` with unequal ``tasks.weights`` and more than two tasks. The kernels
-    look a tabulated rule up by the own type's count, which fixes the weighted target share
-    only when there is one other type (the DES and ODE levels take any combination)."""
-    weights = sc.tasks.task_weights()
-    if (sc.controller.rule != rules.DEFAULT_RULE and not rules.is_uniform(weights)
-            and sc.n_tasks != 2):
-        raise ScenarioError(
-            f"controller.rule = {sc.controller.rule!r} with tasks.weights = {list(weights)!r} "
-            f"and {sc.n_tasks} tasks: the embodied kernels tabulate a rule on the own type's "
-            "count, which decides the weighted target share only for 2 tasks (use the "
-            f"default rule {rules.DEFAULT_RULE!r}, equal weights, or the DES / ODE levels)")
+    """Refuse, before anything runs, a decision rule the kernels cannot compile: a tabulated
+    (non-default) ``controller.rule`` with unequal ``tasks.weights`` and more than two tasks
+    (:func:`lmms.rule.kernel_refusal`, the check the kernels make when they compile)."""
+    refusal = rules.kernel_refusal(sc.controller.rule, sc.tasks.task_weights(), sc.n_tasks)
+    if refusal is not None:
+        raise ScenarioError(refusal)
 
 
 def check_fits(sc: Scenario, histories: Sequence[tuple[int, int]] | None = None,

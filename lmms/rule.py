@@ -123,6 +123,20 @@ def is_uniform(weights: Sequence[float] | None) -> bool:
     return weights is None or len(set(float(w) for w in weights)) <= 1
 
 
+
+def kernel_refusal(rule: str, weights: Sequence[float], k: int) -> str | None:
+    """Why the embodied kernels cannot run decision rule ``rule`` with task ``weights`` and
+    ``k`` tasks, or None when they can: they look a tabulated (non-default) rule up by the
+    own type's count, which fixes the weighted target share only when there is one other
+    type. The DES and ODE levels take any combination. (One message for the kernels' own
+    check and the up-front one, :func:`lmms.resources.check_kernel_rule`.)"""
+    if rule == DEFAULT_RULE or is_uniform(weights) or k == 2:
+        return None
+    return (f"controller.rule = {rule!r} with tasks.weights = {[float(w) for w in weights]!r} "
+            f"and {k} tasks: the embodied kernels tabulate a rule on the own type's count, "
+            "which decides the weighted target share only for 2 tasks (use the default rule "
+            f"{DEFAULT_RULE!r}, equal weights, or the DES / ODE levels)")
+
 def target_division(puck_shares: Sequence[float], weights: Sequence[float] | None = None
                     ) -> list[float]:
     """The division of labour the rule aims at: ``T_i = w_i P_i / sum_k w_k P_k`` for puck

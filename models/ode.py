@@ -388,7 +388,7 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     division of labour oscillates with a growing amplitude (0.12-0.57 by 30 000 s), the slot
     chain's too (0.20-0.41), the urn's hardly (0.30-0.33).
         """
-    check_scenario(sc)
+    check_ode_scenario(sc)
     if method not in METHODS:
         raise ValueError(f"method = {method!r}: must be one of {', '.join(METHODS)}")
     if sc.n_tasks > 2:
@@ -2004,9 +2004,8 @@ def _simulate_k(sc: Scenario, obs_model: ObservationModel | None,
                 method: str = "mean-field") -> Result:
     """:func:`simulate_ode` for K > 2 tasks: ``method="mean-field"`` the own-count chain
     (:class:`_MeanFieldK`, ``meta["method"]`` ``"mean-field-own"``), ``"rate"`` the K-task
-    rate equation (``"rate-marginal"``). Swarm events are refused
-    (:func:`check_ode_scenario`)."""
-    check_ode_scenario(sc)
+    rate equation (``"rate-marginal"``). Swarm events were refused by
+    :func:`simulate_ode` (:func:`check_ode_scenario`)."""
     om = obs_model or ObservationModel.from_scenario(sc)
     t_wall = time.perf_counter()
     times = sample_times(sc)
