@@ -134,7 +134,7 @@ def kernel_refusal(rule: str, weights: Sequence[float], k: int) -> str | None:
         return None
     return (f"controller.rule = {rule!r} with tasks.weights = {[float(w) for w in weights]!r} "
             f"and {k} tasks: the embodied kernels tabulate a rule on the own type's count, "
-            "which decides the weighted target share only for 2 tasks (use the default rule "
+            "which decides the weighted target share only for K = 2 (use the default rule "
             f"{DEFAULT_RULE!r}, equal weights, or the DES / ODE levels)")
 
 def target_division(puck_shares: Sequence[float], weights: Sequence[float] | None = None
