@@ -161,6 +161,54 @@ class Result:
         """Headline metrics as plain JSON values (see :func:`lmms.metrics.summary`)."""
         return metrics.summary(self)
 
+    def to_dataframe(self):
+        """The time series as a pandas ``DataFrame`` in long format: the table of
+        ``timeseries.csv``, the same columns (``run, time, task, robot_fraction,
+        puck_fraction, alive, collected``) and rows (one per run x sample x task, in that
+        order; ``task`` by name), so it equals ``pd.read_csv(DIR + "/timeseries.csv")`` of the
+        saved Result. Needs pandas (``pip install -e ".[xarray]"``, or the ``dev`` extra)."""
+        pd = _optional_import("pandas", "Result.to_dataframe")
+        r, s, k = np.shape(self.robot_fraction)
+        names = np.array([str(x) for x in self.scenario.tasks.names], dtype=object)
+        return pd.DataFrame({
+            "run": np.repeat(np.arange(r, dtype=np.int64), s * k),
+            "time": np.tile(np.repeat(np.asarray(self.times), k), r),
+            "task": np.tile(names, r * s),
+            "robot_fraction": np.asarray(self.robot_fraction).reshape(-1),
+            "puck_fraction": np.asarray(self.puck_fraction).reshape(-1),
+            "alive": np.repeat(np.asarray(self.alive).reshape(-1), k),
+            "collected": np.asarray(self.collected).reshape(-1),
+        })
+
+    def to_xarray(self):
+        """The time series as an xarray ``Dataset`` with dimensions ``run``, ``time`` (s)
+        and ``task`` (coordinates: run indices, sample times, task names):
+        ``robot_fraction``, ``puck_fraction`` and ``collected`` (run, time, task), ``alive``
+        (run, time), and ``switches`` (run, window_start: state changes per switch window).
+        ``attrs`` holds the resolved scenario as TOML (``scenario``) and the scalar entries of
+        ``meta``. Needs xarray (``pip install -e ".[xarray]"``)."""
+        xr = _optional_import("xarray", "Result.to_xarray")
+        rtk = ("run", "time", "task")
+        attrs: dict[str, Any] = {"scenario": dumps_toml(self.scenario)}
+        attrs.update({k: v for k, v in self.meta.items()
+                      if isinstance(v, (str, int, float)) and not isinstance(v, bool)})
+        return xr.Dataset(
+            {
+                "robot_fraction": (rtk, np.asarray(self.robot_fraction)),
+                "puck_fraction": (rtk, np.asarray(self.puck_fraction)),
+                "collected": (rtk, np.asarray(self.collected)),
+                "alive": (("run", "time"), np.asarray(self.alive)),
+                "switches": (("run", "window_start"), np.asarray(self.switches)),
+            },
+            coords={
+                "run": np.arange(self.runs),
+                "time": np.asarray(self.times),
+                "task": [str(x) for x in self.scenario.tasks.names],
+                "window_start": np.asarray(self.window_starts),
+            },
+            attrs=attrs,
+        )
+
     # -- internals -------------------------------------------------------------------------
 
     def _check_shapes(self) -> None:
@@ -393,3 +441,14 @@ def _check_runs(path: Path, run_col: list[str], runs: int, per_run: int) -> None
     if run_col != expected:
         raise ValueError(f"{path}: run column is not 0..{runs - 1} in blocks of {per_run} rows")
 
+
+
+def _optional_import(module: str, what: str):
+    """Import an optional dependency, or fail with the extra that installs it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as err:
+        raise ImportError(f"{what} needs {module}: pip install -e \".[xarray]\" (or pip install "
+                          f"{module})") from err
