@@ -20,14 +20,26 @@ import importlib.util
 import io
 import re
 import shlex
+import sys
 from pathlib import Path
 
 import pytest
 
 from lmms.cli import build_parser
-from lmms.docgen import subparsers
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load_hooks():
+    """docs/hooks.py (the generator of the reference pages), loaded by path as MkDocs does."""
+    spec = importlib.util.spec_from_file_location("lmms_docs_hooks", ROOT / "docs" / "hooks.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+subparsers = _load_hooks().subparsers
 DOC_FILES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
 
 _FENCE = re.compile(r"^(\s*)```(\S*)\s*$")

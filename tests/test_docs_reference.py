@@ -1,4 +1,4 @@
-"""The generated reference pages (lmms.docgen) cover the code and agree with its validation:
+"""The generated reference pages (docs/hooks.py) cover the code and agree with its validation:
 every scenario field is documented (adding one without documenting it fails here), every
 documented allowed / refused value is accepted / refused by lmms.scenario.validate, every
 command-line flag is listed, and the MkDocs site is wired to fill them (and builds, where
@@ -15,10 +15,21 @@ from pathlib import Path
 
 import pytest
 
-from lmms import docgen
 from lmms import scenario as S
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def _load_hooks():
+    """docs/hooks.py (the generator of the reference pages), loaded by path as MkDocs does."""
+    spec = importlib.util.spec_from_file_location("lmms_docs_hooks", ROOT / "docs" / "hooks.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+docgen = _load_hooks()
 
 
 def _all_keys() -> set[str]:
@@ -39,17 +50,17 @@ def test_every_scenario_field_is_documented():
     comment in lmms/scenario.py, or FieldDoc.meaning for events)."""
     rows = docgen.all_rows()
     undocumented = [r["key"] for r in rows if r["doc"] is None]
-    assert not undocumented, f"add these to lmms.docgen.FIELDS: {undocumented}"
+    assert not undocumented, f"add these to docs/hooks.py FIELDS: {undocumented}"
     no_meaning = [r["key"] for r in rows if not r["meaning"].strip()]
     assert not no_meaning, f"give these a #: comment in lmms/scenario.py: {no_meaning}"
     no_allowed = [r["key"] for r in rows if not r["allowed"].strip()]
-    assert not no_allowed, f"say what these allow in lmms.docgen.FIELDS: {no_allowed}"
+    assert not no_allowed, f"say what these allow in docs/hooks.py FIELDS: {no_allowed}"
     assert {r["key"] for r in rows} == _all_keys()
 
 
 def test_no_documentation_for_fields_that_do_not_exist():
     stale = set(docgen.FIELDS) - _all_keys()
-    assert not stale, f"lmms.docgen.FIELDS documents fields the scenario lacks: {stale}"
+    assert not stale, f"docs/hooks.py FIELDS documents fields the scenario lacks: {stale}"
 
 
 def test_sections_listed_are_the_scenario_sections():
@@ -152,6 +163,13 @@ def test_nav_lists_every_page():
     pages = {str(p.relative_to(ROOT / "docs")) for p in (ROOT / "docs").rglob("*.md")}
     assert nav == pages
     assert "docs/hooks.py" in text and "font: false" in text
+
+
+def test_hook_fills_pages():
+    """The function MkDocs calls on every page fills the markers and leaves other pages alone."""
+    text = (ROOT / "docs" / "reference" / "cli.md").read_text(encoding="utf-8")
+    assert "## `lmms scale`" in docgen.on_page_markdown(text, None, None, None)
+    assert docgen.on_page_markdown("# plain\n", None, None, None) == "# plain\n"
 
 
 @pytest.mark.slow
