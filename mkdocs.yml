@@ -14,6 +14,10 @@ hooks:
   - docs/hooks.py
 exclude_docs: |
   hooks.py
+# The derivation of the mean-field model gets a page of its own; until it is in the nav, it
+# builds without a nav entry (add it under Explanation when it lands).
+not_in_nav: |
+  explanation/mean-field.md
 markdown_extensions:
   - admonition
   - attr_list

@@ -161,7 +161,9 @@ def test_nav_lists_every_page():
     text = (ROOT / "mkdocs.yml").read_text(encoding="utf-8")
     nav = set(re.findall(r":\s*(\S+\.md)\s*$", text, flags=re.M))
     pages = {str(p.relative_to(ROOT / "docs")) for p in (ROOT / "docs").rglob("*.md")}
-    assert nav == pages
+    waiting = set(re.findall(r"^  (\S+\.md)$", text.split("not_in_nav:")[1], flags=re.M))
+    assert nav <= pages, f"nav entries without a page: {nav - pages}"
+    assert pages - nav <= waiting, f"pages missing from the nav: {pages - nav - waiting}"
     assert "docs/hooks.py" in text and "font: false" in text
 
 
