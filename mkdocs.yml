@@ -32,7 +32,7 @@ plugins:
       default_handler: python
       handlers:
         python:
-          paths: [.]
+          paths: [build/api-src]   # laid out by docs/hooks.py (lmms.models, lmms.kernels)
           options:
             docstring_style: sphinx
             show_source: false

@@ -448,6 +448,46 @@ def on_page_markdown(markdown, page, config, files):  # noqa: ARG001 (MkDocs' si
     return fill(markdown)
 
 
+_SPHINX_ROLE_HTML = re.compile(r":(?:mod|func|class|data|meth|attr|exc|obj):(<code>)~?")
+
+
+def on_page_content(html, page, config, files):  # noqa: ARG001 (MkDocs' signature)
+    """MkDocs hook: the docstrings' Sphinx roles (``:func:`x```) shown as plain code spans."""
+    return _SPHINX_ROLE_HTML.sub(r"\1", html)
+
+
+# -- the API reference's source tree --------------------------------------------------------
+
+#: Where :func:`api_source_tree` puts the copy mkdocstrings reads (``paths`` in mkdocs.yml).
+API_SOURCE = os.path.join("build", "api-src")
+
+
+def api_source_tree(root: str | None = None) -> str:
+    """A copy of the sources laid out as the installed package: ``lmms/`` with the top-level
+    ``kernels/`` and ``models/`` as ``lmms/kernels`` and ``lmms/models`` (pyproject.toml's
+    package-dir mapping), so that the API reference can name ``lmms.models.ode`` as users
+    import it (the static reader of mkdocstrings knows nothing of the mapping, and it follows
+    symbolic links back to where they point). Rebuilt at every build; returns its path."""
+    import shutil
+
+    root = os.path.abspath(root or os.path.join(os.path.dirname(__file__), ".."))
+    top = os.path.join(root, API_SOURCE)
+    pkg = os.path.join(top, "lmms")
+    if os.path.isdir(top):
+        shutil.rmtree(top)
+    keep = shutil.ignore_patterns("__pycache__", "*.pyc")
+    shutil.copytree(os.path.join(root, "lmms"), pkg, ignore=keep)
+    for name in ("kernels", "models"):
+        shutil.copytree(os.path.join(root, name), os.path.join(pkg, name), ignore=keep)
+    return top
+
+
+def on_config(config):
+    """MkDocs hook: lay out the API reference's source tree before any page is read."""
+    api_source_tree(os.path.dirname(config["config_file_path"]))
+    return config
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python docs/hooks.py scenario|cli``: print the generated Markdown."""
     args = sys.argv[1:] if argv is None else argv
