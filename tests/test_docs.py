@@ -100,11 +100,12 @@ def commands() -> list[tuple[str, str, str]]:
                     logical.append((line + k, raw.strip()))
             for n, cmd in logical:
                 cmd = _strip_comment(cmd.removeprefix("$ ")).strip()
+                if cmd.startswith("lmms ") and ("[" in cmd or "..." in cmd):
+                    found.append((f"{_rel(path)}:{n}", "flags", cmd))  # a usage synopsis
+                    continue
                 for part in _SPLIT.split(cmd):
                     if part.startswith("lmms ") or part == "lmms":
-                        synopsis = "[" in part or "..." in part
-                        found.append((f"{_rel(path)}:{n}", "flags" if synopsis else "full",
-                                      part))
+                        found.append((f"{_rel(path)}:{n}", "full", part))
         # inline code spans outside code blocks
         prose = text
         for _, _, code, _ in blocks:
@@ -160,6 +161,9 @@ def test_docs_have_commands():
     """The collector finds the commands (a broken collector would pass every check)."""
     assert len([c for c in COMMANDS if c[1] == "full"]) > 30
     assert {c[2].split()[1] for c in COMMANDS} >= set(subparsers())
+    # a synopsis is checked whole, alternatives (a | b) and continuation lines included
+    assert any("--gif" in t and "--at" in t and "--fps" in t for _, k, t in COMMANDS
+               if k == "flags")
 
 
 @pytest.mark.parametrize(("where", "kind", "text"), COMMANDS,
