@@ -407,8 +407,13 @@ def _flag_default(action: argparse.Action) -> str:
 
 def cli_reference() -> str:
     """The Markdown of every subcommand: its usage, description and arguments (generated)."""
-    lines: list[str] = []
-    for name, p in subparsers().items():
+    from lmms.cli import build_parser
+
+    top = build_parser()
+    top_flags = ", ".join(f"`{s}`" for a in top._actions for s in a.option_strings)
+    lines: list[str] = [f"`lmms` itself takes {top_flags} and one of the subcommands below: "
+                        + ", ".join(f"`{n}`" for n in subparsers(top)) + ".", ""]
+    for name, p in subparsers(top).items():
         p.formatter_class = lambda prog: argparse.HelpFormatter(prog, width=100)
         usage = p.format_usage().strip().removeprefix("usage: ")
         lines += [f"## `lmms {name}`", "", "```text", usage, "```", ""]
