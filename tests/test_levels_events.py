@@ -28,6 +28,8 @@ from lmms.models.common import (
     event_apply_time,
     observed_share,
 )
+from lmms.models.ode.chain import SlotChain
+from lmms.models.ode.events import apply_event
 from lmms.scenario import (
     AddRobots,
     FailRobots,
@@ -75,34 +77,29 @@ def _des_periodic() -> Scenario:
 
 
 #: Computed with the code before swarm events and noisy sensing (commit 0683ca5): the DES
-#: exactly (every float's repr), the ODE to 10 significant digits (its small matrix products
-#: go through BLAS, whose last bits may differ between CPUs; checked exact on the dev machine).
+#: exactly (every float's repr), the rate equation to 10 significant digits (checked exact on
+#: the dev machine); the mean-field chain in :data:`ODE_PINS`.
 PINS = {
     "des_h10": (lambda: des.simulate_des(_short(10, 3000.0)), "r",
                 "a0c81fe9034ff3d8af5b9b0817da84c6a521ec8aa72538e9010e1b520d61e4fd"),
     "des_periodic_h30": (lambda: des.simulate_des(_des_periodic()), "r",
                          "2804a4a3d226f9fd1d9aed28c007544c9866cf4e8c0170a46d2e8906c6fa57dc"),
-    # the chain before issue 11's slot closure is kept as closure="urn", number for number
-    "ode_mf_h10": (lambda: ode.simulate_ode(_short(10, 6000.0), closure="urn"), ".10g",
-                   "1a5c819e02a8dbaecb21e10e78bdeace184dc8040377857718cc035e44344c3b"),
-    "ode_mf_h50": (lambda: ode.simulate_ode(_short(50, 3000.0), closure="urn"), ".10g",
-                   "62d704f28d9ac369654065a770f0a2bb4002bdfa5fcd8985a0d12fb830c86e15"),
-    # the slot closure with a fixed total of the others (its first version; kept as
-    # coupling="fixed", number for number)
-    "ode_slots_h10": (lambda: ode.simulate_ode(_short(10, 6000.0), coupling="fixed"), ".10g",
-                      "e9da60a41c59e555be352fc99681de5712bf9690ead69b814aff1f0d725ee883"),
-    "ode_slots_h50": (lambda: ode.simulate_ode(_short(50, 3000.0), coupling="fixed"), ".10g",
-                      "49e64882ab6a8fd7aa9f688585e9253021fc28323f4f634dedadbf1a986d4e91"),
-    # the default since issue 11's second step: the slot closure with the others' spread
-    # from the linear-noise estimate (coupling="lna"), computed with its first version (at
-    # H = 50, plain model, that estimate is above binomial, 1.16, and the chain keeps the
-    # fixed total: the digest is ode_slots_h50's)
-    "ode_lna_h10": (lambda: ode.simulate_ode(_short(10, 6000.0)), ".10g",
-                    "4ea59b30760165accd04cdeceadc11faf8e57a4ace15049dc7da2af4d0997d6d"),
-    "ode_lna_h50": (lambda: ode.simulate_ode(_short(50, 3000.0)), ".10g",
-                    "49e64882ab6a8fd7aa9f688585e9253021fc28323f4f634dedadbf1a986d4e91"),
     "ode_rate_h10": (lambda: ode.simulate_ode(_short(10, 3000.0), method="rate"), ".10g",
                      "1e38b3da6a4238e54b741576652b970158ca9c11cd1db50494165e5fb40926ac"),
+}
+
+
+#: The mean-field chain (slot closure) with a fixed total of the others and with the
+#: linear-noise spread (at H = 50, plain model, that estimate is above binomial, 1.16, and the
+#: chain keeps the fixed total), computed with the code before swarm events and noisy
+#: sensing: the red share at the end of each phase and the expected switches. Known answers
+#: rather than digests since the chain was rebuilt for speed (its sums run in another order:
+#: the last digits move) and may fast-forward a settled phase (within 1e-4 of stepping).
+ODE_PINS = {
+    "ode_slots_h10": (10, 6000.0, "fixed", (0.3576758, 0.7369252, 0.5000588), 413.46042),
+    "ode_slots_h50": (50, 3000.0, "fixed", (0.3243912, 0.7694594, 0.4811393), 85.37121),
+    "ode_lna_h10": (10, 6000.0, None, (0.3570933, 0.7388398, 0.5000677), 438.13581),
+    "ode_lna_h50": (50, 3000.0, None, (0.3243912, 0.7694594, 0.4811393), 85.37121),
 }
 
 
@@ -110,6 +107,16 @@ PINS = {
 def test_puck_fraction_schedules_give_todays_results(name: str) -> None:
     make, fmt, want = PINS[name]
     assert _digest(make(), fmt) == want
+
+
+@pytest.mark.parametrize("name", sorted(ODE_PINS))
+def test_puck_fraction_schedules_give_todays_ode_results(name: str) -> None:
+    h, duration, coupling, reds, switches = ODE_PINS[name]
+    r = ode.simulate_ode(_short(h, duration), coupling=coupling)
+    ends = [duration / 3, 2 * duration / 3, duration]
+    got = np.interp(ends, r.times, r.robot_fraction[0, :, 0])
+    np.testing.assert_allclose(got, reds, atol=1e-4)
+    assert float(r.switches.sum()) == pytest.approx(switches, rel=1e-4)
 
 
 def test_default_sensors_are_the_perfect_ones() -> None:
@@ -308,17 +315,17 @@ def test_ode_added_robots_enter_in_the_empty_state() -> None:
     sc.run.duration = 2000.0
     ev = AddRobots(1000.0, 5)
     om = ObservationModel.from_scenario(sc)
-    chain = ode._MeanFieldChain(sc, om, 3, False, None)
+    chain = SlotChain(sc, om)
     j0 = int(1000.0 / chain.tau)
     for j in range(1, j0 + 1):
         chain.step(j)
-    red_before = chain.n_red
-    chain.apply(ev, j0)
+    red_before = float(chain.n_red[0])
+    apply_event(chain, ev, j0)
     assert len(chain.cohorts) == 2 and chain.n == 25
     new = chain.cohorts[1]
-    assert new.weight == 5 and (new.pl, new.ph, new.rl, new.rh) == (0, 1, 0, 1)
+    assert new.weight == 5 and (new.lo, new.hi) == (0, 1)
     np.testing.assert_allclose(new.w.ravel(), [0.5, 0.5])        # random task: 1/2 each
-    assert chain.n_red == pytest.approx((20 * red_before + 5 * 0.5) / 25)
+    assert float(chain.n_red[0]) == pytest.approx((20 * red_before + 5 * 0.5) / 25)
     assert (new.lp, new.lr) == (0, 0) and chain.cohorts[0].lp == 10
     chain.step(j0 + 1)
     assert new.lp == round(chain.mu_p) and new.lr == round(chain.mu_r)

@@ -1,6 +1,6 @@
 """Macroscopic models (lmms.models.ode): shapes, invariants, fixed points, the rule's use, and
-the mean-field machinery (push matrices, the slot closure, FIFO-aware drops, windowing, fast vs
-reference)."""
+the mean-field machinery (push matrices, the slot closure, windowing, the dense and the
+tridiagonal step, the steady fast-forward, copies stepped together)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,10 @@ from scipy.stats import binom
 import lmms.rule
 from lmms.models import ode
 from lmms.models.common import ObservationModel
+from lmms.models.ode import lna, slots, urn
+from lmms.models.ode.chain import SlotChain
+from lmms.models.ode.run import run_chain
+from lmms.models.ode.tables import poisson_weights
 from lmms.scenario import ProportionChange, Scenario
 
 
@@ -139,49 +143,25 @@ def test_expected_observation_totals() -> None:
 def test_urn_push_is_stochastic_and_keeps_the_binomial(h: int, mu: float, q: float) -> None:
     """Poisson pushes of i.i.d. colours into a full history: columns sum to 1, and the content
     of i.i.d. entries, Bin(h, q), is stationary."""
-    c = ode._push_poly(h, mu)
+    c = urn.push_poly(h, mu)
     m = np.tensordot(q ** np.arange(len(c)), c, 1)
     np.testing.assert_allclose(m.sum(axis=0), 1.0, atol=1e-12)
     assert m.min() > -1e-12
     pmf = binom.pmf(np.arange(h + 1), h, q)
     np.testing.assert_allclose(m @ pmf, pmf, atol=1e-12)
     # the polynomial form equals the direct sum of matrix powers
-    a0, a1 = ode._urn_push(h)
+    a0, a1 = urn.urn_push(h)
     a = a0 + q * a1
-    w = ode._poisson_weights(mu)
+    w = poisson_weights(mu)
     direct = sum(wm * np.linalg.matrix_power(a, i) for i, wm in enumerate(w))
     np.testing.assert_allclose(m, direct, atol=1e-10)
-
-
-def test_fifo_drop_probability() -> None:
-    h = 50
-    k = np.arange(h + 1)
-    np.testing.assert_allclose(ode._drop_red(h, 1.0), k / h)
-    d = ode._drop_red(h, ode._odds_ratio(0.8, 0.4))
-    assert d[0] == 0 and d[-1] == 1 and np.all(np.diff(d) >= 0)
-    # averaged over contents of the window, the oldest entry is red about as often as q_old
-    mean = binom.pmf(k, h, 0.4) @ d
-    assert abs(mean - 0.8) < 0.05
-
-
-def test_fast_pushes_match_the_reference() -> None:
-    """Urn closure: the first-order splitting (urn push + FIFO drift) against the reference
-    that puts the FIFO-aware drop into every push."""
-    sc = _short(10, 6000.0)
-    sc.schedule.events = [ProportionChange(2000.0, [0.8, 0.2]),
-                          ProportionChange(4000.0, [0.5, 0.5])]
-    om = ObservationModel.from_scenario(sc)
-    t, n_fast, c_fast = ode._mean_field(sc, om, closure="urn")
-    _, n_ref, c_ref = ode._mean_field(sc, om, exact_pushes=True, closure="urn")
-    assert np.abs(n_fast - n_ref).max() < 0.02
-    assert abs(c_fast[-1] / c_ref[-1] - 1) < 0.01
 
 
 def test_window_margin_is_enough() -> None:
     sc = _short(30, 4000.0)
     om = ObservationModel.from_scenario(sc)
-    _, n_a, c_a = ode._mean_field(sc, om)
-    _, n_b, c_b = ode._mean_field(sc, om, margin=100)
+    _, n_a, c_a, _, _ = run_chain(sc, om)
+    _, n_b, c_b, _, _ = run_chain(sc, om, margin=100)
     assert np.abs(n_a - n_b).max() < 1e-9
     assert abs(c_a[-1] - c_b[-1]) < 1e-6
 
@@ -197,8 +177,8 @@ def test_no_robots_seen_means_no_switching() -> None:
 def test_float32_path_matches_float64() -> None:
     sc = _short(40, 3000.0)
     om = ObservationModel.from_scenario(sc)
-    _, n32, c32 = ode._mean_field(sc, om, precise=False)
-    _, n64, c64 = ode._mean_field(sc, om, precise=True)
+    _, n32, c32, _, _ = run_chain(sc, om, precise=False)
+    _, n64, c64, _, _ = run_chain(sc, om, precise=True)
     assert np.abs(n32 - n64).max() < 1e-5
     assert abs(c32[-1] / c64[-1] - 1) < 1e-5
 
@@ -261,12 +241,29 @@ def test_conditional_ode_agrees_with_the_conditional_des() -> None:
 # -- the slot closure (issue 11: the ODE's switching rate) ----------------------------------
 
 
-def _one_history(h: int, q: float) -> tuple[np.ndarray, np.ndarray]:
-    """A full history of ``h`` entries, Bin(h, q) content, flat slot profile, one row."""
+def _one_history(h: int, q: float) -> np.ndarray:
+    """The slot block (:mod:`lmms.models.ode.slots`) of one full history of ``h`` entries:
+    Bin(h, q) content, a flat slot profile, one row."""
     k = np.arange(h + 1)
-    w = binom.pmf(k, h, q)[None, :, None]
-    v = np.repeat((w[0, :, 0] * k / h)[None, :, None], h, axis=2)
-    return w, v
+    m = binom.pmf(k, h, q)
+    z = np.empty((1, h + 1, h + 1))
+    z[0, :, :h] = (m * k / h)[:, None]
+    z[0, :, h] = m
+    return z
+
+
+def _poisson_observation(z: np.ndarray, h: int, q: float, mu: float) -> np.ndarray:
+    """The reference for the sub-steps: a Poisson(``mu``) number of successive pushes
+    (tail below 1e-10 cut), mixed with the Poisson weights."""
+    b = slots.Bounds(0, z.shape[1], np.array([h]), z.dtype)
+    qq = np.array([[q]])
+    pis = poisson_weights(mu)
+    acc = pis[0] * z
+    for pi in pis[1:]:
+        x, co, u, qd = slots.push(z, b, qq, None)
+        z = slots.apply_push(z, x, co, u, qd, None)
+        acc = acc + pi * z
+    return acc
 
 
 @pytest.mark.parametrize("exact", [True, False])
@@ -279,33 +276,34 @@ def test_slot_profile_mean_follows_the_ring_buffer(exact: bool) -> None:
     from scipy.stats import poisson
 
     h, mu, q0, q1 = 12, 1.7, 0.3, 0.8
-    w, v = _one_history(h, q0)
-    wu = w.copy()
+    z = _one_history(h, q0)
+    pu = z[0, :, h].copy()
     k = np.arange(h + 1)
-    # the sub-steps' count per observation: K sub-steps of 0, 1 or 2 pushes (docstring)
-    lam = mu / ode._substeps(mu)
+    # the sub-steps' count per observation: K sub-steps of 0, 1 or 2 pushes
+    lam = mu / slots.substeps(mu)
     step = np.array([np.exp(-lam), 0.0, lam - 1.0 + np.exp(-lam)])
     step[1] = 1.0 - step[0] - step[2]
     obs = np.ones(1)
-    for _ in range(ode._substeps(mu)):
+    for _ in range(slots.substeps(mu)):
         obs = np.convolve(obs, step)
     count = np.ones(1)
     for j in range(1, 16):
-        w, v = ode._slot_pushes(w, v, 1, 0, h, np.array([q1]), np.array([mu]), 0.0, exact)
+        z = _poisson_observation(z, h, q1, mu) if exact else \
+            slots.observe(z, 0, h, np.array([q1]), np.array([mu]))
         count = np.convolve(count, obs)
         pmf = poisson(j * mu).pmf(np.arange(200)) if exact else count
         e_new = float(np.minimum(np.arange(len(pmf)), h) @ pmf)
         want = q1 * e_new + q0 * (h - e_new)
         # exact but for the clipping of d (below: a few 1e-4 of an entry)
-        assert float(w[0, :, 0] @ k) == pytest.approx(want, abs=1e-3)
+        assert float(z[0, :, h] @ k) == pytest.approx(want, abs=1e-3)
         # the slots add up to the content of each cell (to the clipping of d near the
         # all-red and all-green cells, where the closure's slot means leave [0, 1]: < 1e-3
         # of the cell's content)
-        np.testing.assert_allclose(v[0].sum(axis=1), k * w[0, :, 0], rtol=2e-3, atol=1e-5)
-    assert w.sum() == pytest.approx(1.0, abs=1e-9)
-    urn = ode._push_poly(h, mu)
-    m_urn = np.tensordot(q1 ** np.arange(len(urn)), urn, 1)
-    pu = wu[0, :, 0]
+        np.testing.assert_allclose(z[0, :, :h].sum(axis=1), k * z[0, :, h], rtol=2e-3,
+                                   atol=1e-5)
+    assert z[0, :, h].sum() == pytest.approx(1.0, abs=1e-9)
+    c = urn.push_poly(h, mu)
+    m_urn = np.tensordot(q1 ** np.arange(len(c)), c, 1)
     for _ in range(15):
         pu = m_urn @ pu
     assert float(pu @ k) < want - 0.3
@@ -316,23 +314,88 @@ def test_slot_pushes_keep_the_binomial(h: int) -> None:
     """Steady shares: Bin(h, q) with a flat profile is stationary (as for the urn and the
     ring buffer), in both push counts."""
     for exact in (True, False):
-        w, v = _one_history(h, 0.35)
-        w0 = w.copy()
+        z = _one_history(h, 0.35)
+        z0 = z.copy()
         for _ in range(50):
-            w, v = ode._slot_pushes(w, v, 1, 0, h, np.array([0.35]), np.array([2.4]), 0.0,
-                                    exact)
-        np.testing.assert_allclose(w, w0, atol=1e-10)
+            z = _poisson_observation(z, h, 0.35, 2.4) if exact else \
+                slots.observe(z, 0, h, np.array([0.35]), np.array([2.4]))
+        np.testing.assert_allclose(z[0, :, h], z0[0, :, h], atol=1e-10)
 
 
-def test_substeps_agree_with_the_poisson_mixture() -> None:
-    """The default sub-steps against the exact Poisson count (module docstring: 0.2-1.3 % of
-    the switching rate, shares within 0.01)."""
-    sc = _short(10, 3000.0)
+def test_dense_and_tridiagonal_steps_agree(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The chain moves the joint mass with dense step operators on small windows and with
+    tridiagonal sweeps on large ones (:data:`slots.DENSE_MAX`): the same numbers."""
+    sc = _short(10, 2000.0)
     om = ObservationModel.from_scenario(sc)
-    _, n_sub, c_sub = ode._mean_field(sc, om)
-    _, n_ex, c_ex = ode._mean_field(sc, om, exact_poisson=True)
-    assert np.abs(n_sub - n_ex).max() < 0.01
-    assert abs(c_sub[-1] / c_ex[-1] - 1) < 0.02
+    a = run_chain(sc, om, fast_forward=False)
+    monkeypatch.setattr(slots, "DENSE_MAX", 0)
+    b = run_chain(sc, om, fast_forward=False)
+    np.testing.assert_allclose(a[1], b[1], atol=1e-12)
+    np.testing.assert_allclose(a[2], b[2], rtol=1e-10)
+
+
+def test_copies_step_as_the_single_chain() -> None:
+    """Copies stepped together (the linear-noise runs) are the single chain, copy by copy,
+    and the conditioned copy's share moves back toward the reference."""
+    sc = _short(10, 400.0)
+    om = ObservationModel.from_scenario(sc)
+    one = SlotChain(sc, om, precise=True)
+    for j in range(1, one.steps + 1):
+        one.step(j)
+    three = lna._copies(one, sc, om, 3, 3)
+    for _ in range(1, 30):
+        one.step(one.steps)
+        three.step(three.steps)
+        np.testing.assert_allclose(three.n_red, one.n_red[0], atol=1e-13)
+        for e in range(3):
+            np.testing.assert_allclose(three.cohorts[0].w[2 * e:2 * e + 2],
+                                       one.cohorts[0].w, atol=1e-13)
+
+
+def test_steady_fast_forward_is_stepping_on() -> None:
+    """Where the chain has settled, repeating its fixed point up to the next change gives
+    the shares within 2e-4 and the switches within 0.2 % of stepping every observation
+    (the tolerances of :data:`lmms.models.ode.run.FF_SHARE`, ``FF_RATE``), with fewer
+    steps."""
+    sc = _short(10, 9000.0)
+    om = ObservationModel.from_scenario(sc)
+    counted = []
+    orig = SlotChain.step
+
+    def step(self: SlotChain, j: int) -> None:
+        counted.append(j)
+        orig(self, j)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(SlotChain, "step", step)
+        _, n_ff, c_ff, _, _ = run_chain(sc, om, coupling="fixed")
+        n_steps = len(counted)
+        _, n_all, c_all, _, _ = run_chain(sc, om, coupling="fixed", fast_forward=False)
+    assert n_steps < 0.6 * (len(counted) - n_steps)
+    assert np.abs(n_ff - n_all).max() < 2e-4
+    assert abs(c_ff[-1] / c_all[-1] - 1) < 2e-3
+
+
+def test_unequal_histories() -> None:
+    """A robot history twice as long as the puck history (one block of both, the shorter
+    one's slots masked): the share follows the puck share's changes as in the DES, within 4
+    standard errors plus 0.03 at every phase's end, and the chain stays normalised."""
+    from lmms.models.des import simulate_des
+
+    sc = _short(10, 4500.0)
+    sc.controller.robot_history = 20
+    sc.schedule.events = [ProportionChange(1500.0, [0.8, 0.2]),
+                          ProportionChange(3000.0, [0.5, 0.5])]
+    om = ObservationModel.from_scenario(sc)
+    o = ode.simulate_ode(sc, obs_model=om)
+    d = simulate_des(sc, runs=12, seed=4, obs_model=om)
+    f = o.robot_fraction[0, :, 0]
+    assert np.all((f >= 0) & (f <= 1))
+    for t_end in (1500.0, 3000.0, 4500.0):
+        sel = (d.times > t_end - 500.0) & (d.times <= t_end)
+        per_run = d.robot_fraction[:, sel, 0].mean(axis=1)
+        se = per_run.std(ddof=1) / np.sqrt(len(per_run))
+        assert abs(f[sel].mean() - per_run.mean()) < 4 * se + 0.03
 
 
 def test_slot_closure_switches_like_the_ring_buffers_of_the_des() -> None:
@@ -340,7 +403,7 @@ def test_slot_closure_switches_like_the_ring_buffers_of_the_des() -> None:
     pushes after it came in, the urn keeps it a geometric time, so the urn chain switches
     ~20 % less than the DES. With 100 robots (finite-swarm effects small) at constant shares
     the slot closure's switching rate is within 5 % (its measured closure error is 2-3 %)
-    plus 3 standard errors of the DES's; the urn's is not."""
+    plus 3 standard errors of the DES's."""
     from lmms.models.des import simulate_des
 
     sc = Scenario.paper(10)
@@ -354,18 +417,16 @@ def test_slot_closure_switches_like_the_ring_buffers_of_the_des() -> None:
     per_run = d.switches[:, sel].sum(axis=1) / sc.robots.count / hours
     des_rate = per_run.mean()
     se = per_run.std(ddof=1) / np.sqrt(len(per_run))
-    rates = {}
-    for closure in ode.CLOSURES:
-        o = ode.simulate_ode(sc, obs_model=om, closure=closure)
-        rates[closure] = o.switches[0, sel].sum() / sc.robots.count / hours
-    assert abs(rates["slots"] - des_rate) < 0.05 * des_rate + 3 * se
-    assert rates["urn"] < 0.85 * des_rate
+    o = ode.simulate_ode(sc, obs_model=om)
+    rate = o.switches[0, sel].sum() / sc.robots.count / hours
+    assert abs(rate - des_rate) < 0.05 * des_rate + 3 * se
 
 
 def test_slot_closure_keeps_working_with_swarm_events() -> None:
     """Failures (of all and of one task), an addition and a puck-count change: the slot
-    profiles move with the mass, so the chain stays normalised and its shares agree with the
-    urn closure's (same events, a different history closure) to a few hundredths."""
+    profiles move with the mass, so the chain stays normalised, and its shares follow the
+    DES's (the same events) to an RMS of 0.05 over the run."""
+    from lmms.models.des import simulate_des
     from lmms.scenario import AddRobots, FailRobots, SetPuckCount
 
     sc = _short(10, 4000.0)
@@ -375,19 +436,20 @@ def test_slot_closure_keeps_working_with_swarm_events() -> None:
                           AddRobots(2500.0, count=6, task="random"),
                           SetPuckCount(3000.0, count=30)]
     a = ode.simulate_ode(sc)
-    b = ode.simulate_ode(sc, closure="urn")
+    d = simulate_des(sc, runs=12, seed=2)
     f = a.robot_fraction[0, :, 0]
     assert np.all((f >= 0) & (f <= 1))
-    np.testing.assert_allclose(a.alive, b.alive, rtol=0.02)  # a task failure: E[X] differs
-    assert np.abs(f - b.robot_fraction[0, :, 0]).max() < 0.05
-    assert a.switches.sum() > b.switches.sum()
+    np.testing.assert_allclose(a.alive[0], d.alive.mean(axis=0), rtol=0.1)
+    rms = float(np.sqrt(np.mean((f - d.robot_fraction[:, :, 0].mean(axis=0)) ** 2)))
+    assert rms < 0.05
+    assert a.switches.sum() > 0
 
 
 # -- the others' red count given the observer's task (issue 11: approximation (b)) ----------
 
 
 def test_lna_ratio_is_the_variance_of_the_filtered_process() -> None:
-    """``_lna_ratio`` against a closed form: an AR(1) task process (``rho_k = a^k``) fed back
+    """``lna_ratio`` against a closed form: an AR(1) task process (``rho_k = a^k``) fed back
     through ``chi_1 = -b`` is the AR(2) ``(1 - a L)(1 + b L) y = e``, whose variance over the
     AR(1)'s is known; no response leaves the variance binomial (1)."""
     a, b, m = 0.9, 0.5, 400
@@ -396,8 +458,8 @@ def test_lna_ratio_is_the_variance_of_the_filtered_process() -> None:
     chi[0] = -b
     p1, p2 = a - b, a * b
     want = (1 - p2) / ((1 + p2) * ((1 - p2) ** 2 - p1 ** 2)) * (1 - a * a)
-    assert ode._lna_ratio(chi, rho) == pytest.approx(want, rel=1e-6)
-    assert ode._lna_ratio(np.zeros(m), rho) == pytest.approx(1.0, rel=1e-9)
+    assert lna.lna_ratio(chi, rho) == pytest.approx(want, rel=1e-6)
+    assert lna.lna_ratio(np.zeros(m), rho) == pytest.approx(1.0, rel=1e-9)
 
 
 def test_lna_kappa_is_the_spread_of_the_des_red_count() -> None:
@@ -437,12 +499,41 @@ def test_coupling_fixed_is_the_fixed_total_and_lna_switches_more() -> None:
     assert fixed.meta["others_drift_inflation"] == 1.0
     assert lna.meta["others_drift_inflation"] > 1.0
     assert lna.switches.sum() > 1.03 * fixed.switches.sum()
-    chain = ode._MeanFieldChain(sc, om, 3, False, None)
+    chain = SlotChain(sc, om)
     assert chain.seen(0.4) == pytest.approx(((20 * 0.4 - 1) / 19, 20 * 0.4 / 19))
     chain.kappa = 1.0   # independent robots: every observer sees the mean share
     assert chain.seen(0.4) == pytest.approx((0.4, 0.4))
     with pytest.raises(ValueError, match="coupling"):
         ode.simulate_ode(sc, coupling="pairs")
+
+
+@pytest.mark.parametrize("k", [2, 3])
+def test_invalid_options_are_refused_at_every_k(k: int) -> None:
+    """Every option is checked before anything runs, at any number of tasks: one line
+    naming the option, the value and what is allowed."""
+    sc = _short(10, 500.0)
+    if k == 3:
+        sc.tasks.names = ["a", "b", "c"]
+        sc.robots.initial_fractions = [0.4, 0.3, 0.3]
+        sc.tasks.initial_puck_fractions = [0.3, 0.3, 0.4]
+        sc.schedule.events = []
+    for kw, word in (({"method": "euler"}, "method"), ({"closure": "typo"}, "closure"),
+                     ({"coupling": "pairs"}, "coupling"), ({"closure": 3}, "closure"),
+                     ({"method": "rate", "closure": "slots"}, "closure"),
+                     ({"method": "rate", "coupling": "lna"}, "coupling")):
+        with pytest.raises(ValueError, match=word) as err:
+            ode.simulate_ode(sc, **kw)
+        assert "\n" not in str(err.value)
+    # what the chain for the number of tasks has, and nothing else
+    wrong = {"closure": "urn"} if k == 2 else {"closure": "slots"}
+    with pytest.raises(ValueError, match=f"for {k} tasks has closure"):
+        ode.simulate_ode(sc, **wrong)
+    if k == 3:
+        with pytest.raises(ValueError, match="for 3 tasks has coupling"):
+            ode.simulate_ode(sc, coupling="lna")
+    r = ode.simulate_ode(sc)
+    assert r.meta["closure"] == ("slots" if k == 2 else "urn")
+    assert r.meta["coupling"] == ("lna" if k == 2 else "fixed")
 
 
 def test_an_amplified_red_count_keeps_the_fixed_total() -> None:
@@ -463,10 +554,10 @@ def test_drift_inflation_is_the_spread_of_correlated_entries() -> None:
     the ``h`` entries correlated ``kappa N / (N - 1)^2``: the spread grows by ``1 + (h - 1)``
     times that; no covariance (or a history of one entry) leaves it binomial; and it falls
     as ``1/N`` with the swarm's size."""
-    est = ode._Lna(0.5, np.full(50, 0.5))
+    est = lna.Lna(0.5, np.full(50, 0.5))
     n, h = 20, 10
     assert est.drift_inflation(n, h, 0.75) == pytest.approx(1 + (h - 1) * 0.5 * n / (n - 1) ** 2)
-    assert ode._Lna(0.5, np.zeros(50)).drift_inflation(n, h, 0.75) == 1.0
+    assert lna.Lna(0.5, np.zeros(50)).drift_inflation(n, h, 0.75) == 1.0
     assert est.drift_inflation(n, 1, 0.75) == 1.0
     big = est.drift_inflation(200, h, 0.75) - 1.0
     small = est.drift_inflation(n, h, 0.75) - 1.0

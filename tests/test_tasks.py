@@ -17,7 +17,9 @@ import pytest
 from lmms import metrics, rule
 from lmms.models.common import ObservationModel
 from lmms.models.des import simulate_des
-from lmms.models.ode import _rate, _rate_k, simulate_ode
+from lmms.models.ode import simulate_ode
+from lmms.models.ode.rate import rate as _rate
+from lmms.models.ode.rate import rate_k as _rate_k
 from lmms.scenario import ProportionChange, Scenario, ScenarioError, validate
 
 
@@ -187,22 +189,28 @@ def test_three_tasks_des_and_ode_settle_near_targets() -> None:
     assert np.all(np.abs(last_quarter(rate) - d) < 0.03)
 
 
+#: The K = 2 mean-field chain with the urn closure (the chain before the slot closure, which
+#: replaced it at K = 2; commit 8f0a8be): the paper's scenario, H = 10, constant shares,
+#: 4000 s: the red share at 100, 300, 1000 and 4000 s and the expected switches.
+URN_K2 = ((100.0, 0.325059), (300.0, 0.342029), (1000.0, 0.343083), (4000.0, 0.343083))
+URN_K2_SWITCHES = 227.934
+
+
 def test_own_count_chain_is_the_two_task_chain_at_k2() -> None:
     """At K = 2 the K-task chain's split is exact (b = L - a): it is the K = 2 mean-field
-    chain's urn closure without the FIFO-aware drift, so the two agree closely (measured:
-    0.009 at most, H = 10, while the histories fill and the robot shares move; switch totals
-    within 0.1 %)."""
-    from lmms.models.ode import _mean_field, _MeanFieldK
+    chain with the urn closure and without its FIFO-aware drift, so the two agree closely
+    (measured: 0.009 at most, H = 10, while the histories fill and the robot shares move;
+    switch totals within 0.1 %); the urn chain's values are pinned (:data:`URN_K2`)."""
+    from lmms.models.ode.tasks import MeanFieldK
 
     sc = Scenario.paper(10)
     sc.run.duration, sc.schedule.events = 4000.0, []
     om = ObservationModel.from_scenario(sc)
-    t1, n1, c1 = _mean_field(sc, om, closure="urn")
-    t2, x2, c2 = _MeanFieldK(sc, om).run()
-    assert np.array_equal(t1, t2)
-    assert np.max(np.abs(n1 - x2[:, 0])) < 0.015
+    t2, x2, c2 = MeanFieldK(sc, om).run()
+    for t, want in URN_K2:
+        assert float(np.interp(t, t2, x2[:, 0])) == pytest.approx(want, abs=0.015)
     assert np.allclose(x2.sum(axis=1), 1.0)
-    assert c2[-1] == pytest.approx(c1[-1], rel=0.01)
+    assert c2[-1] == pytest.approx(URN_K2_SWITCHES, rel=0.01)
 
 
 def test_three_tasks_des_follows_a_change_and_swarm_events() -> None:

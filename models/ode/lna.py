@@ -1,0 +1,168 @@
+"""The linear-noise coupling: how much a robot's own task says about the others' red count
+(docs/explanation/mean-field.md, approximation (b)), estimated from the chain's own response
+to a small field and its task autocorrelation (:func:`lna_kappa`), and the drift of the
+others' count over a robot history's span (:meth:`Lna.drift_inflation`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from lmms.models.common import ObservationModel
+from lmms.models.ode.chain import Cohort, SlotChain
+from lmms.scenario import Scenario
+
+#: The field perturbation (share of robots), the response runs' stop rule (the task
+#: autocorrelation and the response both below this share of their start / peak) and longest
+#: run (observations), and how long the chain settles first (spans of the two histories).
+LNA_DELTA = 1e-3
+LNA_STOP = 0.03
+LNA_MAX = 4000
+LNA_SETTLE = 5.0
+
+
+@dataclass(frozen=True)
+class Lna:
+    """The linear-noise estimate of :func:`lna_kappa`: ``kappa``, and ``acf[tau]``, the
+    autocovariance of the swarm's red count at a lag of ``tau`` observations over ``N n (1 -
+    n)`` (``acf[0] = kappa``; empty when there is no estimate)."""
+
+    kappa: float
+    acf: np.ndarray
+
+    def drift_inflation(self, n: float, h: int, mu: float) -> float:
+        """How much more the red count of ``h`` robot-history entries (``mu`` per
+        observation) spreads than independent entries because the others' red count
+        drifts: ``1 + 2 sum_{k<h} (1 - k/h) corr(k)``, ``corr(k) = acf(k / mu) N / (N -
+        1)^2`` the correlation of two entries ``k`` apart (share of the ``N - 1`` others;
+        linear interpolation between lags)."""
+        if len(self.acf) < 2 or h <= 1 or mu <= 0 or n < 2:
+            return 1.0
+        k = np.arange(1, h, dtype=np.float64)
+        lag = np.minimum(k / mu, len(self.acf) - 1.0)
+        corr = np.interp(lag, np.arange(len(self.acf)), self.acf) * n / (n - 1.0) ** 2
+        return float(1.0 + 2.0 * np.sum((1.0 - k / h) * corr))
+
+
+def lna_kappa(sc: Scenario, om: ObservationModel, margin: int = 3) -> float:
+    """Linear-noise estimate of ``kappa = Var(R) / (N n (1 - n))``, the variance of the
+    swarm's red count ``R`` over the binomial's (dimensionless), from the slot chain itself
+    (docs/explanation/mean-field.md, approximation (b)); 0 where no robot sees another.
+
+    The chain settles with the scenario's initial swarm and puck shares (no events) for
+    :data:`LNA_SETTLE` spans of the two histories (``(H_r / mu_r + H_p / mu_p) tau``
+    seconds), in float64. From there three copies of it step together (one chain of three
+    copies: one pass of array operations per observation for all three) with the field (the
+    red share the robots see) frozen at its value ``n``: one as it is, one with the field
+    raised by :data:`LNA_DELTA` for the first step (the response ``chi_k``: change of a
+    robot's chance to be red ``k`` observations later per unit of field), one conditioned
+    on being red (the task autocorrelation ``rho_k = (P(red at k | red) - P(red at k)) / (1
+    - n)``), until both have decayed below :data:`LNA_STOP` of their start / peak (at most
+    :data:`LNA_MAX` observations). Robots independent given the field fluctuate as ``xi``
+    with spectrum ``N n (1 - n) S(w)``, ``S`` the transform of ``rho``; each robot responds
+    to the others, ``dR = xi + chi * dR``, so ``kappa = mean(S / |1 - chi(w)|^2) /
+    mean(S)`` (the linear-noise, or random-phase, approximation). Why: the robots regulate
+    the red count (``kappa < 1``), so a robot's own task says less about the others' than a
+    total fixed at ``N n`` does (``kappa = 0``), and more than independent robots (``kappa
+    = 1``)."""
+    return lna(sc, om, margin).kappa
+
+
+def lna(sc: Scenario, om: ObservationModel, margin: int = 3) -> Lna:
+    """:func:`lna_kappa` with the red count's autocovariance (:class:`Lna`)."""
+    none = Lna(0.0, np.zeros(0))
+    n = sc.robots.count
+    if n < 2 or om.robots_mean <= 0 or om.pucks_mean <= 0:
+        return none
+    pre = sc.copy()
+    span = (sc.controller.robot_history / om.robots_mean
+            + sc.controller.puck_history / om.pucks_mean) * om.interval_mean
+    pre.schedule.events = []
+    pre.run.duration = max(LNA_SETTLE * span, 2.0 * om.interval_mean)
+    chain = SlotChain(pre, om, margin, True)
+    for j in range(1, chain.steps + 1):
+        chain.step(j)
+    n0 = float(chain.n_red[0])
+    if not 1e-6 < n0 < 1.0 - 1e-6:
+        return none
+    j = chain.steps   # stepping again at the last step: its puck share, full histories
+    runs = _copies(chain, pre, om, margin, 3)
+    runs.field = np.array([n0, n0 + LNA_DELTA, n0])
+    c = runs.cohorts[0]
+    s = 2 * runs.copies
+    for row in (5, s + 5):      # copy 2: conditioned on being red (its green row emptied)
+        c.z[row] = 0.0
+    c.w[5] = 0.0
+    runs._normalise()
+    chi, rho = [], []
+    peak = 0.0
+    for _ in range(LNA_MAX):
+        runs.step(j)
+        runs.field = np.full(3, n0)
+        ref, pert, cond = (float(x) for x in runs.n_red)
+        chi.append((pert - ref) / LNA_DELTA)
+        rho.append((cond - ref) / (1.0 - n0))
+        peak = max(peak, abs(chi[-1]))
+        if abs(rho[-1]) < LNA_STOP and abs(chi[-1]) < LNA_STOP * peak and len(chi) > 10:
+            break
+    chi_a, rho_a = np.asarray(chi), np.asarray(rho)
+    return Lna(lna_ratio(chi_a, rho_a), lna_acf(chi_a, rho_a))
+
+
+def _copies(chain: SlotChain, sc: Scenario, om: ObservationModel, margin: int,
+            copies: int) -> SlotChain:
+    """A chain of ``copies`` copies of ``chain``'s (one-cohort, one-copy) state."""
+    out = SlotChain(sc, om, margin, True, copies)
+    src, dst = chain.cohorts[0], out.cohorts[0]
+    for name in Cohort.__slots__:
+        setattr(dst, name, getattr(src, name))
+    s = 2
+    dst.w = np.tile(src.w, (copies, 1, 1))
+    dst.z = np.concatenate([np.tile(src.z[:s], (copies, 1, 1)),
+                            np.tile(src.z[s:], (copies, 1, 1))])
+    dst.n_red = np.tile(src.n_red, copies)
+    out.n_red = dst.n_red
+    out.cum = chain.cum
+    return out
+
+
+def lna_spectra(chi: np.ndarray, rho: np.ndarray, fft) -> tuple[np.ndarray, np.ndarray]:
+    """``(S, |1 - chi(w)|^2)`` on the frequencies of ``fft`` (``np.fft.fft`` or ``rfft``) of
+    a zero-padded array of at least ``8 m + 2`` points (``m = len(chi)``): ``S`` the
+    transform of the autocorrelation ``1, rho_1, rho_2, ...`` (symmetric; clipped at 0 where
+    its truncation makes it negative), ``chi(w)`` that of the response ``chi_1, chi_2, ...``
+    (causal)."""
+    m = len(chi)
+    size = 1 << int(math.ceil(math.log2(8 * m + 2)))
+    c = np.zeros(size)
+    c[0] = 1.0
+    c[1:m + 1] = rho
+    c[size - m:] = rho[::-1]
+    spec = np.maximum(fft(c).real, 0.0)
+    x = np.zeros(size)
+    x[1:m + 1] = chi
+    return spec, np.abs(1.0 - fft(x)) ** 2
+
+
+def lna_acf(chi: np.ndarray, rho: np.ndarray) -> np.ndarray:
+    """The autocovariance of ``dR = xi + chi * dR`` over ``N n (1 - n)`` at lags ``0..4 m``
+    observations (``m = len(chi)``), the inverse transform of ``S / |1 - chi(w)|^2`` (as
+    :func:`lna_ratio`)."""
+    spec, gain = lna_spectra(chi, rho, np.fft.fft)
+    return np.fft.ifft(spec / gain).real[:4 * len(chi) + 1] / spec.mean()
+
+
+def lna_ratio(chi: np.ndarray, rho: np.ndarray) -> float:
+    """``mean(S / |1 - chi(w)|^2) / mean(S)`` over the frequencies of a zero-padded FFT
+    (:func:`lna_spectra`). See :func:`lna_kappa`."""
+    spec, gain = lna_spectra(chi, rho, np.fft.rfft)
+    # rfft halves: weight the interior frequencies twice (the full transform's mean); the
+    # padded size is even, so the last frequency (Nyquist) is counted once
+    wts = np.full(len(spec), 2.0)
+    wts[0] = 1.0
+    wts[-1] = 1.0
+    return float(np.dot(wts, spec / gain) / np.dot(wts, spec))
+

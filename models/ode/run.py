@@ -1,0 +1,110 @@
+"""The two-task mean-field run: the coupling of a robot's task to the others' count, the
+chain stepped through the run with the schedule's swarm events, and the steady-state
+fast-forward (docs/explanation/mean-field.md, "Time").
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from lmms.models.common import ObservationModel, event_apply_time, schedule_phases, swarm_events
+from lmms.models.ode.chain import SlotChain
+from lmms.models.ode.events import Mark, apply_event
+from lmms.models.ode.lna import lna
+from lmms.scenario import Scenario
+
+#: Steady-state fast-forward (:func:`run_chain`): once the red share has stayed within
+#: :data:`FF_SHARE` (share of robots) and the switches per step within :data:`FF_RATE`
+#: (relative) of their latest values for a window of the two histories' spans (at least
+#: :data:`FF_MIN` observations), with full histories and no change since the window began,
+#: the chain is at its fixed point to that precision and the steps up to the next change (a
+#: puck-share phase, a swarm event, the end) repeat it. What it costs: the shares within
+#: ~1e-4, the switches within ~1e-3 relative, of stepping on (tests/test_ode.py).
+FF_SHARE = 1e-4
+FF_RATE = 1e-3
+FF_MIN = 20
+
+
+def run_chain(sc: Scenario, om: ObservationModel, coupling: str = "lna", margin: int = 3,
+              precise: bool | None = None, fast_forward: bool = True
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Mark],
+                         tuple[float, float | None, float]]:
+    """Step the K = 2 chain through the run, applying each swarm event after the last step
+    at or before its :func:`~lmms.models.common.event_apply_time` ``t'`` (step ``floor(t' /
+    tau)``).
+
+    ``coupling``: ``"lna"`` (the others' spread and drift from :func:`~lmms.models.ode.lna.
+    lna`, kept only where the spread is at most binomial: above it the red count has an
+    amplified collective mode a per-task offset cannot carry) or ``"fixed"`` (a total fixed
+    at ``N n``). ``margin``, ``precise``: as :class:`~lmms.models.ode.chain.SlotChain`.
+    ``fast_forward``: repeat the fixed point where the chain has settled (:data:`FF_SHARE`;
+    ``False`` steps every observation, the reference).
+
+    Returns step times (s), the red share after each step, cumulative expected switches,
+    one :class:`~lmms.models.ode.events.Mark` per event applied and ``(kappa used,
+    linear-noise kappa or None, the robot history's drift inflation used)``.
+    """
+    chain = SlotChain(sc, om, margin, precise)
+    kappa_lna = None
+    if coupling == "lna":
+        est = lna(sc, om, margin)
+        kappa_lna = est.kappa
+        if kappa_lna <= 1.0:
+            chain.kappa = kappa_lna
+            chain.drift = est.drift_inflation(chain.n, chain.hr, chain.mu_r)
+            chain.set_density(om, 0)
+    duration = float(sc.run.duration)
+    pending = [(event_apply_time(sc, ev.time), k, ev) for k, ev in swarm_events(sc)]
+    pending = sorted((p for p in pending if p[0] < duration), key=lambda p: (p[0], p[1]))
+    marks: list[Mark] = []
+    tau = chain.tau
+
+    def apply_due(j: int) -> bool:
+        done = False
+        while pending and (j >= chain.steps or
+                           int(math.floor(pending[0][0] / tau + 1e-9)) <= j):
+            t_apply, _, ev = pending.pop(0)
+            apply_event(chain, ev, j)
+            marks.append(Mark(t_apply, j, float(chain.n_red[0]), chain.n, chain.pucks,
+                              chain.mu_p, chain.mu_r))
+            done = True
+        return done
+
+    c_grid = np.zeros(chain.steps + 1)
+    phase = np.searchsorted(schedule_phases(sc)[0], chain.t_grid, side="right")
+    spans = chain.span_p + chain.span_r
+    window = max(int(math.ceil(spans)) + 2, FF_MIN) if math.isfinite(spans) else 0
+    last_change = 0
+    j = 1
+    while j <= chain.steps:
+        if apply_due(j - 1) or phase[j] != phase[j - 1]:
+            last_change = j - 1
+        chain.step(j)
+        c_grid[j] = chain.cum
+        if fast_forward and window and j - window >= last_change and chain.settled() \
+                and _steady(chain.n_list, c_grid, j, window):
+            nxt = int(math.floor(pending[0][0] / tau + 1e-9)) if pending else chain.steps
+            same = int(np.searchsorted(phase[j:], phase[j], side="right"))
+            end = min(nxt, chain.steps, j + same - 1)
+            if end > j:
+                rate = c_grid[j] - c_grid[j - 1]
+                c_grid[j + 1:end + 1] = c_grid[j] + rate * np.arange(1, end - j + 1)
+                chain.fast_forward(end - j)
+                j = end
+        j += 1
+    apply_due(chain.steps)
+    return (chain.t_grid, np.asarray(chain.n_list), c_grid, marks,
+            (chain.kappa, kappa_lna, chain.drift))
+
+
+def _steady(n_list: list[float], c_grid: np.ndarray, j: int, window: int) -> bool:
+    """Whether the red share after steps ``j - window .. j`` stays within :data:`FF_SHARE`
+    of its value after step ``j`` and the switches per step within :data:`FF_RATE`
+    (relative) of the last step's."""
+    n = np.asarray(n_list[j - window:j + 1])
+    if np.abs(n - n[-1]).max() > FF_SHARE:
+        return False
+    inc = np.diff(c_grid[j - window:j + 1])
+    return bool(np.abs(inc - inc[-1]).max() <= FF_RATE * max(abs(inc[-1]), 1e-300))
