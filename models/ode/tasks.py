@@ -7,8 +7,10 @@ robot counts, with a split closure for where a leaver goes and with which counts
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
+from scipy.special import gammaln
 
 from lmms import rule
 from lmms.models.common import (
@@ -18,7 +20,7 @@ from lmms.models.common import (
     observed_shares,
     puck_fractions_at,
 )
-from lmms.models.ode.tables import binom_pmf, fill_matrix
+from lmms.models.ode.tables import fill_matrix
 from lmms.models.ode.urn import push_poly, urn_repeat
 from lmms.scenario import Scenario
 
@@ -45,11 +47,40 @@ from lmms.scenario import Scenario
 
 def split_matrix(h: int, length: int, q: float) -> np.ndarray:
     """``B[a, b] = Bin(b; length - a, q)`` for ``a, b = 0..h`` (0 where ``a > length``)."""
-    out = np.zeros((h + 1, h + 1))
-    q = min(max(q, 0.0), 1.0)
-    for a in range(min(length, h) + 1):
-        out[a, :length - a + 1] = binom_pmf(length - a, q)
+    return split_matrices(h, length, np.array([q]))[0]
+
+
+def split_matrices(h: int, length: int, q: np.ndarray) -> np.ndarray:
+    """:func:`split_matrix` for every share of ``q`` ``(P,)`` at once, ``(P, h + 1, h +
+    1)``, from the cached log binomial coefficients (one array expression for all)."""
+    q = np.clip(np.asarray(q, dtype=np.float64), 0.0, 1.0)
+    out = np.zeros((len(q), h + 1, h + 1))
+    a = np.arange(min(length, h) + 1)
+    n = length - a
+    b = np.arange(h + 1)[None, None, :]
+    inner = (q > 0.0) & (q < 1.0)
+    if inner.any():
+        qi = q[inner][:, None, None]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            logp = _log_coef(h)[n][None] + b * np.log(qi) + (n[None, :, None] - b) * \
+                np.log1p(-qi)
+        out[np.ix_(np.flatnonzero(inner), a)] = np.where(b <= n[None, :, None],
+                                                         np.exp(logp), 0.0)
+    for i in np.flatnonzero(q <= 0.0):
+        out[i, a, 0] = 1.0
+    for i in np.flatnonzero(q >= 1.0):
+        out[i, a, n] = 1.0
     return out
+
+
+@lru_cache(maxsize=64)
+def _log_coef(h: int) -> np.ndarray:
+    """``log C(n, k)`` for ``n, k = 0..h`` (``-inf`` for ``k > n``)."""
+    n = np.arange(h + 1)[:, None]
+    k = np.arange(h + 1)[None, :]
+    with np.errstate(invalid="ignore"):
+        c = gammaln(n + 1) - gammaln(k + 1) - gammaln(np.maximum(n - k, 0) + 1)
+    return np.where(k <= n, c, -np.inf)
 
 
 class MeanFieldK:
@@ -164,16 +195,19 @@ class MeanFieldK:
                 g = [np.where(valid, np.maximum(tj[i][:, None] - ar[None, :], 0.0), 0.0)
                      for i in range(k)]
                 arrive = np.zeros_like(w)
+                rest_p = np.maximum(1.0 - p_bar, 1e-12)
+                rest_r = np.maximum(1.0 - np.diag(s_bar), 1e-12)
+                pairs = [(s, i) for s in range(k) for i in range(k) if i != s]
+                bp_all = split_matrices(hp, lp, [p_bar[i] / rest_p[s] for s, i in pairs])
+                br_all = split_matrices(hr, lr, [s_bar[s, i] / rest_r[s] for s, i in pairs])
                 for s in range(k):
                     f = np.asarray(self.fn(ar[None, :], tj[s][:, None]), dtype=float)
                     leave = w[s] * np.where(valid, np.broadcast_to(f, w[s].shape), 0.0)
                     w[s] -= leave
                     cum += self.n * float(leave.sum())
                     others = [i for i in range(k) if i != s]
-                    rest_p = max(1.0 - p_bar[s], 1e-12)
-                    rest_r = max(1.0 - s_bar[s, s], 1e-12)
-                    bp = {i: split_matrix(hp, lp, p_bar[i] / rest_p) for i in others}
-                    br = {i: split_matrix(hr, lr, s_bar[s, i] / rest_r) for i in others}
+                    bp = {i: bp_all[pairs.index((s, i))] for i in others}
+                    br = {i: br_all[pairs.index((s, i))] for i in others}
                     e = {i: bp[i] @ g[i] @ br[i].T for i in others}
                     tot = sum(e.values())
                     ok = tot > 1e-15
