@@ -14,10 +14,6 @@ hooks:
   - docs/hooks.py
 exclude_docs: |
   hooks.py
-# The derivation of the mean-field model gets a page of its own; until it is in the nav, it
-# builds without a nav entry (add it under Explanation when it lands).
-not_in_nav: |
-  explanation/mean-field.md
 markdown_extensions:
   - admonition
   - attr_list
@@ -69,6 +65,7 @@ nav:
   - Explanation:
       - Architecture: explanation/architecture.md
       - Three levels of model: explanation/levels.md
+      - "The mean-field model: derivation": explanation/mean-field.md
       - Modelling assumptions: explanation/assumptions.md
       - Reliability and bit-identity: explanation/reliability.md
       - Measured results: explanation/results.md

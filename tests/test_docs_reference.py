@@ -161,9 +161,8 @@ def test_nav_lists_every_page():
     text = (ROOT / "mkdocs.yml").read_text(encoding="utf-8")
     nav = set(re.findall(r":\s*(\S+\.md)\s*$", text, flags=re.M))
     pages = {str(p.relative_to(ROOT / "docs")) for p in (ROOT / "docs").rglob("*.md")}
-    waiting = set(re.findall(r"^  (\S+\.md)$", text.split("not_in_nav:")[1], flags=re.M))
     assert nav <= pages, f"nav entries without a page: {nav - pages}"
-    assert pages - nav <= waiting, f"pages missing from the nav: {pages - nav - waiting}"
+    assert pages <= nav, f"pages missing from the nav (mkdocs.yml): {pages - nav}"
     assert "docs/hooks.py" in text and "font: false" in text
 
 
