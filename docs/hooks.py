@@ -488,9 +488,14 @@ def api_source_tree(root: str | None = None) -> str:
 
 
 def on_config(config):
-    """MkDocs hook: lay out the API reference's source tree before any page is read."""
+    """MkDocs hook: lay out the API reference's source tree again (``mkdocs serve`` calls this
+    at every rebuild, so the copy follows the sources)."""
     api_source_tree(os.path.dirname(config["config_file_path"]))
     return config
+
+
+if "mkdocs" in sys.modules:  # loaded by MkDocs: before mkdocstrings sets its search paths
+    api_source_tree()
 
 
 def main(argv: list[str] | None = None) -> int:

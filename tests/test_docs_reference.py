@@ -177,6 +177,10 @@ def test_hook_fills_pages():
 @pytest.mark.skipif(importlib.util.find_spec("mkdocs") is None,
                     reason='MkDocs is not installed (pip install -e ".[docs]")')
 def test_site_builds_strict(tmp_path):
+    """From no API source tree, as on a fresh clone (docs/hooks.py lays it out at load)."""
+    import shutil
+
+    shutil.rmtree(ROOT / "build" / "api-src", ignore_errors=True)
     proc = subprocess.run([sys.executable, "-m", "mkdocs", "build", "--strict", "-q",
                            "-d", str(tmp_path / "site")], cwd=ROOT, capture_output=True,
                           text=True, timeout=300)
