@@ -361,7 +361,7 @@ def scenario_reference() -> str:
         lines += [f"## `[{name}]`", "", _clean(inspect.getdoc(cls)).replace("\n", " "), ""]
         lines += _table(field_rows(name, cls)) + [""]
     lines += ["## `[[schedule.events]]`", "",
-              _clean(inspect.getdoc(S.ScheduleConfig)).replace("\n", " "),
+              _clean(inspect.getdoc(S.ScheduleConfig)).replace("\n", " "), "",
               "Each `[[schedule.events]]` table holds `time` and exactly one action key; the "
               "default schedule is the paper's: `puck_fractions = [0.8, 0.2]` at 10 000 s and "
               "`[0.5, 0.5]` at 20 000 s. An empty list (`events = []` under `[schedule]`, or "
