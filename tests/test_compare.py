@@ -197,18 +197,10 @@ def test_compare_with_a_model_table_does_not_calibrate(ti_runtime, tmp_path) -> 
     (["tradeoff", "--des-runs", "0"], "--des-runs"),
     (["tradeoff", "--reproduce", "no/such/dir"], "no such directory"),
     (["tradeoff", "bad.toml"], "bad.toml"),
-    # the ODE takes no swarm events at K > 2: refused before the embodied and DES levels run
-    (["compare", "k3fail.toml"], "schedule.events[0] (fail at t = 200.0 s)"),
 ])
 def test_bad_input_exits_2_with_one_line(argv, needle, capsys, tmp_path, monkeypatch) -> None:
     monkeypatch.chdir(tmp_path)
     (tmp_path / "bad.toml").write_text("[robots]\ncount = 0\n")
-    (tmp_path / "k3fail.toml").write_text(
-        '[tasks]\nnames = ["red", "green", "blue"]\n'
-        "initial_puck_fractions = [0.2, 0.3, 0.5]\n"
-        "[robots]\ninitial_fractions = [0.4, 0.3, 0.3]\n"
-        "[run]\nduration = 400.0\n"
-        "[[schedule.events]]\ntime = 200.0\nfail = { count = 5 }\n")
     assert _cli(argv + ["--quiet"]) == 2
     err = capsys.readouterr().err
     assert needle in err, err

@@ -525,14 +525,14 @@ def test_invalid_options_are_refused_at_every_k(k: int) -> None:
             ode.simulate_ode(sc, **kw)
         assert "\n" not in str(err.value)
     # what the chain for the number of tasks has, and nothing else
-    wrong = {"closure": "urn"} if k == 2 else {"closure": "slots"}
-    with pytest.raises(ValueError, match=f"for {k} tasks has closure"):
-        ode.simulate_ode(sc, **wrong)
-    if k == 3:
-        with pytest.raises(ValueError, match="for 3 tasks has coupling"):
+    if k == 2:
+        with pytest.raises(ValueError, match="for 2 tasks has closure 'slots' only"):
+            ode.simulate_ode(sc, closure="urn")
+    else:
+        with pytest.raises(ValueError, match="for 3 tasks has coupling 'fixed' only"):
             ode.simulate_ode(sc, coupling="lna")
     r = ode.simulate_ode(sc)
-    assert r.meta["closure"] == ("slots" if k == 2 else "urn")
+    assert r.meta["closure"] == "slots"
     assert r.meta["coupling"] == ("lna" if k == 2 else "fixed")
 
 

@@ -228,8 +228,11 @@ def test_three_tasks_des_follows_a_change_and_swarm_events() -> None:
     at = {t: int(np.searchsorted(des.times, t)) for t in (5000.0, 9000.0)}
     assert (des.alive[:, 0] == 30).all() and (des.alive[:, at[5000.0]] < 30).all()
     assert (des.alive[:, at[9000.0]] == des.alive[:, at[5000.0]] + 6).all()
-    with pytest.raises(ValueError, match="swarm events need K = 2"):
-        simulate_ode(sc)
+    ode = simulate_ode(sc)      # the K-task slot chain takes swarm events too
+    assert ode.alive[0, 0] == 30 and ode.alive[0, -1] == pytest.approx(
+        des.alive[:, -1].mean(), abs=2.5)
+    with pytest.raises(ValueError, match="closure='urn' for 3 tasks"):
+        simulate_ode(sc, closure="urn")
 
 
 def test_weights_move_the_fixed_point_to_the_target() -> None:

@@ -67,6 +67,19 @@ class Cohort:
         self.lp = self.lr = 0
         self.n_red = np.full(copies, red_share)
 
+    @classmethod
+    def of_masses(cls, weight: float, masses: np.ndarray, j_base: int, h: int, dtype
+                  ) -> Cohort:
+        """A cohort with empty histories and the mass ``masses`` ``(rows,)`` per task row
+        (the K-task chain's)."""
+        c = cls(weight, 0.0, j_base, 1, h, dtype)
+        m = np.asarray(masses, dtype=dtype)
+        c.w = m.reshape(len(m), 1, 1).copy()
+        c.z = np.zeros((2 * len(m), 1, h + 1), dtype=dtype)
+        c.z[:, 0, h] = np.tile(m, 2)
+        c.n_red = np.zeros(1)
+        return c
+
     def lengths(self, j: int, hp: int, hr: int, mu_p: float, mu_r: float) -> tuple[int, int]:
         """History lengths after step ``j``."""
         d = j - self.j_base
@@ -109,7 +122,7 @@ class SlotChain:
         self.tau = om.interval_mean
         self.steps = int(math.floor(sc.run.duration / self.tau + 1e-9))
         self.t_grid = np.arange(self.steps + 1) * self.tau
-        s = 2 * copies
+        s = self.rows = 2 * copies                           # task rows
         self.partner = np.arange(s) ^ 1                      # the other task of the same copy
         self.partner_z = np.concatenate([self.partner, s + self.partner])
         self.rule_kw = rule_kw(sc)
@@ -158,17 +171,17 @@ class SlotChain:
     def _set_rates(self, mu_tasks: np.ndarray) -> None:
         """Per block row: the entries per observation (puck rows ``mu_tasks`` per task, robot
         rows ``mu_r``), their sub-step weights, repeat probabilities and history lengths."""
-        e = self.copies
-        mu = np.concatenate([np.tile(mu_tasks, e), np.full(2 * e, self.mu_r)])
+        r = self.rows
+        mu = np.concatenate([np.tile(mu_tasks, r // len(mu_tasks)), np.full(r, self.mu_r)])
         self.k_p = slots.substeps(float(mu_tasks.max())) if mu_tasks.max() > 0 else 0
         self.k_r = slots.substeps(self.mu_r) if self.mu_r > 0 else 0
         k_max = max(self.k_p, self.k_r, 1)
         wts = slots.substep_weights(mu, k_max).astype(self.dtype)
         self.sub = wts[:, :, :, None, None]          # (K, 3, R, 1, 1) for the blocks
         self.sub_w = wts[:, :, :, None]              # (K, 3, R, 1) for the coefficients
-        rep = np.concatenate([np.full(2 * e, self.rep_p), np.full(2 * e, self.rep_r)])
+        rep = np.concatenate([np.full(r, self.rep_p), np.full(r, self.rep_r)])
         self.rep = rep.astype(self.dtype)[:, None] if rep.any() else None
-        self.h_rows = np.concatenate([np.full(2 * e, self.hp), np.full(2 * e, self.hr)])
+        self.h_rows = np.concatenate([np.full(r, self.hp), np.full(r, self.hr)])
         self.grow_p = min(self.k_p, self.margin)
         self.grow_r = min(self.k_r, self.margin)
 
@@ -227,7 +240,7 @@ class SlotChain:
             self._set_conditional_pucks(j)
         q = self._entry_shares(j)
         self.cum_prev = self.cum
-        s = 2 * self.copies
+        s = self.rows
         for c in self.cohorts:
             lp, lr = c.lengths(j, self.hp, self.hr, self.mu_p, self.mu_r)
             full_p, full_r = c.lp == self.hp, c.lr == self.hr
@@ -275,7 +288,7 @@ class SlotChain:
             return
         grow = max(self.grow_p if pucks else 0, self.grow_r if robots else 0)
         self._pad(c, grow, grow)
-        s = 2 * self.copies
+        s = self.rows
         n = c.hi - c.lo
         b = self._bounds_for(c, rows)
         z, qr = c.z[rows], q[rows]
@@ -331,7 +344,7 @@ class SlotChain:
                    ) -> np.ndarray:
         """The joint mass moved by the step operators ``op`` of the puck rows (from the
         left) and of the robot rows (from the right) of a block."""
-        s = 2 * self.copies
+        s = self.rows
         if pucks:
             w = np.matmul(op[:s], w)
         if robots:
@@ -344,7 +357,7 @@ class SlotChain:
         """Both histories' block ``z`` (rows ``rows``) after their common sub-steps: store
         the history that is done, move the joint mass by its operators (dense mode), and
         return the block, operators and joint mass of the one that goes on."""
-        s = 2 * self.copies
+        s = self.rows
         done, going = (slice(s, 2 * s), slice(0, s)) if keep_pucks else \
             (slice(0, s), slice(s, 2 * s))
         c.z[done] = z[done]
@@ -391,7 +404,7 @@ class SlotChain:
     def _normalise(self) -> None:
         """Trim each cohort's window to where the mass is (large grids), renormalise each
         copy, refresh the slot blocks' mass column, record the red share."""
-        s = 2 * self.copies
+        s = self.rows
         h = self.h
         for c in self.cohorts:
             w = c.w

@@ -20,7 +20,8 @@ from lmms.scenario import RANDOM_TASK, AddRobots, Event, FailRobots, Scenario, S
 @dataclass(frozen=True)
 class Mark:
     """The chain just after a swarm event: when it took effect (s), after which step, the red
-    share and expected alive robots then, the puck count and the entry rates in force."""
+    share and expected alive robots then, the puck count and the entry rates in force, and
+    (K > 2) the share of every task."""
 
     time: float
     step: int
@@ -29,6 +30,7 @@ class Mark:
     pucks: int
     mu_p: float
     mu_r: float
+    shares: tuple[float, ...] = ()
 
 
 def apply_event(chain: SlotChain, ev: Event, j: int) -> None:

@@ -92,7 +92,7 @@ def lna(sc: Scenario, om: ObservationModel, margin: int = 3) -> Lna:
     runs = _copies(chain, pre, om, margin, 3)
     runs.field = np.array([n0, n0 + LNA_DELTA, n0])
     c = runs.cohorts[0]
-    s = 2 * runs.copies
+    s = runs.rows
     for row in (5, s + 5):      # copy 2: conditioned on being red (its green row emptied)
         c.z[row] = 0.0
     c.w[5] = 0.0

@@ -29,8 +29,9 @@ def resolve_options(sc: Scenario, method: str, closure: str | None, coupling: st
     """Check ``method``, ``closure`` and ``coupling`` for scenario ``sc`` (ValueError, one
     line) and return the closure and coupling in force: ``(None, None)`` for
     ``method="rate"``; for the mean-field method at K = 2 ``"slots"`` and ``"lna"`` by
-    default (``"fixed"`` may be asked), at K > 2 ``"urn"`` and ``"fixed"`` (the only ones
-    the K-task chain has)."""
+    default (``"fixed"`` may be asked), at K > 2 ``"slots"`` (or ``"urn"``, the own-count
+    chain before the slot closure, kept to compare with) and ``"fixed"``. Swarm events at
+    K > 2 need the slot closure."""
     if not isinstance(method, str) or method not in METHODS:
         raise ValueError(f"method = {method!r}: must be one of {_names(METHODS)}")
     for name, value, allowed in (("closure", closure, CLOSURES),
@@ -45,31 +46,27 @@ def resolve_options(sc: Scenario, method: str, closure: str | None, coupling: st
                                  f"{name}; leave it None with method='rate'")
         return None, None
     k = sc.n_tasks
-    have = {"closure": ("slots",) if k == 2 else ("urn",),
+    have = {"closure": ("slots",) if k == 2 else CLOSURES,
             "coupling": COUPLINGS if k == 2 else ("fixed",)}
     for name, value in (("closure", closure), ("coupling", coupling)):
         if value is not None and value not in have[name]:
             raise ValueError(f"{name} = {value!r}: the mean-field chain for {k} tasks has "
                              f"{name} {_names(have[name])} only")
-    return (closure or have["closure"][0], coupling or have["coupling"][0])
+    closure, coupling = closure or have["closure"][0], coupling or have["coupling"][0]
+    if k > 2 and closure == "urn" and swarm_events(sc):
+        i, ev = swarm_events(sc)[0]
+        raise ValueError(f"schedule.events[{i}] ({EVENT_ACTIONS[type(ev)]} at t = "
+                         f"{ev.time!r} s): closure='urn' for {k} tasks gives every robot "
+                         "histories of the same age; use closure='slots' (the default)")
+    return closure, coupling
 
 
 def check_ode_scenario(sc: Scenario) -> None:
-    """Fail (ValueError, one line naming the event) unless the ODE level can run ``sc``:
-    what both well-mixed models need (:func:`lmms.models.common.check_scenario`) and, with
-    K > 2 tasks, no swarm events (``fail``, ``add``, ``pucks``): the K-task chain gives every
-    robot histories of the same age and keeps the initial observation model. Callers that
-    run several levels (``lmms compare``, ``lmms tradeoff``) call it before anything
-    runs."""
+    """Fail (ValueError, one line) unless the ODE level can run ``sc`` with its default
+    options: what both well-mixed models need (:func:`lmms.models.common.check_scenario`).
+    Callers that run several levels (``lmms compare``, ``lmms tradeoff``) call it before
+    anything runs."""
     check_scenario(sc)
-    if sc.n_tasks > 2 and swarm_events(sc):
-        k, ev = swarm_events(sc)[0]
-        raise ValueError(
-            f"schedule.events[{k}] ({EVENT_ACTIONS[type(ev)]} at t = {ev.time!r} s): the ODE "
-            f"for {sc.n_tasks} tasks gives every robot histories of the same age and keeps "
-            "the initial observation model, so it takes puck_fractions events only; swarm "
-            "events need K = 2 at this level (fail, add, pucks: the embodied and DES levels "
-            "take them)")
 
 
 def check_rate_events(sc: Scenario) -> None:

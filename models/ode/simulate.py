@@ -15,6 +15,7 @@ from lmms.models.common import (
     single_threaded_blas,
     window_starts,
 )
+from lmms.models.ode.chain_k import run_chain_k
 from lmms.models.ode.events import Mark, alive_at, expected_totals, share_at
 from lmms.models.ode.options import check_ode_scenario, check_rate_events, resolve_options
 from lmms.models.ode.rate import rate, rate_k
@@ -87,6 +88,10 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     elif k == 2:
         tg, ng, cg = rate(sc, om)
         xg = np.stack([ng, 1.0 - ng], axis=1)
+    elif method == "mean-field" and closure == "slots":
+        with single_threaded_blas():
+            tg, xg, cg, marks = run_chain_k(sc, om)
+        meta.update(method="mean-field-own", closure=closure, coupling=coupling)
     elif method == "mean-field":
         with single_threaded_blas():
             tg, xg, cg = MeanFieldK(sc, om).run()
@@ -112,8 +117,9 @@ def _result(sc: Scenario, om: ObservationModel, tg: np.ndarray, xg: np.ndarray,
         frac[0, :, 0] = np.clip(frac[0, :, 0], 0.0, 1.0)
         frac[0, :, 1] = 1.0 - frac[0, :, 0]
     else:
+        frac[0, :, 0] = share_at(times, tg, xg[:, 0], marks, [m.shares[0] for m in marks])
         for j in range(1, k):
-            frac[0, :, j] = share_at(times, tg, xg[:, j], marks)
+            frac[0, :, j] = share_at(times, tg, xg[:, j], marks, [m.shares[j] for m in marks])
         np.clip(frac, 0.0, 1.0, out=frac)
     edges = np.append(wst, wst[-1] + sc.run.switch_window) if len(wst) else np.zeros(1)
     cum = np.interp(edges, tg, cg)
