@@ -171,52 +171,55 @@ class SlotChainK(SlotChain):
              for i in range(k)]
         rest_p = np.maximum(1.0 - p_bar, 1e-12)
         rest_r = np.maximum(1.0 - np.diag(s_bar), 1e-12)
-        pairs = [(s, i) for s in range(k) for i in range(k) if i != s]
-        bp_all = split_matrices(hp, lp, [p_bar[i] / rest_p[s] for s, i in pairs])
-        br_all = split_matrices(hr, lr, [s_bar[s, i] / rest_r[s] for s, i in pairs])
+        src, dst = self._pairs()
+        bp = split_matrices(hp, lp, p_bar[dst] / rest_p[src])          # (P, hp+1, hp+1)
+        br = split_matrices(hr, lr, s_bar[src, dst] / rest_r[src])     # (P, hr+1, hr+1)
+        gd = np.stack(g)[dst]                                           # (P, hp+1, hr+1)
         # a leaver's slot of another colour, per cell and slot, over the cell's other entries
         q_p = self._others(zp, hp, lp)
         q_r = self._others(zr, hr, lr)
-        arrive = np.zeros_like(w)
-        arrive_p = np.zeros((k, hp + 1, c.z.shape[2] - 1))
-        arrive_r = np.zeros((k, hr + 1, c.z.shape[2] - 1))
-        bpos = np.arange(hp + 1, dtype=float)[:, None]
-        brpos = np.arange(hr + 1, dtype=float)[:, None]
-        moved = 0.0
-        for s in range(k):
-            f = np.asarray(self.fn(ar[None, :], tj[s][:, None]), dtype=float)
-            leave = w[s] * np.where(valid, np.broadcast_to(f, w[s].shape), 0.0)
-            moved += float(leave.sum())
-            mass_p, mass_r = w[s].sum(axis=1), w[s].sum(axis=0)
-            fp = np.divide(leave.sum(axis=1), mass_p, out=np.zeros_like(mass_p),
-                           where=mass_p > 1e-30)
-            fr = np.divide(leave.sum(axis=0), mass_r, out=np.zeros_like(mass_r),
-                           where=mass_r > 1e-30)
-            w[s] -= leave
-            zp[s, :, :-1] *= (1.0 - fp)[:, None]
-            zr[s, :, :-1] *= (1.0 - fr)[:, None]
-            others = [i for i in range(k) if i != s]
-            bp = {i: bp_all[pairs.index((s, i))] for i in others}
-            br = {i: br_all[pairs.index((s, i))] for i in others}
-            tot = sum(bp[i] @ g[i] @ br[i].T for i in others)
-            ok = tot > 1e-15
-            m = np.divide(leave, tot, out=np.zeros_like(leave), where=ok)
-            flat = np.where(ok, 0.0, leave) / (k - 1)
-            for i in others:
-                arrive[i] += g[i] * (bp[i].T @ m @ br[i])
-                # mass from (s, a_p) to (i, b_p), and from (s, a_r) to (i, b_r)
-                a_p = bp[i] * ((m @ br[i]) @ g[i].T)
-                a_r = br[i] * ((m.T @ bp[i]) @ g[i])
-                if flat.any():
-                    arrive[i] += bp[i].T @ flat @ br[i]
-                    a_p += bp[i] * flat.sum(axis=1)[:, None]
-                    a_r += br[i] * flat.sum(axis=0)[:, None]
-                arrive_p[i] += bpos * (a_p.T @ q_p[s])
-                arrive_r[i] += brpos * (a_r.T @ q_r[s])
-        w += arrive
-        zp[:, :, :-1] += arrive_p
-        zr[:, :, :-1] += arrive_r
-        self.cum += c.weight * moved
+        f = np.asarray(self.fn(ar[None, None, :], np.stack(tj)[:, :, None]), dtype=float)
+        leave = w * np.where(valid[None], np.broadcast_to(f, w.shape), 0.0)   # (K, ., .)
+        mass_p, mass_r = w.sum(axis=2), w.sum(axis=1)
+        fp = np.divide(leave.sum(axis=2), mass_p, out=np.zeros_like(mass_p),
+                       where=mass_p > 1e-30)
+        fr = np.divide(leave.sum(axis=1), mass_r, out=np.zeros_like(mass_r),
+                       where=mass_r > 1e-30)
+        # where it goes: in proportion to the deficit of the counts it arrives with
+        brt = br.transpose(0, 2, 1)
+        tot = np.matmul(np.matmul(bp, gd), brt).reshape(k, k - 1, hp + 1, hr + 1).sum(axis=1)
+        ok = tot > 1e-15
+        m = np.divide(leave, tot, out=np.zeros_like(leave), where=ok)[src]
+        bpt = bp.transpose(0, 2, 1)
+        arrive = gd * np.matmul(np.matmul(bpt, m), br)
+        a_p = bp * np.matmul(np.matmul(m, br), gd.transpose(0, 2, 1))
+        a_r = br * np.matmul(np.matmul(m.transpose(0, 2, 1), bp), gd)
+        flat = np.where(ok, 0.0, leave) / (k - 1)
+        if flat.any():
+            fl = flat[src]
+            arrive += np.matmul(np.matmul(bpt, fl), br)
+            a_p += bp * fl.sum(axis=2)[:, :, None]
+            a_r += br * fl.sum(axis=1)[:, :, None]
+        bpos = np.arange(hp + 1, dtype=float)[None, :, None]
+        brpos = np.arange(hr + 1, dtype=float)[None, :, None]
+        slots_p = bpos * np.matmul(a_p.transpose(0, 2, 1), q_p[src])
+        slots_r = brpos * np.matmul(a_r.transpose(0, 2, 1), q_r[src])
+        w -= leave
+        zp[:, :, :-1] *= (1.0 - fp)[:, :, None]
+        zr[:, :, :-1] *= (1.0 - fr)[:, :, None]
+        for i in range(k):      # the pairs arriving on i
+            sel = dst == i
+            w[i] += arrive[sel].sum(axis=0)
+            zp[i, :, :-1] += slots_p[sel].sum(axis=0)
+            zr[i, :, :-1] += slots_r[sel].sum(axis=0)
+        self.cum += c.weight * float(leave.sum())
+
+    def _pairs(self) -> tuple[np.ndarray, np.ndarray]:
+        """Source and destination of every ordered pair of distinct tasks, by source."""
+        k = self.k
+        src = np.repeat(np.arange(k), k - 1)
+        dst = np.array([i for s in range(k) for i in range(k) if i != s])
+        return src, dst
 
     @staticmethod
     def _others(z: np.ndarray, h: int, length: int) -> np.ndarray:
