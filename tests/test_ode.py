@@ -529,11 +529,10 @@ def test_invalid_options_are_refused_at_every_k(k: int) -> None:
         with pytest.raises(ValueError, match="for 2 tasks has closure 'slots' only"):
             ode.simulate_ode(sc, closure="urn")
     else:
-        with pytest.raises(ValueError, match="for 3 tasks has coupling 'fixed' only"):
-            ode.simulate_ode(sc, coupling="lna")
+        with pytest.raises(ValueError, match="urn own-count chain for 3 tasks has coupling"):
+            ode.simulate_ode(sc, closure="urn", coupling="lna")
     r = ode.simulate_ode(sc)
-    assert r.meta["closure"] == "slots"
-    assert r.meta["coupling"] == ("lna" if k == 2 else "fixed")
+    assert r.meta["closure"] == "slots" and r.meta["coupling"] == "lna"
 
 
 def test_an_amplified_red_count_keeps_the_fixed_total() -> None:

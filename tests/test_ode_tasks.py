@@ -42,7 +42,7 @@ def test_at_two_tasks_it_is_the_two_task_chain() -> None:
                           ProportionChange(2000.0, [0.5, 0.5])]
     om = ObservationModel.from_scenario(sc)
     _, n2, c2, _, _ = run_chain(sc, om, coupling="fixed", fast_forward=False)
-    _, xk, ck, _ = run_chain_k(sc, om)
+    _, xk, ck, _ = run_chain_k(sc, om, coupling="fixed")
     assert np.abs(n2 - xk[:, 0]).max() < 1e-4
     assert ck[-1] == pytest.approx(c2[-1], rel=2e-4)
     np.testing.assert_allclose(xk.sum(axis=1), 1.0, atol=1e-12)
@@ -50,19 +50,20 @@ def test_at_two_tasks_it_is_the_two_task_chain() -> None:
 
 def test_three_tasks_switch_and_divide_like_the_des() -> None:
     """Three tasks, one change of the puck shares: the slot chain's switching rate within
-    20 % (the others' spread is not carried at K > 2: the fixed total under-predicts, as at
-    K = 2) plus 3 standard errors of the DES's, and the mean shares within an RMS of 0.03;
-    the urn own-count chain (``closure="urn"``) switches less."""
+    8 % plus 3 standard errors of the DES's, and the mean shares within an RMS of 0.03; with
+    a total fixed at ``N x_s`` (no spread of the others) it switches less, the urn
+    own-count chain (``closure="urn"``) less still."""
     sc = _three()
     hours = sc.run.duration / 3600.0
     d = simulate_des(sc, runs=6, seed=2)
     per = _per_hour(d, hours)
     se = per.std(ddof=1) / np.sqrt(len(per))
     o = simulate_ode(sc)
+    fixed = simulate_ode(sc, coupling="fixed")
     u = simulate_ode(sc, closure="urn")
     rate = float(_per_hour(o, hours)[0])
-    assert abs(rate - per.mean()) < 0.2 * per.mean() + 3 * se
-    assert float(_per_hour(u, hours)[0]) < rate
+    assert abs(rate - per.mean()) < 0.08 * per.mean() + 3 * se
+    assert float(_per_hour(u, hours)[0]) < float(_per_hour(fixed, hours)[0]) < rate
     rms = float(np.sqrt(np.mean((o.robot_fraction[0] - d.robot_fraction.mean(axis=0)) ** 2)))
     assert rms < 0.03
     np.testing.assert_allclose(o.robot_fraction[0].sum(axis=1), 1.0, atol=1e-9)

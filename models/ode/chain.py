@@ -179,7 +179,8 @@ class SlotChain:
         wts = slots.substep_weights(mu, k_max).astype(self.dtype)
         self.sub = wts[:, :, :, None, None]          # (K, 3, R, 1, 1) for the blocks
         self.sub_w = wts[:, :, :, None]              # (K, 3, R, 1) for the coefficients
-        rep = np.concatenate([np.full(r, self.rep_p), np.full(r, self.rep_r)])
+        rep = np.concatenate([np.full(r, self.rep_p),
+                              np.broadcast_to(np.asarray(self.rep_r, dtype=float), (r,))])
         self.rep = rep.astype(self.dtype)[:, None] if rep.any() else None
         self.h_rows = np.concatenate([np.full(r, self.hp), np.full(r, self.hr)])
         self.grow_p = min(self.k_p, self.margin)

@@ -14,8 +14,9 @@ counts. The arriving robot's slots: a slot of the leaver that was not of colour 
 m_i`` of it, ``m_i`` the slot's own-colour mean in its cell) is of colour ``j`` with the
 split's share ``b / (L - a)`` given the ``b`` entries of colour ``j`` it arrives with, so the
 slot profiles stay consistent with the counts. At K = 2 the split is exact (``b = L - a``)
-and this is the two-task chain with ``coupling="fixed"`` (tests/test_tasks.py checks it).
-Swarm events act on the cohorts as at K = 2 (:func:`apply_event_k`).
+and this is the two-task chain with ``coupling="fixed"`` (tests/test_ode_tasks.py checks
+it). The others' spread per task comes from each task's two-task chain against the rest
+(:func:`run_chain_k`). Swarm events act on the cohorts as at K = 2 (:func:`apply_event_k`).
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ import numpy as np
 from lmms import rule
 from lmms.models.common import (
     ObservationModel,
+    chain_inflation,
+    chain_repeat,
     density_scaled,
     event_apply_time,
     initial_task_counts,
@@ -68,7 +71,11 @@ class SlotChainK(SlotChain):
         self.p_now = observed_shares(puck_fractions_at(sc, self.t_grid), self.mis)
         self.cond = False             # the base step's per-phase rates: not used here
         self.conditional = om.conditional
-        self.kappa, self.drift, self.field = 0.0, 1.0, None
+        # the others' spread per task and the robot history's drift inflation (docs,
+        # approximation (b)); set by run_chain_k from each task's two-task estimate
+        self.kappa = np.zeros(k)
+        self.drift = np.ones(k)
+        self.field = None
         self._tables, self._bounds, self._diag = {}, {}, {}
         self.set_density(om, 0)
         x0 = initial_task_counts(sc) / self.n
@@ -106,9 +113,12 @@ class SlotChainK(SlotChain):
             else:
                 self.p_own = own
             self.rep_p = urn_repeat(om.repeat_chain("pucks", self.hp))
-            self.rep_r = urn_repeat(om.repeat_chain("robots", self.hr))
         else:
             self.p_own = self.p_now
+        c_r = om.repeat_chain("robots", self.hr) if self.conditional else 0.0
+        self.rep_r = np.array([urn_repeat(chain_repeat(chain_inflation(c_r, self.hr) * d,
+                                                       self.hr)) if d > 1.0 else
+                               urn_repeat(c_r) for d in self.drift])
         self._set_rates(np.full(self.k, self.mu_p))
 
     def seen_k(self, x: np.ndarray) -> np.ndarray:
@@ -116,14 +126,16 @@ class SlotChainK(SlotChain):
         n, k = self.n, self.k
         if n < 2:
             return np.zeros((k, k))
+        # the others on each task j given the observer's task s: N x_j - [j = s] plus the
+        # spread's offset kappa_s ([j = s] - x_j) (rows still sum to N - 1)
+        eye = np.eye(k)
+        cnt = n * x[None, :] - eye + self.kappa[:, None] * (eye - x[None, :])
         if self.conditional:  # the observer's own task weighted by robots_own_bias
-            cnt = np.clip(n * x[None, :] - np.eye(k), 0.0, None)
-            cnt = cnt * np.where(np.eye(k) > 0, self.bias, 1.0)
+            cnt = np.clip(cnt, 0.0, None) * np.where(eye > 0, self.bias, 1.0)
             tot = cnt.sum(axis=1, keepdims=True)
             return observed_shares(np.divide(cnt, tot, out=np.zeros_like(cnt), where=tot > 0),
                                    self.mis)
-        return observed_shares(np.clip((n * x[None, :] - np.eye(k)) / (n - 1), 0.0, 1.0),
-                               self.mis)
+        return observed_shares(np.clip(cnt / (n - 1), 0.0, 1.0), self.mis)
 
     def _entry_shares(self, j: int) -> np.ndarray:
         seen = self.seen_k(self.x)
@@ -304,13 +316,46 @@ def apply_event_k(chain: SlotChainK, ev: Event, j: int) -> None:
     chain.x = chain.shares()
 
 
-def run_chain_k(sc: Scenario, om: ObservationModel
+def task_against_rest(sc: Scenario, s: int) -> Scenario:
+    """The two-task scenario of task ``s`` against the others together (initial shares of
+    robots and pucks, the rest of ``sc`` as it is; no events): what :func:`run_chain_k`
+    estimates task ``s``'s spread with."""
+    two = sc.copy()
+    x = float(initial_task_counts(sc)[s]) / sc.robots.count
+    p = float(sc.tasks.initial_puck_fractions[s])
+    w = sc.tasks.task_weights()
+    two.tasks.names = [sc.tasks.names[s], "rest"]
+    two.tasks.colours = []
+    two.tasks.weights = [] if rule.is_uniform(w) else \
+        [float(w[s]), float(np.mean(np.delete(np.asarray(w), s)))]
+    two.robots.initial_fractions = [x, 1.0 - x]
+    two.tasks.initial_puck_fractions = [p, 1.0 - p]
+    two.schedule.events = []
+    return two
+
+
+def run_chain_k(sc: Scenario, om: ObservationModel, coupling: str = "lna"
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Mark]]:
     """Step the K-task slot chain through the run with the schedule's swarm events (as
     :func:`~lmms.models.ode.run.run_chain`); returns step times (s), the shares ``(steps +
     1, K)``, the cumulative expected switches and one mark per event (its ``shares`` the
-    state just after it)."""
+    state just after it).
+
+    ``coupling="lna"``: each task's spread ``kappa_s`` and drift inflation are the
+    linear-noise estimate of the two-task chain of that task against the others together
+    (:func:`task_against_rest`; kept where at most binomial, as at K = 2): the robots on a
+    task regulate their count against all the others, as at K = 2 against the other task.
+    ``"fixed"``: a total fixed at ``N x_s``."""
     chain = SlotChainK(sc, om)
+    if coupling == "lna":
+        from lmms.models.ode.lna import lna
+
+        for s in range(chain.k):
+            est = lna(task_against_rest(sc, s), om)
+            if est.kappa <= 1.0:
+                chain.kappa[s] = est.kappa
+                chain.drift[s] = est.drift_inflation(chain.n, chain.hr, chain.mu_r)
+        chain.set_density(om, 0)
     duration = float(sc.run.duration)
     pending = [(event_apply_time(sc, ev.time), i, ev) for i, ev in swarm_events(sc)]
     pending = sorted((p for p in pending if p[0] < duration), key=lambda p: (p[0], p[1]))

@@ -30,8 +30,9 @@ def resolve_options(sc: Scenario, method: str, closure: str | None, coupling: st
     line) and return the closure and coupling in force: ``(None, None)`` for
     ``method="rate"``; for the mean-field method at K = 2 ``"slots"`` and ``"lna"`` by
     default (``"fixed"`` may be asked), at K > 2 ``"slots"`` (or ``"urn"``, the own-count
-    chain before the slot closure, kept to compare with) and ``"fixed"``. Swarm events at
-    K > 2 need the slot closure."""
+    chain before the slot closure, kept to compare with) and ``"lna"`` (``"fixed"`` may be
+    asked; the urn chain has ``"fixed"`` only). Swarm events at K > 2 need the slot
+    closure."""
     if not isinstance(method, str) or method not in METHODS:
         raise ValueError(f"method = {method!r}: must be one of {_names(METHODS)}")
     for name, value, allowed in (("closure", closure, CLOSURES),
@@ -46,13 +47,19 @@ def resolve_options(sc: Scenario, method: str, closure: str | None, coupling: st
                                  f"{name}; leave it None with method='rate'")
         return None, None
     k = sc.n_tasks
+    explicit_coupling = coupling is not None
     have = {"closure": ("slots",) if k == 2 else CLOSURES,
-            "coupling": COUPLINGS if k == 2 else ("fixed",)}
+            "coupling": COUPLINGS}
     for name, value in (("closure", closure), ("coupling", coupling)):
         if value is not None and value not in have[name]:
             raise ValueError(f"{name} = {value!r}: the mean-field chain for {k} tasks has "
                              f"{name} {_names(have[name])} only")
     closure, coupling = closure or have["closure"][0], coupling or have["coupling"][0]
+    if k > 2 and closure == "urn":
+        if coupling == "lna" and explicit_coupling:
+            raise ValueError("coupling = 'lna': the urn own-count chain for "
+                             f"{k} tasks has coupling 'fixed' only")
+        coupling = "fixed"
     if k > 2 and closure == "urn" and swarm_events(sc):
         i, ev = swarm_events(sc)[0]
         raise ValueError(f"schedule.events[{i}] ({EVENT_ACTIONS[type(ev)]} at t = "

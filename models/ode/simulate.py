@@ -90,7 +90,7 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
         xg = np.stack([ng, 1.0 - ng], axis=1)
     elif method == "mean-field" and closure == "slots":
         with single_threaded_blas():
-            tg, xg, cg, marks = run_chain_k(sc, om)
+            tg, xg, cg, marks = run_chain_k(sc, om, coupling)
         meta.update(method="mean-field-own", closure=closure, coupling=coupling)
     elif method == "mean-field":
         with single_threaded_blas():
