@@ -42,7 +42,8 @@ def test_at_two_tasks_it_is_the_two_task_chain() -> None:
                           ProportionChange(2000.0, [0.5, 0.5])]
     om = ObservationModel.from_scenario(sc)
     _, n2, c2, _, _ = run_chain(sc, om, coupling="fixed", fast_forward=False)
-    _, xk, ck, _ = run_chain_k(sc, om, coupling="fixed")
+    _, xk, ck, _, spread = run_chain_k(sc, om, coupling="fixed")
+    assert spread == ([0.0, 0.0], [1.0, 1.0])
     assert np.abs(n2 - xk[:, 0]).max() < 1e-4
     assert ck[-1] == pytest.approx(c2[-1], rel=2e-4)
     np.testing.assert_allclose(xk.sum(axis=1), 1.0, atol=1e-12)
@@ -63,6 +64,7 @@ def test_three_tasks_switch_and_divide_like_the_des() -> None:
     u = simulate_ode(sc, closure="urn")
     rate = float(_per_hour(o, hours)[0])
     assert abs(rate - per.mean()) < 0.08 * per.mean() + 3 * se
+    assert all(0.0 < x < 1.0 for x in o.meta["others_kappa"])      # regulated counts
     assert float(_per_hour(u, hours)[0]) < float(_per_hour(fixed, hours)[0]) < rate
     rms = float(np.sqrt(np.mean((o.robot_fraction[0] - d.robot_fraction.mean(axis=0)) ** 2)))
     assert rms < 0.03

@@ -335,11 +335,12 @@ def task_against_rest(sc: Scenario, s: int) -> Scenario:
 
 
 def run_chain_k(sc: Scenario, om: ObservationModel, coupling: str = "lna"
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Mark]]:
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Mark],
+                           tuple[list[float], list[float]]]:
     """Step the K-task slot chain through the run with the schedule's swarm events (as
     :func:`~lmms.models.ode.run.run_chain`); returns step times (s), the shares ``(steps +
-    1, K)``, the cumulative expected switches and one mark per event (its ``shares`` the
-    state just after it).
+    1, K)``, the cumulative expected switches, one mark per event (its ``shares`` the
+    state just after it) and the spread and drift inflation used per task.
 
     ``coupling="lna"``: each task's spread ``kappa_s`` and drift inflation are the
     linear-noise estimate of the two-task chain of that task against the others together
@@ -376,4 +377,5 @@ def run_chain_k(sc: Scenario, om: ObservationModel, coupling: str = "lna"
         chain.step(j)
         c_grid[j] = chain.cum
     apply_due(chain.steps)
-    return chain.t_grid, np.asarray(chain.xs), c_grid, marks
+    return (chain.t_grid, np.asarray(chain.xs), c_grid, marks,
+            (chain.kappa.tolist(), chain.drift.tolist()))

@@ -50,9 +50,10 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     count (``int64`` while every count is certain). ``meta``: ``level="ode"``, ``method``
     (``"mean-field-own"`` / ``"rate-marginal"`` for K > 2), ``wall_seconds``,
     ``observation_model`` (of the initial swarm); mean-field: ``closure``, ``coupling``;
-    K = 2 mean-field also ``others_kappa`` (the spread used; 0 for the fixed total),
-    ``others_kappa_lna`` (the linear-noise estimate, or None) and ``others_drift_inflation``
-    (the robot history's extra spread used, 1 for none).
+    mean-field with the slot closure also ``others_kappa`` (the spread used; 0 for the
+    fixed total; per task at K > 2) and ``others_drift_inflation`` (the robot history's extra
+    spread used, 1 for none), at K = 2 ``others_kappa_lna`` (the linear-noise estimate, or
+    None).
 
     Agreement with the DES on the paper scenario (20 robots, 30 000 s; DES 30 runs, seed 7;
     mean-field with the default ``coupling="lna"``, in brackets ``"fixed"``):
@@ -90,8 +91,9 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
         xg = np.stack([ng, 1.0 - ng], axis=1)
     elif method == "mean-field" and closure == "slots":
         with single_threaded_blas():
-            tg, xg, cg, marks = run_chain_k(sc, om, coupling)
-        meta.update(method="mean-field-own", closure=closure, coupling=coupling)
+            tg, xg, cg, marks, spread = run_chain_k(sc, om, coupling)
+        meta.update(method="mean-field-own", closure=closure, coupling=coupling,
+                    others_kappa=spread[0], others_drift_inflation=spread[1])
     elif method == "mean-field":
         with single_threaded_blas():
             tg, xg, cg = MeanFieldK(sc, om).run()
