@@ -9,12 +9,14 @@ each part of this package is one idea of it:
 - :mod:`~lmms.models.ode.options`: the options and scenario checks (every K);
 - :mod:`~lmms.models.ode.tables`: probability tables shared by the models;
 - :mod:`~lmms.models.ode.slots` and :mod:`~lmms.models.ode.urn`: the history closures;
-- :mod:`~lmms.models.ode.chain`: the two-task mean-field chain (one observation a step);
+- :mod:`~lmms.models.ode.chain` and :mod:`~lmms.models.ode.cohort`: the two-task
+  mean-field chain (one observation a step) and its cohorts;
+- :mod:`~lmms.models.ode.chain_k`: the mean-field chain for K > 2 tasks (slot closure);
 - :mod:`~lmms.models.ode.events`: swarm events and the outputs between them;
 - :mod:`~lmms.models.ode.lna`: the linear-noise coupling to the others' red count;
 - :mod:`~lmms.models.ode.run`: the two-task run (coupling, events, steady fast-forward);
 - :mod:`~lmms.models.ode.rate`: the rate equations (two and K tasks);
-- :mod:`~lmms.models.ode.tasks`: the mean-field chain for K > 2 tasks.
+- :mod:`~lmms.models.ode.tasks`: the split closure and the urn own-count chain (K > 2).
 """
 
 from lmms.models.ode.events import expected_failures

@@ -38,7 +38,8 @@ from lmms.models.common import (
     puck_fractions_at,
     swarm_events,
 )
-from lmms.models.ode.chain import TOL, Cohort, SlotChain
+from lmms.models.ode.chain import TOL, SlotChain
+from lmms.models.ode.cohort import Cohort
 from lmms.models.ode.events import Mark, expected_failures, whole
 from lmms.models.ode.tasks import split_matrices
 from lmms.models.ode.urn import urn_repeat

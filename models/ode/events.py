@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from lmms.models.common import ObservationModel, density_scaled
-from lmms.models.ode.chain import Cohort, SlotChain
+from lmms.models.ode.chain import SlotChain
+from lmms.models.ode.cohort import Cohort
 from lmms.models.ode.tables import binom_pmf
 from lmms.scenario import RANDOM_TASK, AddRobots, Event, FailRobots, Scenario, SetPuckCount
 

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from lmms.models.common import ObservationModel
-from lmms.models.ode.chain import Cohort, SlotChain
+from lmms.models.ode.chain import SlotChain
+from lmms.models.ode.cohort import Cohort
 from lmms.scenario import Scenario
 
 #: The field perturbation (share of robots), the response runs' stop rule (the task
