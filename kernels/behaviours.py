@@ -11,6 +11,7 @@ import math
 import taichi as ti
 
 from lmms.kernels import fastmath, rng
+from lmms.kernels.params import Param
 
 # Behaviour codes (what moved the robot in the last tick).
 WANDERING = 0
@@ -25,6 +26,16 @@ AVOID_SIGN = 5  # rng purpose for breaking a head-on tie when starting to avoid
 class BehavioursMixin:
     """Table I arbitration, avoiding, servoing, grasping and wandering. Mixed into World."""
 
+    ws_min = Param(doc="wandering: shortest straight run, s")
+    ws_max = Param(doc="wandering: longest straight run, s")
+    ws_span = Param(doc="ws_max - ws_min, s")
+    wt_min = Param(doc="wandering: shortest arc, s")
+    wt_span = Param(doc="wt_max - wt_min, s")
+    wr_min = Param(doc="wandering: slowest arc turn rate, rad/s")
+    wr_span = Param(doc="wr_max - wr_min, rad/s")
+    servo_gain = Param(doc="visual servoing: turn rate per radian of bearing, 1/s")
+    avoid_rate = Param(doc="avoiding: turn rate, rad/s")
+
     def _configure_behaviours(self, sc) -> None:
         """Behaviour parameters (SI units, radians)."""
         ctl = sc.controller
@@ -32,6 +43,9 @@ class BehavioursMixin:
         self.wt_min, self.wt_max = float(ctl.wander_turn_min), float(ctl.wander_turn_max)
         self.wr_min = math.radians(ctl.wander_turn_rate_min_deg)
         self.wr_max = math.radians(ctl.wander_turn_rate_max_deg)
+        self.ws_span = self.ws_max - self.ws_min
+        self.wt_span = self.wt_max - self.wt_min
+        self.wr_span = self.wr_max - self.wr_min
         self.servo_gain = float(ctl.servo_gain)
         self.avoid_rate = math.radians(ctl.avoid_turn_rate_deg)
         self.grasp_any = bool(ctl.grasp_any_type)
@@ -97,8 +111,8 @@ class BehavioursMixin:
             if self.wphase[e, i] == 0:
                 self.wphase[e, i] = 1
                 u = rng.uniform(self.seed, run, me, t, rng.WANDER_DURATION)
-                timer += self.wt_min + (self.wt_max - self.wt_min) * u
-                mag = self.wr_min + (self.wr_max - self.wr_min) * rng.uniform(
+                timer += self.wt_min + self.wt_span * u
+                mag = self.wr_min + self.wr_span * rng.uniform(
                     self.seed, run, me, t, rng.WANDER_RATE)
                 rate = mag
                 if rng.uniform(self.seed, run, me, t, rng.WANDER_SIGN) < 0.5:
@@ -106,7 +120,7 @@ class BehavioursMixin:
             else:
                 self.wphase[e, i] = 0
                 u = rng.uniform(self.seed, run, me, t, rng.WANDER_DURATION)
-                timer += self.ws_min + (self.ws_max - self.ws_min) * u
+                timer += self.ws_min + self.ws_span * u
                 rate = 0.0
         self.wtimer[e, i] = timer
         self.wrate[e, i] = rate

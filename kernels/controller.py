@@ -28,7 +28,8 @@ import numpy as np
 import taichi as ti
 
 from lmms import rule as rules
-from lmms.kernels import rng
+from lmms.kernels import rng, shapes
+from lmms.kernels.params import I32, Param
 from lmms.kernels.status import ACTIVE
 
 
@@ -46,6 +47,14 @@ def switch_probability(r_own, p_own):
 class ControllerMixin:
     """The control step and the decision rule. Mixed into :class:`World`."""
 
+    obs_dist = Param(doc="odometry between observations, m")
+    task_w = Param(vector=True, doc="tasks.weights (K entries)")
+    # a tabulated rule's table layout (flat fields: :meth:`_alloc_rule`)
+    rule_nr = Param(I32, doc="entries of the robot-share grid")
+    rule_np = Param(I32, doc="entries of the puck-share grid")
+    rule_rw = Param(I32, doc="row length of rule_ridx (HRmax + 1)")
+    rule_pw = Param(I32, doc="row length of rule_pidx (HPmax + 1)")
+
     def _configure_controller(self, sc) -> None:
         """Controller constants: the observation distance, the rule (formula or table) and
         the task weights (compile-time constants)."""
@@ -54,16 +63,19 @@ class ControllerMixin:
         self.task_w = [float(w) for w in sc.tasks.task_weights()]
         self.weighted = not rules.is_uniform(self.task_w)
         self.tabulated = self.rule_name != rules.DEFAULT_RULE
+        self.rule_nr = self.rule_np = self.rule_rw = self.rule_pw = 0  # set by _alloc_rule
         refusal = rules.kernel_refusal(self.rule_name, self.task_w, self.K)
         if refusal is not None:
             raise ValueError(refusal)
 
-    def _alloc_rule(self) -> None:
+    def _prepare_rule(self) -> None:
         """The rule's table (tabulated rules only): probabilities ``rule_tab[row, ir, ip]``
         on the share grids (:func:`lmms.rule.share_grid`) of orders ``hr_t >= HRmax`` and
         ``hp_t >= HPmax``, and ``rule_ridx[l, k]`` / ``rule_pidx[l, k]``, the grid position of
         the share k / l. ``World(rule_table=(table, hr_t, hp_t))`` gives the table; else it
-        is looked up for this world's largest histories."""
+        is looked up for this world's largest histories. Each is stored flat in a field of a
+        size class (:mod:`lmms.kernels.shapes`) and indexed with run-time strides, so the
+        history lengths and the table's size are data, not code."""
         if not self.tabulated:
             return
         if self._rule_given is None:
@@ -74,22 +86,35 @@ class ControllerMixin:
             if hr_t < self.HRmax or hp_t < self.HPmax:
                 raise ValueError(f"rule_table for histories ({hr_t}, {hp_t}) is too small for "
                                  f"({self.HRmax}, {self.HPmax})")
-        self._rule_np = np.asarray(tab, dtype=np.float32)
-        self._rule_ri = np.ascontiguousarray(rules.share_grid(hr_t)[1][:self.HRmax + 1,
-                                                                      :self.HRmax + 1])
-        self._rule_pi = np.ascontiguousarray(rules.share_grid(hp_t)[1][:self.HPmax + 1,
-                                                                      :self.HPmax + 1])
-        self.rule_tab = self._field(ti.f32, self._rule_np.shape)
-        self.rule_ridx = self._field(ti.i32, self._rule_ri.shape)
-        self.rule_pidx = self._field(ti.i32, self._rule_pi.shape)
+        tab = np.asarray(tab, dtype=np.float32)
+        self.rule_nr, self.rule_np = int(tab.shape[1]), int(tab.shape[2])
+        self.rule_rw, self.rule_pw = self.HRmax + 1, self.HPmax + 1
+        self._rule_np = tab.ravel()
+        self._rule_ri = np.ascontiguousarray(
+            rules.share_grid(hr_t)[1][:self.HRmax + 1, :self.HRmax + 1]).ravel()
+        self._rule_pi = np.ascontiguousarray(
+            rules.share_grid(hp_t)[1][:self.HPmax + 1, :self.HPmax + 1]).ravel()
+        for name, a in (("RT", self._rule_np), ("RRI", self._rule_ri), ("RPI", self._rule_pi)):
+            n = len(a) if self._exact_shapes else shapes.size_class(len(a))
+            self._dims[name] = (n, len(a))
+
+    def _alloc_rule(self) -> None:
+        """The fields of :meth:`_prepare_rule`'s table."""
+        if not self.tabulated:
+            return
+        self.rule_tab = self._field(ti.f32, ("RT",), counted=False)
+        self.rule_ridx = self._field(ti.i32, ("RRI",), counted=False)
+        self.rule_pidx = self._field(ti.i32, ("RPI",), counted=False)
 
     def _fill_rule(self) -> None:
         """Copy the rule's table into its fields (after the tree is finalised)."""
         if not self.tabulated:
             return
-        self.rule_tab.from_numpy(self._rule_np)
-        self.rule_ridx.from_numpy(self._rule_ri)
-        self.rule_pidx.from_numpy(self._rule_pi)
+        for f, a in ((self.rule_tab, self._rule_np), (self.rule_ridx, self._rule_ri),
+                     (self.rule_pidx, self._rule_pi)):
+            full = np.zeros(f.shape, a.dtype)
+            full[:len(a)] = a
+            f.from_numpy(full)
 
     @ti.func
     def control_step(self, e, i, t, x, y, c, s, robot_parallel: ti.template()):
@@ -167,8 +192,9 @@ class ControllerMixin:
             row = 0
             if ti.static(self.weighted):
                 row = task
-            prob = self.rule_tab[row, self.rule_ridx[lr, self.rh_cnt[e, i, task]],
-                                 self.rule_pidx[lp, self.ph_cnt[e, i, task]]]
+            ir = self.rule_ridx[lr * self.rule_rw + self.rh_cnt[e, i, task]]
+            ip = self.rule_pidx[lp * self.rule_pw + self.ph_cnt[e, i, task]]
+            prob = self.rule_tab[(row * self.rule_nr + ir) * self.rule_np + ip]
         return prob
 
     @ti.func

@@ -27,9 +27,10 @@ never changes a result (the property the drivers' bit-identity rests on).
   start of the tick.
 """
 
-import math
-
 import taichi as ti
+
+from lmms.kernels import layout, shapes
+from lmms.kernels.params import Param
 
 #: where a voided slot of the puck grid puts its copy of the position, m: far outside any
 #: arena, so that no exact test (cone, jaws, sight line, overlap) can match it, and its square
@@ -46,33 +47,28 @@ class GridsMixin:
     #: larger ones in parallel blocks (tests set 0 to run the parallel path at small sizes)
     serial_scan_max_cells = 1 << 16
 
+    nb_r2 = Param(doc="env-parallel neighbour lists: squared reach, m^2")
+    free_r2 = Param(doc="collision broad phase: squared centre distance that cannot close, m^2")
+    inv_cell = Param(doc="1 / the puck grid's cell size, 1/m")
+    inv_rcell = Param(doc="1 / the robot grid's cell size, 1/m")
+
     def _configure_grids(self, sc) -> None:
-        """Cell sizes and grid dimensions (compile-time constants)."""
-        N, P = self.N, self.P
+        """Neighbour and collision reach (run-time numbers); the grids' dimensions follow
+        from the shape plan (:meth:`_plan_shapes`)."""
         # neighbour lists for sonar and collisions: robots within nb_r at the tick's start
         # (the sonar reach, or the farthest two bodies can close in one tick)
-        self.NB = 16 if self.driver == "env" else 1  # the robot driver uses grids instead
-        self.nb_r = max(self.sonar_range + 2 * self.RR, 2 * self.RR + 2 * self.vmax * self.dt
-                        ) + 1e-3
+        self.NB = layout.NEIGHBOURS_ENV if self.driver == "env" else 1  # robot driver: grids
+        self.nb_r = shapes.neighbour_reach(self.sonar_range, self.RR, self.vmax, self.dt)
+        self.nb_r2 = self.nb_r * self.nb_r
         # collision broad phase (robot-parallel): two bodies whose centres are at least free_r
         # apart at a tick's start cannot overlap after it (each moves <= vmax * dt); the
         # margin covers float32 rounding of coordinates up to the arena radius
         self.free_r = 2 * self.RR + 2 * self.vmax * self.dt + 0.01 + 1e-5 * self.R
         self.free_r2 = self.free_r ** 2
-        # puck grid: about one puck per cell, never finer than a quarter of the camera range
-        self.cell = float(max(sc.sensors.camera_range / 4.0, math.sqrt(sc.arena.area / max(P, 1))))
-        self.G = int(math.ceil(2.0 * self.R / self.cell))
-        self.G2 = self.G * self.G
-        # robot grid: cells at least twice the neighbour reach (plus a rounding margin), so
-        # that the 2 x 2 cells of the quadrant a point lies in hold every robot within reach
-        # (:meth:`robot_cells_near`)
-        self.rcell = float(max(2.0 * (self.nb_r + 0.005 + 1e-5 * self.R),
-                               math.sqrt(sc.arena.area / (4.0 * max(N, 1)))))
         # a multiple of TILE, so that the cells also tile into TILE x TILE blocks
-        self.TILE = 8
-        self.RG = int(math.ceil(2.0 * self.R / self.rcell / self.TILE)) * self.TILE
+        self.TILE = shapes.TILE
         #: parallel blocks of the prefix sums (:meth:`scan_cells`)
-        self.SCAN_BLOCKS = 64
+        self.SCAN_BLOCKS = layout.SCAN_BLOCKS
         #: ticks between spatial re-sorts of the robots (robot-parallel driver)
         self.reorder_every = 100
         # robot-parallel driver: the puck grid is patched, not re-sorted, every tick
@@ -87,33 +83,41 @@ class GridsMixin:
         #: (then a full sort: about every OL / (respawns per tick) ticks). P / 32: a longer
         #: list costs every query and its serial sort more than the rarer full sorts save
         #: (10^6 robots, 200 ticks: 29.2-29.5 s at P / 32, 31.2-31.9 s at P / 16)
-        self.OF = 4
-        self.OG = (self.G + self.OF - 1) // self.OF
-        self.OG2 = self.OG * self.OG
-        self.OL = max(self.overflow_min, P // 32)
-        #: claims per tick: at most one per robot and one per puck
-        self.CL = max(1, min(N, P))
+        self.OF = shapes.OVERFLOW_FACTOR
+
+    def _configure_grid_cells(self, plan) -> None:
+        """Cell sizes from the shape plan: the puck grid about one puck per cell, never finer
+        than a quarter of the camera range; the robot grid's cells at least twice the
+        neighbour reach (plus a rounding margin), so that the 2 x 2 cells of the quadrant a
+        point lies in hold every robot within reach (:meth:`robot_cells_near`). Which cell
+        size is used never changes a result, only the work a query does."""
+        self.cell = plan.cell
+        self.rcell = plan.rcell
+        # the reciprocals the kernels multiply by (a division per call cost ~4 % of a
+        # robot-tick), rounded once from double as the literals they replace were
+        self.inv_cell = 1.0 / self.cell
+        self.inv_rcell = 1.0 / self.rcell
         #: the robot grid's prefix sum runs serially per environment (one loop, no
-        #: thread-pool dispatches) up to this many cells, in SCAN_BLOCKS parallel blocks above
-        self.serial_scan = self.RG * self.RG <= self.serial_scan_max_cells
+        #: thread-pool dispatches) up to this many cells, in SCAN_BLOCKS parallel blocks
+        #: above: a code switch, taken from the grid's capacity so a size class shares it
+        self.serial_scan = plan.cap.RG * plan.cap.RG <= self.serial_scan_max_cells
 
     # ------------------------------------------------------------------ cell arithmetic
 
     @ti.func
-    def grid_index(self, v, cell: ti.template(), G: ti.template()):
-        """Column (or row) of coordinate v in a G x G grid of ``cell``-metre cells laid
-        over the arena's bounding square (clamped at the edges). Multiplies by the
-        reciprocal, a compile-time constant: a division per call (kernels are compiled
-        without fast-math) cost ~4 % of a robot-tick. Which cell a point on a boundary gets
-        does not matter, only that building and querying use this same function (it is
-        monotone in v, so a box's corner cells bracket every point inside it)."""
-        inv = ti.static(1.0 / cell)
+    def grid_index(self, v, inv, G):
+        """Column (or row) of coordinate v in a G x G grid of cells of size 1 / ``inv`` m
+        laid over the arena's bounding square (clamped at the edges). Multiplies by the
+        reciprocal: a division per call (kernels are compiled without fast-math) cost ~4 %
+        of a robot-tick. Which cell a point on a boundary gets does not matter, only that
+        building and querying use this same function (it is monotone in v, so a box's
+        corner cells bracket every point inside it)."""
         return ti.max(0, ti.min(G - 1, ti.cast(ti.floor((v + self.R) * inv), ti.i32)))
 
     @ti.func
     def cell_index(self, v):
         """Puck-grid column (or row) of coordinate v."""
-        return self.grid_index(v, self.cell, self.G)
+        return self.grid_index(v, self.inv_cell, self.G)
 
     @ti.func
     def cell_of(self, x, y):
@@ -123,8 +127,8 @@ class GridsMixin:
     @ti.func
     def rcell_of(self, x, y):
         """Robot-grid cell of (x, y)."""
-        return (self.grid_index(y, self.rcell, self.RG) * self.RG
-                + self.grid_index(x, self.rcell, self.RG))
+        return (self.grid_index(y, self.inv_rcell, self.RG) * self.RG
+                + self.grid_index(x, self.inv_rcell, self.RG))
 
     @ti.func
     def key_of(self, e, p):
@@ -137,8 +141,8 @@ class GridsMixin:
         cells inside them row-major): robots close in this order are close in 2-D, so the
         data their sensing touches stays in cache."""
         T = self.TILE
-        cx = self.grid_index(x, self.rcell, self.RG)
-        cy = self.grid_index(y, self.rcell, self.RG)
+        cx = self.grid_index(x, self.inv_rcell, self.RG)
+        cy = self.grid_index(y, self.inv_rcell, self.RG)
         return ((cy // T) * (self.RG // T) + cx // T) * (T * T) + (cy % T) * T + cx % T
 
     # ------------------------------------------------------------------ queries
@@ -207,19 +211,20 @@ class GridsMixin:
         edge (clipped to the grid). They hold every robot within half a cell size of (x, y),
         which the cell size makes at least the neighbour reach ``nb_r``."""
         # the same products as grid_index's, so that floor(ux) is the cell it returns
-        ux = (x + self.R) * ti.static(1.0 / self.rcell)
-        uy = (y + self.R) * ti.static(1.0 / self.rcell)
-        gx = self.grid_index(x, self.rcell, self.RG)
-        gy = self.grid_index(y, self.rcell, self.RG)
+        ux = (x + self.R) * self.inv_rcell
+        uy = (y + self.R) * self.inv_rcell
+        gx = self.grid_index(x, self.inv_rcell, self.RG)
+        gy = self.grid_index(y, self.inv_rcell, self.RG)
         lx = ti.cast(ux - ti.floor(ux) < 0.5, ti.i32)
         ly = ti.cast(uy - ti.floor(uy) < 0.5, ti.i32)
         return (ti.max(0, gx - lx), ti.min(self.RG - 1, gx + 1 - lx),
                 ti.max(0, gy - ly), ti.min(self.RG - 1, gy + 1 - ly))
 
     @ti.func
-    def cone_box(self, x, y, c, s, cell: ti.template(), G: ti.template()):
-        """Columns and rows (ix0, ix1, iy0, iy1) of the grid cells under the bounding box
-        of the camera cone of a robot at (x, y) heading (c, s)."""
+    def cone_box(self, x, y, c, s, inv, G):
+        """Columns and rows (ix0, ix1, iy0, iy1) of the cells of a G x G grid (cells of
+        1 / ``inv`` m) under the bounding box of the camera cone of a robot at (x, y)
+        heading (c, s)."""
         rc = self.cam_r
         ch = self.cam_cos
         sh = self.cam_sin
@@ -240,10 +245,10 @@ class GridsMixin:
             y1 = rc
         if -s >= ch:
             y0 = -rc
-        if ti.static(self.cam_half >= 0.5 * math.pi):
+        if ti.static(self.cam_wide):
             x0, x1, y0, y1 = -rc, rc, -rc, rc
-        return (self.grid_index(x + x0, cell, G), self.grid_index(x + x1, cell, G),
-                self.grid_index(y + y0, cell, G), self.grid_index(y + y1, cell, G))
+        return (self.grid_index(x + x0, inv, G), self.grid_index(x + x1, inv, G),
+                self.grid_index(y + y0, inv, G), self.grid_index(y + y1, inv, G))
 
     # ------------------------------------------------------------------ builds
 
@@ -463,7 +468,7 @@ class GridsMixin:
     def _count_robots(self):
         """``rg_cnt`` from scratch (before a run of ticks: robots may have been moved, added
         or removed from Python since the last tick's counts)."""
-        for e, c in self.rg_cnt:
+        for e, c in ti.ndrange(self.E, self.RG * self.RG):
             self.rg_cnt[e, c] = 0
         for e, i in ti.ndrange(self.E, self.N):
             self.count_robot(e, i)
@@ -533,7 +538,7 @@ class GridsMixin:
         """``perm``: the robots' slots in tile order (alive robots first, removed ones
         last). A counting sort by tile key, using the robot grid's arrays as scratch (the
         grid is rebuilt at the start of every tick)."""
-        for e, c in self.rg_fill:
+        for e, c in ti.ndrange(self.E, self.RG * self.RG):
             self.rg_fill[e, c] = 0
         for e, i in ti.ndrange(self.E, self.N):
             if self.alive[e, i] != 0:
@@ -558,7 +563,7 @@ class GridsMixin:
         exceed ``NB`` entries is marked NB + 1 and its users scan every robot instead."""
         for i in range(self.N):
             self.nb_cnt[e, i] = 0
-        r2 = self.nb_r * self.nb_r
+        r2 = self.nb_r2
         for i in range(self.N):
             if self.alive[e, i] != 0:
                 x = self.rx[e, i]

@@ -131,7 +131,7 @@ class HistoriesMixin:
         world and the keyed draws, so every pass over the candidates agrees with the
         others."""
         CAP = ti.static(self.OBS_CAP)
-        ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
+        ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.inv_cell, self.G)
         own = self.task[e, i]
         m = 0
         mown = 0
@@ -182,7 +182,7 @@ class HistoriesMixin:
                                     self.push_ranked(self.ph_buf, self.ph_cnt, H, h, L, e, i,
                                                      r, m, v)
             self.finish_ranked(self.ph_head, self.ph_len, H, h, L, e, i, m)
-        jx0, jx1, jy0, jy1 = self.cone_box(x, y, c, s, self.rcell, self.RG)
+        jx0, jx1, jy0, jy1 = self.cone_box(x, y, c, s, self.inv_rcell, self.RG)
         n = 0
         nown = 0
         seen_j = ti.Vector([0] * CAP, dt=ti.i32)  # slot of each kept beacon sighting

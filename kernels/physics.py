@@ -14,12 +14,23 @@ import math
 import taichi as ti
 
 from lmms.kernels import rng
+from lmms.kernels.params import Param
 
 _SQRT3 = math.sqrt(3.0)
 
 
 class PhysicsMixin:
     """Integration, collision resolution and the pose commit. Mixed into :class:`World`."""
+
+    dt = Param(doc="tick length, s")
+    R = Param(doc="arena radius, m")
+    RR = Param(doc="robot radius, m")
+    cruise = Param(doc="cruise speed, m/s")
+    vmax = Param(doc="speed bound, m/s")
+    wmax = Param(doc="turn-rate bound, rad/s")
+    r_lim2 = Param(doc="(R - RR)^2: a robot centre's squared distance bound, m^2")
+    body_d2 = Param(doc="(2 RR)^2: two bodies overlap below this squared distance, m^2")
+    odo_scale = Param(doc="odometry_noise * sqrt(3): the odometer's scale error bound")
 
     def _configure_physics(self, sc) -> None:
         """Arena, bodies and motion bounds (SI units, radians)."""
@@ -29,6 +40,8 @@ class PhysicsMixin:
         self.cruise = float(sc.robots.cruise_speed)
         self.vmax = float(sc.robots.max_speed)
         self.wmax = math.radians(sc.robots.max_turn_rate_deg)
+        self.r_lim2 = (self.R - self.RR) * (self.R - self.RR)
+        self.body_d2 = (2.0 * self.RR) ** 2
 
     @ti.func
     def integrate(self, e, i, x, y, c, s, v, w):
@@ -65,8 +78,7 @@ class PhysicsMixin:
         y = self.cand_y[e, i]
         ok = 1
         if x != self.rx[e, i] or y != self.ry[e, i]:
-            lim = self.R - self.RR
-            if x * x + y * y > lim * lim:
+            if x * x + y * y > self.r_lim2:
                 ok = 0
             else:
                 if ti.static(robot_parallel):
@@ -94,7 +106,7 @@ class PhysicsMixin:
     @ti.func
     def blocks(self, e, j, x, y):
         """Would a body at (x, y) overlap robot j's old or candidate position?"""
-        d2min = (2.0 * self.RR) ** 2
+        d2min = self.body_d2
         ax = self.rx[e, j] - x
         ay = self.ry[e, j] - y
         bx = self.cand_x[e, j] - x
@@ -109,7 +121,7 @@ class PhysicsMixin:
         observation), so it is the same at every tick of the interval and needs no state."""
         u = rng.uniform(self.seed, self.run_id[e], self.rid[e, i], self.last_obs[e, i],
                         rng.ODOMETRY_SCALE)
-        return 1.0 + self.odo_noise * _SQRT3 * (2.0 * u - 1.0)
+        return 1.0 + self.odo_scale * (2.0 * u - 1.0)
 
     @ti.func
     def commit(self, e, i):
@@ -119,7 +131,7 @@ class PhysicsMixin:
             dx = self.cand_x[e, i] - self.rx[e, i]
             dy = self.cand_y[e, i] - self.ry[e, i]
             d = ti.sqrt(dx * dx + dy * dy)
-            if ti.static(self.odo_noise > 0.0):
+            if ti.static(self.odo_noisy):
                 d *= self.odometer_scale(e, i)
             self.odo[e, i] += d
             self.rx[e, i] = self.cand_x[e, i]

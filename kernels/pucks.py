@@ -13,10 +13,17 @@ import math
 import taichi as ti
 
 from lmms.kernels import rng
+from lmms.kernels.params import I32, Param
 
 
 class PucksMixin:
     """Consume and respawn. Mixed into :class:`World`."""
+
+    PR = Param(doc="puck radius, m")
+    puck_lim = Param(doc="pucks lie within this radius (the wall clearance of their centres), m")
+    respawn_attempts = Param(I32, doc="tries to find a free spot for a respawned puck")
+    puck_robot_d2 = Param(doc="(RR + PR)^2: a puck overlaps a robot body below this, m^2")
+    puck_puck_d2 = Param(doc="(2 PR)^2: two pucks overlap below this squared distance, m^2")
 
     def _configure_pucks(self, sc) -> None:
         """Puck geometry and the respawn's bounds."""
@@ -24,6 +31,8 @@ class PucksMixin:
         # pucks lie within this radius (the wall clearance of their centres)
         self.puck_lim = self.R - max(self.PR, float(sc.pucks.wall_clearance))
         self.respawn_attempts = 64
+        self.puck_robot_d2 = (self.RR + self.PR) ** 2
+        self.puck_puck_d2 = (2.0 * self.PR) ** 2
 
     @ti.func
     def consume(self, e, p, t, robot_parallel: ti.template()):
@@ -62,8 +71,8 @@ class PucksMixin:
     def spot_is_free(self, e, p, nx, ny, robot_parallel: ti.template()):
         """Is (nx, ny) clear of every robot body and of every other puck that stays?"""
         free = True
-        rr2 = (self.RR + self.PR) ** 2
-        pp2 = (2.0 * self.PR) ** 2
+        rr2 = self.puck_robot_d2
+        pp2 = self.puck_puck_d2
         if ti.static(robot_parallel):
             # grids: robots moved at most vmax*dt since theirs was built, far less
             # than half a cell, so the 2 x 2 cells around the spot hold every candidate

@@ -1,4 +1,5 @@
-"""Taichi runtime management: initialise once, on demand, never at import.
+"""Taichi runtime management: initialise once, on demand, never at import; and the pool of
+closed worlds whose compiled kernels the next world of the same engine reuses.
 
 ``ti.init`` is process-wide; re-initialising destroys every existing field. Library code calls
 :func:`ensure_init` right before it builds a world, and it only re-initialises when the backend
@@ -12,6 +13,14 @@ new ids, misses the on-disk cache and compiles its kernels again (measured: a 2 
 robot-parallel run, 100 s simulated, took 15 s in a process that had built a world before,
 10 s of it compiling; 3.5 s with a fresh program, whose ids repeat those of every earlier
 process). The runner asks for it before each world it builds.
+
+The pool: a world's kernels are compiled for its engine (its code switches and capacities,
+:meth:`lmms.kernels.world.World.engine_key`), and Taichi binds them to the world object. A
+closed world therefore goes to this process's pool (:func:`pool_put`) instead of freeing its
+fields, and the next world with the same engine key takes it over (:func:`pool_take`): no
+compilation, no loading from the cache, no new SNode tree. A world whose engine is not in the
+pool calls :func:`before_new_engine` first, which starts a fresh program when no world is
+alive (as ``fresh`` above), so that its kernels' cache keys are those of a new process.
 
 The offline cache's size limit: Taichi's default is 100 MB, past which it deletes the least
 recently used quarter of the cache when a program ends. lmms compiles a kernel set per
@@ -58,6 +67,87 @@ def live_worlds() -> int:
     return len(_live)
 
 
+#: closed worlds, by engine key, oldest first
+_pool: "dict[tuple, list]" = {}
+#: the pool keeps at most this many worlds ...
+POOL_MAX_WORLDS = 16
+#: ... and at most this many bytes of Taichi fields (a larger world is freed when closed)
+POOL_MAX_BYTES = 1 << 30
+
+
+def pool_put(world) -> None:
+    """A closed world: keep it for the next world of its engine, or free it (its fields'
+    SNode tree) when it alone exceeds :data:`POOL_MAX_BYTES`; the oldest pooled worlds are
+    freed to keep the pool within both limits."""
+    if world.nbytes() > POOL_MAX_BYTES:
+        world.destroy()
+        return
+    _pool.setdefault(world._key, []).append(world)
+    while True:
+        worlds = [w for ws in _pool.values() for w in ws]
+        if len(worlds) <= POOL_MAX_WORLDS and sum(w.nbytes() for w in worlds) <= POOL_MAX_BYTES:
+            return
+        oldest = min(_pool, key=lambda k: _pool[k][0]._pooled_at)
+        _pool[oldest].pop(0).destroy()
+        if not _pool[oldest]:
+            del _pool[oldest]
+
+
+def pool_take(key):
+    """A pooled world of engine ``key`` (removed from the pool), or None."""
+    ws = _pool.get(key)
+    if not ws:
+        return None
+    w = ws.pop()
+    if not ws:
+        del _pool[key]
+    return w
+
+
+def pooled_worlds() -> int:
+    """How many closed worlds the pool holds."""
+    return sum(len(ws) for ws in _pool.values())
+
+
+def clear_pool() -> None:
+    """Free every pooled world's fields now (their memory; the next world of those engines
+    compiles or loads its kernels again)."""
+    for ws in _pool.values():
+        for w in ws:
+            w.destroy()
+    _pool.clear()
+
+
+def _drop_pool() -> None:
+    """Forget the pool (its fields die with the program that is about to be reset)."""
+    _pool.clear()
+
+
+def before_new_engine() -> None:
+    """A world whose engine is not pooled is about to allocate its fields: start a fresh
+    Taichi program first if worlds were built in this one but none is alive or pooled, and
+    fresh programs are allowed (module docstring). With pooled worlds the program is kept:
+    they are worth more (a pool hit costs nothing, loading an engine from the offline cache
+    seconds) than cache keys that repeat a new process's."""
+    global _current
+    if _current is None or _live or _pool or not _used or not fresh_programs:
+        return
+    want = _current
+    ti.reset()
+    _current = None
+    ensure_init(want[0], want[1], profile=len(want) > 2)
+
+
+#: has a world been allocated in the current program?
+_used = False
+
+
+def mark_used() -> None:
+    """A world allocated fields in the current program."""
+    global _used
+    _used = True
+
+
 class BackendUnavailable(RuntimeError):
     """The requested Taichi backend cannot be used on this machine."""
 
@@ -66,20 +156,25 @@ def ensure_init(backend: str = "cpu", threads: int = 0, *, profile: bool = False
                 fresh: bool = False) -> None:
     """Initialise Taichi for ``backend`` ("cpu" or "gpu") with ``threads`` CPU threads
     (0: all cores), unless it already is. ``profile`` turns on Taichi's kernel profiler
-    (per-loop times, for benchmarks; it slows every launch). ``fresh``: start a new Taichi
-    program even if the current one fits, provided no world is alive (module docstring:
-    the next world's kernels then load from the offline cache instead of compiling).
+    (per-loop times, for benchmarks; it slows every launch). ``fresh``: kept for callers;
+    the fresh program it used to ask for now starts only when a world needs an engine the
+    pool does not hold (:func:`before_new_engine`).
     Raises :class:`BackendUnavailable` when CUDA is asked for and absent."""
-    global _current
+    global _current, _used
     os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
     if backend not in ("cpu", "gpu"):
         raise ValueError(f"unknown backend {backend!r}; allowed: 'cpu', 'gpu'")
     n = int(threads) if threads and threads > 0 else (os.cpu_count() or 1)
     want = (backend, n) if not profile else (backend, n, "profile")
-    if _current == want and not (fresh and fresh_programs and not _live):
+    # ``fresh`` (module docstring) is now taken care of when it matters, before a world
+    # allocates fields for an engine the pool does not hold (:func:`before_new_engine`); a
+    # fresh program here would only throw the pool away
+    if _current == want:
         return
     if _current is not None:
+        _drop_pool()
         ti.reset()
+    _used = False
     common = dict(log_level=ti.WARN, random_seed=0, offline_cache=True, fast_math=False,
                   kernel_profiler=bool(profile))
     if not os.environ.get("TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES"):
@@ -111,5 +206,6 @@ def reset() -> None:
     afresh. For test fixtures."""
     global _current
     if _current is not None:
+        _drop_pool()
         ti.reset()
         _current = None

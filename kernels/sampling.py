@@ -12,6 +12,8 @@ not depend on threads or drivers). :meth:`lmms.kernels.world.World.metrics` read
 import numpy as np
 import taichi as ti
 
+from lmms.kernels import layout, shapes
+from lmms.kernels.params import I32, Param
 from lmms.kernels.status import ACTIVE
 
 # m_totals slots
@@ -46,20 +48,23 @@ INTERVAL_COUNT = 0
 INTERVAL_SUM = 1
 INTERVAL_SUM_SQUARES = 2
 N_INTERVAL_STATS = 3
+assert (N_TOTALS, N_INTERVAL_STATS) == (layout.N_TOTALS, layout.N_INTERVAL_STATS)
 
 
 class SamplingMixin:
     """Metric slots and the counting ``ti.func``s. Mixed into :class:`World`."""
 
+    ticks_per_sample = Param(I32, doc="ticks between samples")
+    ticks_per_window = Param(I32, doc="ticks per switch window")
+
     def _configure_sampling(self, sc) -> None:
         """Sample and window sizes in ticks, and the sample slots of ``m_samp``."""
         run = sc.run
         K = self.K
-        self.ticks_per_sample = int(round(run.sample_interval / run.dt))
-        self.ticks_per_window = int(round(run.switch_window / run.dt))
+        (self.ticks_per_sample, self.ticks_per_window, self.S, self.W) = shapes.series_lengths(
+            float(run.duration), float(run.dt), float(run.sample_interval),
+            float(run.switch_window))  # S: samples incl. t = 0; W: switch windows
         self.n_ticks_total = int(round(run.duration / run.dt))
-        self.S = self.n_ticks_total // self.ticks_per_sample + 1  # samples, incl. t = 0
-        self.W = max(1, self.n_ticks_total // self.ticks_per_window)  # switch windows
         # m_samp slots: robots per task [0, K), pucks per type [K, 2K), collected per type
         # [2K, 3K), alive robots 3K
         self.SLOT_PUCKS = K

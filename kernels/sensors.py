@@ -23,6 +23,7 @@ import math
 import taichi as ti
 
 from lmms.kernels import fastmath, rng
+from lmms.kernels.params import Param
 
 #: "nothing in range" distance, m
 FAR = 1.0e9
@@ -42,6 +43,35 @@ FALLOFFS = {"linear": FALLOFF_LINEAR, "apparent_size": FALLOFF_APPARENT_SIZE}
 class SensorsMixin:
     """Sonar, camera and break-beam. Mixed into :class:`World`."""
 
+    sonar_range = Param(doc="sonar: obstacle range from the body surface, m")
+    sonar_lo = Param(vector=True, doc="sonar: each sector's lower bearing, rad")
+    sonar_hi = Param(vector=True, doc="sonar: each sector's upper bearing, rad")
+    sonar_lo_c = Param(vector=True, doc="cos of sonar_lo")
+    sonar_lo_s = Param(vector=True, doc="sin of sonar_lo")
+    sonar_hi_c = Param(vector=True, doc="cos of sonar_hi")
+    sonar_hi_s = Param(vector=True, doc="sin of sonar_hi")
+    sonar_reach2 = Param(doc="(sonar_range + 2 RR)^2: robot centres within this echo, m^2")
+    body_d = Param(doc="2 RR: centre distance of two touching bodies, m")
+    R2 = Param(doc="R^2, m^2")
+    cam_r = Param(doc="camera range, m")
+    cam_r2 = Param(doc="camera range squared, m^2")
+    cam_cos = Param(doc="cos of the camera's half-angle")
+    cam_cos2 = Param(doc="cos^2 of the camera's half-angle")
+    cam_sin = Param(doc="sin of the camera's half-angle")
+    grip_near = Param(doc="break-beam: the jaws' near edge ahead of the centre, m")
+    grip_far = Param(doc="break-beam: the jaws' far edge, m")
+    grip_half = Param(doc="break-beam: half the jaws' width, m")
+    grip_far2 = Param(doc="grip_far^2 + grip_half^2: the jaws lie within this, m^2")
+    grip_reach = Param(doc="sqrt(grip_far2), m")
+    cam_detect = Param(doc="camera_detect_probability")
+    cam_near = Param(doc="camera_near_range, m")
+    cam_far_q = Param(doc="1 - camera_far_detect_probability")
+    cam_falloff_span = Param(doc="the falloff's denominator: R - n (linear), 1 - n/R (size)")
+    cam_misclass = Param(doc="camera_misclassify_probability")
+    puck_r = Param(doc="puck radius (occlusion), m")
+    puck_r2 = Param(doc="puck radius squared, m^2")
+    rr_sq = Param(doc="RR^2 (occlusion by robot bodies), m^2")
+
     def _configure_sensors(self, sc) -> None:
         """Sensor geometry (compile-time constants)."""
         sen = sc.sensors
@@ -51,10 +81,20 @@ class SensorsMixin:
         bw = fov / n_son  # each transducer covers its share of the ring: full coverage
         self.sonar_lo = [-0.5 * fov + k * bw for k in range(n_son)]
         self.sonar_hi = [-0.5 * fov + (k + 1) * bw for k in range(n_son)]
-        self.sonar_lo_cs = [(math.cos(a), math.sin(a)) for a in self.sonar_lo]
-        self.sonar_hi_cs = [(math.cos(a), math.sin(a)) for a in self.sonar_hi]
+        self.sonar_lo_c = [math.cos(a) for a in self.sonar_lo]
+        self.sonar_lo_s = [math.sin(a) for a in self.sonar_lo]
+        self.sonar_hi_c = [math.cos(a) for a in self.sonar_hi]
+        self.sonar_hi_s = [math.sin(a) for a in self.sonar_hi]
+        self.sonar_reach2 = (self.sonar_range + 2.0 * self.RR) ** 2
+        self.body_d = 2.0 * self.RR
+        self.R2 = self.R * self.R
+        self.rr_sq = self.RR * self.RR
         self.cam_r2 = float(sen.camera_range) ** 2
-        self.cam_half = 0.5 * math.radians(sen.camera_fov_deg)
+        cam_half = 0.5 * math.radians(sen.camera_fov_deg)
+        #: code switches of the cone test and its bounding box (a cone wider than a half-plane)
+        self.cam_narrow = cam_half < 0.5 * math.pi
+        self.cam_wide = cam_half >= 0.5 * math.pi
+        self.cam_half = cam_half
         self.cam_cos = math.cos(self.cam_half)
         self.cam_cos2 = self.cam_cos ** 2
         self.cam_sin = math.sin(self.cam_half)
@@ -77,20 +117,25 @@ class SensorsMixin:
             self.cam_occlusion != OCCLUSION_NONE)
         self.cam_detect = float(sen.camera_detect_probability)
         self.cam_near = float(sen.camera_near_range)
-        self.cam_far_p = float(sen.camera_far_detect_probability)
+        cam_far_p = float(sen.camera_far_detect_probability)
+        self.cam_far_q = 1.0 - cam_far_p
         self.cam_falloff = FALLOFFS[sen.camera_falloff]
         # the falloff's denominators: (R - n) for linear, (1 - n/R) for apparent size
-        self.cam_falloff_on = self.cam_far_p < 1.0 and self.cam_near < self.cam_r
+        self.cam_falloff_on = cam_far_p < 1.0 and self.cam_near < self.cam_r
         self.cam_falloff_span = (self.cam_r - self.cam_near if self.cam_falloff == FALLOFF_LINEAR
                                  else 1.0 - self.cam_near / self.cam_r)
         #: detection draws at observations (a miss probability or a range falloff)
         self.cam_random = self.cam_detect < 1.0 or self.cam_falloff_on
         self.cam_misclass = float(sen.camera_misclassify_probability)
+        self.cam_misclass_on = self.cam_misclass > 0.0
         self.odo_noise = float(sen.odometry_noise)
+        self.odo_noisy = self.odo_noise > 0.0
+        self.odo_scale = self.odo_noise * math.sqrt(3.0)
         # occluders are found in the cone's grid cells widened by one cell: the cells must be
         # wider than any occluder's reach beyond the cone (an occluder radius plus a target
         # radius, for the "full" lines of sight to the target's edges)
         self.puck_r = 0.5 * float(self.sc.pucks.diameter)
+        self.puck_r2 = self.puck_r * self.puck_r
         self.occl_reach = self.RR + max(self.RR, self.puck_r)
 
     # ------------------------------------------------------------------ observations
@@ -110,7 +155,7 @@ class SensorsMixin:
                     f = (d - self.cam_near) / self.cam_falloff_span
                 else:
                     f = (1.0 - self.cam_near / d) / self.cam_falloff_span
-                p *= 1.0 - (1.0 - self.cam_far_p) * ti.min(1.0, f)
+                p *= 1.0 - self.cam_far_q * ti.min(1.0, f)
         return p
 
     @ti.func
@@ -129,7 +174,7 @@ class SensorsMixin:
         keyed like :meth:`camera_records`: its value below the probability also picks the
         colour), else v."""
         out = v
-        if ti.static(self.cam_misclass > 0.0):
+        if ti.static(self.cam_misclass_on):
             u = rng.uniform_of(self.seed, self.run_id[e], self.rid[e, i], t, purpose, other)
             if u < self.cam_misclass:
                 if ti.static(self.K == 2):
@@ -185,9 +230,9 @@ class SensorsMixin:
         a = ti.sqrt(ax * ax + ay * ay)
         nx = -ay / ti.max(a, 1e-6) * r_t
         ny = ax / ti.max(a, 1e-6) * r_t
-        rr2 = self.RR * self.RR
+        rr2 = self.rr_sq
         if ti.static(robot_parallel):
-            jx0, jx1, jy0, jy1 = self.cone_box(x, y, c, s, self.rcell, self.RG)
+            jx0, jx1, jy0, jy1 = self.cone_box(x, y, c, s, self.inv_rcell, self.RG)
             jx0 = ti.max(0, jx0 - 1)
             jx1 = ti.min(self.RG - 1, jx1 + 1)
             jy0 = ti.max(0, jy0 - 1)
@@ -213,9 +258,9 @@ class SensorsMixin:
                     b2 |= h2
         if ti.static(self.cam_pucks_occlude):
             if puck_p >= 0:
-                pr2 = self.puck_r * self.puck_r
+                pr2 = self.puck_r2
                 if ti.static(robot_parallel):
-                    ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
+                    ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.inv_cell, self.G)
                     ix0 = ti.max(0, ix0 - 1)
                     ix1 = ti.min(self.G - 1, ix1 + 1)
                     iy0 = ti.max(0, iy0 - 1)
@@ -303,7 +348,7 @@ class SensorsMixin:
         integer 0/1 computed without branches (:meth:`puck_scan`'s branch-free form selects
         on it; :meth:`in_cone` is the same test of an offset)."""
         res = 0
-        if ti.static(self.cam_half < 0.5 * math.pi):
+        if ti.static(self.cam_narrow):
             res = (d2 <= self.cam_r2) & (f > 0.0) & (f * f >= self.cam_cos2 * d2)
         else:
             res = (d2 <= self.cam_r2) & (f >= self.cam_cos * ti.sqrt(d2))
@@ -357,7 +402,7 @@ class SensorsMixin:
                                         ti.min(beam_p, gp), beam_p)
                                 elif self.in_jaws(dx, dy, c, s):
                                     beam_p = ti.min(beam_p, gp)
-        ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.cell, self.G)
+        ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.inv_cell, self.G)
         best = FAR
         best_p = self.P
         bdx = 0.0  # the target's offset, turned into forward and left offsets at the end
@@ -470,13 +515,13 @@ class SensorsMixin:
                 elif beta < lo and lo - beta < gap:
                     gap = lo - beta
                     ang = lo
-                    ca = self.sonar_lo_cs[k][0]
-                    sa = self.sonar_lo_cs[k][1]
+                    ca = self.sonar_lo_c[k]
+                    sa = self.sonar_lo_s[k]
                 elif beta > hi and beta - hi < gap:
                     gap = beta - hi
                     ang = hi
-                    ca = self.sonar_hi_cs[k][0]
-                    sa = self.sonar_hi_cs[k][1]
+                    ca = self.sonar_hi_c[k]
+                    sa = self.sonar_hi_s[k]
             dist = 0.0
             if gap == 0.0:  # the outward direction itself: the wall is R - rho away
                 dist = self.R - rho - self.RR
@@ -484,7 +529,7 @@ class SensorsMixin:
                 ux = c * ca - s * sa
                 uy = s * ca + c * sa
                 pu = x * ux + y * uy
-                dist = -pu + ti.sqrt(ti.max(0.0, pu * pu + self.R * self.R - rho2)) - self.RR
+                dist = -pu + ti.sqrt(ti.max(0.0, pu * pu + self.R2 - rho2)) - self.RR
             best = dist
             bear = ang
         return best, bear
@@ -499,7 +544,7 @@ class SensorsMixin:
         nb = best
         nbear = bear
         nj = best_j
-        if d2 < (self.sonar_range + 2.0 * self.RR) ** 2:
+        if d2 < self.sonar_reach2:
             d = ti.sqrt(d2)
             bj = fastmath.atan2(c * dy - s * dx, dx * c + dy * s)
             half = ti.asin(ti.min(1.0, self.RR / ti.max(d, 1e-6)))
@@ -507,7 +552,7 @@ class SensorsMixin:
             for k in ti.static(range(len(self.sonar_lo))):
                 if bj + half >= self.sonar_lo[k] and bj - half <= self.sonar_hi[k]:
                     seen = True
-            dist = d - 2.0 * self.RR
+            dist = d - self.body_d
             me = self.rid[e, j]
             if seen and (dist < best or (dist == best and me < best_j)):
                 nb = dist

@@ -13,9 +13,11 @@ result; :meth:`StateMixin.state` and friends put robots back in id order first.
 import numpy as np
 import taichi as ti
 
-from lmms.kernels import sampling
+from lmms.kernels import layout, sampling, shapes
+from lmms.kernels.params import I32, Param
 
 _DTYPE_BYTES = {ti.f32: 4, ti.i32: 4, ti.i8: 1, ti.i64: 8}
+_DTYPES = {"f32": ti.f32, "i32": ti.i32, "i8": ti.i8, "i64": ti.i64}
 
 # State-dict keys -> field attributes, in packing order: robot floats, robot ints, puck
 # floats, puck ints. ``hc``/``hs`` are the heading's unit vector (cos, sin).
@@ -35,23 +37,61 @@ HISTORY_KEYS = ("ph_buf", "ph_head", "ph_len", "ph_cnt", "rh_buf", "rh_head", "r
 class StateMixin:
     """Field allocation, state I/O and permutation. Mixed into :class:`World`."""
 
+    # the logical sizes (:mod:`lmms.kernels.shapes`): what the kernels loop over, read at run
+    # time, so that fields sized by size classes compile once for every size in the class
+    E = Param(I32, doc="environments")
+    N = Param(I32, doc="robot slots per environment (robots, and room for added ones)")
+    P = Param(I32, doc="puck slots per environment")
+    HPmax = Param(I32, doc="the widest puck history of the batch")
+    HRmax = Param(I32, doc="the widest robot history of the batch")
+    S = Param(I32, doc="samples per run, t = 0 included")
+    W = Param(I32, doc="switch windows per run")
+    G = Param(I32, doc="puck grid: cells along a side")
+    G2 = Param(I32, doc="puck grid: cells (G^2)")
+    RG = Param(I32, doc="robot grid: cells along a side (a multiple of TILE)")
+    OG = Param(I32, doc="overflow grid: cells along a side")
+    OG2 = Param(I32, doc="overflow grid: cells (OG^2)")
+    OL = Param(I32, doc="overflow list: pucks it holds before a full sort")
+
+    # ------------------------------------------------------------------ shapes
+
+    def _plan_shapes(self) -> None:
+        """The shape plan (:func:`lmms.kernels.shapes.world_plan`, which the memory guard
+        uses too): logical sizes as run-time parameters, capacities for the fields, and the
+        named dimensions of :data:`lmms.kernels.layout.FIELDS`."""
+        p = self.plan = shapes.world_plan(
+            self.sc, self.E, self.HPmax, self.HRmax, self.N, self.P,
+            overflow_min=self.overflow_min, exact=self._exact_shapes)
+        z = p.size
+        assert (z.E, z.N, z.P, z.S, z.W) == (self.E, self.N, self.P, self.S, self.W)
+        self.G, self.RG, self.OG, self.OL = z.G, z.RG, z.OG, z.OL
+        self.G2, self.OG2 = z.G * z.G, z.OG * z.OG
+        self.cap = p.cap
+        self._configure_grid_cells(p)
+        #: named dimensions: (capacity, logical size)
+        self._dims = layout.dims(p, self.driver, self.K)
+
     # ------------------------------------------------------------------ allocation
 
     def _allocate(self) -> None:
-        """Every field of the world, in one SNode tree."""
+        """Every field of the world (:data:`lmms.kernels.layout.FIELDS`, the parameters, the
+        rule's table), in one SNode tree."""
         self._fb = ti.FieldsBuilder()
         self._nbytes = 0
-        self._alloc_environments()
-        self._alloc_robots()
-        self._alloc_histories()
-        self._alloc_pucks()
-        self._alloc_grids()
-        self._alloc_scratch()
-        self._alloc_metrics()
+        self._logical = {}
+        self._fdims = {}
+        self._alloc_params()
+        for name, dtype, dims in layout.FIELDS:
+            setattr(self, name, self._field(_DTYPES[dtype], dims))
         self._alloc_rule()
         self._tree = self._fb.finalize()
         del self._fb
         self._closed = False
+        self._ticks_since_sort = 0
+        # every field but the parameters', for :meth:`_zero_fields`
+        self._zero_list = [v for k, v in sorted(vars(self).items())
+                           if isinstance(v, ti.Field) and k not in ("prm_f", "prm_i")]
+        self._finish_params()
         self._fill_rule()
         self.rg_on.fill(1)
         # what a permutation of the robots moves (robot-parallel driver)
@@ -60,7 +100,7 @@ class StateMixin:
         self._perm_i = [self.task, self.alive, self.wphase, self.avoid_dir, self.beh,
                         self.accept, self.last_obs, self.rid, self.ph_head, self.ph_len,
                         self.rh_head, self.rh_len]
-        self._perm_h = [(self.ph_buf, self.HPmax), (self.rh_buf, self.HRmax)]
+        self._perm_h = [self.ph_buf, self.rh_buf]
         self._perm_k = [self.ph_cnt, self.rh_cnt]
         # what state() / load_state() pack
         self._frf = [getattr(self, a) for _, a in ROBOT_FLOAT_KEYS]
@@ -68,123 +108,54 @@ class StateMixin:
         self._fpf = [getattr(self, a) for _, a in PUCK_FLOAT_KEYS]
         self._fpi = [getattr(self, a) for _, a in PUCK_INT_KEYS]
 
-    def _field(self, dtype, shape):
-        """A dense field of ``shape`` in this world's tree (its bytes counted)."""
-        self._nbytes += int(np.prod(shape)) * _DTYPE_BYTES[dtype]
+    def _field(self, dtype, dims, counted: bool = True):
+        """A dense field in this world's tree. ``dims``: each an int (a fixed length) or the
+        name of a dimension of the shape plan (:meth:`_plan_shapes`), which sizes the field
+        by its capacity and records its logical shape (:meth:`logical`). ``counted``: its
+        bytes count in :meth:`nbytes` (the layout's fields; not the parameters' or the
+        rule table's, which the memory guard leaves out too)."""
+        cap, size = self._resolve(dims)
+        if counted:
+            self._nbytes += int(np.prod(cap)) * _DTYPE_BYTES[dtype]
         x = ti.field(dtype)
-        self._fb.dense(ti.ij if len(shape) == 2 else (ti.i if len(shape) == 1 else ti.ijk),
-                       shape).place(x)
+        self._fb.dense(ti.ij if len(cap) == 2 else (ti.i if len(cap) == 1 else ti.ijk),
+                       cap).place(x)
+        self._logical[id(x)] = size
+        self._fdims[id(x)] = tuple(dims)
         return x
 
-    def _alloc_environments(self) -> None:
-        f, E = self._field, self.E
-        self.run_id = f(ti.i32, (E,))
-        self.hp = f(ti.i32, (E,))  # puck history length of each environment
-        self.hr = f(ti.i32, (E,))  # robot history length
-        self.tick = f(ti.i32, (E,))
+    def _reset_fields(self) -> None:
+        """Every field as a newly allocated one holds it (zeros; ``rg_on`` 1): a world
+        handed over from the pool starts exactly like a new one."""
+        self._zero_fields()
+        self.rg_on.fill(1)
 
-    def _alloc_robots(self) -> None:
-        f, E, N = self._field, self.E, self.N
-        self.rx, self.ry = f(ti.f32, (E, N)), f(ti.f32, (E, N))
-        # the heading as a unit vector (cos, sin): no trig per tick
-        self.head_cos, self.head_sin = f(ti.f32, (E, N)), f(ti.f32, (E, N))
-        # the candidate pose and task of the tick (phase 1), committed in phase 3
-        self.cand_x, self.cand_y = f(ti.f32, (E, N)), f(ti.f32, (E, N))
-        self.cand_cos, self.cand_sin = f(ti.f32, (E, N)), f(ti.f32, (E, N))
-        self.task, self.next_task = f(ti.i32, (E, N)), f(ti.i32, (E, N))
-        self.alive = f(ti.i32, (E, N))
-        self.rid = f(ti.i32, (E, N))  # robot id held by each memory slot
-        self.perm = f(ti.i32, (E, N))
-        self.odo = f(ti.f32, (E, N))  # odometry since the last observation, m
-        self.accept = f(ti.i32, (E, N))
-        env = self.driver == "env"  # neighbour lists: env-parallel driver only
-        self.nb_cnt = f(ti.i32, (E, N) if env else (1, 1))
-        self.nb_list = f(ti.i32, (E, N, self.NB) if env else (1, 1, 1))
-        self.beh = f(ti.i32, (E, N))
-        self.avoid_dir = f(ti.i32, (E, N))
-        self.wphase = f(ti.i32, (E, N))  # wandering: 0 straight, 1 arc
-        self.wtimer = f(ti.f32, (E, N))  # wandering: s left in the phase
-        self.wrate = f(ti.f32, (E, N))  # wandering: turn rate of the arc, rad/s
-        self.last_obs = f(ti.i32, (E, N))  # tick of the last observation, -1: none yet
+    @ti.kernel
+    def _zero_fields(self):
+        for q in ti.static(range(len(self._zero_list))):
+            for I in ti.grouped(self._zero_list[q]):
+                self._zero_list[q][I] = ti.cast(0, self._zero_list[q].dtype)
 
-    def _alloc_histories(self) -> None:
-        f, E, N, K = self._field, self.E, self.N, self.K
-        self.ph_buf = f(ti.i8, (E, N, self.HPmax))
-        self.ph_head, self.ph_len = f(ti.i32, (E, N)), f(ti.i32, (E, N))
-        self.ph_cnt = f(ti.i32, (E, N, K))
-        self.rh_buf = f(ti.i8, (E, N, self.HRmax))
-        self.rh_head, self.rh_len = f(ti.i32, (E, N)), f(ti.i32, (E, N))
-        self.rh_cnt = f(ti.i32, (E, N, K))
+    def _resolve(self, dims) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """(capacity shape, logical shape) of named dimensions (:meth:`_field`)."""
+        return layout.resolve(self._dims, dims)
 
-    def _alloc_pucks(self) -> None:
-        f, E, P = self._field, self.E, self.P
-        self.px, self.py = f(ti.f32, (E, P)), f(ti.f32, (E, P))
-        self.ptype = f(ti.i32, (E, P))  # -1: no puck in this slot
-        self.pclaim = f(ti.i32, (E, P))  # lowest robot id grasping it this tick; N: none
+    def logical(self, f) -> np.ndarray:
+        """Field ``f``'s logical part (what the world uses of its capacity) as NumPy."""
+        return f.to_numpy()[tuple(slice(0, n) for n in self._logical[id(f)])]
 
-    def _alloc_grids(self) -> None:
-        f, E, P, N = self._field, self.E, self.P, self.N
-        # puck grid, keyed by (type, cell), with sorted copies of positions and types
-        self.g_start = f(ti.i32, (E, self.K * self.G2 + 1))
-        self.g_fill = f(ti.i32, (E, self.K * self.G2))
-        self.g_idx = f(ti.i32, (E, P))
-        self.g_x, self.g_y = f(ti.f32, (E, P)), f(ti.f32, (E, P))
-        self.g_slot = f(ti.i32, (E, P))  # each puck's slot in g_idx; -1: none (overflow)
-        self.g_dirty = f(ti.i32, (E,))
-        # robot grid (robot-parallel driver)
-        self.rg_start = f(ti.i32, (E, self.RG * self.RG + 1))
-        self.rg_fill = f(ti.i32, (E, self.RG * self.RG))
-        self.rg_idx = f(ti.i32, (E, N))
-        self.rg_on = f(ti.i32, (E,))  # always 1: "rebuild this environment's robot grid"
-        self.scan_sum = f(ti.i32, (E, self.SCAN_BLOCKS))
-        # robot-parallel driver only (else one slot each): the next tick's robot-grid
-        # counts, the overflow grid, the tick's claimed pucks, flags for the whole tick
-        robot = self.driver == "robot"
-        er = E if robot else 1
-        self.rg_cnt = f(ti.i32, (er, self.RG * self.RG if robot else 1))
-        ol, kc = (self.OL, self.K * self.OG2) if robot else (1, 1)
-        self.o_list = f(ti.i32, (er, ol))
-        self.o_n = f(ti.i32, (er,))  # pucks put on the list (may exceed OL: then full sort)
-        self.o_changed = f(ti.i32, (er,))  # the list changed since build_overflow
-        self.o_start = f(ti.i32, (er, kc + 1))
-        self.o_fill = f(ti.i32, (er, kc))
-        self.o_idx = f(ti.i32, (er, ol))
-        self.o_x, self.o_y = f(ti.f32, (er, ol)), f(ti.f32, (er, ol))
-        cl = self.CL if robot else 1
-        self.claims = f(ti.i32, (er, cl))  # pucks claimed this tick, in arbitrary order
-        self.n_claims = f(ti.i32, (er,))
-        # [0]: the most claims of any environment this tick; [1]: some environment needs a
-        # full puck-grid sort this tick (the bounds of the consume and sort loops)
-        self.tick_flags = f(ti.i32, (2,))
-        self.s_acc = f(ti.i32, (er, 2 * self.K + 1 if robot else 1))  # a sample's counts
-        # the in-tick full sort's scratch (:meth:`GridsMixin.merge_puck_grids_parallel`)
-        self.m_start = f(ti.i32, (er, self.K * self.G2 + 1) if robot else (1, 1))
-        pm = (er, P) if robot else (1, 1)
-        self.m_idx = f(ti.i32, pm)
-        self.m_x, self.m_y = f(ti.f32, pm), f(ti.f32, pm)
-        # per robot, this tick: 1 if no body is within collision reach (the sonar's loop
-        # finds out; resolve then skips its own grid scan); transient, never part of state
-        self.move_free = f(ti.i8, (E, N) if robot else (1, 1))
-
-    def _alloc_scratch(self) -> None:
-        """Scratch for permuting robot data (robot-parallel driver only)."""
-        f = self._field
-        robot = self.driver == "robot"
-        shp = (self.E, self.N) if robot else (1, 1)
-        self.tmp_f = f(ti.f32, shp)
-        self.tmp_i = f(ti.i32, shp)
-        self.tmp_h = f(ti.i8, shp + (max(self.HPmax, self.HRmax),) if robot else (1, 1, 1))
-        self.tmp_k = f(ti.i32, shp + (self.K,) if robot else (1, 1, 1))
-        self._ticks_since_sort = 0
-
-    def _alloc_metrics(self) -> None:
-        """See :mod:`lmms.kernels.sampling` for the slots."""
-        f, E, K = self._field, self.E, self.K
-        self.m_samp = f(ti.i32, (E, self.S, self.N_SLOTS))
-        self.acc_collected = f(ti.i32, (E, K))
-        self.m_switches = f(ti.i32, (E, self.W))
-        self.m_totals = f(ti.i64, (E, sampling.N_TOTALS))  # 64-bit: sums over 10^6 robots x h
-        self.m_intervals = f(ti.i64, (E, sampling.N_INTERVAL_STATS))
+    def store(self, f, a) -> None:
+        """Write ``a`` (the logical shape of field ``f``) into ``f``; spare slots get 0."""
+        a = np.asarray(a)
+        if a.shape != self._logical[id(f)]:
+            raise ValueError(f"array of shape {a.shape} for a field of logical shape "
+                             f"{self._logical[id(f)]}")
+        if a.shape == tuple(f.shape):
+            f.from_numpy(np.ascontiguousarray(a))
+            return
+        full = np.zeros(f.shape, a.dtype)
+        full[tuple(slice(0, n) for n in a.shape)] = a
+        f.from_numpy(full)
 
     # ------------------------------------------------------------------ state I/O
 
@@ -235,7 +206,7 @@ class StateMixin:
         """Ring buffers, heads, lengths and running counts of both histories (NumPy), by
         robot id (see :mod:`lmms.kernels.histories`)."""
         self._to_logical()
-        return {k: getattr(self, k).to_numpy() for k in HISTORY_KEYS}
+        return {k: self.logical(getattr(self, k)) for k in HISTORY_KEYS}
 
     @ti.kernel
     def _get_state(self, rf: ti.types.ndarray(), ri: ti.types.ndarray(),
@@ -321,8 +292,18 @@ class StateMixin:
 
     @ti.kernel
     def _perm_logical(self):
-        for e, i in self.rid:
+        for e, i in ti.ndrange(self.E, self.N):
             self.perm[e, self.rid[e, i]] = i
+
+    @ti.func
+    def _history_width(self, q: ti.template()):
+        """Width of ``_perm_h[q]``'s ring buffers: the puck (0) or robot (1) history's."""
+        w = 0
+        if ti.static(q == 0):
+            w = self.HPmax
+        else:
+            w = self.HRmax
+        return w
 
     @ti.kernel
     def _permute(self):
@@ -339,11 +320,11 @@ class StateMixin:
                 self._perm_i[q][e, k] = self.tmp_i[e, k]
         for q in ti.static(range(len(self._perm_h))):
             for e, k in ti.ndrange(self.E, self.N):
-                for h in range(self._perm_h[q][1]):
-                    self.tmp_h[e, k, h] = self._perm_h[q][0][e, self.perm[e, k], h]
+                for h in range(self._history_width(q)):
+                    self.tmp_h[e, k, h] = self._perm_h[q][e, self.perm[e, k], h]
             for e, k in ti.ndrange(self.E, self.N):
-                for h in range(self._perm_h[q][1]):
-                    self._perm_h[q][0][e, k, h] = self.tmp_h[e, k, h]
+                for h in range(self._history_width(q)):
+                    self._perm_h[q][e, k, h] = self.tmp_h[e, k, h]
         for q in ti.static(range(len(self._perm_k))):
             for e, k in ti.ndrange(self.E, self.N):
                 for c in range(self.K):

@@ -27,6 +27,7 @@ run is bit-identical for any thread count and either driver.
 """
 
 import math
+import time
 
 import numpy as np
 import taichi as ti
@@ -44,6 +45,7 @@ from lmms.kernels.controller import ControllerMixin, switch_probability  # noqa:
 from lmms.kernels.drivers import DriversMixin
 from lmms.kernels.grids import GridsMixin
 from lmms.kernels.histories import HistoriesMixin
+from lmms.kernels.params import I32, Param, ParamsMixin
 from lmms.kernels.perturbations import PerturbationsMixin
 from lmms.kernels.physics import PhysicsMixin
 from lmms.kernels.pucks import PucksMixin
@@ -66,7 +68,7 @@ from lmms.kernels.status import ACTIVE, GONE, STOPPED  # noqa: F401  (re-exporte
 
 
 @ti.data_oriented
-class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixin,
+class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixin,
             BehavioursMixin, PhysicsMixin, PucksMixin, SamplingMixin, DriversMixin,
             PerturbationsMixin, SnapshotMixin):
     """E independent environments of one scenario, on the Taichi runtime already initialised.
@@ -90,23 +92,56 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
     workers do not have a script's :func:`lmms.rule.register_rule`); default: looked up.
     Call :meth:`reset` before :meth:`advance`, and :meth:`close` when done (frees the fields'
     SNode tree; a process has a limited number of them).
+
+    What compiles is code, not numbers: every number the kernels read is a run-time
+    parameter (:mod:`lmms.kernels.params`) and every field is sized by a size class
+    (:mod:`lmms.kernels.shapes`), so a new seed, time step, speed, radius, duration, history
+    length or nearby swarm size runs on the kernels already compiled. ``exact_shapes``: size
+    the fields by the exact counts instead (tests compare the two: results are identical).
     """
 
-    def __init__(self, sc, n_envs: int, *, seed: int | None = None, run_ids=None,
-                 puck_histories=None, robot_histories=None, driver: str = "env",
-                 robot_capacity: int | None = None, puck_capacity: int | None = None,
-                 rule_table=None, grid_serial: bool | None = None):
+    seed = Param(I32, doc="the run seed's 32 bits as a signed integer (the hash takes u32)")
+
+    def __new__(cls, sc, n_envs: int, *, seed: int | None = None, run_ids=None,
+                puck_histories=None, robot_histories=None, driver: str = "env",
+                robot_capacity: int | None = None, puck_capacity: int | None = None,
+                rule_table=None, grid_serial: bool | None = None,
+                exact_shapes: bool = False):
+        # Configure a new object (plain Python), then either hand over a closed world of the
+        # same engine (same code and capacities: :func:`engine_key`) from this process's
+        # pool, whose fields and compiled kernels are reused, or allocate fields anew.
+        self = super().__new__(cls)
+        self._configure(sc, n_envs, seed, run_ids, puck_histories, robot_histories, driver,
+                        robot_capacity, puck_capacity, rule_table, grid_serial, exact_shapes)
+        key = self._key
+        old = runtime.pool_take(key)
+        if old is not None:
+            old._adopt(self)
+            return old
+        runtime.before_new_engine()
+        self._allocate()
+        runtime.mark_used()
+        runtime.track(self)
+        return self
+
+    def __init__(self, *args, **kwargs):
+        """Everything is done in :meth:`__new__` (it may return a pooled world)."""
+
+    def _configure(self, sc, n_envs, seed, run_ids, puck_histories, robot_histories, driver,
+                   robot_capacity, puck_capacity, rule_table, grid_serial, exact_shapes) -> None:
+        """Every host-side number and switch of the world, and its shape plan (no fields)."""
         if driver not in ("env", "robot"):
             raise ValueError(f"driver must be 'env' or 'robot', got {driver!r}")
         self.driver = driver
         self._grid_serial = grid_serial
+        self._exact_shapes = bool(exact_shapes)
         self.sc = sc
         self._rule_given = rule_table
         self._size(sc, n_envs, seed, run_ids, puck_histories, robot_histories)
         self.N = max(self.n_robots0, int(robot_capacity or 0))
         self.P = max(self.n_pucks0, int(puck_capacity or 0))
-        # compile-time constants (SI units, radians), each concept's own; the order matters
-        # only where one derives from another (grids need the sensor and motion reach)
+        # run-time numbers (SI units, radians), each concept's own; the order matters only
+        # where one derives from another (grids need the sensor and motion reach)
         self._configure_physics(sc)
         self._configure_sensors(sc)
         self._configure_controller(sc)
@@ -114,7 +149,61 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
         self._configure_pucks(sc)
         self._configure_grids(sc)
         self._configure_sampling(sc)
-        self._allocate()
+        self._plan_shapes()
+        self._prepare_rule()
+        self._key = self._engine_key()
+
+    #: attributes of a configured world that are host data, not code: they never select a
+    #: compiled variant (everything else that is not a run-time parameter does: the engine key)
+    HOST_ONLY = frozenset({
+        "sc", "driver", "_grid_serial", "_rule_given", "host_seed", "run_ids", "hp_np",
+        "hr_np", "n_robots0", "n_pucks0", "_prm_host", "plan", "cell", "rcell", "nb_r",
+        "free_r", "wt_max", "wr_max", "cam_half", "odo_noise", "_rule_np", "_rule_ri",
+        "_rule_pi", "rule_name", "reorder_every", "_ticks_since_sort", "n_ticks_total",
+        "_dims"})
+
+    def engine_key(self) -> tuple:
+        """What selects this world's compiled kernels and field shapes (taken when it was
+        configured: :meth:`_engine_key`)."""
+        return self._key
+
+    def _engine_key(self) -> tuple:
+        """What selects this world's compiled kernels and field shapes: its class, driver,
+        code switches (sensing options, rule form, K, ...), capacities and parameter layout.
+        Two worlds with the same key run on the same kernels (:mod:`lmms.kernels.runtime`'s
+        pool); every attribute not listed in :data:`HOST_ONLY` and not a run-time parameter
+        is part of it, so a new switch can never be missed (at worst it splits the pool)."""
+        items = []
+        for k, v in sorted(self.__dict__.items()):
+            if k in self.HOST_ONLY:
+                continue
+            if isinstance(v, (list, np.ndarray)):
+                v = ("seq", len(v))
+            items.append((k, v))
+        dims = tuple(sorted((k, v[0]) for k, v in self._dims.items()))
+        vectors = tuple((n, len(v)) for n, v in sorted(self._prm_host.items())
+                        if isinstance(v, list))
+        return (type(self).__qualname__, self.driver, dims, vectors, tuple(items))
+
+    def _adopt(self, cfg: "World") -> None:
+        """Take over ``cfg``'s configuration (a world configured like this one's engine but
+        not allocated): this world's fields and compiled kernels now serve it."""
+        fields = {k: v for k, v in self.__dict__.items() if isinstance(v, ti.Field)}
+        keep = {k: self.__dict__[k] for k in ("_tree", "_nbytes", "_fdims", "_key",
+                                              "_prm_layout", "_prm_sizes", "_perm_f",
+                                              "_perm_i", "_perm_h", "_perm_k", "_frf", "_fri",
+                                              "_fpf", "_fpi", "_zero_list")}
+        self.__dict__.clear()
+        self.__dict__.update(cfg.__dict__)
+        self.__dict__.update(fields)
+        self.__dict__.update(keep)
+        # the logical shapes follow the new sizes (same capacities: the engine key)
+        self._logical = {i: self._resolve(dims)[1] for i, dims in self._fdims.items()}
+        self._closed = False
+        self._ticks_since_sort = 0
+        self._reset_fields()
+        self._upload_params()
+        self._fill_rule()
         runtime.track(self)
 
     def _size(self, sc, n_envs, seed, run_ids, puck_histories, robot_histories) -> None:
@@ -147,11 +236,22 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
         return self._nbytes
 
     def close(self) -> None:
-        """Free the Taichi fields of this world."""
+        """Done with this world: its fields and compiled kernels go back to this process's
+        pool, for the next world of the same engine (:meth:`engine_key`), or are freed when
+        the pool has no room (:mod:`lmms.kernels.runtime`)."""
         if not self._closed:
-            self._tree.destroy()
             self._closed = True
             runtime.untrack(self)
+            self._pooled_at = time.monotonic()
+            runtime.pool_put(self)
+
+    def destroy(self) -> None:
+        """Free this world's Taichi fields (its SNode tree) now."""
+        self._closed = True
+        runtime.untrack(self)
+        if self._tree is not None:
+            self._tree.destroy()
+            self._tree = None
 
     def reset(self, env_index=None) -> None:
         """Random initial layout for environments ``env_index`` (None: all).
@@ -202,9 +302,9 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
         state) for environments ``env_index`` (None: all). Used after hand-placing a world."""
         mask = np.zeros(self.E, dtype=np.int32)
         mask[np.arange(self.E) if env_index is None else np.atleast_1d(env_index)] = 1
-        self.run_id.from_numpy(self.run_ids)
-        self.hp.from_numpy(self.hp_np)
-        self.hr.from_numpy(self.hr_np)
+        self.store(self.run_id, self.run_ids)
+        self.store(self.hp, self.hp_np)
+        self.store(self.hr, self.hr_np)
         self._clear_kernel(mask)
 
     def metrics(self, sightings: bool = False) -> dict:
@@ -215,14 +315,14 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
         ``sightings``, also ``by_task`` (E, K, BY_TASK_STATS): the totals by observer task
         (``Result.sightings``). See :mod:`lmms.result` for their meaning."""
         K = self.K
-        samp = self.m_samp.to_numpy()
-        totals = self.m_totals.to_numpy()
-        intervals = self.m_intervals.to_numpy()
+        samp = self.logical(self.m_samp)
+        totals = self.logical(self.m_totals)
+        intervals = self.logical(self.m_intervals)
         out = {
             "robots": samp[..., :K], "pucks": samp[..., self.SLOT_PUCKS:self.SLOT_COLLECTED],
             "collected": samp[..., self.SLOT_COLLECTED:self.SLOT_ALIVE],
             "alive": samp[..., self.SLOT_ALIVE],
-            "switches": self.m_switches.to_numpy(),
+            "switches": self.logical(self.m_switches),
             "obs": totals[:, OBSERVATIONS], "pseen": totals[:, PUCKS_SEEN],
             "rseen": totals[:, ROBOTS_SEEN], "respawn_fail": totals[:, RESPAWN_FAILURES],
             "interval_ticks": intervals[:, [INTERVAL_COUNT, INTERVAL_SUM,
@@ -264,7 +364,7 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
         if self.driver == "env":
             self.advance_env(int(n_ticks))
         else:
-            if self.g_dirty.to_numpy().any():
+            if self.logical(self.g_dirty).any():
                 self._rebuild_dirty_robot()
             # the robots may have moved, come or gone since the last tick's grid counts
             self._count_robots()
@@ -280,7 +380,7 @@ class World(StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixi
                     self._ticks_since_sort += m
                     done += m
                 return
-            due = self.samples_due(self.tick.to_numpy(), int(n_ticks))
+            due = self.samples_due(self.logical(self.tick), int(n_ticks))
             for k in range(int(n_ticks)):
                 if self._ticks_since_sort % self.reorder_every == 0:
                     self._sort_spatially()

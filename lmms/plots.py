@@ -21,17 +21,18 @@ import io
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
 from lmms.io import atomic_write
 from lmms.metrics import mean_std
 from lmms.result import Result
 from lmms.rule import is_uniform, target_division
 from lmms.scenario import EVENT_ACTIONS, ProportionChange
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 #: Error bars are drawn every this many seconds so that they stay readable (paper: sparse bars).
 ERRORBAR_EVERY_S = 500.0
@@ -54,6 +55,10 @@ def _thin(times: np.ndarray, every: float, offset: float = 0.0) -> np.ndarray:
 def new_figure(width: float, height: float) -> Figure:
     """A Figure of ``width`` x ``height`` inches at :data:`DPI`, with an Agg canvas attached
     (no pyplot): what every figure of the package is drawn on."""
+    # imported here: a command that draws nothing never pays for importing matplotlib
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(width, height), dpi=DPI)
     FigureCanvasAgg(fig)
     return fig

@@ -26,20 +26,34 @@ import secrets
 from collections import deque
 from collections.abc import Sequence
 from pathlib import Path
+from types import SimpleNamespace
+from typing import TYPE_CHECKING
 
 import numpy as np
-from matplotlib import colors as mcolors
-from matplotlib.cm import ScalarMappable
-from matplotlib.collections import LineCollection, PatchCollection
-from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
-from matplotlib.patches import Circle, Wedge
 
 from lmms.io import atomic_write
 from lmms.kernels.status import ACTIVE, STOPPED
 from lmms.plots import DPI, new_figure
 from lmms.recorder import Frame
 from lmms.scenario import Scenario
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+def _mpl() -> SimpleNamespace:
+    """matplotlib's pieces this module draws with, imported on first use: a command that draws
+    nothing (``lmms --help``, ``lmms run``) never pays for importing matplotlib."""
+    from matplotlib import colors
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.collections import LineCollection, PatchCollection
+    from matplotlib.figure import Figure
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Circle, Wedge
+
+    return SimpleNamespace(colors=colors, ScalarMappable=ScalarMappable,
+                           LineCollection=LineCollection, PatchCollection=PatchCollection,
+                           Figure=Figure, Line2D=Line2D, Circle=Circle, Wedge=Wedge)
+
 
 #: Above this many robots (the scenario's count) the "auto" view draws density maps.
 DENSITY_ABOVE = 5000
@@ -79,7 +93,7 @@ def task_colours(names: Sequence[str]) -> list[str]:
     out, used = [], set()
     for n in names:
         key = str(n).lower()
-        c = _NAMED.get(key) or (key if mcolors.is_color_like(key) else None)
+        c = _NAMED.get(key) or (key if _mpl().colors.is_color_like(key) else None)
         out.append(c)
         if c:
             used.add(c)
@@ -89,7 +103,7 @@ def task_colours(names: Sequence[str]) -> list[str]:
 
 def _shade(colour: str, amount: float) -> tuple[float, float, float]:
     """``colour`` mixed toward black (amount > 0) or white (amount < 0)."""
-    rgb = np.array(mcolors.to_rgb(colour))
+    rgb = np.array(_mpl().colors.to_rgb(colour))
     target = 0.0 if amount > 0 else 1.0
     return tuple(rgb + (target - rgb) * abs(amount))
 
@@ -129,8 +143,8 @@ def _arena_axes(ax, R: float) -> None:
     pad = 1.03 * R
     ax.set_xlim(-pad, pad)
     ax.set_ylim(-pad, pad)
-    ax.add_patch(Circle((0, 0), R, facecolor=FLOOR_COLOUR, edgecolor="none", zorder=0))
-    ax.add_patch(Circle((0, 0), R, facecolor="none", edgecolor=WALL_COLOUR,
+    ax.add_patch(_mpl().Circle((0, 0), R, facecolor=FLOOR_COLOUR, edgecolor="none", zorder=0))
+    ax.add_patch(_mpl().Circle((0, 0), R, facecolor="none", edgecolor=WALL_COLOUR,
                         linewidth=2.0, zorder=5))
     ax.tick_params(labelsize=7, length=2)
     ax.xaxis.set_major_formatter("{x:g}")
@@ -142,7 +156,7 @@ def _arena_axes(ax, R: float) -> None:
 def _points_per_metre(ax, R: float) -> float:
     """Screen points per metre of data on ``ax`` (from the axes' size on the figure)."""
     fig = ax.figure
-    while not isinstance(fig, Figure):  # an axes on a subfigure: its root figure
+    while not isinstance(fig, _mpl().Figure):  # an axes on a subfigure: its root figure
         fig = fig.figure
     w_in = ax.get_position().width * fig.get_figwidth()
     h_in = ax.get_position().height * fig.get_figheight()
@@ -166,17 +180,17 @@ def draw_discs(ax, frame: Frame, sc: Scenario, *, cones: bool = False,
         rng = float(sc.sensors.camera_range)
         idx = np.flatnonzero(active)
         deg = np.degrees(frame.heading[idx])
-        wedges = [Wedge((frame.x[i], frame.y[i]), rng, d - half, d + half)
+        wedges = [_mpl().Wedge((frame.x[i], frame.y[i]), rng, d - half, d + half)
                   for i, d in zip(idx, deg, strict=True)]
-        face = [mcolors.to_rgba(cols[frame.task[i]], CONE_ALPHA) for i in idx]
-        pc = PatchCollection(wedges, facecolors=face, edgecolors="none", zorder=1)
+        face = [_mpl().colors.to_rgba(cols[frame.task[i]], CONE_ALPHA) for i in idx]
+        pc = _mpl().PatchCollection(wedges, facecolors=face, edgecolors="none", zorder=1)
         ax.add_collection(pc)
         pc.set_clip_path(ax.patches[0])  # the camera does not see through the wall
     if len(trail):
         pts = np.stack([np.stack([f.x, f.y], -1) for f in trail]
                        + [np.stack([frame.x, frame.y], -1)], axis=1)  # (N, T, 2)
         idx = np.flatnonzero(shown)
-        lc = LineCollection(pts[idx], colors=[mcolors.to_rgba(
+        lc = _mpl().LineCollection(pts[idx], colors=[_mpl().colors.to_rgba(
             cols[frame.task[i]] if active[i] else FAILED_COLOUR, TRAIL_ALPHA) for i in idx],
             linewidths=0.9, zorder=2)
         ax.add_collection(lc)
@@ -188,16 +202,16 @@ def draw_discs(ax, frame: Frame, sc: Scenario, *, cones: bool = False,
                    color=_shade(c, 0.25), linewidths=0, zorder=3)
     # robots: discs of at least MIN_ROBOT_PT, a heading tick from the centre to the rim
     rd_pt = max(float(sc.robots.diameter) * ppm, MIN_ROBOT_PT)
-    face = np.array([mcolors.to_rgb(FAILED_COLOUR)] * len(frame.x))
+    face = np.array([_mpl().colors.to_rgb(FAILED_COLOUR)] * len(frame.x))
     for k, c in enumerate(cols):
-        face[active & (frame.task == k)] = mcolors.to_rgb(c)
+        face[active & (frame.task == k)] = _mpl().colors.to_rgb(c)
     ax.scatter(frame.x[shown], frame.y[shown], s=rd_pt ** 2, c=face[shown],
                edgecolors="black", linewidths=0.5, zorder=4)
     r_m = 0.5 * rd_pt / ppm * 1.25  # tick length in metres: a little past the drawn rim
     hx, hy = np.cos(frame.heading), np.sin(frame.heading)
     seg = np.stack([np.stack([frame.x, frame.y], -1),
                     np.stack([frame.x + r_m * hx, frame.y + r_m * hy], -1)], axis=1)[shown]
-    ax.add_collection(LineCollection(seg, colors="black", linewidths=0.9, zorder=4.5))
+    ax.add_collection(_mpl().LineCollection(seg, colors="black", linewidths=0.9, zorder=4.5))
     ax.set_title(shares_title(frame, sc), fontsize=8.5)
 
 
@@ -206,17 +220,17 @@ def disc_legend_handles(sc: Scenario, *, cones: bool = False,
     """Legend entries of the disc view: robots per task, failed robots, pucks per type,
     camera cones (when drawn)."""
     cols = task_colours(sc.tasks.names)
-    h = [Line2D([], [], marker="o", linestyle="", markersize=7, markerfacecolor=c,
+    h = [_mpl().Line2D([], [], marker="o", linestyle="", markersize=7, markerfacecolor=c,
                 markeredgecolor="black", markeredgewidth=0.5, label=f"robot on {n}")
          for n, c in zip(sc.tasks.names, cols, strict=True)]
     if failed:
-        h.append(Line2D([], [], marker="o", linestyle="", markersize=7,
+        h.append(_mpl().Line2D([], [], marker="o", linestyle="", markersize=7,
                         markerfacecolor=FAILED_COLOUR, markeredgecolor="black",
                         markeredgewidth=0.5, label="failed robot"))
-    h += [Line2D([], [], marker="s", linestyle="", markersize=4, color=_shade(c, 0.25),
+    h += [_mpl().Line2D([], [], marker="s", linestyle="", markersize=4, color=_shade(c, 0.25),
                  label=f"{n} puck") for n, c in zip(sc.tasks.names, cols, strict=True)]
     if cones:
-        h.append(Wedge((0, 0), 1, 60, 120, facecolor=mcolors.to_rgba("0.3", 0.25),
+        h.append(_mpl().Wedge((0, 0), 1, 60, 120, facecolor=_mpl().colors.to_rgba("0.3", 0.25),
                        edgecolor="none", label="camera cone"))
     return h
 
@@ -282,7 +296,7 @@ def draw_density(axes: Sequence, frame: Frame, sc: Scenario, *, bins: int | None
                enumerate(zip(names, cols, strict=True))]
     for ax, (m, vmax, c, label) in zip(axes, panels, strict=True):
         _arena_axes(ax, R)
-        cmap = mcolors.LinearSegmentedColormap.from_list(
+        cmap = _mpl().colors.LinearSegmentedColormap.from_list(
             label, ["white", _shade(c, 0.35)]).with_extremes(bad=(0.0, 0.0, 0.0, 0.0))
         im = ax.imshow(m, origin="lower", extent=(edges[0], edges[-1], edges[0], edges[-1]),
                        cmap=cmap, vmin=0.0, vmax=vmax, interpolation="nearest", zorder=1)
@@ -367,11 +381,11 @@ def density_row(container, frame: Frame, sc: Scenario,
     draw_density(robots_ax + pucks_ax, frame, sc, scales=scales)
     for ax in robots_ax[1:] + pucks_ax[1:]:
         ax.tick_params(labelleft=False, left=False)
-    grey = mcolors.LinearSegmentedColormap.from_list("density", ["white", "0.2"])
+    grey = _mpl().colors.LinearSegmentedColormap.from_list("density", ["white", "0.2"])
     for col, vmax, label in ((K, scales[0], "robots / m²"), (2 * K + 2, scales[1],
                                                               "pucks / m²")):
         cax = container.add_subplot(gs[0, col])
-        sm = ScalarMappable(norm=mcolors.Normalize(0.0, vmax), cmap=grey)
+        sm = _mpl().ScalarMappable(norm=_mpl().colors.Normalize(0.0, vmax), cmap=grey)
         cb = container.colorbar(sm, cax=cax)
         cb.set_label(label, fontsize=9)
         cb.ax.tick_params(labelsize=7.5)

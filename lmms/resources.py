@@ -8,12 +8,12 @@ killer) hours into a study.
 
 What is counted (bytes):
 
-- **Taichi fields**, exactly: :func:`world_fields` lists every field
-  :mod:`lmms.kernels.state` allocates, with the shapes it gives them (robots ``(E, N)``,
-  pucks ``(E, P)``, histories ``(E, N, H)``, grids, scratch, metric buffers ``(E, S, 3K+1)``
-  and ``(E, W)``), from the same scenario fields and the same arithmetic as the kernels'
-  ``_configure_*`` methods; a test pins the sum to :meth:`World.nbytes` for both drivers and
-  for capacities beyond the initial counts.
+- **Taichi fields**, exactly: :func:`world_fields` lists every field the world allocates
+  (robots ``(E, N)``, pucks ``(E, P)``, histories ``(E, N, H)``, grids, scratch, metric
+  buffers ``(E, S, 3K+1)`` and ``(E, W)``) at the capacities of its size classes, from the
+  world's own field layout and shape plan (:mod:`lmms.kernels.layout`,
+  :mod:`lmms.kernels.shapes`, plain Python); a test pins the sum to :meth:`World.nbytes`
+  for both drivers and for capacities beyond the initial counts.
 - **Host arrays**, an upper estimate: the metric read-out (three copies when the batch is
   split over worker processes: each worker's, the pickled one, the joined one), every
   :class:`~lmms.result.Result`'s arrays, the state copies a reset or an event makes, and the
@@ -34,6 +34,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from lmms import rule as rules
+from lmms.kernels import layout, shapes
 from lmms.scenario import Scenario, ScenarioError, puck_capacity, robot_capacity
 
 #: A simulation may use at most this share of the machine's memory (the rest: the Python
@@ -41,18 +42,6 @@ from lmms.scenario import Scenario, ScenarioError, puck_capacity, robot_capacity
 MEMORY_SHARE: float = 0.8
 #: Taichi indexes fields with 32-bit signed integers: elements per field at most this.
 TAICHI_MAX_ELEMENTS: int = 2**31 - 1
-
-# The kernels' constants that shape fields (kernels/grids.py, kernels/sampling.py): the
-# env-parallel neighbour-list length, the grid tile, the prefix-sum blocks, the metric totals.
-_NEIGHBOURS_ENV = 16
-_NEIGHBOURS_ROBOT = 1
-_TILE = 8
-_SCAN_BLOCKS = 64
-#: coarse overflow-grid cells per puck cell and side (kernels/grids.py: OF)
-_OVERFLOW_F = 4
-_N_TOTALS = 564  # kernels/sampling.py N_TOTALS
-_N_INTERVAL_STATS = 3
-_ITEMSIZE = {"f32": 4, "i32": 4, "i8": 1, "i64": 8}
 
 #: Per-robot fields of a state copy (:meth:`World.state`: 7 float and 7 int fields, 4 bytes
 #: each), and how many copies of it a reset or an event holds at once (packed arrays, the
@@ -86,33 +75,6 @@ class FieldSize:
         return self.elements * self.itemsize
 
 
-def _dims(sc: Scenario, n_robots: int, n_pucks: int) -> dict[str, int]:
-    """The grid and metric dimensions the kernels derive from ``sc`` (the same expressions
-    as ``World._configure_grids`` / ``_configure_sampling``) for ``n_robots`` robot slots and
-    ``n_pucks`` puck slots."""
-    run = sc.run
-    radius = float(sc.arena.radius)
-    rr = 0.5 * float(sc.robots.diameter)
-    dt = float(run.dt)
-    nb_r = max(float(sc.sensors.sonar_range) + 2 * rr,
-               2 * rr + 2 * float(sc.robots.max_speed) * dt) + 1e-3
-    cell = float(max(sc.sensors.camera_range / 4.0,
-                     math.sqrt(sc.arena.area / max(n_pucks, 1))))
-    rcell = float(max(2.0 * (nb_r + 0.005 + 1e-5 * radius),
-                      math.sqrt(sc.arena.area / (4.0 * max(n_robots, 1)))))
-    ticks = int(round(run.duration / dt))
-    per_sample = int(round(run.sample_interval / dt))
-    per_window = int(round(run.switch_window / dt))
-    g = int(math.ceil(2.0 * radius / cell))
-    return {
-        "G2": g * g,
-        "OG2": ((g + _OVERFLOW_F - 1) // _OVERFLOW_F) ** 2,
-        "RG": int(math.ceil(2.0 * radius / rcell / _TILE)) * _TILE,
-        "S": ticks // per_sample + 1,
-        "W": max(1, ticks // per_window),
-    }
-
-
 def world_fields(sc: Scenario, n_envs: int, puck_history: int, robot_history: int,
                  driver: str, robot_capacity: int | None = None,
                  puck_capacity: int | None = None) -> list[FieldSize]:
@@ -120,88 +82,25 @@ def world_fields(sc: Scenario, n_envs: int, puck_history: int, robot_history: in
     environments of ``sc`` with the longest histories ``puck_history`` / ``robot_history``
     (the ring buffers are sized to the longest of the batch), driver ``"env"`` or
     ``"robot"``, and ``robot_capacity`` / ``puck_capacity`` slots (default and minimum: the
-    scenario's counts), in allocation order (mirrors :mod:`lmms.kernels.state`)."""
+    scenario's counts), in allocation order, at the capacities of the world's size classes:
+    the world's own layout (:data:`lmms.kernels.layout.FIELDS`) and shape plan
+    (:func:`lmms.kernels.shapes.world_plan`), so the two cannot drift apart. The tabulated
+    rule's table (:meth:`World._prepare_rule`) and the parameter fields (a few hundred bytes)
+    are left out."""
     if driver not in ("env", "robot"):
         raise ValueError(f"driver must be 'env' or 'robot', got {driver!r}")
-    E = int(n_envs)
-    N = max(int(sc.robots.count), int(robot_capacity or 0))
-    P = max(int(sc.pucks.count), int(puck_capacity or 0))
-    K = len(sc.tasks.names)
-    HP, HR = int(puck_history), int(robot_history)
-    d = _dims(sc, N, P)
-    env, robot = driver == "env", driver == "robot"
-    NB = _NEIGHBOURS_ENV if env else _NEIGHBOURS_ROBOT
-    out: list[FieldSize] = []
+    plan = shapes.world_plan(sc, int(n_envs), int(puck_history), int(robot_history),
+                             robot_capacity, puck_capacity)
+    named = layout.dims(plan, driver, len(sc.tasks.names))
+    return [FieldSize(name, layout.resolve(named, dims)[0], layout.ITEMSIZE[kind])
+            for name, kind, dims in layout.FIELDS]
 
-    def f(kind: str, shape: tuple[int, ...], *names: str) -> None:
-        out.extend(FieldSize(n, tuple(int(s) for s in shape), _ITEMSIZE[kind]) for n in names)
 
-    # environments
-    f("i32", (E,), "run_id", "hp", "hr", "tick")
-    # robots
-    f("f32", (E, N), "rx", "ry", "head_cos", "head_sin", "cand_x", "cand_y", "cand_cos",
-      "cand_sin")
-    f("i32", (E, N), "task", "next_task", "alive", "rid", "perm")
-    f("f32", (E, N), "odo")
-    f("i32", (E, N), "accept")
-    f("i32", (E, N) if env else (1, 1), "nb_cnt")
-    f("i32", (E, N, NB) if env else (1, 1, 1), "nb_list")
-    f("i32", (E, N), "beh", "avoid_dir", "wphase")
-    f("f32", (E, N), "wtimer", "wrate")
-    f("i32", (E, N), "last_obs")
-    # histories
-    f("i8", (E, N, HP), "ph_buf")
-    f("i32", (E, N), "ph_head", "ph_len")
-    f("i32", (E, N, K), "ph_cnt")
-    f("i8", (E, N, HR), "rh_buf")
-    f("i32", (E, N), "rh_head", "rh_len")
-    f("i32", (E, N, K), "rh_cnt")
-    # pucks
-    f("f32", (E, P), "px", "py")
-    f("i32", (E, P), "ptype", "pclaim")
-    # grids
-    f("i32", (E, K * d["G2"] + 1), "g_start")
-    f("i32", (E, K * d["G2"]), "g_fill")
-    f("i32", (E, P), "g_idx")
-    f("f32", (E, P), "g_x", "g_y")
-    f("i32", (E, P), "g_slot")
-    f("i32", (E,), "g_dirty")
-    f("i32", (E, d["RG"] * d["RG"] + 1), "rg_start")
-    f("i32", (E, d["RG"] * d["RG"]), "rg_fill")
-    f("i32", (E, N), "rg_idx")
-    f("i32", (E,), "rg_on")
-    f("i32", (E, _SCAN_BLOCKS), "scan_sum")
-    # robot-parallel driver: robot-grid counts, overflow grid, claims, flags, sample scratch
-    er = E if robot else 1
-    f("i32", (er, d["RG"] * d["RG"] if robot else 1), "rg_cnt")
-    ol, kc = (max(64, P // 32), K * d["OG2"]) if robot else (1, 1)
-    f("i32", (er, ol), "o_list")
-    f("i32", (er,), "o_n", "o_changed")
-    f("i32", (er, kc + 1), "o_start")
-    f("i32", (er, kc), "o_fill")
-    f("i32", (er, ol), "o_idx")
-    f("f32", (er, ol), "o_x", "o_y")
-    f("i32", (er, max(1, min(N, P)) if robot else 1), "claims")
-    f("i32", (er,), "n_claims")
-    f("i32", (2,), "tick_flags")
-    f("i32", (er, 2 * K + 1 if robot else 1), "s_acc")
-    f("i8", (E, N) if robot else (1, 1), "move_free")
-    f("i32", (er, K * d["G2"] + 1) if robot else (1, 1), "m_start")
-    f("i32", (er, P) if robot else (1, 1), "m_idx")
-    f("f32", (er, P) if robot else (1, 1), "m_x", "m_y")
-    # scratch for permuting robots (robot-parallel driver)
-    shp = (E, N) if robot else (1, 1)
-    f("f32", shp, "tmp_f")
-    f("i32", shp, "tmp_i")
-    f("i8", shp + (max(HP, HR),) if robot else (1, 1, 1), "tmp_h")
-    f("i32", shp + (K,) if robot else (1, 1, 1), "tmp_k")
-    # metrics
-    f("i32", (E, d["S"], 3 * K + 1), "m_samp")
-    f("i32", (E, K), "acc_collected")
-    f("i32", (E, d["W"]), "m_switches")
-    f("i64", (E, _N_TOTALS), "m_totals")
-    f("i64", (E, _N_INTERVAL_STATS), "m_intervals")
-    return out
+def samples_per_run(sc: Scenario) -> int:
+    """Samples a run of ``sc`` records (t = 0 included)."""
+    run = sc.run
+    return shapes.series_lengths(float(run.duration), float(run.dt), float(run.sample_interval),
+                                 float(run.switch_window))[2]
 
 
 def world_bytes(sc: Scenario, n_envs: int, puck_history: int, robot_history: int,
@@ -223,8 +122,9 @@ def host_bytes(sc: Scenario, n_envs: int, runs: int | None = None) -> int:
     E = int(n_envs)
     R = int(sc.run.runs if runs is None else runs)
     N, P, K = robot_capacity(sc), puck_capacity(sc), len(sc.tasks.names)
-    d = _dims(sc, N, P)
-    S, W = d["S"], d["W"]
+    run = sc.run
+    _, _, S, W = shapes.series_lengths(float(run.duration), float(run.dt),
+                                       float(run.sample_interval), float(run.switch_window))
     readout = 3 * (S * (3 * K + 1) * 4 + W * 4)
     # Result: robots, pucks (float64 casts), robot and puck fractions, collected (S, K);
     # alive, the puck total (S); switches and their cast (W)
@@ -454,7 +354,7 @@ def check_fits(sc: Scenario, histories: Sequence[tuple[int, int]] | None = None,
     envs = f"{sc.run.runs} runs" if len(pairs) == 1 else (
         f"{E} runs ({len(pairs)} history pairs x {sc.run.runs})")
     h = max(max(p) for p in pairs)
-    samples = _dims(sc, robot_capacity(sc), puck_capacity(sc))["S"]
+    samples = samples_per_run(sc)
     what = (f"{envs} x {robot_capacity(sc)} robots x history {h}, {puck_capacity(sc)} pucks, "
             f"{samples} samples")
     problems = []

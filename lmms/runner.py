@@ -40,6 +40,7 @@ from lmms.checkpoint import (
     write_share,
 )
 from lmms.kernels.status import ACTIVE
+from lmms.process import set_taichi_environment  # noqa: F401  (re-exported)
 from lmms.resources import check_fits
 from lmms.result import Result
 from lmms.scenario import (
@@ -246,9 +247,10 @@ def _run_envs(sc: Scenario, run_ids, hp, hr, driver: str, threads: int, processe
     from lmms.kernels.world import World
 
     try:
-        # a fresh Taichi program when no world is alive: the kernels then load from the
-        # offline cache (kernels.runtime: a second world would otherwise compile anew)
-        ensure_init(sc.run.backend, threads, fresh=True)
+        # the world below reuses a pooled engine of this process or, for a new engine,
+        # starts from a fresh program where that keeps its kernels' cache keys stable
+        # (lmms.kernels.runtime)
+        ensure_init(sc.run.backend, threads)
     except BackendUnavailable as err:
         raise ScenarioError(str(err)) from None
     world = World(sc, len(hp), seed=sc.run.seed, run_ids=run_ids, puck_histories=hp,
@@ -277,14 +279,6 @@ def _run_envs(sc: Scenario, run_ids, hp, hr, driver: str, threads: int, processe
     finally:
         world.close()
     return m, tl.tick, step_s, (world.S, world.W)
-
-
-def set_taichi_environment() -> None:
-    """Set, unless already set, the environment Taichi reads when it is imported: no version
-    check over the network, no banner on stdout (stdout is for results). The one place it is
-    set: the ``lmms`` command calls it first thing, and so does every worker process."""
-    os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # no network call at init
-    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")  # stdout is for results
 
 
 def _die_with_parent(parent_pid: int) -> None:

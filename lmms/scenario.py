@@ -3,7 +3,7 @@
 A :class:`Scenario` is the single specification that all three levels of model (embodied
 Taichi kernels, SimPy stochastic model, scipy rate equations) read. Every number the paper
 (Jones & Mataric, IROS 2003) gives is a default here; every choice the paper leaves open is a
-field, listed in the README's assumptions table.
+field, listed in the documentation's assumptions table (docs/explanation/assumptions.md).
 
 The optional ``[model]`` section (:class:`ModelConfig`) holds the observation model of the
 two well-mixed levels as measured by ``lmms calibrate``; unset fields (all, by default) are

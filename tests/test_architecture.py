@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 #: prefix equal to it or a package prefix of it.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("spec", ("lmms.scenario", "lmms.rule", "lmms.schedule", "lmms.metrics", "lmms.result",
-              "lmms.io", "lmms.tables", "lmms.version", "lmms.checkpoint")),
+              "lmms.io", "lmms.tables", "lmms.version", "lmms.checkpoint", "lmms.process")),
     ("levels", ("lmms.kernels", "lmms.models")),
     ("runner", ("lmms.runner", "lmms.recorder", "lmms.resources")),
     ("plots", ("lmms.plots", "lmms.render")),

@@ -170,7 +170,7 @@ def test_robot_driver_overflow_full_sorts_identical(ti_runtime, monkeypatch, gri
         assert_same(ma, mb)
         # many more pucks moved than the list holds: the list ran full and was sorted in
         assert ma["collected"].sum(axis=(1, 2)).min() > 3 * rw.OL
-        assert (rw.o_n.to_numpy() <= rw.OL).all()
+        assert (rw.logical(rw.o_n) <= rw.OL).all()
     finally:
         for w in worlds.values():
             w.close()

@@ -47,10 +47,10 @@ def f32_cell(v, R, cell, G):
 
 def check_puck_grids(w, now, e):
     """Environment e's puck grid and overflow grid against the pucks in state ``now``."""
-    g_start, g_idx = w.g_start.to_numpy(), w.g_idx.to_numpy()
-    g_x, g_y, g_slot = w.g_x.to_numpy(), w.g_y.to_numpy(), w.g_slot.to_numpy()
-    o_start, o_idx = w.o_start.to_numpy(), w.o_idx.to_numpy()
-    o_x, o_y, o_n = w.o_x.to_numpy(), w.o_y.to_numpy(), w.o_n.to_numpy()
+    g_start, g_idx = w.logical(w.g_start), w.logical(w.g_idx)
+    g_x, g_y, g_slot = w.logical(w.g_x), w.logical(w.g_y), w.logical(w.g_slot)
+    o_start, o_idx = w.logical(w.o_start), w.logical(w.o_idx)
+    o_x, o_y, o_n = w.logical(w.o_x), w.logical(w.o_y), w.logical(w.o_n)
     # the puck grid: as sorted at its last full sort, the pucks live then, each under
     # its own key (cell, or type and cell); the slots of pucks moved since are voided
     # (position VOID) and those pucks are in the overflow grid instead, under their
@@ -153,9 +153,9 @@ def test_grids_hold_what_brute_force_finds(robot_world, data):
     w.advance(1)
     # the robot grid as built at the start of that tick, over memory slots; slot k holds
     # robot rid[e, k] (the driver keeps robots in spatial order)
-    rid = w.rid.to_numpy()
-    rg_start = w.rg_start.to_numpy()
-    rg_idx = w.rg_idx.to_numpy()
+    rid = w.logical(w.rid)
+    rg_start = w.logical(w.rg_start)
+    rg_idx = w.logical(w.rg_idx)
     now = w.state()  # pucks after the tick (the puck grid is kept up to date)
     RG = w.RG
     for e in range(w.E):
@@ -223,7 +223,7 @@ def test_env_driver_neighbour_overflow_matches_robot_driver(ti_runtime):
             w.advance(1)
         env = worlds["env"]
         assert env.NB < 24
-        assert (env.nb_cnt.to_numpy() > env.NB).any(), "the neighbour list did not overflow"
+        assert (env.logical(env.nb_cnt) > env.NB).any(), "the neighbour list did not overflow"
         for chunk in range(3):
             a, b = worlds["env"].state(), worlds["robot"].state()
             for k in a:
@@ -255,7 +255,7 @@ def test_puck_grids_stay_exact_over_many_ticks(robot_world):
             check_puck_grids(w, now, e)
         collected = int(w.metrics()["collected"].sum())
     assert collected > w.E * w.P  # more respawns than pucks: many pucks moved twice
-    assert (w.o_n.to_numpy() > 0).all()
+    assert (w.logical(w.o_n) > 0).all()
 
 
 def test_in_tick_full_sorts_keep_the_puck_grids_exact(ti_runtime, monkeypatch):
@@ -271,10 +271,10 @@ def test_in_tick_full_sorts_keep_the_puck_grids_exact(ti_runtime, monkeypatch):
     try:
         w.reset()
         sorts = 0
-        prev = w.o_n.to_numpy().copy()
+        prev = w.logical(w.o_n).copy()
         for _ in range(40):
             w.advance(5)
-            on = w.o_n.to_numpy().copy()
+            on = w.logical(w.o_n).copy()
             sorts += int((on < prev).sum())  # the list was emptied by a full sort
             prev = on
             now = w.state()

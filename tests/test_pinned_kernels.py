@@ -464,14 +464,17 @@ _CHILD = textwrap.dedent("""
     threads, path = int(sys.argv[1]), sys.argv[2]
     runtime.ensure_init("cpu", threads)
     sc = Scenario.paper(history=10)
-    sc.robots.count = 300
-    sc.pucks.count = 600
-    sc.arena.area = 2000.0
-    sc.run.duration = 30.0
+    # 2 x 1 200 robot slots: every parallel loop of the tick (over (environment, robot) and
+    # (environment, puck)) has well over Taichi's ~1 000 iterations below which it runs on
+    # one thread, so the 4-thread child really splits them
+    sc.robots.count = 1200
+    sc.pucks.count = 2400
+    sc.arena.area = 8000.0
+    sc.run.duration = 20.0
     sc.schedule.events = []
-    w = World(sc, 2, seed=23, driver="robot")
+    w = World(sc, 2, seed=23, driver="robot", grid_serial=False)
     w.reset()
-    w.advance(300)
+    w.advance(200)
     out = {f"state_{k}": v for k, v in w.state().items()}
     out.update({f"hist_{k}": v for k, v in w.histories().items()})
     out.update({f"metric_{k}": v for k, v in w.metrics().items()})
@@ -482,14 +485,14 @@ _CHILD = textwrap.dedent("""
 
 
 def test_robot_driver_identical_at_1_and_4_threads(tmp_path, run_children):
-    """Two child processes, Taichi on the CPU with 1 and with 4 threads, run the same
-    300-robot world with the robot-parallel driver (parallel loops over every robot and puck,
-    atomics, spatial re-sorts) for 300 ticks: every state array, history and metric is
-    bit-identical."""
+    """Two child processes, Taichi on the CPU with 1 and with 4 threads, run the same two
+    1 200-robot environments with the robot-parallel driver's parallel tick (loops of 2 400
+    robots and 4 800 pucks: above Taichi's serial threshold; atomics, spatial re-sorts) for
+    200 ticks: every state array, history and metric is bit-identical."""
     paths = {t: tmp_path / f"t{t}.npz" for t in (1, 4)}
     run_children(_CHILD, {t: [t, p] for t, p in paths.items()})
     a, b = (dict(np.load(paths[t])) for t in (1, 4))
     assert int(a.pop("threads")) == 1 and int(b.pop("threads")) == 4
     _assert_same(a, b, "1 vs 4 threads")
-    assert a["metric_obs"].sum() > 300 and a["metric_collected"].sum() > 0
+    assert a["metric_obs"].sum() > 1000 and a["metric_collected"].sum() > 0
     assert a["metric_switches"].sum() > 0

@@ -100,12 +100,18 @@ def test_check_fits_passes_the_paper_and_names_the_fields_to_reduce():
 
 
 def test_index_limit_is_refused_whatever_the_memory():
-    sc = Scenario.paper(3_600_000)  # 30 x 20 x 3.6e6 = 2.16e9 > 2**31 - 1
-    with pytest.raises(ScenarioError, match=r"ph_buf 30x20x3600000 .*32-bit index") as err:
+    from lmms.kernels.shapes import history_class, size_class
+
+    # the fields hold the size classes' capacities: 30 runs -> 64 environment slots, 20
+    # robots -> 64 robot slots, and a history of H entries -> history_class(H) bytes each
+    E, N = size_class(30, 1), size_class(20)
+    sc = Scenario.paper(600_000)  # 64 x 64 x 600 000 = 2.46e9 > 2**31 - 1
+    with pytest.raises(ScenarioError, match=rf"ph_buf {E}x{N}x600000 .*32-bit index") as err:
         resources.check_fits(sc, driver="env", limit=0)
     h = int(str(err.value).split("robot_history to at most ")[1].split()[0])
-    assert 30 * 20 * h <= resources.TAICHI_MAX_ELEMENTS < 30 * 20 * (h + 1)
-    resources.check_fits(Scenario.paper(3_500_000), driver="env", limit=0)
+    assert E * N * history_class(h) <= resources.TAICHI_MAX_ELEMENTS
+    assert E * N * history_class(h + 1) > resources.TAICHI_MAX_ELEMENTS
+    resources.check_fits(Scenario.paper(500_000), driver="env", limit=0)
 
 
 def test_simulate_refuses_before_allocating():

@@ -17,7 +17,10 @@ def small() -> Scenario:
     return sc
 
 
-def test_fresh_init_waits_for_live_worlds(ti_runtime):
+def test_fresh_program_only_when_no_world_is_alive_or_pooled(ti_runtime):
+    """A world of a new engine starts a fresh Taichi program (its kernels' cache keys are
+    then a new process's) only when worlds were built in this program and none is alive or
+    pooled; a closed world goes to the pool and serves the next world of its engine."""
     from lmms.kernels import runtime
     from lmms.kernels.world import World
 
@@ -26,18 +29,28 @@ def test_fresh_init_waits_for_live_worlds(ti_runtime):
     w.reset()
     assert runtime.live_worlds() >= 1
     before = impl.get_runtime()
-    runtime.ensure_init("cpu", 2, fresh=True)  # a world is alive: the program stays
+    other = small()
+    other.robots.count = 70  # the next robot size class: another engine
+    v = World(other, 1, seed=3)  # w is alive: the program stays
     assert impl.get_runtime() is before
     w.advance(20)  # its fields still work
-    assert int(w.tick.to_numpy()[0]) == 20
+    assert int(w.logical(w.tick)[0]) == 20
+    v.close()
     w.close()
-    assert runtime.live_worlds() == 0
-    runtime.ensure_init("cpu", 2, fresh=True)  # none alive: a new program
+    assert runtime.live_worlds() == 0 and runtime.pooled_worlds() >= 2
+    u = World(small(), 1, seed=4)  # w's engine, from the pool, in the same program
+    assert u is w and impl.get_runtime() is before
+    u.close()
+    runtime.clear_pool()
+    assert runtime.pooled_worlds() == 0
+    third = small()
+    third.pucks.count = 300  # yet another engine; nothing alive or pooled: a new program
+    x = World(third, 1, seed=3)
     assert impl.get_runtime() is not before
     assert runtime.current() == ("cpu", 2)
-    runtime.ensure_init("cpu", 2)  # without fresh: kept
+    x.close()
     after = impl.get_runtime()
-    runtime.ensure_init("cpu", 2)
+    runtime.ensure_init("cpu", 2, fresh=True)  # kept: fresh programs start with worlds
     assert impl.get_runtime() is after
 
 

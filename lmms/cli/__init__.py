@@ -9,7 +9,7 @@ import argparse
 
 from lmms.cli import calibrate, compare, plot, render, reproduce, run, scale, sweep, tradeoff
 from lmms.cli.common import Parser, run_guarded
-from lmms.runner import set_taichi_environment
+from lmms.process import set_taichi_environment
 from lmms.version import __version__
 
 #: The subcommands' modules, in the order ``lmms --help`` lists them.

@@ -84,8 +84,8 @@ CHECKPOINTS_ARE_LOCAL = ("--checkpoint-every is for --executor local: Dask worke
                          "in-simulation checkpoints; with --executor dask a study resumes "
                          "from its finished pieces (--resume DIR), so drop it")
 
-#: Where the README defines the measures (report.md points there).
-README_DEFINITIONS = "README.md, section \"Reproduce the paper\" -> \"Definitions\""
+#: Where the documentation defines the measures (report.md points there).
+README_DEFINITIONS = "the documentation: docs/tutorials/reproduce.md, section \"Definitions\""
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,0 +1,180 @@
+"""The shape plan of a world: its logical sizes and the capacities its fields are built with.
+
+Taichi's offline cache keys a kernel also by the shapes of the fields it touches, so fields
+sized by a scenario's exact counts would make every swarm size, duration or history length a
+new set of kernels to compile. A world's fields are therefore sized by *size classes*
+(:func:`size_class`): the robots, pucks and environments, the history buffers, the sample and
+switch series and the grids' cells each get the smallest capacity of a fixed ladder that holds
+them. The logical sizes (what the kernels loop over) are run-time parameters
+(:mod:`lmms.kernels.params`), so the spare slots are never visited: a padded world computes
+exactly what an unpadded one would, bit for bit, at the same cost per tick.
+
+The ladder: powers of 4 up to 65 536 (so that nearby sizes share a class: 20 and 23 robots,
+2 000 and 2 300), then powers of 2 (a large swarm wastes at most half its memory). History
+buffers: 16 slots, then multiples of 64. :func:`plan` computes everything once per world.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+#: above this capacity the ladder doubles instead of quadrupling
+QUAD_MAX = 1 << 16
+
+
+def size_class(n: int, minimum: int = 16) -> int:
+    """The capacity of ``n`` slots: the smallest of ``minimum`` * 4^k (up to
+    :data:`QUAD_MAX`, then doubling) that is at least ``n``."""
+    n = max(int(n), 1)
+    c = max(int(minimum), 1)
+    while c < n:
+        c *= 4 if c < QUAD_MAX else 2
+    return c
+
+
+def history_class(h: int) -> int:
+    """Ring-buffer width for histories of up to ``h`` entries: 16, then multiples of 64."""
+    h = max(int(h), 1)
+    return 16 if h <= 16 else 64 * math.ceil(h / 64)
+
+
+def grid_class(g: int) -> int:
+    """Cells along a grid's side: a power of two, at least 8."""
+    c = 8
+    while c < g:
+        c *= 2
+    return c
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """Logical sizes (what the kernels loop over) or capacities (what fields hold) of a
+    world: environments ``E``, robot slots ``N``, puck slots ``P``, history widths ``HP`` and
+    ``HR``, samples ``S``, switch windows ``W``, puck-grid side ``G``, robot-grid side ``RG``,
+    overflow-grid side ``OG``, overflow list ``OL`` and claims list ``CL``."""
+
+    E: int
+    N: int
+    P: int
+    HP: int
+    HR: int
+    S: int
+    W: int
+    G: int
+    RG: int
+    OG: int
+    OL: int
+    CL: int
+
+
+@dataclass(frozen=True)
+class ShapePlan:
+    """The logical sizes of one world (``size``), the capacities of its fields (``cap``),
+    and the grids' cell sizes in metres (run-time numbers, from the logical counts)."""
+
+    size: Sizes
+    cap: Sizes
+    cell: float
+    rcell: float
+
+    @property
+    def padded(self) -> bool:
+        """Does any field hold more slots than the world uses?"""
+        return self.size != self.cap
+
+
+#: puck cells per overflow-grid cell, along each axis (:mod:`lmms.kernels.grids`)
+OVERFLOW_FACTOR = 4
+#: robot-grid sides are multiples of this (tiles of the spatial sort)
+TILE = 8
+
+
+def puck_cell(camera_range: float, area: float, pucks: int) -> float:
+    """Puck-grid cell size, m: about one puck per cell, never finer than a quarter of the
+    camera range."""
+    return float(max(camera_range / 4.0, math.sqrt(area / max(pucks, 1))))
+
+
+def robot_cell(nb_r: float, radius: float, area: float, robots: int) -> float:
+    """Robot-grid cell size, m: at least twice the neighbour reach (plus a rounding margin),
+    so the 2 x 2 cells of a point's quadrant hold every robot within reach."""
+    return float(max(2.0 * (nb_r + 0.005 + 1e-5 * radius), math.sqrt(area / (4.0 * max(robots,
+                                                                                       1)))))
+
+
+def _grid_sides(radius, cell, rcell):
+    G = int(math.ceil(2.0 * radius / cell))
+    RG = int(math.ceil(2.0 * radius / rcell / TILE)) * TILE
+    return G, RG, (G + OVERFLOW_FACTOR - 1) // OVERFLOW_FACTOR
+
+
+def plan(*, n_envs: int, robots: int, pucks: int, puck_history: int, robot_history: int,
+         samples: int, windows: int, radius: float, area: float, camera_range: float,
+         nb_r: float, overflow_min: int, exact: bool = False) -> ShapePlan:
+    """The shape plan of a world of ``n_envs`` environments with ``robots`` robot slots and
+    ``pucks`` puck slots (capacities for perturbations included), the largest history
+    lengths, ``samples`` samples and ``windows`` switch windows, in a circular arena of
+    ``radius`` m and ``area`` m^2, camera range and neighbour reach ``nb_r`` in m.
+    ``exact``: capacities equal to the logical sizes (no padding; the tests compare a padded
+    world with it)."""
+    E, N, P = int(n_envs), int(robots), int(pucks)
+    cell = puck_cell(camera_range, area, P)
+    rcell = robot_cell(nb_r, radius, area, N)
+    G, RG, OG = _grid_sides(radius, cell, rcell)
+    size = Sizes(E=E, N=N, P=P, HP=int(puck_history), HR=int(robot_history), S=int(samples),
+                 W=int(windows), G=G, RG=RG, OG=OG, OL=max(int(overflow_min), P // 32),
+                 CL=max(1, min(N, P)))
+    if exact:
+        return ShapePlan(size=size, cap=size, cell=cell, rcell=rcell)
+    Nc, Pc = size_class(N), size_class(P)
+    # the grids' capacities follow the robot and puck classes (the cells a class's smallest
+    # cell size needs), so that nearby counts share them too; they hold the logical grids
+    # because finer cells (more pucks or robots) never mean fewer of them
+    Gc, RGc, _ = _grid_sides(radius, puck_cell(camera_range, area, Pc),
+                             robot_cell(nb_r, radius, area, Nc))
+    Gc = grid_class(max(Gc, G))
+    RGc = grid_class(max(RGc, RG))
+    cap = Sizes(E=size_class(E, 1), N=Nc, P=Pc, HP=history_class(size.HP),
+                HR=history_class(size.HR), S=size_class(size.S), W=size_class(size.W),
+                G=Gc, RG=RGc, OG=(Gc + OVERFLOW_FACTOR - 1) // OVERFLOW_FACTOR,
+                OL=max(int(overflow_min), Pc // 32), CL=max(1, min(Nc, Pc)))
+    return ShapePlan(size=size, cap=cap, cell=cell, rcell=rcell)
+
+
+def neighbour_reach(sonar_range: float, robot_radius: float, max_speed: float,
+                    dt: float) -> float:
+    """Neighbour-list and robot-grid reach, m: the sonar's reach, or the farthest two bodies
+    can close in one tick, plus a millimetre."""
+    return max(sonar_range + 2 * robot_radius, 2 * robot_radius + 2 * max_speed * dt) + 1e-3
+
+
+def series_lengths(duration: float, dt: float, sample_interval: float,
+                   switch_window: float) -> tuple[int, int, int, int]:
+    """(ticks per sample, ticks per switch window, samples including t = 0, switch windows)
+    of a run."""
+    per_sample = int(round(sample_interval / dt))
+    per_window = int(round(switch_window / dt))
+    ticks = int(round(duration / dt))
+    return per_sample, per_window, ticks // per_sample + 1, max(1, ticks // per_window)
+
+
+def world_plan(sc, n_envs: int, puck_history: int, robot_history: int,
+               robot_capacity: int | None = None, puck_capacity: int | None = None, *,
+               overflow_min: int = 64, exact: bool = False) -> ShapePlan:
+    """The shape plan of a world of ``n_envs`` environments of scenario ``sc`` with these
+    longest histories and robot / puck slots (default and minimum: the scenario's counts):
+    what :class:`lmms.kernels.world.World` builds, and what the memory guard counts."""
+    run, rb = sc.run, sc.robots
+    rr = 0.5 * float(rb.diameter)
+    nb_r = neighbour_reach(float(sc.sensors.sonar_range), rr, float(rb.max_speed),
+                           float(run.dt))
+    _, _, samples, windows = series_lengths(float(run.duration), float(run.dt),
+                                            float(run.sample_interval),
+                                            float(run.switch_window))
+    return plan(n_envs=n_envs, robots=max(int(rb.count), int(robot_capacity or 0)),
+                pucks=max(int(sc.pucks.count), int(puck_capacity or 0)),
+                puck_history=puck_history, robot_history=robot_history, samples=samples,
+                windows=windows, radius=float(sc.arena.radius), area=float(sc.arena.area),
+                camera_range=float(sc.sensors.camera_range), nb_r=nb_r,
+                overflow_min=overflow_min, exact=exact)

@@ -1,0 +1,249 @@
+"""Compile once, run any scenario: numbers are run-time data, shapes come from size classes.
+
+- a second process with a new seed, time step, speed, camera range, duration, history length
+  and a nearby swarm size adds no entry to Taichi's offline cache (both drivers);
+- a world whose fields are padded to size classes gives bit-identical results to one sized by
+  the exact counts (both drivers, with spare robot and puck slots and a tabulated rule);
+- a closed world's engine is reused in-process by the next world of the same engine, which
+  then gives exactly the results of a new world;
+- a kernel that folds two float parameters at trace time is refused (the bit-identity rule of
+  :mod:`lmms.kernels.params`);
+- the size-class ladder puts nearby sizes together.
+"""
+
+import textwrap
+
+import numpy as np
+import pytest
+
+from lmms.scenario import Scenario
+
+DRIVERS = ("env", "robot")
+
+
+def _scenario(i: int) -> Scenario:
+    """Scenario 0 (the paper's swarm, H = 30, 100 s) and scenario 1, which differs in every
+    kind of number and in its sizes, within the same size classes."""
+    sc = Scenario.paper(history=30)
+    sc.schedule.events = []
+    sc.run.duration = 100.0
+    if i == 1:
+        sc.run.duration = 130.0
+        sc.robots.count, sc.pucks.count = 23, 57
+        sc.controller.puck_history = sc.controller.robot_history = 40
+        sc.run.dt = 0.05
+        sc.robots.cruise_speed = 0.25
+        sc.sensors.camera_range = 4.0
+        sc.controller.servo_gain = 2.5
+        sc.arena.area = 330.0
+    return sc
+
+
+def _outputs(w, ticks: int) -> dict:
+    w.reset()
+    w.advance(ticks // 3)
+    w.advance(ticks - ticks // 3)
+    out = {f"state_{k}": v for k, v in w.state().items()}
+    out.update({f"hist_{k}": v for k, v in w.histories().items()})
+    out.update({f"metric_{k}": v for k, v in w.metrics(sightings=True).items()})
+    return out
+
+
+def _assert_same(a: dict, b: dict, what: str) -> None:
+    assert a.keys() == b.keys(), what
+    for k in a:
+        assert a[k].shape == b[k].shape and np.array_equal(a[k], b[k]), (what, k)
+
+
+# ------------------------------------------------------------------ no new cache entry
+
+_CHILD = textwrap.dedent("""
+    import os, sys
+    os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+    from lmms.kernels import runtime
+    from lmms.kernels.world import World
+    sys.path.insert(0, sys.argv[2])
+    from test_compile_once import _outputs, _scenario
+
+    runtime.ensure_init("cpu", 2)
+    sc = _scenario(int(sys.argv[1]))
+    for driver in ("env", "robot"):
+        w = World(sc, 2, seed=11 + int(sys.argv[1]), driver=driver, grid_serial=True)
+        _outputs(w, 200)
+        w.close()
+""")
+
+
+def _cache_entries(path) -> int:
+    return sum(1 for _ in path.rglob("*.tic"))
+
+
+def test_new_numbers_and_nearby_sizes_compile_nothing(tmp_path, run_children, monkeypatch):
+    """Process 1 runs scenario 0 with both drivers in an empty offline cache; process 2 runs
+    scenario 1 (new seed, dt, cruise speed, camera range, servo gain, arena area, duration,
+    history length, robot and puck counts): it adds no cache entry."""
+    import pathlib
+
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("TI_OFFLINE_CACHE_FILE_PATH", str(cache))
+    here = str(pathlib.Path(__file__).parent)
+    run_children(_CHILD, {0: [0, here]})
+    first = _cache_entries(cache)
+    assert first > 10  # the kernels of both drivers were stored
+    run_children(_CHILD, {1: [1, here]})
+    assert _cache_entries(cache) == first
+
+
+# ------------------------------------------------------------------ padded == exact
+
+@pytest.mark.parametrize("driver", DRIVERS)
+def test_padded_world_equals_exact_world(ti_runtime, driver):
+    """Scenario 1 (23 robots in 64 slots, 57 pucks in 64, H = 40 in 64-entry buffers, 3
+    environments in 4, 14 samples in 16), with spare slots for added robots and pucks, gives
+    the same state, histories and metrics as the world sized by its exact counts."""
+    from lmms.kernels.world import World
+
+    sc = _scenario(1)
+    ticks = 400
+    outs = {}
+    for exact in (True, False):
+        w = World(sc, 3, seed=5, driver=driver, robot_capacity=30, puck_capacity=70,
+                  exact_shapes=exact)
+        assert w.plan.padded != exact
+        outs[exact] = _outputs(w, ticks)
+        w.close()
+    _assert_same(outs[True], outs[False], f"{driver}: exact vs padded")
+    assert outs[True]["metric_obs"].sum() > 50  # the robots observed, so it is a real run
+
+
+def test_padded_tabulated_rule_equals_exact(ti_runtime):
+    """A tabulated rule (its table and index grids stored flat in size-classed fields, with
+    run-time strides) gives the same results padded and exact."""
+    from lmms import rule as rules
+    from lmms.kernels.world import World
+
+    name = "test-compile-once-half"
+    rules.register_rule(name, lambda r, p: 0.5 * rules.switch_probability(r, p))
+    sc = _scenario(0)
+    sc.controller.rule = name
+    outs = {}
+    for exact in (True, False):
+        w = World(sc, 2, seed=3, exact_shapes=exact)
+        outs[exact] = _outputs(w, 600)
+        w.close()
+    _assert_same(outs[True], outs[False], "tabulated rule: exact vs padded")
+    assert outs[True]["metric_switches"].sum() > 0
+
+
+# ------------------------------------------------------------------ the engine pool
+
+@pytest.mark.parametrize("driver", DRIVERS)
+def test_closed_world_is_reused_and_starts_clean(ti_runtime, driver):
+    """Scenario 0's closed world serves scenario 1 (same engine): the same object, no new
+    fields, and scenario 1's results are those of a world of its own exact shape."""
+    from lmms.kernels import runtime
+    from lmms.kernels.world import World
+
+    a = World(_scenario(0), 2, seed=1, driver=driver)
+    key = a.engine_key()
+    _outputs(a, 300)
+    a.close()
+    b = World(_scenario(1), 2, seed=2, driver=driver)
+    assert b is a and b.engine_key() == key
+    assert runtime.live_worlds() >= 1  # b is alive again, out of the pool
+    got = _outputs(b, 300)
+    b.close()
+    c = World(_scenario(1), 2, seed=2, driver=driver, exact_shapes=True)
+    assert c is not a
+    want = _outputs(c, 300)
+    c.close()
+    _assert_same(want, got, f"{driver}: pooled vs new world")
+
+
+def test_engine_key_ignores_numbers_and_sizes_not_switches():
+    """The engine key (what selects compiled code) is the same for scenarios 0 and 1 and
+    changes with a code switch (a sensing option) or another size class."""
+    from lmms.kernels.world import World
+
+    def key(sc, **kw):
+        w = object.__new__(World)
+        w._configure(sc, kw.pop("envs", 2), None, None, None, None, kw.pop("driver", "env"),
+                     None, None, None, None, False)
+        return w.engine_key()
+
+    assert key(_scenario(0)) == key(_scenario(1))
+    noisy = _scenario(0)
+    noisy.sensors.camera_occlusion = "centre"
+    assert key(noisy) != key(_scenario(0))
+    big = _scenario(0)
+    big.robots.count = 70  # the next size class (64 -> 256)
+    assert key(big) != key(_scenario(0))
+    assert key(_scenario(0), envs=5) != key(_scenario(0))  # 4 -> 16 environment slots
+
+
+# ------------------------------------------------------------------ the fold guard
+
+def test_folding_two_float_parameters_in_a_kernel_is_refused(ti_runtime):
+    """``R * R`` of two float parameters would be rounded in float32 in the kernel where the
+    literal it replaces was folded in double: tracing it raises ParamFoldError; a parameter
+    times a run-time value compiles and reads the host's value."""
+    import taichi as ti
+
+    from lmms.kernels import params
+
+    @ti.data_oriented
+    class Probe(params.ParamsMixin):
+        R = params.Param(doc="m")
+        n = params.Param(params.I32)
+
+        def __init__(self):
+            self.R = 0.1
+            self.n = 3
+            self._nbytes = 0
+            fb = self._fb = ti.FieldsBuilder()
+            self._alloc_params()
+            self.out = ti.field(ti.f32)
+            fb.dense(ti.i, 4).place(self.out)
+            self._tree = fb.finalize()
+            self._finish_params()
+
+        def _field(self, dtype, dims, counted=True):
+            x = ti.field(dtype)
+            self._fb.dense(ti.i, dims).place(x)
+            return x
+
+        @ti.kernel
+        def good(self, x: ti.f32):
+            for i in range(self.n):
+                self.out[i] = x * self.R
+
+        @ti.kernel
+        def bad(self):
+            self.out[0] = self.R * self.R
+
+    p = Probe()
+    p.good(2.0)
+    assert p.out.to_numpy()[:3].tolist() == [np.float32(2.0) * np.float32(0.1)] * 3
+    assert p.out.to_numpy()[3] == 0.0  # the loop ran over n = 3, a run-time bound
+    p.R = 0.5  # a new value is uploaded and read by the same compiled kernel
+    p.good(2.0)
+    assert p.out.to_numpy()[0] == 1.0
+    with pytest.raises(Exception, match="ParamFoldError|compute the combination on the host"):
+        p.bad()
+    p._tree.destroy()
+
+
+# ------------------------------------------------------------------ the ladder
+
+def test_size_classes_put_nearby_sizes_together():
+    from lmms.kernels.shapes import history_class, size_class
+
+    assert size_class(20) == size_class(23) == 64
+    assert size_class(50) == size_class(57) == 64
+    assert size_class(2000) == size_class(2300) == 4096
+    assert size_class(10**6) == 2**20  # above 65 536 the ladder doubles
+    assert size_class(1, 1) == 1 and size_class(2, 1) == size_class(3, 1) == 4
+    assert history_class(30) == history_class(40) == history_class(50) == 64
+    assert history_class(10) == 16 and history_class(100) == 128
+    for n in (1, 5, 17, 63, 64, 65, 1000, 65537, 10**6 + 1):
+        assert size_class(n) >= n and history_class(n) >= n
