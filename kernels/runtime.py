@@ -19,8 +19,9 @@ The pool: a world's kernels are compiled for its engine (its code switches and c
 closed world therefore goes to this process's pool (:func:`pool_put`) instead of freeing its
 fields, and the next world with the same engine key takes it over (:func:`pool_take`): no
 compilation, no loading from the cache, no new SNode tree. A world whose engine is not in the
-pool calls :func:`before_new_engine` first, which starts a fresh program when no world is
-alive (as ``fresh`` above), so that its kernels' cache keys are those of a new process.
+pool calls :func:`before_new_engine` first, which starts a fresh program (dropping the pool)
+when no world is alive, so that its kernels' cache keys are those of a new process and every
+process that needs the engine finds it in the offline cache.
 
 The offline cache's size limit: Taichi's default is 100 MB, past which it deletes the least
 recently used quarter of the cache when a program ends. lmms compiles a kernel set per
@@ -125,14 +126,16 @@ def _drop_pool() -> None:
 
 def before_new_engine() -> None:
     """A world whose engine is not pooled is about to allocate its fields: start a fresh
-    Taichi program first if worlds were built in this one but none is alive or pooled, and
-    fresh programs are allowed (module docstring). With pooled worlds the program is kept:
-    they are worth more (a pool hit costs nothing, loading an engine from the offline cache
-    seconds) than cache keys that repeat a new process's."""
+    Taichi program first (dropping the pool) if worlds were built in this one, none is alive
+    and fresh programs are allowed (module docstring). Its kernels' cache keys then repeat a
+    new process's, so every process, worker and test that needs this engine finds it in the
+    offline cache; a pooled engine is worth less than that (reloading it costs seconds,
+    compiling it under other field ids tens of seconds, in every process)."""
     global _current
-    if _current is None or _live or _pool or not _used or not fresh_programs:
+    if _current is None or _live or not _used or not fresh_programs:
         return
     want = _current
+    _drop_pool()
     ti.reset()
     _current = None
     ensure_init(want[0], want[1], profile=len(want) > 2)

@@ -17,10 +17,10 @@ def small() -> Scenario:
     return sc
 
 
-def test_fresh_program_only_when_no_world_is_alive_or_pooled(ti_runtime):
-    """A world of a new engine starts a fresh Taichi program (its kernels' cache keys are
-    then a new process's) only when worlds were built in this program and none is alive or
-    pooled; a closed world goes to the pool and serves the next world of its engine."""
+def test_fresh_program_for_a_new_engine_only_when_no_world_is_alive(ti_runtime):
+    """A closed world goes to the pool and serves the next world of its engine in the same
+    program; a world of a new engine starts a fresh Taichi program (its kernels' cache keys
+    are then a new process's) only when no world is alive."""
     from lmms.kernels import runtime
     from lmms.kernels.world import World
 
@@ -41,12 +41,10 @@ def test_fresh_program_only_when_no_world_is_alive_or_pooled(ti_runtime):
     u = World(small(), 1, seed=4)  # w's engine, from the pool, in the same program
     assert u is w and impl.get_runtime() is before
     u.close()
-    runtime.clear_pool()
-    assert runtime.pooled_worlds() == 0
     third = small()
-    third.pucks.count = 300  # yet another engine; nothing alive or pooled: a new program
+    third.pucks.count = 300  # yet another engine, nothing alive: a new program
     x = World(third, 1, seed=3)
-    assert impl.get_runtime() is not before
+    assert impl.get_runtime() is not before and runtime.pooled_worlds() == 0
     assert runtime.current() == ("cpu", 2)
     x.close()
     after = impl.get_runtime()

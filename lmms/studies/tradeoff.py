@@ -166,8 +166,9 @@ def parse_history_spec(text: str) -> list[int]:
 
 def subsample_histories(hs: Sequence[int], points: int) -> list[int]:
     """At most ``points`` of ``hs`` (sorted), roughly log-spaced, always with both ends.
-    Why: the ODE's cost grows with H (~3 s per 30 000-s run at H = 200 on 2 cores), so a
-    1:200 sweep evaluates a log grid, dense at small H where the metrics change fastest."""
+    Why: the ODE's cost grows with H (~70 s per 30 000-s run at H = 200 on 2 cores:
+    benchmarks/README.md, "Models"), so a 1:200 sweep evaluates a log grid, dense at small H
+    where the metrics change fastest."""
     hs = sorted(set(int(h) for h in hs))
     if points < 2:
         raise ScenarioError(f"--points must be >= 2, got {points}")
