@@ -35,6 +35,10 @@ def main() -> None:
     ap.add_argument("--envs", type=int, default=120)
     ap.add_argument("--batch-seconds", type=float, default=3000.0,
                     help="simulated seconds of the batch measurement (0: skip it)")
+    ap.add_argument("--shared", action="store_true",
+                    help="time the shared kernels (numbers read at run time, size classes) "
+                    "instead of the specialised ones long runs get (lmms.runner."
+                    "SPECIALIZE_MIN_ROBOT_TICKS)")
     ap.add_argument("--out", type=Path,
                     default=Path(__file__).parent / "results" / "bench_paper.json")
     args = ap.parse_args()
@@ -49,7 +53,8 @@ def main() -> None:
     ensure_init("cpu", args.threads)
     sc = Scenario.paper(history=10)
     hist = np.repeat([10, 30, 50, 100], args.envs // 4 + 1)[: args.envs]
-    w = World(sc, args.envs, seed=0, puck_histories=hist, robot_histories=hist)
+    w = World(sc, args.envs, seed=0, puck_histories=hist, robot_histories=hist,
+              specialize=not args.shared)
     w.reset()
     t0 = time.perf_counter()
     w.advance(1)

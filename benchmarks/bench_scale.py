@@ -79,7 +79,7 @@ def bench_one(n: int, runs: int, args) -> dict:
                         runs=runs, threads=args.threads)
     rss0 = maxrss_bytes()
     t0 = time.perf_counter()
-    w = World(sc, runs, seed=0, driver=args.driver)
+    w = World(sc, runs, seed=0, driver=args.driver, specialize=not args.shared)
     try:
         t1 = time.perf_counter()
         w.reset()
@@ -136,6 +136,10 @@ def main() -> None:
     ap.add_argument("--profile", action="store_true",
                     help="Taichi's kernel profiler: print each parallel loop's share of the "
                          "timed ticks (slows every launch; rates then mean little)")
+    ap.add_argument("--shared", action="store_true",
+                    help="time the shared kernels (numbers read at run time, size classes) "
+                    "instead of the specialised ones long runs get (lmms.runner."
+                    "SPECIALIZE_MIN_ROBOT_TICKS)")
     ap.add_argument("--out", type=Path,
                     default=Path(__file__).parent / "results" / "bench_scale.json")
     args = ap.parse_args()

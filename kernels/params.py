@@ -22,6 +22,12 @@ parameter. Combining it with run-time values (``vc * self.dt``) is what it is fo
 
 Integer parameters (the seed, cadences in ticks, the logical sizes of padded fields) combine
 freely: integer arithmetic is exact either way.
+
+A *specialised* world (``World(specialize=True)``, which the runner picks for long runs) reads
+every parameter as the literal it is, as kernels did before they were shared: its kernels
+compile for its own numbers and exact sizes, and step faster (a field load per number costs
+the env-parallel driver about a quarter of its speed at the paper's 20 robots;
+``benchmarks/README.md``, "Compile cost"). The results are the same, bit for bit.
 """
 
 from __future__ import annotations
@@ -108,8 +114,8 @@ class Param:
             value = obj.__dict__["_prm_host"][self.name]
         except KeyError:
             raise AttributeError(f"parameter {self.name!r} is not set yet") from None
-        if not impl.inside_kernel():
-            return value
+        if not impl.inside_kernel() or obj.__dict__.get("_specialize"):
+            return value  # on the host, or compiled in as a literal (a specialised world)
         return obj._param_load(self)
 
     def __set__(self, obj, value):

@@ -80,8 +80,8 @@ def pool_put(world) -> None:
     """A closed world: keep it for the next world of its engine, or free it (its fields'
     SNode tree) when it alone exceeds :data:`POOL_MAX_BYTES`; the oldest pooled worlds are
     freed to keep the pool within both limits."""
-    if world.nbytes() > POOL_MAX_BYTES:
-        world.destroy()
+    if world._key is None or world.nbytes() > POOL_MAX_BYTES:
+        world.destroy()  # a specialised world (its numbers are compiled in), or too large
         return
     _pool.setdefault(world._key, []).append(world)
     while True:
@@ -96,7 +96,7 @@ def pool_put(world) -> None:
 
 def pool_take(key):
     """A pooled world of engine ``key`` (removed from the pool), or None."""
-    ws = _pool.get(key)
+    ws = _pool.get(key) if key is not None else None
     if not ws:
         return None
     w = ws.pop()

@@ -98,6 +98,9 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
     (:mod:`lmms.kernels.shapes`), so a new seed, time step, speed, radius, duration, history
     length or nearby swarm size runs on the kernels already compiled. ``exact_shapes``: size
     the fields by the exact counts instead (tests compare the two: results are identical).
+    ``specialize``: compile this world's numbers and exact sizes into its kernels (a compile
+    per scenario, as before kernels were shared, for faster stepping: what the runner picks
+    for long runs, :data:`lmms.runner.SPECIALIZE_MIN_ROBOT_TICKS`); identical results.
     """
 
     seed = Param(I32, doc="the run seed's 32 bits as a signed integer (the hash takes u32)")
@@ -106,13 +109,14 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
                 puck_histories=None, robot_histories=None, driver: str = "env",
                 robot_capacity: int | None = None, puck_capacity: int | None = None,
                 rule_table=None, grid_serial: bool | None = None,
-                exact_shapes: bool = False):
+                exact_shapes: bool = False, specialize: bool = False):
         # Configure a new object (plain Python), then either hand over a closed world of the
         # same engine (same code and capacities: :func:`engine_key`) from this process's
         # pool, whose fields and compiled kernels are reused, or allocate fields anew.
         self = super().__new__(cls)
         self._configure(sc, n_envs, seed, run_ids, puck_histories, robot_histories, driver,
-                        robot_capacity, puck_capacity, rule_table, grid_serial, exact_shapes)
+                        robot_capacity, puck_capacity, rule_table, grid_serial, exact_shapes,
+                        specialize)
         key = self._key
         old = runtime.pool_take(key)
         if old is not None:
@@ -128,13 +132,15 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
         """Everything is done in :meth:`__new__` (it may return a pooled world)."""
 
     def _configure(self, sc, n_envs, seed, run_ids, puck_histories, robot_histories, driver,
-                   robot_capacity, puck_capacity, rule_table, grid_serial, exact_shapes) -> None:
+                   robot_capacity, puck_capacity, rule_table, grid_serial, exact_shapes,
+                   specialize=False) -> None:
         """Every host-side number and switch of the world, and its shape plan (no fields)."""
         if driver not in ("env", "robot"):
             raise ValueError(f"driver must be 'env' or 'robot', got {driver!r}")
         self.driver = driver
         self._grid_serial = grid_serial
-        self._exact_shapes = bool(exact_shapes)
+        self._specialize = bool(specialize)
+        self._exact_shapes = bool(exact_shapes) or self._specialize
         self.sc = sc
         self._rule_given = rule_table
         self._size(sc, n_envs, seed, run_ids, puck_histories, robot_histories)
@@ -151,7 +157,8 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
         self._configure_sampling(sc)
         self._plan_shapes()
         self._prepare_rule()
-        self._key = self._engine_key()
+        # a specialised world's kernels hold its numbers: it has no engine to share
+        self._key = None if self._specialize else self._engine_key()
 
     #: attributes of a configured world that are host data, not code: they never select a
     #: compiled variant (everything else that is not a run-time parameter does: the engine key)
@@ -162,9 +169,9 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
         "_rule_pi", "rule_name", "reorder_every", "_ticks_since_sort", "n_ticks_total",
         "_dims"})
 
-    def engine_key(self) -> tuple:
+    def engine_key(self) -> tuple | None:
         """What selects this world's compiled kernels and field shapes (taken when it was
-        configured: :meth:`_engine_key`)."""
+        configured: :meth:`_engine_key`); None for a specialised world, which shares none."""
         return self._key
 
     def _engine_key(self) -> tuple:

@@ -253,10 +253,12 @@ def _run_envs(sc: Scenario, run_ids, hp, hr, driver: str, threads: int, processe
         ensure_init(sc.run.backend, threads)
     except BackendUnavailable as err:
         raise ScenarioError(str(err)) from None
+    work = len(hp) * robot_capacity(sc) * round(sc.run.duration / sc.run.dt)
     world = World(sc, len(hp), seed=sc.run.seed, run_ids=run_ids, puck_histories=hp,
                   robot_histories=hr, driver=driver, robot_capacity=robot_capacity(sc),
                   puck_capacity=puck_capacity(sc),
-                  rule_table=kernel_rule_table(sc, hp, hr) if rule_table is None else rule_table)
+                  rule_table=kernel_rule_table(sc, hp, hr) if rule_table is None else rule_table,
+                  specialize=work >= SPECIALIZE_MIN_ROBOT_TICKS)
     try:
         world.reset()
         world.compile()  # now, so that the stepping time below is pure stepping
@@ -462,6 +464,15 @@ def choose_driver(sc: Scenario, n_envs: int) -> str:
         return sc.run.driver
     return "robot" if sc.robots.count >= AUTO_ROBOT_DRIVER_N else "env"
 
+
+#: From this much work (robot slots x environments x ticks) a world is specialised
+#: (``World(specialize=True)``): its numbers and exact sizes are compiled into its kernels, a
+#: compile per scenario (15-35 s, then Taichi's offline cache) for faster stepping (the
+#: env-parallel driver ~25 % faster at the paper's 20 robots: benchmarks/README.md, "Compile
+#: cost"). Below it the world shares its engine's kernels: nothing compiles for a new seed,
+#: duration, parameter or nearby size. 3e8 robot-ticks take ~40 s at 130 ns each, where a
+#: quarter more stepping time costs about what a compile does. Results are identical.
+SPECIALIZE_MIN_ROBOT_TICKS = 300_000_000
 
 #: From this many robots per environment, driver="auto" picks the robot-parallel driver
 #: (measured crossover for one environment: between 1 000 and 2 000 robots).
