@@ -247,3 +247,23 @@ def test_size_classes_put_nearby_sizes_together():
     assert history_class(10) == 16 and history_class(100) == 128
     for n in (1, 5, 17, 63, 64, 65, 1000, 65537, 10**6 + 1):
         assert size_class(n) >= n and history_class(n) >= n
+
+
+# ------------------------------------------------------------------ specialised worlds
+
+def test_specialised_world_equals_shared_world_and_is_not_pooled(ti_runtime):
+    """A specialised world (its numbers and exact sizes compiled in, what long runs get) gives
+    the shared world's results bit for bit; it shares no engine, so closing it frees it."""
+    from lmms.kernels import runtime
+    from lmms.kernels.world import World
+
+    sc = _scenario(1)
+    outs = {}
+    for spec in (False, True):
+        w = World(sc, 2, seed=9, specialize=spec)
+        assert (w.engine_key() is None) == spec
+        outs[spec] = _outputs(w, 300)
+        pooled = runtime.pooled_worlds()
+        w.close()
+        assert runtime.pooled_worlds() == pooled + (0 if spec else 1)
+    _assert_same(outs[False], outs[True], "shared vs specialised")
