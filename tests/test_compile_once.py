@@ -267,3 +267,16 @@ def test_specialised_world_equals_shared_world_and_is_not_pooled(ti_runtime):
         w.close()
         assert runtime.pooled_worlds() == pooled + (0 if spec else 1)
     _assert_same(outs[False], outs[True], "shared vs specialised")
+
+
+def test_the_command_line_parser_imports_neither_matplotlib_nor_taichi():
+    """``lmms --help`` and ``lmms run --help`` load only what parsing needs (start-up time:
+    benchmarks/README.md, "Compile cost")."""
+    import subprocess
+    import sys
+
+    code = ("import sys, lmms.cli; lmms.cli.build_parser(); "
+            "print(sorted(m for m in ('matplotlib', 'taichi') if m in sys.modules))")
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.strip() == "[]"
