@@ -127,14 +127,16 @@ class StateMixin:
     def _reset_fields(self) -> None:
         """Every field as a newly allocated one holds it (zeros; ``rg_on`` 1): a world
         handed over from the pool starts exactly like a new one."""
-        self._zero_fields()
+        # in groups of at most 32 fields: Taichi warns when a static loop unrolls further
+        for k in range(0, len(self._zero_list), 32):
+            self._zero_fields(tuple(self._zero_list[k:k + 32]))
         self.rg_on.fill(1)
 
     @ti.kernel
-    def _zero_fields(self):
-        for q in ti.static(range(len(self._zero_list))):
-            for I in ti.grouped(self._zero_list[q]):
-                self._zero_list[q][I] = ti.cast(0, self._zero_list[q].dtype)
+    def _zero_fields(self, fields: ti.template()):
+        for q in ti.static(range(len(fields))):
+            for I in ti.grouped(fields[q]):
+                fields[q][I] = ti.cast(0, fields[q].dtype)
 
     def _resolve(self, dims) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """(capacity shape, logical shape) of named dimensions (:meth:`_field`)."""

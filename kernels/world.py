@@ -195,15 +195,9 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
     def _adopt(self, cfg: "World") -> None:
         """Take over ``cfg``'s configuration (a world configured like this one's engine but
         not allocated): this world's fields and compiled kernels now serve it."""
-        fields = {k: v for k, v in self.__dict__.items() if isinstance(v, ti.Field)}
-        keep = {k: self.__dict__[k] for k in ("_tree", "_nbytes", "_fdims", "_key",
-                                              "_prm_layout", "_prm_sizes", "_perm_f",
-                                              "_perm_i", "_perm_h", "_perm_k", "_frf", "_fri",
-                                              "_fpf", "_fpi", "_zero_list")}
-        self.__dict__.clear()
+        # every configured attribute is cfg's (the same configuration code set the same names);
+        # what only allocation set (fields, the tree, the layout) stays this world's
         self.__dict__.update(cfg.__dict__)
-        self.__dict__.update(fields)
-        self.__dict__.update(keep)
         # the logical shapes follow the new sizes (same capacities: the engine key)
         self._logical = {i: self._resolve(dims)[1] for i, dims in self._fdims.items()}
         self._closed = False

@@ -151,6 +151,10 @@ def test_closed_world_is_reused_and_starts_clean(ti_runtime, driver):
     b = World(_scenario(1), 2, seed=2, driver=driver)
     assert b is a and b.engine_key() == key
     assert runtime.live_worlds() >= 1  # b is alive again, out of the pool
+    # before its reset it holds what a new world holds: nothing of a's run is left (rg_on is
+    # 1 in every world; snapshot() itself writes perm, putting robots in id order)
+    stale = [k for k, v in b.snapshot().items() if k not in ("rg_on", "perm") and np.any(v)]
+    assert not stale, stale
     got = _outputs(b, 300)
     b.close()
     c = World(_scenario(1), 2, seed=2, driver=driver, exact_shapes=True)
