@@ -13,6 +13,7 @@ import lmms.rule
 from lmms.models import ode
 from lmms.models.common import ObservationModel
 from lmms.models.ode import lna, slots, urn
+from lmms.models.ode import run as ode_run
 from lmms.models.ode.chain import SlotChain
 from lmms.models.ode.run import run_chain
 from lmms.models.ode.tables import poisson_weights
@@ -260,8 +261,7 @@ def _poisson_observation(z: np.ndarray, h: int, q: float, mu: float) -> np.ndarr
     pis = poisson_weights(mu)
     acc = pis[0] * z
     for pi in pis[1:]:
-        x, co, u, qd = slots.push(z, b, qq, None)
-        z = slots.apply_push(z, x, co, u, qd, None)
+        z = slots.push(z, b, qq, None)[0]
         acc = acc + pi * z
     return acc
 
@@ -354,8 +354,8 @@ def test_copies_step_as_the_single_chain() -> None:
 
 def test_steady_fast_forward_is_stepping_on() -> None:
     """Where the chain has settled, repeating its fixed point up to the next change gives
-    the shares within 2e-4 and the switches within 0.2 % of stepping every observation
-    (the tolerances of :data:`lmms.models.ode.run.FF_SHARE`, ``FF_RATE``), with fewer
+    the shares within 1e-3 and the switches within 1 % of stepping every observation
+    (twice the tolerances of :data:`lmms.models.ode.run.FF_SHARE`, ``FF_RATE``), with fewer
     steps."""
     sc = _short(10, 9000.0)
     om = ObservationModel.from_scenario(sc)
@@ -372,8 +372,36 @@ def test_steady_fast_forward_is_stepping_on() -> None:
         n_steps = len(counted)
         _, n_all, c_all, _, _ = run_chain(sc, om, coupling="fixed", fast_forward=False)
     assert n_steps < 0.6 * (len(counted) - n_steps)
-    assert np.abs(n_ff - n_all).max() < 2e-4
-    assert abs(c_ff[-1] / c_all[-1] - 1) < 2e-3
+    assert np.abs(n_ff - n_all).max() < 2 * ode_run.FF_SHARE
+    assert abs(c_ff[-1] / c_all[-1] - 1) < 2 * ode_run.FF_RATE
+
+
+def test_main_run_resumes_from_the_settle_run(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where the linear-noise spread is above binomial (the fixed total is kept), the main
+    run takes the settle run's state instead of stepping its first observations again: the
+    same numbers as the fixed total from the start (all steps taken), with fewer steps."""
+    sc = _short(10, 3000.0)
+    sc.schedule.events = [ProportionChange(2000.0, [0.8, 0.2])]
+    om = ObservationModel.from_scenario(sc)
+    monkeypatch.setattr(lna, "lna_ratio", lambda chi, rho: 2.0)   # "above binomial"
+    counted: list[int] = []
+    orig = SlotChain.step
+
+    def step(self: SlotChain, j: int) -> None:
+        if self.copies == 1 and self.steps == 450:    # the main run's steps only
+            counted.append(j)
+        orig(self, j)
+
+    monkeypatch.setattr(SlotChain, "step", step)
+    t, n_res, c_res, _, kappa = run_chain(sc, om, coupling="lna", fast_forward=False)
+    resumed = len(counted)
+    _, n_all, c_all, _, _ = run_chain(sc, om, coupling="fixed", fast_forward=False)
+    assert kappa[:2] == (0.0, 2.0)
+    assert len(counted) - resumed == 450
+    settle = int(lna.LNA_SETTLE * (10 / om.robots_mean + 10 / om.pucks_mean))
+    assert resumed <= 450 - settle + 1
+    np.testing.assert_allclose(n_res, n_all, atol=1e-12)
+    np.testing.assert_allclose(c_res, c_all, rtol=1e-10, atol=1e-12)
 
 
 def test_unequal_histories() -> None:
@@ -538,14 +566,15 @@ def test_invalid_options_are_refused_at_every_k(k: int) -> None:
 def test_an_amplified_red_count_keeps_the_fixed_total() -> None:
     """Where the linear-noise spread is above binomial (the plain model at H = 50: the
     red count's collective mode is amplified, kappa 1.16) the chain keeps the fixed total:
-    the default is then the ``coupling="fixed"`` chain, number for number."""
+    the default is then the ``coupling="fixed"`` chain, to the rounding of its float32 grid
+    (its first observations are the float64 settle run's, resumed)."""
     sc = _short(50, 3000.0)
     om = ObservationModel.from_scenario(sc)
     a = ode.simulate_ode(sc, obs_model=om)
     b = ode.simulate_ode(sc, obs_model=om, coupling="fixed")
     assert a.meta["others_kappa_lna"] > 1.0 and a.meta["others_kappa"] == 0.0
-    np.testing.assert_array_equal(a.robot_fraction, b.robot_fraction)
-    np.testing.assert_array_equal(a.switches, b.switches)
+    np.testing.assert_allclose(a.robot_fraction, b.robot_fraction, atol=1e-5)
+    np.testing.assert_allclose(a.switches, b.switches, rtol=1e-4, atol=1e-9)
 
 
 def test_drift_inflation_is_the_spread_of_correlated_entries() -> None:

@@ -261,15 +261,12 @@ class SlotChain:
                 rep = None if self.rep is None else self.rep[rows]
                 sub, sub_w = self.sub[:, :, rows], self.sub_w[:, :, rows]
                 both = False
-            x, co1, u, qd = slots.push(z, b, qr, rep)
-            t1 = slots.dense(co1, idx) if dense else None
-            z1 = slots.apply_push(z, x, co1, u, qd, t1)
-            x, co2, u, qd = slots.push(z1, b, qr, rep)
-            t2 = slots.dense(co2, idx) if dense else None
-            z2 = slots.apply_push(z1, x, co2, u, qd, t2)
+            z1, co1 = slots.push(z, b, qr, rep)
+            z2, co2 = slots.push(z1, b, qr, rep)
             a0, a1, a2 = sub[k]
-            z = a0 * z + a1 * z1 + a2 * z2
+            z = _mix(z, z1, z2, a0, a1, a2)
             if dense:
+                t1, t2 = slots.dense(co1, idx), slots.dense(co2, idx)
                 sk = a1 * t1 + a2 * np.matmul(t2, t1)
                 sk.reshape(len(sk), n * n)[:, idx[0]] += a0[:, :, 0]
                 op = sk if op is None else np.matmul(sk, op)
@@ -284,7 +281,8 @@ class SlotChain:
                 c2 = tuple(x[sel] for x in co2)
                 w1 = slots.tri(w, c1, axis)
                 w2 = slots.tri(w1, c2, axis)
-                w = _mix(w, w1, w2, b0[sel], b1[sel], b2[sel])
+                w = _mix(w, w1, w2, b0[sel][:, :, None], b1[sel][:, :, None],
+                         b2[sel][:, :, None])
         c.z[rows] = z
         if dense:
             w = self._apply_ops(w, op, pucks, robots)
@@ -411,5 +409,10 @@ class SlotChain:
 
 def _mix(w: np.ndarray, w1: np.ndarray, w2: np.ndarray, b0: np.ndarray, b1: np.ndarray,
          b2: np.ndarray) -> np.ndarray:
-    """``b0 w + b1 w1 + b2 w2`` with per-row weights ``(R, 1)``."""
-    return b0[:, :, None] * w + b1[:, :, None] * w1 + b2[:, :, None] * w2
+    """``b0 w + b1 w1 + b2 w2`` with weights that broadcast against ``w`` (per row)."""
+    out = b0 * w
+    w1 = w1 * b1
+    out += w1
+    np.multiply(w2, b2, out=w1)
+    out += w1
+    return out

@@ -26,6 +26,22 @@ LNA_SETTLE = 5.0
 
 
 @dataclass(frozen=True)
+class Snapshot:
+    """The settle run of :func:`lna` after its step ``at``: the cohort (float64), the red
+    share and running sum after every step ``0 .. at`` and the cumulative expected switches
+    after every step (and before the last). The main run resumes from it where its first
+    ``at`` steps are those of the settle run (:func:`~lmms.models.ode.run.run_chain`)."""
+
+    at: int
+    cohort: Cohort
+    n_list: list[float]
+    csum: list[float]
+    cum: np.ndarray
+    cum_prev: float
+    qp: np.ndarray
+
+
+@dataclass(frozen=True)
 class Lna:
     """The linear-noise estimate of :func:`lna_kappa`: ``kappa``, and ``acf[tau]``, the
     autocovariance of the swarm's red count at a lag of ``tau`` observations over ``N n (1 -
@@ -33,6 +49,7 @@ class Lna:
 
     kappa: float
     acf: np.ndarray
+    settled: Snapshot | None = None
 
     def drift_inflation(self, n: float, h: int, mu: float) -> float:
         """How much more the red count of ``h`` robot-history entries (``mu`` per
@@ -72,23 +89,32 @@ def lna_kappa(sc: Scenario, om: ObservationModel, margin: int = 3) -> float:
     return lna(sc, om, margin).kappa
 
 
-def lna(sc: Scenario, om: ObservationModel, margin: int = 3) -> Lna:
-    """:func:`lna_kappa` with the red count's autocovariance (:class:`Lna`)."""
-    none = Lna(0.0, np.zeros(0))
+def lna(sc: Scenario, om: ObservationModel, margin: int = 3, keep: int = 0) -> Lna:
+    """:func:`lna_kappa` with the red count's autocovariance (:class:`Lna`); ``keep > 0``:
+    also the settle run's :class:`Snapshot` after step ``min(keep, its steps)`` (the
+    settle run is the two-task chain with a fixed total from the start: a main run with
+    that coupling resumes from it instead of stepping those observations again)."""
     n = sc.robots.count
     if n < 2 or om.robots_mean <= 0 or om.pucks_mean <= 0:
-        return none
+        return Lna(0.0, np.zeros(0))
     pre = sc.copy()
     span = (sc.controller.robot_history / om.robots_mean
             + sc.controller.puck_history / om.pucks_mean) * om.interval_mean
     pre.schedule.events = []
     pre.run.duration = max(LNA_SETTLE * span, 2.0 * om.interval_mean)
     chain = SlotChain(pre, om, margin, True)
+    at = min(keep, chain.steps)
+    cum = np.zeros(at + 1)
+    snap = None
     for j in range(1, chain.steps + 1):
         chain.step(j)
+        if j <= at:
+            cum[j] = chain.cum
+        if j == at:
+            snap = _snapshot(chain, at, cum)
     n0 = float(chain.n_red[0])
     if not 1e-6 < n0 < 1.0 - 1e-6:
-        return none
+        return Lna(0.0, np.zeros(0), snap)
     j = chain.steps   # stepping again at the last step: its puck share, full histories
     runs = _copies(chain, pre, om, margin, 3)
     runs.field = np.array([n0, n0 + LNA_DELTA, n0])
@@ -110,7 +136,19 @@ def lna(sc: Scenario, om: ObservationModel, margin: int = 3) -> Lna:
         if abs(rho[-1]) < LNA_STOP and abs(chi[-1]) < LNA_STOP * peak and len(chi) > 10:
             break
     chi_a, rho_a = np.asarray(chi), np.asarray(rho)
-    return Lna(lna_ratio(chi_a, rho_a), lna_acf(chi_a, rho_a))
+    return Lna(lna_ratio(chi_a, rho_a), lna_acf(chi_a, rho_a), snap)
+
+
+def _snapshot(chain: SlotChain, at: int, cum: np.ndarray) -> Snapshot:
+    """The one-cohort, one-copy ``chain`` after its step ``at`` (copies of its arrays)."""
+    src = chain.cohorts[0]
+    c = Cohort(src.weight, 0.0, src.j_base, 1, chain.h, chain.dtype)
+    for name in Cohort.__slots__:
+        setattr(c, name, getattr(src, name))
+    c.w, c.z, c.n_red = src.w.copy(), src.z.copy(), src.n_red.copy()
+    qp = chain.qp_task if chain.cond else chain.qp_new
+    return Snapshot(at, c, list(chain.n_list), list(chain.csum), cum.copy(),
+                    float(chain.cum_prev), np.array(qp[:at + 1]))
 
 
 def _copies(chain: SlotChain, sc: Scenario, om: ObservationModel, margin: int,

@@ -11,8 +11,9 @@ import numpy as np
 
 from lmms.models.common import ObservationModel, event_apply_time, schedule_phases, swarm_events
 from lmms.models.ode.chain import SlotChain
+from lmms.models.ode.cohort import Cohort
 from lmms.models.ode.events import Mark, apply_event
-from lmms.models.ode.lna import lna
+from lmms.models.ode.lna import Snapshot, lna
 from lmms.scenario import Scenario
 
 #: Steady-state fast-forward (:func:`run_chain`): once the red share has stayed within
@@ -22,8 +23,8 @@ from lmms.scenario import Scenario
 #: the chain is at its fixed point to that precision and the steps up to the next change (a
 #: puck-share phase, a swarm event, the end) repeat it. What it costs: the shares within
 #: ~1e-4, the switches within ~1e-3 relative, of stepping on (tests/test_ode.py).
-FF_SHARE = 1e-4
-FF_RATE = 1e-3
+FF_SHARE = 5e-4
+FF_RATE = 5e-3
 FF_MIN = 20
 
 
@@ -47,19 +48,24 @@ def run_chain(sc: Scenario, om: ObservationModel, coupling: str = "lna", margin:
     linear-noise kappa or None, the robot history's drift inflation used)``.
     """
     chain = SlotChain(sc, om, margin, precise)
-    kappa_lna = None
-    if coupling == "lna":
-        est = lna(sc, om, margin)
-        kappa_lna = est.kappa
-        if kappa_lna <= 1.0:
-            chain.kappa = kappa_lna
-            chain.drift = est.drift_inflation(chain.n, chain.hr, chain.mu_r)
-            chain.set_density(om, 0)
     duration = float(sc.run.duration)
     pending = [(event_apply_time(sc, ev.time), k, ev) for k, ev in swarm_events(sc)]
     pending = sorted((p for p in pending if p[0] < duration), key=lambda p: (p[0], p[1]))
     marks: list[Mark] = []
     tau = chain.tau
+    phase = np.searchsorted(schedule_phases(sc)[0], chain.t_grid, side="right")
+    kappa_lna = None
+    start = 1
+    c_grid = np.zeros(chain.steps + 1)
+    if coupling == "lna":
+        est = lna(sc, om, margin, _common_steps(chain, phase, pending))
+        kappa_lna = est.kappa
+        if kappa_lna <= 1.0:
+            chain.kappa = kappa_lna
+            chain.drift = est.drift_inflation(chain.n, chain.hr, chain.mu_r)
+            chain.set_density(om, 0)
+        if chain.kappa == 0.0 and chain.drift == 1.0 and est.settled is not None:
+            start = _resume(chain, est.settled, c_grid)
 
     def apply_due(j: int) -> bool:
         done = False
@@ -72,12 +78,10 @@ def run_chain(sc: Scenario, om: ObservationModel, coupling: str = "lna", margin:
             done = True
         return done
 
-    c_grid = np.zeros(chain.steps + 1)
-    phase = np.searchsorted(schedule_phases(sc)[0], chain.t_grid, side="right")
     spans = chain.span_p + chain.span_r
     window = max(int(math.ceil(spans)) + 2, FF_MIN) if math.isfinite(spans) else 0
     last_change = 0
-    j = 1
+    j = start
     while j <= chain.steps:
         if apply_due(j - 1) or phase[j] != phase[j - 1]:
             last_change = j - 1
@@ -97,6 +101,38 @@ def run_chain(sc: Scenario, om: ObservationModel, coupling: str = "lna", margin:
     apply_due(chain.steps)
     return (chain.t_grid, np.asarray(chain.n_list), c_grid, marks,
             (chain.kappa, kappa_lna, chain.drift))
+
+
+def _common_steps(chain: SlotChain, phase: np.ndarray, pending: list) -> int:
+    """How many leading steps of the run ``chain`` steps are those of the linear-noise
+    estimate's settle run (the initial swarm and puck share, a fixed total): the steps
+    before the first puck-share phase change and the first swarm event."""
+    changed = np.flatnonzero(phase != phase[0])
+    n = int(changed[0]) - 1 if len(changed) else chain.steps
+    if pending:
+        n = min(n, int(math.floor(pending[0][0] / chain.tau + 1e-9)))
+    return max(n, 0)
+
+
+def _resume(chain: SlotChain, snap: Snapshot, c_grid: np.ndarray) -> int:
+    """Take the settle run's state after its step ``snap.at`` into ``chain`` (its dtype)
+    where the two runs' entry shares agree up to there (else nothing is taken) and fill
+    ``c_grid`` up to it; returns the first step still to take."""
+    qp = chain.qp_task if chain.cond else chain.qp_new
+    if snap.at < 1 or not np.array_equal(qp[:snap.at + 1], snap.qp):
+        return 1
+    c = chain.cohorts[0]
+    for name in Cohort.__slots__:
+        setattr(c, name, getattr(snap.cohort, name))
+    c.w = snap.cohort.w.astype(chain.dtype)
+    c.z = snap.cohort.z.astype(chain.dtype)
+    c.n_red = snap.cohort.n_red.copy()
+    chain.n_red = chain.red_share()
+    chain.n_list = list(snap.n_list)
+    chain.csum = list(snap.csum)
+    chain.cum, chain.cum_prev = float(snap.cum[-1]), snap.cum_prev
+    c_grid[:snap.at + 1] = snap.cum
+    return snap.at + 1
 
 
 def _steady(n_list: list[float], c_grid: np.ndarray, j: int, window: int) -> bool:

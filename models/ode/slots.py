@@ -80,18 +80,21 @@ class Bounds:
 
 
 def push(z: np.ndarray, b: Bounds, q: np.ndarray, rep: np.ndarray | None
-         ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray], np.ndarray,
-                    np.ndarray]:
+         ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """One push into the full ring buffers of block ``z`` ``(R, n, H + 1)`` (module
     docstring) with a fresh entry red w.p. ``q`` ``(R, 1)``; with ``rep`` ``(R, 1)`` the
     entry repeats the newest slot's colour w.p. ``rep`` instead (task-conditional model).
 
-    Returns what :func:`apply_push` needs: the kept slots after a green drop with the mass
-    as last column ``(R, n, H)``, the transition's coefficients ``(stay, up, down)`` ``(R,
-    n)`` (mass at ``k`` stays, moves to ``k + 1``, to ``k - 1``; mass moved past the window
-    is dropped, the caller pads it), the conditioning term ``u`` ``(R, n, H - 1)`` (the kept
-    slots' mass moved per unit of dropped colour) and ``qd`` ``(R, n)``, the probability
-    that a red entry comes in and a red one is dropped.
+    Returns the block after the push and the count's transition coefficients ``(stay, up,
+    down)`` ``(R, n)`` (mass at ``k`` stays, moves to ``k + 1``, to ``k - 1``; mass moved past
+    the window is dropped, the caller pads it), which move the joint mass with it.
+
+    The kept slots after a green drop are ``x_g = rest + d u`` and after a red one ``x_g -
+    u`` (``u`` the conditioning term: the kept slots' mass moved per unit of dropped colour);
+    the mass moving up (red in, green out) carries ``P = up x_g``, the mass moving down
+    ``Q = down (x_g - u)``, the mass staying the rest, so that the kept slots of cell ``k``
+    become ``rest - P - Q + P[k - 1] + Q[k + 1]`` (the transition's own sweep and the red
+    drop's correction in one: ``stay = 1 - up - down`` and ``qd + down = d``).
     """
     hh = z.shape[2] - 1
     m = z[:, :, hh]
@@ -116,18 +119,32 @@ def push(z: np.ndarray, b: Bounds, q: np.ndarray, rep: np.ndarray | None
     if b.keep is not None:
         rest = rest * b.keep
     mi = rest / msafe[:, :, None]
-    np.maximum(mi, 0.0, out=mi)
-    np.minimum(mi, 1.0, out=mi)
-    var = mi - mi * mi
-    s = var.sum(axis=2)
+    np.clip(mi, 0.0, 1.0, out=mi)
+    u = 1.0 - mi
+    u *= mi                                           # the slots' variances
+    s = u.sum(axis=2)
     np.maximum(s, 1e-30, out=s)
-    u = var * (m / s)[:, :, None]
-    # c0 = rest + d u: the kept slots after a green drop (c1 = c0 - u after a red one)
-    x = np.empty((z.shape[0], z.shape[1], hh), dtype=z.dtype)
-    np.multiply(u, d[:, :, None], out=x[:, :, :hh - 1])
-    x[:, :, :hh - 1] += rest
-    x[:, :, hh - 1] = m
-    return x, (st, up, dn), u, qd
+    u *= (m / s)[:, :, None]
+    xg = u * d[:, :, None]
+    xg += rest
+    pu = xg * up[:, :, None]
+    qd_ = np.subtract(xg, u, out=u)
+    qd_ *= dn[:, :, None]
+    out = np.empty_like(z)
+    o = out[:, :, 1:hh]
+    np.subtract(rest, pu, out=o)
+    o -= qd_
+    o[:, 1:] += pu[:, :-1]
+    o[:, :-1] += qd_[:, 1:]
+    pm, qm = up * m, dn * m
+    mass = out[:, :, hh]
+    np.subtract(m, pm, out=mass)
+    mass -= qm
+    mass[:, 1:] += pm[:, :-1]
+    mass[:, :-1] += qm[:, 1:]
+    np.multiply(qd, m, out=out[:, :, 0])
+    out[:, 1:, 0] += pm[:, :-1]
+    return out, (st, up, dn)
 
 
 def tri(x: np.ndarray, coef: tuple[np.ndarray, np.ndarray, np.ndarray], axis: int
@@ -164,26 +181,6 @@ def diagonals(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     k``) of an ``n x n`` matrix."""
     k = np.arange(n)
     return k * n + k, (k[1:]) * n + k[:-1], (k[:-1]) * n + k[1:]
-
-
-def apply_push(z: np.ndarray, x: np.ndarray, coef: tuple, u: np.ndarray, qd: np.ndarray,
-               t: np.ndarray | None) -> np.ndarray:
-    """The block after the push :func:`push` prepared: the kept slots and the mass moved by
-    the transition (``t``, its dense matrices, or tridiagonal sweeps when ``None``), the
-    red drop's correction ``-(qd u)`` and ``-(dn u)`` one cell down, and the new slot 0 (red
-    in: ``qd`` of the mass staying, ``up`` of the mass moving up)."""
-    st, up, dn = coef
-    hh = z.shape[2] - 1
-    y = np.matmul(t, x) if t is not None else tri(x, coef, 1)
-    out = np.empty_like(z)
-    np.multiply(qd[:, :, None], u, out=out[:, :, 1:hh])
-    np.subtract(y[:, :, :hh - 1], out[:, :, 1:hh], out=out[:, :, 1:hh])
-    out[:, :-1, 1:hh] -= dn[:, 1:, None] * u[:, 1:]
-    out[:, :, hh] = y[:, :, hh - 1]
-    m = z[:, :, hh]
-    np.multiply(qd, m, out=out[:, :, 0])
-    out[:, 1:, 0] += (up * m)[:, :-1]
-    return out
 
 
 def fill(z: np.ndarray, count: int, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -223,9 +220,7 @@ def observe(z: np.ndarray, lo: int, h: int, q: np.ndarray, mu: np.ndarray,
     k = max(substeps(float(mu.max())), 1)
     wts = substep_weights(mu, k).astype(z.dtype)[:, :, :, None, None]
     for i in range(k):
-        x, co, u, qd = push(z, b, qq, rep)
-        z1 = apply_push(z, x, co, u, qd, None)
-        x, co, u, qd = push(z1, b, qq, rep)
-        z2 = apply_push(z1, x, co, u, qd, None)
+        z1 = push(z, b, qq, rep)[0]
+        z2 = push(z1, b, qq, rep)[0]
         z = wts[i, 0] * z + wts[i, 1] * z1 + wts[i, 2] * z2
     return z
