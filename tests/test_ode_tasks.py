@@ -10,8 +10,8 @@ import pytest
 from lmms.models.common import ObservationModel
 from lmms.models.des import simulate_des
 from lmms.models.ode import simulate_ode
-from lmms.models.ode.chain_k import run_chain_k
-from lmms.models.ode.run import run_chain
+from lmms.models.ode.chain_k import SlotChainK, run_chain_k
+from lmms.models.ode.run import FF_RATE, FF_SHARE, run_chain
 from lmms.scenario import AddRobots, FailRobots, ProportionChange, Scenario
 
 
@@ -42,11 +42,36 @@ def test_at_two_tasks_it_is_the_two_task_chain() -> None:
                           ProportionChange(2000.0, [0.5, 0.5])]
     om = ObservationModel.from_scenario(sc)
     _, n2, c2, _, _ = run_chain(sc, om, coupling="fixed", fast_forward=False)
-    _, xk, ck, _, spread = run_chain_k(sc, om, coupling="fixed")
+    _, xk, ck, _, spread = run_chain_k(sc, om, coupling="fixed", fast_forward=False)
     assert spread == ([0.0, 0.0], [1.0, 1.0])
     assert np.abs(n2 - xk[:, 0]).max() < 1e-4
     assert ck[-1] == pytest.approx(c2[-1], rel=2e-4)
     np.testing.assert_allclose(xk.sum(axis=1), 1.0, atol=1e-12)
+
+
+def test_three_tasks_fast_forward_is_stepping_on(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where the K-task chain has settled, repeating its fixed point up to the next change
+    gives every task's share within 1e-3 and the switches within 1 % of stepping every
+    observation (twice :data:`~lmms.models.ode.run.FF_SHARE`, ``FF_RATE``), in fewer than
+    half the steps."""
+    sc = _three(10, 4000.0)
+    om = ObservationModel.from_scenario(sc)
+    counted: list[int] = []
+    orig = SlotChainK.step
+
+    def step(self: SlotChainK, j: int) -> None:
+        counted.append(j)
+        orig(self, j)
+
+    monkeypatch.setattr(SlotChainK, "step", step)
+    _, x_ff, c_ff, _, _ = run_chain_k(sc, om, coupling="fixed")
+    n_ff = len(counted)
+    _, x_all, c_all, _, _ = run_chain_k(sc, om, coupling="fixed", fast_forward=False)
+    assert len(counted) - n_ff == len(x_all) - 1
+    assert n_ff < 0.5 * (len(x_all) - 1)
+    assert x_ff.shape == x_all.shape
+    assert np.abs(x_ff - x_all).max() < 2 * FF_SHARE
+    assert abs(c_ff[-1] / c_all[-1] - 1) < 2 * FF_RATE
 
 
 def test_three_tasks_switch_and_divide_like_the_des() -> None:

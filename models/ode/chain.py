@@ -81,7 +81,6 @@ class SlotChain:
         self.field: np.ndarray | None = None
         self._tables: dict[tuple, np.ndarray] = {}
         self._bounds: dict[tuple, slots.Bounds] = {}
-        self._diag: dict[int, tuple] = {}
         self.set_density(om, 0)
         n_red = initial_red_count(sc) / n
         self.n_red = np.full(copies, n_red)
@@ -245,9 +244,6 @@ class SlotChain:
         rep = None if self.rep is None else self.rep[rows]
         sub, sub_w = self.sub[:, :, rows], self.sub_w[:, :, rows]
         dense = n <= slots.DENSE_MAX
-        idx = self._diag.get(n) if dense else None
-        if dense and idx is None:
-            idx = self._diag[n] = slots.diagonals(n)
         op = None
         w = c.w
         both = pucks and robots
@@ -266,9 +262,9 @@ class SlotChain:
             a0, a1, a2 = sub[k]
             z = _mix(z, z1, z2, a0, a1, a2)
             if dense:
-                t1, t2 = slots.dense(co1, idx), slots.dense(co2, idx)
+                t1, t2 = slots.dense(co1), slots.dense(co2)
                 sk = a1 * t1 + a2 * np.matmul(t2, t1)
-                sk.reshape(len(sk), n * n)[:, idx[0]] += a0[:, :, 0]
+                sk.reshape(len(sk), n * n)[:, ::n + 1] += a0[:, :, 0]
                 op = sk if op is None else np.matmul(sk, op)
                 continue
             b0, b1, b2 = sub_w[k]

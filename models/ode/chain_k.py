@@ -31,16 +31,15 @@ from lmms.models.common import (
     chain_inflation,
     chain_repeat,
     density_scaled,
-    event_apply_time,
     initial_task_counts,
     misclassify_probability,
     observed_shares,
     puck_fractions_at,
-    swarm_events,
 )
 from lmms.models.ode.chain import TOL, SlotChain
 from lmms.models.ode.cohort import Cohort
 from lmms.models.ode.events import Mark, expected_failures, whole
+from lmms.models.ode.run import drive, pending_events
 from lmms.models.ode.tasks import split_matrices
 from lmms.models.ode.urn import urn_repeat
 from lmms.scenario import RANDOM_TASK, AddRobots, Event, FailRobots, Scenario, SetPuckCount
@@ -77,7 +76,7 @@ class SlotChainK(SlotChain):
         self.kappa = np.zeros(k)
         self.drift = np.ones(k)
         self.field = None
-        self._tables, self._bounds, self._diag = {}, {}, {}
+        self._tables, self._bounds = {}, {}
         self.set_density(om, 0)
         x0 = initial_task_counts(sc) / self.n
         c = Cohort.of_masses(self.n, x0, 0, self.h, self.dtype)
@@ -263,6 +262,17 @@ class SlotChainK(SlotChain):
         self.x = self.shares()
         self.xs.append(self.x.copy())
 
+    def fast_forward(self, steps: int) -> None:
+        """Repeat the state (at its fixed point) for ``steps`` more observations: the shares
+        and what the robots recorded are those of the last step, the switches go on at its
+        rate."""
+        rate = self.cum - self.cum_prev
+        self.xs.extend(self.x.copy() for _ in range(steps))
+        self.p_hist.extend([self.p_hist[-1]] * steps)
+        self.seen_hist.extend([self.seen_hist[-1]] * steps)
+        self.cum += rate * steps
+        self.cum_prev = self.cum - rate
+
     def shares(self) -> np.ndarray:
         """Share of the alive robots per task (0 when none is)."""
         total = sum(c.weight for c in self.cohorts)
@@ -335,8 +345,8 @@ def task_against_rest(sc: Scenario, s: int) -> Scenario:
     return two
 
 
-def run_chain_k(sc: Scenario, om: ObservationModel, coupling: str = "lna"
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Mark],
+def run_chain_k(sc: Scenario, om: ObservationModel, coupling: str = "lna",
+                fast_forward: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Mark],
                            tuple[list[float], list[float]]]:
     """Step the K-task slot chain through the run with the schedule's swarm events (as
     :func:`~lmms.models.ode.run.run_chain`); returns step times (s), the shares ``(steps +
@@ -347,7 +357,9 @@ def run_chain_k(sc: Scenario, om: ObservationModel, coupling: str = "lna"
     linear-noise estimate of the two-task chain of that task against the others together
     (:func:`task_against_rest`; kept where at most binomial, as at K = 2): the robots on a
     task regulate their count against all the others, as at K = 2 against the other task.
-    ``"fixed"``: a total fixed at ``N x_s``."""
+    ``"fixed"``: a total fixed at ``N x_s``. ``fast_forward``: repeat the fixed point where
+    the chain has settled (:func:`~lmms.models.ode.run.drive`; ``False`` steps every
+    observation)."""
     chain = SlotChainK(sc, om)
     if coupling == "lna":
         from lmms.models.ode.lna import lna
@@ -358,25 +370,23 @@ def run_chain_k(sc: Scenario, om: ObservationModel, coupling: str = "lna"
                 chain.kappa[s] = est.kappa
                 chain.drift[s] = est.drift_inflation(chain.n, chain.hr, chain.mu_r)
         chain.set_density(om, 0)
-    duration = float(sc.run.duration)
-    pending = [(event_apply_time(sc, ev.time), i, ev) for i, ev in swarm_events(sc)]
-    pending = sorted((p for p in pending if p[0] < duration), key=lambda p: (p[0], p[1]))
+    pending = pending_events(sc)
     marks: list[Mark] = []
     tau = chain.tau
 
-    def apply_due(j: int) -> None:
+    def apply_due(j: int) -> bool:
+        done = False
         while pending and (j >= chain.steps or
                            int(math.floor(pending[0][0] / tau + 1e-9)) <= j):
             t_apply, _, ev = pending.pop(0)
             apply_event_k(chain, ev, j)
             marks.append(Mark(t_apply, j, float(chain.x[0]), chain.n, chain.pucks,
                               chain.mu_p, chain.mu_r, tuple(float(v) for v in chain.x)))
+            done = True
+        return done
 
     c_grid = np.zeros(chain.steps + 1)
-    for j in range(1, chain.steps + 1):
-        apply_due(j - 1)
-        chain.step(j)
-        c_grid[j] = chain.cum
+    drive(chain, sc, pending, apply_due, chain.xs, c_grid, 1, fast_forward)
     apply_due(chain.steps)
     return (chain.t_grid, np.asarray(chain.xs), c_grid, marks,
             (chain.kappa.tolist(), chain.drift.tolist()))

@@ -6,6 +6,7 @@ fast-forward (docs/explanation/mean-field.md, "Time").
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -48,12 +49,10 @@ def run_chain(sc: Scenario, om: ObservationModel, coupling: str = "lna", margin:
     linear-noise kappa or None, the robot history's drift inflation used)``.
     """
     chain = SlotChain(sc, om, margin, precise)
-    duration = float(sc.run.duration)
-    pending = [(event_apply_time(sc, ev.time), k, ev) for k, ev in swarm_events(sc)]
-    pending = sorted((p for p in pending if p[0] < duration), key=lambda p: (p[0], p[1]))
+    pending = pending_events(sc)
     marks: list[Mark] = []
     tau = chain.tau
-    phase = np.searchsorted(schedule_phases(sc)[0], chain.t_grid, side="right")
+    phase = phases_per_step(sc, chain)
     kappa_lna = None
     start = 1
     c_grid = np.zeros(chain.steps + 1)
@@ -78,6 +77,37 @@ def run_chain(sc: Scenario, om: ObservationModel, coupling: str = "lna", margin:
             done = True
         return done
 
+    drive(chain, sc, pending, apply_due, chain.n_list, c_grid, start, fast_forward)
+    apply_due(chain.steps)
+    return (chain.t_grid, np.asarray(chain.n_list), c_grid, marks,
+            (chain.kappa, kappa_lna, chain.drift))
+
+
+def pending_events(sc: Scenario) -> list:
+    """The swarm events of ``sc`` due before the run's end as ``(apply time (s), index,
+    event)`` (:func:`~lmms.models.common.event_apply_time`), in the order they apply."""
+    duration = float(sc.run.duration)
+    pending = [(event_apply_time(sc, ev.time), k, ev) for k, ev in swarm_events(sc)]
+    return sorted((p for p in pending if p[0] < duration), key=lambda p: (p[0], p[1]))
+
+
+def phases_per_step(sc: Scenario, chain: SlotChain) -> np.ndarray:
+    """The puck-share phase (:func:`~lmms.models.common.schedule_phases`) of every step of
+    ``chain``."""
+    return np.searchsorted(schedule_phases(sc)[0], chain.t_grid, side="right")
+
+
+def drive(chain: SlotChain, sc: Scenario, pending: list, apply_due: Callable[[int], bool],
+          series: list, c_grid: np.ndarray, start: int = 1, fast_forward: bool = True
+          ) -> None:
+    """Step ``chain`` (two or K tasks) from step ``start`` to its last, the swarm events
+    ``pending`` (``(apply time, index, event)``, in order) applied by ``apply_due(j)``
+    (True where one was) after step ``j``; ``c_grid[j]`` the cumulative expected switches
+    after step ``j``. ``series``: the chain's list of shares after each step, which tells
+    when it has settled: then (``fast_forward``) the fixed point is repeated up to the next
+    change (:data:`FF_SHARE`)."""
+    tau = chain.tau
+    phase = phases_per_step(sc, chain)
     spans = chain.span_p + chain.span_r
     window = max(int(math.ceil(spans)) + 2, FF_MIN) if math.isfinite(spans) else 0
     last_change = 0
@@ -88,7 +118,7 @@ def run_chain(sc: Scenario, om: ObservationModel, coupling: str = "lna", margin:
         chain.step(j)
         c_grid[j] = chain.cum
         if fast_forward and window and j - window >= last_change and chain.settled() \
-                and _steady(chain.n_list, c_grid, j, window):
+                and _steady(series, c_grid, j, window):
             nxt = int(math.floor(pending[0][0] / tau + 1e-9)) if pending else chain.steps
             same = int(np.searchsorted(phase[j:], phase[j], side="right"))
             end = min(nxt, chain.steps, j + same - 1)
@@ -98,9 +128,6 @@ def run_chain(sc: Scenario, om: ObservationModel, coupling: str = "lna", margin:
                 chain.fast_forward(end - j)
                 j = end
         j += 1
-    apply_due(chain.steps)
-    return (chain.t_grid, np.asarray(chain.n_list), c_grid, marks,
-            (chain.kappa, kappa_lna, chain.drift))
 
 
 def _common_steps(chain: SlotChain, phase: np.ndarray, pending: list) -> int:
@@ -135,10 +162,10 @@ def _resume(chain: SlotChain, snap: Snapshot, c_grid: np.ndarray) -> int:
     return snap.at + 1
 
 
-def _steady(n_list: list[float], c_grid: np.ndarray, j: int, window: int) -> bool:
-    """Whether the red share after steps ``j - window .. j`` stays within :data:`FF_SHARE`
-    of its value after step ``j`` and the switches per step within :data:`FF_RATE`
-    (relative) of the last step's."""
+def _steady(n_list: list, c_grid: np.ndarray, j: int, window: int) -> bool:
+    """Whether the share (of each task) after steps ``j - window .. j`` stays within
+    :data:`FF_SHARE` of its value after step ``j`` and the switches per step within
+    :data:`FF_RATE` (relative) of the last step's."""
     n = np.asarray(n_list[j - window:j + 1])
     if np.abs(n - n[-1]).max() > FF_SHARE:
         return False

@@ -118,24 +118,26 @@ def push(z: np.ndarray, b: Bounds, q: np.ndarray, rep: np.ndarray | None
     rest = z[:, :, :hh - 1]
     if b.keep is not None:
         rest = rest * b.keep
-    mi = rest / msafe[:, :, None]
-    np.clip(mi, 0.0, 1.0, out=mi)
-    u = 1.0 - mi
-    u *= mi                                           # the slots' variances
+    # u_i = m v_i / sum_j v_j with v_i = m_i (1 - m_i), m_i = rest_i / m the slot means
+    # clipped to [0, 1]: rest_i (m - rest_i) is m^2 v_i, and negative exactly where the
+    # clip would make v_i zero
+    u = np.subtract(m[:, :, None], rest)
+    u *= rest
+    np.maximum(u, 0.0, out=u)
     s = u.sum(axis=2)
-    np.maximum(s, 1e-30, out=s)
+    np.maximum(s, np.finfo(z.dtype).tiny, out=s)
     u *= (m / s)[:, :, None]
     xg = u * d[:, :, None]
-    xg += rest
-    pu = xg * up[:, :, None]
-    qd_ = np.subtract(xg, u, out=u)
-    qd_ *= dn[:, :, None]
+    xg += rest                                        # kept slots after a green drop
+    qv = np.subtract(xg, u, out=u)                    # ... after a red drop
+    qv *= dn[:, :, None]                              # Q: carried down
+    xg *= up[:, :, None]                              # P: carried up
     out = np.empty_like(z)
     o = out[:, :, 1:hh]
-    np.subtract(rest, pu, out=o)
-    o -= qd_
-    o[:, 1:] += pu[:, :-1]
-    o[:, :-1] += qd_[:, 1:]
+    np.subtract(rest, xg, out=o)
+    o -= qv
+    o[:, 1:] += xg[:, :-1]
+    o[:, :-1] += qv[:, 1:]
     pm, qm = up * m, dn * m
     mass = out[:, :, hh]
     np.subtract(m, pm, out=mass)
@@ -163,24 +165,17 @@ def tri(x: np.ndarray, coef: tuple[np.ndarray, np.ndarray, np.ndarray], axis: in
     return out
 
 
-def dense(coef: tuple[np.ndarray, np.ndarray, np.ndarray], idx: tuple) -> np.ndarray:
+def dense(coef: tuple[np.ndarray, np.ndarray, np.ndarray]) -> np.ndarray:
     """The transition with coefficients ``coef`` as matrices ``T`` ``(R, n, n)``, ``new = T @
-    old`` over the cells; ``idx``: the flat indices of the diagonal, the sub- and the
-    super-diagonal of an ``n x n`` matrix (:func:`diagonals`)."""
+    old`` over the cells (the diagonal, the sub-diagonal ``k + 1, k`` and the
+    super-diagonal ``k - 1, k`` of each, as strided slices of the flat matrix)."""
     st, up, dn = coef
     r, n = st.shape
     t = np.zeros((r, n * n), dtype=st.dtype)
-    t[:, idx[0]] = st
-    t[:, idx[1]] = up[:, :-1]
-    t[:, idx[2]] = dn[:, 1:]
+    t[:, ::n + 1] = st
+    t[:, n::n + 1] = up[:, :-1]
+    t[:, 1::n + 1] = dn[:, 1:]
     return t.reshape(r, n, n)
-
-
-def diagonals(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Flat indices of the diagonal, sub-diagonal (``k + 1, k``) and super-diagonal (``k - 1,
-    k``) of an ``n x n`` matrix."""
-    k = np.arange(n)
-    return k * n + k, (k[1:]) * n + k[:-1], (k[:-1]) * n + k[1:]
 
 
 def fill(z: np.ndarray, count: int, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
