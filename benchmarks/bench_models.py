@@ -10,6 +10,12 @@ with N) as before. Prints a table and writes benchmarks/results/bench_models.jso
 the test run.
 
     python benchmarks/bench_models.py [--histories 10,30,100,200] [--tasks 2,3,5] [--repeats 1]
+                                      [--variants]
+
+``--variants`` also times, at K = 2, the mean-field chain with ``coupling="fixed"`` (no
+linear-noise estimate: faster, and it switches 6 % / 12 % less at H = 10 / 30) and the rate
+equation (``method="rate"``: fast, and far from the DES at H >= 30), the faster options and
+what they give up.
 """
 
 import argparse
@@ -52,6 +58,8 @@ def main() -> None:
     ap.add_argument("--tasks", default="2,3,5")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--skip-big", action="store_true", help="leave out the 1000-robot DES")
+    ap.add_argument("--variants", action="store_true",
+                    help="K = 2: also coupling='fixed' and method='rate'")
     ap.add_argument("--out", type=Path,
                     default=Path(__file__).parent / "results" / "bench_models.json")
     args = ap.parse_args()
@@ -60,15 +68,23 @@ def main() -> None:
     from lmms.models.ode import simulate_ode
 
     rows = {}
-    print(f"{'K':>2} {'H':>4} {'ODE s':>8} {'DES s':>8} {'ODE/DES':>8}", flush=True)
+    extra = "" if not args.variants else f" {'fixed s':>8} {'rate s':>8}"
+    print(f"{'K':>2} {'H':>4} {'ODE s':>8} {'DES s':>8} {'ODE/DES':>8}{extra}", flush=True)
     for k in (int(x) for x in args.tasks.split(",")):
         for h in (int(x) for x in args.histories.split(",")):
             sc = scenario(h, k)
             t_ode = _median_time(lambda sc=sc: simulate_ode(sc), args.repeats)
             t_des = _median_time(lambda sc=sc: simulate_des(sc, runs=1, seed=1), args.repeats)
-            rows[f"K{k}_H{h}"] = {"ode_s": t_ode, "des_one_run_s": t_des,
-                                  "ode_over_des": t_ode / t_des}
-            print(f"{k:>2} {h:>4} {t_ode:8.2f} {t_des:8.2f} {t_ode / t_des:8.2f}", flush=True)
+            row = {"ode_s": t_ode, "des_one_run_s": t_des, "ode_over_des": t_ode / t_des}
+            line = f"{k:>2} {h:>4} {t_ode:8.2f} {t_des:8.2f} {t_ode / t_des:8.2f}"
+            if args.variants and k == 2:
+                row["ode_fixed_s"] = _median_time(
+                    lambda sc=sc: simulate_ode(sc, coupling="fixed"), args.repeats)
+                row["ode_rate_s"] = _median_time(
+                    lambda sc=sc: simulate_ode(sc, method="rate"), args.repeats)
+                line += f" {row['ode_fixed_s']:8.2f} {row['ode_rate_s']:8.2f}"
+            rows[f"K{k}_H{h}"] = row
+            print(line, flush=True)
     if not args.skip_big:
         big = scenario(30, 2)
         big.robots.count, big.pucks.count, big.arena.area = 1000, 2500, 315.0 * 50

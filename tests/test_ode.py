@@ -566,15 +566,15 @@ def test_invalid_options_are_refused_at_every_k(k: int) -> None:
 def test_an_amplified_red_count_keeps_the_fixed_total() -> None:
     """Where the linear-noise spread is above binomial (the plain model at H = 50: the
     red count's collective mode is amplified, kappa 1.16) the chain keeps the fixed total:
-    the default is then the ``coupling="fixed"`` chain, to the rounding of its float32 grid
-    (its first observations are the float64 settle run's, resumed)."""
+    the default is then the ``coupling="fixed"`` chain, number for number (its first
+    observations resumed from the settle run, stepped at the main run's precision)."""
     sc = _short(50, 3000.0)
     om = ObservationModel.from_scenario(sc)
     a = ode.simulate_ode(sc, obs_model=om)
     b = ode.simulate_ode(sc, obs_model=om, coupling="fixed")
     assert a.meta["others_kappa_lna"] > 1.0 and a.meta["others_kappa"] == 0.0
-    np.testing.assert_allclose(a.robot_fraction, b.robot_fraction, atol=1e-5)
-    np.testing.assert_allclose(a.switches, b.switches, rtol=1e-4, atol=1e-9)
+    np.testing.assert_array_equal(a.robot_fraction, b.robot_fraction)
+    np.testing.assert_array_equal(a.switches, b.switches)
 
 
 def test_drift_inflation_is_the_spread_of_correlated_entries() -> None:

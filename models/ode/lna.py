@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lmms.models.common import ObservationModel
-from lmms.models.ode.chain import SlotChain
+from lmms.models.ode.chain import TOL32, SlotChain
 from lmms.models.ode.cohort import Cohort
 from lmms.scenario import Scenario
 
@@ -89,11 +89,15 @@ def lna_kappa(sc: Scenario, om: ObservationModel, margin: int = 3) -> float:
     return lna(sc, om, margin).kappa
 
 
-def lna(sc: Scenario, om: ObservationModel, margin: int = 3, keep: int = 0) -> Lna:
+def lna(sc: Scenario, om: ObservationModel, margin: int = 3, keep: int = 0,
+        precise: bool | None = True) -> Lna:
     """:func:`lna_kappa` with the red count's autocovariance (:class:`Lna`); ``keep > 0``:
     also the settle run's :class:`Snapshot` after step ``min(keep, its steps)`` (the
     settle run is the two-task chain with a fixed total from the start: a main run with
-    that coupling resumes from it instead of stepping those observations again)."""
+    that coupling resumes from it instead of stepping those observations again).
+    ``precise``: the settle run's precision (as :class:`~lmms.models.ode.chain.SlotChain`;
+    the main run's, so that the resumed steps are its own); the response runs are float64
+    whatever it is (their differences of shares are ~1e-3 of a share)."""
     n = sc.robots.count
     if n < 2 or om.robots_mean <= 0 or om.pucks_mean <= 0:
         return Lna(0.0, np.zeros(0))
@@ -102,7 +106,7 @@ def lna(sc: Scenario, om: ObservationModel, margin: int = 3, keep: int = 0) -> L
             + sc.controller.puck_history / om.pucks_mean) * om.interval_mean
     pre.schedule.events = []
     pre.run.duration = max(LNA_SETTLE * span, 2.0 * om.interval_mean)
-    chain = SlotChain(pre, om, margin, True)
+    chain = SlotChain(pre, om, margin, precise)
     at = min(keep, chain.steps)
     cum = np.zeros(at + 1)
     snap = None
@@ -153,15 +157,19 @@ def _snapshot(chain: SlotChain, at: int, cum: np.ndarray) -> Snapshot:
 
 def _copies(chain: SlotChain, sc: Scenario, om: ObservationModel, margin: int,
             copies: int) -> SlotChain:
-    """A chain of ``copies`` copies of ``chain``'s (one-cohort, one-copy) state."""
+    """A float64 chain of ``copies`` copies of ``chain``'s (one-cohort, one-copy) state; on
+    large grids it drops edge cells below :data:`~lmms.models.ode.chain.TOL32` as the
+    float32 chain does (narrower windows; ``kappa`` moves by ~1e-5 relative at H = 100)."""
     out = SlotChain(sc, om, margin, True, copies)
+    if out.trim:
+        out.tol = TOL32
     src, dst = chain.cohorts[0], out.cohorts[0]
     for name in Cohort.__slots__:
         setattr(dst, name, getattr(src, name))
     s = 2
-    dst.w = np.tile(src.w, (copies, 1, 1))
+    dst.w = np.tile(src.w, (copies, 1, 1)).astype(out.dtype)
     dst.z = np.concatenate([np.tile(src.z[:s], (copies, 1, 1)),
-                            np.tile(src.z[s:], (copies, 1, 1))])
+                            np.tile(src.z[s:], (copies, 1, 1))]).astype(out.dtype)
     dst.n_red = np.tile(src.n_red, copies)
     out.n_red = dst.n_red
     out.cum = chain.cum

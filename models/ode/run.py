@@ -57,7 +57,8 @@ def run_chain(sc: Scenario, om: ObservationModel, coupling: str = "lna", margin:
     start = 1
     c_grid = np.zeros(chain.steps + 1)
     if coupling == "lna":
-        est = lna(sc, om, margin, _common_steps(chain, phase, pending))
+        est = lna(sc, om, margin, _common_steps(chain, phase, pending),
+                  chain.dtype == np.float64)
         kappa_lna = est.kappa
         if kappa_lna <= 1.0:
             chain.kappa = kappa_lna
