@@ -114,7 +114,7 @@ class ControllerMixin:
                      (self.rule_pidx, self._rule_pi)):
             full = np.zeros(f.shape, a.dtype)
             full[:len(a)] = a
-            f.from_numpy(full)
+            self._write_field(f, full)
 
     @ti.func
     def control_step(self, e, i, t, x, y, c, s, robot_parallel: ti.template()):

@@ -71,12 +71,13 @@ class DriversMixin:
             self.sample(e, s)
 
     @ti.kernel
-    def tick_robot(self, go: ti.i32, samp: ti.template()):
+    def tick_robot(self, go: ti.i32, samp: ti.i32):
         """Robot-parallel driver: one tick of every environment, all in one launch, as few
         parallel loops over (environment, robot) or (environment, claimed puck) as the
-        tick's barriers allow (7 at the defaults, 8 with a sample: ``samp`` compiles the
-        sample's counting in; :meth:`World.advance` picks the variant by tick).
-        ``go`` = 0 runs nothing (used to compile the kernel ahead of timing)."""
+        tick's barriers allow (7 at the defaults, 8 with a sample). ``samp`` = 1 counts the
+        tick's sample (:meth:`World.advance` says which ticks); a run-time switch, not a
+        compile-time one, so one kernel serves both (a second variant cost as much to compile
+        as the first). ``go`` = 0 runs nothing (used to compile the kernel ahead of timing)."""
         ne = self.E * go
         # 0. the robot grid, from the counts the previous tick's commit loop took
         self.rebuild_robot_grids_parallel(ne)
@@ -89,11 +90,10 @@ class DriversMixin:
         for e, i in ti.ndrange(ne, self.N):
             self.commit(e, i)
             self.count_robot(e, i)
-            if ti.static(samp):
+            if samp != 0:
                 self.sample_robot_acc(e, i)
-        if ti.static(samp):
-            for e, p in ti.ndrange(ne, self.P):
-                self.sample_puck_acc(e, p)
+        for e, p in ti.ndrange(ne * samp, self.P):
+            self.sample_puck_acc(e, p)
         # 4. the claimed pucks (listed by their claimants) are consumed and respawn; the
         # puck grid is patched (a full sort, from the sorted arrays, only where the
         # overflow list ran full)
@@ -112,7 +112,7 @@ class DriversMixin:
             for c in range(self.n_claims[e]):
                 self.pclaim[e, self.claims[e, c]] = self.N
             self.n_claims[e] = 0
-            if ti.static(samp):
+            if samp != 0:
                 s = self.sample_index(self.tick[e] + 1)
                 if s >= 0:
                     self.sample_from_acc(e, s)

@@ -182,8 +182,10 @@ class ParamsMixin:
         for name, (at, n) in layout.items():
             dst = f if params[name].kind == F32 else i
             dst[at:at + n] = host[name] if params[name].vector else [host[name]]
-        self.prm_f.from_numpy(f.astype(np.float32))
-        self.prm_i.from_numpy(i.astype(np.int32))
+        # the host class's field writer (StateMixin's shared I/O kernels), or Taichi's own
+        write = getattr(self, "_write_field", None) or (lambda fld, a: fld.from_numpy(a))
+        write(self.prm_f, f.astype(np.float32))
+        write(self.prm_i, i.astype(np.int32))
 
     def _finish_params(self) -> None:
         """After the tree is finalised: fix the layout and fill the fields."""

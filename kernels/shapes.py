@@ -12,6 +12,13 @@ exactly what an unpadded one would, bit for bit, at the same cost per tick.
 The ladder: powers of 4 up to 65 536 (so that nearby sizes share a class: 20 and 23 robots,
 2 000 and 2 300), then powers of 2 (a large swarm wastes at most half its memory). History
 buffers: 16 slots, then multiples of 64. :func:`plan` computes everything once per world.
+
+The ladder starts high (:data:`MIN_ROBOTS`, :data:`MIN_PUCKS`, :data:`MIN_SAMPLES`, ...), and
+a small world gets room for :data:`MIN_ENVS` environments: every small world of one code path
+(the paper's scenario with 1 to 4 runs, 3 to 60 robots, 5 to 250 pucks, histories up to 64,
+up to ~2 500 s at the default cadences) then runs on one engine, for a few hundred kB of
+fields. Why: each distinct engine costs seconds to load from the cache and tens of seconds
+to compile, in every process that needs it (a test suite, a sweep's workers).
 """
 
 from __future__ import annotations
@@ -21,6 +28,18 @@ from dataclasses import dataclass
 
 #: above this capacity the ladder doubles instead of quadrupling
 QUAD_MAX = 1 << 16
+
+#: the smallest capacities (module docstring): robot slots, puck slots, history width (of a
+#: small world), samples and switch windows
+MIN_ROBOTS = 64
+MIN_PUCKS = 256
+MIN_HISTORY = 64
+MIN_SAMPLES = 256
+MIN_WINDOWS = 64
+#: a small swarm (at most SMALL_WORLD / MIN_ENVS = 1 024 robot slots) gets room for at least
+#: MIN_ENVS environments and MIN_HISTORY-entry histories
+MIN_ENVS = 4
+SMALL_WORLD = 4096
 
 
 def size_class(n: int, minimum: int = 16) -> int:
@@ -33,10 +52,21 @@ def size_class(n: int, minimum: int = 16) -> int:
     return c
 
 
-def history_class(h: int) -> int:
-    """Ring-buffer width for histories of up to ``h`` entries: 16, then multiples of 64."""
+def history_class(h: int, minimum: int = 16) -> int:
+    """Ring-buffer width for histories of up to ``h`` entries: ``minimum`` (16, or
+    :data:`MIN_HISTORY` for a small swarm), then multiples of 64."""
     h = max(int(h), 1)
-    return 16 if h <= 16 else 64 * math.ceil(h / 64)
+    return int(minimum) if h <= minimum else 64 * math.ceil(h / 64)
+
+
+def env_class(n_envs: int, robot_capacity: int) -> int:
+    """Capacity for ``n_envs`` environments of ``robot_capacity`` robot slots each: the
+    ladder from 1, but at least :data:`MIN_ENVS` for a small swarm (``MIN_ENVS`` x
+    ``robot_capacity`` within :data:`SMALL_WORLD`; a large swarm's single run keeps one)."""
+    c = size_class(n_envs, 1)
+    if c < MIN_ENVS and MIN_ENVS * int(robot_capacity) <= SMALL_WORLD:
+        c = MIN_ENVS
+    return c
 
 
 def grid_class(g: int) -> int:
@@ -127,7 +157,7 @@ def plan(*, n_envs: int, robots: int, pucks: int, puck_history: int, robot_histo
                  CL=max(1, min(N, P)))
     if exact:
         return ShapePlan(size=size, cap=size, cell=cell, rcell=rcell)
-    Nc, Pc = size_class(N), size_class(P)
+    Nc, Pc = size_class(N, MIN_ROBOTS), size_class(P, MIN_PUCKS)
     # the grids' capacities follow the robot and puck classes (the cells a class's smallest
     # cell size needs), so that nearby counts share them too; they hold the logical grids
     # because finer cells (more pucks or robots) never mean fewer of them
@@ -135,8 +165,12 @@ def plan(*, n_envs: int, robots: int, pucks: int, puck_history: int, robot_histo
                              robot_cell(nb_r, radius, area, Nc))
     Gc = grid_class(max(Gc, G))
     RGc = grid_class(max(RGc, RG))
-    cap = Sizes(E=size_class(E, 1), N=Nc, P=Pc, HP=history_class(size.HP),
-                HR=history_class(size.HR), S=size_class(size.S), W=size_class(size.W),
+    Ec = env_class(E, Nc)
+    # a large swarm keeps 16-entry buffers for short histories (2 x 48 bytes a robot less)
+    hmin = MIN_HISTORY if MIN_ENVS * Nc <= SMALL_WORLD else 16
+    cap = Sizes(E=Ec, N=Nc, P=Pc, HP=history_class(size.HP, hmin),
+                HR=history_class(size.HR, hmin), S=size_class(size.S, MIN_SAMPLES),
+                W=size_class(size.W, MIN_WINDOWS),
                 G=Gc, RG=RGc, OG=(Gc + OVERFLOW_FACTOR - 1) // OVERFLOW_FACTOR,
                 OL=max(int(overflow_min), Pc // 32), CL=max(1, min(Nc, Pc)))
     return ShapePlan(size=size, cap=cap, cell=cell, rcell=rcell)

@@ -12,6 +12,7 @@ result; :meth:`StateMixin.state` and friends put robots back in id order first.
 
 import numpy as np
 import taichi as ti
+from taichi.lang.util import to_numpy_type
 
 from lmms.kernels import layout, sampling, shapes
 from lmms.kernels.params import I32, Param
@@ -32,6 +33,18 @@ _PACKS = ((ROBOT_FLOAT_KEYS, np.float32), (ROBOT_INT_KEYS, np.int32),
           (PUCK_FLOAT_KEYS, np.float32), (PUCK_INT_KEYS, np.int32))
 HISTORY_KEYS = ("ph_buf", "ph_head", "ph_len", "ph_cnt", "rh_buf", "rh_head", "rh_len",
                 "rh_cnt")
+
+
+@ti.func
+def _unflat(i, shape: ti.template()):
+    """The index (a vector) of flat row-major position ``i`` in a field of ``shape``."""
+    if ti.static(len(shape) == 1):
+        return ti.Vector([i])
+    elif ti.static(len(shape) == 2):
+        return ti.Vector([i // shape[1], i % shape[1]])
+    else:
+        return ti.Vector([i // (shape[1] * shape[2]), (i // shape[2]) % shape[1],
+                          i % shape[2]])
 
 
 class StateMixin:
@@ -80,12 +93,14 @@ class StateMixin:
         self._nbytes = 0
         self._logical = {}
         self._fdims = {}
+        self._io_order = []
         self._alloc_params()
         for name, dtype, dims in layout.FIELDS:
             setattr(self, name, self._field(_DTYPES[dtype], dims))
         self._alloc_rule()
         self._tree = self._fb.finalize()
         del self._fb
+        self._group_io()
         self._closed = False
         self._ticks_since_sort = 0
         # every field but the parameters', for :meth:`_zero_fields`
@@ -122,7 +137,79 @@ class StateMixin:
                        cap).place(x)
         self._logical[id(x)] = size
         self._fdims[id(x)] = tuple(dims)
+        self._io_order.append(x)
         return x
+
+    # ------------------------------------------------------------------ field I/O
+
+    #: fields per I/O group (Taichi warns when a static loop unrolls more than 32 times)
+    IO_GROUP = 24
+
+    def _group_io(self) -> None:
+        """Bin the world's fields by dtype into groups of at most :data:`IO_GROUP` for the
+        I/O kernels (:meth:`logical`, :meth:`store`).
+
+        Why: ``Field.to_numpy`` / ``from_numpy`` compile (or load from the offline cache) one
+        kernel per field, ~0.1-0.2 s each, in every program; a world has ~70 fields, and a
+        snapshot, a checkpoint or a test reads many of them. These kernels serve every field
+        of a group, chosen by a run-time index: a handful of kernels per engine."""
+        by_dtype: dict = {}
+        for f in self._io_order:
+            by_dtype.setdefault(f.dtype, []).append(f)
+        self._io_groups, self._io_index = [], {}
+        for fs in by_dtype.values():
+            for k in range(0, len(fs), self.IO_GROUP):
+                group = tuple(fs[k:k + self.IO_GROUP])
+                for q, f in enumerate(group):
+                    self._io_index[id(f)] = (len(self._io_groups), q)
+                self._io_groups.append(group)
+
+    def _io_slot(self, f):
+        """(group, index in it, flat size, NumPy dtype) of field ``f`` for the I/O kernels,
+        or None when they cannot serve it (not a world field, or too large for an i32
+        index): then Taichi's own ``to_numpy`` / ``from_numpy`` does."""
+        where = self._io_index.get(id(f)) if hasattr(self, "_io_index") else None
+        n = int(np.prod(f.shape))
+        if where is None or n >= 2**31:
+            return None
+        return self._io_groups[where[0]], where[1], n, to_numpy_type(f.dtype)
+
+    @ti.kernel
+    def _io_get(self, fields: ti.template(), q: ti.i32, n: ti.i32,
+                out: ti.types.ndarray(ndim=1)):
+        # field ``fields[q]`` in row-major order into ``out`` (its capacity, flat)
+        for i in range(n):
+            for k in ti.static(range(len(fields))):
+                if q == k:
+                    out[i] = fields[k][_unflat(i, ti.static(fields[k].shape))]
+
+    @ti.kernel
+    def _io_set(self, fields: ti.template(), q: ti.i32, n: ti.i32,
+                src: ti.types.ndarray(ndim=1)):
+        # ``src`` (the capacity of ``fields[q]``, flat, row-major) into the field
+        for i in range(n):
+            for k in ti.static(range(len(fields))):
+                if q == k:
+                    fields[k][_unflat(i, ti.static(fields[k].shape))] = src[i]
+
+    def _read_field(self, f) -> np.ndarray:
+        """Field ``f`` (its whole capacity) as NumPy."""
+        slot = self._io_slot(f)
+        if slot is None:
+            return f.to_numpy()
+        group, q, n, dt = slot
+        out = np.empty(n, dt)
+        self._io_get(group, q, n, out)
+        return out.reshape(f.shape)
+
+    def _write_field(self, f, a: np.ndarray) -> None:
+        """Write ``a`` (field ``f``'s capacity shape) into ``f``."""
+        slot = self._io_slot(f)
+        if slot is None:
+            f.from_numpy(np.ascontiguousarray(a))
+            return
+        group, q, n, dt = slot
+        self._io_set(group, q, n, np.ascontiguousarray(a, dt).reshape(n))
 
     def _reset_fields(self) -> None:
         """Every field as a newly allocated one holds it (zeros; ``rg_on`` 1): a world
@@ -144,7 +231,7 @@ class StateMixin:
 
     def logical(self, f) -> np.ndarray:
         """Field ``f``'s logical part (what the world uses of its capacity) as NumPy."""
-        return f.to_numpy()[tuple(slice(0, n) for n in self._logical[id(f)])]
+        return self._read_field(f)[tuple(slice(0, n) for n in self._logical[id(f)])]
 
     def store(self, f, a) -> None:
         """Write ``a`` (the logical shape of field ``f``) into ``f``; spare slots get 0."""
@@ -153,11 +240,11 @@ class StateMixin:
             raise ValueError(f"array of shape {a.shape} for a field of logical shape "
                              f"{self._logical[id(f)]}")
         if a.shape == tuple(f.shape):
-            f.from_numpy(np.ascontiguousarray(a))
+            self._write_field(f, a)
             return
         full = np.zeros(f.shape, a.dtype)
         full[tuple(slice(0, n) for n in a.shape)] = a
-        f.from_numpy(full)
+        self._write_field(f, full)
 
     # ------------------------------------------------------------------ state I/O
 

@@ -355,8 +355,7 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
         if self.grid_serial:
             self.advance_grid_env(0)
         else:
-            self.tick_robot(0, False)
-            self.tick_robot(0, True)
+            self.tick_robot(0, 0)
 
     def advance(self, n_ticks: int) -> None:
         """Advance every environment by ``n_ticks`` ticks with this world's driver."""
@@ -386,4 +385,4 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
                 if self._ticks_since_sort % self.reorder_every == 0:
                     self._sort_spatially()
                 self._ticks_since_sort += 1
-                self.tick_robot(1, bool(due[k]))
+                self.tick_robot(1, int(due[k]))

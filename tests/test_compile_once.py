@@ -253,6 +253,56 @@ def test_size_classes_put_nearby_sizes_together():
         assert size_class(n) >= n and history_class(n) >= n
 
 
+def test_small_worlds_of_one_code_path_share_one_shape():
+    """The ladder's floors (:mod:`lmms.kernels.shapes`): 1 to 4 runs of 3 to 60 robots with
+    5 to 250 pucks, histories up to 64 and runs up to 2 500 s get the same capacities (one
+    engine); a large swarm's single run keeps one environment and 16-entry histories."""
+    from lmms.kernels.shapes import world_plan
+
+    def cap(runs, robots, pucks, h, duration):
+        sc = Scenario.paper(history=h)
+        sc.robots.count, sc.pucks.count, sc.run.duration = robots, pucks, duration
+        return world_plan(sc, runs, h, h).cap
+
+    small = {cap(*a) for a in ((1, 20, 50, 10, 300.0), (4, 60, 250, 64, 2500.0),
+                               (2, 3, 5, 2, 10.0), (3, 23, 57, 40, 130.0))}
+    assert len(small) == 1
+    (c,) = small
+    assert (c.E, c.N, c.P, c.HP, c.S, c.W) == (4, 64, 256, 64, 256, 64)
+    big = cap(1, 2000, 5000, 10, 20.0)
+    assert (big.E, big.N, big.HP) == (1, 4096, 16)
+
+
+# ------------------------------------------------------------------ field I/O
+
+def test_field_io_kernels_equal_taichis_own_for_every_field(ti_runtime):
+    """:meth:`World.store` / :meth:`World.logical` go through a few shared I/O kernels (one
+    per group of fields of a dtype, the field picked at run time) instead of a kernel per
+    field: what they write is what Taichi's own ``to_numpy`` reads, and what Taichi's
+    ``from_numpy`` wrote is what they read, for every field of a world (1-, 2- and 3-D;
+    f32, i32, i8, i64), spare slots included."""
+    from lmms.kernels.world import World
+
+    w = World(_scenario(0), 3, seed=1, driver="robot")
+    rng = np.random.default_rng(5)
+    fields = [f for f in w._io_order]
+    assert len(w._io_groups) <= 8 < len(fields)
+    dims = {len(f.shape) for f in fields}
+    dtypes = {str(f.dtype) for f in fields}
+    assert dims == {1, 2, 3} and {"f32", "i32", "i8", "i64"} <= dtypes
+    for f in fields:
+        dt = w._read_field(f).dtype
+        a = (rng.standard_normal(f.shape) * 100).astype(dt)
+        w._write_field(f, a)
+        assert np.array_equal(f.to_numpy(), a), f
+        b = (rng.standard_normal(f.shape) * 100).astype(dt)
+        f.from_numpy(b)
+        assert np.array_equal(w._read_field(f), b), f
+        lo = w.logical(f)
+        assert np.array_equal(lo, b[tuple(slice(0, n) for n in lo.shape)])
+    w.destroy()
+
+
 # ------------------------------------------------------------------ specialised worlds
 
 def test_specialised_world_equals_shared_world_and_is_not_pooled(ti_runtime):

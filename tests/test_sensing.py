@@ -356,9 +356,11 @@ _CHILD = textwrap.dedent("""
     threads, path = int(sys.argv[1]), sys.argv[2]
     runtime.ensure_init("cpu", threads)
     sc = Scenario.paper(history=10)
-    sc.robots.count = 200
-    sc.pucks.count = 400
-    sc.arena.area = 1500.0
+    # 2 x 1 200 robots: Taichi gives a CPU task at least 512 iterations, so the loops over
+    # (environment, robot) must be well above 1 000 for several threads to share them
+    sc.robots.count = 1200
+    sc.pucks.count = 2400
+    sc.arena.area = 9000.0
     sc.schedule.events = []
     for k, v in {noisy!r}.items():
         setattr(sc.sensors, k, v)
@@ -374,15 +376,16 @@ _CHILD = textwrap.dedent("""
 
 
 def test_robot_driver_with_noise_identical_at_1_and_4_threads(tmp_path, run_children):
-    """Child processes run a 200-robot world with every sensing option on, robot-parallel
-    driver, Taichi at 1 and at 4 CPU threads: bit-identical state, histories and metrics."""
+    """Child processes run two 1 200-robot environments with every sensing option on,
+    robot-parallel driver (one tick per launch, every loop 2 400 iterations: split over the
+    threads), Taichi at 1 and at 4 CPU threads: bit-identical state, histories and metrics."""
     paths = {t: tmp_path / f"t{t}.npz" for t in (1, 4)}
     run_children(_CHILD, {t: [t, p] for t, p in paths.items()})
     a, b = (dict(np.load(paths[t])) for t in (1, 4))
     assert set(a) == set(b)
     for k in a:
         assert np.array_equal(a[k], b[k]), k
-    assert a["metric_obs"].sum() > 200
+    assert a["metric_obs"].sum() > 2000
 
 
 # ------------------------------------------------------------------ the paper's sensors
