@@ -103,12 +103,12 @@ class StateMixin:
         self._group_io()
         self._closed = False
         self._ticks_since_sort = 0
-        # every field but the parameters', for :meth:`_zero_fields`
+        # every field but the parameters', for :meth:`_reset_fields`
         self._zero_list = [v for k, v in sorted(vars(self).items())
                            if isinstance(v, ti.Field) and k not in ("prm_f", "prm_i")]
         self._finish_params()
         self._fill_rule()
-        self.rg_on.fill(1)
+        self._fill_field(self.rg_on, 1)
         # what a permutation of the robots moves (robot-parallel driver)
         self._perm_f = [self.rx, self.ry, self.head_cos, self.head_sin, self.odo, self.wtimer,
                         self.wrate]
@@ -185,12 +185,13 @@ class StateMixin:
 
     @ti.kernel
     def _io_set(self, fields: ti.template(), q: ti.i32, n: ti.i32,
-                src: ti.types.ndarray(ndim=1)):
-        # ``src`` (the capacity of ``fields[q]``, flat, row-major) into the field
+                src: ti.types.ndarray(ndim=1), fill: ti.i32):
+        # ``src`` (the capacity of ``fields[q]``, flat, row-major) into the field; with
+        # ``fill`` = 1, ``src[0]`` into every slot (the same kernel zeroes a world's fields)
         for i in range(n):
             for k in ti.static(range(len(fields))):
                 if q == k:
-                    fields[k][_unflat(i, ti.static(fields[k].shape))] = src[i]
+                    fields[k][_unflat(i, ti.static(fields[k].shape))] = src[i * (1 - fill)]
 
     def _read_field(self, f) -> np.ndarray:
         """Field ``f`` (its whole capacity) as NumPy."""
@@ -209,21 +210,26 @@ class StateMixin:
             f.from_numpy(np.ascontiguousarray(a))
             return
         group, q, n, dt = slot
-        self._io_set(group, q, n, np.ascontiguousarray(a, dt).reshape(n))
+        self._io_set(group, q, n, np.ascontiguousarray(a, dt).reshape(n), 0)
+
+    def _fill_field(self, f, value) -> None:
+        """Every slot of field ``f`` := ``value`` (through the I/O kernels when they serve
+        ``f``: no kernel of its own)."""
+        slot = self._io_slot(f)
+        if slot is None:
+            f.fill(value)
+            return
+        group, q, n, dt = slot
+        self._io_set(group, q, n, np.full(1, value, dt), 1)
 
     def _reset_fields(self) -> None:
         """Every field as a newly allocated one holds it (zeros; ``rg_on`` 1): a world
         handed over from the pool starts exactly like a new one."""
-        # in groups of at most 32 fields: Taichi warns when a static loop unrolls further
-        for k in range(0, len(self._zero_list), 32):
-            self._zero_fields(tuple(self._zero_list[k:k + 32]))
-        self.rg_on.fill(1)
-
-    @ti.kernel
-    def _zero_fields(self, fields: ti.template()):
-        for q in ti.static(range(len(fields))):
-            for I in ti.grouped(fields[q]):
-                fields[q][I] = ti.cast(0, fields[q].dtype)
+        # one launch a field, of the I/O kernels the world has anyway (a kernel of their own
+        # would be one more to compile or load for every engine in every program)
+        for f in self._zero_list:
+            self._fill_field(f, 0)
+        self._fill_field(self.rg_on, 1)
 
     def _resolve(self, dims) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """(capacity shape, logical shape) of named dimensions (:meth:`_field`)."""
