@@ -73,6 +73,7 @@ class Bounds:
         self.d_hi = np.broadcast_to(np.minimum(kk, 1.0), self.d_lo.shape).astype(dtype)
         self.slots = int(np.max(h)) if slots is None else int(slots)   # the block's slots
         self.uniform = bool(np.all(h == self.slots))
+        self.tiny = np.finfo(dtype).tiny
         self.oldest = (h - 1)[:, None, None]
         # slots 0 .. h - 2 are kept (shifted to 1 .. h - 1); slot h - 1 and beyond are not
         self.keep = None if self.uniform else (
@@ -115,9 +116,13 @@ def push(z: np.ndarray, b: Bounds, q: np.ndarray, rep: np.ndarray | None
     up = qz - qd
     dn = d - qd
     st = 1.0 - up - dn
-    rest = z[:, :, :hh - 1]
+    # the kept slots 0 .. h - 2 and, in the dropped slot's place, the mass: it moves with the
+    # transition as a slot that no drop conditions (its variance term is (m - m) m = 0), so
+    # that one pass moves the slots and the mass column
+    rest = z[:, :, :hh].copy()
+    rest[:, :, hh - 1] = m
     if b.keep is not None:
-        rest = rest * b.keep
+        rest[:, :, :hh - 1] *= b.keep
     # u_i = m v_i / sum_j v_j with v_i = m_i (1 - m_i), m_i = rest_i / m the slot means
     # clipped to [0, 1]: rest_i (m - rest_i) is m^2 v_i, and negative exactly where the
     # clip would make v_i zero
@@ -125,7 +130,7 @@ def push(z: np.ndarray, b: Bounds, q: np.ndarray, rep: np.ndarray | None
     u *= rest
     np.maximum(u, 0.0, out=u)
     s = u.sum(axis=2)
-    np.maximum(s, np.finfo(z.dtype).tiny, out=s)
+    np.maximum(s, b.tiny, out=s)
     u *= (m / s)[:, :, None]
     xg = u * d[:, :, None]
     xg += rest                                        # kept slots after a green drop
@@ -133,19 +138,13 @@ def push(z: np.ndarray, b: Bounds, q: np.ndarray, rep: np.ndarray | None
     qv *= dn[:, :, None]                              # Q: carried down
     xg *= up[:, :, None]                              # P: carried up
     out = np.empty_like(z)
-    o = out[:, :, 1:hh]
+    o = out[:, :, 1:]                                 # slots 1 .. h - 1 and the mass
     np.subtract(rest, xg, out=o)
     o -= qv
     o[:, 1:] += xg[:, :-1]
     o[:, :-1] += qv[:, 1:]
-    pm, qm = up * m, dn * m
-    mass = out[:, :, hh]
-    np.subtract(m, pm, out=mass)
-    mass -= qm
-    mass[:, 1:] += pm[:, :-1]
-    mass[:, :-1] += qm[:, 1:]
-    np.multiply(qd, m, out=out[:, :, 0])
-    out[:, 1:, 0] += pm[:, :-1]
+    np.multiply(qd, m, out=out[:, :, 0])              # slot 0: red in, red or green out
+    out[:, 1:, 0] += xg[:, :-1, hh - 1]
     return out, (st, up, dn)
 
 
