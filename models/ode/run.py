@@ -1,6 +1,7 @@
 """The two-task mean-field run: the coupling of a robot's task to the others' count, the
-chain stepped through the run with the schedule's swarm events, and the steady-state
-fast-forward (docs/explanation/mean-field.md, "Time").
+resume from the linear-noise settle run, and the stepping loop of every K (:func:`drive`:
+the schedule's swarm events and the steady-state fast-forward; docs/explanation/
+mean-field.md, "Time").
 """
 
 from __future__ import annotations
@@ -17,13 +18,16 @@ from lmms.models.ode.events import Mark, apply_event
 from lmms.models.ode.lna import Snapshot, lna
 from lmms.scenario import Scenario
 
-#: Steady-state fast-forward (:func:`run_chain`): once the red share has stayed within
-#: :data:`FF_SHARE` (share of robots) and the switches per step within :data:`FF_RATE`
-#: (relative) of their latest values for a window of the two histories' spans (at least
-#: :data:`FF_MIN` observations), with full histories and no change since the window began,
-#: the chain is at its fixed point to that precision and the steps up to the next change (a
-#: puck-share phase, a swarm event, the end) repeat it. What it costs: the shares within
-#: ~1e-4, the switches within ~1e-3 relative, of stepping on (tests/test_ode.py).
+#: Steady-state fast-forward (:func:`drive`): once the share of every task has stayed
+#: within :data:`FF_SHARE` (share of robots) and the switches per step within
+#: :data:`FF_RATE` (relative) of their latest values for a window of the two histories'
+#: spans (at least :data:`FF_MIN` observations), with full histories and no change since
+#: the window began, the chain is at its fixed point to that precision and the steps up to
+#: the next change (a puck-share phase, a swarm event, the end) repeat it. What it costs
+#: (paper scenario, H = 10 / 30): the shares within 3e-4, the switches within 5e-5 relative
+#: of stepping on; the tests allow twice the tolerances (tests/test_ode.py,
+#: tests/test_ode_tasks.py). Why these: 10 / 15 % fewer steps than at 1e-4 / 1e-3, an error
+#: a tenth of the 0.003 share the predictions are held to.
 FF_SHARE = 5e-4
 FF_RATE = 5e-3
 FF_MIN = 20
