@@ -278,28 +278,44 @@ def test_small_worlds_of_one_code_path_share_one_shape():
 def test_field_io_kernels_equal_taichis_own_for_every_field(ti_runtime):
     """:meth:`World.store` / :meth:`World.logical` go through a few shared I/O kernels (one
     per group of fields of a dtype, the field picked at run time) instead of a kernel per
-    field: what they write is what Taichi's own ``to_numpy`` reads, and what Taichi's
-    ``from_numpy`` wrote is what they read, for every field of a world (1-, 2- and 3-D;
-    f32, i32, i8, i64), spare slots included."""
+    field. For a field of every dtype and dimension (f32, i32, i8, i64; 1-, 2- and 3-D) and
+    the first and last of every group, what they write is what Taichi's own ``to_numpy``
+    reads and what Taichi's ``from_numpy`` wrote is what they read (Taichi's copies compile a
+    kernel per field, so not for all); every field round-trips, spare slots included, and
+    writing one field leaves the others as they were."""
     from lmms.kernels.world import World
 
     w = World(_scenario(0), 3, seed=1, driver="robot")
     rng = np.random.default_rng(5)
-    fields = [f for f in w._io_order]
+    fields = list(w._io_order)
     assert len(w._io_groups) <= 8 < len(fields)
-    dims = {len(f.shape) for f in fields}
-    dtypes = {str(f.dtype) for f in fields}
-    assert dims == {1, 2, 3} and {"f32", "i32", "i8", "i64"} <= dtypes
+    kinds = {(str(f.dtype), len(f.shape)) for f in fields}
+    assert {d for d, _ in kinds} >= {"f32", "i32", "i8", "i64"}
+    assert {n for _, n in kinds} == {1, 2, 3}
+    probe, seen = set(), set()
+    for f in fields:
+        if (str(f.dtype), len(f.shape)) not in seen:
+            seen.add((str(f.dtype), len(f.shape)))
+            probe.add(id(f))
+    for g in w._io_groups:
+        probe.update((id(g[0]), id(g[-1])))
+    written = {}
     for f in fields:
         dt = w._read_field(f).dtype
         a = (rng.standard_normal(f.shape) * 100).astype(dt)
         w._write_field(f, a)
-        assert np.array_equal(f.to_numpy(), a), f
-        b = (rng.standard_normal(f.shape) * 100).astype(dt)
-        f.from_numpy(b)
-        assert np.array_equal(w._read_field(f), b), f
+        written[id(f)] = a
+        if id(f) in probe:
+            assert np.array_equal(f.to_numpy(), a), f
+            b = (rng.standard_normal(f.shape) * 100).astype(dt)
+            f.from_numpy(b)
+            assert np.array_equal(w._read_field(f), b), f
+            written[id(f)] = b
+    for f in fields:
+        a = written[id(f)]
+        assert np.array_equal(w._read_field(f), a), f
         lo = w.logical(f)
-        assert np.array_equal(lo, b[tuple(slice(0, n) for n in lo.shape)])
+        assert np.array_equal(lo, a[tuple(slice(0, n) for n in lo.shape)])
     w.destroy()
 
 
