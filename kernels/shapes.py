@@ -14,9 +14,10 @@ The ladder: powers of 4 up to 65 536 (so that nearby sizes share a class: 20 and
 buffers: 16 slots, then multiples of 64. :func:`plan` computes everything once per world.
 
 The ladder starts high (:data:`MIN_ROBOTS`, :data:`MIN_PUCKS`, :data:`MIN_SAMPLES`, ...), and
-a small world gets room for :data:`MIN_ENVS` environments: every small world of one code path
-(the paper's scenario with 1 to 4 runs, 3 to 60 robots, 5 to 250 pucks, histories up to 64,
-up to ~2 500 s at the default cadences) then runs on one engine, for a few hundred kB of
+a small world gets room for up to :data:`MAX_ENV_FLOOR` environments and grids of at least
+:data:`MIN_GRID` cells a side: every small world of one code path (the paper's scenario with
+1 to 16 runs, 3 to 60 robots, 5 to 250 pucks, histories up to 64, runs up to ~2 500 s at the
+default cadences, arenas up to ~1 000 m^2) then runs on one engine, for about a megabyte of
 fields. Why: each distinct engine costs seconds to load from the cache and tens of seconds
 to compile, in every process that needs it (a test suite, a sweep's workers).
 """
@@ -36,10 +37,15 @@ MIN_PUCKS = 256
 MIN_HISTORY = 64
 MIN_SAMPLES = 256
 MIN_WINDOWS = 64
-#: a small swarm (at most SMALL_WORLD / MIN_ENVS = 1 024 robot slots) gets room for at least
-#: MIN_ENVS environments and MIN_HISTORY-entry histories
+#: a small swarm (at most SMALL_WORLD / MIN_ENVS = 1 024 robot slots) gets MIN_HISTORY-entry
+#: histories, and room for more environments than it asks for while the environments' robot
+#: slots stay within SMALL_WORLD (at most MAX_ENV_FLOOR: 16 for up to 256 robot slots, 4 for
+#: up to 1 024)
 MIN_ENVS = 4
 SMALL_WORLD = 4096
+MAX_ENV_FLOOR = 16
+#: grids (puck, overflow and robot grid) have at least this many cells a side
+MIN_GRID = 32
 
 
 def size_class(n: int, minimum: int = 16) -> int:
@@ -61,17 +67,18 @@ def history_class(h: int, minimum: int = 16) -> int:
 
 def env_class(n_envs: int, robot_capacity: int) -> int:
     """Capacity for ``n_envs`` environments of ``robot_capacity`` robot slots each: the
-    ladder from 1, but at least :data:`MIN_ENVS` for a small swarm (``MIN_ENVS`` x
-    ``robot_capacity`` within :data:`SMALL_WORLD`; a large swarm's single run keeps one)."""
+    ladder from 1, raised (by the ladder's steps, up to :data:`MAX_ENV_FLOOR`) while the
+    environments' robot slots stay within :data:`SMALL_WORLD`: 16 for a swarm of up to 256
+    slots, 4 for up to 1 024; a large swarm's single run keeps one."""
     c = size_class(n_envs, 1)
-    if c < MIN_ENVS and MIN_ENVS * int(robot_capacity) <= SMALL_WORLD:
-        c = MIN_ENVS
+    while c < MAX_ENV_FLOOR and 4 * c * int(robot_capacity) <= SMALL_WORLD:
+        c *= 4
     return c
 
 
 def grid_class(g: int) -> int:
-    """Cells along a grid's side: a power of two, at least 8."""
-    c = 8
+    """Cells along a grid's side: a power of two, at least :data:`MIN_GRID`."""
+    c = MIN_GRID
     while c < g:
         c *= 2
     return c

@@ -254,21 +254,24 @@ def test_size_classes_put_nearby_sizes_together():
 
 
 def test_small_worlds_of_one_code_path_share_one_shape():
-    """The ladder's floors (:mod:`lmms.kernels.shapes`): 1 to 4 runs of 3 to 60 robots with
-    5 to 250 pucks, histories up to 64 and runs up to 2 500 s get the same capacities (one
-    engine); a large swarm's single run keeps one environment and 16-entry histories."""
+    """The ladder's floors (:mod:`lmms.kernels.shapes`): 1 to 16 runs of 3 to 60 robots with
+    5 to 250 pucks, histories up to 64, runs up to 2 500 s and arenas of 30 to 1 000 m^2 get
+    the same capacities (one engine); a large swarm's single run keeps one environment and
+    16-entry histories."""
     from lmms.kernels.shapes import world_plan
 
-    def cap(runs, robots, pucks, h, duration):
+    def cap(runs, robots, pucks, h, duration, area=315.0):
         sc = Scenario.paper(history=h)
         sc.robots.count, sc.pucks.count, sc.run.duration = robots, pucks, duration
+        sc.arena.area = area
         return world_plan(sc, runs, h, h).cap
 
     small = {cap(*a) for a in ((1, 20, 50, 10, 300.0), (4, 60, 250, 64, 2500.0),
-                               (2, 3, 5, 2, 10.0), (3, 23, 57, 40, 130.0))}
+                               (2, 3, 5, 2, 10.0), (3, 23, 57, 40, 130.0),
+                               (16, 30, 80, 30, 300.0, 30.0), (5, 20, 50, 30, 300.0, 1000.0))}
     assert len(small) == 1
     (c,) = small
-    assert (c.E, c.N, c.P, c.HP, c.S, c.W) == (4, 64, 256, 64, 256, 64)
+    assert (c.E, c.N, c.P, c.HP, c.S, c.W, c.G, c.RG) == (16, 64, 256, 64, 256, 64, 32, 32)
     big = cap(1, 2000, 5000, 10, 20.0)
     assert (big.E, big.N, big.HP) == (1, 4096, 16)
 
