@@ -182,7 +182,9 @@ def test_engine_key_ignores_numbers_and_sizes_not_switches():
     big = _scenario(0)
     big.robots.count = 70  # the next size class (64 -> 256)
     assert key(big) != key(_scenario(0))
-    assert key(_scenario(0), envs=5) != key(_scenario(0))  # 4 -> 16 environment slots
+    # 16 environment slots for up to 16 runs of a small swarm, then 64
+    assert key(_scenario(0), envs=16) == key(_scenario(0))
+    assert key(_scenario(0), envs=17) != key(_scenario(0))
 
 
 # ------------------------------------------------------------------ the fold guard
