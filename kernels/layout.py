@@ -87,6 +87,13 @@ FIELDS: tuple[tuple[str, str, tuple], ...] = (
     # scratch for permuting robots (robot-parallel driver)
     ("tmp_f", "f32", ("Er", "Nr")), ("tmp_i", "i32", ("Er", "Nr")),
     ("tmp_h", "i8", ("Er", "Nr", "Hr")), ("tmp_k", "i32", ("Er", "Nr", "Kr")),
+    # walls and obstacles (lmms.kernels.walls; one slot each for the paper's empty circle):
+    # capsules (segment a-b, radius; 1: an edge of a closed boundary), the wall grid's cell
+    # lists, and each cell's reference point with its floor status
+    ("w_ax", "f32", ("WC",)), ("w_ay", "f32", ("WC",)), ("w_bx", "f32", ("WC",)),
+    ("w_by", "f32", ("WC",)), ("w_r", "f32", ("WC",)), ("w_par", "i32", ("WC",)),
+    ("w_start", "i32", ("WG2+1",)), ("w_idx", "i32", ("WL",)),
+    ("w_refx", "f32", ("WG2",)), ("w_refy", "f32", ("WG2",)), ("w_floor", "i32", ("WG2",)),
     # metrics (lmms.kernels.sampling)
     ("m_samp", "i32", ("E", "S", "SLOTS")), ("acc_collected", "i32", ("E", "K")),
     ("m_switches", "i32", ("E", "W")), ("m_totals", "i64", ("E", N_TOTALS)),
@@ -113,6 +120,8 @@ def dims(plan: ShapePlan, driver: str, K: int) -> dict[str, tuple[int, int]]:
         "W": both(lambda s: s.W), "K": fixed(K), "SLOTS": fixed(3 * K + 1),
         "KG2": both(lambda s: K * s.G * s.G), "KG2+1": both(lambda s: K * s.G * s.G + 1),
         "RG2": both(lambda s: s.RG * s.RG), "RG2+1": both(lambda s: s.RG * s.RG + 1),
+        "WC": both(lambda s: s.WC), "WL": both(lambda s: s.WL),
+        "WG2": both(lambda s: s.WG * s.WG), "WG2+1": both(lambda s: s.WG * s.WG + 1),
     }
     robot_only = {
         "Er": both(lambda s: s.E), "Nr": both(lambda s: s.N), "Pr": both(lambda s: s.P),

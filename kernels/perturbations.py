@@ -63,7 +63,8 @@ class PerturbationsMixin:
         x, y = placement.place_free(
             g, len(tasks), self.R - self.RR, st["rx"][e, present], st["ry"][e, present],
             2.0 * self.RR, 2.0 * self.RR,
-            more=((st["px"][e, pucks], st["py"][e, pucks], self.RR + self.PR),))
+            more=((st["px"][e, pucks], st["py"][e, pucks], self.RR + self.PR),),
+            region=self.robot_region())
         th = g.uniform(-math.pi, math.pi, len(tasks))
         st["rx"][e, free], st["ry"][e, free] = x, y
         st["hc"][e, free], st["hs"][e, free] = np.cos(th), np.sin(th)
@@ -108,7 +109,8 @@ class PerturbationsMixin:
             x, y = placement.place_free(
                 g, len(add), self.puck_lim, st["rx"][e, robots], st["ry"][e, robots],
                 self.RR + self.PR, 2.0 * self.PR,
-                more=((st["px"][e, keep], st["py"][e, keep], 2.0 * self.PR),))
+                more=((st["px"][e, keep], st["py"][e, keep], 2.0 * self.PR),),
+                region=self.puck_region())
             st["px"][e, free], st["py"][e, free] = x, y
             types[free] = add
         st["ptype"][e] = types

@@ -78,7 +78,9 @@ class PhysicsMixin:
         y = self.cand_y[e, i]
         ok = 1
         if x != self.rx[e, i] or y != self.ry[e, i]:
-            if x * x + y * y > self.r_lim2:
+            if ti.static(self.circle_wall) and x * x + y * y > self.r_lim2:
+                ok = 0
+            elif ti.static(self.walls_on) and self.wall_hit(x, y, self.RR):
                 ok = 0
             else:
                 if ti.static(robot_parallel):

@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 
+from lmms import arena
 from lmms.schedule import target_counts
 
 #: ``what`` keys of :func:`placement_rng`
@@ -35,24 +36,48 @@ def uniform_disc(g: np.random.Generator, n: int, radius: float):
     return r * np.cos(a), r * np.sin(a)
 
 
-def place_discs(g: np.random.Generator, n: int, radius: float, body_r: float):
-    """n non-overlapping discs of radius ``body_r``, uniformly inside a disc of ``radius``."""
-    return random_sequential_adsorption(g, n, radius, 2.0 * body_r, ())
+class Region:
+    """Free floor of an arena with walls or obstacles (:mod:`lmms.arena`): candidates are
+    drawn uniformly in the disc of ``radius`` (a circular arena) or in the floor's bounding
+    box, and kept where every wall and obstacle surface is at least ``clear`` m away."""
+
+    def __init__(self, geom, clear: float, radius: float | None = None):
+        self.geom = geom
+        self.clear = float(clear)
+        self.radius = radius
+
+    def sample(self, g: np.random.Generator, n: int):
+        """n candidate points (x, y arrays)."""
+        if self.radius is not None:
+            return uniform_disc(g, n, self.radius)
+        return arena.sample_box(self.geom, g, n)
+
+    def free(self, x, y) -> np.ndarray:
+        """Which candidates lie on the free floor at the clearance."""
+        return arena.free_mask(self.geom, x, y, self.clear)
+
+
+def place_discs(g: np.random.Generator, n: int, radius: float, body_r: float,
+                region: Region | None = None):
+    """n non-overlapping discs of radius ``body_r``, uniformly inside a disc of ``radius``
+    (or on ``region``'s free floor)."""
+    return random_sequential_adsorption(g, n, radius, 2.0 * body_r, (), region)
 
 
 def place_free(g: np.random.Generator, n: int, radius: float, ox, oy, clear: float,
-               self_clear: float = 0.0, more=()):
-    """n uniform points in a disc, each at least ``clear`` from every (ox, oy) and
-    ``self_clear`` from each other; ``more``: further (ox, oy, clear) obstacle sets."""
+               self_clear: float = 0.0, more=(), region: Region | None = None):
+    """n uniform points in a disc (or on ``region``'s free floor), each at least ``clear``
+    from every (ox, oy) and ``self_clear`` from each other; ``more``: further
+    (ox, oy, clear) obstacle sets."""
     return random_sequential_adsorption(
-        g, n, radius, self_clear, ((np.asarray(ox), np.asarray(oy), clear), *more))
+        g, n, radius, self_clear, ((np.asarray(ox), np.asarray(oy), clear), *more), region)
 
 
-def random_sequential_adsorption(g, n, radius, d_self, obstacles):
-    """Random sequential adsorption in batches: candidates uniform in the disc, kept if at
-    least ``d_self`` from every point kept before (and earlier in their batch) and at least
-    ``d`` from every point of each obstacle set (ox, oy, d) in ``obstacles``. O(n log n)
-    with k-d trees."""
+def random_sequential_adsorption(g, n, radius, d_self, obstacles, region=None):
+    """Random sequential adsorption in batches: candidates uniform in the disc (or drawn and
+    filtered by ``region``), kept if at least ``d_self`` from every point kept before (and
+    earlier in their batch) and at least ``d`` from every point of each obstacle set
+    (ox, oy, d) in ``obstacles``. O(n log n) with k-d trees."""
     from scipy.spatial import cKDTree
 
     others = [(cKDTree(np.column_stack([ox, oy])), d) for ox, oy, d in obstacles
@@ -74,11 +99,14 @@ def random_sequential_adsorption(g, n, radius, d_self, obstacles):
         tries += batch
         if tries > 200 * n + 10_000:
             raise RuntimeError(f"could not place {n} discs without overlap (arena too full)")
-        cx, cy = uniform_disc(g, batch, radius)
+        if region is None:
+            cx, cy = uniform_disc(g, batch, radius)
+        else:
+            cx, cy = region.sample(g, batch)
         # large batches query on every core (each point's answer is independent of the split)
         workers = -1 if batch >= 50_000 else 1
         pts = np.column_stack([cx, cy])
-        ok = np.ones(batch, dtype=bool)
+        ok = np.ones(batch, dtype=bool) if region is None else region.free(cx, cy)
         for tree, d_other in others:
             ok &= np.isinf(tree.query(pts, distance_upper_bound=d_other, workers=workers)[0])
         if d_self > 0 and len(xs):

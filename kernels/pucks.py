@@ -57,11 +57,21 @@ class PucksMixin:
             if not done:
                 u1 = rng.uniform(self.seed, run, p, t, rng.RESPAWN_BASE + 2 * a)
                 u2 = rng.uniform(self.seed, run, p, t, rng.RESPAWN_BASE + 2 * a + 1)
-                r = lim * ti.sqrt(u1)
-                ang = 2.0 * math.pi * u2
-                nx = r * ti.cos(ang)
-                ny = r * ti.sin(ang)
-                done = self.spot_is_free(e, p, nx, ny, robot_parallel)
+                if ti.static(self.circle_wall):
+                    r = lim * ti.sqrt(u1)
+                    ang = 2.0 * math.pi * u2
+                    nx = r * ti.cos(ang)
+                    ny = r * ti.sin(ang)
+                else:  # uniform in the floor's bounding box
+                    nx = self.box_x0 + self.box_w * u1
+                    ny = self.box_y0 + self.box_h * u2
+                if ti.static(self.walls_on):
+                    # free floor at the clearance first (cheap), then clear of the bodies
+                    done = self.on_floor(nx, ny, self.puck_clear)
+                    if done:
+                        done = self.spot_is_free(e, p, nx, ny, robot_parallel)
+                else:
+                    done = self.spot_is_free(e, p, nx, ny, robot_parallel)
         if not done:
             self.count_respawn_failure(e)
         self.px[e, p] = nx

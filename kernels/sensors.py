@@ -304,6 +304,9 @@ class SensorsMixin:
         """Observation: is puck p, at (dx, dy) from observer slot i, recorded? In the cone,
         not occluded (if occlusion is on) and detected (if detection is random)."""
         ok = self.in_cone(dx, dy, c, s)
+        if ti.static(self.walls_on):
+            if ok:
+                ok = self.sight_clear(x, y, x + dx, y + dy)
         if ti.static(self.cam_occlusion != OCCLUSION_NONE):
             if ok:
                 if self.occluded(e, i, x, y, c, s, dx, dy, self.puck_r, -1, p,
@@ -320,6 +323,9 @@ class SensorsMixin:
         recorded? In the cone, not occluded (if occlusion is on) and detected (if detection
         is random; the draw is keyed by robot j's id)."""
         ok = self.in_cone(dx, dy, c, s)
+        if ti.static(self.walls_on):
+            if ok:
+                ok = self.sight_clear(x, y, x + dx, y + dy)
         if ti.static(self.cam_occlusion != OCCLUSION_NONE):
             if ok:
                 if self.occluded(e, i, x, y, c, s, dx, dy, self.RR, j, -1, robot_parallel):
@@ -425,6 +431,12 @@ class SensorsMixin:
                     if ti.static(branch_free):
                         better = (self.cone_hit(d2, dx * c + dy * s) & (d2 <= best)
                                   & ((d2 < best) | (gp < best_p)))
+                        if ti.static(self.walls_on):
+                            # a puck behind a wall is not servoed to (tested only for a
+                            # candidate that would win: the nearest visible one wins)
+                            if better != 0:
+                                if not self.sight_clear(x, y, gxk, gyk):
+                                    better = 0
                         best = ti.select(better, d2, best)
                         best_p = ti.select(better, gp, best_p)
                         bdx = ti.select(better, dx, bdx)
@@ -432,10 +444,14 @@ class SensorsMixin:
                     else:
                         if d2 <= self.cam_r2 and d2 <= best:
                             if (d2 < best or gp < best_p) and self.in_cone(dx, dy, c, s):
-                                best = d2
-                                best_p = gp
-                                bdx = dx
-                                bdy = dy
+                                vis = True
+                                if ti.static(self.walls_on):  # not behind a wall
+                                    vis = self.sight_clear(x, y, gxk, gyk)
+                                if vis:
+                                    best = d2
+                                    best_p = gp
+                                    bdx = dx
+                                    bdy = dy
         found = 0
         bf = 0.0
         bl = 0.0
@@ -458,7 +474,12 @@ class SensorsMixin:
         Robot-parallel, as a by-product for :meth:`PhysicsMixin.resolve`: ``move_free[e, i]``
         = 1 when no other body's centre is within ``free_r`` (collision reach plus a
         rounding margin), so no move of this tick can make them overlap."""
-        best, bear = self.sonar_wall(x, y, c, s)
+        best = FAR
+        bear = 0.0
+        if ti.static(self.circle_wall):
+            best, bear = self.sonar_wall(x, y, c, s)
+        if ti.static(self.walls_on):
+            best, bear = self.sonar_caps(x, y, c, s, best, bear)
         bj = -1  # the wall counts as index -1: it wins exact ties
         if ti.static(robot_parallel):
             # the same loop is the collision broad phase: the nearest body in any direction

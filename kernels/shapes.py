@@ -89,7 +89,9 @@ class Sizes:
     """Logical sizes (what the kernels loop over) or capacities (what fields hold) of a
     world: environments ``E``, robot slots ``N``, puck slots ``P``, history widths ``HP`` and
     ``HR``, samples ``S``, switch windows ``W``, puck-grid side ``G``, robot-grid side ``RG``,
-    overflow-grid side ``OG``, overflow list ``OL`` and claims list ``CL``."""
+    overflow-grid side ``OG``, overflow list ``OL`` and claims list ``CL``; the wall grid
+    (:mod:`lmms.arena`): capsules ``WC``, binned entries ``WL``, cells along a side ``WG``
+    (all 1 for the paper's empty circle, which has none)."""
 
     E: int
     N: int
@@ -103,6 +105,9 @@ class Sizes:
     OG: int
     OL: int
     CL: int
+    WC: int = 1
+    WL: int = 1
+    WG: int = 1
 
 
 @dataclass(frozen=True)
@@ -114,6 +119,8 @@ class ShapePlan:
     cap: Sizes
     cell: float
     rcell: float
+    #: the wall grid's cell size, m (1 without walls)
+    wcell: float = 1.0
 
     @property
     def padded(self) -> bool:
@@ -148,22 +155,25 @@ def _grid_sides(radius, cell, rcell):
 
 def plan(*, n_envs: int, robots: int, pucks: int, puck_history: int, robot_history: int,
          samples: int, windows: int, radius: float, area: float, camera_range: float,
-         nb_r: float, overflow_min: int, exact: bool = False) -> ShapePlan:
+         nb_r: float, overflow_min: int, exact: bool = False,
+         walls: tuple[int, int, int, float] = (1, 1, 1, 1.0)) -> ShapePlan:
     """The shape plan of a world of ``n_envs`` environments with ``robots`` robot slots and
     ``pucks`` puck slots (capacities for perturbations included), the largest history
     lengths, ``samples`` samples and ``windows`` switch windows, in a circular arena of
     ``radius`` m and ``area`` m^2, camera range and neighbour reach ``nb_r`` in m.
     ``exact``: capacities equal to the logical sizes (no padding; the tests compare a padded
-    world with it)."""
+    world with it). ``walls``: (capsules, binned entries, wall-grid side, its cell size m)
+    (:func:`wall_sizes`)."""
     E, N, P = int(n_envs), int(robots), int(pucks)
+    WC, WL, WG, wcell = walls
     cell = puck_cell(camera_range, area, P)
     rcell = robot_cell(nb_r, radius, area, N)
     G, RG, OG = _grid_sides(radius, cell, rcell)
     size = Sizes(E=E, N=N, P=P, HP=int(puck_history), HR=int(robot_history), S=int(samples),
                  W=int(windows), G=G, RG=RG, OG=OG, OL=max(int(overflow_min), P // 32),
-                 CL=max(1, min(N, P)))
+                 CL=max(1, min(N, P)), WC=WC, WL=WL, WG=WG)
     if exact:
-        return ShapePlan(size=size, cap=size, cell=cell, rcell=rcell)
+        return ShapePlan(size=size, cap=size, cell=cell, rcell=rcell, wcell=wcell)
     Nc, Pc = size_class(N, MIN_ROBOTS), size_class(P, MIN_PUCKS)
     # the grids' capacities follow the robot and puck classes (the cells a class's smallest
     # cell size needs), so that nearby counts share them too; they hold the logical grids
@@ -179,8 +189,9 @@ def plan(*, n_envs: int, robots: int, pucks: int, puck_history: int, robot_histo
                 HR=history_class(size.HR, hmin), S=size_class(size.S, MIN_SAMPLES),
                 W=size_class(size.W, MIN_WINDOWS),
                 G=Gc, RG=RGc, OG=(Gc + OVERFLOW_FACTOR - 1) // OVERFLOW_FACTOR,
-                OL=max(int(overflow_min), Pc // 32), CL=max(1, min(Nc, Pc)))
-    return ShapePlan(size=size, cap=cap, cell=cell, rcell=rcell)
+                OL=max(int(overflow_min), Pc // 32), CL=max(1, min(Nc, Pc)),
+                WC=size_class(WC, 1), WL=size_class(WL, 1), WG=grid_class(WG) if WG > 1 else 1)
+    return ShapePlan(size=size, cap=cap, cell=cell, rcell=rcell, wcell=wcell)
 
 
 def neighbour_reach(sonar_range: float, robot_radius: float, max_speed: float,
@@ -200,6 +211,36 @@ def series_lengths(duration: float, dt: float, sample_interval: float,
     return per_sample, per_window, ticks // per_sample + 1, max(1, ticks // per_window)
 
 
+def wall_reach(sc) -> float:
+    """The farthest from a query point (m) at which a wall or obstacle surface can matter
+    to a point query of the kernels: a sonar echo (sonar range from the body surface), a
+    collision (a body radius plus a step), a respawned puck's clearance; plus a centimetre
+    for rounding. Capsules are binned into every wall-grid cell within this of them."""
+    rr = 0.5 * float(sc.robots.diameter)
+    return max(float(sc.sensors.sonar_range) + rr, rr + float(sc.robots.max_speed)
+               * float(sc.run.dt), max(0.5 * float(sc.pucks.diameter),
+                                       float(sc.pucks.wall_clearance))) + 0.01
+
+
+def wall_grid(sc):
+    """The arena's capsules binned for the kernels (:func:`lmms.arena.bin_walls`), or None
+    for the paper's empty circle."""
+    from lmms import arena
+
+    if sc.arena.is_default:
+        return None
+    return arena.walls_grid(sc.arena, wall_reach(sc))
+
+
+def wall_sizes(sc) -> tuple[int, int, int, float]:
+    """(capsules, binned entries, wall-grid side, cell size m) of the scenario's arena:
+    (1, 1, 1, 1.0) for the paper's empty circle."""
+    wg = wall_grid(sc)
+    if wg is None:
+        return (1, 1, 1, 1.0)
+    return (max(1, int(wg.n_caps)), max(1, len(wg.idx)), wg.G, wg.cell)
+
+
 def world_plan(sc, n_envs: int, puck_history: int, robot_history: int,
                robot_capacity: int | None = None, puck_capacity: int | None = None, *,
                overflow_min: int = 64, exact: bool = False) -> ShapePlan:
@@ -216,6 +257,6 @@ def world_plan(sc, n_envs: int, puck_history: int, robot_history: int,
     return plan(n_envs=n_envs, robots=max(int(rb.count), int(robot_capacity or 0)),
                 pucks=max(int(sc.pucks.count), int(puck_capacity or 0)),
                 puck_history=puck_history, robot_history=robot_history, samples=samples,
-                windows=windows, radius=float(sc.arena.radius), area=float(sc.arena.area),
-                camera_range=float(sc.sensors.camera_range), nb_r=nb_r,
-                overflow_min=overflow_min, exact=exact)
+                windows=windows, radius=float(sc.arena.radius),
+                area=float(sc.arena.floor_area), camera_range=float(sc.sensors.camera_range),
+                nb_r=nb_r, overflow_min=overflow_min, exact=exact, walls=wall_sizes(sc))

@@ -81,6 +81,7 @@ class StateMixin:
         self.G2, self.OG2 = z.G * z.G, z.OG * z.OG
         self.cap = p.cap
         self._configure_grid_cells(p)
+        self._configure_wall_grid(p)
         #: named dimensions: (capacity, logical size)
         self._dims = layout.dims(p, self.driver, self.K)
 
@@ -108,6 +109,7 @@ class StateMixin:
                            if isinstance(v, ti.Field) and k not in ("prm_f", "prm_i")]
         self._finish_params()
         self._fill_rule()
+        self._fill_walls()
         self._fill_field(self.rg_on, 1)
         # what a permutation of the robots moves (robot-parallel driver)
         self._perm_f = [self.rx, self.ry, self.head_cos, self.head_sin, self.odo, self.wtimer,

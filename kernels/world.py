@@ -19,6 +19,7 @@ module                    what it holds
 ``drivers``               the order of a tick, env-parallel and robot-parallel
 ``perturbations``         robots fail or join, pucks are added or removed (between launches)
 ``placement``             initial placement (NumPy)
+``walls``                 walls and obstacles: collisions, sonar echoes, sight lines, floor
 ``status``                robot status codes: GONE, ACTIVE, STOPPED
 ========================  =====================================================================
 
@@ -65,12 +66,13 @@ from lmms.kernels.sensors import SensorsMixin
 from lmms.kernels.snapshot import SnapshotMixin
 from lmms.kernels.state import StateMixin
 from lmms.kernels.status import ACTIVE, GONE, STOPPED  # noqa: F401  (re-exported)
+from lmms.kernels.walls import WallsMixin
 
 
 @ti.data_oriented
 class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, ControllerMixin,
             BehavioursMixin, PhysicsMixin, PucksMixin, SamplingMixin, DriversMixin,
-            PerturbationsMixin, SnapshotMixin):
+            PerturbationsMixin, SnapshotMixin, WallsMixin):
     """E independent environments of one scenario, on the Taichi runtime already initialised.
 
     ``driver``: "env" (environments in parallel, many ticks per launch: small swarms, many
@@ -153,6 +155,7 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
         self._configure_controller(sc)
         self._configure_behaviours(sc)
         self._configure_pucks(sc)
+        self._configure_walls(sc)
         self._configure_grids(sc)
         self._configure_sampling(sc)
         self._plan_shapes()
@@ -167,7 +170,7 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
         "hr_np", "n_robots0", "n_pucks0", "_prm_host", "plan", "cell", "rcell", "nb_r",
         "free_r", "wt_max", "wr_max", "cam_half", "odo_noise", "_rule_np", "_rule_ri",
         "_rule_pi", "rule_name", "reorder_every", "_ticks_since_sort", "n_ticks_total",
-        "_dims"})
+        "_dims", "_geom"})
 
     def engine_key(self) -> tuple | None:
         """What selects this world's compiled kernels and field shapes (taken when it was
@@ -205,6 +208,7 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
         self._reset_fields()
         self._upload_params()
         self._fill_rule()
+        self._fill_walls()
         runtime.track(self)
 
     def _size(self, sc, n_envs, seed, run_ids, puck_histories, robot_histories) -> None:
@@ -269,7 +273,7 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
         for e in envs:
             run = int(self.run_ids[e])
             g = placement.placement_rng(self.host_seed, run, placement.ROBOTS)
-            x, y = placement.place_discs(g, n, self.R - self.RR, self.RR)
+            x, y = placement.place_discs(g, n, self.R - self.RR, self.RR, self.robot_region())
             st["rx"][e], st["ry"][e] = 0.0, 0.0
             st["rx"][e, :n], st["ry"][e, :n] = x, y
             th = g.uniform(-math.pi, math.pi, n)
@@ -284,7 +288,7 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
             st["wtimer"][e, :n] = g.uniform(self.ws_min, self.ws_max, n)
             gp = placement.placement_rng(self.host_seed, run, placement.PUCKS)
             qx, qy = placement.place_free(gp, p, self.puck_lim, x, y, self.RR + self.PR,
-                                          2.0 * self.PR)
+                                          2.0 * self.PR, region=self.puck_region())
             st["px"][e], st["py"][e] = 0.0, 0.0
             st["px"][e, :p], st["py"][e, :p] = qx, qy
             st["ptype"][e] = -1

@@ -28,6 +28,7 @@ from copy import deepcopy
 from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from typing import Any
 
+from lmms import arena as arena_geometry
 from lmms import rule as rule_registry
 from lmms.io import atomic_write
 
@@ -38,16 +39,73 @@ except ModuleNotFoundError:  # Python < 3.11
 
 
 @dataclass
-class ArenaConfig:
-    """The arena: a circle enclosed by a wall (paper: "circular", area about 315 m^2)."""
+class ObstacleConfig:
+    """One ``[[arena.obstacles]]`` table: a disc, a rectangle or a wall segment (m, degrees).
 
-    #: Floor area in m^2; the radius follows from it (315 m^2 -> 10.01 m).
+    A disc (``kind = "disc"``): centre ``x``, ``y`` and ``radius``. A rectangle: centre
+    ``x``, ``y``, ``width`` (along x before rotation), ``height`` and ``angle_deg``
+    (counter-clockwise). A wall: from ``start`` to ``end`` ([x, y] each), ``thickness``
+    across (its ends are rounded: a capsule). Obstacles are solid: no robot or puck enters
+    them, sonar echoes from them and they block the camera's line of sight."""
+
+    #: "disc", "rectangle" or "wall".
+    kind: str = "disc"
+    #: Centre of a disc or rectangle, m.
+    x: float = 0.0
+    y: float = 0.0
+    #: Disc radius, m.
+    radius: float = 0.5
+    #: Rectangle sides, m, and its rotation, degrees counter-clockwise.
+    width: float = 1.0
+    height: float = 1.0
+    angle_deg: float = 0.0
+    #: Wall end points [x, y], m, and its thickness, m (0: an ideal thin wall).
+    start: list[float] = field(default_factory=lambda: [0.0, 0.0])
+    end: list[float] = field(default_factory=lambda: [1.0, 0.0])
+    thickness: float = 0.1
+
+
+@dataclass
+class ArenaConfig:
+    """The arena (paper: "circular", area about 315 m^2): its outline and its obstacles.
+
+    ``shape = "circle"`` (default, the paper's: centred on the origin, of ``area``),
+    ``"rectangle"`` (``width`` x ``height``, centred on the origin) or ``"polygon"``
+    (``vertices``, a simple polygon, in order). ``obstacles``: discs, rectangles and walls
+    inside it (:class:`ObstacleConfig`). Geometry is data the kernels read
+    (:mod:`lmms.arena`), so a new arena compiles nothing new."""
+
+    #: Floor area of the circle in m^2; the radius follows from it (315 m^2 -> 10.01 m).
     area: float = 315.0
+    #: "circle", "rectangle" or "polygon".
+    shape: str = "circle"
+    #: Rectangle arena sides (x, y), m.
+    width: float = 20.0
+    height: float = 15.75
+    #: Polygon arena corners [[x, y], ...], m, in order (either sense), no edges crossing.
+    vertices: list[list[float]] = field(default_factory=list)
+    #: Obstacles inside the arena (``[[arena.obstacles]]`` tables).
+    obstacles: list[ObstacleConfig] = field(default_factory=list)
 
     @property
     def radius(self) -> float:
-        """Radius of the circular arena in metres."""
-        return math.sqrt(self.area / math.pi)
+        """Radius of the circular arena in metres; for a rectangle or polygon, the radius of
+        the smallest disc around the origin that holds it (the grids' extent)."""
+        if self.shape == "circle":
+            return math.sqrt(self.area / math.pi)
+        return arena_geometry.build(self).bound
+
+    @property
+    def is_default(self) -> bool:
+        """The paper's empty circle (the kernels compile no wall code for it)?"""
+        return self.shape == "circle" and not self.obstacles
+
+    @property
+    def floor_area(self) -> float:
+        """Floor area in m^2: the shape's, less the obstacles'."""
+        if self.is_default:
+            return self.area
+        return arena_geometry.build(self).area
 
 
 @dataclass
@@ -540,7 +598,11 @@ def _value(value: Any, tp: Any, name: str) -> Any:
         if item == Event:
             return [_event(v, f"{name}[{i}]") for i, v in enumerate(value)]
         if is_dataclass(item):
-            return [_record(v, item, f"{name}[{i}]") for i, v in enumerate(value)]
+            # each table starts from the record's defaults (an obstacle names what it needs)
+            return [v if isinstance(v, item) else _record(v, item, f"{name}[{i}]", item())
+                    for i, v in enumerate(value)]
+        if typing.get_origin(item) is list:
+            return [_value(v, item, f"{name}[{i}]") for i, v in enumerate(value)]
         return [_scalar(v, item, f"{name}[{i}]") for i, v in enumerate(value)]
     return _scalar(value, tp, name)
 
@@ -642,6 +704,16 @@ def _check_types(sc: Scenario) -> None:
                     hints = _hints(type(ev))
                     for f in fields(ev):
                         _value(getattr(ev, f.name), hints[f.name], f"{n}.{f.name}")
+            elif typing.get_origin(tp) is list and is_dataclass(typing.get_args(tp)[0]):
+                item = typing.get_args(tp)[0]
+                if not isinstance(value, list):
+                    raise ScenarioError(f"{section}.{key} must be a list of tables, got {value!r}")
+                for i, rec in enumerate(value):
+                    n = f"{section}.{key}[{i}]"
+                    if not isinstance(rec, item):
+                        raise ScenarioError(f"{n} must be a {item.__name__}, got {rec!r}")
+                    for f in fields(rec):
+                        _value(getattr(rec, f.name), _hints(item)[f.name], f"{n}.{f.name}")
             else:
                 _value(value, tp, f"{section}.{key}")
 
@@ -764,7 +836,42 @@ def validate(sc: Scenario) -> Scenario:
 
 
 def _check_arena(a: ArenaConfig) -> None:
+    """The outline (a positive circle area, rectangle sides, or a simple polygon) and every
+    obstacle (its kind and sizes, inside the arena: :func:`lmms.arena.obstacle_problem`)."""
     _positive("arena.area", a.area)
+    _require(a.shape in arena_geometry.SHAPES,
+             f"arena.shape must be one of {', '.join(arena_geometry.SHAPES)}, got {a.shape!r}")
+    if a.shape == "rectangle":
+        _positive("arena.width", a.width)
+        _positive("arena.height", a.height)
+    if a.shape == "polygon":
+        for i, v in enumerate(a.vertices):
+            _require(len(v) == 2, f"arena.vertices[{i}] must be a point [x, y], got {v!r}")
+        why = arena_geometry.polygon_problem(a.vertices)
+        _require(why is None, f"arena.vertices {why}")
+    elif a.vertices:
+        raise ScenarioError(f"arena.vertices is set but arena.shape is {a.shape!r} "
+                            "(vertices belong to shape = \"polygon\")")
+    for i, ob in enumerate(a.obstacles):
+        n = f"arena.obstacles[{i}]"
+        _require(ob.kind in arena_geometry.OBSTACLE_KINDS,
+                 f"{n}.kind must be one of {', '.join(arena_geometry.OBSTACLE_KINDS)}, "
+                 f"got {ob.kind!r}")
+        if ob.kind == "disc":
+            _positive(f"{n}.radius", ob.radius)
+        elif ob.kind == "rectangle":
+            _positive(f"{n}.width", ob.width)
+            _positive(f"{n}.height", ob.height)
+        else:
+            for key in ("start", "end"):
+                _require(len(getattr(ob, key)) == 2,
+                         f"{n}.{key} must be a point [x, y], got {getattr(ob, key)!r}")
+            _require(ob.thickness >= 0, f"{n}.thickness must be >= 0, got {ob.thickness!r}")
+            _require(ob.start != ob.end, f"{n} has start == end (a wall needs a length; "
+                     "use a disc)")
+        why = arena_geometry.obstacle_problem(a, i)
+        _require(why is None, f"{n} ({ob.kind} at "
+                 f"{(ob.x, ob.y) if ob.kind != 'wall' else (ob.start, ob.end)}) {why}")
 
 
 def _check_robots(r: RobotsConfig) -> None:
@@ -1017,7 +1124,7 @@ def _check_event(ev: Event, where: str, names: list[str], alive_before: int,
         _at_least(f"{where}.count", ev.count, 1)
         _check_task_name(f"{where}.task", ev.task, names, (RANDOM_TASK,))
         slots = after[2]
-        free = _FIT_SHARE * sc.arena.area
+        free = _FIT_SHARE * _robot_floor(sc.arena, sc.robots)
         fp = _footprint(sc.robots.diameter)
         _require(slots * fp <= free,
                  f"{where}.count={ev.count} brings the robots in the arena to up to {slots}, "
@@ -1112,12 +1219,15 @@ def _check_bodies_fit(a: ArenaConfig, r: RobotsConfig, p: PucksConfig) -> None:
     cover at most :data:`_FIT_SHARE` of the floor they are placed on (m^2: the arena for the
     robots, the disc inside the wall clearance for the pucks), so that placing them at
     random can succeed."""
-    free = _FIT_SHARE * a.area
+    free = _FIT_SHARE * _robot_floor(a, r)
     robot_fp = _footprint(r.diameter)
+    where = (f"an arena of area {a.area!r} m^2" if a.is_default else
+             f"the {_robot_floor(a, r):.4g} m^2 of free floor of the {a.shape} arena with "
+             f"{len(a.obstacles)} obstacles")
     _require(
         r.count * robot_fp <= free,
-        f"robots.count={r.count} robots of diameter {r.diameter!r} do not fit in an arena of "
-        f"area {a.area!r} m^2 (at most {_at_most(free, robot_fp)})",
+        f"robots.count={r.count} robots of diameter {r.diameter!r} do not fit in {where} "
+        f"(at most {_at_most(free, robot_fp)})",
     )
     # The pucks get the same test on their own (the robots' share is not tightly packed), on
     # the floor they may use: inside the wall clearance.
@@ -1135,8 +1245,19 @@ def _check_bodies_fit(a: ArenaConfig, r: RobotsConfig, p: PucksConfig) -> None:
 def _puck_floor(a: ArenaConfig, p: PucksConfig) -> float:
     """Floor area pucks are placed on, m^2: the disc inside ``pucks.wall_clearance`` (and at
     least a puck radius) of the wall, as the kernels place them."""
-    r = a.radius - max(p.diameter / 2, p.wall_clearance)
+    clear = max(p.diameter / 2, p.wall_clearance)
+    if not a.is_default:
+        return arena_geometry.free_area(arena_geometry.build(a), clear)
+    r = a.radius - clear
     return math.pi * r * r if r > 0 else 0.0
+
+
+def _robot_floor(a: ArenaConfig, r: RobotsConfig) -> float:
+    """Floor area robots are placed on, m^2: the arena's (the paper's circle), or where a
+    body clears every wall and obstacle."""
+    if a.is_default:
+        return a.area
+    return arena_geometry.free_area(arena_geometry.build(a), r.diameter / 2)
 
 
 # --------------------------------------------------------------------------------------------
@@ -1180,6 +1301,29 @@ def _toml_value(value: Any, tp: Any) -> str:
     return _toml_string(value)
 
 
+#: fields written only for some arena shapes / obstacle kinds (or when not at their defaults)
+_SHAPE_FIELDS = {"area": ("circle",), "width": ("rectangle",), "height": ("rectangle",),
+                 "vertices": ("polygon",)}
+_KIND_FIELDS = {"x": ("disc", "rectangle"), "y": ("disc", "rectangle"), "radius": ("disc",),
+                "width": ("rectangle",), "height": ("rectangle",), "angle_deg": ("rectangle",),
+                "start": ("wall",), "end": ("wall",), "thickness": ("wall",)}
+
+
+def _written(obj: Any, name: str) -> bool:
+    """Does :func:`dumps_toml` write field ``name`` of ``obj``? Every field, except an
+    arena's or obstacle's fields that its shape or kind does not use and that hold their
+    defaults (so the paper's arena is written as before: ``area`` alone)."""
+    if isinstance(obj, ArenaConfig):
+        uses, what = _SHAPE_FIELDS, obj.shape
+    elif isinstance(obj, ObstacleConfig):
+        uses, what = _KIND_FIELDS, obj.kind
+    else:
+        return True
+    if name not in uses or what in uses[name]:
+        return name != "shape" or obj.shape != "circle"
+    return getattr(obj, name) != getattr(type(obj)(), name)
+
+
 def dumps_toml(sc: Scenario) -> str:
     """The scenario as TOML text: one table per section, schedule events as an array of
     tables ``[[schedule.events]]``, and a ``[model]`` table with the fields that are set (none
@@ -1221,8 +1365,19 @@ def dumps_toml(sc: Scenario) -> str:
                     lines.append(f"{f.name} = {_toml_value(v, _optional(hints[f.name]))}")
             continue
         lines += ["", f"[{section}]"]
+        tables = []
         for f in fields(cls):
-            lines.append(f"{f.name} = {_toml_value(getattr(obj, f.name), hints[f.name])}")
+            tp = hints[f.name]
+            if typing.get_origin(tp) is list and is_dataclass(typing.get_args(tp)[0]):
+                tables.append((f.name, typing.get_args(tp)[0], getattr(obj, f.name)))
+                continue
+            if _written(obj, f.name):
+                lines.append(f"{f.name} = {_toml_value(getattr(obj, f.name), tp)}")
+        for name, item, records in tables:  # arrays of tables come after the plain keys
+            for rec in records:
+                lines += ["", f"[[{section}.{name}]]"]
+                lines += [f"{g.name} = {_toml_value(getattr(rec, g.name), _hints(item)[g.name])}"
+                          for g in fields(item) if _written(rec, g.name)]
     return "\n".join(lines) + "\n"
 
 

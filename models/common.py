@@ -370,6 +370,11 @@ def check_scenario(sc: Scenario) -> None:
             raise ValueError(f"tasks.names = {sc.tasks.names!r} has {sc.n_tasks} tasks but "
                              f"{name} has {len(values)} entries")
     rule.get_rule(sc.controller.rule)
+    if not sc.arena.is_default:
+        raise ValueError(
+            f"arena.shape = {sc.arena.shape!r} with {len(sc.arena.obstacles)} obstacles: the "
+            "DES and ODE levels (and calibration, compare) model only the paper's empty "
+            "circle so far; run the embodied level (lmms run)")
     if sc.robots.count < 1:
         raise ValueError(f"robots.count = {sc.robots.count!r}: must be >= 1")
     for name in ("puck_history", "robot_history"):

@@ -1,0 +1,314 @@
+"""Walls and obstacles in the kernels: collisions, sonar echoes, lines of sight, free floor.
+
+The arena's geometry is data (:mod:`lmms.arena`): capsules (a segment a-b with a radius: a
+wall of some thickness; a disc obstacle has a = b; an outline's edges have radius 0) in
+fields, binned into a uniform grid of cells laid over the arena's bounding square. Each cell
+lists every capsule within the largest query reach of it (:func:`lmms.kernels.shapes.wall_reach`),
+so a point query (a collision, a sonar ring, a respawn spot) scans the capsules of one cell
+and the number of obstacles does not add to a robot-tick's cost; a line of sight scans the
+cells under its bounding box. The paper's empty circle compiles none of this (``walls_on``
+False: its kernels are today's, bit for bit); with walls, ``circle_wall`` says whether the
+outer wall is still the paper's circle (a circle with pillars) or the outline's capsules.
+
+Every query here visits the capsules in the same order in both drivers (the host built the
+lists), so the two drivers give identical results.
+
+Floor or solid: a point's status by the closed boundaries (inside a polygon arena, outside
+every rectangle obstacle) comes from its cell's reference point, whose status the host
+computed, flipped once per boundary edge that the segment between them crosses (every such
+edge is in the cell's list). A respawned puck's spot must be floor and at least the puck
+clearance from every capsule, which makes the test exact.
+"""
+
+import math
+
+import taichi as ti
+
+from lmms.kernels import fastmath
+from lmms.kernels.params import I32, Param
+from lmms.kernels.placement import Region
+
+#: "nothing in range" distance, m (as :data:`lmms.kernels.sensors.FAR`)
+FAR = 1.0e9
+
+
+class WallsMixin:
+    """Wall geometry fields and queries. Mixed into :class:`World`."""
+
+    WG = Param(I32, doc="wall grid: cells along a side")
+    inv_wcell = Param(doc="1 / the wall grid's cell size, 1/m")
+    puck_clear = Param(doc="a puck centre's clearance from every wall surface, m")
+    box_x0 = Param(doc="the floor's bounding box: lowest x, m")
+    box_y0 = Param(doc="the floor's bounding box: lowest y, m")
+    box_w = Param(doc="the floor's bounding box: width, m")
+    box_h = Param(doc="the floor's bounding box: height, m")
+    sonar_half_c = Param(doc="cos of half the sonar ring's span")
+    sonar_half_s = Param(doc="sin of half the sonar ring's span")
+
+    def _configure_walls(self, sc) -> None:
+        """The arena's geometry (host data) and the code switches ``walls_on`` and
+        ``circle_wall``; after :meth:`_configure_pucks` (the puck clearance)."""
+        from lmms import arena
+
+        geom = self._geom = arena.build(sc.arena)
+        #: code switches: anything but the paper's empty circle; the outer wall a circle
+        self.walls_on = not sc.arena.is_default
+        self.circle_wall = geom.circle is not None
+        self.puck_clear = max(self.PR, float(sc.pucks.wall_clearance))
+        x0, y0, x1, y1 = geom.bbox
+        self.box_x0, self.box_y0 = x0, y0
+        self.box_w, self.box_h = x1 - x0, y1 - y0
+        half = 0.5 * math.radians(sc.sensors.sonar_fov_deg)
+        self.sonar_half_c, self.sonar_half_s = math.cos(half), math.sin(half)
+
+    def _configure_wall_grid(self, plan) -> None:
+        """The wall grid's side and cell size from the shape plan."""
+        self.WG = plan.size.WG
+        self.inv_wcell = 1.0 / plan.wcell
+
+    def robot_region(self):
+        """Where robots may be placed (:class:`lmms.kernels.placement.Region`: a body's
+        radius clear of every wall), or None in the paper's empty circle."""
+        if not self.walls_on:
+            return None
+        return Region(self._geom, self.RR, self.R - self.RR if self.circle_wall else None)
+
+    def puck_region(self):
+        """Where pucks may be placed (the puck clearance from every wall), or None in the
+        paper's empty circle."""
+        if not self.walls_on:
+            return None
+        return Region(self._geom, self.puck_clear, self.puck_lim if self.circle_wall else None)
+
+    def _fill_walls(self) -> None:
+        """Copy the binned geometry into the wall fields (after allocation and when a
+        pooled world is handed over: the same engine serves any arena of its classes)."""
+        if not self.walls_on:
+            return
+        from lmms.kernels import shapes
+
+        wg = shapes.wall_grid(self.sc)
+        c = self._geom.caps
+        n = self._logical[id(self.w_ax)][0]
+        import numpy as np
+
+        def pad(a, size, dtype):
+            out = np.zeros(size, dtype)
+            out[:len(a)] = a
+            return out
+
+        for k, f in enumerate((self.w_ax, self.w_ay, self.w_bx, self.w_by, self.w_r)):
+            self.store(f, pad(c[:, k], n, np.float32))
+        self.store(self.w_par, pad(self._geom.parity, n, np.int32))
+        self.store(self.w_start, wg.start.astype(np.int32))
+        self.store(self.w_idx, pad(wg.idx, self._logical[id(self.w_idx)][0], np.int32))
+        self.store(self.w_refx, wg.ref[:, 0].astype(np.float32))
+        self.store(self.w_refy, wg.ref[:, 1].astype(np.float32))
+        self.store(self.w_floor, wg.ref_floor.astype(np.int32))
+
+    # ------------------------------------------------------------------ geometry
+
+    @ti.func
+    def wall_cell(self, x, y):
+        """Wall-grid cell of (x, y) (clamped at the grid's edges)."""
+        return (self.grid_index(y, self.inv_wcell, self.WG) * self.WG
+                + self.grid_index(x, self.inv_wcell, self.WG))
+
+    @ti.func
+    def seg_d2(self, px, py, ax, ay, bx, by):
+        """Squared distance from (px, py) to the segment a-b, m^2."""
+        dx = bx - ax
+        dy = by - ay
+        L2 = dx * dx + dy * dy
+        t = 0.0
+        if L2 > 0.0:
+            t = ti.max(0.0, ti.min(1.0, ((px - ax) * dx + (py - ay) * dy) / L2))
+        ex = px - (ax + t * dx)
+        ey = py - (ay + t * dy)
+        return ex * ex + ey * ey
+
+    @ti.func
+    def seg_cross(self, ax, ay, bx, by, cx, cy, dx, dy):
+        """Do segments a-b and c-d properly cross (each one's ends strictly on either side
+        of the other's line)?"""
+        d1 = (dx - cx) * (ay - cy) - (dy - cy) * (ax - cx)
+        d2 = (dx - cx) * (by - cy) - (dy - cy) * (bx - cx)
+        d3 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+        d4 = (bx - ax) * (dy - ay) - (by - ay) * (dx - ax)
+        return ((d1 > 0.0) != (d2 > 0.0)) and ((d3 > 0.0) != (d4 > 0.0)) and (
+            d1 != 0.0) and (d2 != 0.0) and (d3 != 0.0) and (d4 != 0.0)
+
+    @ti.func
+    def wall_hit(self, x, y, clear):
+        """Is some wall or obstacle surface nearer than ``clear`` m to (x, y)? (``clear``
+        at most the wall reach.)"""
+        cid = self.wall_cell(x, y)
+        hit = False
+        for k in range(self.w_start[cid], self.w_start[cid + 1]):
+            w = self.w_idx[k]
+            rc = self.w_r[w] + clear
+            if self.seg_d2(x, y, self.w_ax[w], self.w_ay[w], self.w_bx[w],
+                           self.w_by[w]) < rc * rc:
+                hit = True
+        return hit
+
+    @ti.func
+    def on_floor(self, x, y, clear):
+        """Is (x, y) on the floor (by the closed boundaries: reference point and crossing
+        parity) and at least ``clear`` m from every capsule's surface?"""
+        cid = self.wall_cell(x, y)
+        fl = self.w_floor[cid]
+        rx = self.w_refx[cid]
+        ry = self.w_refy[cid]
+        ok = True
+        for k in range(self.w_start[cid], self.w_start[cid + 1]):
+            w = self.w_idx[k]
+            ax = self.w_ax[w]
+            ay = self.w_ay[w]
+            bx = self.w_bx[w]
+            by = self.w_by[w]
+            rc = self.w_r[w] + clear
+            if self.seg_d2(x, y, ax, ay, bx, by) < rc * rc:
+                ok = False
+            if self.w_par[w] != 0 and self.seg_cross(rx, ry, x, y, ax, ay, bx, by):
+                fl = 1 - fl
+        return ok and fl != 0
+
+    @ti.func
+    def sight_clear(self, x, y, tx, ty):
+        """Is the line of sight from (x, y) to (tx, ty) free of every wall and obstacle?
+        The capsules of every wall-grid cell under its bounding box are tested."""
+        ix0 = self.grid_index(ti.min(x, tx), self.inv_wcell, self.WG)
+        ix1 = self.grid_index(ti.max(x, tx), self.inv_wcell, self.WG)
+        iy0 = self.grid_index(ti.min(y, ty), self.inv_wcell, self.WG)
+        iy1 = self.grid_index(ti.max(y, ty), self.inv_wcell, self.WG)
+        clear = True
+        for cy in range(iy0, iy1 + 1):
+            for cx in range(ix0, ix1 + 1):
+                cid = cy * self.WG + cx
+                for k in range(self.w_start[cid], self.w_start[cid + 1]):
+                    if clear:
+                        w = self.w_idx[k]
+                        if self.sight_blocked(w, x, y, tx, ty):
+                            clear = False
+        return clear
+
+    @ti.func
+    def sight_blocked(self, w, x, y, tx, ty):
+        """Does capsule w touch the segment (x, y)-(tx, ty)? Its centreline crosses it, or
+        an end of either is within the capsule's radius of the other."""
+        ax = self.w_ax[w]
+        ay = self.w_ay[w]
+        bx = self.w_bx[w]
+        by = self.w_by[w]
+        r = self.w_r[w]
+        r2 = r * r
+        hit = self.seg_cross(ax, ay, bx, by, x, y, tx, ty)
+        if not hit and r > 0.0:
+            d2 = ti.min(ti.min(self.seg_d2(ax, ay, x, y, tx, ty),
+                               self.seg_d2(bx, by, x, y, tx, ty)),
+                        ti.min(self.seg_d2(x, y, ax, ay, bx, by),
+                               self.seg_d2(tx, ty, ax, ay, bx, by)))
+            hit = d2 < r2
+        return hit
+
+    @ti.func
+    def sonar_caps(self, x, y, c, s, best, bear):
+        """Update the nearest sonar echo (best: from the body surface, m; bear: rad) with
+        the capsules near robot (x, y), heading (c, s): the nearest point of a capsule's
+        centreline inside the ring's span (less the capsule's radius and the body's), kept
+        when within sonar range and strictly nearer (ties go to what came first: the
+        circular wall, then capsules in index order). The transducers' sectors tile the span
+        without gaps, so the nearest point over all of them is the nearest over the span,
+        found in its two halves (each at most 180 degrees: a convex wedge)."""
+        cid = self.wall_cell(x, y)
+        nb = best
+        nbear = bear
+        ch = self.sonar_half_c
+        sh = self.sonar_half_s
+        for k in range(self.w_start[cid], self.w_start[cid + 1]):
+            w = self.w_idx[k]
+            # the centreline in the robot's frame: f ahead, l to the left
+            ux = self.w_ax[w] - x
+            uy = self.w_ay[w] - y
+            vx = self.w_bx[w] - x
+            vy = self.w_by[w] - y
+            af = ux * c + uy * s
+            al = c * uy - s * ux
+            bf = vx * c + vy * s
+            bl = c * vy - s * vx
+            df = bf - af
+            dl = bl - al
+            L2 = df * df + dl * dl
+            tproj = 0.0
+            if L2 > 0.0:
+                tproj = -(af * df + al * dl) / L2
+            rw = self.w_r[w]
+            for half in ti.static(range(2)):
+                # right half [-h, 0]: ch l + sh f >= 0 and -l >= 0; left half [0, h]:
+                # l >= 0 and sh f - ch l >= 0
+                g0 = 0.0
+                g1 = 0.0
+                h0 = 0.0
+                h1 = 0.0
+                if ti.static(half == 0):
+                    g0 = ch * al + sh * af
+                    g1 = ch * bl + sh * bf
+                    h0 = -al
+                    h1 = -bl
+                else:
+                    g0 = al
+                    g1 = bl
+                    h0 = sh * af - ch * al
+                    h1 = sh * bf - ch * bl
+                t0, t1 = self.clip_half(g0, g1, 0.0, 1.0)
+                t0, t1 = self.clip_half(h0, h1, t0, t1)
+                if t0 <= t1:
+                    t = ti.max(t0, ti.min(t1, tproj))
+                    pf = af + t * df
+                    pl = al + t * dl
+                    dist = ti.sqrt(pf * pf + pl * pl) - rw - self.RR
+                    if dist < self.sonar_range and dist < nb:
+                        nb = dist
+                        nbear = fastmath.atan2(pl, pf)
+        return nb, nbear
+
+    @ti.func
+    def clip_half(self, g0, g1, t0, t1):
+        """Narrow [t0, t1] to where the linear function g(t) = g0 + t (g1 - g0) is >= 0."""
+        lo = t0
+        hi = t1
+        if g0 < 0.0 and g1 < 0.0:
+            lo = 1.0
+            hi = 0.0
+        elif g0 < 0.0:
+            lo = ti.max(lo, g0 / (g0 - g1))
+        elif g1 < 0.0:
+            hi = ti.min(hi, g0 / (g0 - g1))
+        return lo, hi
+
+    # ------------------------------------------------------------------ probes (tests)
+
+    def sonar_readings(self):
+        """Every robot's sonar reading now, as the next tick's control step would take it
+        (env-parallel driver only): (E, N, 2) float32 array of (distance from the body
+        surface m, bearing rad); FAR where nothing echoes, 0 for empty slots. For
+        hand-placed tests of the echo geometry."""
+        import numpy as np
+
+        if self.driver != "env":
+            raise ValueError("sonar_readings needs the env-parallel driver")
+        out = np.zeros((self.E, self.N, 2), np.float32)
+        self._probe_sonar(out)
+        return out
+
+    @ti.kernel
+    def _probe_sonar(self, out: ti.types.ndarray()):
+        for e in range(self.E):
+            self.build_neighbours(e)
+            for i in range(self.N):
+                if self.alive[e, i] != 0:
+                    d, b = self.sonar(e, i, self.rx[e, i], self.ry[e, i], self.head_cos[e, i],
+                                      self.head_sin[e, i], False)
+                    out[e, i, 0] = d
+                    out[e, i, 1] = b

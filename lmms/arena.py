@@ -1,0 +1,401 @@
+"""Arena geometry as data: the scenario's ``[arena]`` turned into wall capsules and a grid.
+
+Every arena is a set of *capsules* (a segment with a radius: a wall of some thickness, a disc
+obstacle is a capsule of zero length) plus, for the paper's default, a circular outer wall. A
+closed boundary (a rectangle or polygon arena's outline, a rectangle obstacle's outline) is a
+chain of zero-radius capsules whose edges also flag *parity*: a point is inside such a region
+when a ray from it crosses an odd number of its edges, which is how the floor inside a polygon
+arena and the solid inside a rectangle obstacle are told apart.
+
+The kernels read this as data (:mod:`lmms.kernels.walls`): the capsules, and a uniform grid of
+cells each listing the capsules within reach of it (the largest query radius: sonar reach,
+collision reach, puck clearance), so a point query scans one cell and the number of obstacles
+does not add to a robot-tick's cost. Each cell also holds a reference point whose floor/solid
+status the host computed exactly; a kernel finds a point's status from it by counting the
+parity edges that the short segment between them crosses (all of them are in the cell's list).
+
+Plain Python and NumPy (no Taichi): :mod:`lmms.scenario` validates with it, the kernels and
+the memory guard size their fields from it, :mod:`lmms.render` draws it.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+#: arena shapes
+SHAPES = ("circle", "rectangle", "polygon")
+#: obstacle kinds
+OBSTACLE_KINDS = ("disc", "rectangle", "wall")
+#: the wall grid has at most about this many cells (coarser cells above)
+MAX_CELLS = 1 << 20
+#: distances below this (m) count as touching in the host-side checks
+EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """One arena as capsules (host side, float64).
+
+    ``caps``: (C, 5) rows ax, ay, bx, by, radius (m); ``parity``: (C,) 1 where the capsule is
+    an edge of a closed boundary (arena outline, rectangle obstacle); ``circle``: the radius
+    of the circular outer wall (m), or None for a rectangle or polygon arena; ``bound``: the
+    radius of a disc around the origin holding the whole arena (m; the grids' extent);
+    ``bbox``: (x0, y0, x1, y1) of the floor (m); ``area``: the floor's area without the
+    obstacles' (m^2; obstacles assumed not to overlap, as validation demands of rectangles);
+    ``outline``: the arena outline's vertices ((n, 2), empty for a circle), for drawing."""
+
+    caps: np.ndarray
+    parity: np.ndarray
+    circle: float | None
+    bound: float
+    bbox: tuple[float, float, float, float]
+    area: float
+    outline: np.ndarray
+
+    @property
+    def walls(self) -> bool:
+        """Is there anything beyond the paper's empty circle (a code switch of the kernels)?"""
+        return len(self.caps) > 0
+
+
+def _rect_corners(cx: float, cy: float, w: float, h: float, angle_deg: float) -> np.ndarray:
+    a = math.radians(angle_deg)
+    c, s = math.cos(a), math.sin(a)
+    loc = np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]])
+    return np.column_stack([cx + loc[:, 0] * c - loc[:, 1] * s,
+                            cy + loc[:, 0] * s + loc[:, 1] * c])
+
+
+def _edges(vertices: np.ndarray) -> np.ndarray:
+    """(n, 4) edges ax, ay, bx, by of a closed polygon."""
+    v = np.asarray(vertices, dtype=float)
+    return np.column_stack([v, np.roll(v, -1, axis=0)])
+
+
+def _shoelace(v: np.ndarray) -> float:
+    x, y = v[:, 0], v[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def outline_of(arena) -> np.ndarray:
+    """The arena outline's vertices ((n, 2), m), empty for the circle."""
+    if arena.shape == "rectangle":
+        return _rect_corners(0.0, 0.0, float(arena.width), float(arena.height), 0.0)
+    if arena.shape == "polygon":
+        return np.asarray(arena.vertices, dtype=float).reshape(-1, 2)
+    return np.zeros((0, 2))
+
+
+def circle_radius(arena) -> float:
+    """The circular arena's radius, m, from its area."""
+    return math.sqrt(float(arena.area) / math.pi)
+
+
+def _obstacle_caps(ob) -> tuple[list, list, float]:
+    """(capsule rows, parity flags, area m^2) of one obstacle."""
+    if ob.kind == "disc":
+        return [[ob.x, ob.y, ob.x, ob.y, ob.radius]], [0], math.pi * ob.radius ** 2
+    if ob.kind == "rectangle":
+        e = _edges(_rect_corners(ob.x, ob.y, ob.width, ob.height, ob.angle_deg))
+        return [list(r) + [0.0] for r in e], [1] * 4, ob.width * ob.height
+    (ax, ay), (bx, by) = ob.start, ob.end
+    r = 0.5 * ob.thickness
+    length = math.hypot(bx - ax, by - ay)
+    return [[ax, ay, bx, by, r]], [0], length * ob.thickness + math.pi * r * r
+
+
+def _key(arena) -> str:
+    return json.dumps(asdict(arena), sort_keys=True)
+
+
+def build(arena) -> Geometry:
+    """The :class:`Geometry` of a (validated) ``ArenaConfig`` (cached by its contents)."""
+    return _build(_key(arena))
+
+
+@functools.lru_cache(maxsize=32)
+def _build(key: str) -> Geometry:
+    d = json.loads(key)
+    arena = _Obj(d)
+    caps, parity = [], []
+    outline = outline_of(arena)
+    if arena.shape == "circle":
+        R = circle_radius(arena)
+        circle, bound, bbox, area = R, R, (-R, -R, R, R), float(arena.area)
+    else:
+        for row in _edges(outline):
+            caps.append(list(row) + [0.0])
+            parity.append(1)
+        circle = None
+        bound = float(np.max(np.hypot(outline[:, 0], outline[:, 1])))
+        bbox = (float(outline[:, 0].min()), float(outline[:, 1].min()),
+                float(outline[:, 0].max()), float(outline[:, 1].max()))
+        area = _shoelace(outline)
+    for ob in arena.obstacles:
+        rows, flags, a = _obstacle_caps(_Obj(ob))
+        caps += rows
+        parity += flags
+        area -= a
+    caps_a = np.asarray(caps, dtype=float).reshape(-1, 5)
+    return Geometry(caps=caps_a, parity=np.asarray(parity, dtype=np.int32), circle=circle,
+                    bound=bound, bbox=bbox, area=max(area, 0.0), outline=outline)
+
+
+class _Obj:
+    """Attribute access to a plain dict (the cached build works from JSON)."""
+
+    def __init__(self, d):
+        self.__dict__.update(d)
+
+
+# ------------------------------------------------------------------ host-side geometry
+
+
+def point_segment_d2(px, py, ax, ay, bx, by):
+    """Squared distance (m^2) from points (px, py) to segments a-b (NumPy broadcasting)."""
+    dx, dy = bx - ax, by - ay
+    L2 = dx * dx + dy * dy
+    t = np.where(L2 > 0, ((px - ax) * dx + (py - ay) * dy) / np.where(L2 > 0, L2, 1.0), 0.0)
+    t = np.clip(t, 0.0, 1.0)
+    ex, ey = px - (ax + t * dx), py - (ay + t * dy)
+    return ex * ex + ey * ey
+
+
+def floor_parity(geom: Geometry, x, y) -> np.ndarray:
+    """Is each point (x, y) on the floor as far as the closed boundaries go (inside a
+    rectangle or polygon arena's outline, outside every rectangle obstacle)? Even-odd rule
+    with a ray to +x; a circle arena starts from "floor"."""
+    x = np.asarray(x, dtype=float)[..., None]
+    y = np.asarray(y, dtype=float)[..., None]
+    e = geom.caps[geom.parity == 1]
+    if len(e) == 0:
+        return np.ones(np.shape(x)[:-1], dtype=bool)
+    ax, ay, bx, by = e[:, 0], e[:, 1], e[:, 2], e[:, 3]
+    straddle = (ay > y) != (by > y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xc = ax + (y - ay) * (bx - ax) / (by - ay)
+    n = np.sum(straddle & (x < xc), axis=-1)
+    odd = (n % 2) == 1
+    return odd if geom.circle is None else ~odd
+
+
+def clearance(geom: Geometry, x, y) -> np.ndarray:
+    """Distance (m) from each point to the nearest wall or obstacle surface (capsules and
+    the circular wall), in chunks so memory stays bounded."""
+    x = np.asarray(x, dtype=float).ravel()
+    y = np.asarray(y, dtype=float).ravel()
+    out = np.full(len(x), np.inf)
+    if geom.circle is not None:
+        out = geom.circle - np.hypot(x, y)
+    c = geom.caps
+    if len(c):
+        step = max(1, 4_000_000 // len(c))
+        for lo in range(0, len(x), step):
+            px, py = x[lo:lo + step, None], y[lo:lo + step, None]
+            d = np.sqrt(point_segment_d2(px, py, c[:, 0], c[:, 1], c[:, 2], c[:, 3])) - c[:, 4]
+            out[lo:lo + step] = np.minimum(out[lo:lo + step], d.min(axis=1))
+    return out
+
+
+def free_mask(geom: Geometry, x, y, clear: float) -> np.ndarray:
+    """Are points (x, y) on the floor with every wall and obstacle at least ``clear`` m
+    away (the placement rule of robots and pucks)?"""
+    x = np.asarray(x, dtype=float).ravel()
+    y = np.asarray(y, dtype=float).ravel()
+    return floor_parity(geom, x, y) & (clearance(geom, x, y) >= clear)
+
+
+def sample_box(geom: Geometry, g: np.random.Generator, n: int):
+    """n points uniform in the floor's bounding box (the candidates placement filters)."""
+    x0, y0, x1, y1 = geom.bbox
+    return g.uniform(x0, x1, n), g.uniform(y0, y1, n)
+
+
+def free_area(geom: Geometry, clear: float, n: int = 256) -> float:
+    """Floor area (m^2) at least ``clear`` from every wall and obstacle, by counting an
+    n x n lattice of cell centres over the bounding box (about 0.4 % of the box per row
+    of cells at n = 256): what the fit checks of validation use."""
+    x0, y0, x1, y1 = geom.bbox
+    hx, hy = (x1 - x0) / n, (y1 - y0) / n
+    gx, gy = np.meshgrid(x0 + hx * (np.arange(n) + 0.5), y0 + hy * (np.arange(n) + 0.5))
+    return float(free_mask(geom, gx, gy, clear).sum()) * hx * hy
+
+
+# ------------------------------------------------------------------ validation
+
+
+def _cross(ox, oy, ax, ay, bx, by):
+    return (ax - ox) * (by - oy) - (ay - oy) * (bx - ox)
+
+
+def segments_cross(a, b) -> np.ndarray:
+    """(len(a), len(b)) flags: does segment a_i properly cross or touch segment b_j?
+    Rows are ax, ay, bx, by."""
+    a = np.asarray(a, dtype=float)[:, None, :]
+    b = np.asarray(b, dtype=float)[None, :, :]
+    d1 = _cross(b[..., 0], b[..., 1], b[..., 2], b[..., 3], a[..., 0], a[..., 1])
+    d2 = _cross(b[..., 0], b[..., 1], b[..., 2], b[..., 3], a[..., 2], a[..., 3])
+    d3 = _cross(a[..., 0], a[..., 1], a[..., 2], a[..., 3], b[..., 0], b[..., 1])
+    d4 = _cross(a[..., 0], a[..., 1], a[..., 2], a[..., 3], b[..., 2], b[..., 3])
+    return (d1 * d2 <= 0) & (d3 * d4 <= 0)
+
+
+def polygon_problem(vertices) -> str | None:
+    """Why ``vertices`` is not a simple polygon (fewer than 3 vertices, no area, or two
+    edges crossing), or None."""
+    v = np.asarray(vertices, dtype=float).reshape(-1, 2)
+    n = len(v)
+    if n < 3:
+        return f"needs at least 3 vertices, got {n}"
+    e = _edges(v)
+    hit = segments_cross(e, e)
+    for i in range(n):
+        for j in range(i + 1, n):
+            if j == i + 1 or (i == 0 and j == n - 1):
+                continue  # neighbours share a vertex
+            if hit[i, j]:
+                return f"is self-intersecting (edges {i} and {j} cross)"
+    if _shoelace(v) <= EPS:
+        return "encloses no area"
+    return None
+
+
+def _inside_arena(geom: Geometry, x, y, tol: float = 1e-6) -> np.ndarray:
+    """Points on the arena's floor or within ``tol`` m of its outline (obstacles ignored)."""
+    x = np.asarray(x, dtype=float).ravel()
+    y = np.asarray(y, dtype=float).ravel()
+    if geom.circle is not None:
+        return np.hypot(x, y) <= geom.circle + tol
+    e = _edges(geom.outline)
+    out = Geometry(caps=np.column_stack([e, np.zeros(len(e))]), parity=np.ones(len(e), int),
+                   circle=None, bound=geom.bound, bbox=geom.bbox, area=0.0,
+                   outline=geom.outline)
+    near = np.sqrt(point_segment_d2(x[:, None], y[:, None], e[:, 0], e[:, 1], e[:, 2],
+                                    e[:, 3])).min(axis=1) <= tol
+    return floor_parity(out, x, y) | near
+
+
+def obstacle_problem(arena, i: int) -> str | None:
+    """Why ``arena.obstacles[i]`` is not inside the arena (or overlaps an earlier rectangle
+    obstacle, which the even-odd rule cannot tell apart), or None. A disc's centre must be
+    on the floor; a wall's ends on the floor or on the outline (walls may meet the outer
+    wall); a rectangle wholly inside the arena, apart from every other rectangle."""
+    geom = _build(json.dumps({**asdict(arena), "obstacles": []}, sort_keys=True))
+    ob = arena.obstacles[i]
+    if ob.kind == "disc":
+        pts = np.array([[ob.x, ob.y]])
+    elif ob.kind == "wall":
+        pts = np.array([ob.start, ob.end], dtype=float)
+    else:
+        pts = _rect_corners(ob.x, ob.y, ob.width, ob.height, ob.angle_deg)
+    if not _inside_arena(geom, pts[:, 0], pts[:, 1]).all():
+        return "lies (partly) outside the arena"
+    if ob.kind == "rectangle":
+        mine = _edges(pts)
+        if geom.circle is None and segments_cross(mine, _edges(geom.outline)).any():
+            return "crosses the arena's outline"
+        for j, other in enumerate(arena.obstacles[:i]):
+            if other.kind != "rectangle":
+                continue
+            theirs = _rect_corners(other.x, other.y, other.width, other.height,
+                                   other.angle_deg)
+            og = Geometry(caps=np.column_stack([_edges(theirs), np.zeros(4)]),
+                          parity=np.ones(4, int), circle=None, bound=0.0, bbox=(0, 0, 0, 0),
+                          area=0.0, outline=theirs)
+            mg = Geometry(caps=np.column_stack([mine, np.zeros(4)]), parity=np.ones(4, int),
+                          circle=None, bound=0.0, bbox=(0, 0, 0, 0), area=0.0, outline=pts)
+            if (segments_cross(mine, _edges(theirs)).any()
+                    or floor_parity(og, pts[:1, 0], pts[:1, 1]).any()
+                    or floor_parity(mg, theirs[:1, 0], theirs[:1, 1]).any()):
+                return f"overlaps arena.obstacles[{j}] (rectangles may not overlap)"
+    return None
+
+
+# ------------------------------------------------------------------ the kernels' grid
+
+
+@dataclass(frozen=True)
+class WallGrid:
+    """The capsules binned into a G x G grid of ``cell`` m laid over the square
+    [-bound, bound]^2 (the same origin as the puck and robot grids): ``start`` (G*G + 1)
+    offsets into ``idx`` (the capsule indices of each cell, in index order); ``ref`` (G*G, 2)
+    each cell's reference point and ``ref_floor`` (G*G,) its parity status (1: floor)."""
+
+    G: int
+    cell: float
+    n_caps: int
+    start: np.ndarray
+    idx: np.ndarray
+    ref: np.ndarray
+    ref_floor: np.ndarray
+
+
+def grid_cell_size(geom: Geometry, reach: float) -> float:
+    """The wall grid's cell size, m: the largest query reach, coarser where the arena
+    would need more than :data:`MAX_CELLS` cells."""
+    return float(max(reach, 2.0 * geom.bound / math.sqrt(MAX_CELLS), 1e-3))
+
+
+def grid_side(geom: Geometry, reach: float) -> int:
+    """Cells along the wall grid's side."""
+    return max(1, int(math.ceil(2.0 * geom.bound / grid_cell_size(geom, reach))))
+
+
+def bin_walls(geom: Geometry, reach: float) -> WallGrid:
+    """Bin every capsule into each cell its centreline comes within ``radius + reach`` m of
+    (``reach``: the largest distance from a query point at which a capsule can matter), so
+    that a point query scans its own cell only; each cell's reference point is its centre,
+    moved where it lies within 1e-4 cell of a parity edge, so float32 rounding in the kernels
+    cannot misjudge which side of an edge it is on."""
+    cell = grid_cell_size(geom, reach)
+    G = grid_side(geom, reach)
+    B = geom.bound
+    c = geom.caps
+    lists: list[list[int]] = [[] for _ in range(G * G)]
+    for k, (ax, ay, bx, by, r) in enumerate(c):
+        m = r + reach
+        ix0 = max(0, int(math.floor((min(ax, bx) - m + B) / cell)))
+        ix1 = min(G - 1, int(math.floor((max(ax, bx) + m + B) / cell)))
+        iy0 = max(0, int(math.floor((min(ay, by) - m + B) / cell)))
+        iy1 = min(G - 1, int(math.floor((max(ay, by) + m + B) / cell)))
+        iy, ix = np.mgrid[iy0:iy1 + 1, ix0:ix1 + 1]
+        # the cell's nearest point to the segment is within m: test the cell's centre against
+        # the segment's distance minus half the cell's diagonal (a superset, which is enough)
+        cx = -B + (ix + 0.5) * cell
+        cy = -B + (iy + 0.5) * cell
+        d = np.sqrt(point_segment_d2(cx, cy, ax, ay, bx, by))
+        keep = d <= m + cell * math.sqrt(0.5) + 1e-6
+        for cid in (iy[keep] * G + ix[keep]).ravel():
+            lists[int(cid)].append(k)
+    counts = np.array([len(v) for v in lists], dtype=np.int64)
+    start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+    idx = np.array([k for v in lists for k in v], dtype=np.int32)
+    iy, ix = np.divmod(np.arange(G * G), G)
+    ref = np.column_stack([-B + (ix + 0.5) * cell, -B + (iy + 0.5) * cell])
+    edges = c[geom.parity == 1]
+    if len(edges):
+        for tries in range(8):
+            d = np.sqrt(point_segment_d2(ref[:, :1], ref[:, 1:], edges[:, 0], edges[:, 1],
+                                         edges[:, 2], edges[:, 3])).min(axis=1)
+            bad = d < 1e-4 * cell
+            if not bad.any():
+                break
+            ref[bad] += np.array([0.1237, 0.0713]) * cell * (tries + 1) / 8
+    ref_floor = floor_parity(geom, ref[:, 0], ref[:, 1]).astype(np.int32)
+    return WallGrid(G=G, cell=cell, n_caps=len(c), start=start, idx=idx, ref=ref,
+                    ref_floor=ref_floor)
+
+
+def walls_grid(arena, reach: float) -> WallGrid:
+    """:func:`bin_walls` of a (validated) ``ArenaConfig``, cached by its contents."""
+    return _walls_grid(_key(arena), float(reach))
+
+
+@functools.lru_cache(maxsize=16)
+def _walls_grid(key: str, reach: float) -> WallGrid:
+    return bin_walls(_build(key), reach)

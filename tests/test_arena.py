@@ -1,0 +1,295 @@
+"""Arenas beyond the paper's circle: geometry as scenario data, and the robot in that world.
+
+One maze (a rectangle with thin and thick walls, pillars and a block) is compiled once per
+driver: hand-placed tests (sonar ranges to walls and obstacles, lines of sight blocked by
+them) use the env-parallel world; a long run in both drivers checks that no robot crosses a
+wall, no puck is placed or respawns in an obstacle or nearer than its clearance, and that
+the two drivers agree bit for bit. Bad input is refused with one line naming the field.
+"""
+
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lmms import arena
+from lmms.scenario import Scenario, ScenarioError, dumps_toml, from_dict, loads_toml, to_dict
+
+E = 4  # every world here: one size class of environments (one engine per driver)
+
+MAZE_OBSTACLES = [
+    {"kind": "wall", "start": [0.0, -5.0], "end": [0.0, 2.0], "thickness": 0.1},
+    {"kind": "wall", "start": [-7.0, 1.5], "end": [-3.0, 1.5], "thickness": 0.2},
+    {"kind": "disc", "x": 3.5, "y": 2.5, "radius": 0.5},
+    {"kind": "rectangle", "x": 4.0, "y": -2.5, "width": 2.0, "height": 1.5, "angle_deg": 20.0},
+    {"kind": "disc", "x": -4.0, "y": -2.5, "radius": 0.3},
+]
+
+
+def maze(**arena_fields) -> Scenario:
+    """A 14 m x 10 m rectangle with MAZE_OBSTACLES, 12 robots and 16 pucks."""
+    d = to_dict(Scenario.paper(history=5))
+    d["arena"].update(shape="rectangle", width=14.0, height=10.0,
+                      obstacles=[dict(o) for o in MAZE_OBSTACLES])
+    d["arena"].update(arena_fields)
+    d["robots"]["count"] = 12
+    d["pucks"].update(count=16, wall_clearance=0.5)
+    d["run"]["duration"] = 1000.0
+    d["schedule"]["events"] = []
+    return from_dict(d)
+
+
+# ------------------------------------------------------------------ scenario data
+
+
+def test_default_arena_is_written_as_before_and_round_trips():
+    """The paper's circle writes ``area`` alone (the scenario file is unchanged); other
+    shapes and obstacles round-trip through TOML with only the fields their kind uses."""
+    text = dumps_toml(Scenario())
+    assert "[arena]\narea = 315.0\n\n[robots]" in text
+    sc = maze()
+    text = dumps_toml(sc)
+    assert loads_toml(text) == sc
+    assert text.count("[[arena.obstacles]]") == len(MAZE_OBSTACLES)
+    assert 'kind = "disc"\nx = 3.5\ny = 2.5\nradius = 0.5\n' in text
+
+
+def test_geometry_areas_and_floor():
+    """Floor area: the rectangle's less the obstacles'; the even-odd floor test knows the
+    block's inside from the outside and the outside of the rectangle."""
+    sc = maze()
+    g = arena.build(sc.arena)
+    walls = 7.0 * 0.1 + math.pi * 0.05 ** 2 + 4.0 * 0.2 + math.pi * 0.1 ** 2
+    assert g.area == pytest.approx(140.0 - walls - math.pi * 0.25 - 3.0 - math.pi * 0.09)
+    assert sc.arena.radius == pytest.approx(math.hypot(7.0, 5.0))
+    fl = arena.floor_parity(g, [4.0, 6.0, 7.5, -6.0], [-2.5, -4.0, 0.0, 4.0])
+    assert fl.tolist() == [False, True, False, True]
+
+
+@pytest.mark.parametrize("change,needle", [
+    ({"shape": "polygon", "vertices": [[0, 0], [4, 4], [4, 0], [0, 4]]},
+     "arena.vertices is self-intersecting"),
+    ({"shape": "polygon", "vertices": [[0, 0], [4, 0]]}, "arena.vertices needs at least 3"),
+    ({"obstacles": [{"kind": "disc", "x": 9.0, "y": 0.0, "radius": 0.5}]},
+     "arena.obstacles[0] (disc at (9.0, 0.0)) lies (partly) outside the arena"),
+    ({"obstacles": [{"kind": "rectangle", "x": 6.5, "y": 0.0, "width": 2.0, "height": 1.0}]},
+     "arena.obstacles[0] (rectangle"),
+    ({"obstacles": [{"kind": "rectangle", "x": 0.0, "y": 0.0, "width": 2.0, "height": 2.0},
+                    {"kind": "rectangle", "x": 1.0, "y": 1.0, "width": 2.0, "height": 2.0}]},
+     "arena.obstacles[1] (rectangle at (1.0, 1.0)) overlaps arena.obstacles[0]"),
+    ({"obstacles": [{"kind": "blob"}]}, "arena.obstacles[0].kind must be one of"),
+    ({"shape": "square"}, "arena.shape must be one of"),
+    ({"obstacles": [{"kind": "wall", "start": [1.0, 1.0], "end": [1.0, 1.0]}]},
+     "arena.obstacles[0] has start == end"),
+])
+def test_bad_arena_is_refused_naming_the_field(change, needle):
+    d = to_dict(Scenario())
+    d["arena"].update(shape="rectangle", width=14.0, height=10.0)
+    d["arena"].update(change)
+    with pytest.raises(ScenarioError) as err:
+        from_dict(d)
+    assert needle in str(err.value)
+
+
+def test_bodies_that_do_not_fit_the_free_floor_are_refused():
+    """The fit checks count the free floor, not the outline: a rectangle mostly filled by a
+    block holds fewer robots and pucks."""
+    d = to_dict(Scenario())
+    d["arena"].update(shape="rectangle", width=6.0, height=6.0, obstacles=[
+        {"kind": "rectangle", "x": 0.0, "y": 0.0, "width": 5.0, "height": 5.0}])
+    d["pucks"]["wall_clearance"] = 0.05
+    with pytest.raises(ScenarioError, match=r"robots\.count=20 robots .* do not fit in the"):
+        from_dict(d)
+    d["robots"]["count"] = 2
+    d["pucks"]["count"] = 200
+    with pytest.raises(ScenarioError, match=r"pucks\.count=200 pucks"):
+        from_dict(d)
+
+
+def test_cli_refuses_a_bad_arena_with_one_line(tmp_path):
+    """exit 2, one line naming the field, nothing runs (no output directory)."""
+    sc = to_dict(Scenario())
+    f = tmp_path / "bad.toml"
+    f.write_text(dumps_toml(Scenario()).replace(
+        "[arena]\narea = 315.0\n",
+        '[arena]\nshape = "polygon"\nvertices = [[0.0, 0.0], [4.0, 4.0], [4.0, 0.0], '
+        '[0.0, 4.0]]\n'))
+    assert sc  # the default scenario's text was the template
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, "-m", "lmms.cli", "run", str(f), "--quiet", "--out",
+                        str(out)], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2, p.stderr
+    assert "arena.vertices is self-intersecting" in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_well_mixed_levels_refuse_walled_arenas():
+    from lmms.models.common import check_scenario
+
+    with pytest.raises(ValueError, match="model only the paper's empty circle"):
+        check_scenario(maze())
+
+
+# ------------------------------------------------------------------ kernels
+
+
+@pytest.fixture(scope="module")
+def maze_world(ti_runtime):
+    from lmms.kernels.world import World
+
+    w = World(maze(), E, seed=5, driver="env")
+    w.reset()
+    yield w
+    w.close()
+
+
+def blank(w):
+    """Every robot removed, every puck slot empty, histories' triggers reset."""
+    st = w.state()
+    st["alive"][:] = 0
+    st["ptype"][:] = -1
+    st["px"][:] = 0.0
+    st["py"][:] = 0.0
+    st["odo"][:] = 0.0
+    st["tick"][:] = 0
+    st["avoid_dir"][:] = 0
+    st["wphase"][:] = 0
+    st["wtimer"][:] = 100.0
+    st["wrate"][:] = 0.0
+    st["last_obs"][:] = -1
+    st["heading"][:] = 0.0
+    st["hc"][:] = 1.0
+    st["hs"][:] = 0.0
+    st["task"][:] = 0
+    return st
+
+
+def put_robot(st, e, i, x, y, heading=0.0, task=0, odo=0.0):
+    st["alive"][e, i] = 1
+    st["rx"][e, i], st["ry"][e, i] = x, y
+    st["hc"][e, i], st["hs"][e, i] = math.cos(heading), math.sin(heading)
+    st["heading"][e, i] = np.arctan2(np.float32(math.sin(heading)),
+                                     np.float32(math.cos(heading)))
+    st["task"][e, i] = task
+    st["odo"][e, i] = odo
+
+
+def test_sonar_range_to_walls_and_obstacles_is_exact(maze_world):
+    """Hand-placed robots: the echo of a thin wall, a pillar, the outer wall and a wall seen
+    obliquely is the gap from the body surface, to 1 mm, at the right bearing; a wall
+    behind the robot is not heard."""
+    from lmms.kernels.sensors import FAR
+
+    w = maze_world
+    rr = w.RR
+    cases = [  # (x, y, heading, expected gap or None, expected bearing)
+        (-0.8, -1.0, 0.0, 0.8 - 0.05 - rr, 0.0),  # thin wall (x = 0, 0.1 thick) ahead
+        (2.2, 2.5, 0.0, 1.3 - 0.5 - rr, 0.0),  # pillar of radius 0.5
+        (6.0, 0.0, 0.0, 1.0 - rr, 0.0),  # the outer wall at x = 7
+        (-0.8, -1.0, math.pi / 4, 0.8 - 0.05 - rr, -math.pi / 4),  # the thin wall, oblique
+        (-0.6, -1.0, math.pi, None, 0.0),  # the thin wall is behind
+        (-5.0, 0.9, math.pi / 2, 0.6 - 0.1 - rr, 0.0),  # thick wall (0.2) at y = 1.5
+        (-4.0, -3.5, math.pi / 2, 1.0 - 0.3 - rr, 0.0),  # the small pillar
+        (4.0, 0.0, -math.pi / 2, None, 0.0),  # the block is out of range (its top ~1.05 m)
+    ]
+    for start in range(0, len(cases), E):
+        st = blank(w)
+        for e, (x, y, h, _, _) in enumerate(cases[start:start + E]):
+            put_robot(st, e, 0, x, y, heading=h)
+        w.load_state(st)
+        w.clear()
+        son = w.sonar_readings()
+        for e, (x, y, h, gap, bear) in enumerate(cases[start:start + E]):
+            d, b = son[e, 0]
+            if gap is None:
+                assert d == pytest.approx(FAR), (start + e, d)
+            else:
+                assert abs(d - gap) < 1e-3, (start + e, d, gap)
+                assert abs(b - bear) < 1e-3, (start + e, b, bear)
+
+
+def test_a_puck_or_robot_behind_a_wall_is_neither_recorded_nor_servoed_to(maze_world):
+    """Red pucks 3.5 m ahead of a red forager due to observe: behind the thin wall (env 0)
+    and behind the pillar (env 2) they are not recorded and not servoed to; with the line
+    of sight clear (env 1) the puck is both. A robot beacon behind the wall (env 3) is not
+    recorded."""
+    from lmms.kernels.world import VISUAL_SERVOING
+
+    w = maze_world
+    st = blank(w)
+    put_robot(st, 0, 0, -2.0, -2.0, odo=2.5)
+    st["px"][0, 0], st["py"][0, 0], st["ptype"][0, 0] = 1.5, -2.0, 0
+    put_robot(st, 1, 0, -2.0, 3.5, odo=2.5)
+    st["px"][1, 0], st["py"][1, 0], st["ptype"][1, 0] = 1.5, 3.5, 0
+    put_robot(st, 2, 0, 1.0, 2.5, odo=2.5)
+    st["px"][2, 0], st["py"][2, 0], st["ptype"][2, 0] = 5.0, 2.5, 0
+    put_robot(st, 3, 0, -2.0, -3.0, odo=2.5)
+    put_robot(st, 3, 1, 1.5, -3.0, heading=math.pi / 2)
+    w.load_state(st)
+    w.clear()
+    w.advance(1)
+    beh = w.state()["beh"]
+    m = w.metrics()
+    assert m["obs"][:3].tolist() == [1, 1, 1] and m["obs"][3] >= 1
+    assert m["pseen"][:3].tolist() == [0, 1, 0]
+    assert [beh[e, 0] == VISUAL_SERVOING for e in range(3)] == [False, True, False]
+    assert m["rseen"][3] == 0
+
+
+def _check_free(geom, st, rr, puck_clear, where):
+    alive = st["alive"] != 0
+    x, y = st["rx"][alive], st["ry"][alive]
+    assert arena.floor_parity(geom, x, y).all(), where
+    assert arena.clearance(geom, x, y).min() >= rr - 1e-4, where
+    have = st["ptype"] >= 0
+    px, py = st["px"][have], st["py"][have]
+    assert arena.floor_parity(geom, px, py).all(), where
+    assert arena.clearance(geom, px, py).min() >= puck_clear - 1e-4, where
+
+
+def _crossed(geom, x0, y0, x1, y1):
+    """Did any move (x0, y0) -> (x1, y1) cross a capsule's centreline?"""
+    c = geom.caps
+    c = c[(c[:, 0] != c[:, 2]) | (c[:, 1] != c[:, 3])]  # discs: the clearance test's
+    moves = np.column_stack([x0, y0, x1, y1])
+    return arena.segments_cross(moves[(x0 != x1) | (y0 != y1)], c[:, :4]).any()
+
+
+def test_maze_no_robot_crosses_a_wall_and_pucks_respawn_on_free_floor(maze_world, ti_runtime):
+    """10^4 ticks of the maze in both drivers: every 20 ticks no robot moved across a
+    wall, every robot clears every wall by its radius, every puck lies on the floor at its
+    clearance (placement and respawn), and the drivers' states and metrics are identical."""
+    from lmms.kernels.world import World
+
+    sc = maze()
+    geom = arena.build(sc.arena)
+    worlds = {"env": maze_world, "robot": World(sc, E, seed=5, driver="robot")}
+    try:
+        for w in worlds.values():
+            w.reset()
+        clear = worlds["env"].puck_clear
+        rr = worlds["env"].RR
+        prev = {k: w.state() for k, w in worlds.items()}
+        _check_free(geom, prev["env"], rr, clear, "placement")
+        for chunk in range(500):
+            for k, w in worlds.items():
+                w.advance(20)
+                st = w.state()
+                p = prev[k]
+                alive = st["alive"] != 0
+                assert not _crossed(geom, p["rx"][alive], p["ry"][alive], st["rx"][alive],
+                                    st["ry"][alive]), (k, chunk)
+                _check_free(geom, st, rr, clear, (k, chunk))
+                prev[k] = st
+            if chunk % 100 == 99:
+                for key in prev["env"]:
+                    assert np.array_equal(prev["env"][key], prev["robot"][key]), (chunk, key)
+        ma, mb = worlds["env"].metrics(), worlds["robot"].metrics()
+        for key in ma:
+            assert np.array_equal(ma[key], mb[key]), key
+        assert ma["collected"].sum() > 20  # pucks were taken and respawned
+        assert ma["respawn_fail"].sum() == 0 and ma["obs"].sum() > 0
+    finally:
+        worlds["robot"].close()
