@@ -2,7 +2,7 @@
 modules has no cycle, no module imports another's private (underscore) names, and
 dependencies point down the layers:
 
-    spec (scenario, rule, schedule, metrics, result, io, tables, version, checkpoint)
+    spec (scenario, arena, rule, schedule, metrics, result, io, tables, version, checkpoint)
       <- levels (lmms.kernels, lmms.models; never each other)
       <- runner (runner, recorder, resources) <- plots (plots, render) <- studies <- cli
       <- the top-level package ``lmms`` (the facade)
@@ -32,7 +32,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: prefix equal to it or a package prefix of it.
 LAYERS: list[tuple[str, tuple[str, ...]]] = [
     ("spec", ("lmms.scenario", "lmms.rule", "lmms.schedule", "lmms.metrics", "lmms.result",
-              "lmms.io", "lmms.tables", "lmms.version", "lmms.checkpoint", "lmms.process")),
+              "lmms.io", "lmms.tables", "lmms.version", "lmms.checkpoint", "lmms.process",
+              "lmms.arena")),
     ("levels", ("lmms.kernels", "lmms.models")),
     ("runner", ("lmms.runner", "lmms.recorder", "lmms.resources")),
     ("plots", ("lmms.plots", "lmms.render")),

@@ -201,7 +201,7 @@ def test_sonar_range_to_walls_and_obstacles_is_exact(maze_world):
         w.load_state(st)
         w.clear()
         son = w.sonar_readings()
-        for e, (x, y, h, gap, bear) in enumerate(cases[start:start + E]):
+        for e, (*_, gap, bear) in enumerate(cases[start:start + E]):
             d, b = son[e, 0]
             if gap is None:
                 assert d == pytest.approx(FAR), (start + e, d)
