@@ -70,6 +70,28 @@ _CONDITIONAL = {"model.pucks_other_rate": 2.0, "model.pucks_own_extra": 0.7,
 #: (events: ``schedule.events.<action>.field``).
 FIELDS: dict[str, FieldDoc] = {
     "arena.area": FieldDoc("m²", "> 0; the robots and the pucks must fit (below)", bad=(0.0,)),
+    "arena.shape": FieldDoc("", _choices(("circle", "rectangle", "polygon")),
+                            ok=("rectangle",), bad=("square",)),
+    "arena.width": FieldDoc("m", '> 0 (used with `shape = "rectangle"`)', bad=(0.0,),
+                            context={"arena.shape": "rectangle"}),
+    "arena.height": FieldDoc("m", '> 0 (used with `shape = "rectangle"`)', bad=(-1.0,),
+                             context={"arena.shape": "rectangle"}),
+    "arena.vertices": FieldDoc(
+        "m", 'with `shape = "polygon"` only: at least 3 points `[x, y]`, a simple polygon (no '
+        "two edges cross) enclosing some area; the robots and pucks must fit on its floor",
+        ok=([[-10.0, -10.0], [10.0, -10.0], [10.0, 10.0], [-10.0, 10.0]],),
+        bad=([[0.0, 0.0], [9.0, 9.0], [9.0, 0.0], [0.0, 9.0]], [[0.0, 0.0], [9.0, 0.0]]),
+        context={"arena.shape": "polygon"}),
+    "arena.obstacles": FieldDoc(
+        "", '`[[arena.obstacles]]` tables: `kind = "disc"` (`x`, `y`, `radius` > 0), '
+        '`"rectangle"` (`x`, `y`, `width`, `height` > 0, `angle_deg`) or `"wall"` (`start`, '
+        "`end` = [x, y], `thickness` >= 0). A disc's centre and a wall's ends must be on the "
+        "floor (a wall may end on the outer wall), a rectangle wholly inside the arena and "
+        "apart from every other rectangle",
+        ok=([S.ObstacleConfig(kind="disc", x=3.0, y=0.0, radius=0.5)],),
+        bad=([S.ObstacleConfig(kind="disc", x=20.0, y=0.0)],
+             [S.ObstacleConfig(kind="rectangle", width=0.0)],
+             [S.ObstacleConfig(kind="cube")])),
     "robots.count": FieldDoc("robots", ">= 1; the robots, 5 cm of clearance around each, "
                              "cover at most half the floor", ok=(1,), bad=(0, 100000)),
     "robots.diameter": FieldDoc("m", "> 0", bad=(0.0,)),

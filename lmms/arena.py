@@ -63,7 +63,9 @@ class Geometry:
         return len(self.caps) > 0
 
 
-def _rect_corners(cx: float, cy: float, w: float, h: float, angle_deg: float) -> np.ndarray:
+def rect_corners(cx: float, cy: float, w: float, h: float, angle_deg: float) -> np.ndarray:
+    """(4, 2) corners, m, of a ``w`` x ``h`` rectangle centred at (cx, cy), turned by
+    ``angle_deg`` counter-clockwise (in order, counter-clockwise)."""
     a = math.radians(angle_deg)
     c, s = math.cos(a), math.sin(a)
     loc = np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]])
@@ -85,7 +87,7 @@ def _shoelace(v: np.ndarray) -> float:
 def outline_of(arena) -> np.ndarray:
     """The arena outline's vertices ((n, 2), m), empty for the circle."""
     if arena.shape == "rectangle":
-        return _rect_corners(0.0, 0.0, float(arena.width), float(arena.height), 0.0)
+        return rect_corners(0.0, 0.0, float(arena.width), float(arena.height), 0.0)
     if arena.shape == "polygon":
         return np.asarray(arena.vertices, dtype=float).reshape(-1, 2)
     return np.zeros((0, 2))
@@ -101,7 +103,7 @@ def _obstacle_caps(ob) -> tuple[list, list, float]:
     if ob.kind == "disc":
         return [[ob.x, ob.y, ob.x, ob.y, ob.radius]], [0], math.pi * ob.radius ** 2
     if ob.kind == "rectangle":
-        e = _edges(_rect_corners(ob.x, ob.y, ob.width, ob.height, ob.angle_deg))
+        e = _edges(rect_corners(ob.x, ob.y, ob.width, ob.height, ob.angle_deg))
         return [list(r) + [0.0] for r in e], [1] * 4, ob.width * ob.height
     (ax, ay), (bx, by) = ob.start, ob.end
     r = 0.5 * ob.thickness
@@ -292,7 +294,7 @@ def obstacle_problem(arena, i: int) -> str | None:
     elif ob.kind == "wall":
         pts = np.array([ob.start, ob.end], dtype=float)
     else:
-        pts = _rect_corners(ob.x, ob.y, ob.width, ob.height, ob.angle_deg)
+        pts = rect_corners(ob.x, ob.y, ob.width, ob.height, ob.angle_deg)
     if not _inside_arena(geom, pts[:, 0], pts[:, 1]).all():
         return "lies (partly) outside the arena"
     if ob.kind == "rectangle":
@@ -302,7 +304,7 @@ def obstacle_problem(arena, i: int) -> str | None:
         for j, other in enumerate(arena.obstacles[:i]):
             if other.kind != "rectangle":
                 continue
-            theirs = _rect_corners(other.x, other.y, other.width, other.height,
+            theirs = rect_corners(other.x, other.y, other.width, other.height,
                                    other.angle_deg)
             og = Geometry(caps=np.column_stack([_edges(theirs), np.zeros(4)]),
                           parity=np.ones(4, int), circle=None, bound=0.0, bbox=(0, 0, 0, 0),

@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from lmms import arena as arena_geometry
 from lmms.io import atomic_write
 from lmms.kernels.status import ACTIVE, STOPPED
 from lmms.plots import DPI, new_figure
@@ -109,8 +110,11 @@ def _shade(colour: str, amount: float) -> tuple[float, float, float]:
 
 
 def arena_radius(sc: Scenario) -> float:
-    """Radius (m) of the scenario's circular arena."""
-    return math.sqrt(float(sc.arena.area) / math.pi)
+    """Radius (m) of the scenario's circular arena; for a rectangle or polygon, of the disc
+    around the origin that holds it (what the view frames)."""
+    if sc.arena.shape == "circle":
+        return math.sqrt(float(sc.arena.area) / math.pi)
+    return float(sc.arena.radius)
 
 
 def choose_view(sc: Scenario, view: str = "auto") -> str:
@@ -137,20 +141,54 @@ def shares_title(frame: Frame, sc: Scenario) -> str:
 # ------------------------------------------------------------------------------ disc view
 
 
-def _arena_axes(ax, R: float) -> None:
-    """Equal-aspect axes framing the arena, the floor and the wall; ticks in metres."""
+def _arena_axes(ax, R: float, sc: Scenario | None = None) -> None:
+    """Equal-aspect axes framing the arena, the floor and the wall (and, for an arena with
+    walls, :func:`_draw_walls`); ticks in metres. ``ax.patches[0]`` is the floor (callers
+    clip cones and density maps to it)."""
     ax.set_aspect("equal")
     pad = 1.03 * R
     ax.set_xlim(-pad, pad)
     ax.set_ylim(-pad, pad)
-    ax.add_patch(_mpl().Circle((0, 0), R, facecolor=FLOOR_COLOUR, edgecolor="none", zorder=0))
-    ax.add_patch(_mpl().Circle((0, 0), R, facecolor="none", edgecolor=WALL_COLOUR,
-                        linewidth=2.0, zorder=5))
+    if sc is not None and sc.arena.shape != "circle":
+        from matplotlib.patches import Polygon
+
+        outline = arena_geometry.outline_of(sc.arena)
+        ax.add_patch(Polygon(outline, closed=True, facecolor=FLOOR_COLOUR, edgecolor="none",
+                             zorder=0))
+        ax.add_patch(Polygon(outline, closed=True, facecolor="none", edgecolor=WALL_COLOUR,
+                             linewidth=2.0, zorder=5))
+    else:
+        ax.add_patch(_mpl().Circle((0, 0), R, facecolor=FLOOR_COLOUR, edgecolor="none",
+                                   zorder=0))
+        ax.add_patch(_mpl().Circle((0, 0), R, facecolor="none", edgecolor=WALL_COLOUR,
+                                   linewidth=2.0, zorder=5))
+    if sc is not None and sc.arena.obstacles:
+        _draw_walls(ax, sc, R)
     ax.tick_params(labelsize=7, length=2)
     ax.xaxis.set_major_formatter("{x:g}")
     ax.yaxis.set_major_formatter("{x:g} m")
     for s in ax.spines.values():
         s.set_visible(False)
+
+
+def _draw_walls(ax, sc: Scenario, R: float) -> None:
+    """The obstacles, in the wall's colour: discs, rectangles, and walls as lines as thick
+    as they are (at least a point)."""
+    from matplotlib.patches import Polygon
+
+    ppm = _points_per_metre(ax, R)
+    for ob in sc.arena.obstacles:
+        if ob.kind == "disc":
+            ax.add_patch(_mpl().Circle((ob.x, ob.y), ob.radius, facecolor=WALL_COLOUR,
+                                       edgecolor="none", zorder=5))
+        elif ob.kind == "rectangle":
+            corners = arena_geometry.rect_corners(ob.x, ob.y, ob.width, ob.height,
+                                                   ob.angle_deg)
+            ax.add_patch(Polygon(corners, closed=True, facecolor=WALL_COLOUR,
+                                 edgecolor="none", zorder=5))
+        else:
+            ax.plot([ob.start[0], ob.end[0]], [ob.start[1], ob.end[1]], color=WALL_COLOUR,
+                    linewidth=max(1.0, ob.thickness * ppm), solid_capstyle="round", zorder=5)
 
 
 def _points_per_metre(ax, R: float) -> float:
@@ -169,7 +207,7 @@ def draw_discs(ax, frame: Frame, sc: Scenario, *, cones: bool = False,
     failed grey), optionally camera cones (``cones``) and the path through the earlier
     frames ``trail`` (oldest first; the robots' positions then, joined to now)."""
     R = arena_radius(sc)
-    _arena_axes(ax, R)
+    _arena_axes(ax, R, sc)
     cols = task_colours(sc.tasks.names)
     ppm = _points_per_metre(ax, R)
     active = frame.status == ACTIVE
@@ -256,7 +294,12 @@ def density_maps(frame: Frame, sc: Scenario, bins: int | None = None
     edges = np.linspace(-R, R, b + 1)
     cell = (edges[1] - edges[0]) ** 2
     mid = 0.5 * (edges[1:] + edges[:-1])
-    outside = np.hypot(*np.meshgrid(mid, mid)) > R
+    if sc.arena.is_default:
+        outside = np.hypot(*np.meshgrid(mid, mid)) > R
+    else:  # off the floor: outside the outline or inside an obstacle
+        gx, gy = np.meshgrid(mid, mid)
+        geom = arena_geometry.build(sc.arena)
+        outside = ~arena_geometry.free_mask(geom, gx, gy, 0.0).reshape(gx.shape)
     K = len(sc.tasks.names)
 
     def maps(x, y, kind, sel):
@@ -295,7 +338,7 @@ def draw_density(axes: Sequence, frame: Frame, sc: Scenario, *, bins: int | None
     panels += [(pucks[k], vp, c, f"{n} pucks") for k, (n, c) in
                enumerate(zip(names, cols, strict=True))]
     for ax, (m, vmax, c, label) in zip(axes, panels, strict=True):
-        _arena_axes(ax, R)
+        _arena_axes(ax, R, sc)
         cmap = _mpl().colors.LinearSegmentedColormap.from_list(
             label, ["white", _shade(c, 0.35)]).with_extremes(bad=(0.0, 0.0, 0.0, 0.0))
         im = ax.imshow(m, origin="lower", extent=(edges[0], edges[-1], edges[0], edges[-1]),

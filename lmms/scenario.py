@@ -531,9 +531,23 @@ def _show(value: Any) -> str:
     return repr(value)
 
 
+#: keys of issue 29 that are not built yet: refused with what to do instead
+NOT_BUILT = {
+    "arena.map": "floor plans from an image (arena.map) are not built yet: give the walls as "
+                 "[[arena.obstacles]] of kind \"wall\" or the outline as arena.vertices",
+    "arena.map_resolution": "floor plans from an image (arena.map, arena.map_resolution) are "
+                            "not built yet",
+    "pucks.sources": "puck sources by region (pucks.sources) are not built yet: pucks respawn "
+                     "uniformly on the free floor",
+}
+
+
 def _unknown_key(prefix: str, key: str, known: list[str]) -> ScenarioError:
     """Unknown ``prefix.key``; suggests a close key of the same table, else the same key in
-    another section (``robots.puck_history`` -> ``controller.puck_history``)."""
+    another section (``robots.puck_history`` -> ``controller.puck_history``). A key of
+    :data:`NOT_BUILT` says so."""
+    if f"{prefix}.{key}" in NOT_BUILT:
+        return ScenarioError(NOT_BUILT[f"{prefix}.{key}"])
     close = difflib.get_close_matches(key, known, n=1)
     hint = f" (did you mean '{prefix}.{close[0]}'?)" if close else ""
     if not close and "." not in prefix and "[" not in prefix:
