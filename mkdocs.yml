@@ -57,6 +57,7 @@ nav:
       - Checkpoints and resume: how-to/checkpoints.md
       - Pictures and animations: how-to/pictures.md
       - Calibrate the well-mixed levels: how-to/calibrate.md
+      - "Arenas: rectangles, polygons, walls and pillars": how-to/arenas.md
   - Reference:
       - Scenario fields: reference/scenario.md
       - Command line: reference/cli.md

@@ -845,7 +845,7 @@ def validate(sc: Scenario) -> Scenario:
     _check_run(sc.run)
     _check_schedule(sc)
     _check_model(sc.model)
-    _check_bodies_fit(sc.arena, sc.robots, sc.pucks)
+    _check_bodies_fit(sc.arena, sc.robots, sc.pucks, sc.run.dt)
     return sc
 
 
@@ -1228,13 +1228,21 @@ def _at_most(free: float, footprint: float) -> int | str:
     return math.floor(q) if math.isfinite(q) else "any number"
 
 
-def _check_bodies_fit(a: ArenaConfig, r: RobotsConfig, p: PucksConfig) -> None:
+def _check_bodies_fit(a: ArenaConfig, r: RobotsConfig, p: PucksConfig,
+                      dt: float = 0.1) -> None:
     """The robots, and separately the pucks, each with :data:`_FIT_CLEARANCE` around them,
     cover at most :data:`_FIT_SHARE` of the floor they are placed on (m^2: the arena for the
     robots, the disc inside the wall clearance for the pucks), so that placing them at
     random can succeed."""
     free = _FIT_SHARE * _robot_floor(a, r)
     robot_fp = _footprint(r.diameter)
+    if not a.is_default:
+        # a step shorter than the body radius: no move can jump a thin wall
+        _require(r.max_speed * dt < r.diameter / 2,
+                 f"run.dt={dt!r} s lets a robot at robots.max_speed={r.max_speed!r} m/s move "
+                 f"{r.max_speed * dt:.4g} m a tick, not less than its radius "
+                 f"({r.diameter / 2!r} m): it could pass through a thin wall of the "
+                 f"{a.shape} arena")
     where = (f"an arena of area {a.area!r} m^2" if a.is_default else
              f"the {_robot_floor(a, r):.4g} m^2 of free floor of the {a.shape} arena with "
              f"{len(a.obstacles)} obstacles")

@@ -373,7 +373,7 @@ def check_scenario(sc: Scenario) -> None:
     if not sc.arena.is_default:
         raise ValueError(
             f"arena.shape = {sc.arena.shape!r} with {len(sc.arena.obstacles)} obstacles: the "
-            "DES and ODE levels (and calibration, compare) model only the paper's empty "
+            "DES and ODE levels (and so lmms compare) model only the paper's empty "
             "circle so far; run the embodied level (lmms run)")
     if sc.robots.count < 1:
         raise ValueError(f"robots.count = {sc.robots.count!r}: must be >= 1")

@@ -83,11 +83,17 @@ def test_geometry_areas_and_floor():
     ({"shape": "square"}, "arena.shape must be one of"),
     ({"obstacles": [{"kind": "wall", "start": [1.0, 1.0], "end": [1.0, 1.0]}]},
      "arena.obstacles[0] has start == end"),
+    ({"run.dt": 0.4}, "run.dt=0.4 s lets a robot at robots.max_speed=0.5 m/s move"),
 ])
 def test_bad_arena_is_refused_naming_the_field(change, needle):
     d = to_dict(Scenario())
     d["arena"].update(shape="rectangle", width=14.0, height=10.0)
-    d["arena"].update(change)
+    if "run.dt" in change:
+        d["run"]["dt"] = change["run.dt"]
+        d["run"].update(duration=400.0, sample_interval=4.0, switch_window=40.0)
+        d["schedule"]["events"] = []
+    else:
+        d["arena"].update(change)
     with pytest.raises(ScenarioError) as err:
         from_dict(d)
     assert needle in str(err.value)
@@ -258,14 +264,16 @@ def _crossed(geom, x0, y0, x1, y1):
 
 
 def test_maze_no_robot_crosses_a_wall_and_pucks_respawn_on_free_floor(maze_world, ti_runtime):
-    """10^4 ticks of the maze in both drivers: every 20 ticks no robot moved across a
-    wall, every robot clears every wall by its radius, every puck lies on the floor at its
-    clearance (placement and respawn), and the drivers' states and metrics are identical."""
+    """10^4 ticks of the maze in both drivers (the robot driver one tick per launch): every
+    20 ticks no robot moved across a wall, every robot clears every wall by its radius,
+    every puck lies on the floor at its clearance (placement, respawn, and robots and pucks
+    added half-way), and the drivers' states and metrics are identical."""
     from lmms.kernels.world import World
 
     sc = maze()
     geom = arena.build(sc.arena)
-    worlds = {"env": maze_world, "robot": World(sc, E, seed=5, driver="robot")}
+    worlds = {"env": maze_world,
+              "robot": World(sc, E, seed=5, driver="robot", grid_serial=False)}
     try:
         for w in worlds.values():
             w.reset()
@@ -275,6 +283,15 @@ def test_maze_no_robot_crosses_a_wall_and_pucks_respawn_on_free_floor(maze_world
         _check_free(geom, prev["env"], rr, clear, "placement")
         for chunk in range(500):
             for k, w in worlds.items():
+                if chunk == 250:  # robots leave and join, pucks go and come: free floor only
+                    for e in range(E):
+                        g = np.random.default_rng([e, 29])
+                        w.fail_robots(e, [0, 1], mode="remove")
+                        w.add_robots(e, [0, 1], g)
+                        w.set_puck_count(e, 10, g)
+                        w.set_puck_count(e, 16, g)
+                    p = prev[k] = w.state()
+                    _check_free(geom, p, rr, clear, (k, "perturbed"))
                 w.advance(20)
                 st = w.state()
                 p = prev[k]
