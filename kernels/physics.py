@@ -70,7 +70,8 @@ class PhysicsMixin:
 
     @ti.func
     def resolve(self, e, i, robot_parallel: ti.template()):
-        """Phase 2: accept robot i's candidate move unless it would leave the arena or overlap
+        """Phase 2: accept robot i's candidate move unless it would leave the arena, touch a
+        wall or obstacle (:meth:`lmms.kernels.walls.WallsMixin.wall_hit`) or overlap
         another robot's old or candidate position. Robot-parallel: only robots with a body
         within ``free_r`` (found by the sonar's loop, ``move_free``) scan the grid; the
         others' moves cannot overlap anything (no body moves more than ``vmax * dt``)."""
@@ -78,9 +79,13 @@ class PhysicsMixin:
         y = self.cand_y[e, i]
         ok = 1
         if x != self.rx[e, i] or y != self.ry[e, i]:
-            if ti.static(self.circle_wall) and x * x + y * y > self.r_lim2:
-                ok = 0
-            elif ti.static(self.walls_on) and self.wall_hit(x, y, self.RR):
+            walled = False  # into the circular wall, or a wall or obstacle of the arena
+            if ti.static(self.circle_wall):
+                walled = x * x + y * y > self.r_lim2
+            if ti.static(self.walls_on):
+                if not walled:
+                    walled = self.wall_hit(x, y, self.RR)
+            if walled:
                 ok = 0
             else:
                 if ti.static(robot_parallel):
