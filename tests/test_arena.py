@@ -264,8 +264,9 @@ def _crossed(geom, x0, y0, x1, y1):
 
 
 def test_maze_no_robot_crosses_a_wall_and_pucks_respawn_on_free_floor(maze_world, ti_runtime):
-    """10^4 ticks of the maze in both drivers (the robot driver one tick per launch): every
-    20 ticks no robot moved across a wall, every robot clears every wall by its radius,
+    """10^4 ticks of the maze in both drivers (the robot driver one tick per launch), the
+    sonar nearly blind so that robots run into walls: every 20 ticks no robot moved across
+    a wall, every robot clears every wall by its radius,
     every puck lies on the floor at its clearance (placement, respawn, and robots and pucks
     added half-way), and the drivers' states and metrics are identical."""
     from lmms.kernels.world import World
@@ -274,9 +275,15 @@ def test_maze_no_robot_crosses_a_wall_and_pucks_respawn_on_free_floor(maze_world
     geom = arena.build(sc.arena)
     worlds = {"env": maze_world,
               "robot": World(sc, E, seed=5, driver="robot", grid_serial=False)}
+    sonar = (maze_world.sonar_range, maze_world.sonar_reach2)
     try:
         for w in worlds.values():
             w.reset()
+            # a 2-cm sonar: with the paper's 1 m, Avoiding turns every robot away long before
+            # it reaches a wall, and the collision test would go unexercised (checked: with
+            # wall collisions switched off this test still passed)
+            w.sonar_range = 0.02
+            w.sonar_reach2 = (0.02 + 2.0 * w.RR) ** 2
         clear = worlds["env"].puck_clear
         rr = worlds["env"].RR
         prev = {k: w.state() for k, w in worlds.items()}
@@ -310,3 +317,4 @@ def test_maze_no_robot_crosses_a_wall_and_pucks_respawn_on_free_floor(maze_world
         assert ma["respawn_fail"].sum() == 0 and ma["obs"].sum() > 0
     finally:
         worlds["robot"].close()
+        maze_world.sonar_range, maze_world.sonar_reach2 = sonar
