@@ -204,12 +204,40 @@ def clearance(geom: Geometry, x, y) -> np.ndarray:
     return out
 
 
+def near_walls(geom: Geometry, x, y, clear: float) -> np.ndarray:
+    """Is some capsule's surface nearer than ``clear`` m to each point (x, y)? Each capsule
+    tests only the points in its bounding box widened by its radius and ``clear`` (found in
+    the points sorted by x), so thousands of obstacles cost little."""
+    x = np.asarray(x, dtype=float).ravel()
+    y = np.asarray(y, dtype=float).ravel()
+    hit = np.zeros(len(x), dtype=bool)
+    if not len(geom.caps) or not len(x):
+        return hit
+    order = np.argsort(x, kind="stable")
+    xs = x[order]
+    for ax, ay, bx, by, r in geom.caps:
+        m = r + clear
+        lo = np.searchsorted(xs, min(ax, bx) - m, "left")
+        hi = np.searchsorted(xs, max(ax, bx) + m, "right")
+        if lo >= hi:
+            continue
+        idx = order[lo:hi]
+        yy = y[idx]
+        idx = idx[(yy >= min(ay, by) - m) & (yy <= max(ay, by) + m)]
+        if len(idx):
+            hit[idx] |= point_segment_d2(x[idx], y[idx], ax, ay, bx, by) < m * m
+    return hit
+
+
 def free_mask(geom: Geometry, x, y, clear: float) -> np.ndarray:
     """Are points (x, y) on the floor with every wall and obstacle at least ``clear`` m
     away (the placement rule of robots and pucks)?"""
     x = np.asarray(x, dtype=float).ravel()
     y = np.asarray(y, dtype=float).ravel()
-    return floor_parity(geom, x, y) & (clearance(geom, x, y) >= clear)
+    ok = floor_parity(geom, x, y) & ~near_walls(geom, x, y, clear)
+    if geom.circle is not None:
+        ok &= geom.circle - np.hypot(x, y) >= clear
+    return ok
 
 
 def sample_box(geom: Geometry, g: np.random.Generator, n: int):
@@ -282,12 +310,20 @@ def _inside_arena(geom: Geometry, x, y, tol: float = 1e-6) -> np.ndarray:
     return floor_parity(out, x, y) | near
 
 
-def obstacle_problem(arena, i: int) -> str | None:
+def outline_geometry(arena) -> Geometry:
+    """The :class:`Geometry` of the arena's outline alone (no obstacles)."""
+    d = asdict(arena)
+    d["obstacles"] = []
+    return _build(json.dumps(d, sort_keys=True))
+
+
+def obstacle_problem(arena, i: int, geom: Geometry | None = None) -> str | None:
     """Why ``arena.obstacles[i]`` is not inside the arena (or overlaps an earlier rectangle
     obstacle, which the even-odd rule cannot tell apart), or None. A disc's centre must be
     on the floor; a wall's ends on the floor or on the outline (walls may meet the outer
-    wall); a rectangle wholly inside the arena, apart from every other rectangle."""
-    geom = _build(json.dumps({**asdict(arena), "obstacles": []}, sort_keys=True))
+    wall); a rectangle wholly inside the arena, apart from every other rectangle.
+    ``geom``: :func:`outline_geometry` (computed when not given)."""
+    geom = outline_geometry(arena) if geom is None else geom
     ob = arena.obstacles[i]
     if ob.kind == "disc":
         pts = np.array([[ob.x, ob.y]])

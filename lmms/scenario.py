@@ -866,6 +866,7 @@ def _check_arena(a: ArenaConfig) -> None:
     elif a.vertices:
         raise ScenarioError(f"arena.vertices is set but arena.shape is {a.shape!r} "
                             "(vertices belong to shape = \"polygon\")")
+    outline = arena_geometry.outline_geometry(a) if a.obstacles else None
     for i, ob in enumerate(a.obstacles):
         n = f"arena.obstacles[{i}]"
         _require(ob.kind in arena_geometry.OBSTACLE_KINDS,
@@ -883,7 +884,7 @@ def _check_arena(a: ArenaConfig) -> None:
             _require(ob.thickness >= 0, f"{n}.thickness must be >= 0, got {ob.thickness!r}")
             _require(ob.start != ob.end, f"{n} has start == end (a wall needs a length; "
                      "use a disc)")
-        why = arena_geometry.obstacle_problem(a, i)
+        why = arena_geometry.obstacle_problem(a, i, outline)
         _require(why is None, f"{n} ({ob.kind} at "
                  f"{(ob.x, ob.y) if ob.kind != 'wall' else (ob.start, ob.end)}) {why}")
 
@@ -1234,7 +1235,8 @@ def _check_bodies_fit(a: ArenaConfig, r: RobotsConfig, p: PucksConfig,
     cover at most :data:`_FIT_SHARE` of the floor they are placed on (m^2: the arena for the
     robots, the disc inside the wall clearance for the pucks), so that placing them at
     random can succeed."""
-    free = _FIT_SHARE * _robot_floor(a, r)
+    floor = _robot_floor(a, r)
+    free = _FIT_SHARE * floor
     robot_fp = _footprint(r.diameter)
     if not a.is_default:
         # a step shorter than the body radius: no move can jump a thin wall
@@ -1244,7 +1246,7 @@ def _check_bodies_fit(a: ArenaConfig, r: RobotsConfig, p: PucksConfig,
                  f"({r.diameter / 2!r} m): it could pass through a thin wall of the "
                  f"{a.shape} arena")
     where = (f"an arena of area {a.area!r} m^2" if a.is_default else
-             f"the {_robot_floor(a, r):.4g} m^2 of free floor of the {a.shape} arena with "
+             f"the {floor:.4g} m^2 of free floor of the {a.shape} arena with "
              f"{len(a.obstacles)} obstacles")
     _require(
         r.count * robot_fp <= free,
