@@ -737,10 +737,20 @@ def to_dict(sc: Scenario) -> dict[str, Any]:
 
     ``schedule`` is ``{"events": [{"time": .., "puck_fractions": [..]}, ...]}``. ``model``
     holds only the fields that are set (not ``None``), and is left out altogether when none
-    is (an uncalibrated scenario), exactly as :func:`dumps_toml` writes it.
+    is (an uncalibrated scenario), exactly as :func:`dumps_toml` writes it; so is ``arena``
+    (the fields its shape and its obstacles' kinds use, the others only where changed).
     """
     d = asdict(sc)
     d["schedule"]["events"] = [_event_dict(ev) for ev in sc.schedule.events]
+    # the arena's and obstacles' fields their shape or kind leaves unused, at their defaults,
+    # are left out, as dumps_toml leaves them out
+    d["arena"] = {k: v for k, v in d["arena"].items() if _written(sc.arena, k)}
+    if not sc.arena.obstacles:
+        del d["arena"]["obstacles"]
+    else:
+        d["arena"]["obstacles"] = [{k: v for k, v in od.items() if _written(ob, k)}
+                                   for ob, od in zip(sc.arena.obstacles,
+                                                     d["arena"]["obstacles"], strict=True)]
     model = {k: v for k, v in d.pop("model").items() if v is not None}
     if model:
         d["model"] = model
