@@ -54,7 +54,9 @@ def test_tiny_study_writes_parseable_outputs(tiny):
     for r in rows:
         assert r["driver"] == "env" and r["mode"] == "constant-density"
         assert r["robot_ticks_per_second"] > 0 and r["wall_seconds"] > r["step_seconds"] > 0
-        assert 0 < r["bytes_per_robot"] < 4096
+        # a small world's fields are about a megabyte whatever its size (the size ladder's
+        # floors, lmms.kernels.shapes), so per robot that is large here; in all, small
+        assert 0 < r["bytes_per_robot"] * r["runs"] * r["robots"] < 4 * 2**20
         # abs_error (max over phases of |settled red share - target|): a swarm that did not
         # adapt would stay at its start, 0.5, and show 0.3 (the 0.8 phase); this one must beat
         # that by 2 standard errors of the across-run mean, at most sqrt(0.25 / (N runs))

@@ -265,7 +265,9 @@ def scale_row(result: Result, bytes_per_robot: float | None, mode: str) -> dict[
     - ``wall_seconds``: the whole simulation (Taichi start, placement, compile, stepping);
       ``step_seconds``: stepping only; ``robot_ticks_per_second``: robots x ticks x runs per
       second of stepping (``result.meta``; excludes compile and placement).
-    - ``bytes_per_robot``: Taichi field memory of the batched world / (runs x robots).
+    - ``bytes_per_robot``: Taichi field memory of the batched world / (runs x robots) (a
+      small world's fields are about a megabyte whatever its counts, the size ladder's floors
+      of :mod:`lmms.kernels.shapes`, so at tens of robots this is mostly padding).
     - ``convergence_time_<i>``: phase i's convergence time of the across-run mean red share
       (:func:`lmms.metrics.phase_convergence`; 200-s moving average within +-0.05 of the
       phase's steady state for good), seconds from the phase's start; ``None``: never.
