@@ -11,7 +11,7 @@ import math
 import taichi as ti
 
 from lmms.kernels import fastmath, rng
-from lmms.kernels.params import Param
+from lmms.kernels.params import Param, Switch
 
 # Behaviour codes (what moved the robot in the last tick).
 WANDERING = 0
@@ -35,6 +35,8 @@ class BehavioursMixin:
     wr_span = Param(doc="wr_max - wr_min, rad/s")
     servo_gain = Param(doc="visual servoing: turn rate per radian of bearing, 1/s")
     avoid_rate = Param(doc="avoiding: turn rate, rad/s")
+    grasp_any = Switch(doc="1: a robot grasps a puck of any type that breaks its beam "
+                           "(controller.grasp_any_type)")
 
     def _configure_behaviours(self, sc) -> None:
         """Behaviour parameters (SI units, radians)."""
@@ -48,7 +50,7 @@ class BehavioursMixin:
         self.wr_span = self.wr_max - self.wr_min
         self.servo_gain = float(ctl.servo_gain)
         self.avoid_rate = math.radians(ctl.avoid_turn_rate_deg)
-        self.grasp_any = bool(ctl.grasp_any_type)
+        self.grasp_any = int(bool(ctl.grasp_any_type))
 
     @ti.func
     def arbitrate(self, e, i, t, x, y, c, s, task, robot_parallel: ti.template()):

@@ -17,6 +17,7 @@ the buffers exactly as the ordered pushes would.
 import taichi as ti
 
 from lmms.kernels import rng
+from lmms.kernels.params import I32, Param
 from lmms.kernels.status import ACTIVE
 
 
@@ -25,8 +26,20 @@ class HistoriesMixin:
 
     #: sightings per observation (pucks, and beacons) ranked in registers by the
     #: robot-parallel observation; more are ranked by a second pass over the candidates
-    #: (tests set 1 to run that path)
+    #: (tests set 1 to run that path). Read at run time (``obs_cap``), at most
+    #: :data:`OBS_REGISTERS`, so a test's smaller cap runs on the same compiled kernels
     OBS_CAP = 16
+    #: the registers that hold the kept sightings (code: the size of a register array)
+    OBS_REGISTERS = 16
+
+    obs_cap = Param(I32, doc="sightings ranked in registers (OBS_CAP, <= OBS_REGISTERS)")
+
+    def _configure_histories(self) -> None:
+        """The observation's register cap (a run-time number)."""
+        if not 1 <= int(self.OBS_CAP) <= self.OBS_REGISTERS:
+            raise ValueError(f"OBS_CAP must be in [1, {self.OBS_REGISTERS}], "
+                             f"got {self.OBS_CAP}")
+        self.obs_cap = int(self.OBS_CAP)
 
     @ti.func
     def push(self, buf: ti.template(), head: ti.template(), length: ti.template(),
@@ -104,10 +117,12 @@ class HistoriesMixin:
         self.count_observation(e, i, own, npk, nrb, nown, rown)
 
     @ti.func
-    def puck_rank(self, e, i, t, x, y, c, s, p, ix0, ix1, iy0, iy1):
-        """How many pucks of index below p, in the puck cells ix0..ix1 x iy0..iy1 of both
-        puck sources, observer slot i records (the rank of puck p's sighting)."""
-        r = 0
+    def next_puck_seen(self, e, i, t, x, y, c, s, after, ix0, ix1, iy0, iy1):
+        """The recorded puck of lowest index above ``after`` among the puck cells
+        ix0..ix1 x iy0..iy1 of both puck sources, and its true type: (P, 0) if none.
+        Called m times, it yields the m sightings in index order (their ranks)."""
+        best = self.P
+        best_k = 0
         for src in range(self.NSRC):
             F = self.src_factor(src)
             for tk in range(self.K):
@@ -115,10 +130,31 @@ class HistoriesMixin:
                     lo, hi = self.src_row(src, e, tk, cy, ix0 // F, ix1 // F)
                     for k in range(lo, hi):
                         p2, gxk, gyk = self.src_item(src, e, k)
-                        if p2 < p and self.sees_puck(e, i, t, x, y, c, s, p2, gxk - x,
-                                                     gyk - y, True):
-                            r += 1
-        return r
+                        if after < p2 and p2 < best:
+                            if self.sees_puck(e, i, t, x, y, c, s, p2, gxk - x, gyk - y, True):
+                                best = p2
+                                best_k = tk
+        return best, best_k
+
+    @ti.func
+    def next_robot_seen(self, e, i, t, x, y, c, s, after, jx0, jx1, jy0, jy1):
+        """The recorded beacon of lowest robot id above ``after`` among the robot cells
+        jx0..jx1 x jy0..jy1: (its slot, its id), or (-1, -1) if none. Called n times, it
+        yields the n sightings in id order (their ranks)."""
+        best = -1
+        best_id = -1
+        for cy in range(jy0, jy1 + 1):
+            lo, hi = self.robot_row(e, cy, jx0, jx1)
+            for k in range(lo, hi):
+                j = self.rg_idx[e, k]
+                rid = self.rid[e, j]
+                if after < rid and (best < 0 or rid < best_id) and j != i and \
+                        self.alive[e, j] == ACTIVE:
+                    if self.sees_robot(e, i, t, x, y, c, s, j, self.rx[e, j] - x,
+                                       self.ry[e, j] - y, True):
+                        best = j
+                        best_id = rid
+        return best, best_id
 
     @ti.func
     def observe_grid(self, e, i, t, x, y, c, s):
@@ -126,11 +162,13 @@ class HistoriesMixin:
         candidates taken from the grids in arbitrary order. Each sighting's rank by index
         among the m sightings fixes its ring-buffer slot, as if pushed in index order.
         The first pass keeps up to ``OBS_CAP`` sightings in registers and ranks them there;
-        an observation with more (a crowded cone) ranks each by a second pass over the
-        candidates instead. Whether the camera records an object is a pure function of the
-        world and the keyed draws, so every pass over the candidates agrees with the
-        others."""
-        CAP = ti.static(self.OBS_CAP)
+        an observation with more (a crowded cone) takes them one by one in index order
+        instead, a pass over the candidates each (one call site of the camera's tests per
+        kind of object, not two: the occlusion code is inlined at every call site). Whether
+        the camera records an object is a pure function of the world and the keyed draws,
+        so every pass over the candidates agrees with the others."""
+        CAP = ti.static(self.OBS_REGISTERS)
+        cap = self.obs_cap
         ix0, ix1, iy0, iy1 = self.cone_box(x, y, c, s, self.inv_cell, self.G)
         own = self.task[e, i]
         m = 0
@@ -146,7 +184,7 @@ class HistoriesMixin:
                         gp, gxk, gyk = self.src_item(src, e, k)
                         if self.sees_puck(e, i, t, x, y, c, s, gp, gxk - x,
                                           gyk - y, True):
-                            if m < CAP:
+                            if m < cap:
                                 seen_p[m] = gp
                                 seen_k[m] = tk
                             m += 1
@@ -156,7 +194,7 @@ class HistoriesMixin:
             H = self.hp[e]
             h = self.ph_head[e, i]
             L = self.ph_len[e, i]
-            if m <= CAP:
+            if m <= cap:
                 for a in range(m):
                     r = 0
                     for b in range(m):
@@ -166,21 +204,13 @@ class HistoriesMixin:
                                              seen_k[a])
                     self.push_ranked(self.ph_buf, self.ph_cnt, H, h, L, e, i, r, m, v)
             else:
-                for src in range(self.NSRC):
-                    F = self.src_factor(src)
-                    for tk in range(self.K):
-                        for cy in range(iy0 // F, iy1 // F + 1):
-                            lo, hi = self.src_row(src, e, tk, cy, ix0 // F, ix1 // F)
-                            for k in range(lo, hi):
-                                p, gxk, gyk = self.src_item(src, e, k)
-                                if self.sees_puck(e, i, t, x, y, c, s, p, gxk - x,
-                                                  gyk - y, True):
-                                    r = self.puck_rank(e, i, t, x, y, c, s, p, ix0, ix1,
-                                                       iy0, iy1)
-                                    v = self.reported_colour(e, i, t, p, rng.MISCLASSIFY_PUCK,
-                                                             tk)
-                                    self.push_ranked(self.ph_buf, self.ph_cnt, H, h, L, e, i,
-                                                     r, m, v)
+                # a crowded cone: the sightings one by one in index order (rank r)
+                last = -1
+                for r in range(m):
+                    p, tk = self.next_puck_seen(e, i, t, x, y, c, s, last, ix0, ix1, iy0, iy1)
+                    v = self.reported_colour(e, i, t, p, rng.MISCLASSIFY_PUCK, tk)
+                    self.push_ranked(self.ph_buf, self.ph_cnt, H, h, L, e, i, r, m, v)
+                    last = p
             self.finish_ranked(self.ph_head, self.ph_len, H, h, L, e, i, m)
         jx0, jx1, jy0, jy1 = self.cone_box(x, y, c, s, self.inv_rcell, self.RG)
         n = 0
@@ -192,7 +222,7 @@ class HistoriesMixin:
                 j = self.rg_idx[e, k]
                 if j != i and self.alive[e, j] == ACTIVE and self.sees_robot(
                         e, i, t, x, y, c, s, j, self.rx[e, j] - x, self.ry[e, j] - y, True):
-                    if n < CAP:
+                    if n < cap:
                         seen_j[n] = j
                     n += 1
                     if self.task[e, j] == own:
@@ -201,7 +231,7 @@ class HistoriesMixin:
             H = self.hr[e]
             h = self.rh_head[e, i]
             L = self.rh_len[e, i]
-            if n <= CAP:
+            if n <= cap:
                 for a in range(n):
                     j = seen_j[a]
                     r = 0
@@ -212,25 +242,14 @@ class HistoriesMixin:
                                              self.task[e, j])
                     self.push_ranked(self.rh_buf, self.rh_cnt, H, h, L, e, i, r, n, v)
             else:
-                for cy in range(jy0, jy1 + 1):
-                    lo, hi = self.robot_row(e, cy, jx0, jx1)
-                    for k in range(lo, hi):
-                        j = self.rg_idx[e, k]
-                        if j != i and self.alive[e, j] == ACTIVE and self.sees_robot(
-                                e, i, t, x, y, c, s, j, self.rx[e, j] - x, self.ry[e, j] - y,
-                                True):
-                            r = 0
-                            for cy2 in range(jy0, jy1 + 1):
-                                lo2, hi2 = self.robot_row(e, cy2, jx0, jx1)
-                                for k2 in range(lo2, hi2):
-                                    j2 = self.rg_idx[e, k2]
-                                    if self.rid[e, j2] < self.rid[e, j] and j2 != i and \
-                                            self.alive[e, j2] == ACTIVE and self.sees_robot(
-                                            e, i, t, x, y, c, s, j2, self.rx[e, j2] - x,
-                                            self.ry[e, j2] - y, True):
-                                        r += 1
-                            v = self.reported_colour(e, i, t, self.rid[e, j],
-                                                     rng.MISCLASSIFY_ROBOT, self.task[e, j])
-                            self.push_ranked(self.rh_buf, self.rh_cnt, H, h, L, e, i, r, n, v)
+                # a crowded cone: the sightings one by one in robot-id order (rank r)
+                last = -1
+                for r in range(n):
+                    j, rid = self.next_robot_seen(e, i, t, x, y, c, s, last, jx0, jx1, jy0,
+                                                  jy1)
+                    v = self.reported_colour(e, i, t, rid, rng.MISCLASSIFY_ROBOT,
+                                             self.task[e, j])
+                    self.push_ranked(self.rh_buf, self.rh_cnt, H, h, L, e, i, r, n, v)
+                    last = rid
             self.finish_ranked(self.rh_head, self.rh_len, H, h, L, e, i, n)
         self.count_observation(e, i, own, m, n, mown, nown)

@@ -129,6 +129,24 @@ class Param:
             obj._upload_params()
 
 
+class Switch(Param):
+    """A code switch that kernels read at run time: an integer choice (0/1 for on/off, or an
+    enumeration's index) that selects a branch of the code, as a :class:`Param` of kind
+    :data:`I32`. Kernels test it with a plain ``if`` (``if self.cam_random:``), not with
+    ``ti.static``: in a shared world it is a load and the branch is taken at run time, so
+    every choice runs on one compiled kernel (the test suite and a study over sensing options
+    compile one engine, not one per combination); in a specialised world it is the literal,
+    and Taichi's optimiser removes the branch not taken. A switch off runs exactly the
+    arithmetic of the code without the feature: the same results, bit for bit.
+
+    Only switches whose branches guard a feature's extra work are run-time; what changes a
+    hot loop's form (the cone test's two shapes, the drivers' candidate searches) stays
+    compiled in (``ti.static``)."""
+
+    def __init__(self, doc: str = ""):
+        super().__init__(I32, doc=doc)
+
+
 class ParamsMixin:
     """The parameter fields and their layout. Mixed into :class:`lmms.kernels.world.World`.
 

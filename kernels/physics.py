@@ -138,7 +138,7 @@ class PhysicsMixin:
             dx = self.cand_x[e, i] - self.rx[e, i]
             dy = self.cand_y[e, i] - self.ry[e, i]
             d = ti.sqrt(dx * dx + dy * dy)
-            if ti.static(self.odo_noisy):
+            if self.odo_noisy:
                 d *= self.odometer_scale(e, i)
             self.odo[e, i] += d
             self.rx[e, i] = self.cand_x[e, i]

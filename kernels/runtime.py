@@ -105,6 +105,11 @@ def pool_take(key):
     return w
 
 
+def pooled_count(key) -> int:
+    """How many closed worlds of engine ``key`` the pool holds."""
+    return len(_pool.get(key, ()))
+
+
 def pooled_worlds() -> int:
     """How many closed worlds the pool holds."""
     return sum(len(ws) for ws in _pool.values())

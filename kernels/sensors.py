@@ -23,7 +23,7 @@ import math
 import taichi as ti
 
 from lmms.kernels import fastmath, rng
-from lmms.kernels.params import Param
+from lmms.kernels.params import Param, Switch
 
 #: "nothing in range" distance, m
 FAR = 1.0e9
@@ -71,6 +71,15 @@ class SensorsMixin:
     puck_r = Param(doc="puck radius (occlusion), m")
     puck_r2 = Param(doc="puck radius squared, m^2")
     rr_sq = Param(doc="RR^2 (occlusion by robot bodies), m^2")
+    # run-time code switches of the camera's and the odometer's noise (kernels.params.Switch)
+    cam_occlusion = Switch(doc="camera_occlusion: OCCLUSION_NONE, _CENTRE or _FULL")
+    cam_pucks_occlude = Switch(doc="1: pucks occlude other pucks (with occlusion on)")
+    cam_falloff = Switch(doc="camera_falloff: FALLOFF_LINEAR or FALLOFF_SIZE")
+    cam_falloff_on = Switch(doc="1: detection falls off with range")
+    cam_random = Switch(doc="1: detection draws at observations (a miss probability or a "
+                            "falloff)")
+    cam_misclass_on = Switch(doc="1: colours are misclassified with cam_misclass")
+    odo_noisy = Switch(doc="1: the odometer's scale is noisy (odo_scale)")
 
     def _configure_sensors(self, sc) -> None:
         """Sensor geometry (compile-time constants)."""
@@ -108,28 +117,30 @@ class SensorsMixin:
         self._configure_camera_noise(sen)
 
     def _configure_camera_noise(self, sen) -> None:
-        """What an observation's camera records beyond the ideal cone (compile-time
-        constants; each feature is compiled in only when its fields leave the paper's
-        perfect camera): occlusion, the detection probability (fixed and range falloff),
-        colour misclassification, and odometry noise (:mod:`lmms.kernels.physics`)."""
+        """What an observation's camera records beyond the ideal cone: occlusion, the
+        detection probability (fixed and range falloff), colour misclassification, and
+        odometry noise (:mod:`lmms.kernels.physics`). Each feature is a run-time
+        :class:`~lmms.kernels.params.Switch`, on only when its fields leave the paper's
+        perfect camera: every sensing option runs on one compiled kernel set (a specialised
+        world compiles the choices in)."""
         self.cam_occlusion = OCCLUSIONS[sen.camera_occlusion]
-        self.cam_pucks_occlude = bool(sen.camera_pucks_occlude) and (
-            self.cam_occlusion != OCCLUSION_NONE)
+        self.cam_pucks_occlude = int(bool(sen.camera_pucks_occlude) and (
+            self.cam_occlusion != OCCLUSION_NONE))
         self.cam_detect = float(sen.camera_detect_probability)
         self.cam_near = float(sen.camera_near_range)
         cam_far_p = float(sen.camera_far_detect_probability)
         self.cam_far_q = 1.0 - cam_far_p
         self.cam_falloff = FALLOFFS[sen.camera_falloff]
         # the falloff's denominators: (R - n) for linear, (1 - n/R) for apparent size
-        self.cam_falloff_on = cam_far_p < 1.0 and self.cam_near < self.cam_r
+        self.cam_falloff_on = int(cam_far_p < 1.0 and self.cam_near < self.cam_r)
         self.cam_falloff_span = (self.cam_r - self.cam_near if self.cam_falloff == FALLOFF_LINEAR
                                  else 1.0 - self.cam_near / self.cam_r)
         #: detection draws at observations (a miss probability or a range falloff)
-        self.cam_random = self.cam_detect < 1.0 or self.cam_falloff_on
+        self.cam_random = int(self.cam_detect < 1.0 or self.cam_falloff_on != 0)
         self.cam_misclass = float(sen.camera_misclassify_probability)
-        self.cam_misclass_on = self.cam_misclass > 0.0
+        self.cam_misclass_on = int(self.cam_misclass > 0.0)
         self.odo_noise = float(sen.odometry_noise)
-        self.odo_noisy = self.odo_noise > 0.0
+        self.odo_noisy = int(self.odo_noise > 0.0)
         self.odo_scale = self.odo_noise * math.sqrt(3.0)
         # occluders are found in the cone's grid cells widened by one cell: the cells must be
         # wider than any occluder's reach beyond the cone (an occluder radius plus a target
@@ -147,11 +158,11 @@ class SensorsMixin:
         1 up to ``camera_near_range`` and ``camera_far_detect_probability`` at the camera's
         range, linear in distance or in apparent size (1/d) between."""
         p = ti.cast(self.cam_detect, ti.f32)
-        if ti.static(self.cam_falloff_on):
+        if self.cam_falloff_on:
             d = ti.sqrt(d2)
             if d > self.cam_near:
                 f = 0.0
-                if ti.static(self.cam_falloff == FALLOFF_LINEAR):
+                if self.cam_falloff == FALLOFF_LINEAR:
                     f = (d - self.cam_near) / self.cam_falloff_span
                 else:
                     f = (1.0 - self.cam_near / d) / self.cam_falloff_span
@@ -174,7 +185,7 @@ class SensorsMixin:
         keyed like :meth:`camera_records`: its value below the probability also picks the
         colour), else v."""
         out = v
-        if ti.static(self.cam_misclass_on):
+        if self.cam_misclass_on:
             u = rng.uniform_of(self.seed, self.run_id[e], self.rid[e, i], t, purpose, other)
             if u < self.cam_misclass:
                 if ti.static(self.K == 2):
@@ -205,7 +216,7 @@ class SensorsMixin:
         b2 = 0
         if self.sight_hits(qx, qy, rad2, ax, ay):
             b0 = 1
-        if ti.static(self.cam_occlusion == OCCLUSION_FULL):
+        if self.cam_occlusion == OCCLUSION_FULL:
             if self.sight_hits(qx, qy, rad2, ax + nx, ay + ny):
                 b1 = 1
             if self.sight_hits(qx, qy, rad2, ax - nx, ay - ny):
@@ -256,7 +267,7 @@ class SensorsMixin:
                     b0 |= h0
                     b1 |= h1
                     b2 |= h2
-        if ti.static(self.cam_pucks_occlude):
+        if self.cam_pucks_occlude:
             if puck_p >= 0:
                 pr2 = self.puck_r2
                 if ti.static(robot_parallel):
@@ -293,7 +304,7 @@ class SensorsMixin:
                                 b1 |= h1
                                 b2 |= h2
         hidden = False
-        if ti.static(self.cam_occlusion == OCCLUSION_FULL):
+        if self.cam_occlusion == OCCLUSION_FULL:
             hidden = b0 + b1 + b2 == 3
         else:
             hidden = b0 != 0
@@ -307,12 +318,12 @@ class SensorsMixin:
         if ti.static(self.walls_on):
             if ok:
                 ok = self.sight_clear(x, y, x + dx, y + dy)
-        if ti.static(self.cam_occlusion != OCCLUSION_NONE):
+        if self.cam_occlusion != OCCLUSION_NONE:
             if ok:
                 if self.occluded(e, i, x, y, c, s, dx, dy, self.puck_r, -1, p,
                                  robot_parallel):
                     ok = False
-        if ti.static(self.cam_random):
+        if self.cam_random:
             if ok:
                 ok = self.camera_records(e, i, t, p, rng.DETECT_PUCK, dx, dy, c, s)
         return ok
@@ -326,11 +337,11 @@ class SensorsMixin:
         if ti.static(self.walls_on):
             if ok:
                 ok = self.sight_clear(x, y, x + dx, y + dy)
-        if ti.static(self.cam_occlusion != OCCLUSION_NONE):
+        if self.cam_occlusion != OCCLUSION_NONE:
             if ok:
                 if self.occluded(e, i, x, y, c, s, dx, dy, self.RR, j, -1, robot_parallel):
                     ok = False
-        if ti.static(self.cam_random):
+        if self.cam_random:
             if ok:
                 ok = self.camera_records(e, i, t, self.rid[e, j], rng.DETECT_ROBOT, dx, dy,
                                          c, s)
@@ -391,7 +402,7 @@ class SensorsMixin:
         by1 = self.cell_index(y + self.grip_reach)
         # the desired type's jaws are checked in the servo loop below (the jaws lie inside
         # the camera cone); here only the other types, if any colour can be grasped
-        if ti.static(self.grasp_any):
+        if self.grasp_any:
             for src in range(self.NSRC):
                 F = self.src_factor(src)
                 for tk in range(self.K):

@@ -46,6 +46,9 @@ SMALL_WORLD = 4096
 MAX_ENV_FLOOR = 16
 #: grids (puck, overflow and robot grid) have at least this many cells a side
 MIN_GRID = 32
+#: the overflow list holds at least this many pucks (its logical length, ``OL``, may be
+#: shorter: a world asked for a shorter list, as tests do, runs on the same engine)
+MIN_OVERFLOW = 64
 
 
 def size_class(n: int, minimum: int = 16) -> int:
@@ -189,7 +192,7 @@ def plan(*, n_envs: int, robots: int, pucks: int, puck_history: int, robot_histo
                 HR=history_class(size.HR, hmin), S=size_class(size.S, MIN_SAMPLES),
                 W=size_class(size.W, MIN_WINDOWS),
                 G=Gc, RG=RGc, OG=(Gc + OVERFLOW_FACTOR - 1) // OVERFLOW_FACTOR,
-                OL=max(int(overflow_min), Pc // 32), CL=max(1, min(Nc, Pc)),
+                OL=max(MIN_OVERFLOW, int(overflow_min), Pc // 32), CL=max(1, min(Nc, Pc)),
                 WC=size_class(WC, 1), WL=size_class(WL, 1), WG=grid_class(WG) if WG > 1 else 1)
     return ShapePlan(size=size, cap=cap, cell=cell, rcell=rcell, wcell=wcell)
 

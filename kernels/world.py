@@ -115,10 +115,12 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
         # Configure a new object (plain Python), then either hand over a closed world of the
         # same engine (same code and capacities: :func:`engine_key`) from this process's
         # pool, whose fields and compiled kernels are reused, or allocate fields anew.
-        self = super().__new__(cls)
-        self._configure(sc, n_envs, seed, run_ids, puck_histories, robot_histories, driver,
-                        robot_capacity, puck_capacity, rule_table, grid_serial, exact_shapes,
-                        specialize)
+        self = cls._configured(sc, n_envs, seed=seed, run_ids=run_ids,
+                               puck_histories=puck_histories, robot_histories=robot_histories,
+                               driver=driver, robot_capacity=robot_capacity,
+                               puck_capacity=puck_capacity, rule_table=rule_table,
+                               grid_serial=grid_serial, exact_shapes=exact_shapes,
+                               specialize=specialize)
         key = self._key
         old = runtime.pool_take(key)
         if old is not None:
@@ -132,6 +134,45 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
 
     def __init__(self, *args, **kwargs):
         """Everything is done in :meth:`__new__` (it may return a pooled world)."""
+
+    @classmethod
+    def side_by_side(cls, *specs: dict) -> list["World"]:
+        """Several worlds open at once, one per spec (the keyword arguments of ``World``,
+        ``sc`` and ``n_envs`` included), built in the order given: e.g. the two drivers on
+        one scenario, stepped in turn and compared.
+
+        Why not just ``World(...)`` twice: a world's kernels are keyed in Taichi's offline
+        cache by their fields' ids, which a program hands out in creation order. The first
+        world of a fresh program gets the ids of any process's first world, so its kernels
+        are found in the cache; a world built while another is open gets ids that depend on
+        everything the program allocated before it, and compiles its kernels anew (tens of
+        seconds). So when these engines are not all in this process's pool and no world is
+        open, the pool is emptied first: the next world starts a fresh program, and the
+        worlds after it get the same ids every time the same engines are built side by side
+        in this order, in any process — their kernels, too, are compiled once. When every
+        engine is pooled, the pooled worlds are taken (no compile, no load)."""
+        cfgs = [cls._configured(**spec) for spec in specs]
+        need: dict = {}
+        for c in cfgs:
+            need[c._key] = need.get(c._key, 0) + 1
+        pooled = all(k is not None and runtime.pooled_count(k) >= n for k, n in need.items())
+        if not pooled and runtime.live_worlds() == 0:
+            runtime.clear_pool()
+        return [cls(**spec) for spec in specs]
+
+    @classmethod
+    def _configured(cls, sc, n_envs: int, *, seed: int | None = None, run_ids=None,
+                    puck_histories=None, robot_histories=None, driver: str = "env",
+                    robot_capacity: int | None = None, puck_capacity: int | None = None,
+                    rule_table=None, grid_serial: bool | None = None,
+                    exact_shapes: bool = False, specialize: bool = False) -> "World":
+        """A world configured (its numbers, switches, shape plan and engine key) but with no
+        fields: what ``World(...)`` with these arguments would build."""
+        self = super().__new__(cls)
+        self._configure(sc, n_envs, seed, run_ids, puck_histories, robot_histories, driver,
+                        robot_capacity, puck_capacity, rule_table, grid_serial, exact_shapes,
+                        specialize)
+        return self
 
     def _configure(self, sc, n_envs, seed, run_ids, puck_histories, robot_histories, driver,
                    robot_capacity, puck_capacity, rule_table, grid_serial, exact_shapes,
@@ -152,6 +193,7 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
         # where one derives from another (grids need the sensor and motion reach)
         self._configure_physics(sc)
         self._configure_sensors(sc)
+        self._configure_histories()
         self._configure_controller(sc)
         self._configure_behaviours(sc)
         self._configure_pucks(sc)

@@ -112,9 +112,12 @@ def alive(pid: int) -> bool:
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="uses /proc and pgrep")
 def test_sigkill_then_resume_gives_the_uninterrupted_bytes_and_leaves_no_orphans(tmp_path):
-    # 120 runs x 2500 s is enough work to be split over two worker processes
-    args = ["run", "--history", "10", "--runs", "120", "--duration", "2500", "--seed", "11",
-            "--quiet", "--threads", "2"]
+    # 32 runs x 2 500 s of 40 robots at 0.05-s ticks is enough work to be split over two
+    # worker processes (lmms.runner.SPLIT_MIN_ENV_TICKS), and each worker's 16 runs fit the
+    # small worlds' engine (16 environments, 64 robot slots, 256 samples) that the other
+    # one-thread tests load too: the workers find its kernels in the cache
+    args = ["run", "--history", "10", "--runs", "32", "--duration", "2500", "--seed", "11",
+            "--set", "run.dt=0.05", "--set", "robots.count=40", "--quiet", "--threads", "2"]
     whole = lmms(*args, "--out", str(tmp_path / "whole"))
     assert whole.returncode == 0, whole.stderr
     out = tmp_path / "killed"

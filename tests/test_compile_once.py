@@ -16,7 +16,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from lmms.scenario import Scenario
+from lmms.scenario import ObstacleConfig, Scenario
 
 DRIVERS = ("env", "robot")
 
@@ -164,21 +164,71 @@ def test_closed_world_is_reused_and_starts_clean(ti_runtime, driver):
     _assert_same(want, got, f"{driver}: pooled vs new world")
 
 
+def test_side_by_side_takes_pooled_worlds_or_starts_from_an_empty_pool(ti_runtime):
+    """``World.side_by_side``: a pair whose engines are both pooled is taken from the pool
+    (the same objects, nothing dropped); a pair with an engine that is not pooled, while no
+    world is open, starts from an empty pool (the worlds are new objects, built in order in
+    a fresh program, so the second one's field ids repeat)."""
+    from lmms.kernels import runtime
+    from lmms.kernels.world import World
+
+    specs = [dict(sc=_scenario(0), n_envs=2, seed=1, driver=d) for d in DRIVERS]
+    first = World.side_by_side(*specs)
+    for w in first:
+        w.close()
+    assert runtime.pooled_worlds() >= 2 and runtime.live_worlds() == 0
+    again = World.side_by_side(*(dict(s, sc=_scenario(1), seed=2) for s in specs))
+    assert [id(w) for w in again] == [id(w) for w in first]
+    for w in again:
+        w.close()
+    other = dict(specs[1], exact_shapes=True)  # an engine of its own, never pooled
+    mixed = World.side_by_side(specs[0], other)
+    try:
+        assert all(w is not v for w in mixed for v in first)
+        assert runtime.pooled_worlds() == 0  # the pool was emptied before the first build
+        assert mixed[0].engine_key() == first[0].engine_key()
+    finally:
+        for w in mixed:
+            w.close()
+
+
 def test_engine_key_ignores_numbers_and_sizes_not_switches():
-    """The engine key (what selects compiled code) is the same for scenarios 0 and 1 and
-    changes with a code switch (a sensing option) or another size class."""
+    """The engine key (what selects compiled code) is the same for scenarios 0 and 1 and for
+    every sensing option that is a run-time switch, and changes with a compiled-in code
+    switch (the cone's form, the arena's kind, the number of tasks) or another size
+    class."""
     from lmms.kernels.world import World
 
     def key(sc, **kw):
-        w = object.__new__(World)
-        w._configure(sc, kw.pop("envs", 2), None, None, None, None, kw.pop("driver", "env"),
-                     None, None, None, None, False)
-        return w.engine_key()
+        return World._configured(sc, kw.pop("envs", 2), driver=kw.pop("driver", "env"),
+                                 **kw).engine_key()
 
     assert key(_scenario(0)) == key(_scenario(1))
-    noisy = _scenario(0)
-    noisy.sensors.camera_occlusion = "centre"
-    assert key(noisy) != key(_scenario(0))
+    for driver in DRIVERS:
+        noisy = _scenario(0)
+        noisy.sensors.camera_occlusion = "full"
+        noisy.sensors.camera_pucks_occlude = True
+        noisy.sensors.camera_detect_probability = 0.5
+        noisy.sensors.camera_far_detect_probability = 0.5
+        noisy.sensors.camera_falloff = "apparent_size"
+        noisy.sensors.camera_misclassify_probability = 0.1
+        noisy.sensors.odometry_noise = 0.1
+        noisy.controller.grasp_any_type = False
+        assert key(noisy, driver=driver) == key(_scenario(0), driver=driver)
+        w = World._configured(noisy, 2, driver=driver)
+        assert (w.cam_occlusion, w.cam_pucks_occlude, w.cam_random, w.cam_falloff_on,
+                w.cam_misclass_on, w.odo_noisy, w.grasp_any) == (2, 1, 1, 1, 1, 1, 0)
+    wide = _scenario(0)
+    wide.sensors.camera_fov_deg = 200.0
+    assert key(wide) != key(_scenario(0))
+    pillar = _scenario(0)
+    pillar.arena.obstacles = [ObstacleConfig(kind="disc", x=1.0, y=1.0, radius=0.5)]
+    assert key(pillar) != key(_scenario(0))
+    three = _scenario(0)
+    three.tasks.names = ["red", "green", "blue"]
+    three.tasks.initial_puck_fractions = [0.4, 0.3, 0.3]
+    three.robots.initial_fractions = [0.4, 0.3, 0.3]
+    assert key(three) != key(_scenario(0))
     big = _scenario(0)
     big.robots.count = 70  # the next size class (64 -> 256)
     assert key(big) != key(_scenario(0))

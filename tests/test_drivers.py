@@ -22,8 +22,10 @@ def both_drivers(sc, seed: int, grid_serial: bool) -> dict:
     """Two-environment worlds of each driver; the robot driver in the mode asked for."""
     from lmms.kernels.world import World
 
-    return {"env": World(sc, 2, seed=seed, driver="env"),
-            "robot": World(sc, 2, seed=seed, driver="robot", grid_serial=grid_serial)}
+    env, robot = World.side_by_side(dict(sc=sc, n_envs=2, seed=seed, driver="env"),
+                                    dict(sc=sc, n_envs=2, seed=seed, driver="robot",
+                                         grid_serial=grid_serial))
+    return {"env": env, "robot": robot}
 
 
 def assert_same(a: dict, b: dict, *where) -> None:

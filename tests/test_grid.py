@@ -203,7 +203,8 @@ def test_env_driver_neighbour_overflow_matches_robot_driver(ti_runtime):
     from lmms.kernels.world import World
 
     sc = crowded_scenario()
-    worlds = {d: World(sc, E, seed=11, driver=d) for d in ("env", "robot")}
+    worlds = dict(zip(("env", "robot"), World.side_by_side(
+        *(dict(sc=sc, n_envs=E, seed=11, driver=d) for d in ("env", "robot"))), strict=True))
     try:
         for w in worlds.values():
             w.reset()

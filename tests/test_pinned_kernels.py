@@ -7,7 +7,7 @@ that a reorganisation of the kernels is provably behaviour-preserving:
 - the history ring buffers with H below the buffer width and more sightings than H;
 - the switching step of the kernel, draw for draw;
 - respawn and placement legality, and no robot overlap in a crowded world, under both drivers;
-- the robot-parallel driver is bit-identical at 1 and 4 Taichi threads.
+- the robot-parallel driver is bit-identical at 1 and 2 Taichi threads.
 """
 
 from __future__ import annotations
@@ -28,6 +28,15 @@ def _world(sc, n_envs, **kw):
     from lmms.kernels.world import World
 
     return World(sc, n_envs, **kw)
+
+
+def _side_by_side(sc, n_envs, **kw) -> dict:
+    """One world of each driver, open together (``World.side_by_side``: their kernels are
+    found in Taichi's cache however many tests build such a pair)."""
+    from lmms.kernels.world import World
+
+    ws = World.side_by_side(*(dict(sc=sc, n_envs=n_envs, driver=d, **kw) for d in DRIVERS))
+    return dict(zip(DRIVERS, ws, strict=True))
 
 
 def _small(n_robots: int, n_pucks: int, history: int = 5, duration: float = 100.0):
@@ -110,47 +119,50 @@ def test_batch_of_history_lengths_equals_separate_worlds(ti_runtime):
     sc = Scenario.paper(history=10)
     sc.run.duration = 2 * ticks * sc.run.dt
     sc.schedule.events = []
-    batch = _world(sc, 2, seed=seed, run_ids=list(runs), puck_histories=list(hs),
-                   robot_histories=list(hs), driver=driver)
-    # the single worlds' scenarios differ from the batch's only in history length
-    singles = [_world(_with_duration(Scenario.paper(history=h), sc.run.duration), 1,
-                      seed=seed, run_ids=[r], driver=driver)
-               for h, r in zip(hs, runs, strict=True)]
-    try:
-        worlds = [batch, *singles]
-        for w in worlds:
+
+    def run(w) -> list:
+        """Both chunks of one world (closed after): its state, histories and metrics after
+        each. The worlds run one after another, so each takes the one before's engine from
+        the pool (worlds open together would each compile the kernels anew: their fields
+        get other ids)."""
+        out = []
+        try:
             w.reset()
-        for chunk in range(2):
-            for w in worlds:
+            for chunk in range(2):
                 w.advance(ticks)
-            if chunk == 0:
-                for w in worlds:
-                    st = w.state()
-                    types = st["ptype"]
-                    for e in range(w.E):
-                        types[e, :40] = 0  # 80 % red
-                        types[e, 40:] = 1
+                if chunk == 0:
+                    types = w.state()["ptype"]
+                    types[:, :40] = 0  # 80 % red
+                    types[:, 40:] = 1
                     w.load_state({"ptype": types})
-            bst, bh, bm = batch.state(), batch.histories(), batch.metrics()
-            for e, (s, H) in enumerate(zip(singles, hs, strict=True)):
-                sst, sh, sm = s.state(), s.histories(), s.metrics()
-                _assert_same({k: v[e:e + 1] for k, v in bst.items()}, sst, f"state env {e}")
-                _assert_same({k: v[e:e + 1] for k, v in bm.items()}, sm, f"metrics env {e}")
-                for p in ("ph", "rh"):
-                    for k in ("head", "len", "cnt"):
-                        assert np.array_equal(bh[f"{p}_{k}"][e:e + 1], sh[f"{p}_{k}"]), (e, p, k)
-                    assert sh[f"{p}_buf"].shape[2] == H
-                    assert np.array_equal(bh[f"{p}_buf"][e:e + 1, :, :H], sh[f"{p}_buf"]), (e, p)
-        # the runs were long enough to matter: the H = 10 rings wrapped, pucks were collected
-        h = batch.histories()
-        assert (h["ph_len"][0] == 10).all() and (h["rh_len"][0] == 10).mean() > 0.5
-        assert (h["ph_len"][1] > 10).all()
-        m = batch.metrics()
-        assert (m["collected"].sum(axis=(1, 2)) > 0).all() and (m["obs"] > 0).all()
-        assert not np.array_equal(bst["rx"][0], bst["rx"][1])
-    finally:
-        for w in [batch, *singles]:
+                out.append((w.state(), w.histories(), w.metrics()))
+        finally:
             w.close()
+        return out
+
+    batch = run(_world(sc, 2, seed=seed, run_ids=list(runs), puck_histories=list(hs),
+                       robot_histories=list(hs), driver=driver))
+    # the single worlds' scenarios differ from the batch's only in history length
+    singles = [run(_world(_with_duration(Scenario.paper(history=h), sc.run.duration), 1,
+                          seed=seed, run_ids=[r], driver=driver))
+               for h, r in zip(hs, runs, strict=True)]
+    for chunk in range(2):
+        bst, bh, bm = batch[chunk]
+        for e, (single, H) in enumerate(zip(singles, hs, strict=True)):
+            sst, sh, sm = single[chunk]
+            _assert_same({k: v[e:e + 1] for k, v in bst.items()}, sst, f"state env {e}")
+            _assert_same({k: v[e:e + 1] for k, v in bm.items()}, sm, f"metrics env {e}")
+            for p in ("ph", "rh"):
+                for k in ("head", "len", "cnt"):
+                    assert np.array_equal(bh[f"{p}_{k}"][e:e + 1], sh[f"{p}_{k}"]), (e, p, k)
+                assert sh[f"{p}_buf"].shape[2] == H
+                assert np.array_equal(bh[f"{p}_buf"][e:e + 1, :, :H], sh[f"{p}_buf"]), (e, p)
+    # the runs were long enough to matter: the H = 10 rings wrapped, pucks were collected
+    bst, h, m = batch[-1]
+    assert (h["ph_len"][0] == 10).all() and (h["rh_len"][0] == 10).mean() > 0.5
+    assert (h["ph_len"][1] > 10).all()
+    assert (m["collected"].sum(axis=(1, 2)) > 0).all() and (m["obs"] > 0).all()
+    assert not np.array_equal(bst["rx"][0], bst["rx"][1])
 
 
 def _with_duration(sc, duration):
@@ -414,17 +426,17 @@ def test_respawned_pucks_are_legal_and_many_were_collected(ti_runtime, driver):
 
 
 def test_no_robot_overlap_in_a_crowded_arena_under_both_drivers(ti_runtime):
-    """240 robots in a 100 m^2 arena (17 % of the floor covered) with the sonar cut to 2 cm,
+    """64 robots in a 20 m^2 arena (22 % of the floor covered) with the sonar cut to 2 cm,
     so that robots do run into each other and only the collision rule (a move is accepted
     only if clear of every other robot's old and candidate position) keeps them apart. Every
     100 of 600 ticks: no two bodies overlap, all lie inside the wall, both drivers agree
     bit for bit, and moves were being blocked (the rule was at work)."""
-    sc = _small(240, 30, history=10, duration=60.0)
-    sc.arena.area = 100.0
+    sc = _small(64, 30, history=10, duration=60.0)  # the small worlds' engine (64 slots)
+    sc.arena.area = 20.0
     sc.sensors.sonar_range = 0.02
     R = math.sqrt(sc.arena.area / math.pi)
     rr = 0.5 * sc.robots.diameter
-    worlds = {d: _world(sc, 2, seed=17, driver=d) for d in DRIVERS}
+    worlds = _side_by_side(sc, 2, seed=17)
     try:
         for w in worlds.values():
             w.reset()
@@ -466,7 +478,8 @@ _CHILD = textwrap.dedent("""
     sc = Scenario.paper(history=10)
     # 2 x 1 200 robot slots: every parallel loop of the tick (over (environment, robot) and
     # (environment, puck)) has well over Taichi's ~1 000 iterations below which it runs on
-    # one thread, so the 4-thread child really splits them
+    # one thread, so the 2-thread child really splits them (the shape of test_sensing's
+    # thread test: both run on one compiled engine per thread count)
     sc.robots.count = 1200
     sc.pucks.count = 2400
     sc.arena.area = 8000.0
@@ -484,15 +497,15 @@ _CHILD = textwrap.dedent("""
 """)
 
 
-def test_robot_driver_identical_at_1_and_4_threads(tmp_path, run_children):
-    """Two child processes, Taichi on the CPU with 1 and with 4 threads, run the same two
+def test_robot_driver_identical_at_1_and_2_threads(tmp_path, run_children):
+    """Two child processes, Taichi on the CPU with 1 and with 2 threads, run the same two
     1 200-robot environments with the robot-parallel driver's parallel tick (loops of 2 400
     robots and 4 800 pucks: above Taichi's serial threshold; atomics, spatial re-sorts) for
     200 ticks: every state array, history and metric is bit-identical."""
-    paths = {t: tmp_path / f"t{t}.npz" for t in (1, 4)}
+    paths = {t: tmp_path / f"t{t}.npz" for t in (1, 2)}
     run_children(_CHILD, {t: [t, p] for t, p in paths.items()})
-    a, b = (dict(np.load(paths[t])) for t in (1, 4))
-    assert int(a.pop("threads")) == 1 and int(b.pop("threads")) == 4
-    _assert_same(a, b, "1 vs 4 threads")
+    a, b = (dict(np.load(paths[t])) for t in (1, 2))
+    assert int(a.pop("threads")) == 1 and int(b.pop("threads")) == 2
+    _assert_same(a, b, "1 vs 2 threads")
     assert a["metric_obs"].sum() > 1000 and a["metric_collected"].sum() > 0
     assert a["metric_switches"].sum() > 0

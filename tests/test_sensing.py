@@ -7,7 +7,7 @@
   with tolerances from the binomial standard error (fixed seeds);
 - misclassification: the measured rate against the one set;
 - odometry noise: the spread of the observation intervals against its analytic value;
-- both drivers bit-identical with everything on, and the robot driver at 1 and 4 threads;
+- both drivers bit-identical with everything on, and the robot driver at 1 and 2 threads;
 - the paper's perfect sensors (the defaults) give exactly today's results (a pinned digest);
 - validation: one-line ScenarioErrors naming the field.
 """
@@ -32,6 +32,15 @@ def _world(sc, n_envs, **kw):
     from lmms.kernels.world import World
 
     return World(sc, n_envs, **kw)
+
+
+def _side_by_side(sc, n_envs, **kw) -> dict:
+    """One world of each driver, open together (``World.side_by_side``: their kernels are
+    found in Taichi's cache however many tests build such a pair)."""
+    from lmms.kernels.world import World
+
+    ws = World.side_by_side(*(dict(sc=sc, n_envs=n_envs, driver=d, **kw) for d in DRIVERS))
+    return dict(zip(DRIVERS, ws, strict=True))
 
 
 def _scenario(n_robots: int, n_pucks: int, history: int, area: float = 315.0, **sensors):
@@ -151,7 +160,8 @@ P_DETECT, P_MISCLASS = 0.6, 0.2
 NEAR, P_FAR = 2.0, 0.2
 ODO_NOISE = 0.3
 N_PUCKS, N_BEACONS = 20, 8
-STATS_ENVS = 32  # even: near layout, odd: far layout
+STATS_ENVS = 16  # even: near layout, odd: far layout (16: the small worlds' engine)
+ODO_ROBOTS = 2 * (1 + N_BEACONS)  # robot slots of the noisy world (the odometry test's)
 # a huge arena: robots driving straight for the odometry test never reach the wall
 HUGE_AREA = 125_600.0
 
@@ -176,7 +186,7 @@ def _layout(far: bool):
 @pytest.fixture(scope="module")
 def noisy(ti_runtime):
     """The env-driver world with every noise source on (no occlusion), in a huge arena."""
-    sc = _scenario(1 + N_BEACONS, N_PUCKS, history=30, area=HUGE_AREA,
+    sc = _scenario(ODO_ROBOTS, N_PUCKS, history=30, area=HUGE_AREA,
                    camera_detect_probability=P_DETECT,
                    camera_misclassify_probability=P_MISCLASS, camera_near_range=NEAR,
                    camera_far_detect_probability=P_FAR, odometry_noise=ODO_NOISE)
@@ -187,7 +197,7 @@ def noisy(ti_runtime):
 
 
 def test_detection_falloff_and_misclassification_rates(noisy):
-    """32 environments x 8 observations (different ticks, so fresh draws), each of 20 red
+    """16 environments x 16 observations (different ticks, so fresh draws), each of 20 red
     pucks and 8 red beacons in the cone of robot 0, all near (d < 2 m: recorded with
     probability 0.6) or all far (3.6-4.8 m: 0.6 x the linear falloff to 0.2 at 5 m, about
     0.12-0.25). The recorded counts match the sum of the per-object probabilities within 4
@@ -195,7 +205,7 @@ def test_detection_falloff_and_misclassification_rates(noisy):
     green matches the misclassification probability 0.2 within 4 standard errors."""
     w = noisy
     layouts = [_layout(far=bool(e % 2)) for e in range(w.E)]
-    rounds = 8
+    rounds = 16
     rec = {(far, kind): 0 for far in (False, True) for kind in ("p", "r")}
     expect = {k: 0.0 for k in rec}
     var = {k: 0.0 for k in rec}
@@ -275,7 +285,7 @@ def _interval_moments(step: float, noise: float, n: int = 400_000):
 
 
 def test_odometry_noise_spreads_the_observation_intervals(noisy):
-    """Nine robots per environment drive straight outwards at cruise speed (0.03 m a tick)
+    """18 robots per environment drive straight outwards at cruise speed (0.03 m a tick)
     through an empty arena for 6 000 ticks. Without noise every interval between two
     observations is ceil(2 / 0.03) = 67 ticks; with odometry_noise 0.3 the odometer's scale
     1 + 0.3 z (z ~ U(-sqrt 3, sqrt 3), one per interval) spreads them to a standard deviation
@@ -284,7 +294,7 @@ def test_odometry_noise_spreads_the_observation_intervals(noisy):
     errors."""
     w = noisy
     st = _blank(w)
-    n = 1 + N_BEACONS
+    n = ODO_ROBOTS
     for e in range(w.E):
         for i in range(n):
             a = 2.0 * math.pi * (i + 0.1 * e) / n
@@ -322,7 +332,7 @@ def test_drivers_identical_with_every_noise_source_on(ti_runtime):
     sc = _scenario(60, 150, history=7, **_NOISY_ALL)
     sc.controller.robot_history = 4
     sc.schedule.events = [ProportionChange(100.0, [0.8, 0.2])]
-    worlds = {d: _world(sc, 2, seed=8, driver=d) for d in DRIVERS}
+    worlds = _side_by_side(sc, 2, seed=8)
     try:
         for w in worlds.values():
             w.reset()
@@ -357,16 +367,19 @@ _CHILD = textwrap.dedent("""
     runtime.ensure_init("cpu", threads)
     sc = Scenario.paper(history=10)
     # 2 x 1 200 robots: Taichi gives a CPU task at least 512 iterations, so the loops over
-    # (environment, robot) must be well above 1 000 for several threads to share them
+    # (environment, robot) must be well above 1 000 for several threads to share them. The
+    # world's shape is test_pinned_kernels' thread test's: the sensing options are run-time
+    # switches, so both tests run on one compiled engine per thread count
     sc.robots.count = 1200
     sc.pucks.count = 2400
-    sc.arena.area = 9000.0
+    sc.arena.area = 8000.0
+    sc.run.duration = 20.0
     sc.schedule.events = []
     for k, v in {noisy!r}.items():
         setattr(sc.sensors, k, v)
-    w = World(sc, 2, seed=29, driver="robot")
+    w = World(sc, 2, seed=29, driver="robot", grid_serial=False)
     w.reset()
-    w.advance(250)
+    w.advance(200)
     out = {{f"state_{{k}}": v for k, v in w.state().items()}}
     out.update({{f"hist_{{k}}": v for k, v in w.histories().items()}})
     out.update({{f"metric_{{k}}": v for k, v in w.metrics().items()}})
@@ -375,13 +388,13 @@ _CHILD = textwrap.dedent("""
 """).format(noisy=_NOISY_ALL)
 
 
-def test_robot_driver_with_noise_identical_at_1_and_4_threads(tmp_path, run_children):
+def test_robot_driver_with_noise_identical_at_1_and_2_threads(tmp_path, run_children):
     """Child processes run two 1 200-robot environments with every sensing option on,
     robot-parallel driver (one tick per launch, every loop 2 400 iterations: split over the
-    threads), Taichi at 1 and at 4 CPU threads: bit-identical state, histories and metrics."""
-    paths = {t: tmp_path / f"t{t}.npz" for t in (1, 4)}
+    threads), Taichi at 1 and at 2 CPU threads: bit-identical state, histories and metrics."""
+    paths = {t: tmp_path / f"t{t}.npz" for t in (1, 2)}
     run_children(_CHILD, {t: [t, p] for t, p in paths.items()})
-    a, b = (dict(np.load(paths[t])) for t in (1, 4))
+    a, b = (dict(np.load(paths[t])) for t in (1, 2))
     assert set(a) == set(b)
     for k in a:
         assert np.array_equal(a[k], b[k]), k
@@ -392,7 +405,8 @@ def test_robot_driver_with_noise_identical_at_1_and_4_threads(tmp_path, run_chil
 
 #: SHA-256 of a short default run (below), computed with the kernels as they were before
 #: the camera and sensor-noise fields existed (commit 6d46686). With the paper's perfect
-#: sensors none of the new code is compiled in, so the digest must not change. Regenerate
+#: sensors every sensing switch is off (the features' code is compiled in but never runs,
+#: kernels.params.Switch), so the digest must not change. Regenerate
 #: (and say why) only if a deliberate change of the default behaviour elsewhere moves it.
 DEFAULT_DIGEST = "8a05a389e15ef144a72710721548156243a3728c328d49cb290d0c7e9e2ce53f"
 
