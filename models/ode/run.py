@@ -16,6 +16,7 @@ from lmms.models.ode.chain import SlotChain
 from lmms.models.ode.cohort import Cohort
 from lmms.models.ode.events import Mark, apply_event
 from lmms.models.ode.lna import Snapshot, lna
+from lmms.models.ode.modal import MODAL_EVERY, ModalForward
 from lmms.scenario import Scenario
 
 #: Steady-state fast-forward (:func:`drive`): once the share of every task has stayed
@@ -116,22 +117,34 @@ def drive(chain: SlotChain, sc: Scenario, pending: list, apply_due: Callable[[in
     spans = chain.span_p + chain.span_r
     window = max(int(math.ceil(spans)) + 2, FF_MIN) if math.isfinite(spans) else 0
     last_change = 0
+    modal = ModalForward() if fast_forward and window and type(chain) is SlotChain \
+        and chain.copies == 1 else None
     j = start
     while j <= chain.steps:
         if apply_due(j - 1) or phase[j] != phase[j - 1]:
             last_change = j - 1
         chain.step(j)
         c_grid[j] = chain.cum
-        if fast_forward and window and j - window >= last_change and chain.settled() \
-                and _steady(series, c_grid, j, window):
-            nxt = int(math.floor(pending[0][0] / tau + 1e-9)) if pending else chain.steps
-            same = int(np.searchsorted(phase[j:], phase[j], side="right"))
-            end = min(nxt, chain.steps, j + same - 1)
-            if end > j:
-                rate = c_grid[j] - c_grid[j - 1]
-                c_grid[j + 1:end + 1] = c_grid[j] + rate * np.arange(1, end - j + 1)
-                chain.fast_forward(end - j)
-                j = end
+        if not (fast_forward and window and chain.settled()):
+            j += 1
+            continue
+        if modal is not None and len(chain.cohorts) == 1 and j - window + 2 > last_change:
+            modal.record(chain, j)
+        if j - window < last_change:
+            j += 1
+            continue
+        nxt = int(math.floor(pending[0][0] / tau + 1e-9)) if pending else chain.steps
+        same = int(np.searchsorted(phase[j:], phase[j], side="right"))
+        end = min(nxt, chain.steps, j + same - 1)
+        if end > j and j - window >= last_change and _steady(series, c_grid, j, window):
+            rate = c_grid[j] - c_grid[j - 1]
+            c_grid[j + 1:end + 1] = c_grid[j] + rate * np.arange(1, end - j + 1)
+            chain.fast_forward(end - j)
+            j = end
+        elif end > j and modal is not None and j - window > last_change \
+                and (j - last_change) % MODAL_EVERY == 0 \
+                and modal.try_jump(chain, series, c_grid, j, end, window):
+            j = end
         j += 1
 
 

@@ -1,0 +1,74 @@
+"""The modal fast-forward of the two-task mean-field chain (lmms.models.ode.modal): the
+recurrence of a known damped oscillation, and the jump against stepping every observation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lmms.models.common import ObservationModel
+from lmms.models.ode import modal
+from lmms.models.ode import run as ode_run
+from lmms.models.ode.chain import SlotChain
+from lmms.models.ode.run import run_chain
+from lmms.scenario import ProportionChange, Scenario
+
+
+def _damped(r: float, w: float, n: int, y0: float = 0.3, amp: float = 0.05) -> np.ndarray:
+    k = np.arange(n)
+    return y0 + amp * r ** k * np.cos(w * k + 0.4) + 0.5 * amp * (0.6 * r) ** k
+
+
+def test_recurrence_of_a_damped_oscillation() -> None:
+    """Once the faster mode has died, the changes of ``y* + A r^k cos(w k + p)`` follow
+    ``D_{k+1} = 2 r cos(w) D_k - r^2 D_{k-1}`` and its continuation is the series' own."""
+    r, w = 0.98, 0.15
+    y = _damped(r, w, 400)
+    a1, a2 = modal.fit_recurrence(y[100:200])
+    assert a1 == pytest.approx(2 * r * np.cos(w), abs=1e-9)
+    assert a2 == pytest.approx(-r * r, abs=1e-9)
+    assert modal.free_run_error(y[100:200], a1, a2) < 1e-12
+    np.testing.assert_allclose(modal.continuation(y[:200], a1, a2, 200), y[200:], atol=1e-12)
+    # a growing oscillation is no continuation to a fixed point
+    assert modal.fit_recurrence(_damped(1.01, w, 200)) is None
+    assert modal.fit_recurrence(np.full(50, 0.3)) is None
+
+
+def _oscillating() -> Scenario:
+    sc = Scenario.paper(20)
+    sc.run.duration = 6000.0
+    sc.schedule.events = [ProportionChange(3000.0, [0.8, 0.2])]
+    return sc
+
+
+def test_modal_jump_is_stepping_on(monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the steady fast-forward off, the modal jumps alone (here one per phase) give the
+    shares within :data:`~lmms.models.ode.modal.MODAL_TOL` and the switches within
+    :data:`~lmms.models.ode.modal.MODAL_RATE` (relative) of stepping every observation, with
+    fewer steps; the state jumped to carries the next phase as stepping does."""
+    sc = _oscillating()
+    om = ObservationModel.from_scenario(sc)
+    counted: list[int] = []
+    jumps: list[tuple[int, int]] = []
+    step, jump = SlotChain.step, modal.ModalForward.try_jump
+
+    def counting(self: SlotChain, j: int) -> None:
+        counted.append(j)
+        step(self, j)
+
+    def recording(self, chain, series, c_grid, j, end, window) -> bool:
+        done = jump(self, chain, series, c_grid, j, end, window)
+        if done:
+            jumps.append((j, end))
+        return done
+
+    monkeypatch.setattr(SlotChain, "step", counting)
+    monkeypatch.setattr(modal.ModalForward, "try_jump", recording)
+    monkeypatch.setattr(ode_run, "_steady", lambda *a: False)
+    _, n_ff, c_ff, _, _ = run_chain(sc, om, coupling="fixed")
+    stepped = len(counted)
+    _, n_all, c_all, _, _ = run_chain(sc, om, coupling="fixed", fast_forward=False)
+    assert len(jumps) == 2 and jumps[0][1] < 450 < jumps[1][0]
+    assert stepped < 0.7 * (len(counted) - stepped)
+    assert np.abs(n_ff - n_all).max() < modal.MODAL_TOL
+    assert abs(c_ff[-1] / c_all[-1] - 1) < modal.MODAL_RATE
