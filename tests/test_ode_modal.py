@@ -1,5 +1,6 @@
 """The modal fast-forward of the two-task mean-field chain (lmms.models.ode.modal): the
-recurrence of a known damped oscillation, and the jump against stepping every observation."""
+recurrence of a known damped oscillation, and the jump against stepping every observation;
+the settle run's decay that leaves out the linear-noise response runs (lmms.models.ode.lna)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import numpy as np
 import pytest
 
 from lmms.models.common import ObservationModel
-from lmms.models.ode import modal
+from lmms.models.ode import lna, modal
 from lmms.models.ode import run as ode_run
 from lmms.models.ode.chain import SlotChain
 from lmms.models.ode.run import run_chain
@@ -72,3 +73,28 @@ def test_modal_jump_is_stepping_on(monkeypatch: pytest.MonkeyPatch) -> None:
     assert stepped < 0.7 * (len(counted) - stepped)
     assert np.abs(n_ff - n_all).max() < modal.MODAL_TOL
     assert abs(c_ff[-1] / c_all[-1] - 1) < modal.MODAL_RATE
+
+
+def test_settle_decay_is_the_slowest_modes_decay_per_span() -> None:
+    """A damped oscillation ``r^k cos(w k)`` (after its faster mode has died) decays by
+    ``r^span`` over ``span`` steps; a settled series or one the recurrence cannot follow
+    (noise) measures 0, so that the estimate is run."""
+    r, span = 0.995, 60.0
+    y = list(_damped(r, 0.05, 600))
+    assert lna.settle_decay(y, span) == pytest.approx(r ** span, rel=1e-6)
+    assert lna.settle_decay([0.3] * 200, span) == 0.0
+    noise = 0.3 + 1e-4 * np.random.default_rng(5).standard_normal(200)
+    assert lna.settle_decay(list(noise), span) == 0.0
+
+
+def test_response_runs_are_left_out_only_above_binomial() -> None:
+    """The plain model at H = 60 (decay per span 0.83 >= LNA_SKIP_DECAY): the full estimate
+    is above binomial (1.5, so it would be discarded), and with ``skip`` its response runs
+    are left out: kappa inf, the same settle run (state and decay)."""
+    sc = Scenario.paper(60)
+    om = ObservationModel.from_scenario(sc)
+    full = lna.lna(sc, om, keep=10)
+    assert full.decay >= lna.LNA_SKIP_DECAY and full.kappa > 1.0 and not full.skipped
+    quick = lna.lna(sc, om, keep=10, skip=True)
+    assert quick.skipped and quick.kappa == np.inf and quick.decay == full.decay
+    np.testing.assert_array_equal(quick.settled.cohort.w, full.settled.cohort.w)

@@ -23,6 +23,14 @@ LNA_DELTA = 1e-3
 LNA_STOP = 0.03
 LNA_MAX = 4000
 LNA_SETTLE = 5.0
+#: The response runs are left out (:func:`lna` with ``skip``) where the settle run's slowest
+#: mode decays by at most this factor over one span of the two histories (its red share's
+#: changes fitted by a two-term recurrence over the last two spans,
+#: :func:`settle_decay`): the estimate is then above binomial and would be discarded. Why
+#: this value: on the paper scenario over H = 20-200 and pucks / robots seen per observation
+#: 0.5-8, every estimate at a decay of at least 0.78 was above 1.08, none at most 0.70
+#: below 0.98 (docs/explanation/mean-field.md, "Cost").
+LNA_SKIP_DECAY = 0.8
 
 
 @dataclass(frozen=True)
@@ -50,6 +58,10 @@ class Lna:
     kappa: float
     acf: np.ndarray
     settled: Snapshot | None = None
+    #: the settle run's decay per span (:func:`settle_decay`; None where not measured) and
+    #: whether the response runs were left out for it (``kappa`` is then ``inf``)
+    decay: float | None = None
+    skipped: bool = False
 
     def drift_inflation(self, n: float, h: int, mu: float) -> float:
         """How much more the red count of ``h`` robot-history entries (``mu`` per
@@ -90,14 +102,16 @@ def lna_kappa(sc: Scenario, om: ObservationModel, margin: int = 3) -> float:
 
 
 def lna(sc: Scenario, om: ObservationModel, margin: int = 3, keep: int = 0,
-        precise: bool | None = True) -> Lna:
+        precise: bool | None = True, skip: bool = False) -> Lna:
     """:func:`lna_kappa` with the red count's autocovariance (:class:`Lna`); ``keep > 0``:
     also the settle run's :class:`Snapshot` after step ``min(keep, its steps)`` (the
     settle run is the two-task chain with a fixed total from the start: a main run with
     that coupling resumes from it instead of stepping those observations again).
     ``precise``: the settle run's precision (as :class:`~lmms.models.ode.chain.SlotChain`;
     the main run's, so that the resumed steps are its own); the response runs are float64
-    whatever it is (their differences of shares are ~1e-3 of a share)."""
+    whatever it is (their differences of shares are ~1e-3 of a share). ``skip``: leave the
+    response runs out where the settle run's decay per span is at least
+    :data:`LNA_SKIP_DECAY` (an estimate above binomial; ``kappa = inf``, ``skipped``)."""
     n = sc.robots.count
     if n < 2 or om.robots_mean <= 0 or om.pucks_mean <= 0:
         return Lna(0.0, np.zeros(0))
@@ -119,6 +133,9 @@ def lna(sc: Scenario, om: ObservationModel, margin: int = 3, keep: int = 0,
     n0 = float(chain.n_red[0])
     if not 1e-6 < n0 < 1.0 - 1e-6:
         return Lna(0.0, np.zeros(0), snap)
+    decay = settle_decay(chain.n_list, span / om.interval_mean)
+    if skip and decay >= LNA_SKIP_DECAY:
+        return Lna(math.inf, np.zeros(0), snap, decay, True)
     j = chain.steps   # stepping again at the last step: its puck share, full histories
     runs = _copies(chain, pre, om, margin, 3)
     runs.field = np.array([n0, n0 + LNA_DELTA, n0])
@@ -140,7 +157,30 @@ def lna(sc: Scenario, om: ObservationModel, margin: int = 3, keep: int = 0,
         if abs(rho[-1]) < LNA_STOP and abs(chi[-1]) < LNA_STOP * peak and len(chi) > 10:
             break
     chi_a, rho_a = np.asarray(chi), np.asarray(rho)
-    return Lna(lna_ratio(chi_a, rho_a), lna_acf(chi_a, rho_a), snap)
+    return Lna(lna_ratio(chi_a, rho_a), lna_acf(chi_a, rho_a), snap, decay)
+
+
+def settle_decay(series: list[float], span: float) -> float:
+    """How much the slowest mode of a settling red-share ``series`` (one value a step)
+    decays over ``span`` steps: ``|l|^span``, ``l`` the larger root of the two-term
+    recurrence ``D_{k+1} = a1 D_k + a2 D_{k-1}`` fitted (least squares) to its changes over
+    the last ``2 span`` steps (one complex pair or two real modes: the settle run's
+    oscillation about its fixed point). 0 (measured as fast) where the series has stopped
+    changing (changes below 1e-9), the fit is degenerate or misses a change by more than 5 %
+    of the largest: the estimate is then run. Why: the linear-noise gain ``1 / |1 -
+    chi|^2`` is large where the chain's own collective mode is weakly damped
+    (:func:`lna_kappa`), so a slow decay tells that the estimate is above binomial before
+    the response runs."""
+    m = max(int(2 * span), 8)
+    d = np.diff(np.asarray(series[-m - 1:], dtype=np.float64))
+    if len(d) < 8 or np.abs(d).max() < 1e-9:
+        return 0.0
+    a = np.stack([d[1:-1], d[:-2]], axis=1)
+    coef, _, rank, _ = np.linalg.lstsq(a, d[2:], rcond=None)
+    if rank < 2 or np.abs(a @ coef - d[2:]).max() > 0.05 * np.abs(d).max():
+        return 0.0
+    root = float(np.abs(np.roots([1.0, -coef[0], -coef[1]])).max())
+    return float(root ** span)
 
 
 def _snapshot(chain: SlotChain, at: int, cum: np.ndarray) -> Snapshot:

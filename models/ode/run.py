@@ -37,35 +37,39 @@ FF_MIN = 20
 def run_chain(sc: Scenario, om: ObservationModel, coupling: str = "lna", margin: int = 3,
               precise: bool | None = None, fast_forward: bool = True
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Mark],
-                         tuple[float, float | None, float]]:
+                         tuple[float, float | None, float, float | None]]:
     """Step the K = 2 chain through the run, applying each swarm event after the last step
     at or before its :func:`~lmms.models.common.event_apply_time` ``t'`` (step ``floor(t' /
     tau)``).
 
     ``coupling``: ``"lna"`` (the others' spread and drift from :func:`~lmms.models.ode.lna.
     lna`, kept only where the spread is at most binomial: above it the red count has an
-    amplified collective mode a per-task offset cannot carry) or ``"fixed"`` (a total fixed
-    at ``N n``). ``margin``, ``precise``: as :class:`~lmms.models.ode.chain.SlotChain`.
+    amplified collective mode a per-task offset cannot carry; its response runs are left out
+    where the settle run tells it will be, :data:`~lmms.models.ode.lna.LNA_SKIP_DECAY`) or
+    ``"fixed"`` (a total fixed at ``N n``). ``margin``, ``precise``: as
+    :class:`~lmms.models.ode.chain.SlotChain`.
     ``fast_forward``: repeat the fixed point where the chain has settled (:data:`FF_SHARE`;
     ``False`` steps every observation, the reference).
 
     Returns step times (s), the red share after each step, cumulative expected switches,
     one :class:`~lmms.models.ode.events.Mark` per event applied and ``(kappa used,
-    linear-noise kappa or None, the robot history's drift inflation used)``.
+    linear-noise kappa or None (fixed coupling, or its response runs left out), the robot
+    history's drift inflation used, the settle run's decay per span or None)``.
     """
     chain = SlotChain(sc, om, margin, precise)
     pending = pending_events(sc)
     marks: list[Mark] = []
     tau = chain.tau
     phase = phases_per_step(sc, chain)
-    kappa_lna = None
+    kappa_lna = decay = None
     start = 1
     c_grid = np.zeros(chain.steps + 1)
     if coupling == "lna":
         est = lna(sc, om, margin, _common_steps(chain, phase, pending),
-                  chain.dtype == np.float64)
-        kappa_lna = est.kappa
-        if kappa_lna <= 1.0:
+                  chain.dtype == np.float64, skip=True)
+        kappa_lna = None if est.skipped else est.kappa
+        decay = est.decay
+        if kappa_lna is not None and kappa_lna <= 1.0:
             chain.kappa = kappa_lna
             chain.drift = est.drift_inflation(chain.n, chain.hr, chain.mu_r)
             chain.set_density(om, 0)
@@ -86,7 +90,7 @@ def run_chain(sc: Scenario, om: ObservationModel, coupling: str = "lna", margin:
     drive(chain, sc, pending, apply_due, chain.n_list, c_grid, start, fast_forward)
     apply_due(chain.steps)
     return (chain.t_grid, np.asarray(chain.n_list), c_grid, marks,
-            (chain.kappa, kappa_lna, chain.drift))
+            (chain.kappa, kappa_lna, chain.drift, decay))
 
 
 def pending_events(sc: Scenario) -> list:

@@ -53,7 +53,10 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
     mean-field with the slot closure also ``others_kappa`` (the spread used; 0 for the
     fixed total; per task at K > 2) and ``others_drift_inflation`` (the robot history's extra
     spread used, 1 for none), at K = 2 ``others_kappa_lna`` (the linear-noise estimate, or
-    None).
+    None: the fixed coupling, or its response runs left out because the settle run decays
+    too slowly for it to be kept, :data:`~lmms.models.ode.lna.LNA_SKIP_DECAY`) and
+    ``others_settle_decay`` (that decay per span of the two histories; None for the fixed
+    coupling).
 
     Agreement with the DES on the paper scenario (20 robots, 30 000 s; DES 30 runs, seed 7;
     mean-field with the default ``coupling="lna"``, in brackets ``"fixed"``):
@@ -85,7 +88,8 @@ def simulate_ode(sc: Scenario, *, obs_model: ObservationModel | None = None,
             tg, ng, cg, marks, kappa = run_chain(sc, om, coupling)
         xg = np.stack([ng, 1.0 - ng], axis=1)
         meta.update(closure=closure, coupling=coupling, others_kappa=kappa[0],
-                    others_kappa_lna=kappa[1], others_drift_inflation=kappa[2])
+                    others_kappa_lna=kappa[1], others_drift_inflation=kappa[2],
+                    others_settle_decay=kappa[3])
     elif k == 2:
         tg, ng, cg = rate(sc, om)
         xg = np.stack([ng, 1.0 - ng], axis=1)
