@@ -22,17 +22,25 @@ def _damped(r: float, w: float, n: int, y0: float = 0.3, amp: float = 0.05) -> n
 
 def test_recurrence_of_a_damped_oscillation() -> None:
     """Once the faster mode has died, the changes of ``y* + A r^k cos(w k + p)`` follow
-    ``D_{k+1} = 2 r cos(w) D_k - r^2 D_{k-1}`` and its continuation is the series' own."""
+    ``D_{k+1} = 2 r cos(w) D_k - r^2 D_{k-1}`` and its continuation is the series' own; with
+    the faster mode alive, the order-3 recurrence holds (both modes), and the jump's state
+    sum ``sum_k P[k]`` is the continuation's."""
     r, w = 0.98, 0.15
     y = _damped(r, w, 400)
-    a1, a2 = modal.fit_recurrence(y[100:200])
+    a1, a2 = modal.fit_recurrence([y[100:200]])
     assert a1 == pytest.approx(2 * r * np.cos(w), abs=1e-9)
     assert a2 == pytest.approx(-r * r, abs=1e-9)
-    assert modal.free_run_error(y[100:200], a1, a2) < 1e-12
-    np.testing.assert_allclose(modal.continuation(y[:200], a1, a2, 200), y[200:], atol=1e-12)
-    # a growing oscillation is no continuation to a fixed point
-    assert modal.fit_recurrence(_damped(1.01, w, 200)) is None
-    assert modal.fit_recurrence(np.full(50, 0.3)) is None
+    coef = np.array([a1, a2])
+    assert modal.free_run_error(y[100:200], coef) < 1e-12
+    np.testing.assert_allclose(modal.continuation(y[:200], coef, 200), y[200:], atol=1e-12)
+    three = modal.fit_recurrence([y[:60]], 3)
+    assert modal.free_run_error(y[:60], three) < 1e-12
+    d = np.diff(y[:60])[::-1][:3]
+    g = modal.powers(three, 100).sum(axis=0)
+    assert y[59] + g @ d == pytest.approx(y[159], abs=1e-12)
+    # a growing oscillation is no continuation to a fixed point; nor is a flat series
+    assert modal.fit_recurrence([_damped(1.01, w, 200)]) is None
+    assert modal.fit_recurrence([np.full(50, 0.3)]) is None
 
 
 def _oscillating() -> Scenario:
@@ -85,16 +93,18 @@ def test_settle_decay_is_the_slowest_modes_decay_per_span() -> None:
     assert lna.settle_decay([0.3] * 200, span) == 0.0
     noise = 0.3 + 1e-4 * np.random.default_rng(5).standard_normal(200)
     assert lna.settle_decay(list(noise), span) == 0.0
+    grows = list(_damped(1.002, 0.05, 600))
+    assert lna.settle_decay(grows, span) == pytest.approx(1.002 ** span, rel=1e-6)
 
 
 def test_response_runs_are_left_out_only_above_binomial() -> None:
-    """The plain model at H = 60 (decay per span 0.83 >= LNA_SKIP_DECAY): the full estimate
-    is above binomial (1.5, so it would be discarded), and with ``skip`` its response runs
-    are left out: kappa inf, the same settle run (state and decay)."""
+    """The plain model at H = 60 (decay per span 0.83, from LNA_SKIP_DECAY to 1): the full
+    estimate is above binomial (1.5, so it would be discarded), and with ``skip`` its
+    response runs are left out: kappa inf, the same settle run (state and decay)."""
     sc = Scenario.paper(60)
     om = ObservationModel.from_scenario(sc)
     full = lna.lna(sc, om, keep=10)
-    assert full.decay >= lna.LNA_SKIP_DECAY and full.kappa > 1.0 and not full.skipped
+    assert lna.LNA_SKIP_DECAY <= full.decay < 1.0 and full.kappa > 1.0 and not full.skipped
     quick = lna.lna(sc, om, keep=10, skip=True)
     assert quick.skipped and quick.kappa == np.inf and quick.decay == full.decay
     np.testing.assert_array_equal(quick.settled.cohort.w, full.settled.cohort.w)

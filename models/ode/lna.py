@@ -24,12 +24,14 @@ LNA_STOP = 0.03
 LNA_MAX = 4000
 LNA_SETTLE = 5.0
 #: The response runs are left out (:func:`lna` with ``skip``) where the settle run's slowest
-#: mode decays by at most this factor over one span of the two histories (its red share's
-#: changes fitted by a two-term recurrence over the last two spans,
-#: :func:`settle_decay`): the estimate is then above binomial and would be discarded. Why
-#: this value: on the paper scenario over H = 20-200 and pucks / robots seen per observation
-#: 0.5-8, every estimate at a decay of at least 0.78 was above 1.08, none at most 0.70
-#: below 0.98 (docs/explanation/mean-field.md, "Cost").
+#: mode decays, but by at most this factor over one span of the two histories (its red
+#: share's changes fitted by a two-term recurrence over the last two spans,
+#: :func:`settle_decay`; from this value to 1): the estimate is then above binomial and
+#: would be discarded. Why this value: on the paper scenario over H = 20-100 and pucks /
+#: robots seen per observation 0.5-8, every estimate at a decay of 0.78-0.91 was above 1.08
+#: and every one at most 0.70 below 1.0 (docs/explanation/mean-field.md, "Cost"). Where the
+#: settle run's oscillation grows (decay above 1: H >= ~95 there) the estimate is run: it is
+#: then above 1 or below it (1.28 at H = 200, 0.88 at H = 150 with 4 pucks a robot seen).
 LNA_SKIP_DECAY = 0.8
 
 
@@ -110,8 +112,9 @@ def lna(sc: Scenario, om: ObservationModel, margin: int = 3, keep: int = 0,
     ``precise``: the settle run's precision (as :class:`~lmms.models.ode.chain.SlotChain`;
     the main run's, so that the resumed steps are its own); the response runs are float64
     whatever it is (their differences of shares are ~1e-3 of a share). ``skip``: leave the
-    response runs out where the settle run's decay per span is at least
-    :data:`LNA_SKIP_DECAY` (an estimate above binomial; ``kappa = inf``, ``skipped``)."""
+    response runs out where the settle run's decay per span is from
+    :data:`LNA_SKIP_DECAY` to 1 (an estimate above binomial; ``kappa = inf``,
+    ``skipped``)."""
     n = sc.robots.count
     if n < 2 or om.robots_mean <= 0 or om.pucks_mean <= 0:
         return Lna(0.0, np.zeros(0))
@@ -134,7 +137,7 @@ def lna(sc: Scenario, om: ObservationModel, margin: int = 3, keep: int = 0,
     if not 1e-6 < n0 < 1.0 - 1e-6:
         return Lna(0.0, np.zeros(0), snap)
     decay = settle_decay(chain.n_list, span / om.interval_mean)
-    if skip and decay >= LNA_SKIP_DECAY:
+    if skip and LNA_SKIP_DECAY <= decay < 1.0:
         return Lna(math.inf, np.zeros(0), snap, decay, True)
     j = chain.steps   # stepping again at the last step: its puck share, full histories
     runs = _copies(chain, pre, om, margin, 3)

@@ -4,18 +4,21 @@ is their continuation, taken in one jump instead of step by step (docs/explanati
 mean-field.md, "Time").
 
 Near a fixed point the step is linear in the deviation from it, so once the faster modes
-have died the changes from step to step, ``D_j = x_j - x_{j-1}``, follow a two-term
-recurrence ``D_{j+1} = a1 D_j + a2 D_{j-1}`` (one complex pair or two real eigenvalues of
-the step's Jacobian, ``a1 = l1 + l2``, ``a2 = -l1 l2``) for every quantity that is linear
-in the state: the red share, the expected switches per step and the state itself. The
-recurrence is fitted on the red share's last :data:`~lmms.models.ode.run.drive` window
-(least squares) and kept only where it is stable and its free run from the window's first
-two changes reproduces the whole window, the red share within :data:`MODAL_TOL` and the
-switches per step within :data:`MODAL_RATE` (relative): then the share, the switches and
-the state ``x_j + sum_k D_{j+k}`` up to the next change are the recurrence's. Its
-constant-free form needs no estimate of the fixed point (which the slow modes make
-ill-conditioned: ``1 - a1 - a2 = (1 - l1)(1 - l2)``).
-"""
+have died the changes from step to step, ``D_j = x_j - x_{j-1}``, follow a recurrence
+``D_{j+1} = a_0 D_j + ... + a_{p-1} D_{j-p+1}`` (``p`` slow eigenvalues of the step's
+Jacobian: ``p = 2`` one damped oscillation, more where a slow real mode or a second pair
+is left) for every quantity that is linear in the state: the red share, the expected
+switches per step and the state itself. The recurrence is fitted (least squares) on the
+red share's and the switches' changes over the last :func:`~lmms.models.ode.run.drive`
+window (the two histories' spans), the lowest order from 2 to :data:`MODAL_ORDER` that
+holds: stable, and its free run from the window's first ``p + 1`` values reproduces the
+whole window, the red share within :data:`MODAL_TOL` and the switches per step within
+:data:`MODAL_RATE` (relative). Then the share, the switches and the state ``x_j + sum_k
+D_{j+k}`` up to the next change are the recurrence's. Its constant-free form needs no
+estimate of the fixed point (which the slow modes make ill-conditioned: ``1 - sum a_i =
+prod (1 - l_i)``). Measured on the paper scenario (H = 10-45): the shares within 1e-4 and
+the switches within 2e-4 (relative) of stepping every observation, with a third fewer steps
+(tests/test_ode_modal.py)."""
 
 from __future__ import annotations
 
@@ -24,67 +27,75 @@ from collections import deque
 import numpy as np
 
 #: Free-run error over the fitted window at most this share of robots (red share) ...
-MODAL_TOL = 5e-5
+MODAL_TOL = 1e-4
 #: ... and this share of the last step's expected switches (switches per step).
-MODAL_RATE = 5e-4
+MODAL_RATE = 1e-3
 #: The largest modulus of the recurrence's eigenvalues (below: a decaying continuation).
 MODAL_MAX_ROOT = 0.9995
+#: The highest order of the recurrence tried (a damped pair and two more modes).
+MODAL_ORDER = 4
 #: A fit is tried every this many eligible steps (each costs a least-squares fit and a free
 #: run over the window: ~0.1 ms).
 MODAL_EVERY = 5
 
 
-def fit_recurrence(y: np.ndarray) -> tuple[float, float] | None:
-    """The two-term recurrence ``D_{k+1} = a1 D_k + a2 D_{k-1}`` of the changes ``D`` of the
-    series ``y`` (least squares), or None where it is degenerate or not stable
-    (:data:`MODAL_MAX_ROOT`)."""
-    d = np.diff(np.asarray(y, dtype=np.float64))
-    if len(d) < 8 or not np.any(d):
+def fit_recurrence(series: list[np.ndarray], order: int = 2,
+                   weights: list[float] | None = None) -> np.ndarray | None:
+    """The recurrence ``D_{k+1} = sum_i a_i D_{k-i}`` (``i < order``) shared by the changes
+    ``D`` of every series of ``series`` (least squares, each series' changes times its
+    weight), as ``a`` ``(order,)``; None where it is degenerate or not stable (an
+    eigenvalue of modulus :data:`MODAL_MAX_ROOT` or more)."""
+    rows, rhs = [], []
+    for y, wgt in zip(series, weights or [1.0] * len(series), strict=True):
+        d = np.diff(np.asarray(y, dtype=np.float64)) * wgt
+        if len(d) < 4 * order:
+            return None
+        rows.append(np.stack([d[order - 1 - i:len(d) - 1 - i] for i in range(order)], axis=1))
+        rhs.append(d[order:])
+    a, b = np.concatenate(rows), np.concatenate(rhs)
+    if not np.any(b):
         return None
-    a = np.stack([d[1:-1], d[:-2]], axis=1)
-    coef, _, rank, _ = np.linalg.lstsq(a, d[2:], rcond=None)
-    if rank < 2:
+    coef, _, rank, _ = np.linalg.lstsq(a, b, rcond=None)
+    if rank < order or np.abs(np.roots(np.concatenate([[1.0], -coef]))).max() >= MODAL_MAX_ROOT:
         return None
-    a1, a2 = float(coef[0]), float(coef[1])
-    if np.abs(np.roots([1.0, -a1, -a2])).max() >= MODAL_MAX_ROOT:
-        return None
-    return a1, a2
+    return coef
 
 
-def powers(a1: float, a2: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(alpha_k, beta_k)`` for ``k = 1 .. steps``: ``D_{j+k} = alpha_k D_j + beta_k
-    D_{j-1}`` under the recurrence (the first row of the companion matrix's ``k``-th
-    power)."""
-    alpha = np.empty(steps + 1)
-    beta = np.empty(steps + 1)
-    alpha[0], beta[0] = 1.0, 0.0
-    am, bm = 0.0, 1.0          # the second row: D_{j+k-1}
-    for k in range(1, steps + 1):
-        alpha[k], am = a1 * alpha[k - 1] + a2 * am, alpha[k - 1]
-        beta[k], bm = a1 * beta[k - 1] + a2 * bm, beta[k - 1]
-    return alpha[1:], beta[1:]
+def powers(coef: np.ndarray, steps: int) -> np.ndarray:
+    """``P`` ``(steps, order)``: ``D_{j+k} = sum_i P[k - 1, i] D_{j-i}`` under the
+    recurrence ``coef`` (the first row of the companion matrix's ``k``-th power)."""
+    p = len(coef)
+    out = np.empty((steps, p))
+    hist = list(np.eye(p))            # P for D_j, D_{j-1}, ..., newest first
+    for k in range(steps):
+        row = sum(c * h for c, h in zip(coef, hist, strict=True))
+        out[k] = row
+        hist = [row] + hist[:-1]
+    return out
 
 
-def continuation(y: np.ndarray, a1: float, a2: float, steps: int) -> np.ndarray:
+def continuation(y: np.ndarray, coef: np.ndarray, steps: int) -> np.ndarray:
     """The values ``y_{j+1} .. y_{j+steps}`` after the series ``y`` (ending at ``y_j``)
-    under the recurrence of its changes."""
-    alpha, beta = powers(a1, a2, steps)
-    return y[-1] + np.cumsum(alpha * (y[-1] - y[-2]) + beta * (y[-2] - y[-3]))
+    under the recurrence ``coef`` of its changes."""
+    p = len(coef)
+    d = np.diff(np.asarray(y[-p - 1:], dtype=np.float64))[::-1]      # D_j, D_{j-1}, ...
+    return y[-1] + np.cumsum(powers(coef, steps) @ d)
 
 
-def free_run_error(y: np.ndarray, a1: float, a2: float) -> float:
-    """Largest error of the recurrence run from the first three values of ``y`` over the
-    rest of it."""
+def free_run_error(y: np.ndarray, coef: np.ndarray) -> float:
+    """Largest error of the recurrence run from the first ``order + 1`` values of ``y``
+    over the rest of it."""
     y = np.asarray(y, dtype=np.float64)
-    return float(np.abs(continuation(y[:3], a1, a2, len(y) - 3) - y[3:]).max())
+    p = len(coef)
+    return float(np.abs(continuation(y[:p + 1], coef, len(y) - p - 1) - y[p + 1:]).max())
 
 
 class ModalForward:
-    """The last three states of a one-cohort, one-copy two-task chain
+    """The last :data:`MODAL_ORDER` ``+ 1`` states of a one-cohort, one-copy two-task chain
     (:class:`~lmms.models.ode.chain.SlotChain`) and the jump of :meth:`try_jump`."""
 
     def __init__(self) -> None:
-        self.states: deque = deque(maxlen=3)
+        self.states: deque = deque(maxlen=MODAL_ORDER + 1)
 
     def record(self, chain, j: int) -> None:
         """Keep the chain's state after step ``j``."""
@@ -93,35 +104,38 @@ class ModalForward:
 
     def try_jump(self, chain, series: list, c_grid: np.ndarray, j: int, end: int,
                  window: int) -> bool:
-        """Jump ``chain`` from step ``j`` to step ``end`` (no change between them) where the
-        recurrence fitted on the red share's last ``window`` steps holds (module
-        docstring): ``series`` (the red share after every step) and ``c_grid`` (cumulative
-        expected switches) are filled up to ``end``. Returns whether it jumped."""
-        if len(self.states) < 3 or self.states[0][0] != j - 2 or \
-                any(s[1:3] != self.states[0][1:3] for s in self.states):
+        """Jump ``chain`` from step ``j`` to step ``end`` (no change between them) where a
+        recurrence fitted on the red share's and the switches' last ``window`` steps holds
+        (module docstring; the lowest order that does, 2 to :data:`MODAL_ORDER`):
+        ``series`` (the red share after every step) and ``c_grid`` (cumulative expected
+        switches) are filled up to ``end``. Returns whether it jumped."""
+        st = self.states
+        if len(st) < MODAL_ORDER + 1 or st[-1][0] != j or st[0][0] != j - MODAL_ORDER or \
+                any(x[1:3] != st[0][1:3] for x in st):
             return False
         y = np.asarray(series[j - window:j + 1], dtype=np.float64)
-        fit = fit_recurrence(y)
-        if fit is None or free_run_error(y, *fit) > MODAL_TOL:
-            return False
-        a1, a2 = fit
         s = np.diff(c_grid[j - window - 1:j + 1])            # switches per step
-        scale = max(abs(float(s[-1])), 1e-300)
-        if free_run_error(s, a1, a2) > MODAL_RATE * scale:
+        tol_s = MODAL_RATE * max(abs(float(s[-1])), 1e-300)
+        for order in range(2, MODAL_ORDER + 1):
+            coef = fit_recurrence([y, s], order, [1.0, MODAL_TOL / tol_s])
+            if coef is not None and free_run_error(y, coef) <= MODAL_TOL \
+                    and free_run_error(s, coef) <= tol_s:
+                break
+        else:
             return False
         steps = end - j
-        n_next = continuation(y, a1, a2, steps)
-        s_next = continuation(s, a1, a2, steps)
-        alpha, beta = powers(a1, a2, steps)
-        ga, gb = float(alpha.sum()), float(beta.sum())
-        (_, _, _, w0, z0), (_, _, _, w1, z1), (_, _, _, w2, z2) = self.states
+        n_next = continuation(y, coef, steps)
+        s_next = continuation(s, coef, steps)
+        g = powers(coef, steps).sum(axis=0)                  # x_end - x_j = sum_i g_i D_{j-i}
         c = chain.cohorts[0]
-        w = w2 + ga * (w2 - w1) + gb * (w1 - w0)
-        z = z2 + ga * (z2 - z1) + gb * (z1 - z0)
+        w, z = st[-1][3].astype(np.float64), st[-1][4].astype(np.float64)
+        for i in range(order):
+            w += g[i] * (st[-1 - i][3] - st[-2 - i][3])
+            z += g[i] * (st[-1 - i][4] - st[-2 - i][4])
         c.w = np.maximum(w, 0.0).astype(chain.dtype)
         c.z = np.maximum(z, 0.0).astype(chain.dtype)
         _land(chain, n_next, c_grid[j] + np.cumsum(s_next), c_grid, j)
-        self.states.clear()
+        st.clear()
         return True
 
 

@@ -16,7 +16,7 @@ from lmms.models.ode.chain import SlotChain
 from lmms.models.ode.cohort import Cohort
 from lmms.models.ode.events import Mark, apply_event
 from lmms.models.ode.lna import Snapshot, lna
-from lmms.models.ode.modal import MODAL_EVERY, ModalForward
+from lmms.models.ode.modal import MODAL_EVERY, MODAL_ORDER, ModalForward
 from lmms.scenario import Scenario
 
 #: Steady-state fast-forward (:func:`drive`): once the share of every task has stayed
@@ -132,7 +132,8 @@ def drive(chain: SlotChain, sc: Scenario, pending: list, apply_due: Callable[[in
         if not (fast_forward and window and chain.settled()):
             j += 1
             continue
-        if modal is not None and len(chain.cohorts) == 1 and j - window + 2 > last_change:
+        if modal is not None and len(chain.cohorts) == 1 and \
+                j - window + MODAL_ORDER > last_change:
             modal.record(chain, j)
         if j - window < last_change:
             j += 1
