@@ -25,6 +25,7 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
+from scipy.signal import lfilter, lfiltic
 
 #: Free-run error over the fitted window at most this share of robots (red share) ...
 MODAL_TOL = 1e-4
@@ -40,10 +41,12 @@ MODAL_EVERY = 5
 
 
 def fit_recurrence(series: list[np.ndarray], order: int = 2,
-                   weights: list[float] | None = None) -> np.ndarray | None:
+                   weights: list[float] | None = None, tol: float | None = None
+                   ) -> np.ndarray | None:
     """The recurrence ``D_{k+1} = sum_i a_i D_{k-i}`` (``i < order``) shared by the changes
     ``D`` of every series of ``series`` (least squares, each series' changes times its
-    weight), as ``a`` ``(order,)``; None where it is degenerate or not stable (an
+    weight), as ``a`` ``(order,)``; None where it is degenerate, misses a weighted change by
+    more than ``tol`` (a free run cannot do better than that) or is not stable (an
     eigenvalue of modulus :data:`MODAL_MAX_ROOT` or more)."""
     rows, rhs = [], []
     for y, wgt in zip(series, weights or [1.0] * len(series), strict=True):
@@ -56,22 +59,27 @@ def fit_recurrence(series: list[np.ndarray], order: int = 2,
     if not np.any(b):
         return None
     coef, _, rank, _ = np.linalg.lstsq(a, b, rcond=None)
-    if rank < order or np.abs(np.roots(np.concatenate([[1.0], -coef]))).max() >= MODAL_MAX_ROOT:
+    if rank < order or (tol is not None and np.abs(a @ coef - b).max() > tol):
+        return None
+    if np.abs(np.roots(np.concatenate([[1.0], -coef]))).max() >= MODAL_MAX_ROOT:
         return None
     return coef
+
+
+def _run(coef: np.ndarray, last: np.ndarray, steps: int) -> np.ndarray:
+    """The changes ``D_{j+1} .. D_{j+steps}`` under the recurrence ``coef`` from the last
+    ``order`` changes ``last`` (newest first): the recurrence as an all-pole filter with no
+    input (``scipy.signal.lfilter``)."""
+    a = np.concatenate([[1.0], -np.asarray(coef, dtype=np.float64)])
+    zi = lfiltic([1.0], a, np.asarray(last, dtype=np.float64))
+    return lfilter([1.0], a, np.zeros(steps), zi=zi)[0]
 
 
 def powers(coef: np.ndarray, steps: int) -> np.ndarray:
     """``P`` ``(steps, order)``: ``D_{j+k} = sum_i P[k - 1, i] D_{j-i}`` under the
     recurrence ``coef`` (the first row of the companion matrix's ``k``-th power)."""
     p = len(coef)
-    out = np.empty((steps, p))
-    hist = list(np.eye(p))            # P for D_j, D_{j-1}, ..., newest first
-    for k in range(steps):
-        row = sum(c * h for c, h in zip(coef, hist, strict=True))
-        out[k] = row
-        hist = [row] + hist[:-1]
-    return out
+    return np.stack([_run(coef, np.eye(p)[i], steps) for i in range(p)], axis=1)
 
 
 def continuation(y: np.ndarray, coef: np.ndarray, steps: int) -> np.ndarray:
@@ -79,7 +87,7 @@ def continuation(y: np.ndarray, coef: np.ndarray, steps: int) -> np.ndarray:
     under the recurrence ``coef`` of its changes."""
     p = len(coef)
     d = np.diff(np.asarray(y[-p - 1:], dtype=np.float64))[::-1]      # D_j, D_{j-1}, ...
-    return y[-1] + np.cumsum(powers(coef, steps) @ d)
+    return y[-1] + np.cumsum(_run(coef, d, steps))
 
 
 def free_run_error(y: np.ndarray, coef: np.ndarray) -> float:
@@ -117,7 +125,7 @@ class ModalForward:
         s = np.diff(c_grid[j - window - 1:j + 1])            # switches per step
         tol_s = MODAL_RATE * max(abs(float(s[-1])), 1e-300)
         for order in range(2, MODAL_ORDER + 1):
-            coef = fit_recurrence([y, s], order, [1.0, MODAL_TOL / tol_s])
+            coef = fit_recurrence([y, s], order, [1.0, MODAL_TOL / tol_s], MODAL_TOL)
             if coef is not None and free_run_error(y, coef) <= MODAL_TOL \
                     and free_run_error(s, coef) <= tol_s:
                 break
