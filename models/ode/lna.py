@@ -30,7 +30,7 @@ LNA_SETTLE = 5.0
 #: would be discarded. Why this value: on the paper scenario over H = 20-100 and pucks /
 #: robots seen per observation 0.5-8, every estimate at a decay of 0.78-0.91 was above 1.08
 #: and every one at most 0.70 below 1.0 (docs/explanation/mean-field.md, "Cost"). Where the
-#: settle run's oscillation grows (decay above 1: H >= ~95 there) the estimate is run: it is
+#: settle run's oscillation grows (decay above 1: H >= ~88 there) the estimate is run: it is
 #: then above 1 or below it (1.28 at H = 200, 0.88 at H = 150 with 4 pucks a robot seen).
 LNA_SKIP_DECAY = 0.8
 
@@ -183,7 +183,9 @@ def settle_decay(series: list[float], span: float) -> float:
     if rank < 2 or np.abs(a @ coef - d[2:]).max() > 0.05 * np.abs(d).max():
         return 0.0
     root = float(np.abs(np.roots([1.0, -coef[0], -coef[1]])).max())
-    return float(root ** span)
+    if root <= 0.0:
+        return 0.0
+    return math.exp(min(span * math.log(root), 30.0))     # capped: a fast growth is ~1e13
 
 
 def _snapshot(chain: SlotChain, at: int, cum: np.ndarray) -> Snapshot:
