@@ -33,6 +33,10 @@ MODAL_TOL = 1e-4
 MODAL_RATE = 1e-3
 #: The largest modulus of the recurrence's eigenvalues (below: a decaying continuation).
 MODAL_MAX_ROOT = 0.9995
+#: No fit is tried (nor the states kept) while the red share's range over the window is
+#: above this share of robots: a swing that large is not the linear approach to a fixed
+#: point (the paper scenario at H >= 45, whose shares oscillate by tenths).
+MODAL_CALM = 0.02
 #: The highest order of the recurrence tried (a damped pair and two more modes).
 MODAL_ORDER = 4
 #: A fit is tried every this many eligible steps (each costs a least-squares fit and a free
@@ -104,6 +108,9 @@ class ModalForward:
 
     def __init__(self) -> None:
         self.states: deque = deque(maxlen=MODAL_ORDER + 1)
+        #: whether the last try found the share within :data:`MODAL_CALM` (states are kept
+        #: only then)
+        self.calm = True
 
     def record(self, chain, j: int) -> None:
         """Keep the chain's state after step ``j``."""
@@ -118,10 +125,14 @@ class ModalForward:
         ``series`` (the red share after every step) and ``c_grid`` (cumulative expected
         switches) are filled up to ``end``. Returns whether it jumped."""
         st = self.states
+        y = np.asarray(series[j - window:j + 1], dtype=np.float64)
+        self.calm = float(np.ptp(y)) <= MODAL_CALM
+        if not self.calm:
+            st.clear()
+            return False
         if len(st) < MODAL_ORDER + 1 or st[-1][0] != j or st[0][0] != j - MODAL_ORDER or \
                 any(x[1:3] != st[0][1:3] for x in st):
             return False
-        y = np.asarray(series[j - window:j + 1], dtype=np.float64)
         s = np.diff(c_grid[j - window - 1:j + 1])            # switches per step
         tol_s = MODAL_RATE * max(abs(float(s[-1])), 1e-300)
         for order in range(2, MODAL_ORDER + 1):

@@ -132,7 +132,7 @@ def drive(chain: SlotChain, sc: Scenario, pending: list, apply_due: Callable[[in
         if not (fast_forward and window and chain.settled()):
             j += 1
             continue
-        if modal is not None and len(chain.cohorts) == 1 and \
+        if modal is not None and modal.calm and len(chain.cohorts) == 1 and \
                 j - window + MODAL_ORDER > last_change:
             modal.record(chain, j)
         if j - window < last_change:
