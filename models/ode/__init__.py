@@ -15,6 +15,8 @@ each part of this package is one idea of it:
 - :mod:`~lmms.models.ode.events`: swarm events and the outputs between them;
 - :mod:`~lmms.models.ode.lna`: the linear-noise coupling to the others' red count;
 - :mod:`~lmms.models.ode.run`: the two-task run (coupling, events, steady fast-forward);
+- :mod:`~lmms.models.ode.modal`: the modal fast-forward (a settling approach continued in
+  one jump);
 - :mod:`~lmms.models.ode.rate`: the rate equations (two and K tasks);
 - :mod:`~lmms.models.ode.tasks`: the split closure and the urn own-count chain (K > 2).
 """

@@ -1,7 +1,7 @@
 """The two-task mean-field run: the coupling of a robot's task to the others' count, the
 resume from the linear-noise settle run, and the stepping loop of every K (:func:`drive`:
-the schedule's swarm events and the steady-state fast-forward; docs/explanation/
-mean-field.md, "Time").
+the schedule's swarm events, the steady-state and, at K = 2, the modal fast-forward;
+docs/explanation/mean-field.md, "Time").
 """
 
 from __future__ import annotations
@@ -115,7 +115,10 @@ def drive(chain: SlotChain, sc: Scenario, pending: list, apply_due: Callable[[in
     (True where one was) after step ``j``; ``c_grid[j]`` the cumulative expected switches
     after step ``j``. ``series``: the chain's list of shares after each step, which tells
     when it has settled: then (``fast_forward``) the fixed point is repeated up to the next
-    change (:data:`FF_SHARE`)."""
+    change (:data:`FF_SHARE`); before that, for a one-cohort two-task chain, the approach to
+    it is continued in one jump where its slowest modes alone are left
+    (:class:`~lmms.models.ode.modal.ModalForward`, tried every
+    :data:`~lmms.models.ode.modal.MODAL_EVERY` steps)."""
     tau = chain.tau
     phase = phases_per_step(sc, chain)
     spans = chain.span_p + chain.span_r
@@ -141,7 +144,7 @@ def drive(chain: SlotChain, sc: Scenario, pending: list, apply_due: Callable[[in
         nxt = int(math.floor(pending[0][0] / tau + 1e-9)) if pending else chain.steps
         same = int(np.searchsorted(phase[j:], phase[j], side="right"))
         end = min(nxt, chain.steps, j + same - 1)
-        if end > j and j - window >= last_change and _steady(series, c_grid, j, window):
+        if end > j and _steady(series, c_grid, j, window):
             rate = c_grid[j] - c_grid[j - 1]
             c_grid[j + 1:end + 1] = c_grid[j] + rate * np.arange(1, end - j + 1)
             chain.fast_forward(end - j)
