@@ -1,7 +1,7 @@
 """The two-task mean-field run: the coupling of a robot's task to the others' count, the
 resume from the linear-noise settle run, and the stepping loop of every K (:func:`drive`:
-the schedule's swarm events and the steady-state fast-forward; docs/explanation/
-mean-field.md, "Time").
+the schedule's swarm events, the steady-state and, at K = 2, the modal fast-forward;
+docs/explanation/mean-field.md, "Time").
 """
 
 from __future__ import annotations
@@ -16,6 +16,7 @@ from lmms.models.ode.chain import SlotChain
 from lmms.models.ode.cohort import Cohort
 from lmms.models.ode.events import Mark, apply_event
 from lmms.models.ode.lna import Snapshot, lna
+from lmms.models.ode.modal import MODAL_EVERY, MODAL_ORDER, ModalForward
 from lmms.scenario import Scenario
 
 #: Steady-state fast-forward (:func:`drive`): once the share of every task has stayed
@@ -36,35 +37,39 @@ FF_MIN = 20
 def run_chain(sc: Scenario, om: ObservationModel, coupling: str = "lna", margin: int = 3,
               precise: bool | None = None, fast_forward: bool = True
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[Mark],
-                         tuple[float, float | None, float]]:
+                         tuple[float, float | None, float, float | None]]:
     """Step the K = 2 chain through the run, applying each swarm event after the last step
     at or before its :func:`~lmms.models.common.event_apply_time` ``t'`` (step ``floor(t' /
     tau)``).
 
     ``coupling``: ``"lna"`` (the others' spread and drift from :func:`~lmms.models.ode.lna.
     lna`, kept only where the spread is at most binomial: above it the red count has an
-    amplified collective mode a per-task offset cannot carry) or ``"fixed"`` (a total fixed
-    at ``N n``). ``margin``, ``precise``: as :class:`~lmms.models.ode.chain.SlotChain`.
+    amplified collective mode a per-task offset cannot carry; its response runs are left out
+    where the settle run tells it will be, :data:`~lmms.models.ode.lna.LNA_SKIP_DECAY`) or
+    ``"fixed"`` (a total fixed at ``N n``). ``margin``, ``precise``: as
+    :class:`~lmms.models.ode.chain.SlotChain`.
     ``fast_forward``: repeat the fixed point where the chain has settled (:data:`FF_SHARE`;
     ``False`` steps every observation, the reference).
 
     Returns step times (s), the red share after each step, cumulative expected switches,
     one :class:`~lmms.models.ode.events.Mark` per event applied and ``(kappa used,
-    linear-noise kappa or None, the robot history's drift inflation used)``.
+    linear-noise kappa or None (fixed coupling, or its response runs left out), the robot
+    history's drift inflation used, the settle run's decay per span or None)``.
     """
     chain = SlotChain(sc, om, margin, precise)
     pending = pending_events(sc)
     marks: list[Mark] = []
     tau = chain.tau
     phase = phases_per_step(sc, chain)
-    kappa_lna = None
+    kappa_lna = decay = None
     start = 1
     c_grid = np.zeros(chain.steps + 1)
     if coupling == "lna":
         est = lna(sc, om, margin, _common_steps(chain, phase, pending),
-                  chain.dtype == np.float64)
-        kappa_lna = est.kappa
-        if kappa_lna <= 1.0:
+                  chain.dtype == np.float64, skip=True)
+        kappa_lna = None if est.skipped else est.kappa
+        decay = est.decay
+        if kappa_lna is not None and kappa_lna <= 1.0:
             chain.kappa = kappa_lna
             chain.drift = est.drift_inflation(chain.n, chain.hr, chain.mu_r)
             chain.set_density(om, 0)
@@ -85,7 +90,7 @@ def run_chain(sc: Scenario, om: ObservationModel, coupling: str = "lna", margin:
     drive(chain, sc, pending, apply_due, chain.n_list, c_grid, start, fast_forward)
     apply_due(chain.steps)
     return (chain.t_grid, np.asarray(chain.n_list), c_grid, marks,
-            (chain.kappa, kappa_lna, chain.drift))
+            (chain.kappa, kappa_lna, chain.drift, decay))
 
 
 def pending_events(sc: Scenario) -> list:
@@ -110,28 +115,44 @@ def drive(chain: SlotChain, sc: Scenario, pending: list, apply_due: Callable[[in
     (True where one was) after step ``j``; ``c_grid[j]`` the cumulative expected switches
     after step ``j``. ``series``: the chain's list of shares after each step, which tells
     when it has settled: then (``fast_forward``) the fixed point is repeated up to the next
-    change (:data:`FF_SHARE`)."""
+    change (:data:`FF_SHARE`); before that, for a one-cohort two-task chain, the approach to
+    it is continued in one jump where its slowest modes alone are left
+    (:class:`~lmms.models.ode.modal.ModalForward`, tried every
+    :data:`~lmms.models.ode.modal.MODAL_EVERY` steps)."""
     tau = chain.tau
     phase = phases_per_step(sc, chain)
     spans = chain.span_p + chain.span_r
     window = max(int(math.ceil(spans)) + 2, FF_MIN) if math.isfinite(spans) else 0
     last_change = 0
+    modal = ModalForward() if fast_forward and window and type(chain) is SlotChain \
+        and chain.copies == 1 else None
     j = start
     while j <= chain.steps:
         if apply_due(j - 1) or phase[j] != phase[j - 1]:
             last_change = j - 1
         chain.step(j)
         c_grid[j] = chain.cum
-        if fast_forward and window and j - window >= last_change and chain.settled() \
-                and _steady(series, c_grid, j, window):
-            nxt = int(math.floor(pending[0][0] / tau + 1e-9)) if pending else chain.steps
-            same = int(np.searchsorted(phase[j:], phase[j], side="right"))
-            end = min(nxt, chain.steps, j + same - 1)
-            if end > j:
-                rate = c_grid[j] - c_grid[j - 1]
-                c_grid[j + 1:end + 1] = c_grid[j] + rate * np.arange(1, end - j + 1)
-                chain.fast_forward(end - j)
-                j = end
+        if not (fast_forward and window and chain.settled()):
+            j += 1
+            continue
+        if modal is not None and modal.calm and len(chain.cohorts) == 1 and \
+                j - window + MODAL_ORDER > last_change:
+            modal.record(chain, j)
+        if j - window < last_change:
+            j += 1
+            continue
+        nxt = int(math.floor(pending[0][0] / tau + 1e-9)) if pending else chain.steps
+        same = int(np.searchsorted(phase[j:], phase[j], side="right"))
+        end = min(nxt, chain.steps, j + same - 1)
+        if end > j and _steady(series, c_grid, j, window):
+            rate = c_grid[j] - c_grid[j - 1]
+            c_grid[j + 1:end + 1] = c_grid[j] + rate * np.arange(1, end - j + 1)
+            chain.fast_forward(end - j)
+            j = end
+        elif end > j and modal is not None and j - window > last_change \
+                and (j - last_change) % MODAL_EVERY == 0 \
+                and modal.try_jump(chain, series, c_grid, j, end, window):
+            j = end
         j += 1
 
 
