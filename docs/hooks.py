@@ -107,6 +107,19 @@ FIELDS: dict[str, FieldDoc] = {
     "pucks.diameter": FieldDoc("m", "> 0 and < `sensors.gripper_width`", bad=(0.0, 0.2)),
     "pucks.wall_clearance": FieldDoc("m", ">= 0 and < half the arena's radius", ok=(0.0,),
                                      bad=(-0.1, 6.0)),
+    "pucks.sources": FieldDoc(
+        "", f"at most {16} `[[pucks.sources]]` tables, each a `name` (distinct, non-empty), a "
+        '`shape`: `"rectangle"` (`x`, `y`, `width`, `height` > 0, `angle_deg`), `"disc"` '
+        '(`x`, `y`, `radius` > 0) or `"polygon"` (`vertices`, a simple polygon), a `count` '
+        ">= 1 (the counts add up to `pucks.count`) and `fractions` (empty: "
+        "`tasks.initial_puck_fractions`; else one share per task). The region's free floor "
+        "at the pucks' clearance must be at least 10 % of it and hold its pucks (5 cm of "
+        "clearance around each on at most half of it); with sources, `pucks` events are "
+        "refused (not built)",
+        ok=([S.SourceConfig(name="a", shape="disc", x=0.0, y=0.0, radius=3.0, count=50)],),
+        bad=([S.SourceConfig(name="a", shape="disc", x=20.0, y=0.0, radius=3.0, count=50)],
+             [S.SourceConfig(name="a", shape="disc", radius=3.0, count=49)],
+             [S.SourceConfig(name="", shape="disc", radius=3.0, count=50)])),
     "tasks.names": FieldDoc("", f"2 to {S.MAX_TASKS} distinct non-empty names",
                             ok=(["a", "b"],), bad=(["red"], ["a", "a"]),
                             context={}),
@@ -205,6 +218,11 @@ FIELDS: dict[str, FieldDoc] = {
         "share", _SHARES,
         meaning="The new puck-type shares; the fewest pucks needed are recoloured, chosen "
                 "uniformly at random (positions unchanged)."),
+    "schedule.events.puck_fractions.source": FieldDoc(
+        "", "unset, or the `name` of one of `pucks.sources`",
+        meaning="With puck sources: the one source whose shares change (its pucks are "
+                "recoloured, the others' not); unset, every source's shares become "
+                "`puck_fractions`."),
     "schedule.events.fail.fraction": FieldDoc(
         "share", "in (0, 1]; exactly one of `fraction` and `count`",
         meaning="Share of the alive robots (of `task`, if given) that fail, rounded half up "

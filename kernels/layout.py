@@ -98,6 +98,12 @@ FIELDS: tuple[tuple[str, str, tuple], ...] = (
     ("m_samp", "i32", ("E", "S", "SLOTS")), ("acc_collected", "i32", ("E", "K")),
     ("m_switches", "i32", ("E", "W")), ("m_totals", "i64", ("E", N_TOTALS)),
     ("m_intervals", "i64", ("E", N_INTERVAL_STATS)),
+    # puck sources (lmms.kernels.walls; one slot each for the paper's empty circle, last so
+    # that the fields above keep their places): how many, each one's region kind, its six
+    # numbers, its first puck slot (and the end), its first polygon edge (and the end), and
+    # the polygon edges
+    ("src_n", "i32", (1,)), ("src_kind", "i32", ("SRC",)), ("src_f", "f32", ("SRC", 6)),
+    ("src_lo", "i32", ("SRC+1",)), ("src_e", "i32", ("SRC+1",)), ("se_f", "f32", ("SE", 4)),
 )
 
 
@@ -122,6 +128,8 @@ def dims(plan: ShapePlan, driver: str, K: int) -> dict[str, tuple[int, int]]:
         "RG2": both(lambda s: s.RG * s.RG), "RG2+1": both(lambda s: s.RG * s.RG + 1),
         "WC": both(lambda s: s.WC), "WL": both(lambda s: s.WL),
         "WG2": both(lambda s: s.WG * s.WG), "WG2+1": both(lambda s: s.WG * s.WG + 1),
+        "SRC": both(lambda s: s.SRC), "SRC+1": both(lambda s: s.SRC + 1),
+        "SE": both(lambda s: s.SE),
     }
     robot_only = {
         "Er": both(lambda s: s.E), "Nr": both(lambda s: s.N), "Pr": both(lambda s: s.P),

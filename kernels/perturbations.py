@@ -87,6 +87,9 @@ class PerturbationsMixin:
         ``fractions`` (default: the current type shares; largest remainder); surplus pucks of
         a type are removed at random, missing ones added at uniform random free spots (within
         the wall clearance, clear of robots and pucks) in the lowest empty slots."""
+        if self.sc.pucks.sources:
+            raise ValueError("changing the puck count with puck sources (pucks.sources) is "
+                             "not built: a source's pucks keep its count")
         st = self.state()
         types = st["ptype"][e]
         have = np.bincount(types[types >= 0], minlength=self.K)

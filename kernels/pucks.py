@@ -46,13 +46,17 @@ class PucksMixin:
 
     @ti.func
     def respawn(self, e, p, t, robot_parallel: ti.template()):
-        """Uniform point on the floor, clear of every robot body and of the pucks not being
-        respawned this tick; up to ``respawn_attempts`` tries (counted if all fail)."""
+        """Uniform point on the floor (a puck of a source: in its region's free floor),
+        clear of every robot body and of the pucks not being respawned this tick; up to
+        ``respawn_attempts`` tries (counted if all fail)."""
         run = self.run_id[e]
         lim = self.puck_lim
         nx = 0.0
         ny = 0.0
         done = False
+        src = -1
+        if ti.static(self.walls_on):
+            src = self.puck_source(p)  # a source's puck respawns in its region
         for a in range(self.respawn_attempts):
             if not done:
                 u1 = rng.uniform(self.seed, run, p, t, rng.RESPAWN_BASE + 2 * a)
@@ -66,8 +70,11 @@ class PucksMixin:
                     nx = self.box_x0 + self.box_w * u1
                     ny = self.box_y0 + self.box_h * u2
                 if ti.static(self.walls_on):
+                    inside = True
+                    if src >= 0:
+                        nx, ny, inside = self.source_point(src, u1, u2)
                     # free floor at the clearance first (cheap), then clear of the bodies
-                    done = self.on_floor(nx, ny, self.puck_clear)
+                    done = inside and self.on_floor(nx, ny, self.puck_clear)
                     if done:
                         done = self.spot_is_free(e, p, nx, ny, robot_parallel)
                 else:

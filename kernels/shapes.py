@@ -91,7 +91,8 @@ class Sizes:
     ``HR``, samples ``S``, switch windows ``W``, puck-grid side ``G``, robot-grid side ``RG``,
     overflow-grid side ``OG``, overflow list ``OL`` and claims list ``CL``; the wall grid
     (:mod:`lmms.arena`): capsules ``WC``, binned entries ``WL``, cells along a side ``WG``
-    (all 1 for the paper's empty circle, which has none)."""
+    (all 1 for the paper's empty circle, which has none); puck sources: source slots
+    ``SRC`` and polygon edges ``SE`` (1 each without walls or sources)."""
 
     E: int
     N: int
@@ -108,6 +109,8 @@ class Sizes:
     WC: int = 1
     WL: int = 1
     WG: int = 1
+    SRC: int = 1
+    SE: int = 1
 
 
 @dataclass(frozen=True)
@@ -156,14 +159,20 @@ def _grid_sides(radius, cell, rcell):
 def plan(*, n_envs: int, robots: int, pucks: int, puck_history: int, robot_history: int,
          samples: int, windows: int, radius: float, area: float, camera_range: float,
          nb_r: float, overflow_min: int, exact: bool = False,
-         walls: tuple[int, int, int, float] = (1, 1, 1, 1.0)) -> ShapePlan:
+         walls: tuple[int, int, int, float] = (1, 1, 1, 1.0),
+         sources: tuple[int, int] | None = None) -> ShapePlan:
     """The shape plan of a world of ``n_envs`` environments with ``robots`` robot slots and
     ``pucks`` puck slots (capacities for perturbations included), the largest history
     lengths, ``samples`` samples and ``windows`` switch windows, in a circular arena of
     ``radius`` m and ``area`` m^2, camera range and neighbour reach ``nb_r`` in m.
     ``exact``: capacities equal to the logical sizes (no padding; the tests compare a padded
     world with it). ``walls``: (capsules, binned entries, wall-grid side, its cell size m)
-    (:func:`wall_sizes`)."""
+    (:func:`wall_sizes`). ``sources``: (puck sources, their polygon edges) of a world
+    with walls (:func:`source_sizes`), None without: every world with walls gets
+    :data:`lmms.arena.MAX_SOURCES` source slots and at least 64 edge slots, so that adding
+    sources to an arena compiles nothing new."""
+    from lmms.arena import MAX_SOURCES
+
     E, N, P = int(n_envs), int(robots), int(pucks)
     WC, WL, WG, wcell = walls
     cell = puck_cell(camera_range, area, P)
@@ -171,7 +180,9 @@ def plan(*, n_envs: int, robots: int, pucks: int, puck_history: int, robot_histo
     G, RG, OG = _grid_sides(radius, cell, rcell)
     size = Sizes(E=E, N=N, P=P, HP=int(puck_history), HR=int(robot_history), S=int(samples),
                  W=int(windows), G=G, RG=RG, OG=OG, OL=max(int(overflow_min), P // 32),
-                 CL=max(1, min(N, P)), WC=WC, WL=WL, WG=WG)
+                 CL=max(1, min(N, P)), WC=WC, WL=WL, WG=WG,
+                 SRC=max(1, sources[0]) if sources else 1,
+                 SE=max(1, sources[1]) if sources else 1)
     if exact:
         return ShapePlan(size=size, cap=size, cell=cell, rcell=rcell, wcell=wcell)
     Nc, Pc = size_class(N, MIN_ROBOTS), size_class(P, MIN_PUCKS)
@@ -190,7 +201,9 @@ def plan(*, n_envs: int, robots: int, pucks: int, puck_history: int, robot_histo
                 W=size_class(size.W, MIN_WINDOWS),
                 G=Gc, RG=RGc, OG=(Gc + OVERFLOW_FACTOR - 1) // OVERFLOW_FACTOR,
                 OL=max(int(overflow_min), Pc // 32), CL=max(1, min(Nc, Pc)),
-                WC=size_class(WC, 1), WL=size_class(WL, 1), WG=grid_class(WG) if WG > 1 else 1)
+                WC=size_class(WC, 1), WL=size_class(WL, 1), WG=grid_class(WG) if WG > 1 else 1,
+                SRC=MAX_SOURCES if sources else 1,
+                SE=size_class(size.SE, 64) if sources else 1)
     return ShapePlan(size=size, cap=cap, cell=cell, rcell=rcell, wcell=wcell)
 
 
@@ -227,9 +240,25 @@ def wall_grid(sc):
     for the paper's empty circle."""
     from lmms import arena
 
-    if sc.arena.is_default:
+    if not has_walls(sc):
         return None
     return arena.walls_grid(sc.arena, wall_reach(sc))
+
+
+def has_walls(sc) -> bool:
+    """Does the world compile the wall code (the kernels' ``walls_on``): anything but the
+    paper's empty circle with uniform respawn (obstacles, another outline, puck sources)?"""
+    return not sc.arena.is_default or bool(sc.pucks.sources)
+
+
+def source_sizes(sc) -> tuple[int, int] | None:
+    """(puck sources, their polygon edges) of a world with walls, None without."""
+    if not has_walls(sc):
+        return None
+    from lmms import arena
+
+    edges = sum(len(arena.source_region(src).edges) for src in sc.pucks.sources)
+    return (len(sc.pucks.sources), edges)
 
 
 def wall_sizes(sc) -> tuple[int, int, int, float]:
@@ -259,4 +288,5 @@ def world_plan(sc, n_envs: int, puck_history: int, robot_history: int,
                 puck_history=puck_history, robot_history=robot_history, samples=samples,
                 windows=windows, radius=float(sc.arena.radius),
                 area=float(sc.arena.floor_area), camera_range=float(sc.sensors.camera_range),
-                nb_r=nb_r, overflow_min=overflow_min, exact=exact, walls=wall_sizes(sc))
+                nb_r=nb_r, overflow_min=overflow_min, exact=exact, walls=wall_sizes(sc),
+                sources=source_sizes(sc))

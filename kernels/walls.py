@@ -49,10 +49,12 @@ class WallsMixin:
         """The arena's geometry (host data) and the code switches ``walls_on`` and
         ``circle_wall``; after :meth:`_configure_pucks` (the puck clearance)."""
         from lmms import arena
+        from lmms.kernels import shapes
 
         geom = self._geom = arena.build(sc.arena)
-        #: code switches: anything but the paper's empty circle; the outer wall a circle
-        self.walls_on = not sc.arena.is_default
+        #: code switches: anything but the paper's empty circle with uniform respawn (puck
+        #: sources are read from fields under this switch); the outer wall a circle
+        self.walls_on = shapes.has_walls(sc)
         self.circle_wall = geom.circle is not None
         self.puck_clear = max(self.PR, float(sc.pucks.wall_clearance))
         x0, y0, x1, y1 = geom.bbox
@@ -105,6 +107,95 @@ class WallsMixin:
         self.store(self.w_refx, wg.ref[:, 0].astype(np.float32))
         self.store(self.w_refy, wg.ref[:, 1].astype(np.float32))
         self.store(self.w_floor, wg.ref_floor.astype(np.int32))
+        self._fill_sources(pad)
+
+    def _fill_sources(self, pad) -> None:
+        """Copy the puck sources (:func:`lmms.arena.source_region`) into the source fields:
+        their number (0: uniform respawn), region kinds and numbers, puck slot ranges
+        (:meth:`lmms.scenario.PucksConfig.source_slots`) and polygon edges."""
+        import numpy as np
+
+        from lmms import arena
+
+        srcs = self.sc.pucks.sources
+        cap = self._logical[id(self.src_kind)][0]
+        regions = [arena.source_region(src) for src in srcs]
+        slots = self.sc.pucks.source_slots()
+        self.store(self.src_n, np.array([len(srcs)], np.int32))
+        self.store(self.src_kind, pad([r.kind for r in regions], cap, np.int32))
+        f = np.zeros((cap, 6), np.float32)
+        for k, r in enumerate(regions):
+            f[k] = r.floats()
+        self.store(self.src_f, f)
+        lo = [a for a, _ in slots] + ([slots[-1][1]] if slots else [])
+        self.store(self.src_lo, pad(lo, cap + 1, np.int32))
+        counts = [len(r.edges) for r in regions]
+        self.store(self.src_e, pad(np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+                                   if regions else [0], cap + 1, np.int32))
+        ne = self._logical[id(self.se_f)][0]
+        e = np.zeros((ne, 4), np.float32)
+        if regions and sum(counts):
+            e[:sum(counts)] = np.concatenate([r.edges for r in regions])
+        self.store(self.se_f, e)
+
+    def puck_sources(self) -> list[tuple[str, int, int]] | None:
+        """(name, first slot, end slot) of each puck source, or None without sources (the
+        runner recolours a source's pucks in its slots)."""
+        srcs = self.sc.pucks.sources
+        if not srcs:
+            return None
+        return [(src.name, lo, hi) for src, (lo, hi) in zip(srcs, self.sc.pucks.source_slots(),
+                                                             strict=True)]
+
+    def source_placement(self, k: int):
+        """Where source ``k``'s pucks may be placed (:class:`SourcePlacement`)."""
+        from lmms import arena
+
+        return SourcePlacement(self._geom, self.puck_clear,
+                               arena.source_region(self.sc.pucks.sources[k]))
+
+    # ------------------------------------------------------------------ puck sources
+
+    @ti.func
+    def puck_source(self, p):
+        """The source puck slot ``p`` belongs to, or -1 (no sources: uniform respawn)."""
+        src = -1
+        for k in range(self.src_n[0]):
+            if self.src_lo[k] <= p and p < self.src_lo[k + 1]:
+                src = k
+        return src
+
+    @ti.func
+    def source_point(self, src, u1, u2):
+        """The point (m) that draws (u1, u2) map to in source ``src``'s region, and whether
+        it lies in the region (a polygon's bounding box is drawn from: the even-odd rule over
+        its edges decides) and, in a circular arena, inside the pucks' wall clearance."""
+        kind = self.src_kind[src]
+        x = 0.0
+        y = 0.0
+        inside = True
+        if kind == 0:  # a disc
+            r = self.src_f[src, 2] * ti.sqrt(u1)
+            ang = 2.0 * math.pi * u2
+            x = self.src_f[src, 0] + r * ti.cos(ang)
+            y = self.src_f[src, 1] + r * ti.sin(ang)
+        else:  # a parallelogram: a rectangle, or a polygon's bounding box
+            x = self.src_f[src, 0] + u1 * self.src_f[src, 2] + u2 * self.src_f[src, 4]
+            y = self.src_f[src, 1] + u1 * self.src_f[src, 3] + u2 * self.src_f[src, 5]
+            if kind == 2:
+                odd = 0
+                for k in range(self.src_e[src], self.src_e[src + 1]):
+                    ax = self.se_f[k, 0]
+                    ay = self.se_f[k, 1]
+                    bx = self.se_f[k, 2]
+                    by = self.se_f[k, 3]
+                    if (ay > y) != (by > y):
+                        if x < ax + (y - ay) * (bx - ax) / (by - ay):
+                            odd = 1 - odd
+                inside = odd == 1
+        if ti.static(self.circle_wall):
+            inside = inside and ti.sqrt(x * x + y * y) <= self.puck_lim
+        return x, y, inside
 
     # ------------------------------------------------------------------ geometry
 
@@ -312,3 +403,23 @@ class WallsMixin:
                                       self.head_sin[e, i], False)
                     out[e, i, 0] = d
                     out[e, i, 1] = b
+
+
+class SourcePlacement(Region):
+    """A puck source's free floor (:class:`lmms.arena.SourceRegion`): candidates drawn as
+    the kernels' respawn draws them, kept inside the region where every wall and obstacle
+    is at least ``clear`` m away (and inside the circle's wall clearance)."""
+
+    def __init__(self, geom, clear: float, region):
+        super().__init__(geom, clear)
+        self.region = region
+
+    def sample(self, g, n: int):
+        """n candidate points (x, y arrays) of the region."""
+        return self.region.point(g.random(n), g.random(n))
+
+    def free(self, x, y):
+        """Which candidates lie in the region, on the free floor at the clearance."""
+        from lmms import arena
+
+        return self.region.inside(x, y) & arena.free_mask(self.geom, x, y, self.clear)

@@ -287,13 +287,16 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
             st["wtimer"][e] = 0.0
             st["wtimer"][e, :n] = g.uniform(self.ws_min, self.ws_max, n)
             gp = placement.placement_rng(self.host_seed, run, placement.PUCKS)
-            qx, qy = placement.place_free(gp, p, self.puck_lim, x, y, self.RR + self.PR,
-                                          2.0 * self.PR, region=self.puck_region())
             st["px"][e], st["py"][e] = 0.0, 0.0
-            st["px"][e, :p], st["py"][e, :p] = qx, qy
             st["ptype"][e] = -1
-            st["ptype"][e, :p] = gp.permutation(
-                placement.split_types(p, self.sc.tasks.initial_puck_fractions))
+            if self.sc.pucks.sources:
+                self._place_sources(gp, st, e, x, y)
+            else:
+                qx, qy = placement.place_free(gp, p, self.puck_lim, x, y, self.RR + self.PR,
+                                              2.0 * self.PR, region=self.puck_region())
+                st["px"][e, :p], st["py"][e, :p] = qx, qy
+                st["ptype"][e, :p] = gp.permutation(
+                    placement.split_types(p, self.sc.tasks.initial_puck_fractions))
             for k in ("odo", "wphase", "wrate", "avoid_dir", "beh", "accept"):
                 st[k][e] = 0
             st["last_obs"][e] = -1
@@ -301,6 +304,20 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
         st.pop("heading")
         self.load_state(st)
         self.clear(envs)
+
+    def _place_sources(self, gp, st, e, x, y) -> None:
+        """Environment ``e``'s pucks with puck sources: each source's in its slots, on its
+        region's free floor, clear of the robots at (x, y) and of the pucks placed before,
+        its types from its own shares (in source order, from the one generator ``gp``)."""
+        for k, (src, (lo, hi)) in enumerate(zip(self.sc.pucks.sources,
+                                                self.sc.pucks.source_slots(), strict=True)):
+            px, py = st["px"][e, :lo], st["py"][e, :lo]
+            qx, qy = placement.place_free(
+                gp, hi - lo, self.puck_lim, x, y, self.RR + self.PR, 2.0 * self.PR,
+                more=((px, py, 2.0 * self.PR),), region=self.source_placement(k))
+            st["px"][e, lo:hi], st["py"][e, lo:hi] = qx, qy
+            st["ptype"][e, lo:hi] = gp.permutation(placement.split_types(
+                hi - lo, src.fractions or self.sc.tasks.initial_puck_fractions))
 
     def clear(self, env_index=None) -> None:
         """Empty the histories, zero odometry-free metrics and record sample 0 (the current

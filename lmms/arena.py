@@ -437,3 +437,111 @@ def walls_grid(arena, reach: float) -> WallGrid:
 @functools.lru_cache(maxsize=16)
 def _walls_grid(key: str, reach: float) -> WallGrid:
     return bin_walls(_build(key), reach)
+
+
+# ------------------------------------------------------------------ puck sources
+
+#: puck source region shapes (``pucks.sources[i].shape``)
+SOURCE_SHAPES = ("rectangle", "disc", "polygon")
+#: the kernels' region kinds: a disc, a parallelogram (a rectangle, turned), a polygon (drawn
+#: in its bounding box and kept by the even-odd rule)
+SOURCE_DISC, SOURCE_BOX, SOURCE_POLYGON = 0, 1, 2
+#: most puck sources a scenario may have (the kernels' source fields have this many slots)
+MAX_SOURCES = 16
+#: a source's free floor must be at least this share of the region its respawns draw from
+#: (64 tries: below it more than one respawn in a thousand would fail)
+MIN_SOURCE_FREE = 0.1
+
+
+@dataclass(frozen=True)
+class SourceRegion:
+    """One puck source's region as the kernels draw from it (host side, float64).
+
+    A respawn draws (u1, u2) uniform in [0, 1)^2 and maps it to a point: a disc
+    (``kind`` :data:`SOURCE_DISC`): ``centre`` + ``radius`` sqrt(u1) (cos, sin)(2 pi u2);
+    otherwise ``origin`` + u1 ``a`` + u2 ``b`` (a rectangle exactly; a polygon's bounding box,
+    kept where the point is inside ``edges`` by the even-odd rule). ``area``: the region's
+    area (m^2); ``outline``: its corners for drawing ((n, 2); a disc's: 64 points)."""
+
+    kind: int
+    origin: tuple[float, float]
+    a: tuple[float, float]
+    b: tuple[float, float]
+    radius: float
+    edges: np.ndarray
+    area: float
+    outline: np.ndarray
+
+    def floats(self) -> list[float]:
+        """The six numbers of the kernels' ``src_f`` row: the centre and radius of a disc
+        (then zeros), else origin, a, b."""
+        if self.kind == SOURCE_DISC:
+            return [self.origin[0], self.origin[1], self.radius, 0.0, 0.0, 0.0]
+        return [*self.origin, *self.a, *self.b]
+
+    def point(self, u1, u2):
+        """The points (x, y arrays, m) that draws (u1, u2) map to (NumPy twin of the
+        kernels' :meth:`lmms.kernels.walls.WallsMixin.source_point`, in float64)."""
+        u1 = np.asarray(u1, dtype=float)
+        u2 = np.asarray(u2, dtype=float)
+        if self.kind == SOURCE_DISC:
+            r = self.radius * np.sqrt(u1)
+            ang = 2.0 * math.pi * u2
+            return self.origin[0] + r * np.cos(ang), self.origin[1] + r * np.sin(ang)
+        return (self.origin[0] + u1 * self.a[0] + u2 * self.b[0],
+                self.origin[1] + u1 * self.a[1] + u2 * self.b[1])
+
+    def inside(self, x, y) -> np.ndarray:
+        """Which points lie in the region (a polygon: the even-odd rule; the others are
+        inside by construction of :meth:`point`, and tested exactly here)."""
+        x = np.asarray(x, dtype=float).ravel()
+        y = np.asarray(y, dtype=float).ravel()
+        if self.kind == SOURCE_DISC:
+            return np.hypot(x - self.origin[0], y - self.origin[1]) <= self.radius + EPS
+        if self.kind == SOURCE_POLYGON:
+            g = Geometry(caps=np.column_stack([self.edges, np.zeros(len(self.edges))]),
+                         parity=np.ones(len(self.edges), np.int32), circle=None, bound=0.0,
+                         bbox=(0, 0, 0, 0), area=0.0, outline=self.outline)
+            return floor_parity(g, x, y)
+        # the parallelogram's own coordinates in [0, 1]
+        det = self.a[0] * self.b[1] - self.a[1] * self.b[0]
+        dx, dy = x - self.origin[0], y - self.origin[1]
+        s = (dx * self.b[1] - dy * self.b[0]) / det
+        t = (self.a[0] * dy - self.a[1] * dx) / det
+        return (s >= -EPS) & (s <= 1 + EPS) & (t >= -EPS) & (t <= 1 + EPS)
+
+
+def source_region(src) -> SourceRegion:
+    """The :class:`SourceRegion` of a ``SourceConfig`` (shape and sizes already checked)."""
+    if src.shape == "disc":
+        ang = np.linspace(0.0, 2.0 * math.pi, 64, endpoint=False)
+        outline = np.column_stack([src.x + src.radius * np.cos(ang),
+                                   src.y + src.radius * np.sin(ang)])
+        return SourceRegion(SOURCE_DISC, (float(src.x), float(src.y)), (0.0, 0.0), (0.0, 0.0),
+                            float(src.radius), np.zeros((0, 4)),
+                            math.pi * float(src.radius) ** 2, outline)
+    if src.shape == "rectangle":
+        c = rect_corners(src.x, src.y, src.width, src.height, src.angle_deg)
+        return SourceRegion(SOURCE_BOX, (float(c[0, 0]), float(c[0, 1])),
+                            (float(c[1, 0] - c[0, 0]), float(c[1, 1] - c[0, 1])),
+                            (float(c[3, 0] - c[0, 0]), float(c[3, 1] - c[0, 1])), 0.0,
+                            np.zeros((0, 4)), float(src.width) * float(src.height), c)
+    v = np.asarray(src.vertices, dtype=float).reshape(-1, 2)
+    x0, y0 = v.min(axis=0)
+    x1, y1 = v.max(axis=0)
+    return SourceRegion(SOURCE_POLYGON, (float(x0), float(y0)), (float(x1 - x0), 0.0),
+                        (0.0, float(y1 - y0)), 0.0, _edges(v), _shoelace(v), v)
+
+
+def source_free(geom: Geometry, region: SourceRegion, clear: float, n: int = 128):
+    """(free floor m^2, share of the drawn region) of a source: the region's points on the
+    floor with every wall and obstacle at least ``clear`` m away (and inside the circle's
+    wall clearance), counted on an n x n lattice of draws (u1, u2) (the draws are uniform in
+    area, so the count is the area's share). What validation refuses a source by."""
+    u = (np.arange(n) + 0.5) / n
+    u1, u2 = np.meshgrid(u, u)
+    x, y = region.point(u1.ravel(), u2.ravel())
+    ok = region.inside(x, y) & free_mask(geom, x, y, clear)
+    share = float(ok.mean())
+    drawn = region.area if region.kind != SOURCE_POLYGON else abs(region.a[0] * region.b[1])
+    return share * drawn, share

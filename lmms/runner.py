@@ -550,7 +550,7 @@ def apply_event(world, sc: Scenario, ev: Event, event_index: int,
     leave room for added robots or pucks (``World(robot_capacity=, puck_capacity=)``).
     """
     if isinstance(ev, ProportionChange):
-        recolour(world, ev.puck_fractions, event_index)
+        recolour(world, ev.puck_fractions, event_index, ev.source)
         return
     names = list(sc.tasks.names)
     if isinstance(ev, FailRobots):
@@ -579,14 +579,22 @@ def apply_event(world, sc: Scenario, ev: Event, event_index: int,
         raise TypeError(f"not a schedule event: {ev!r}")
 
 
-def recolour(world, fractions, event_index: int = 0) -> None:
+def recolour(world, fractions, event_index: int = 0, source: str | None = None) -> None:
     """Set every environment's puck-type shares to ``fractions`` by recolouring the fewest
-    pucks, chosen at random (seeded by seed, run id and ``event_index``)."""
+    pucks, chosen at random (seeded by seed, run id and ``event_index``). With puck sources:
+    the pucks of source ``source`` (its name), or of each source in turn when None (each
+    source then has these shares; its pucks stay its own)."""
     st = world.state()
     types = st["ptype"]
+    sources = world.puck_sources() if hasattr(world, "puck_sources") else None
     for e in range(world.E):
         g = event_rng(world.host_seed, world.run_ids[e], event_index, RECOLOUR_TAG)
-        types[e] = recolour_plan(types[e], fractions, g)
+        if sources is None:
+            types[e] = recolour_plan(types[e], fractions, g)
+            continue
+        for name, lo, hi in sources:
+            if source is None or source == name:
+                types[e, lo:hi] = recolour_plan(types[e, lo:hi], fractions, g)
     world.load_state({"ptype": types})
 
 

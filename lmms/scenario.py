@@ -109,6 +109,42 @@ class ArenaConfig:
 
 
 @dataclass
+class SourceConfig:
+    """One ``[[pucks.sources]]`` table: a region of the floor where ``count`` pucks lie and
+    respawn, with its own puck-type shares (m, degrees).
+
+    ``shape = "rectangle"``: centre ``x``, ``y``, ``width`` (along x before rotation),
+    ``height``, ``angle_deg`` (counter-clockwise); ``"disc"``: centre ``x``, ``y`` and
+    ``radius``; ``"polygon"``: ``vertices`` (a simple polygon, in order). Only the region's
+    free floor counts: its pucks are placed, and respawn, inside it where every wall and
+    obstacle is at least the pucks' clearance away (and inside the circle's wall clearance in
+    the paper's arena). Why: patchy worlds (red pucks in one room, green in another) test
+    whether the robots' local histories still track the global shares."""
+
+    #: The source's name (distinct, non-empty): what ``source`` of a ``puck_fractions``
+    #: event and the results call it.
+    name: str = ""
+    #: "rectangle", "disc" or "polygon".
+    shape: str = "rectangle"
+    #: Centre of a rectangle or disc, m.
+    x: float = 0.0
+    y: float = 0.0
+    #: Rectangle sides, m, and its rotation, degrees counter-clockwise.
+    width: float = 1.0
+    height: float = 1.0
+    angle_deg: float = 0.0
+    #: Disc radius, m.
+    radius: float = 1.0
+    #: Polygon corners [[x, y], ...], m, in order, no edges crossing.
+    vertices: list[list[float]] = field(default_factory=list)
+    #: Pucks of this source (>= 1); the sources' counts add up to ``pucks.count``.
+    count: int = 1
+    #: Share of this source's pucks of each type at t = 0 (one per task). Empty (default):
+    #: ``tasks.initial_puck_fractions``.
+    fractions: list[float] = field(default_factory=list)
+
+
+@dataclass
 class RobotsConfig:
     """The robots: Pioneer 2DX-like differential-drive bodies."""
 
@@ -142,6 +178,19 @@ class PucksConfig:
     #: taken: with 0 nearly all pucks end up there within ~1 000 s and foraging stops. The
     #: default, sonar range + robot diameter (1.3 m), keeps every puck reachable.
     wall_clearance: float = 1.3
+    #: Puck sources by region (``[[pucks.sources]]`` tables, :class:`SourceConfig`): each
+    #: holds its own pucks, which respawn inside it. Empty (default): the paper's uniform
+    #: respawn anywhere on the free floor.
+    sources: list[SourceConfig] = field(default_factory=list)
+
+    def source_slots(self) -> list[tuple[int, int]]:
+        """(first, end) puck slot of each source, in order: the kernels keep a source's
+        pucks in consecutive slots, so a puck's slot says which region it respawns in."""
+        out, lo = [], 0
+        for src in self.sources:
+            out.append((lo, lo + int(src.count)))
+            lo += int(src.count)
+        return out
 
 
 @dataclass
@@ -277,10 +326,13 @@ class ProportionChange:
 
     The fewest pucks needed to reach the new counts are recoloured, chosen uniformly at
     random among the pucks of the types in surplus (assumption: the paper does not say how).
+    With puck sources (``pucks.sources``), ``source`` names the one source whose shares
+    change; unset, every source's shares become ``puck_fractions``.
     """
 
     time: float
     puck_fractions: list[float]
+    source: str | None = None
 
 
 #: ``FailRobots.mode`` values: the robot halts where it is (its beacon dark, still a sonar echo
@@ -537,8 +589,6 @@ NOT_BUILT = {
                  "[[arena.obstacles]] of kind \"wall\" or the outline as arena.vertices",
     "arena.map_resolution": "floor plans from an image (arena.map, arena.map_resolution) are "
                             "not built yet",
-    "pucks.sources": "puck sources by region (pucks.sources) are not built yet: pucks respawn "
-                     "uniformly on the free floor",
 }
 
 
@@ -650,8 +700,8 @@ def _event(d: Any, name: str) -> Event:
         raise ScenarioError(f"{name} must be a table, got {d!r}")
     actions = {key: cls for cls, key in EVENT_ACTIONS.items()}
     for key in d:
-        if key != "time" and key not in actions:
-            raise _unknown_key(name, str(key), ["time", *actions])
+        if key not in ("time", "source") and key not in actions:
+            raise _unknown_key(name, str(key), ["time", *actions, "source"])
     if "time" not in d:
         raise ScenarioError(f"{name} is missing the required key 'time'")
     time = _scalar(d["time"], float, f"{name}.time")
@@ -670,7 +720,11 @@ def _event_action(d: Mapping, name: str, time: float, actions: dict[str, type]) 
     key = given[0]
     cls = actions[key]
     if cls is ProportionChange:
-        return ProportionChange(time, _value(d[key], list[float], f"{name}.{key}"))
+        source = _value(d.get("source"), str | None, f"{name}.source")
+        return ProportionChange(time, _value(d[key], list[float], f"{name}.{key}"), source)
+    if "source" in d:
+        raise ScenarioError(f"{name}.source belongs to puck_fractions events (which source's "
+                            f"shares change), not to {key} events")
     table, where = d[key], f"{name}.{key}"
     if not isinstance(table, Mapping):
         raise ScenarioError(f"{where} must be a table, e.g. {{ count = 5 }}, got {_show(table)}")
@@ -691,7 +745,10 @@ def _event_dict(ev: Event) -> dict[str, Any]:
     optional fields left out)."""
     key = EVENT_ACTIONS[type(ev)]
     if isinstance(ev, ProportionChange):
-        return {"time": ev.time, key: list(ev.puck_fractions)}
+        out = {"time": ev.time, key: list(ev.puck_fractions)}
+        if ev.source is not None:
+            out["source"] = ev.source
+        return out
     body = {f.name: getattr(ev, f.name) for f in fields(ev)
             if f.name != "time" and getattr(ev, f.name) is not None}
     return {"time": ev.time, key: body}
@@ -751,6 +808,12 @@ def to_dict(sc: Scenario) -> dict[str, Any]:
         d["arena"]["obstacles"] = [{k: v for k, v in od.items() if _written(ob, k)}
                                    for ob, od in zip(sc.arena.obstacles,
                                                      d["arena"]["obstacles"], strict=True)]
+    if not sc.pucks.sources:
+        del d["pucks"]["sources"]
+    else:
+        d["pucks"]["sources"] = [{k: v for k, v in sd.items() if _written(src, k)}
+                                 for src, sd in zip(sc.pucks.sources, d["pucks"]["sources"],
+                                                    strict=True)]
     model = {k: v for k, v in d.pop("model").items() if v is not None}
     if model:
         d["model"] = model
@@ -856,6 +919,7 @@ def validate(sc: Scenario) -> Scenario:
     _check_schedule(sc)
     _check_model(sc.model)
     _check_bodies_fit(sc.arena, sc.robots, sc.pucks, sc.run.dt)
+    _check_sources(sc)
     return sc
 
 
@@ -1128,6 +1192,14 @@ def _check_event(ev: Event, where: str, names: list[str], alive_before: int,
     that can be alive just before it; ``after``: :func:`swarm_bounds` just after it."""
     if isinstance(ev, ProportionChange):
         _fractions(where, ev.puck_fractions, len(names))
+        if ev.source is not None:
+            known = [src.name for src in sc.pucks.sources]
+            base = where.rsplit(".", 1)[0]
+            _require(bool(known), f"{base}.source={ev.source!r} names a puck source, but "
+                     "pucks.sources is empty")
+            _require(ev.source in known, f"{base}.source must be one of "
+                     f"{', '.join(map(repr, known))} (pucks.sources names), got "
+                     f"{ev.source!r}{_suggest(ev.source, known)}")
     elif isinstance(ev, FailRobots):
         _require((ev.fraction is None) != (ev.count is None),
                  f"{where} must give exactly one of fraction and count, got "
@@ -1157,6 +1229,8 @@ def _check_event(ev: Event, where: str, names: list[str], alive_before: int,
                  f"{_at_most(free, fp)})")
     else:
         _at_least(f"{where}.count", ev.count, 1)
+        _require(not sc.pucks.sources, f"{where}: changing the puck count with puck sources "
+                 "(pucks.sources) is not built yet: a source's pucks keep its count")
         floor = _puck_floor(sc.arena, sc.pucks)
         free = _FIT_SHARE * floor
         fp = _footprint(sc.pucks.diameter)
@@ -1276,6 +1350,65 @@ def _check_bodies_fit(a: ArenaConfig, r: RobotsConfig, p: PucksConfig,
     )
 
 
+def _check_sources(sc: Scenario) -> None:
+    """Puck sources (``pucks.sources``): at most :data:`lmms.arena.MAX_SOURCES`, distinct
+    non-empty names, a known shape with positive sizes (a simple polygon), counts adding up
+    to ``pucks.count``, shares (if given) one per task; each region has free floor at the
+    pucks' clearance making up at least :data:`lmms.arena.MIN_SOURCE_FREE` of where its
+    respawns draw (so respawn finds a spot), and room for its pucks."""
+    srcs = sc.pucks.sources
+    if not srcs:
+        return
+    _require(len(srcs) <= arena_geometry.MAX_SOURCES,
+             f"pucks.sources must have at most {arena_geometry.MAX_SOURCES} entries, got "
+             f"{len(srcs)}")
+    names = [src.name for src in srcs]
+    geom = arena_geometry.build(sc.arena)
+    clear = max(sc.pucks.diameter / 2, sc.pucks.wall_clearance)
+    fp = _footprint(sc.pucks.diameter)
+    for i, src in enumerate(srcs):
+        n = f"pucks.sources[{i}]"
+        _require(src.name.strip() != "", f"{n}.name must be a non-empty string, got "
+                 f"{src.name!r}")
+        _require(names.index(src.name) == i, f"{n}.name={src.name!r} is not distinct "
+                 f"(pucks.sources[{names.index(src.name)}] has it too)")
+        _require(src.shape in arena_geometry.SOURCE_SHAPES,
+                 f"{n}.shape must be one of {', '.join(arena_geometry.SOURCE_SHAPES)}, got "
+                 f"{src.shape!r}")
+        if src.shape == "rectangle":
+            _positive(f"{n}.width", src.width)
+            _positive(f"{n}.height", src.height)
+        elif src.shape == "disc":
+            _positive(f"{n}.radius", src.radius)
+        else:
+            for k, v in enumerate(src.vertices):
+                _require(len(v) == 2, f"{n}.vertices[{k}] must be a point [x, y], got {v!r}")
+            why = arena_geometry.polygon_problem(src.vertices)
+            _require(why is None, f"{n}.vertices {why}")
+        _at_least(f"{n}.count", src.count, 1)
+        if src.fractions:
+            _fractions(f"{n}.fractions", src.fractions, sc.n_tasks)
+        region = arena_geometry.source_region(src)
+        free, share = arena_geometry.source_free(geom, region, clear)
+        where = (f"{n} ({src.name!r}, a {src.shape}) has "
+                 if src.shape == "polygon" else
+                 f"{n} ({src.name!r}, a {src.shape} at ({src.x!r}, {src.y!r})) has ")
+        _require(share > 0, where + "no free floor at the pucks' clearance "
+                 f"(pucks.wall_clearance={sc.pucks.wall_clearance!r} m from every wall and "
+                 "obstacle): it lies outside the arena, inside obstacles or too near walls")
+        _require(share >= arena_geometry.MIN_SOURCE_FREE, where + f"free floor on only "
+                 f"{100 * share:.3g} % of its region at the pucks' clearance (at least "
+                 f"{100 * arena_geometry.MIN_SOURCE_FREE:g} % is needed: respawn draws in "
+                 "the region); shrink it to the free floor")
+        _require(src.count * fp <= _FIT_SHARE * free,
+                 f"{n}.count={src.count} pucks of diameter {sc.pucks.diameter!r} do not fit "
+                 f"in the {free:.4g} m^2 of free floor of source {src.name!r} (at most "
+                 f"{_at_most(_FIT_SHARE * free, fp)})")
+    total = sum(int(src.count) for src in srcs)
+    _require(total == sc.pucks.count, f"pucks.sources counts add up to {total}, not to "
+             f"pucks.count={sc.pucks.count}: every puck belongs to one source")
+
+
 def _puck_floor(a: ArenaConfig, p: PucksConfig) -> float:
     """Floor area pucks are placed on, m^2: the disc inside ``pucks.wall_clearance`` (and at
     least a puck radius) of the wall, as the kernels place them."""
@@ -1343,10 +1476,19 @@ _KIND_FIELDS = {"x": ("disc", "rectangle"), "y": ("disc", "rectangle"), "radius"
                 "start": ("wall",), "end": ("wall",), "thickness": ("wall",)}
 
 
+_SOURCE_FIELDS = {"x": ("rectangle", "disc"), "y": ("rectangle", "disc"),
+                  "width": ("rectangle",), "height": ("rectangle",),
+                  "angle_deg": ("rectangle",), "radius": ("disc",), "vertices": ("polygon",)}
+
+
 def _written(obj: Any, name: str) -> bool:
     """Does :func:`dumps_toml` write field ``name`` of ``obj``? Every field, except an
-    arena's or obstacle's fields that its shape or kind does not use and that hold their
-    defaults (so the paper's arena is written as before: ``area`` alone)."""
+    arena's, obstacle's or puck source's fields that its shape or kind does not use and that
+    hold their defaults (so the paper's arena is written as before: ``area`` alone)."""
+    if isinstance(obj, SourceConfig):
+        if name in _SOURCE_FIELDS and obj.shape not in _SOURCE_FIELDS[name]:
+            return getattr(obj, name) != getattr(SourceConfig(), name)
+        return True
     if isinstance(obj, ArenaConfig):
         uses, what = _SHAPE_FIELDS, obj.shape
     elif isinstance(obj, ObstacleConfig):
@@ -1379,6 +1521,8 @@ def dumps_toml(sc: Scenario) -> str:
                 key, hints = EVENT_ACTIONS[type(ev)], _hints(type(ev))
                 if isinstance(ev, ProportionChange):
                     lines.append(f"{key} = {_toml_value(ev.puck_fractions, list[float])}")
+                    if ev.source is not None:
+                        lines.append(f"source = {_toml_string(ev.source)}")
                     continue
                 set_fields = [f.name for f in fields(ev)
                               if f.name != "time" and getattr(ev, f.name) is not None]

@@ -30,10 +30,33 @@ def event_rng(seed: int, run: int, event_index: int, tag: int = EVENT_TAG) -> np
     return np.random.default_rng([int(seed), int(run), int(tag), int(event_index)])
 
 
+def source_shares_in_force(sc: Scenario) -> list[list[list[float]]]:
+    """With puck sources (``pucks.sources``): each source's puck-type shares at the start
+    and after each event (``len(events) + 1`` entries of one list per source). A
+    :class:`~lmms.scenario.ProportionChange` naming a ``source`` sets that source's shares,
+    one naming none every source's; other events keep them. Empty lists without sources."""
+    srcs = sc.pucks.sources
+    now = [list(map(float, src.fractions or sc.tasks.initial_puck_fractions)) for src in srcs]
+    out = [[list(f) for f in now]]
+    names = [src.name for src in srcs]
+    for ev in sc.schedule.events:
+        if isinstance(ev, ProportionChange):
+            for i, name in enumerate(names):
+                if ev.source is None or ev.source == name:
+                    now[i] = list(map(float, ev.puck_fractions))
+        out.append([list(f) for f in now])
+    return out
+
+
 def shares_in_force(sc: Scenario) -> list[list[float]]:
     """The puck-type shares the schedule sets, at the start and after each event
     (``len(events) + 1`` lists): a :class:`~lmms.scenario.ProportionChange` sets new ones,
-    every other event keeps the previous."""
+    every other event keeps the previous. With puck sources: the shares of all pucks, the
+    sources' shares weighted by their counts (:func:`source_shares_in_force`)."""
+    if sc.pucks.sources:
+        counts = np.array([float(src.count) for src in sc.pucks.sources])
+        return [list(map(float, counts @ np.asarray(f) / counts.sum()))
+                for f in source_shares_in_force(sc)]
     out = [list(map(float, sc.tasks.initial_puck_fractions))]
     for ev in sc.schedule.events:
         out.append(list(map(float, ev.puck_fractions)) if isinstance(ev, ProportionChange)

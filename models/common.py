@@ -375,6 +375,11 @@ def check_scenario(sc: Scenario) -> None:
             f"arena.shape = {sc.arena.shape!r} with {len(sc.arena.obstacles)} obstacles: the "
             "DES and ODE levels (and so lmms compare) model only the paper's empty "
             "circle so far; run the embodied level (lmms run)")
+    if sc.pucks.sources:
+        raise ValueError(
+            f"pucks.sources ({len(sc.pucks.sources)} puck sources): the DES and ODE levels (and "
+            "so lmms compare) model only uniform respawn so far; run the embodied level "
+            "(lmms run)")
     if sc.robots.count < 1:
         raise ValueError(f"robots.count = {sc.robots.count!r}: must be >= 1")
     for name in ("puck_history", "robot_history"):

@@ -318,3 +318,143 @@ def test_maze_no_robot_crosses_a_wall_and_pucks_respawn_on_free_floor(maze_world
     finally:
         worlds["robot"].close()
         maze_world.sonar_range, maze_world.sonar_reach2 = sonar
+
+
+# ------------------------------------------------------------------ puck sources
+
+SOURCES = [  # in the maze: a turned rectangle, a triangle, a disc
+    {"name": "west", "shape": "rectangle", "x": -4.0, "y": -3.0, "width": 4.0, "height": 3.0,
+     "angle_deg": 30.0, "count": 8, "fractions": [1.0, 0.0]},
+    {"name": "east", "shape": "polygon", "vertices": [[1.0, -4.0], [6.0, 4.0], [1.0, 4.0]],
+     "count": 5, "fractions": [0.0, 1.0]},
+    {"name": "north", "shape": "disc", "x": -4.0, "y": 3.0, "radius": 1.5, "count": 3},
+]
+
+
+def maze_sources(events=()) -> Scenario:
+    """The maze with SOURCES (16 pucks: 8 red, 5 green, 3 at the initial shares)."""
+    d = to_dict(maze())
+    d["pucks"]["sources"] = [dict(s) for s in SOURCES]
+    d["schedule"]["events"] = list(events)
+    return from_dict(d)
+
+
+def test_puck_sources_round_trip_and_set_the_shares_in_force():
+    """Sources and a puck_fractions event naming one round-trip through TOML with only the
+    fields their shape uses; the shares in force are the sources' weighted by their counts;
+    without sources nothing about the scenario's text or dict changes."""
+    from lmms.schedule import shares_in_force, source_shares_in_force
+
+    assert "sources" not in to_dict(Scenario())["pucks"]
+    assert "[[pucks.sources]]" not in dumps_toml(Scenario())
+    sc = maze_sources([{"time": 500.0, "puck_fractions": [0.5, 0.5], "source": "east"}])
+    text = dumps_toml(sc)
+    assert loads_toml(text) == sc and from_dict(to_dict(sc)) == sc
+    assert text.count("[[pucks.sources]]") == 3
+    assert 'name = "north"\nshape = "disc"\nx = -4.0\ny = 3.0\nradius = 1.5\ncount = 3\n' in text
+    assert 'puck_fractions = [0.5, 0.5]\nsource = "east"\n' in text
+    per = source_shares_in_force(sc)
+    assert per == [[[1.0, 0.0], [0.0, 1.0], [0.3, 0.7]], [[1.0, 0.0], [0.5, 0.5], [0.3, 0.7]]]
+    assert shares_in_force(sc)[0] == pytest.approx([(8 + 0.9) / 16, (5 + 2.1) / 16])
+    assert shares_in_force(sc)[1] == pytest.approx([(8 + 2.5 + 0.9) / 16, (2.5 + 2.1) / 16])
+
+
+@pytest.mark.parametrize("change,needle", [
+    ({0: {"x": 30.0}}, "pucks.sources[0] ('west', a rectangle at (30.0, -3.0)) has no free "
+     "floor at the pucks' clearance"),
+    ({2: {"x": 4.0, "y": -2.5, "radius": 0.7}}, "pucks.sources[2] ('north', a disc at (4.0, "
+     "-2.5)) has no free floor"),
+    ({0: {"width": 5.0, "height": 0.8, "x": -4.5, "y": 1.5, "angle_deg": 0.0}},
+     "pucks.sources[0] ('west', a rectangle at (-4.5, 1.5)) has free floor on only 8.92 % of "
+     "its region"),
+    ({0: {"count": 7}}, "pucks.sources counts add up to 15, not to pucks.count=16"),
+    ({1: {"name": "west"}}, "pucks.sources[1].name='west' is not distinct"),
+    ({1: {"vertices": [[1.0, -4.0], [6.0, 4.0], [6.0, -4.0], [1.0, 4.0]]}},
+     "pucks.sources[1].vertices is self-intersecting"),
+    ({2: {"shape": "blob"}}, "pucks.sources[2].shape must be one of rectangle, disc, polygon"),
+    ({0: {"fractions": [0.5]}}, "pucks.sources[0].fractions must have 2 entries"),
+    ({2: {"count": 12}, 0: {"count": 0}}, "pucks.sources[0].count must be >= 1"),
+    ({"event": {"time": 10.0, "puck_fractions": [0.5, 0.5], "source": "south"}},
+     "schedule.events[0].source must be one of 'west', 'east', 'north'"),
+    ({"event": {"time": 10.0, "pucks": {"count": 10}}},
+     "schedule.events[0].pucks: changing the puck count with puck sources"),
+    ({"event": {"time": 10.0, "fail": {"count": 1}, "source": "west"}},
+     "schedule.events[0].source belongs to puck_fractions events"),
+])
+def test_bad_puck_sources_are_refused_naming_the_field(change, needle):
+    d = to_dict(maze())
+    d["pucks"]["sources"] = [dict(s) for s in SOURCES]
+    for k, v in change.items():
+        if k == "event":
+            d["schedule"]["events"] = [v]
+        else:
+            d["pucks"]["sources"][k].update(v)
+    with pytest.raises(ScenarioError) as err:
+        from_dict(d)
+    assert needle in str(err.value)
+
+
+def test_puck_sources_in_the_paper_circle_and_the_well_mixed_levels():
+    """A source in the paper's circle is checked against the circle's wall clearance; the
+    DES and ODE levels refuse sources (they model uniform respawn only)."""
+    from lmms.models.common import check_scenario
+
+    d = to_dict(Scenario())
+    d["pucks"]["sources"] = [{"name": "rim", "shape": "disc", "x": 9.5, "y": 0.0,
+                              "radius": 0.5, "count": 50}]
+    with pytest.raises(ScenarioError, match=r"pucks.sources\[0\] \('rim'.* has no free floor"):
+        from_dict(d)
+    d["pucks"]["sources"][0].update(x=0.0, radius=3.0)
+    sc = from_dict(d)
+    with pytest.raises(ValueError, match="model only uniform respawn"):
+        check_scenario(sc)
+
+
+def _check_sources(w, st, geom, where):
+    """Every source's pucks inside its region at the clearance; returns each source's type
+    counts (summed over environments)."""
+    counts = []
+    for (name, lo, hi), src in zip(w.puck_sources(), w.sc.pucks.sources, strict=True):
+        x, y = st["px"][:, lo:hi].ravel(), st["py"][:, lo:hi].ravel()
+        assert arena.source_region(src).inside(x, y).all(), (where, name)
+        assert arena.floor_parity(geom, x, y).all(), (where, name)
+        assert arena.clearance(geom, x, y).min() >= w.puck_clear - 1e-4, (where, name)
+        counts.append(np.bincount(st["ptype"][:, lo:hi].ravel(), minlength=2).tolist())
+    return counts
+
+
+def test_pucks_of_a_source_respawn_inside_it_in_both_drivers(ti_runtime):
+    """The maze with three sources (a turned rectangle of red pucks, a triangle of green
+    ones, a disc at 30 % red), 2 000 ticks in both drivers (the maze's engines: nothing new
+    compiles): every 250 ticks each source's pucks lie inside its region on free floor at
+    the clearance, its type counts unchanged; a puck_fractions event naming one source
+    recolours that source's pucks only; the drivers agree bit for bit."""
+    from lmms.kernels.world import World
+    from lmms.runner import apply_event
+
+    sc = maze_sources([{"time": 150.0, "puck_fractions": [0.6, 0.4], "source": "east"}])
+    geom = arena.build(sc.arena)
+    worlds = {"env": World(sc, E, seed=7, driver="env"),
+              "robot": World(sc, E, seed=7, driver="robot", grid_serial=False)}
+    try:
+        for w in worlds.values():
+            w.reset()
+        start = _check_sources(worlds["env"], worlds["env"].state(), geom, "placed")
+        assert start == [[4 * 8, 0], [0, 4 * 5], [4 * 1, 4 * 2]]
+        for chunk in range(8):
+            if chunk == 4:
+                for w in worlds.values():
+                    apply_event(w, sc, sc.schedule.events[0], 0)
+            for w in worlds.values():
+                w.advance(250)
+            st = worlds["env"].state()
+            want = start if chunk < 4 else [[32, 0], [4 * 3, 4 * 2], [4, 8]]
+            assert _check_sources(worlds["env"], st, geom, chunk) == want, chunk
+            other = worlds["robot"].state()
+            for key in st:
+                assert np.array_equal(st[key], other[key]), (chunk, key)
+        m = worlds["env"].metrics()
+        assert m["collected"].sum() > 20 and m["respawn_fail"].sum() == 0
+    finally:
+        for w in worlds.values():
+            w.close()
