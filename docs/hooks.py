@@ -30,6 +30,7 @@ import sys
 import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # nothing here imports Taichi
@@ -70,7 +71,7 @@ _CONDITIONAL = {"model.pucks_other_rate": 2.0, "model.pucks_own_extra": 0.7,
 #: (events: ``schedule.events.<action>.field``).
 FIELDS: dict[str, FieldDoc] = {
     "arena.area": FieldDoc("m²", "> 0; the robots and the pucks must fit (below)", bad=(0.0,)),
-    "arena.shape": FieldDoc("", _choices(("circle", "rectangle", "polygon")),
+    "arena.shape": FieldDoc("", _choices(("circle", "rectangle", "polygon", "map")),
                             ok=("rectangle",), bad=("square",)),
     "arena.width": FieldDoc("m", '> 0 (used with `shape = "rectangle"`)', bad=(0.0,),
                             context={"arena.shape": "rectangle"}),
@@ -82,6 +83,15 @@ FIELDS: dict[str, FieldDoc] = {
         ok=([[-10.0, -10.0], [10.0, -10.0], [10.0, 10.0], [-10.0, 10.0]],),
         bad=([[0.0, 0.0], [9.0, 9.0], [9.0, 0.0], [0.0, 9.0]], [[0.0, 0.0], [9.0, 0.0]]),
         context={"arena.shape": "polygon"}),
+    "arena.map": FieldDoc(
+        "path", 'with `shape = "map"` only: a readable image file (PNG), relative to the '
+        "scenario file, with some light (floor) pixels and at most 50 000 wall edges (merged "
+        "pixel runs); the robots and pucks must fit on its floor",
+        bad=("no-such-plan.png",), context={"arena.shape": "map"}),
+    "arena.map_resolution": FieldDoc(
+        "m/pixel", '> 0 (used with `shape = "map"`)', ok=(0.1,), bad=(0.0,),
+        context={"arena.shape": "map", "arena.map": str(Path(__file__).resolve().parents[1]
+                                                        / "examples" / "two_rooms.png")}),
     "arena.obstacles": FieldDoc(
         "", '`[[arena.obstacles]]` tables: `kind = "disc"` (`x`, `y`, `radius` > 0), '
         '`"rectangle"` (`x`, `y`, `width`, `height` > 0, `angle_deg`) or `"wall"` (`start`, '

@@ -27,12 +27,17 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-#: arena shapes
-SHAPES = ("circle", "rectangle", "polygon")
+#: arena shapes ("map": a floor plan from an image, ``arena.map``)
+SHAPES = ("circle", "rectangle", "polygon", "map")
+#: a floor plan's pixel is a wall when its luminance (0 black .. 1 white) is below this and
+#: it is opaque (alpha above it)
+MAP_DARK = 0.5
 #: obstacle kinds
 OBSTACLE_KINDS = ("disc", "rectangle", "wall")
 #: the wall grid has at most about this many cells (coarser cells above)
 MAX_CELLS = 1 << 20
+#: a floor plan may have at most this many wall edges (merged pixel runs)
+MAX_MAP_EDGES = 50_000
 #: distances below this (m) count as touching in the host-side checks
 EPS = 1e-9
 
@@ -84,8 +89,87 @@ def _shoelace(v: np.ndarray) -> float:
     return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
 
 
+class MapError(ValueError):
+    """A floor plan image that cannot be read or holds no floor (the message says why)."""
+
+
+def read_map(path: str) -> np.ndarray:
+    """The floor plan image at ``path`` as a (rows, columns) bool array, True where a pixel
+    is a wall (dark: luminance below :data:`MAP_DARK`, and opaque); row 0 is the image's
+    top. Read with matplotlib (imported here only: the package does not need it otherwise).
+    Raises :class:`MapError` for a missing or unreadable file."""
+    import os
+
+    try:
+        st = os.stat(path)
+    except OSError as err:
+        raise MapError(f"cannot be read: {err.strerror or err}") from None
+    return _read_map(os.fspath(path), st.st_mtime_ns, st.st_size).copy()
+
+
+@functools.lru_cache(maxsize=8)
+def _read_map(path: str, mtime_ns: int, size: int) -> np.ndarray:
+    """:func:`read_map`, cached by the file's path, time and size."""
+    import matplotlib.image
+
+    try:
+        img = np.asarray(matplotlib.image.imread(path))
+    except FileNotFoundError:
+        raise MapError(f"cannot be read: no such file {path!r}") from None
+    except Exception as err:  # PIL / matplotlib raise many kinds for a bad image
+        raise MapError(f"cannot be read as an image: {type(err).__name__}: {err}") from None
+    if img.dtype.kind in "ui":
+        img = img.astype(float) / float(np.iinfo(img.dtype).max)
+    img = img.astype(float)
+    if img.ndim == 2:
+        lum, alpha = img, np.ones_like(img)
+    elif img.ndim == 3 and img.shape[2] in (1, 2, 3, 4):
+        c = img.shape[2]
+        rgb = img[..., :3] if c >= 3 else np.repeat(img[..., :1], 3, axis=2)
+        lum = rgb @ np.array([0.299, 0.587, 0.114])
+        alpha = img[..., c - 1] if c in (2, 4) else np.ones(img.shape[:2])
+    else:
+        raise MapError(f"is not a grey or colour image (array of shape {img.shape})")
+    return (lum < MAP_DARK) & (alpha > MAP_DARK)
+
+
+def map_edges(wall: np.ndarray, res: float) -> np.ndarray:
+    """The boundary of a floor plan's floor (its light pixels, ``~wall``) as (n, 4)
+    segments ax, ay, bx, by (m): every pixel side between a floor pixel and a wall pixel or
+    the image's border, runs along a row or column merged into one segment. The image is
+    centred on the origin, ``res`` m a pixel, row 0 at the top (largest y). A point is on the
+    floor exactly when a ray from it crosses an odd number of them (the even-odd rule)."""
+    floor = np.pad(~np.asarray(wall, dtype=bool), 1, constant_values=False)
+    rows, cols = wall.shape
+    out = []
+
+    def runs(flags):
+        # (start, end) index pairs of the True runs of a 1-D bool array
+        d = np.diff(np.concatenate([[0], flags.astype(np.int8), [0]]))
+        return zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True)
+
+    x0, y0 = -0.5 * cols * res, 0.5 * rows * res
+    # horizontal sides: between padded rows j and j + 1 (image row j - 1 and j)
+    hz = floor[:-1, 1:-1] != floor[1:, 1:-1]
+    for j in range(rows + 1):
+        y = y0 - j * res
+        for a, b in runs(hz[j]):
+            out.append((x0 + a * res, y, x0 + b * res, y))
+    vt = floor[1:-1, :-1] != floor[1:-1, 1:]
+    for i in range(cols + 1):
+        x = x0 + i * res
+        for a, b in runs(vt[:, i]):
+            out.append((x, y0 - a * res, x, y0 - b * res))
+    return np.asarray(out, dtype=float).reshape(-1, 4)
+
+
 def outline_of(arena) -> np.ndarray:
-    """The arena outline's vertices ((n, 2), m), empty for the circle."""
+    """The arena outline's vertices ((n, 2), m), empty for the circle; a floor plan's: the
+    image's rectangle."""
+    if arena.shape == "map":
+        rows, cols = read_map(arena.map).shape
+        return rect_corners(0.0, 0.0, cols * float(arena.map_resolution),
+                            rows * float(arena.map_resolution), 0.0)
     if arena.shape == "rectangle":
         return rect_corners(0.0, 0.0, float(arena.width), float(arena.height), 0.0)
     if arena.shape == "polygon":
@@ -129,6 +213,17 @@ def _build(key: str) -> Geometry:
     if arena.shape == "circle":
         R = circle_radius(arena)
         circle, bound, bbox, area = R, R, (-R, -R, R, R), float(arena.area)
+    elif arena.shape == "map":
+        wall = read_map(arena.map)
+        res = float(arena.map_resolution)
+        for row in map_edges(wall, res):
+            caps.append(list(row) + [0.0])
+            parity.append(1)
+        circle = None
+        bound = float(np.max(np.hypot(outline[:, 0], outline[:, 1])))
+        bbox = (float(outline[:, 0].min()), float(outline[:, 1].min()),
+                float(outline[:, 0].max()), float(outline[:, 1].max()))
+        area = float((~wall).sum()) * res * res
     else:
         for row in _edges(outline):
             caps.append(list(row) + [0.0])

@@ -70,20 +70,28 @@ class ArenaConfig:
     """The arena (paper: "circular", area about 315 m^2): its outline and its obstacles.
 
     ``shape = "circle"`` (default, the paper's: centred on the origin, of ``area``),
-    ``"rectangle"`` (``width`` x ``height``, centred on the origin) or ``"polygon"``
-    (``vertices``, a simple polygon, in order). ``obstacles``: discs, rectangles and walls
-    inside it (:class:`ObstacleConfig`). Geometry is data the kernels read
-    (:mod:`lmms.arena`), so a new arena compiles nothing new."""
+    ``"rectangle"`` (``width`` x ``height``, centred on the origin), ``"polygon"``
+    (``vertices``, a simple polygon, in order) or ``"map"`` (a floor plan image, ``map``, of
+    ``map_resolution`` m a pixel: a Stage-style bitmap whose dark pixels are walls).
+    ``obstacles``: discs, rectangles and walls inside it (:class:`ObstacleConfig`).
+    Geometry is data the kernels read (:mod:`lmms.arena`), so a new arena compiles nothing
+    new."""
 
     #: Floor area of the circle in m^2; the radius follows from it (315 m^2 -> 10.01 m).
     area: float = 315.0
-    #: "circle", "rectangle" or "polygon".
+    #: "circle", "rectangle", "polygon" or "map".
     shape: str = "circle"
     #: Rectangle arena sides (x, y), m.
     width: float = 20.0
     height: float = 15.75
     #: Polygon arena corners [[x, y], ...], m, in order (either sense), no edges crossing.
     vertices: list[list[float]] = field(default_factory=list)
+    #: Floor plan image (PNG; with ``shape = "map"``): dark pixels are walls, light ones
+    #: floor; the image, centred on the origin, is the arena's outline. A relative path is
+    #: relative to the scenario file (made absolute when the file is read).
+    map: str = ""
+    #: Size of a floor plan's pixel, m (with ``shape = "map"``).
+    map_resolution: float = 0.05
     #: Obstacles inside the arena (``[[arena.obstacles]]`` tables).
     obstacles: list[ObstacleConfig] = field(default_factory=list)
 
@@ -584,12 +592,7 @@ def _show(value: Any) -> str:
 
 
 #: keys of issue 29 that are not built yet: refused with what to do instead
-NOT_BUILT = {
-    "arena.map": "floor plans from an image (arena.map) are not built yet: give the walls as "
-                 "[[arena.obstacles]] of kind \"wall\" or the outline as arena.vertices",
-    "arena.map_resolution": "floor plans from an image (arena.map, arena.map_resolution) are "
-                            "not built yet",
-}
+NOT_BUILT: dict[str, str] = {}
 
 
 def _unknown_key(prefix: str, key: str, known: list[str]) -> ScenarioError:
@@ -940,6 +943,23 @@ def _check_arena(a: ArenaConfig) -> None:
     elif a.vertices:
         raise ScenarioError(f"arena.vertices is set but arena.shape is {a.shape!r} "
                             "(vertices belong to shape = \"polygon\")")
+    if a.shape == "map":
+        _require(a.map != "", 'arena.map must name a floor plan image with shape = "map", '
+                 "got ''")
+        _positive("arena.map_resolution", a.map_resolution)
+        try:
+            wall = arena_geometry.read_map(a.map)
+        except arena_geometry.MapError as err:
+            raise ScenarioError(f"arena.map={a.map!r} {err}") from None
+        _require(not wall.all(), f"arena.map={a.map!r} has no floor: every one of its "
+                 f"{wall.size} pixels is dark (a wall)")
+        n = len(arena_geometry.map_edges(wall, 1.0))
+        _require(n <= arena_geometry.MAX_MAP_EDGES, f"arena.map={a.map!r} has {n} wall "
+                 f"edges (pixel runs), more than {arena_geometry.MAX_MAP_EDGES}: use fewer, "
+                 "larger pixels (a coarser image and arena.map_resolution)")
+    elif a.map:
+        raise ScenarioError(f"arena.map is set but arena.shape is {a.shape!r} (a floor plan "
+                            "needs shape = \"map\")")
     outline = arena_geometry.outline_geometry(a) if a.obstacles else None
     for i, ob in enumerate(a.obstacles):
         n = f"arena.obstacles[{i}]"
@@ -1470,7 +1490,7 @@ def _toml_value(value: Any, tp: Any) -> str:
 
 #: fields written only for some arena shapes / obstacle kinds (or when not at their defaults)
 _SHAPE_FIELDS = {"area": ("circle",), "width": ("rectangle",), "height": ("rectangle",),
-                 "vertices": ("polygon",)}
+                 "vertices": ("polygon",), "map": ("map",), "map_resolution": ("map",)}
 _KIND_FIELDS = {"x": ("disc", "rectangle"), "y": ("disc", "rectangle"), "radius": ("disc",),
                 "width": ("rectangle",), "height": ("rectangle",), "angle_deg": ("rectangle",),
                 "start": ("wall",), "end": ("wall",), "thickness": ("wall",)}
@@ -1579,13 +1599,18 @@ def _toml_error(err: Exception, text: str, source: str) -> ScenarioError:
     return ScenarioError(f"{source}: {where}: {message}")
 
 
-def loads_toml(text: str, source: str = "<string>") -> Scenario:
+def loads_toml(text: str, source: str = "<string>", base: str | None = None) -> Scenario:
     """Parse and :func:`validate` a scenario from TOML text. Every error raised is a
-    :class:`ScenarioError` whose message starts with ``source`` (a file name, say)."""
+    :class:`ScenarioError` whose message starts with ``source`` (a file name, say).
+    ``base``: the folder a relative ``arena.map`` path is relative to (made absolute; None:
+    left as it is, relative to the working directory)."""
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
         raise _toml_error(err, text, source) from err
+    a = data.get("arena")
+    if base is not None and isinstance(a, dict) and isinstance(a.get("map"), str) and a["map"]:
+        a["map"] = os.path.abspath(os.path.join(base, os.path.expanduser(a["map"])))
     try:
         return from_dict(data)
     except ScenarioError as err:
@@ -1604,7 +1629,7 @@ def load_scenario(path: str | os.PathLike[str]) -> Scenario:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as err:
         raise ScenarioError(f"{name}: not UTF-8 text ({err.reason} at byte {err.start})") from err
-    return loads_toml(text, source=name)
+    return loads_toml(text, source=name, base=os.path.dirname(os.path.abspath(name)))
 
 
 def save_scenario(sc: Scenario, path: str | os.PathLike[str]) -> None:

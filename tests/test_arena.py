@@ -114,20 +114,22 @@ def test_bodies_that_do_not_fit_the_free_floor_are_refused():
         from_dict(d)
 
 
-def test_cli_refuses_a_bad_arena_with_one_line(tmp_path):
+@pytest.mark.parametrize("arena_text,needle", [
+    ('[arena]\nshape = "polygon"\nvertices = [[0.0, 0.0], [4.0, 4.0], [4.0, 0.0], '
+     '[0.0, 4.0]]\n', "arena.vertices is self-intersecting"),
+    ('[arena]\nshape = "map"\nmap = "no-plan.png"\n', "arena.map="),
+    ('[arena]\narea = 315.0\n\n[[pucks.sources]]\nname = "out"\nshape = "disc"\nx = 30.0\n'
+     "count = 50\n", "pucks.sources[0] ('out', a disc at (30.0, 0.0)) has no free floor"),
+])
+def test_cli_refuses_a_bad_arena_with_one_line(tmp_path, arena_text, needle):
     """exit 2, one line naming the field, nothing runs (no output directory)."""
-    sc = to_dict(Scenario())
     f = tmp_path / "bad.toml"
-    f.write_text(dumps_toml(Scenario()).replace(
-        "[arena]\narea = 315.0\n",
-        '[arena]\nshape = "polygon"\nvertices = [[0.0, 0.0], [4.0, 4.0], [4.0, 0.0], '
-        '[0.0, 4.0]]\n'))
-    assert sc  # the default scenario's text was the template
+    f.write_text(dumps_toml(Scenario()).replace("[arena]\narea = 315.0\n", arena_text))
     out = tmp_path / "out"
     p = subprocess.run([sys.executable, "-m", "lmms.cli", "run", str(f), "--quiet", "--out",
                         str(out)], capture_output=True, text=True, timeout=300)
     assert p.returncode == 2, p.stderr
-    assert "arena.vertices is self-intersecting" in p.stderr
+    assert needle in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1 and not out.exists()
 
 
@@ -458,3 +460,72 @@ def test_pucks_of_a_source_respawn_inside_it_in_both_drivers(ti_runtime):
     finally:
         for w in worlds.values():
             w.close()
+
+
+# ------------------------------------------------------------------ floor plans from an image
+
+
+def _plan(path, wall_cols=(4,), door_rows=(6, 7), rows=8, cols=10):
+    """A rows x cols floor plan PNG: white floor, a black wall down each of ``wall_cols``
+    except at ``door_rows``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.image
+
+    img = np.ones((rows, cols))
+    for c in wall_cols:
+        img[:, c] = 0.0
+        img[list(door_rows), c] = 1.0
+    matplotlib.image.imsave(path, img, cmap="gray", vmin=0.0, vmax=1.0)
+    return path
+
+
+def test_floor_plan_walls_are_the_dark_pixels_exactly(tmp_path):
+    """A 10 x 8 pixel plan at 0.5 m a pixel (5 m x 4 m), a wall one pixel wide down column 4
+    with a door in the bottom two rows: the floor's boundary is 8 merged segments, every
+    pixel centre is floor exactly where the pixel is light, the floor area is the light
+    pixels', and a point's clearance is its distance to the nearest pixel side; a scenario
+    file's relative map path is relative to the file."""
+    _plan(tmp_path / "plan.png")
+    (tmp_path / "sc.toml").write_text(
+        '[arena]\nshape = "map"\nmap = "plan.png"\nmap_resolution = 0.5\n\n'
+        "[robots]\ncount = 2\n\n[pucks]\ncount = 4\nwall_clearance = 0.3\n")
+    from lmms.scenario import load_scenario
+
+    sc = load_scenario(tmp_path / "sc.toml")
+    assert sc.arena.map == str(tmp_path / "plan.png")
+    g = arena.build(sc.arena)
+    assert len(g.caps) == 8 and (g.parity == 1).all() and (g.caps[:, 4] == 0).all()
+    assert g.bbox == (-2.5, -2.0, 2.5, 2.0) and g.area == pytest.approx(74 * 0.25)
+    rows, cols = np.mgrid[0:8, 0:10]
+    x, y = -2.5 + (cols + 0.5) * 0.5, 2.0 - (rows + 0.5) * 0.5
+    wall = (cols == 4) & (rows < 6)
+    assert (arena.floor_parity(g, x.ravel(), y.ravel()) == ~wall.ravel()).all()
+    # pixel (row 2, col 2): 0.75 m from the wall's west side at x = -0.5
+    assert arena.clearance(g, [-1.25], [0.75])[0] == pytest.approx(0.75)
+    # in the door (row 6, col 4): 0.25 m from the wall's end at y = -1 and from the bottom
+    assert arena.clearance(g, [-0.25], [-1.25])[0] == pytest.approx(0.25)
+    assert loads_toml(dumps_toml(sc)) == sc
+
+
+@pytest.mark.parametrize("arena_text,needle", [
+    ('shape = "map"\nmap = "missing.png"\n', "arena.map="),
+    ('shape = "map"\nmap = "dark.png"\n', "has no floor: every one of its 80 pixels is dark"),
+    ('shape = "map"\nmap = "plan.png"\nmap_resolution = 0.0\n', "arena.map_resolution must be"),
+    ('shape = "map"\n', "arena.map must name a floor plan image"),
+    ('map = "plan.png"\n', "arena.map is set but arena.shape is 'circle'"),
+    ('shape = "map"\nmap = "bad.png"\n', "cannot be read as an image"),
+    ('shape = "map"\nmap = "plan.png"\nmap_resolution = 0.2\n\n[pucks]\nwall_clearance = 0.1\n',
+     "robots.count=20 robots of diameter 0.3 do not fit in the"),
+])
+def test_bad_floor_plans_are_refused_naming_the_field(tmp_path, arena_text, needle):
+    _plan(tmp_path / "plan.png")
+    _plan(tmp_path / "dark.png", wall_cols=range(10), door_rows=())
+    (tmp_path / "bad.png").write_bytes(b"not a png")
+    (tmp_path / "sc.toml").write_text("[arena]\n" + arena_text)
+    from lmms.scenario import load_scenario
+
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(tmp_path / "sc.toml")
+    assert needle in str(err.value) and "\n" not in str(err.value)
