@@ -220,6 +220,37 @@ def per_robot_hour(result: ResultLike, counts: np.ndarray) -> float | None:
     return float(np.mean(rates)) if rates else None
 
 
+def pucks_per_robot_hour(result: ResultLike) -> dict[str, float | None]:
+    """Pucks collected per robot-hour, overall and per task, mean over runs.
+
+    ``"all"``: every puck collected / alive robot-hours (:func:`per_robot_hour`); each task
+    name: pucks of that task's type collected / robot-hours spent foraging that task (per
+    run: the mean over samples of the robots on it times the duration; runs with none on it
+    are left out; None where no run is left). Why: in an arena where a task's pucks lie in
+    one room, what a robot on that task achieves (travel, search) is the cost of the
+    division of labour that steady states do not show."""
+    collected = np.asarray(result.collected, dtype=np.float64)
+    out: dict[str, float | None] = {"all": per_robot_hour(result, collected)}
+    duration = float(result.scenario.run.duration)
+    on_task = (np.asarray(result.robot_fraction, dtype=np.float64)
+               * np.asarray(result.alive, dtype=np.float64)[..., None])
+    for k, name in enumerate(result.scenario.tasks.names):
+        rates = []
+        for r in range(collected.shape[0]):
+            hours = (on_task[r, :, k].mean() if on_task.shape[1] else 0.0) * duration / 3600.0
+            if hours > 0:
+                rates.append(collected[r, :, k].sum() / hours)
+        out[name] = float(np.mean(rates)) if rates else None
+    return out
+
+
+def mean_time_between_grasps(result: ResultLike) -> dict[str, float | None]:
+    """Mean time between two grasps of one robot, seconds, overall and per task: 3 600 /
+    :func:`pucks_per_robot_hour` (None where no puck was collected). Why: the foraging
+    cycle's length (search, servo, grasp), which walls and patchy sources stretch."""
+    return {k: (3600.0 / v if v else None) for k, v in pucks_per_robot_hour(result).items()}
+
+
 def objects_per_observation(result: ResultLike) -> dict[str, float]:
     """Mean number of pucks and of robots seen per observation, over all runs.
 
@@ -343,13 +374,17 @@ def summary(result: ResultLike) -> dict[str, Any]:
     """The headline numbers of a Result, as plain JSON-serialisable values.
 
     ``{"phases": phase_stats(result), "switches_per_robot_hour": x,
-    "objects_per_observation": {"pucks": x, "robots": x}}``. Non-finite numbers (e.g. a phase
-    with no samples in its last quarter) become None so the output is strict JSON.
+    "objects_per_observation": {"pucks": x, "robots": x}, "pucks_per_robot_hour": {"all": x,
+    task: x, ...}, "mean_time_between_grasps_s": {"all": x, task: x, ...}}``. Non-finite
+    numbers (e.g. a phase with no samples in its last quarter) become None so the output is
+    strict JSON.
     """
     return jsonable(
         {
             "phases": phase_stats(result),
             "switches_per_robot_hour": switches_per_robot_hour(result),
             "objects_per_observation": objects_per_observation(result),
+            "pucks_per_robot_hour": pucks_per_robot_hour(result),
+            "mean_time_between_grasps_s": mean_time_between_grasps(result),
         }
     )

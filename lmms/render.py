@@ -162,8 +162,12 @@ def _arena_axes(ax, R: float, sc: Scenario | None = None) -> None:
                                    zorder=0))
         ax.add_patch(_mpl().Circle((0, 0), R, facecolor="none", edgecolor=WALL_COLOUR,
                                    linewidth=2.0, zorder=5))
+    if sc is not None and sc.arena.shape == "map":
+        _draw_map(ax, sc)
     if sc is not None and sc.arena.obstacles:
         _draw_walls(ax, sc, R)
+    if sc is not None and sc.pucks.sources:
+        _draw_sources(ax, sc)
     ax.tick_params(labelsize=7, length=2)
     ax.xaxis.set_major_formatter("{x:g}")
     ax.yaxis.set_major_formatter("{x:g} m")
@@ -189,6 +193,35 @@ def _draw_walls(ax, sc: Scenario, R: float) -> None:
         else:
             ax.plot([ob.start[0], ob.end[0]], [ob.start[1], ob.end[1]], color=WALL_COLOUR,
                     linewidth=max(1.0, ob.thickness * ppm), solid_capstyle="round", zorder=5)
+
+
+def _draw_map(ax, sc: Scenario) -> None:
+    """A floor plan's wall pixels (``arena.map``) in the wall's colour, over its floor."""
+    from matplotlib.colors import to_rgba
+
+    wall = arena_geometry.read_map(sc.arena.map)
+    rgba = np.zeros(wall.shape + (4,))
+    rgba[wall] = to_rgba(WALL_COLOUR)
+    x0, y0, x1, y1 = arena_geometry.build(sc.arena).bbox
+    ax.imshow(rgba, extent=(x0, x1, y0, y1), origin="upper", interpolation="nearest",
+              zorder=4)
+
+
+def _draw_sources(ax, sc: Scenario) -> None:
+    """Each puck source's region (``pucks.sources``) as a dashed outline in the colour of
+    its most common puck type at the start, with its name."""
+    from matplotlib.patches import Polygon
+
+    colours = task_colours(sc.tasks.names)
+    for src in sc.pucks.sources:
+        region = arena_geometry.source_region(src)
+        shares = src.fractions or sc.tasks.initial_puck_fractions
+        colour = colours[int(np.argmax(shares))]
+        ax.add_patch(Polygon(region.outline, closed=True, facecolor="none", edgecolor=colour,
+                             linestyle=(0, (4, 3)), linewidth=1.0, zorder=6))
+        cx, cy = region.outline.mean(axis=0)
+        ax.text(cx, cy, src.name, color=colour, fontsize=7, ha="center", va="center",
+                alpha=0.8, zorder=6)
 
 
 def _points_per_metre(ax, R: float) -> float:

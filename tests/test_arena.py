@@ -529,3 +529,32 @@ def test_bad_floor_plans_are_refused_naming_the_field(tmp_path, arena_text, need
     with pytest.raises(ScenarioError) as err:
         load_scenario(tmp_path / "sc.toml")
     assert needle in str(err.value) and "\n" not in str(err.value)
+
+
+def test_render_draws_a_floor_plan_and_the_puck_sources():
+    """lmms render's arena axes for examples/two_rooms.toml: the plan's wall pixels as an
+    image over the floor, the image's extent the arena's box, and one dashed outline per
+    source in its pucks' colour."""
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from lmms import render
+    from lmms.scenario import load_scenario
+
+    sc = load_scenario(Path(__file__).resolve().parents[1] / "examples" / "two_rooms.toml")
+    fig, ax = plt.subplots()
+    try:
+        render._arena_axes(ax, render.arena_radius(sc), sc)
+        (img,) = ax.images
+        assert img.get_extent() == pytest.approx([-12.0, 12.0, -6.6, 6.6])
+        assert int((img.get_array()[..., 3] > 0).sum()) == 234  # the wall's pixels
+        dashed = [p for p in ax.patches if p.get_linestyle() not in ("solid", "-")]
+        assert len(dashed) == 2
+        colours = [matplotlib.colors.to_hex(p.get_edgecolor()) for p in dashed]
+        assert colours == [matplotlib.colors.to_hex(c) for c in ("tab:red", "tab:green")]
+    finally:
+        plt.close(fig)

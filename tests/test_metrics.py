@@ -226,10 +226,32 @@ def test_phase_convergence_per_run_and_mean():
 def test_summary_is_plain_json():
     res, _ = phase_levels()
     s = metrics.summary(res)
-    assert set(s) == {"phases", "switches_per_robot_hour", "objects_per_observation"}
+    assert set(s) == {"phases", "switches_per_robot_hour", "objects_per_observation",
+                      "pucks_per_robot_hour", "mean_time_between_grasps_s"}
     assert s["objects_per_observation"] == {"pucks": 1.4, "robots": 0.6}
     assert s["switches_per_robot_hour"] == 0.0
+    assert s["mean_time_between_grasps_s"] == {"all": None, "red": None, "green": None}
     assert json.loads(json.dumps(s, allow_nan=False)) == s
+
+
+def test_pucks_per_robot_hour_and_time_between_grasps_per_task():
+    """20 robots for 3 600 s, a quarter of them on red in run 0 and none in run 1: run 0
+    collects 30 red and 60 green pucks, run 1 no red and 45 green. Red: 30 / 5 robot-hours
+    (run 1 has no red robot-hours, left out); green: the mean of 60 / 15 and 45 / 20; all:
+    the mean of 90 / 20 and 45 / 20; the time between grasps is 3 600 s over each."""
+    sc = make_scenario(duration=3600.0, events=(1000.0, 2000.0))
+    sc.schedule.events = []
+    red = np.zeros((2, 361))
+    red[0] = 0.25
+    res = make_result(red, sc)
+    res.collected[0, 1:31, 0] = 1
+    res.collected[0, 1:61, 1] = 1
+    res.collected[1, 1:46, 1] = 1
+    rate = metrics.pucks_per_robot_hour(res)
+    assert rate == pytest.approx({"all": (4.5 + 2.25) / 2, "red": 6.0,
+                                  "green": (4.0 + 2.25) / 2})
+    gap = metrics.mean_time_between_grasps(res)
+    assert gap == pytest.approx({k: 3600.0 / v for k, v in rate.items()})
 
 
 def test_convergence_of_three_tasks_waits_for_every_task():
