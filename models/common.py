@@ -359,8 +359,22 @@ def _visible_area(radius: float, cam_range: float, fov_deg: float) -> float:
 # scenario checks and schedule
 
 
-def check_scenario(sc: Scenario) -> None:
-    """Fail (ValueError) unless the scenario is one both models can run."""
+def measured_model(sc: Scenario) -> bool:
+    """Does ``sc``'s ``[model]`` give the observation model's interval and sightings
+    (``interval_mean``, ``pucks_mean``, ``robots_mean``: what ``lmms calibrate`` measures)?
+    The well-mixed levels need them in any arena but the paper's empty circle (their
+    geometric defaults are the open circle's)."""
+    m = sc.model
+    return all(getattr(m, k) is not None for k in ("interval_mean", "pucks_mean",
+                                                     "robots_mean"))
+
+
+def check_scenario(sc: Scenario, will_calibrate: bool = False) -> None:
+    """Fail (ValueError) unless the scenario is one both models can run. An arena other
+    than the paper's empty circle, or puck sources, need the observation model measured
+    there (:func:`measured_model`), unless ``will_calibrate`` (the caller calibrates before
+    running the models: ``lmms compare``). Puck sources are then seen well mixed: the shares
+    of all pucks (:func:`lmms.schedule.shares_in_force`)."""
     if sc.n_tasks < 2:
         raise ValueError(f"tasks.names = {sc.tasks.names!r}: the DES and ODE models need at "
                          "least two tasks")
@@ -370,16 +384,16 @@ def check_scenario(sc: Scenario) -> None:
             raise ValueError(f"tasks.names = {sc.tasks.names!r} has {sc.n_tasks} tasks but "
                              f"{name} has {len(values)} entries")
     rule.get_rule(sc.controller.rule)
-    if not sc.arena.is_default:
+    walled = not sc.arena.is_default or bool(sc.pucks.sources)
+    if walled and not will_calibrate and not measured_model(sc):
+        what = (f"arena.shape = {sc.arena.shape!r} with {len(sc.arena.obstacles)} obstacles"
+                if not sc.arena.is_default else
+                f"pucks.sources ({len(sc.pucks.sources)} puck sources)")
         raise ValueError(
-            f"arena.shape = {sc.arena.shape!r} with {len(sc.arena.obstacles)} obstacles: the "
-            "DES and ODE levels (and so lmms compare) model only the paper's empty "
-            "circle so far; run the embodied level (lmms run)")
-    if sc.pucks.sources:
-        raise ValueError(
-            f"pucks.sources ({len(sc.pucks.sources)} puck sources): the DES and ODE levels (and "
-            "so lmms compare) model only uniform respawn so far; run the embodied level "
-            "(lmms run)")
+            f"{what}: the DES and ODE levels model any arena but the paper's empty circle "
+            "only with the observation model measured there (model.interval_mean, "
+            "pucks_mean, robots_mean): run lmms calibrate on the scenario first, or lmms "
+            "compare, which calibrates")
     if sc.robots.count < 1:
         raise ValueError(f"robots.count = {sc.robots.count!r}: must be >= 1")
     for name in ("puck_history", "robot_history"):
@@ -420,8 +434,20 @@ def schedule_phases(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
     """Phase start times ``(P,)`` (first is 0) and the puck fractions ``(P, K)`` of each phase.
 
     Only ``puck_fractions`` events start a phase here (the other events keep the shares).
-    Events are applied in time order; an event at t <= 0 replaces the initial shares.
+    Events are applied in time order; an event at t <= 0 replaces the initial shares. With
+    puck sources: the shares of all pucks (the sources' weighted by their counts,
+    :func:`lmms.schedule.shares_in_force`), as a well-mixed world sees them.
     """
+    if sc.pucks.sources:
+        from lmms.schedule import shares_in_force
+
+        shares = shares_in_force(sc)
+        starts, fracs = [0.0], [shares[0]]
+        for k, ev in enumerate(sc.schedule.events):  # validated: in time order, t > 0
+            if isinstance(ev, ProportionChange):
+                starts.append(float(ev.time))
+                fracs.append(shares[k + 1])
+        return np.asarray(starts), np.asarray(fracs)
     starts = [0.0]
     fracs = [list(map(float, sc.tasks.initial_puck_fractions))]
     changes = [e for e in sc.schedule.events if isinstance(e, ProportionChange)]

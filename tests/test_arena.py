@@ -133,11 +133,18 @@ def test_cli_refuses_a_bad_arena_with_one_line(tmp_path, arena_text, needle):
     assert len(p.stderr.strip().splitlines()) == 1 and not out.exists()
 
 
-def test_well_mixed_levels_refuse_walled_arenas():
+def test_well_mixed_levels_take_walled_arenas_only_calibrated():
+    """The DES and ODE levels run a walled arena with the observation model measured there
+    (lmms calibrate), or for a caller that calibrates first (lmms compare); not on the
+    open circle's geometric defaults."""
     from lmms.models.common import check_scenario
 
-    with pytest.raises(ValueError, match="model only the paper's empty circle"):
+    with pytest.raises(ValueError, match="only with the observation model measured there"):
         check_scenario(maze())
+    check_scenario(maze(), will_calibrate=True)
+    sc = maze()
+    sc.model.interval_mean, sc.model.pucks_mean, sc.model.robots_mean = 8.0, 1.5, 0.6
+    check_scenario(sc)
 
 
 # ------------------------------------------------------------------ kernels
@@ -398,8 +405,10 @@ def test_bad_puck_sources_are_refused_naming_the_field(change, needle):
 
 def test_puck_sources_in_the_paper_circle_and_the_well_mixed_levels():
     """A source in the paper's circle is checked against the circle's wall clearance; the
-    DES and ODE levels refuse sources (they model uniform respawn only)."""
+    DES and ODE levels take sources only with a measured observation model, and see the
+    shares of all pucks (well mixed): a DES run's puck shares are the sources' weighted."""
     from lmms.models.common import check_scenario
+    from lmms.models.des import simulate_des
 
     d = to_dict(Scenario())
     d["pucks"]["sources"] = [{"name": "rim", "shape": "disc", "x": 9.5, "y": 0.0,
@@ -407,9 +416,13 @@ def test_puck_sources_in_the_paper_circle_and_the_well_mixed_levels():
     with pytest.raises(ScenarioError, match=r"pucks.sources\[0\] \('rim'.* has no free floor"):
         from_dict(d)
     d["pucks"]["sources"][0].update(x=0.0, radius=3.0)
-    sc = from_dict(d)
-    with pytest.raises(ValueError, match="model only uniform respawn"):
-        check_scenario(sc)
+    with pytest.raises(ValueError, match="only with the observation model measured there"):
+        check_scenario(from_dict(d))
+    sc = maze_sources([{"time": 500.0, "puck_fractions": [0.5, 0.5], "source": "east"}])
+    sc.model.interval_mean, sc.model.pucks_mean, sc.model.robots_mean = 8.0, 1.5, 0.6
+    res = simulate_des(sc, runs=1, seed=3)
+    want = [(8 + 0.9) / 16, (8 + 2.5 + 0.9) / 16]
+    assert res.puck_fraction[0, [0, -1], 0] == pytest.approx(want)
 
 
 def _check_sources(w, st, geom, where):

@@ -140,7 +140,7 @@ def command(args) -> int:
     if sc.model.is_empty():  # check the calibration's settings before anything runs
         cal_.calibration_scenario(sc, args.calibration_runs, args.calibration_duration,
                                   (sc.run.seed + 1) % 2**32)
-    check_well_mixed(sc)
+    check_well_mixed(sc, will_calibrate=sc.model.is_empty())
     out = check_out(args.out or default_out("compare"), args.force)
     say = say_on_stderr(args.quiet)
     for n in notes:

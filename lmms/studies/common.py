@@ -236,12 +236,14 @@ def mean_red_share(res: Result) -> np.ndarray:
     return np.asarray(res.robot_fraction, dtype=np.float64)[:, :, 0].mean(axis=0)
 
 
-def check_well_mixed(sc: Scenario) -> None:
+def check_well_mixed(sc: Scenario, will_calibrate: bool = False) -> None:
     """Fail (ScenarioError) unless the well-mixed models (DES, ODE) can run ``sc``: before
-    anything runs, so that a study does not die at its last level."""
+    anything runs, so that a study does not die at its last level. ``will_calibrate``: the
+    caller calibrates the observation model before running them (an arena other than the
+    paper's circle needs it measured there)."""
     from lmms.models.ode import check_ode_scenario
 
     try:
-        check_ode_scenario(sc)  # the DES's needs and the ODE's
+        check_ode_scenario(sc, will_calibrate)  # the DES's needs and the ODE's
     except ValueError as err:
         raise ScenarioError(str(err)) from None

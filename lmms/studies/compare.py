@@ -118,7 +118,7 @@ def _prepare(sc: Scenario, runs: int | None, seed: int | None,
     (:func:`lmms.resources.check_fits`)."""
     sc = sc.with_run(runs, seed, threads)
     validate(sc)
-    check_well_mixed(sc)
+    check_well_mixed(sc, will_calibrate=sc.model.is_empty())
     check_fits(sc, driver=choose_driver(sc, sc.run.runs))  # the embodied run
     return sc
 

@@ -35,6 +35,7 @@ from lmms.models.common import (
     misclassify_probability,
     observed_shares,
     puck_fractions_at,
+    schedule_phases,
 )
 from lmms.models.ode.chain import TOL, SlotChain
 from lmms.models.ode.cohort import Cohort
@@ -333,7 +334,7 @@ def task_against_rest(sc: Scenario, s: int) -> Scenario:
     estimates task ``s``'s spread with."""
     two = sc.copy()
     x = float(initial_task_counts(sc)[s]) / sc.robots.count
-    p = float(sc.tasks.initial_puck_fractions[s])
+    p = float(schedule_phases(sc)[1][0][s])  # the initial shares (of every source's pucks)
     w = sc.tasks.task_weights()
     two.tasks.names = [sc.tasks.names[s], "rest"]
     two.tasks.colours = []

@@ -68,12 +68,12 @@ def resolve_options(sc: Scenario, method: str, closure: str | None, coupling: st
     return closure, coupling
 
 
-def check_ode_scenario(sc: Scenario) -> None:
+def check_ode_scenario(sc: Scenario, will_calibrate: bool = False) -> None:
     """Fail (ValueError, one line) unless the ODE level can run ``sc`` with its default
-    options: what both well-mixed models need (:func:`lmms.models.common.check_scenario`).
-    Callers that run several levels (``lmms compare``, ``lmms tradeoff``) call it before
-    anything runs."""
-    check_scenario(sc)
+    options: what both well-mixed models need (:func:`lmms.models.common.check_scenario`;
+    ``will_calibrate``: the caller calibrates the observation model first). Callers that
+    run several levels (``lmms compare``, ``lmms tradeoff``) call it before anything runs."""
+    check_scenario(sc, will_calibrate)
 
 
 def check_rate_events(sc: Scenario) -> None:
