@@ -5,7 +5,9 @@ A robot in Grasping claims the puck between its jaws (``pclaim``: the lowest rob
 by atomic min during the tick). After the tick's moves each claimed puck is consumed, counted
 as collected for its type, and at once a puck of the same type appears at a uniformly random
 spot at least ``wall_clearance`` from the wall, clear of every robot body and of the pucks
-not being respawned this tick. The puck count of each type therefore stays constant.
+not being respawned this tick. The puck count of each type therefore stays constant. With
+puck sources (``[[pucks.sources]]``), a puck's slot says which source it belongs to, and it
+respawns in that source's region (:meth:`lmms.kernels.walls.WallsMixin.source_point`).
 """
 
 import math

@@ -14,8 +14,15 @@ does not add to a robot-tick's cost. Each cell also holds a reference point whos
 status the host computed exactly; a kernel finds a point's status from it by counting the
 parity edges that the short segment between them crosses (all of them are in the cell's list).
 
-Plain Python and NumPy (no Taichi): :mod:`lmms.scenario` validates with it, the kernels and
-the memory guard size their fields from it, :mod:`lmms.render` draws it.
+A floor plan image (``shape = "map"``) becomes the same data: the boundary of its light
+pixels, pixel sides merged into runs (:func:`map_edges`), as zero-radius parity capsules.
+Puck sources (``[[pucks.sources]]``) are regions the respawn draws from
+(:class:`SourceRegion`: a disc, a parallelogram, or a polygon's bounding box filtered by the
+even-odd rule), six numbers and a few edges each in the kernels' source fields.
+
+Plain Python and NumPy (no Taichi; matplotlib only to read a floor plan): :mod:`lmms.scenario`
+validates with it, the kernels and the memory guard size their fields from it,
+:mod:`lmms.render` draws it.
 """
 
 from __future__ import annotations
