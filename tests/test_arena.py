@@ -438,17 +438,19 @@ def _check_sources(w, st, geom, where):
     return counts
 
 
-def test_pucks_of_a_source_respawn_inside_it_in_both_drivers(ti_runtime):
+def test_pucks_of_a_source_respawn_inside_it_in_both_drivers(maze_world, ti_runtime):
     """The maze with three sources (a turned rectangle of red pucks, a triangle of green
     ones, a disc at 30 % red), 2 000 ticks in both drivers (the maze's engines: nothing new
-    compiles): every 250 ticks each source's pucks lie inside its region on free floor at
-    the clearance, its type counts unchanged; a puck_fractions event naming one source
+    compiles, and the closed maze worlds are taken over: the last test to use them): every
+    250 ticks each source's pucks lie inside its region on free floor at the clearance, its
+    type counts unchanged; a puck_fractions event naming one source
     recolours that source's pucks only; the drivers agree bit for bit."""
     from lmms.kernels.world import World
     from lmms.runner import apply_event
 
     sc = maze_sources([{"time": 150.0, "puck_fractions": [0.6, 0.4], "source": "east"}])
     geom = arena.build(sc.arena)
+    maze_world.close()  # its engine serves the maze with sources (the last test to use it)
     worlds = {"env": World(sc, E, seed=7, driver="env"),
               "robot": World(sc, E, seed=7, driver="robot", grid_serial=False)}
     try:
