@@ -123,7 +123,7 @@ FIELDS: dict[str, FieldDoc] = {
         '(`x`, `y`, `radius` > 0) or `"polygon"` (`vertices`, a simple polygon), a `count` '
         ">= 1 (the counts add up to `pucks.count`) and `fractions` (empty: "
         "`tasks.initial_puck_fractions`; else one share per task). The region's free floor "
-        "at the pucks' clearance must be at least 10 % of it and hold its pucks (5 cm of "
+        "at the pucks' clearance must be at least 25 % of it and hold its pucks (5 cm of "
         "clearance around each on at most half of it); with sources, `pucks` events are "
         "refused (not built)",
         ok=([S.SourceConfig(name="a", shape="disc", x=0.0, y=0.0, radius=3.0, count=50)],),

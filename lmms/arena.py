@@ -551,8 +551,9 @@ SOURCE_DISC, SOURCE_BOX, SOURCE_POLYGON = 0, 1, 2
 #: most puck sources a scenario may have (the kernels' source fields have this many slots)
 MAX_SOURCES = 16
 #: a source's free floor must be at least this share of the region its respawns draw from
-#: (64 tries: below it more than one respawn in a thousand would fail)
-MIN_SOURCE_FREE = 0.1
+#: (64 tries: at 25 % free, about one respawn in 10^8 fails, and a failed respawn leaves
+#: the puck at its last, unchecked, draw; at 10 % one in a thousand would)
+MIN_SOURCE_FREE = 0.25
 
 
 @dataclass(frozen=True)
