@@ -30,6 +30,7 @@ import sys
 import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")  # nothing here imports Taichi
@@ -70,7 +71,7 @@ _CONDITIONAL = {"model.pucks_other_rate": 2.0, "model.pucks_own_extra": 0.7,
 #: (events: ``schedule.events.<action>.field``).
 FIELDS: dict[str, FieldDoc] = {
     "arena.area": FieldDoc("m²", "> 0; the robots and the pucks must fit (below)", bad=(0.0,)),
-    "arena.shape": FieldDoc("", _choices(("circle", "rectangle", "polygon")),
+    "arena.shape": FieldDoc("", _choices(("circle", "rectangle", "polygon", "map")),
                             ok=("rectangle",), bad=("square",)),
     "arena.width": FieldDoc("m", '> 0 (used with `shape = "rectangle"`)', bad=(0.0,),
                             context={"arena.shape": "rectangle"}),
@@ -82,6 +83,15 @@ FIELDS: dict[str, FieldDoc] = {
         ok=([[-10.0, -10.0], [10.0, -10.0], [10.0, 10.0], [-10.0, 10.0]],),
         bad=([[0.0, 0.0], [9.0, 9.0], [9.0, 0.0], [0.0, 9.0]], [[0.0, 0.0], [9.0, 0.0]]),
         context={"arena.shape": "polygon"}),
+    "arena.map": FieldDoc(
+        "path", 'with `shape = "map"` only: a readable image file (PNG), relative to the '
+        "scenario file, with some light (floor) pixels and at most 50 000 wall edges (merged "
+        "pixel runs); the robots and pucks must fit on its floor",
+        bad=("no-such-plan.png",), context={"arena.shape": "map"}),
+    "arena.map_resolution": FieldDoc(
+        "m/pixel", '> 0 (used with `shape = "map"`)', ok=(0.1,), bad=(0.0,),
+        context={"arena.shape": "map", "arena.map": str(Path(__file__).resolve().parents[1]
+                                                        / "examples" / "two_rooms.png")}),
     "arena.obstacles": FieldDoc(
         "", '`[[arena.obstacles]]` tables: `kind = "disc"` (`x`, `y`, `radius` > 0), '
         '`"rectangle"` (`x`, `y`, `width`, `height` > 0, `angle_deg`) or `"wall"` (`start`, '
@@ -107,6 +117,19 @@ FIELDS: dict[str, FieldDoc] = {
     "pucks.diameter": FieldDoc("m", "> 0 and < `sensors.gripper_width`", bad=(0.0, 0.2)),
     "pucks.wall_clearance": FieldDoc("m", ">= 0 and < half the arena's radius", ok=(0.0,),
                                      bad=(-0.1, 6.0)),
+    "pucks.sources": FieldDoc(
+        "", f"at most {16} `[[pucks.sources]]` tables, each a `name` (distinct, non-empty), a "
+        '`shape`: `"rectangle"` (`x`, `y`, `width`, `height` > 0, `angle_deg`), `"disc"` '
+        '(`x`, `y`, `radius` > 0) or `"polygon"` (`vertices`, a simple polygon), a `count` '
+        ">= 1 (the counts add up to `pucks.count`) and `fractions` (empty: "
+        "`tasks.initial_puck_fractions`; else one share per task). The region's free floor "
+        "at the pucks' clearance must be at least 25 % of it and hold its pucks (5 cm of "
+        "clearance around each on at most half of it); with sources, `pucks` events are "
+        "refused (not built)",
+        ok=([S.SourceConfig(name="a", shape="disc", x=0.0, y=0.0, radius=3.0, count=50)],),
+        bad=([S.SourceConfig(name="a", shape="disc", x=20.0, y=0.0, radius=3.0, count=50)],
+             [S.SourceConfig(name="a", shape="disc", radius=3.0, count=49)],
+             [S.SourceConfig(name="", shape="disc", radius=3.0, count=50)])),
     "tasks.names": FieldDoc("", f"2 to {S.MAX_TASKS} distinct non-empty names",
                             ok=(["a", "b"],), bad=(["red"], ["a", "a"]),
                             context={}),
@@ -205,6 +228,11 @@ FIELDS: dict[str, FieldDoc] = {
         "share", _SHARES,
         meaning="The new puck-type shares; the fewest pucks needed are recoloured, chosen "
                 "uniformly at random (positions unchanged)."),
+    "schedule.events.puck_fractions.source": FieldDoc(
+        "", "unset, or the `name` of one of `pucks.sources`",
+        meaning="With puck sources: the one source whose shares change (its pucks are "
+                "recoloured, the others' not); unset, every source's shares become "
+                "`puck_fractions`."),
     "schedule.events.fail.fraction": FieldDoc(
         "share", "in (0, 1]; exactly one of `fraction` and `count`",
         meaning="Share of the alive robots (of `task`, if given) that fail, rounded half up "

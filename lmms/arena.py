@@ -14,8 +14,15 @@ does not add to a robot-tick's cost. Each cell also holds a reference point whos
 status the host computed exactly; a kernel finds a point's status from it by counting the
 parity edges that the short segment between them crosses (all of them are in the cell's list).
 
-Plain Python and NumPy (no Taichi): :mod:`lmms.scenario` validates with it, the kernels and
-the memory guard size their fields from it, :mod:`lmms.render` draws it.
+A floor plan image (``shape = "map"``) becomes the same data: the boundary of its light
+pixels, pixel sides merged into runs (:func:`map_edges`), as zero-radius parity capsules.
+Puck sources (``[[pucks.sources]]``) are regions the respawn draws from
+(:class:`SourceRegion`: a disc, a parallelogram, or a polygon's bounding box filtered by the
+even-odd rule), six numbers and a few edges each in the kernels' source fields.
+
+Plain Python and NumPy (no Taichi; matplotlib only to read a floor plan): :mod:`lmms.scenario`
+validates with it, the kernels and the memory guard size their fields from it,
+:mod:`lmms.render` draws it.
 """
 
 from __future__ import annotations
@@ -27,12 +34,17 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-#: arena shapes
-SHAPES = ("circle", "rectangle", "polygon")
+#: arena shapes ("map": a floor plan from an image, ``arena.map``)
+SHAPES = ("circle", "rectangle", "polygon", "map")
+#: a floor plan's pixel is a wall when its luminance (0 black .. 1 white) is below this and
+#: it is opaque (alpha above it)
+MAP_DARK = 0.5
 #: obstacle kinds
 OBSTACLE_KINDS = ("disc", "rectangle", "wall")
 #: the wall grid has at most about this many cells (coarser cells above)
 MAX_CELLS = 1 << 20
+#: a floor plan may have at most this many wall edges (merged pixel runs)
+MAX_MAP_EDGES = 50_000
 #: distances below this (m) count as touching in the host-side checks
 EPS = 1e-9
 
@@ -84,8 +96,87 @@ def _shoelace(v: np.ndarray) -> float:
     return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
 
 
+class MapError(ValueError):
+    """A floor plan image that cannot be read or holds no floor (the message says why)."""
+
+
+def read_map(path: str) -> np.ndarray:
+    """The floor plan image at ``path`` as a (rows, columns) bool array, True where a pixel
+    is a wall (dark: luminance below :data:`MAP_DARK`, and opaque); row 0 is the image's
+    top. Read with matplotlib (imported here only: the package does not need it otherwise).
+    Raises :class:`MapError` for a missing or unreadable file."""
+    import os
+
+    try:
+        st = os.stat(path)
+    except OSError as err:
+        raise MapError(f"cannot be read: {err.strerror or err}") from None
+    return _read_map(os.fspath(path), st.st_mtime_ns, st.st_size).copy()
+
+
+@functools.lru_cache(maxsize=8)
+def _read_map(path: str, mtime_ns: int, size: int) -> np.ndarray:
+    """:func:`read_map`, cached by the file's path, time and size."""
+    import matplotlib.image
+
+    try:
+        img = np.asarray(matplotlib.image.imread(path))
+    except FileNotFoundError:
+        raise MapError(f"cannot be read: no such file {path!r}") from None
+    except Exception as err:  # PIL / matplotlib raise many kinds for a bad image
+        raise MapError(f"cannot be read as an image: {type(err).__name__}: {err}") from None
+    if img.dtype.kind in "ui":
+        img = img.astype(float) / float(np.iinfo(img.dtype).max)
+    img = img.astype(float)
+    if img.ndim == 2:
+        lum, alpha = img, np.ones_like(img)
+    elif img.ndim == 3 and img.shape[2] in (1, 2, 3, 4):
+        c = img.shape[2]
+        rgb = img[..., :3] if c >= 3 else np.repeat(img[..., :1], 3, axis=2)
+        lum = rgb @ np.array([0.299, 0.587, 0.114])
+        alpha = img[..., c - 1] if c in (2, 4) else np.ones(img.shape[:2])
+    else:
+        raise MapError(f"is not a grey or colour image (array of shape {img.shape})")
+    return (lum < MAP_DARK) & (alpha > MAP_DARK)
+
+
+def map_edges(wall: np.ndarray, res: float) -> np.ndarray:
+    """The boundary of a floor plan's floor (its light pixels, ``~wall``) as (n, 4)
+    segments ax, ay, bx, by (m): every pixel side between a floor pixel and a wall pixel or
+    the image's border, runs along a row or column merged into one segment. The image is
+    centred on the origin, ``res`` m a pixel, row 0 at the top (largest y). A point is on the
+    floor exactly when a ray from it crosses an odd number of them (the even-odd rule)."""
+    floor = np.pad(~np.asarray(wall, dtype=bool), 1, constant_values=False)
+    rows, cols = wall.shape
+    out = []
+
+    def runs(flags):
+        # (start, end) index pairs of the True runs of a 1-D bool array
+        d = np.diff(np.concatenate([[0], flags.astype(np.int8), [0]]))
+        return zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True)
+
+    x0, y0 = -0.5 * cols * res, 0.5 * rows * res
+    # horizontal sides: between padded rows j and j + 1 (image row j - 1 and j)
+    hz = floor[:-1, 1:-1] != floor[1:, 1:-1]
+    for j in range(rows + 1):
+        y = y0 - j * res
+        for a, b in runs(hz[j]):
+            out.append((x0 + a * res, y, x0 + b * res, y))
+    vt = floor[1:-1, :-1] != floor[1:-1, 1:]
+    for i in range(cols + 1):
+        x = x0 + i * res
+        for a, b in runs(vt[:, i]):
+            out.append((x, y0 - a * res, x, y0 - b * res))
+    return np.asarray(out, dtype=float).reshape(-1, 4)
+
+
 def outline_of(arena) -> np.ndarray:
-    """The arena outline's vertices ((n, 2), m), empty for the circle."""
+    """The arena outline's vertices ((n, 2), m), empty for the circle; a floor plan's: the
+    image's rectangle."""
+    if arena.shape == "map":
+        rows, cols = read_map(arena.map).shape
+        return rect_corners(0.0, 0.0, cols * float(arena.map_resolution),
+                            rows * float(arena.map_resolution), 0.0)
     if arena.shape == "rectangle":
         return rect_corners(0.0, 0.0, float(arena.width), float(arena.height), 0.0)
     if arena.shape == "polygon":
@@ -129,6 +220,17 @@ def _build(key: str) -> Geometry:
     if arena.shape == "circle":
         R = circle_radius(arena)
         circle, bound, bbox, area = R, R, (-R, -R, R, R), float(arena.area)
+    elif arena.shape == "map":
+        wall = read_map(arena.map)
+        res = float(arena.map_resolution)
+        for row in map_edges(wall, res):
+            caps.append(list(row) + [0.0])
+            parity.append(1)
+        circle = None
+        bound = float(np.max(np.hypot(outline[:, 0], outline[:, 1])))
+        bbox = (float(outline[:, 0].min()), float(outline[:, 1].min()),
+                float(outline[:, 0].max()), float(outline[:, 1].max()))
+        area = float((~wall).sum()) * res * res
     else:
         for row in _edges(outline):
             caps.append(list(row) + [0.0])
@@ -437,3 +539,112 @@ def walls_grid(arena, reach: float) -> WallGrid:
 @functools.lru_cache(maxsize=16)
 def _walls_grid(key: str, reach: float) -> WallGrid:
     return bin_walls(_build(key), reach)
+
+
+# ------------------------------------------------------------------ puck sources
+
+#: puck source region shapes (``pucks.sources[i].shape``)
+SOURCE_SHAPES = ("rectangle", "disc", "polygon")
+#: the kernels' region kinds: a disc, a parallelogram (a rectangle, turned), a polygon (drawn
+#: in its bounding box and kept by the even-odd rule)
+SOURCE_DISC, SOURCE_BOX, SOURCE_POLYGON = 0, 1, 2
+#: most puck sources a scenario may have (the kernels' source fields have this many slots)
+MAX_SOURCES = 16
+#: a source's free floor must be at least this share of the region its respawns draw from
+#: (64 tries: at 25 % free, about one respawn in 10^8 fails, and a failed respawn leaves
+#: the puck at its last, unchecked, draw; at 10 % one in a thousand would)
+MIN_SOURCE_FREE = 0.25
+
+
+@dataclass(frozen=True)
+class SourceRegion:
+    """One puck source's region as the kernels draw from it (host side, float64).
+
+    A respawn draws (u1, u2) uniform in [0, 1)^2 and maps it to a point: a disc
+    (``kind`` :data:`SOURCE_DISC`): ``centre`` + ``radius`` sqrt(u1) (cos, sin)(2 pi u2);
+    otherwise ``origin`` + u1 ``a`` + u2 ``b`` (a rectangle exactly; a polygon's bounding box,
+    kept where the point is inside ``edges`` by the even-odd rule). ``area``: the region's
+    area (m^2); ``outline``: its corners for drawing ((n, 2); a disc's: 64 points)."""
+
+    kind: int
+    origin: tuple[float, float]
+    a: tuple[float, float]
+    b: tuple[float, float]
+    radius: float
+    edges: np.ndarray
+    area: float
+    outline: np.ndarray
+
+    def floats(self) -> list[float]:
+        """The six numbers of the kernels' ``src_f`` row: the centre and radius of a disc
+        (then zeros), else origin, a, b."""
+        if self.kind == SOURCE_DISC:
+            return [self.origin[0], self.origin[1], self.radius, 0.0, 0.0, 0.0]
+        return [*self.origin, *self.a, *self.b]
+
+    def point(self, u1, u2):
+        """The points (x, y arrays, m) that draws (u1, u2) map to (NumPy twin of the
+        kernels' :meth:`lmms.kernels.walls.WallsMixin.source_point`, in float64)."""
+        u1 = np.asarray(u1, dtype=float)
+        u2 = np.asarray(u2, dtype=float)
+        if self.kind == SOURCE_DISC:
+            r = self.radius * np.sqrt(u1)
+            ang = 2.0 * math.pi * u2
+            return self.origin[0] + r * np.cos(ang), self.origin[1] + r * np.sin(ang)
+        return (self.origin[0] + u1 * self.a[0] + u2 * self.b[0],
+                self.origin[1] + u1 * self.a[1] + u2 * self.b[1])
+
+    def inside(self, x, y) -> np.ndarray:
+        """Which points lie in the region (a polygon: the even-odd rule; the others are
+        inside by construction of :meth:`point`, and tested exactly here)."""
+        x = np.asarray(x, dtype=float).ravel()
+        y = np.asarray(y, dtype=float).ravel()
+        if self.kind == SOURCE_DISC:
+            return np.hypot(x - self.origin[0], y - self.origin[1]) <= self.radius + EPS
+        if self.kind == SOURCE_POLYGON:
+            g = Geometry(caps=np.column_stack([self.edges, np.zeros(len(self.edges))]),
+                         parity=np.ones(len(self.edges), np.int32), circle=None, bound=0.0,
+                         bbox=(0, 0, 0, 0), area=0.0, outline=self.outline)
+            return floor_parity(g, x, y)
+        # the parallelogram's own coordinates in [0, 1]
+        det = self.a[0] * self.b[1] - self.a[1] * self.b[0]
+        dx, dy = x - self.origin[0], y - self.origin[1]
+        s = (dx * self.b[1] - dy * self.b[0]) / det
+        t = (self.a[0] * dy - self.a[1] * dx) / det
+        return (s >= -EPS) & (s <= 1 + EPS) & (t >= -EPS) & (t <= 1 + EPS)
+
+
+def source_region(src) -> SourceRegion:
+    """The :class:`SourceRegion` of a ``SourceConfig`` (shape and sizes already checked)."""
+    if src.shape == "disc":
+        ang = np.linspace(0.0, 2.0 * math.pi, 64, endpoint=False)
+        outline = np.column_stack([src.x + src.radius * np.cos(ang),
+                                   src.y + src.radius * np.sin(ang)])
+        return SourceRegion(SOURCE_DISC, (float(src.x), float(src.y)), (0.0, 0.0), (0.0, 0.0),
+                            float(src.radius), np.zeros((0, 4)),
+                            math.pi * float(src.radius) ** 2, outline)
+    if src.shape == "rectangle":
+        c = rect_corners(src.x, src.y, src.width, src.height, src.angle_deg)
+        return SourceRegion(SOURCE_BOX, (float(c[0, 0]), float(c[0, 1])),
+                            (float(c[1, 0] - c[0, 0]), float(c[1, 1] - c[0, 1])),
+                            (float(c[3, 0] - c[0, 0]), float(c[3, 1] - c[0, 1])), 0.0,
+                            np.zeros((0, 4)), float(src.width) * float(src.height), c)
+    v = np.asarray(src.vertices, dtype=float).reshape(-1, 2)
+    x0, y0 = v.min(axis=0)
+    x1, y1 = v.max(axis=0)
+    return SourceRegion(SOURCE_POLYGON, (float(x0), float(y0)), (float(x1 - x0), 0.0),
+                        (0.0, float(y1 - y0)), 0.0, _edges(v), _shoelace(v), v)
+
+
+def source_free(geom: Geometry, region: SourceRegion, clear: float, n: int = 128):
+    """(free floor m^2, share of the drawn region) of a source: the region's points on the
+    floor with every wall and obstacle at least ``clear`` m away (and inside the circle's
+    wall clearance), counted on an n x n lattice of draws (u1, u2) (the draws are uniform in
+    area, so the count is the area's share). What validation refuses a source by."""
+    u = (np.arange(n) + 0.5) / n
+    u1, u2 = np.meshgrid(u, u)
+    x, y = region.point(u1.ravel(), u2.ravel())
+    ok = region.inside(x, y) & free_mask(geom, x, y, clear)
+    share = float(ok.mean())
+    drawn = region.area if region.kind != SOURCE_POLYGON else abs(region.a[0] * region.b[1])
+    return share * drawn, share

@@ -114,28 +114,37 @@ def test_bodies_that_do_not_fit_the_free_floor_are_refused():
         from_dict(d)
 
 
-def test_cli_refuses_a_bad_arena_with_one_line(tmp_path):
+@pytest.mark.parametrize("arena_text,needle", [
+    ('[arena]\nshape = "polygon"\nvertices = [[0.0, 0.0], [4.0, 4.0], [4.0, 0.0], '
+     '[0.0, 4.0]]\n', "arena.vertices is self-intersecting"),
+    ('[arena]\nshape = "map"\nmap = "no-plan.png"\n', "arena.map="),
+    ('[arena]\narea = 315.0\n\n[[pucks.sources]]\nname = "out"\nshape = "disc"\nx = 30.0\n'
+     "count = 50\n", "pucks.sources[0] ('out', a disc at (30.0, 0.0)) has no free floor"),
+])
+def test_cli_refuses_a_bad_arena_with_one_line(tmp_path, arena_text, needle):
     """exit 2, one line naming the field, nothing runs (no output directory)."""
-    sc = to_dict(Scenario())
     f = tmp_path / "bad.toml"
-    f.write_text(dumps_toml(Scenario()).replace(
-        "[arena]\narea = 315.0\n",
-        '[arena]\nshape = "polygon"\nvertices = [[0.0, 0.0], [4.0, 4.0], [4.0, 0.0], '
-        '[0.0, 4.0]]\n'))
-    assert sc  # the default scenario's text was the template
+    f.write_text(dumps_toml(Scenario()).replace("[arena]\narea = 315.0\n", arena_text))
     out = tmp_path / "out"
     p = subprocess.run([sys.executable, "-m", "lmms.cli", "run", str(f), "--quiet", "--out",
                         str(out)], capture_output=True, text=True, timeout=300)
     assert p.returncode == 2, p.stderr
-    assert "arena.vertices is self-intersecting" in p.stderr
+    assert needle in p.stderr
     assert len(p.stderr.strip().splitlines()) == 1 and not out.exists()
 
 
-def test_well_mixed_levels_refuse_walled_arenas():
+def test_well_mixed_levels_take_walled_arenas_only_calibrated():
+    """The DES and ODE levels run a walled arena with the observation model measured there
+    (lmms calibrate), or for a caller that calibrates first (lmms compare); not on the
+    open circle's geometric defaults."""
     from lmms.models.common import check_scenario
 
-    with pytest.raises(ValueError, match="model only the paper's empty circle"):
+    with pytest.raises(ValueError, match="only with the observation model measured there"):
         check_scenario(maze())
+    check_scenario(maze(), will_calibrate=True)
+    sc = maze()
+    sc.model.interval_mean, sc.model.pucks_mean, sc.model.robots_mean = 8.0, 1.5, 0.6
+    check_scenario(sc)
 
 
 # ------------------------------------------------------------------ kernels
@@ -318,3 +327,249 @@ def test_maze_no_robot_crosses_a_wall_and_pucks_respawn_on_free_floor(maze_world
     finally:
         worlds["robot"].close()
         maze_world.sonar_range, maze_world.sonar_reach2 = sonar
+
+
+# ------------------------------------------------------------------ puck sources
+
+SOURCES = [  # in the maze: a turned rectangle, a triangle, a disc
+    {"name": "west", "shape": "rectangle", "x": -4.0, "y": -3.0, "width": 4.0, "height": 3.0,
+     "angle_deg": 30.0, "count": 8, "fractions": [1.0, 0.0]},
+    {"name": "east", "shape": "polygon", "vertices": [[1.0, -4.0], [6.0, 4.0], [1.0, 4.0]],
+     "count": 5, "fractions": [0.0, 1.0]},
+    {"name": "north", "shape": "disc", "x": -4.0, "y": 3.0, "radius": 1.5, "count": 3},
+]
+
+
+def maze_sources(events=()) -> Scenario:
+    """The maze with SOURCES (16 pucks: 8 red, 5 green, 3 at the initial shares)."""
+    d = to_dict(maze())
+    d["pucks"]["sources"] = [dict(s) for s in SOURCES]
+    d["schedule"]["events"] = list(events)
+    return from_dict(d)
+
+
+def test_puck_sources_round_trip_and_set_the_shares_in_force():
+    """Sources and a puck_fractions event naming one round-trip through TOML with only the
+    fields their shape uses; the shares in force are the sources' weighted by their counts;
+    without sources nothing about the scenario's text or dict changes."""
+    from lmms.schedule import shares_in_force, source_shares_in_force
+
+    assert "sources" not in to_dict(Scenario())["pucks"]
+    assert "[[pucks.sources]]" not in dumps_toml(Scenario())
+    sc = maze_sources([{"time": 500.0, "puck_fractions": [0.5, 0.5], "source": "east"}])
+    text = dumps_toml(sc)
+    assert loads_toml(text) == sc and from_dict(to_dict(sc)) == sc
+    assert text.count("[[pucks.sources]]") == 3
+    assert 'name = "north"\nshape = "disc"\nx = -4.0\ny = 3.0\nradius = 1.5\ncount = 3\n' in text
+    assert 'puck_fractions = [0.5, 0.5]\nsource = "east"\n' in text
+    per = source_shares_in_force(sc)
+    assert per == [[[1.0, 0.0], [0.0, 1.0], [0.3, 0.7]], [[1.0, 0.0], [0.5, 0.5], [0.3, 0.7]]]
+    assert shares_in_force(sc)[0] == pytest.approx([(8 + 0.9) / 16, (5 + 2.1) / 16])
+    assert shares_in_force(sc)[1] == pytest.approx([(8 + 2.5 + 0.9) / 16, (2.5 + 2.1) / 16])
+
+
+@pytest.mark.parametrize("change,needle", [
+    ({0: {"x": 30.0}}, "pucks.sources[0] ('west', a rectangle at (30.0, -3.0)) has no free "
+     "floor at the pucks' clearance"),
+    ({2: {"x": 4.0, "y": -2.5, "radius": 0.7}}, "pucks.sources[2] ('north', a disc at (4.0, "
+     "-2.5)) has no free floor"),
+    ({0: {"width": 5.0, "height": 0.8, "x": -4.5, "y": 1.5, "angle_deg": 0.0}},
+     "pucks.sources[0] ('west', a rectangle at (-4.5, 1.5)) has free floor on only 8.92 % of "
+     "its region"),
+    ({0: {"count": 7}}, "pucks.sources counts add up to 15, not to pucks.count=16"),
+    ({1: {"name": "west"}}, "pucks.sources[1].name='west' is not distinct"),
+    ({1: {"vertices": [[1.0, -4.0], [6.0, 4.0], [6.0, -4.0], [1.0, 4.0]]}},
+     "pucks.sources[1].vertices is self-intersecting"),
+    ({2: {"shape": "blob"}}, "pucks.sources[2].shape must be one of rectangle, disc, polygon"),
+    ({0: {"fractions": [0.5]}}, "pucks.sources[0].fractions must have 2 entries"),
+    ({2: {"count": 12}, 0: {"count": 0}}, "pucks.sources[0].count must be >= 1"),
+    ({"event": {"time": 10.0, "puck_fractions": [0.5, 0.5], "source": "south"}},
+     "schedule.events[0].source must be one of 'west', 'east', 'north'"),
+    ({"event": {"time": 10.0, "pucks": {"count": 10}}},
+     "schedule.events[0].pucks: changing the puck count with puck sources"),
+    ({"event": {"time": 10.0, "fail": {"count": 1}, "source": "west"}},
+     "schedule.events[0].source belongs to puck_fractions events"),
+])
+def test_bad_puck_sources_are_refused_naming_the_field(change, needle):
+    d = to_dict(maze())
+    d["pucks"]["sources"] = [dict(s) for s in SOURCES]
+    for k, v in change.items():
+        if k == "event":
+            d["schedule"]["events"] = [v]
+        else:
+            d["pucks"]["sources"][k].update(v)
+    with pytest.raises(ScenarioError) as err:
+        from_dict(d)
+    assert needle in str(err.value)
+
+
+def test_puck_sources_in_the_paper_circle_and_the_well_mixed_levels():
+    """A source in the paper's circle is checked against the circle's wall clearance; the
+    DES and ODE levels take sources only with a measured observation model, and see the
+    shares of all pucks (well mixed): a DES run's puck shares are the sources' weighted."""
+    from lmms.models.common import check_scenario
+    from lmms.models.des import simulate_des
+
+    d = to_dict(Scenario())
+    d["pucks"]["sources"] = [{"name": "rim", "shape": "disc", "x": 9.5, "y": 0.0,
+                              "radius": 0.5, "count": 50}]
+    with pytest.raises(ScenarioError, match=r"pucks.sources\[0\] \('rim'.* has no free floor"):
+        from_dict(d)
+    d["pucks"]["sources"][0].update(x=0.0, radius=3.0)
+    with pytest.raises(ValueError, match="only with the observation model measured there"):
+        check_scenario(from_dict(d))
+    sc = maze_sources([{"time": 500.0, "puck_fractions": [0.5, 0.5], "source": "east"}])
+    sc.model.interval_mean, sc.model.pucks_mean, sc.model.robots_mean = 8.0, 1.5, 0.6
+    res = simulate_des(sc, runs=1, seed=3)
+    want = [(8 + 0.9) / 16, (8 + 2.5 + 0.9) / 16]
+    assert res.puck_fraction[0, [0, -1], 0] == pytest.approx(want)
+
+
+def _check_sources(w, st, geom, where):
+    """Every source's pucks inside its region at the clearance; returns each source's type
+    counts (summed over environments)."""
+    counts = []
+    for (name, lo, hi), src in zip(w.puck_sources(), w.sc.pucks.sources, strict=True):
+        x, y = st["px"][:, lo:hi].ravel(), st["py"][:, lo:hi].ravel()
+        assert arena.source_region(src).inside(x, y).all(), (where, name)
+        assert arena.floor_parity(geom, x, y).all(), (where, name)
+        assert arena.clearance(geom, x, y).min() >= w.puck_clear - 1e-4, (where, name)
+        counts.append(np.bincount(st["ptype"][:, lo:hi].ravel(), minlength=2).tolist())
+    return counts
+
+
+def test_pucks_of_a_source_respawn_inside_it_in_both_drivers(maze_world, ti_runtime):
+    """The maze with three sources (a turned rectangle of red pucks, a triangle of green
+    ones, a disc at 30 % red), 2 000 ticks in both drivers (the maze's engines: nothing new
+    compiles, and the closed maze worlds are taken over: the last test to use them): every
+    250 ticks each source's pucks lie inside its region on free floor at the clearance, its
+    type counts unchanged; a puck_fractions event naming one source
+    recolours that source's pucks only; the drivers agree bit for bit."""
+    from lmms.kernels.world import World
+    from lmms.runner import apply_event
+
+    sc = maze_sources([{"time": 150.0, "puck_fractions": [0.6, 0.4], "source": "east"}])
+    geom = arena.build(sc.arena)
+    maze_world.close()  # its engine serves the maze with sources (the last test to use it)
+    worlds = {"env": World(sc, E, seed=7, driver="env"),
+              "robot": World(sc, E, seed=7, driver="robot", grid_serial=False)}
+    try:
+        for w in worlds.values():
+            w.reset()
+        start = _check_sources(worlds["env"], worlds["env"].state(), geom, "placed")
+        assert start == [[4 * 8, 0], [0, 4 * 5], [4 * 1, 4 * 2]]
+        for chunk in range(8):
+            if chunk == 4:
+                for w in worlds.values():
+                    apply_event(w, sc, sc.schedule.events[0], 0)
+            for w in worlds.values():
+                w.advance(250)
+            st = worlds["env"].state()
+            want = start if chunk < 4 else [[32, 0], [4 * 3, 4 * 2], [4, 8]]
+            assert _check_sources(worlds["env"], st, geom, chunk) == want, chunk
+            other = worlds["robot"].state()
+            for key in st:
+                assert np.array_equal(st[key], other[key]), (chunk, key)
+        m = worlds["env"].metrics()
+        assert m["collected"].sum() > 20 and m["respawn_fail"].sum() == 0
+    finally:
+        for w in worlds.values():
+            w.close()
+
+
+# ------------------------------------------------------------------ floor plans from an image
+
+
+def _plan(path, wall_cols=(4,), door_rows=(6, 7), rows=8, cols=10):
+    """A rows x cols floor plan PNG: white floor, a black wall down each of ``wall_cols``
+    except at ``door_rows``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.image
+
+    img = np.ones((rows, cols))
+    for c in wall_cols:
+        img[:, c] = 0.0
+        img[list(door_rows), c] = 1.0
+    matplotlib.image.imsave(path, img, cmap="gray", vmin=0.0, vmax=1.0)
+    return path
+
+
+def test_floor_plan_walls_are_the_dark_pixels_exactly(tmp_path):
+    """A 10 x 8 pixel plan at 0.5 m a pixel (5 m x 4 m), a wall one pixel wide down column 4
+    with a door in the bottom two rows: the floor's boundary is 8 merged segments, every
+    pixel centre is floor exactly where the pixel is light, the floor area is the light
+    pixels', and a point's clearance is its distance to the nearest pixel side; a scenario
+    file's relative map path is relative to the file."""
+    _plan(tmp_path / "plan.png")
+    (tmp_path / "sc.toml").write_text(
+        '[arena]\nshape = "map"\nmap = "plan.png"\nmap_resolution = 0.5\n\n'
+        "[robots]\ncount = 2\n\n[pucks]\ncount = 4\nwall_clearance = 0.3\n")
+    from lmms.scenario import load_scenario
+
+    sc = load_scenario(tmp_path / "sc.toml")
+    assert sc.arena.map == str(tmp_path / "plan.png")
+    g = arena.build(sc.arena)
+    assert len(g.caps) == 8 and (g.parity == 1).all() and (g.caps[:, 4] == 0).all()
+    assert g.bbox == (-2.5, -2.0, 2.5, 2.0) and g.area == pytest.approx(74 * 0.25)
+    rows, cols = np.mgrid[0:8, 0:10]
+    x, y = -2.5 + (cols + 0.5) * 0.5, 2.0 - (rows + 0.5) * 0.5
+    wall = (cols == 4) & (rows < 6)
+    assert (arena.floor_parity(g, x.ravel(), y.ravel()) == ~wall.ravel()).all()
+    # pixel (row 2, col 2): 0.75 m from the wall's west side at x = -0.5
+    assert arena.clearance(g, [-1.25], [0.75])[0] == pytest.approx(0.75)
+    # in the door (row 6, col 4): 0.25 m from the wall's end at y = -1 and from the bottom
+    assert arena.clearance(g, [-0.25], [-1.25])[0] == pytest.approx(0.25)
+    assert loads_toml(dumps_toml(sc)) == sc
+
+
+@pytest.mark.parametrize("arena_text,needle", [
+    ('shape = "map"\nmap = "missing.png"\n', "arena.map="),
+    ('shape = "map"\nmap = "dark.png"\n', "has no floor: every one of its 80 pixels is dark"),
+    ('shape = "map"\nmap = "plan.png"\nmap_resolution = 0.0\n', "arena.map_resolution must be"),
+    ('shape = "map"\n', "arena.map must name a floor plan image"),
+    ('map = "plan.png"\n', "arena.map is set but arena.shape is 'circle'"),
+    ('shape = "map"\nmap = "bad.png"\n', "cannot be read as an image"),
+    ('shape = "map"\nmap = "plan.png"\nmap_resolution = 0.2\n\n[pucks]\nwall_clearance = 0.1\n',
+     "robots.count=20 robots of diameter 0.3 do not fit in the"),
+])
+def test_bad_floor_plans_are_refused_naming_the_field(tmp_path, arena_text, needle):
+    _plan(tmp_path / "plan.png")
+    _plan(tmp_path / "dark.png", wall_cols=range(10), door_rows=())
+    (tmp_path / "bad.png").write_bytes(b"not a png")
+    (tmp_path / "sc.toml").write_text("[arena]\n" + arena_text)
+    from lmms.scenario import load_scenario
+
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(tmp_path / "sc.toml")
+    assert needle in str(err.value) and "\n" not in str(err.value)
+
+
+def test_render_draws_a_floor_plan_and_the_puck_sources():
+    """lmms render's arena axes for examples/two_rooms.toml: the plan's wall pixels as an
+    image over the floor, the image's extent the arena's box, and one dashed outline per
+    source in its pucks' colour."""
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from lmms import render
+    from lmms.scenario import load_scenario
+
+    sc = load_scenario(Path(__file__).resolve().parents[1] / "examples" / "two_rooms.toml")
+    fig, ax = plt.subplots()
+    try:
+        render._arena_axes(ax, render.arena_radius(sc), sc)
+        (img,) = ax.images
+        assert img.get_extent() == pytest.approx([-12.0, 12.0, -6.6, 6.6])
+        assert int((img.get_array()[..., 3] > 0).sum()) == 234  # the wall's pixels
+        dashed = [p for p in ax.patches if p.get_linestyle() not in ("solid", "-")]
+        assert len(dashed) == 2
+        colours = [matplotlib.colors.to_hex(p.get_edgecolor()) for p in dashed]
+        assert colours == [matplotlib.colors.to_hex(c) for c in ("tab:red", "tab:green")]
+    finally:
+        plt.close(fig)
