@@ -19,6 +19,23 @@ def ti_runtime():
 
 
 @pytest.fixture
+def drivers_side_by_side(ti_runtime):
+    """``build(sc, n_envs, **kw)``: one world of each driver ("env", "robot") on one scenario,
+    open together, as ``{driver: world}`` (``World.side_by_side``: the pair comes from the
+    pool, or is built in order in a fresh program, so its kernels are found in Taichi's cache
+    however many tests build such a pair). The caller closes them."""
+    from lmms.kernels.world import World
+
+    def build(sc, n_envs: int, **kw) -> dict:
+        drivers = ("env", "robot")
+        worlds = World.side_by_side(*(dict(sc=sc, n_envs=n_envs, driver=d, **kw)
+                                      for d in drivers))
+        return dict(zip(drivers, worlds, strict=True))
+
+    return build
+
+
+@pytest.fixture
 def run_children():
     """Run Python child processes side by side: ``run(code, {key: [args]})`` starts one
     ``python -c code args`` per key (Taichi's version check and banner off), waits for all

@@ -196,15 +196,13 @@ def test_grids_hold_what_brute_force_finds(robot_world, data):
         check_puck_grids(w, now, e)
 
 
-def test_env_driver_neighbour_overflow_matches_robot_driver(ti_runtime):
+def test_env_driver_neighbour_overflow_matches_robot_driver(drivers_side_by_side):
     """25 robots packed 0.32 m apart: the middle ones have up to 24 neighbours within nb_r,
     more than the env driver's list holds (NB); it must fall back to scanning every robot and
     give exactly the robot driver's results."""
-    from lmms.kernels.world import World
 
     sc = crowded_scenario()
-    worlds = dict(zip(("env", "robot"), World.side_by_side(
-        *(dict(sc=sc, n_envs=E, seed=11, driver=d) for d in ("env", "robot"))), strict=True))
+    worlds = drivers_side_by_side(sc, E, seed=11)
     try:
         for w in worlds.values():
             w.reset()

@@ -30,15 +30,6 @@ def _world(sc, n_envs, **kw):
     return World(sc, n_envs, **kw)
 
 
-def _side_by_side(sc, n_envs, **kw) -> dict:
-    """One world of each driver, open together (``World.side_by_side``: their kernels are
-    found in Taichi's cache however many tests build such a pair)."""
-    from lmms.kernels.world import World
-
-    ws = World.side_by_side(*(dict(sc=sc, n_envs=n_envs, driver=d, **kw) for d in DRIVERS))
-    return dict(zip(DRIVERS, ws, strict=True))
-
-
 def _small(n_robots: int, n_pucks: int, history: int = 5, duration: float = 100.0):
     sc = Scenario.paper(history=history)
     sc.robots.count = n_robots
@@ -425,7 +416,7 @@ def test_respawned_pucks_are_legal_and_many_were_collected(ti_runtime, driver):
         w.close()
 
 
-def test_no_robot_overlap_in_a_crowded_arena_under_both_drivers(ti_runtime):
+def test_no_robot_overlap_in_a_crowded_arena_under_both_drivers(drivers_side_by_side):
     """64 robots in a 20 m^2 arena (22 % of the floor covered) with the sonar cut to 2 cm,
     so that robots do run into each other and only the collision rule (a move is accepted
     only if clear of every other robot's old and candidate position) keeps them apart. Every
@@ -436,7 +427,7 @@ def test_no_robot_overlap_in_a_crowded_arena_under_both_drivers(ti_runtime):
     sc.sensors.sonar_range = 0.02
     R = math.sqrt(sc.arena.area / math.pi)
     rr = 0.5 * sc.robots.diameter
-    worlds = _side_by_side(sc, 2, seed=17)
+    worlds = drivers_side_by_side(sc, 2, seed=17)
     try:
         for w in worlds.values():
             w.reset()

@@ -34,15 +34,6 @@ def _world(sc, n_envs, **kw):
     return World(sc, n_envs, **kw)
 
 
-def _side_by_side(sc, n_envs, **kw) -> dict:
-    """One world of each driver, open together (``World.side_by_side``: their kernels are
-    found in Taichi's cache however many tests build such a pair)."""
-    from lmms.kernels.world import World
-
-    ws = World.side_by_side(*(dict(sc=sc, n_envs=n_envs, driver=d, **kw) for d in DRIVERS))
-    return dict(zip(DRIVERS, ws, strict=True))
-
-
 def _scenario(n_robots: int, n_pucks: int, history: int, area: float = 315.0, **sensors):
     sc = Scenario.paper(history=history)
     sc.robots.count = n_robots
@@ -323,7 +314,7 @@ _NOISY_ALL = dict(camera_occlusion="full", camera_pucks_occlude=True,
                   camera_falloff="apparent_size", odometry_noise=0.3)
 
 
-def test_drivers_identical_with_every_noise_source_on(ti_runtime):
+def test_drivers_identical_with_every_noise_source_on(drivers_side_by_side):
     """60 robots and 150 pucks in the paper's arena (crowded, so occlusion happens), every
     sensing option on, a recolouring mid-run: the env-parallel and robot-parallel drivers
     agree bit for bit on every state array, history and metric."""
@@ -332,7 +323,7 @@ def test_drivers_identical_with_every_noise_source_on(ti_runtime):
     sc = _scenario(60, 150, history=7, **_NOISY_ALL)
     sc.controller.robot_history = 4
     sc.schedule.events = [ProportionChange(100.0, [0.8, 0.2])]
-    worlds = _side_by_side(sc, 2, seed=8)
+    worlds = drivers_side_by_side(sc, 2, seed=8)
     try:
         for w in worlds.values():
             w.reset()
