@@ -150,14 +150,28 @@ def test_well_mixed_levels_take_walled_arenas_only_calibrated():
 # ------------------------------------------------------------------ kernels
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def maze_world(ti_runtime):
+    """The maze's env-driver world, reset; closed after the test, so the next test of its
+    engine takes it from the pool (no compile, no cache load)."""
     from lmms.kernels.world import World
 
     w = World(maze(), E, seed=5, driver="env")
     w.reset()
     yield w
     w.close()
+
+
+def _maze_pair(sc, seed: int) -> dict:
+    """The maze's env-driver world and its robot-driver world (one tick per launch), open
+    together (``World.side_by_side``: taken from the pool, or built so that the pair's
+    kernels are found in the cache)."""
+    from lmms.kernels.world import World
+
+    env, robot = World.side_by_side(dict(sc=sc, n_envs=E, seed=seed, driver="env"),
+                                    dict(sc=sc, n_envs=E, seed=seed, driver="robot",
+                                         grid_serial=False))
+    return {"env": env, "robot": robot}
 
 
 def blank(w):
@@ -272,19 +286,15 @@ def _crossed(geom, x0, y0, x1, y1):
     return arena.segments_cross(moves[(x0 != x1) | (y0 != y1)], c[:, :4]).any()
 
 
-def test_maze_no_robot_crosses_a_wall_and_pucks_respawn_on_free_floor(maze_world, ti_runtime):
+def test_maze_no_robot_crosses_a_wall_and_pucks_respawn_on_free_floor(ti_runtime):
     """10^4 ticks of the maze in both drivers (the robot driver one tick per launch), the
     sonar nearly blind so that robots run into walls: every 20 ticks no robot moved across
     a wall, every robot clears every wall by its radius,
     every puck lies on the floor at its clearance (placement, respawn, and robots and pucks
     added half-way), and the drivers' states and metrics are identical."""
-    from lmms.kernels.world import World
-
     sc = maze()
     geom = arena.build(sc.arena)
-    worlds = {"env": maze_world,
-              "robot": World(sc, E, seed=5, driver="robot", grid_serial=False)}
-    sonar = (maze_world.sonar_range, maze_world.sonar_reach2)
+    worlds = _maze_pair(sc, 5)
     try:
         for w in worlds.values():
             w.reset()
@@ -325,8 +335,8 @@ def test_maze_no_robot_crosses_a_wall_and_pucks_respawn_on_free_floor(maze_world
         assert ma["collected"].sum() > 20  # pucks were taken and respawned
         assert ma["respawn_fail"].sum() == 0 and ma["obs"].sum() > 0
     finally:
-        worlds["robot"].close()
-        maze_world.sonar_range, maze_world.sonar_reach2 = sonar
+        for w in worlds.values():
+            w.close()
 
 
 # ------------------------------------------------------------------ puck sources
@@ -438,21 +448,18 @@ def _check_sources(w, st, geom, where):
     return counts
 
 
-def test_pucks_of_a_source_respawn_inside_it_in_both_drivers(maze_world, ti_runtime):
+def test_pucks_of_a_source_respawn_inside_it_in_both_drivers(ti_runtime):
     """The maze with three sources (a turned rectangle of red pucks, a triangle of green
     ones, a disc at 30 % red), 2 000 ticks in both drivers (the maze's engines: nothing new
-    compiles, and the closed maze worlds are taken over: the last test to use them): every
+    compiles, and the maze test's closed worlds are taken from the pool): every
     250 ticks each source's pucks lie inside its region on free floor at the clearance, its
     type counts unchanged; a puck_fractions event naming one source
     recolours that source's pucks only; the drivers agree bit for bit."""
-    from lmms.kernels.world import World
     from lmms.runner import apply_event
 
     sc = maze_sources([{"time": 150.0, "puck_fractions": [0.6, 0.4], "source": "east"}])
     geom = arena.build(sc.arena)
-    maze_world.close()  # its engine serves the maze with sources (the last test to use it)
-    worlds = {"env": World(sc, E, seed=7, driver="env"),
-              "robot": World(sc, E, seed=7, driver="robot", grid_serial=False)}
+    worlds = _maze_pair(sc, 7)
     try:
         for w in worlds.values():
             w.reset()
