@@ -211,6 +211,15 @@ def build(arena) -> Geometry:
     return _build(_key(arena))
 
 
+def _outline_extent(outline: np.ndarray) -> tuple[float, tuple[float, float, float, float]]:
+    """An outline's (V, 2) vertices' farthest distance from the origin, m, and its bounding
+    box (x0, y0, x1, y1), m."""
+    bound = float(np.max(np.hypot(outline[:, 0], outline[:, 1])))
+    bbox = (float(outline[:, 0].min()), float(outline[:, 1].min()),
+            float(outline[:, 0].max()), float(outline[:, 1].max()))
+    return bound, bbox
+
+
 @functools.lru_cache(maxsize=32)
 def _build(key: str) -> Geometry:
     d = json.loads(key)
@@ -227,18 +236,14 @@ def _build(key: str) -> Geometry:
             caps.append(list(row) + [0.0])
             parity.append(1)
         circle = None
-        bound = float(np.max(np.hypot(outline[:, 0], outline[:, 1])))
-        bbox = (float(outline[:, 0].min()), float(outline[:, 1].min()),
-                float(outline[:, 0].max()), float(outline[:, 1].max()))
+        bound, bbox = _outline_extent(outline)
         area = float((~wall).sum()) * res * res
     else:
         for row in _edges(outline):
             caps.append(list(row) + [0.0])
             parity.append(1)
         circle = None
-        bound = float(np.max(np.hypot(outline[:, 0], outline[:, 1])))
-        bbox = (float(outline[:, 0].min()), float(outline[:, 1].min()),
-                float(outline[:, 0].max()), float(outline[:, 1].max()))
+        bound, bbox = _outline_extent(outline)
         area = _shoelace(outline)
     for ob in arena.obstacles:
         rows, flags, a = _obstacle_caps(_Obj(ob))

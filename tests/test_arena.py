@@ -13,6 +13,7 @@ import sys
 
 import numpy as np
 import pytest
+from hand_placed import put_robot
 
 from lmms import arena
 from lmms.scenario import Scenario, ScenarioError, dumps_toml, from_dict, loads_toml, to_dict
@@ -193,16 +194,6 @@ def blank(w):
     st["hs"][:] = 0.0
     st["task"][:] = 0
     return st
-
-
-def put_robot(st, e, i, x, y, heading=0.0, task=0, odo=0.0):
-    st["alive"][e, i] = 1
-    st["rx"][e, i], st["ry"][e, i] = x, y
-    st["hc"][e, i], st["hs"][e, i] = math.cos(heading), math.sin(heading)
-    st["heading"][e, i] = np.arctan2(np.float32(math.sin(heading)),
-                                     np.float32(math.cos(heading)))
-    st["task"][e, i] = task
-    st["odo"][e, i] = odo
 
 
 def test_sonar_range_to_walls_and_obstacles_is_exact(maze_world):

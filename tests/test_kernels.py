@@ -12,6 +12,7 @@ from collections import deque
 import numpy as np
 import pytest
 import taichi as ti
+from hand_placed import put_puck, put_robot
 
 from lmms.rule import switch_probability_counts
 from lmms.scenario import Scenario
@@ -59,20 +60,6 @@ def blank(w):
     st["hs"][:] = 0.0
     st["task"][:] = 0
     return st
-
-
-def put_robot(st, e, i, x, y, heading=0.0, task=0, odo=0.0):
-    st["alive"][e, i] = 1
-    st["rx"][e, i], st["ry"][e, i] = x, y
-    st["hc"][e, i], st["hs"][e, i] = math.cos(heading), math.sin(heading)
-    st["heading"][e, i] = np.arctan2(np.float32(math.sin(heading)),
-                                     np.float32(math.cos(heading)))
-    st["task"][e, i] = task
-    st["odo"][e, i] = odo
-
-
-def put_puck(st, e, p, x, y, kind):
-    st["px"][e, p], st["py"][e, p], st["ptype"][e, p] = x, y, kind
 
 
 def load(w, st):
