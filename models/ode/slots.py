@@ -74,6 +74,9 @@ class Bounds:
         self.slots = int(np.max(h)) if slots is None else int(slots)   # the block's slots
         self.uniform = bool(np.all(h == self.slots))
         self.tiny = np.finfo(dtype).tiny
+        #: a slot profile's sum as a matrix-vector product (a BLAS call: 2-4x faster than a
+        #: reduction over the short last axis)
+        self.ones = np.ones(self.slots, dtype=dtype)
         self.oldest = (h - 1)[:, None, None]
         # slots 0 .. h - 2 are kept (shifted to 1 .. h - 1); slot h - 1 and beyond are not
         self.keep = None if self.uniform else (
@@ -129,7 +132,7 @@ def push(z: np.ndarray, b: Bounds, q: np.ndarray, rep: np.ndarray | None
     u = np.subtract(m[:, :, None], rest)
     u *= rest
     np.maximum(u, 0.0, out=u)
-    s = u.sum(axis=2)
+    s = np.matmul(u, b.ones)
     np.maximum(s, b.tiny, out=s)
     u *= (m / s)[:, :, None]
     xg = u * d[:, :, None]
