@@ -6,11 +6,12 @@ before any Taichi field exists (this module is plain Python: no Taichi import). 
 a fixed length or a name that :func:`dims` resolves, from the world's shape plan
 (:mod:`lmms.kernels.shapes`), to a (capacity, logical size) pair. Fields one driver does not
 use get one slot per dimension (the names ending in ``r`` are the robot-parallel driver's,
-in ``e`` the env-parallel driver's).
+in ``e`` the env-parallel driver's, in ``w`` those of a world with walls or puck sources).
 """
 
 from __future__ import annotations
 
+from lmms.arena import FALLBACK_CELLS, MAX_SOURCES
 from lmms.kernels.shapes import ShapePlan
 
 #: env-parallel neighbour lists: at most this many neighbours per robot (else a full scan)
@@ -104,6 +105,13 @@ FIELDS: tuple[tuple[str, str, tuple], ...] = (
     # the polygon edges
     ("src_n", "i32", (1,)), ("src_kind", "i32", ("SRC",)), ("src_f", "f32", ("SRC", 6)),
     ("src_lo", "i32", ("SRC+1",)), ("src_e", "i32", ("SRC+1",)), ("se_f", "f32", ("SE", 4)),
+    # robots per task in each puck source's region (then in none) at each sample
+    # (lmms.kernels.sampling; one slot for a world without walls)
+    ("m_reg", "i32", ("Ew", "Sw", "REGw")),
+    # the respawn's fallback cells (lmms.arena.fallbacks): their centres, each target's
+    # first cell (and the end: the sources in order, then the whole floor), its cells' sides
+    ("fb_x", "f32", ("FBw",)), ("fb_y", "f32", ("FBw",)), ("fb_lo", "i32", ("SRC+2",)),
+    ("fb_h", "f32", ("SRC+1", 2)),
 )
 
 
@@ -129,6 +137,7 @@ def dims(plan: ShapePlan, driver: str, K: int) -> dict[str, tuple[int, int]]:
         "WC": both(lambda s: s.WC), "WL": both(lambda s: s.WL),
         "WG2": both(lambda s: s.WG * s.WG), "WG2+1": both(lambda s: s.WG * s.WG + 1),
         "SRC": both(lambda s: s.SRC), "SRC+1": both(lambda s: s.SRC + 1),
+        "SRC+2": both(lambda s: s.SRC + 2),
         "SE": both(lambda s: s.SE),
     }
     robot_only = {
@@ -142,6 +151,11 @@ def dims(plan: ShapePlan, driver: str, K: int) -> dict[str, tuple[int, int]]:
     }
     env_only = {"Ee": both(lambda s: s.E), "Ne": both(lambda s: s.N),
                 "NBe": fixed(NEIGHBOURS_ENV)}
+    walls = plan.cap.REG > 1  # a world with walls or puck sources
+    walls_only = {"Ew": both(lambda s: s.E), "Sw": both(lambda s: s.S),
+                  "REGw": both(lambda s: s.REG * K),
+                  "FBw": fixed((MAX_SOURCES + 1) * FALLBACK_CELLS)}
+    d.update({k: (v if walls else one) for k, v in walls_only.items()})
     d.update({k: (v if robot else one) for k, v in robot_only.items()})
     d.update({k: (v if env else one) for k, v in env_only.items()})
     return d

@@ -50,7 +50,9 @@ class PucksMixin:
     def respawn(self, e, p, t, robot_parallel: ti.template()):
         """Uniform point on the floor (a puck of a source: in its region's free floor),
         clear of every robot body and of the pucks not being respawned this tick; up to
-        ``respawn_attempts`` tries (counted if all fail)."""
+        ``respawn_attempts`` tries (counted if all fail). Where all fail in an arena with
+        walls, a fallback cell of free floor (:meth:`WallsMixin.respawn_fallback`), so the
+        puck never lands in a wall; in the paper's circle the last draw (always inside)."""
         run = self.run_id[e]
         lim = self.puck_lim
         nx = 0.0
@@ -83,6 +85,9 @@ class PucksMixin:
                     done = self.spot_is_free(e, p, nx, ny, robot_parallel)
         if not done:
             self.count_respawn_failure(e)
+            if ti.static(self.walls_on):
+                # never left in a wall: a free-floor fallback cell of its target
+                nx, ny, _ = self.respawn_fallback(e, p, t, src, robot_parallel)
         self.px[e, p] = nx
         self.py[e, p] = ny
 

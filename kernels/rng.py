@@ -27,6 +27,8 @@ MISCLASSIFY_ROBOT = 9  # is the recorded beacon's colour misread (and as which)?
 ODOMETRY_SCALE = 10  # the odometer's scale error over one observation interval (hash5)
 OBSERVE_TARGET = 11  # K > 2: which task a robot that leaves its task goes to
 RESPAWN_BASE = 16  # RESPAWN_BASE + 2 * attempt (+1 for the second coordinate)
+# a failed respawn's fallback (walls only): FALLBACK_BASE + 3 * try (+1, +2: the jitter)
+FALLBACK_BASE = 1024
 
 _M1 = 0x7FEB352D
 _M2 = 0x846CA68B

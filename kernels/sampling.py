@@ -1,12 +1,14 @@
 """In-kernel metrics: sampled counts, switch windows and observation totals.
 
 Python never touches per-tick data: every ``ticks_per_sample`` ticks the kernels record, per
-environment, the robots on each task (alive only), the pucks of each type, the alive robots
-and the pucks of each type collected since the previous sample (``m_samp`` (E, S, 3K + 1),
-slots below); task switches are counted per ``switch_window`` (``m_switches`` (E, W)); and
-64-bit totals count observations, sightings, failed respawns and the intervals between a
-robot's consecutive observations (integers: exact in any summation order, so the results do
-not depend on threads or drivers). :meth:`lmms.kernels.world.World.metrics` reads them out.
+environment, the robots on each task (alive only), the pucks of each type, the alive robots and the
+pucks of each type collected since the previous sample (``m_samp`` (E, S, 3K + 1), slots below),
+and, with puck sources, the robots on each task in each source's region and in none (``m_reg`` (E,
+S, (sources + 1) K): bucket r, task k at r K + k); task switches are counted per ``switch_window``
+(``m_switches`` (E, W)); and 64-bit totals count observations, sightings, failed respawns and the
+intervals between a robot's consecutive observations (integers: exact in any summation order, so the
+results do not depend on threads or drivers). :meth:`lmms.kernels.world.World.metrics` reads them
+out.
 """
 
 import numpy as np
@@ -154,6 +156,7 @@ class SamplingMixin:
         for k in range(2 * self.K):
             self.m_samp[e, s, k] = 0
         self.m_samp[e, s, self.SLOT_ALIVE] = 0
+        self.clear_regions(e, s)
         for k in range(self.K):
             self.m_samp[e, s, self.SLOT_COLLECTED + k] = self.acc_collected[e, k]
             self.acc_collected[e, k] = 0
@@ -164,6 +167,24 @@ class SamplingMixin:
         if self.alive[e, i] == ACTIVE:
             ti.atomic_add(self.m_samp[e, s, self.task[e, i]], 1)
             ti.atomic_add(self.m_samp[e, s, self.SLOT_ALIVE], 1)
+            if ti.static(self.walls_on):
+                self.sample_region(e, s, i)
+
+    @ti.func
+    def sample_region(self, e, s, i):
+        """With puck sources: count ACTIVE robot i into its task's slot of its region
+        bucket (:meth:`lmms.kernels.walls.WallsMixin.region_of`) in sample s (``m_reg``)."""
+        if self.src_n[0] > 0:
+            r = self.region_of(self.rx[e, i], self.ry[e, i])
+            ti.atomic_add(self.m_reg[e, s, r * self.K + self.task[e, i]], 1)
+
+    @ti.func
+    def clear_regions(self, e, s):
+        """Zero sample s's per-region robot counts (if there is such a sample)."""
+        if ti.static(self.walls_on):
+            if s < self.S:
+                for k in range((self.src_n[0] + 1) * self.K):
+                    self.m_reg[e, s, k] = 0
 
     @ti.func
     def sample_puck(self, e, s, p):
@@ -178,6 +199,12 @@ class SamplingMixin:
         if self.alive[e, i] == ACTIVE:
             ti.atomic_add(self.s_acc[e, self.task[e, i]], 1)
             ti.atomic_add(self.s_acc[e, 2 * self.K], 1)
+            if ti.static(self.walls_on):
+                # straight into the sample: the previous sample emptied it
+                # (:meth:`sample_from_acc`), and so does the reset
+                s = self.sample_index(self.tick[e] + 1)
+                if s >= 0:
+                    self.sample_region(e, s, i)
 
     @ti.func
     def sample_puck_acc(self, e, p):
@@ -195,6 +222,7 @@ class SamplingMixin:
             self.m_samp[e, s, self.SLOT_COLLECTED + k] = self.acc_collected[e, k]
             self.acc_collected[e, k] = 0
         self.m_samp[e, s, self.SLOT_ALIVE] = self.s_acc[e, 2 * self.K]
+        self.clear_regions(e, s + 1)
 
     def samples_due(self, ticks, n: int):
         """For each of the next ``n`` ticks of environments now at ``ticks`` (E,): does any

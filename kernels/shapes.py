@@ -95,7 +95,9 @@ class Sizes:
     overflow-grid side ``OG``, overflow list ``OL`` and claims list ``CL``; the wall grid
     (:mod:`lmms.arena`): capsules ``WC``, binned entries ``WL``, cells along a side ``WG``
     (all 1 for the paper's empty circle, which has none); puck sources: source slots
-    ``SRC`` and polygon edges ``SE`` (1 each without walls or sources)."""
+    ``SRC`` and polygon edges ``SE`` (1 each without walls or sources), and the region
+    buckets of the per-region robot counts ``REG`` (the source slots and one for robots in
+    no source's region; 1 without walls)."""
 
     E: int
     N: int
@@ -114,6 +116,7 @@ class Sizes:
     WG: int = 1
     SRC: int = 1
     SE: int = 1
+    REG: int = 1
 
 
 @dataclass(frozen=True)
@@ -185,7 +188,8 @@ def plan(*, n_envs: int, robots: int, pucks: int, puck_history: int, robot_histo
                  W=int(windows), G=G, RG=RG, OG=OG, OL=max(int(overflow_min), P // 32),
                  CL=max(1, min(N, P)), WC=WC, WL=WL, WG=WG,
                  SRC=max(1, sources[0]) if sources else 1,
-                 SE=max(1, sources[1]) if sources else 1)
+                 SE=max(1, sources[1]) if sources else 1,
+                 REG=max(1, sources[0]) + 1 if sources else 1)
     if exact:
         return ShapePlan(size=size, cap=size, cell=cell, rcell=rcell, wcell=wcell)
     Nc, Pc = size_class(N, MIN_ROBOTS), size_class(P, MIN_PUCKS)
@@ -206,7 +210,8 @@ def plan(*, n_envs: int, robots: int, pucks: int, puck_history: int, robot_histo
                 OL=max(MIN_OVERFLOW, int(overflow_min), Pc // 32), CL=max(1, min(Nc, Pc)),
                 WC=size_class(WC, 1), WL=size_class(WL, 1), WG=grid_class(WG) if WG > 1 else 1,
                 SRC=MAX_SOURCES if sources else 1,
-                SE=size_class(size.SE, 64) if sources else 1)
+                SE=size_class(size.SE, 64) if sources else 1,
+                REG=MAX_SOURCES + 1 if sources else 1)
     return ShapePlan(size=size, cap=cap, cell=cell, rcell=rcell, wcell=wcell)
 
 
@@ -260,7 +265,7 @@ def source_sizes(sc) -> tuple[int, int] | None:
         return None
     from lmms import arena
 
-    edges = sum(len(arena.source_region(src).edges) for src in sc.pucks.sources)
+    edges = sum(len(arena.source_region(src, sc.arena).edges) for src in sc.pucks.sources)
     return (len(sc.pucks.sources), edges)
 
 

@@ -359,6 +359,7 @@ class StateMixin:
                 for s in range(self.S):
                     for k in range(self.N_SLOTS):
                         self.m_samp[e, s, k] = 0
+                    self.clear_regions(e, s)
                 for k in range(self.K):
                     self.acc_collected[e, k] = 0
                 for w in range(self.W):

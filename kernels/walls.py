@@ -24,12 +24,15 @@ import math
 
 import taichi as ti
 
-from lmms.kernels import fastmath
+from lmms.kernels import fastmath, rng
 from lmms.kernels.params import I32, Param
 from lmms.kernels.placement import Region
 
 #: "nothing in range" distance, m (as :data:`lmms.kernels.sensors.FAR`)
 FAR = 1.0e9
+#: fallback cells a failed respawn tries before it takes the last (on free floor, but
+#: perhaps on a body: as a failed respawn of the paper's circle does)
+FALLBACK_TRIES = 8
 
 
 class WallsMixin:
@@ -108,6 +111,7 @@ class WallsMixin:
         self.store(self.w_refy, wg.ref[:, 1].astype(np.float32))
         self.store(self.w_floor, wg.ref_floor.astype(np.int32))
         self._fill_sources(pad)
+        self._fill_fallbacks(pad)
 
     def _fill_sources(self, pad) -> None:
         """Copy the puck sources (:func:`lmms.arena.source_region`) into the source fields:
@@ -119,7 +123,7 @@ class WallsMixin:
 
         srcs = self.sc.pucks.sources
         cap = self._logical[id(self.src_kind)][0]
-        regions = [arena.source_region(src) for src in srcs]
+        regions = [arena.source_region(src, self.sc.arena) for src in srcs]
         slots = self.sc.pucks.source_slots()
         self.store(self.src_n, np.array([len(srcs)], np.int32))
         self.store(self.src_kind, pad([r.kind for r in regions], cap, np.int32))
@@ -138,6 +142,26 @@ class WallsMixin:
             e[:sum(counts)] = np.concatenate([r.edges for r in regions])
         self.store(self.se_f, e)
 
+    def _fill_fallbacks(self, pad) -> None:
+        """Copy the respawn targets' fallback cells (:func:`lmms.arena.fallbacks`: each
+        source's, then the whole floor's) into ``fb_x``, ``fb_y``, ``fb_lo``, ``fb_h``."""
+        import numpy as np
+
+        from lmms import arena
+
+        fbs = arena.fallbacks(self.sc.arena, self.sc.pucks.sources, self.puck_clear,
+                              self.puck_lim if self.circle_wall else None)
+        n = self._logical[id(self.fb_x)][0]
+        xy = np.concatenate([f.centres for f in fbs])
+        self.store(self.fb_x, pad(xy[:, 0], n, np.float32))
+        self.store(self.fb_y, pad(xy[:, 1], n, np.float32))
+        lo = np.concatenate([[0], np.cumsum([len(f.centres) for f in fbs])])
+        # without sources the whole floor is target 0 (the source count), as the kernels ask
+        self.store(self.fb_lo, pad(lo, self._logical[id(self.fb_lo)][0], np.int32))
+        h = np.zeros(self._logical[id(self.fb_h)], np.float32)
+        h[:len(fbs)] = [f.cell for f in fbs]
+        self.store(self.fb_h, h)
+
     def puck_sources(self) -> list[tuple[str, int, int]] | None:
         """(name, first slot, end slot) of each puck source, or None without sources (the
         runner recolours a source's pucks in its slots)."""
@@ -152,7 +176,7 @@ class WallsMixin:
         from lmms import arena
 
         return SourcePlacement(self._geom, self.puck_clear,
-                               arena.source_region(self.sc.pucks.sources[k]))
+                               arena.source_region(self.sc.pucks.sources[k], self.sc.arena))
 
     # ------------------------------------------------------------------ puck sources
 
@@ -183,19 +207,105 @@ class WallsMixin:
             x = self.src_f[src, 0] + u1 * self.src_f[src, 2] + u2 * self.src_f[src, 4]
             y = self.src_f[src, 1] + u1 * self.src_f[src, 3] + u2 * self.src_f[src, 5]
             if kind == 2:
-                odd = 0
-                for k in range(self.src_e[src], self.src_e[src + 1]):
-                    ax = self.se_f[k, 0]
-                    ay = self.se_f[k, 1]
-                    bx = self.se_f[k, 2]
-                    by = self.se_f[k, 3]
-                    if (ay > y) != (by > y):
-                        if x < ax + (y - ay) * (bx - ax) / (by - ay):
-                            odd = 1 - odd
-                inside = odd == 1
+                inside = self.source_polygon_odd(src, x, y) == 1
         if ti.static(self.circle_wall):
             inside = inside and ti.sqrt(x * x + y * y) <= self.puck_lim
         return x, y, inside
+
+    @ti.func
+    def respawn_ok(self, src, x, y):
+        """May a puck of source ``src`` (-1: none, the whole floor) respawn at (x, y) as far
+        as walls go: inside its region and the circle's clearance, on free floor?"""
+        inside = True
+        if src >= 0:
+            inside = self.source_contains(src, x, y)
+        if ti.static(self.circle_wall):
+            inside = inside and ti.sqrt(x * x + y * y) <= self.puck_lim
+        return inside and self.on_floor(x, y, self.puck_clear)
+
+    @ti.func
+    def respawn_fallback(self, e, p, t, src, robot_parallel: ti.template()):
+        """Where puck p goes when none of its respawn draws found free floor: a random
+        fallback cell of its target (:func:`lmms.arena.fallback`: source ``src``, or the
+        whole floor for -1), the spot jittered over the cell (its centre where the jittered
+        spot is not free); up to :data:`FALLBACK_TRIES` cells until one is clear of the
+        bodies too. Returns (x, y, clear of the bodies?): the spot is on free floor always."""
+        tg = src
+        if src < 0:
+            tg = self.src_n[0]
+        lo = self.fb_lo[tg]
+        n = self.fb_lo[tg + 1] - lo
+        run = self.run_id[e]
+        nx = self.px[e, p]
+        ny = self.py[e, p]
+        done = False
+        for a in range(FALLBACK_TRIES):
+            if not done and n > 0:
+                base = rng.FALLBACK_BASE + 3 * a
+                j = lo + ti.min(n - 1, ti.cast(rng.uniform(self.seed, run, p, t, base) * n,
+                                               ti.i32))
+                cx = self.fb_x[j]
+                cy = self.fb_y[j]
+                jx = cx + (rng.uniform(self.seed, run, p, t, base + 1) - 0.5) * self.fb_h[tg, 0]
+                jy = cy + (rng.uniform(self.seed, run, p, t, base + 2) - 0.5) * self.fb_h[tg, 1]
+                nx = cx
+                ny = cy
+                if self.respawn_ok(src, jx, jy):
+                    nx = jx
+                    ny = jy
+                done = self.spot_is_free(e, p, nx, ny, robot_parallel)
+        return nx, ny, done
+
+    @ti.func
+    def source_polygon_odd(self, src, x, y):
+        """1 if (x, y) is inside source ``src``'s polygon edges by the even-odd rule (a ray
+        to +x crosses an odd number of them), else 0."""
+        odd = 0
+        for k in range(self.src_e[src], self.src_e[src + 1]):
+            ax = self.se_f[k, 0]
+            ay = self.se_f[k, 1]
+            bx = self.se_f[k, 2]
+            by = self.se_f[k, 3]
+            if (ay > y) != (by > y):
+                if x < ax + (y - ay) * (bx - ax) / (by - ay):
+                    odd = 1 - odd
+        return odd
+
+    @ti.func
+    def source_contains(self, src, x, y):
+        """Does source ``src``'s region (its shape, walls and obstacles aside) hold the
+        point (x, y), m? A disc: within its radius; a parallelogram: both of its own
+        coordinates in [0, 1]; a polygon (or a colour of the map): also the even-odd rule."""
+        kind = self.src_kind[src]
+        dx = x - self.src_f[src, 0]
+        dy = y - self.src_f[src, 1]
+        inside = False
+        if kind == 0:
+            r = self.src_f[src, 2]
+            inside = dx * dx + dy * dy <= r * r
+        else:
+            ax = self.src_f[src, 2]
+            ay = self.src_f[src, 3]
+            bx = self.src_f[src, 4]
+            by = self.src_f[src, 5]
+            det = ax * by - ay * bx
+            u = (dx * by - dy * bx) / det
+            v = (ax * dy - ay * dx) / det
+            inside = u >= 0.0 and u <= 1.0 and v >= 0.0 and v <= 1.0
+            if inside and kind == 2:
+                inside = self.source_polygon_odd(src, x, y) == 1
+        return inside
+
+    @ti.func
+    def region_of(self, x, y):
+        """The region bucket of a robot at (x, y): the first source (in the scenario's
+        order) whose region holds it, or the number of sources (in none)."""
+        n = self.src_n[0]
+        r = n
+        for k in range(n):
+            if r == n and self.source_contains(k, x, y):
+                r = k
+        return r
 
     # ------------------------------------------------------------------ geometry
 

@@ -374,8 +374,11 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
     def metrics(self, sightings: bool = False) -> dict:
         """In-kernel metrics as NumPy arrays: ``robots``, ``pucks``, ``collected`` (E, S, K),
         ``alive`` (E, S), ``switches`` (E, W), totals ``obs``, ``pseen``, ``rseen``,
-        ``respawn_fail`` (E,), and ``interval_ticks`` (E, 3): count, sum and sum of squares
-        of the intervals between consecutive observations of a robot, in ticks; with
+        ``respawn_fail`` (E,), with puck sources ``regions`` (E, S, K, sources + 1): the
+        ACTIVE robots on each task whose centre lies in each source's region (the first
+        source holding it, in the scenario's order; the last bucket: in none), and
+        ``interval_ticks`` (E, 3): count, sum and sum of squares of the intervals between
+        consecutive observations of a robot, in ticks; with
         ``sightings``, also ``by_task`` (E, K, BY_TASK_STATS): the totals by observer task
         (``Result.sightings``). See :mod:`lmms.result` for their meaning."""
         K = self.K
@@ -392,6 +395,11 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
             "interval_ticks": intervals[:, [INTERVAL_COUNT, INTERVAL_SUM,
                                             INTERVAL_SUM_SQUARES]],
         }
+        if self.walls_on and self.sc.pucks.sources:
+            # (E, S, K, sources + 1): robots on each task in each source's region, then in none
+            B = len(self.sc.pucks.sources) + 1
+            reg = self.logical(self.m_reg)[..., :B * K]
+            out["regions"] = reg.reshape(reg.shape[0], reg.shape[1], B, K).transpose(0, 1, 3, 2)
         if sightings:  # asked for by the runner only: the digest of the keys above is pinned
             out["by_task"] = totals[:, BY_TASK_BASE:BY_TASK_BASE + K * BY_TASK_STATS].reshape(
                 -1, K, BY_TASK_STATS)

@@ -36,9 +36,12 @@ import numpy as np
 
 #: arena shapes ("map": a floor plan from an image, ``arena.map``)
 SHAPES = ("circle", "rectangle", "polygon", "map")
-#: a floor plan's pixel is a wall when its luminance (0 black .. 1 white) is below this and
-#: it is opaque (alpha above it)
+#: a floor plan's pixel is a wall when its luminance (0 black .. 1 white) is below this, it
+#: is opaque (alpha above it) and grey (not coloured)
 MAP_DARK = 0.5
+#: a floor plan's pixel is coloured (floor, whatever its luminance: it marks a region, a puck
+#: source by colour) when its channels spread more than this (0 .. 1)
+MAP_COLOURED = 0.2
 #: obstacle kinds
 OBSTACLE_KINDS = ("disc", "rectangle", "wall")
 #: the wall grid has at most about this many cells (coarser cells above)
@@ -102,21 +105,51 @@ class MapError(ValueError):
 
 def read_map(path: str) -> np.ndarray:
     """The floor plan image at ``path`` as a (rows, columns) bool array, True where a pixel
-    is a wall (dark: luminance below :data:`MAP_DARK`, and opaque); row 0 is the image's
-    top. Read with matplotlib (imported here only: the package does not need it otherwise).
-    Raises :class:`MapError` for a missing or unreadable file."""
+    is a wall (dark: luminance below :data:`MAP_DARK`, opaque, and grey: channels spread at
+    most :data:`MAP_COLOURED`); row 0 is the image's top. Read with matplotlib (imported
+    here only: the package does not need it otherwise). Raises :class:`MapError` for a
+    missing or unreadable file."""
+    rgb, lum, alpha = _map_pixels(path)
+    coloured = rgb.max(axis=-1) - rgb.min(axis=-1) > MAP_COLOURED
+    return (lum < MAP_DARK) & (alpha > MAP_DARK) & ~coloured
+
+
+def map_colour_mask(path: str, colour) -> np.ndarray:
+    """(rows, columns) bool array of the floor plan's opaque pixels of ``colour`` (an RGB
+    triple in 0..1, compared at 8 bits a channel): a puck source by colour
+    (``pucks.sources[i].colour``)."""
+    rgb, _, alpha = _map_pixels(path)
+    want = np.round(np.asarray(colour, dtype=float)[:3] * 255.0)
+    return (np.round(rgb * 255.0) == want).all(axis=-1) & (alpha > MAP_DARK)
+
+
+def map_colours(path: str) -> list[str]:
+    """The distinct colours (``#rrggbb``) of the floor plan's coloured opaque pixels, most
+    frequent first: what a source by colour may name."""
+    rgb, _, alpha = _map_pixels(path)
+    coloured = (rgb.max(axis=-1) - rgb.min(axis=-1) > MAP_COLOURED) & (alpha > MAP_DARK)
+    px = np.round(rgb[coloured] * 255.0).astype(int)
+    if not len(px):
+        return []
+    vals, counts = np.unique(px, axis=0, return_counts=True)
+    return ["#{:02x}{:02x}{:02x}".format(*v) for v in vals[np.argsort(-counts, kind="stable")]]
+
+
+def _map_pixels(path: str):
+    """(rgb (rows, cols, 3), luminance, alpha) of the image at ``path``, 0..1 floats (read
+    once per file version)."""
     import os
 
     try:
         st = os.stat(path)
     except OSError as err:
         raise MapError(f"cannot be read: {err.strerror or err}") from None
-    return _read_map(os.fspath(path), st.st_mtime_ns, st.st_size).copy()
+    return _read_map(os.fspath(path), st.st_mtime_ns, st.st_size)
 
 
 @functools.lru_cache(maxsize=8)
-def _read_map(path: str, mtime_ns: int, size: int) -> np.ndarray:
-    """:func:`read_map`, cached by the file's path, time and size."""
+def _read_map(path: str, mtime_ns: int, size: int):
+    """:func:`_map_pixels`, cached by the file's path, time and size."""
     import matplotlib.image
 
     try:
@@ -137,7 +170,11 @@ def _read_map(path: str, mtime_ns: int, size: int) -> np.ndarray:
         alpha = img[..., c - 1] if c in (2, 4) else np.ones(img.shape[:2])
     else:
         raise MapError(f"is not a grey or colour image (array of shape {img.shape})")
-    return (lum < MAP_DARK) & (alpha > MAP_DARK)
+    if img.ndim == 2:
+        rgb = np.repeat(img[..., None], 3, axis=2)
+    for a in (rgb, lum, alpha):
+        a.setflags(write=False)  # shared by every caller of the cache
+    return rgb, lum, alpha
 
 
 def map_edges(wall: np.ndarray, res: float) -> np.ndarray:
@@ -548,17 +585,22 @@ def _walls_grid(key: str, reach: float) -> WallGrid:
 
 # ------------------------------------------------------------------ puck sources
 
-#: puck source region shapes (``pucks.sources[i].shape``)
-SOURCE_SHAPES = ("rectangle", "disc", "polygon")
+#: puck source region shapes (``pucks.sources[i].shape``; "colour": the floor plan's pixels
+#: of ``pucks.sources[i].colour``)
+SOURCE_SHAPES = ("rectangle", "disc", "polygon", "colour")
 #: the kernels' region kinds: a disc, a parallelogram (a rectangle, turned), a polygon (drawn
 #: in its bounding box and kept by the even-odd rule)
 SOURCE_DISC, SOURCE_BOX, SOURCE_POLYGON = 0, 1, 2
 #: most puck sources a scenario may have (the kernels' source fields have this many slots)
 MAX_SOURCES = 16
-#: a source's free floor must be at least this share of the region its respawns draw from
-#: (64 tries: at 25 % free, about one respawn in 10^8 fails, and a failed respawn leaves
-#: the puck at its last, unchecked, draw; at 10 % one in a thousand would)
-MIN_SOURCE_FREE = 0.25
+#: fallback cells of one respawn target (a source, or the whole floor): at most this many
+FALLBACK_CELLS = 1024
+#: the fallback lattices tried, cells along the target's longer side (finer until it has
+#: cells, and while it has at most FALLBACK_CELLS)
+FALLBACK_SIDES = (32, 64, 128, 256, 512)
+#: a fallback cell's centre is at least this much (m) inside every bound it must keep (wall
+#: clearance, region, circle), so float32 rounding in the kernels cannot misjudge it
+FALLBACK_MARGIN = 1e-3
 
 
 @dataclass(frozen=True)
@@ -619,8 +661,13 @@ class SourceRegion:
         return (s >= -EPS) & (s <= 1 + EPS) & (t >= -EPS) & (t <= 1 + EPS)
 
 
-def source_region(src) -> SourceRegion:
-    """The :class:`SourceRegion` of a ``SourceConfig`` (shape and sizes already checked)."""
+def source_region(src, arena=None) -> SourceRegion:
+    """The :class:`SourceRegion` of a ``SourceConfig`` (shape and sizes already checked;
+    ``arena``: the ``ArenaConfig``, needed for a region by colour of its floor plan). A
+    region by colour is a polygon region: the boundary of its pixels (:func:`map_edges`),
+    drawn in their bounding box and kept by the even-odd rule."""
+    if src.shape == "colour":
+        return _colour_region(arena.map, float(arena.map_resolution), src.colour)
     if src.shape == "disc":
         ang = np.linspace(0.0, 2.0 * math.pi, 64, endpoint=False)
         outline = np.column_stack([src.x + src.radius * np.cos(ang),
@@ -641,6 +688,29 @@ def source_region(src) -> SourceRegion:
                         (0.0, float(y1 - y0)), 0.0, _edges(v), _shoelace(v), v)
 
 
+def colour_rgb(colour: str) -> tuple[float, float, float]:
+    """An RGB triple (0..1) of a colour name or ``#rrggbb`` (matplotlib's names); raises
+    ValueError for anything else."""
+    from matplotlib.colors import to_rgb
+
+    return tuple(float(c) for c in to_rgb(colour))
+
+
+@functools.lru_cache(maxsize=32)
+def _colour_region(path: str, res: float, colour: str) -> SourceRegion:
+    mask = map_colour_mask(path, colour_rgb(colour))
+    rows, cols = mask.shape
+    edges = map_edges(~mask, res)
+    iy, ix = np.nonzero(mask)
+    x0 = -0.5 * cols * res + ix.min() * res
+    x1 = -0.5 * cols * res + (ix.max() + 1) * res
+    y1 = 0.5 * rows * res - iy.min() * res
+    y0 = 0.5 * rows * res - (iy.max() + 1) * res
+    box = rect_corners(0.5 * (x0 + x1), 0.5 * (y0 + y1), x1 - x0, y1 - y0, 0.0)
+    return SourceRegion(SOURCE_POLYGON, (x0, y0), (x1 - x0, 0.0), (0.0, y1 - y0), 0.0, edges,
+                        float(mask.sum()) * res * res, box)
+
+
 def source_free(geom: Geometry, region: SourceRegion, clear: float, n: int = 128):
     """(free floor m^2, share of the drawn region) of a source: the region's points on the
     floor with every wall and obstacle at least ``clear`` m away (and inside the circle's
@@ -653,3 +723,88 @@ def source_free(geom: Geometry, region: SourceRegion, clear: float, n: int = 128
     share = float(ok.mean())
     drawn = region.area if region.kind != SOURCE_POLYGON else abs(region.a[0] * region.b[1])
     return share * drawn, share
+
+
+# ------------------------------------------------------------------ respawn fallback
+
+
+@dataclass(frozen=True)
+class Fallback:
+    """Where a respawn goes when none of its draws found free floor: ``centres`` (n, 2) of
+    lattice cells of ``cell`` (w, h) m whose centres lie on the target's free floor (at
+    the pucks' clearance plus :data:`FALLBACK_MARGIN`, inside the region and the circle's
+    clearance); the kernels pick one at random and jitter the spot over its cell, keeping
+    the centre where the jittered spot is not free. So a respawned puck is never left in a
+    wall, however small the target's free share of what its draws cover."""
+
+    centres: np.ndarray
+    cell: tuple[float, float]
+
+
+def _fallback_lattice(geom: Geometry, clear: float, box, n: int, region, lim):
+    """Free lattice centres (x, y arrays) of an n-cell-a-side (longer side) lattice over
+    ``box``, and the cell's sides (m)."""
+    x0, y0, x1, y1 = box
+    w, h = x1 - x0, y1 - y0
+    side = max(w, h) / n
+    nx, ny = max(1, int(math.ceil(w / side))), max(1, int(math.ceil(h / side)))
+    cw, ch = w / nx, h / ny
+    gx, gy = np.meshgrid(x0 + cw * (np.arange(nx) + 0.5), y0 + ch * (np.arange(ny) + 0.5))
+    x, y = gx.ravel(), gy.ravel()
+    m = FALLBACK_MARGIN
+    ok = free_mask(geom, x, y, clear + m)
+    for dx, dy in ((-m, 0.0), (m, 0.0), (0.0, -m), (0.0, m)):
+        ok &= floor_parity(geom, x + dx, y + dy)
+        if region is not None:
+            ok &= region.inside(x + dx, y + dy)
+    if lim is not None:
+        ok &= np.hypot(x, y) <= lim - m
+    return x[ok], y[ok], (cw, ch)
+
+
+def fallback(geom: Geometry, clear: float, region: SourceRegion | None = None,
+             lim: float | None = None) -> Fallback:
+    """The :class:`Fallback` of a respawn target: a source's ``region`` (None: the whole
+    floor), at the pucks' clearance ``clear`` m, inside ``lim`` m of the centre in the
+    paper's circle. The finest lattice of :data:`FALLBACK_SIDES` with at most
+    :data:`FALLBACK_CELLS` free cells (or, where even the coarsest has more, that one's
+    cells evenly thinned out); no cells where no lattice finds free floor."""
+    x0, y0, x1, y1 = geom.bbox
+    if region is not None:
+        o = region.outline
+        x0, y0 = max(x0, float(o[:, 0].min())), max(y0, float(o[:, 1].min()))
+        x1, y1 = min(x1, float(o[:, 0].max())), min(y1, float(o[:, 1].max()))
+        if region.kind == SOURCE_DISC:  # the drawn outline is inside the circle: widen it
+            r, (cx, cy) = region.radius, region.origin
+            x0, y0 = max(geom.bbox[0], cx - r), max(geom.bbox[1], cy - r)
+            x1, y1 = min(geom.bbox[2], cx + r), min(geom.bbox[3], cy + r)
+    best = None
+    if x1 > x0 and y1 > y0:
+        for n in FALLBACK_SIDES:
+            x, y, cell = _fallback_lattice(geom, clear, (x0, y0, x1, y1), n, region, lim)
+            if len(x) > FALLBACK_CELLS:
+                if best is None:
+                    keep = np.linspace(0, len(x) - 1, FALLBACK_CELLS).round().astype(int)
+                    best = (x[keep], y[keep], cell)
+                break
+            if len(x):
+                best = (x, y, cell)
+    if best is None:
+        return Fallback(np.zeros((0, 2)), (0.0, 0.0))
+    return Fallback(np.column_stack(best[:2]), best[2])
+
+
+def fallbacks(arena, sources, clear: float, lim: float | None) -> list[Fallback]:
+    """The :class:`Fallback` of every source of ``sources`` (``SourceConfig`` list), in
+    order, then of the whole floor: the respawn targets of the kernels
+    (:meth:`lmms.kernels.pucks.PucksMixin.respawn`). Cached by their contents."""
+    key = json.dumps([asdict(src) for src in sources], sort_keys=True)
+    return _fallbacks(_key(arena), key, float(clear), None if lim is None else float(lim))
+
+
+@functools.lru_cache(maxsize=16)
+def _fallbacks(arena_key: str, sources_key: str, clear: float, lim: float | None):
+    geom = _build(arena_key)
+    arena = _Obj(json.loads(arena_key))
+    regions = [source_region(_Obj(d), arena) for d in json.loads(sources_key)]
+    return [fallback(geom, clear, r, lim) for r in regions] + [fallback(geom, clear, None, lim)]

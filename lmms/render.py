@@ -208,17 +208,25 @@ def _draw_map(ax, sc: Scenario) -> None:
 
 
 def _draw_sources(ax, sc: Scenario) -> None:
-    """Each puck source's region (``pucks.sources``) as a dashed outline in the colour of
-    its most common puck type at the start, with its name."""
+    """Each puck source's region (``pucks.sources``) as a dashed outline (a region by
+    colour: its pixels' boundary) in the colour of its most common puck type at the start,
+    with its name."""
     from matplotlib.patches import Polygon
 
     colours = task_colours(sc.tasks.names)
     for src in sc.pucks.sources:
-        region = arena_geometry.source_region(src)
+        region = arena_geometry.source_region(src, sc.arena)
         shares = src.fractions or sc.tasks.initial_puck_fractions
         colour = colours[int(np.argmax(shares))]
-        ax.add_patch(Polygon(region.outline, closed=True, facecolor="none", edgecolor=colour,
-                             linestyle=(0, (4, 3)), linewidth=1.0, zorder=6))
+        if src.shape == "colour":  # its pixels' boundary, not its bounding box
+            from matplotlib.collections import LineCollection
+
+            ax.add_collection(LineCollection(region.edges.reshape(-1, 2, 2), colors=colour,
+                                             linestyles=(0, (4, 3)), linewidths=1.0, zorder=6))
+        else:
+            ax.add_patch(Polygon(region.outline, closed=True, facecolor="none",
+                                 edgecolor=colour, linestyle=(0, (4, 3)), linewidth=1.0,
+                                 zorder=6))
         cx, cy = region.outline.mean(axis=0)
         ax.text(cx, cy, src.name, color=colour, fontsize=7, ha="center", va="center",
                 alpha=0.8, zorder=6)

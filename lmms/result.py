@@ -21,6 +21,13 @@ Arrays have a leading run axis (R), then time samples (S) and tasks (K):
   ``lmms calibrate`` measures the task-conditional observation model of the well-mixed
   levels from it; on disk ``sightings.csv`` (``run,task,`` then :data:`SIGHTINGS_COLUMNS`),
   written only when set.
+- ``region_robots`` (R, S, K, B) or ``None``: with puck sources (embodied level only), the
+  *active* robots on each task whose centre lies in each source's region at each sample,
+  B = sources + 1 buckets: the sources in the scenario's order (a robot in several regions
+  counts in the first), then robots in no source's region. Summed over the buckets it is
+  ``robot_fraction`` x ``alive``. In ``timeseries.csv`` one column per bucket
+  (:func:`region_columns`: ``robots_in_<source name>``, then ``robots_outside_sources``),
+  written only when set.
 
 On disk (:meth:`Result.save` / :meth:`Result.load`) a Result is a directory of
 ``scenario.toml``, ``meta.json``, tidy ``timeseries.csv`` (run, time, task),
@@ -65,6 +72,7 @@ class Result:
     robots_seen: np.ndarray
     meta: dict[str, Any] = field(default_factory=dict)
     sightings: np.ndarray | None = None
+    region_robots: np.ndarray | None = None
 
     @property
     def runs(self) -> int:
@@ -75,8 +83,9 @@ class Result:
         """Write this Result to the directory ``path`` (created if missing) and return it.
 
         Files: ``scenario.toml``, ``meta.json``, ``timeseries.csv`` (header
-        ``run,time,task,robot_fraction,puck_fraction,alive,collected``, one row per run x
-        sample x task, task by name), ``switches.csv`` (``run,window_start,switches``),
+        ``run,time,task,robot_fraction,puck_fraction,alive,collected``, then with
+        ``region_robots`` its :func:`region_columns`; one row per run x sample x task, task
+        by name), ``switches.csv`` (``run,window_start,switches``),
         ``observations.csv`` (``run,observations,pucks_seen,robots_seen``) and ``summary.json``
         (:func:`lmms.metrics.summary`). Floats are written as their shortest exact repr and
         integers as integers, so :meth:`load` gives back equal arrays of the same kind. Each
@@ -115,7 +124,9 @@ class Result:
         _check_runs(d / "observations.csv", obs[0], runs, 1)
 
         ts_path = d / "timeseries.csv"
-        ts = _read_csv(ts_path, TIMESERIES_HEADER)
+        regions = region_columns(scenario)
+        with_regions = bool(regions) and _header_of(ts_path) != ",".join(TIMESERIES_HEADER)
+        ts = _read_csv(ts_path, TIMESERIES_HEADER + (regions if with_regions else ()))
         n = len(ts[0])
         if runs == 0 or n % (runs * k):
             raise ValueError(f"{ts_path}: {n} rows is not runs ({runs}) x samples x tasks ({k})")
@@ -155,6 +166,8 @@ class Result:
             robots_seen=_parse(obs[3]),
             meta=meta,
             sightings=_read_sightings(d / "sightings.csv", names, runs),
+            region_robots=(np.stack([_parse(c) for c in ts[len(TIMESERIES_HEADER):]], axis=-1)
+                           .reshape(runs, s, k, len(regions)) if with_regions else None),
         )
 
     def summary(self) -> dict[str, Any]:
@@ -165,12 +178,13 @@ class Result:
         """The time series as a pandas ``DataFrame`` in long format: the table of
         ``timeseries.csv``, the same columns (``run, time, task, robot_fraction,
         puck_fraction, alive, collected``) and rows (one per run x sample x task, in that
-        order; ``task`` by name), so it equals ``pd.read_csv(DIR + "/timeseries.csv")`` of the
+        order; ``task`` by name), then with ``region_robots`` one column per region bucket
+        (:func:`region_columns`), so it equals ``pd.read_csv(DIR + "/timeseries.csv")`` of the
         saved Result. Needs pandas (``pip install -e ".[xarray]"``, or the ``dev`` extra)."""
         pd = _optional_import("pandas", "Result.to_dataframe")
         r, s, k = np.shape(self.robot_fraction)
         names = np.array([str(x) for x in self.scenario.tasks.names], dtype=object)
-        return pd.DataFrame({
+        cols = {
             "run": np.repeat(np.arange(r, dtype=np.int64), s * k),
             "time": np.tile(np.repeat(np.asarray(self.times), k), r),
             "task": np.tile(names, r * s),
@@ -178,36 +192,45 @@ class Result:
             "puck_fraction": np.asarray(self.puck_fraction).reshape(-1),
             "alive": np.repeat(np.asarray(self.alive).reshape(-1), k),
             "collected": np.asarray(self.collected).reshape(-1),
-        })
+        }
+        if self.region_robots is not None:
+            reg = np.asarray(self.region_robots).reshape(r * s * k, -1)
+            for j, name in enumerate(region_columns(self.scenario)):
+                cols[name] = reg[:, j]
+        return pd.DataFrame(cols)
 
     def to_xarray(self):
         """The time series as an xarray ``Dataset`` with dimensions ``run``, ``time`` (s)
         and ``task`` (coordinates: run indices, sample times, task names):
         ``robot_fraction``, ``puck_fraction`` and ``collected`` (run, time, task), ``alive``
-        (run, time), and ``switches`` (run, window_start: state changes per switch window).
-        ``attrs`` holds the resolved scenario as TOML (``scenario``) and the scalar entries of
-        ``meta``. Needs xarray (``pip install -e ".[xarray]"``)."""
+        (run, time), ``switches`` (run, window_start: state changes per switch window), and
+        with ``region_robots`` also ``region_robots`` (run, time, task, region: the source
+        names, then ``"outside_sources"``). ``attrs`` holds the resolved scenario as TOML
+        (``scenario``) and the scalar entries of ``meta``. Needs xarray
+        (``pip install -e ".[xarray]"``)."""
         xr = _optional_import("xarray", "Result.to_xarray")
         rtk = ("run", "time", "task")
         attrs: dict[str, Any] = {"scenario": dumps_toml(self.scenario)}
         attrs.update({k: v for k, v in self.meta.items()
                       if isinstance(v, (str, int, float)) and not isinstance(v, bool)})
-        return xr.Dataset(
-            {
-                "robot_fraction": (rtk, np.asarray(self.robot_fraction)),
-                "puck_fraction": (rtk, np.asarray(self.puck_fraction)),
-                "collected": (rtk, np.asarray(self.collected)),
-                "alive": (("run", "time"), np.asarray(self.alive)),
-                "switches": (("run", "window_start"), np.asarray(self.switches)),
-            },
-            coords={
-                "run": np.arange(self.runs),
-                "time": np.asarray(self.times),
-                "task": [str(x) for x in self.scenario.tasks.names],
-                "window_start": np.asarray(self.window_starts),
-            },
-            attrs=attrs,
-        )
+        data = {
+            "robot_fraction": (rtk, np.asarray(self.robot_fraction)),
+            "puck_fraction": (rtk, np.asarray(self.puck_fraction)),
+            "collected": (rtk, np.asarray(self.collected)),
+            "alive": (("run", "time"), np.asarray(self.alive)),
+            "switches": (("run", "window_start"), np.asarray(self.switches)),
+        }
+        coords = {
+            "run": np.arange(self.runs),
+            "time": np.asarray(self.times),
+            "task": [str(x) for x in self.scenario.tasks.names],
+            "window_start": np.asarray(self.window_starts),
+        }
+        if self.region_robots is not None:
+            data["region_robots"] = (rtk + ("region",), np.asarray(self.region_robots))
+            coords["region"] = [src.name for src in self.scenario.pucks.sources] + [
+                "outside_sources"]
+        return xr.Dataset(data, coords=coords, attrs=attrs)
 
     # -- internals -------------------------------------------------------------------------
 
@@ -228,6 +251,8 @@ class Result:
         }
         if self.sightings is not None:
             expected["sightings"] = (r, k, len(SIGHTINGS_COLUMNS))
+        if self.region_robots is not None:
+            expected["region_robots"] = (r, s, k, len(region_columns(self.scenario)))
         for name, shape in expected.items():
             got = tuple(np.shape(getattr(self, name)))
             if got != shape:
@@ -254,8 +279,13 @@ class Result:
             alive_col,
             _tokens(np.asarray(self.collected)),
         ]
+        header = TIMESERIES_HEADER
+        if self.region_robots is not None:
+            reg = np.asarray(self.region_robots).reshape(n, -1)
+            cols += [_tokens(reg[:, j]) for j in range(reg.shape[1])]
+            header += region_columns(self.scenario)
         assert all(len(c) == n for c in cols)
-        return _csv_text(TIMESERIES_HEADER, cols)
+        return _csv_text(header, cols)
 
     def _switches_csv(self) -> str:
         r, w = np.shape(self.switches)
@@ -294,6 +324,22 @@ TIMESERIES_HEADER = (
     "collected",
 )
 SWITCHES_HEADER = ("run", "window_start", "switches")
+
+
+def region_columns(scenario: Scenario) -> tuple[str, ...]:
+    """The ``timeseries.csv`` columns of ``Result.region_robots`` for a scenario: one per
+    puck source (``robots_in_<name>``), then ``robots_outside_sources``; none without
+    sources. Why columns, not rows: every other column keeps its meaning and its row."""
+    if not scenario.pucks.sources:
+        return ()
+    return tuple(f"robots_in_{src.name}" for src in scenario.pucks.sources) + (
+        "robots_outside_sources",)
+
+
+def _header_of(path: Path) -> str:
+    """The first line of a text file (its CSV header), without the line break."""
+    with open(path, encoding="utf-8", newline="") as f:
+        return f.readline().rstrip("\r\n")
 OBSERVATIONS_HEADER = ("run", "observations", "pucks_seen", "robots_seen")
 #: Columns of ``Result.sightings`` (last axis) and of ``sightings.csv`` after run and task.
 SIGHTINGS_COLUMNS = ("observations", "pucks_seen", "own_pucks_seen", "robots_seen",
@@ -359,6 +405,8 @@ def concat(results: list[Result]) -> Result:
         meta=copy.deepcopy(first.meta),
         sightings=(cat("sightings") if all(res.sightings is not None for res in results)
                    else None),
+        region_robots=(cat("region_robots") if all(res.region_robots is not None
+                                                    for res in results) else None),
     )
 
 
@@ -399,7 +447,7 @@ def _csv_field(text: str) -> str:
 
 
 def _csv_text(header: tuple[str, ...], cols: list[list[str]]) -> str:
-    lines = [",".join(header)]
+    lines = [",".join(map(_csv_field, header))]
     lines.extend(map(",".join, zip(*cols, strict=True)))
     return "\n".join(lines) + "\n"
 

@@ -620,6 +620,7 @@ def _to_result(sc: Scenario, dims: tuple[int, int], m: dict, sel: slice, meta: d
         robots_seen=m["rseen"][sel].astype(np.int64),
         meta=meta,
         sightings=m["by_task"][sel].astype(np.int64) if "by_task" in m else None,
+        region_robots=m["regions"][sel].astype(np.int64) if "regions" in m else None,
     )
 
 

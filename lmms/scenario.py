@@ -121,18 +121,19 @@ class SourceConfig:
     """One ``[[pucks.sources]]`` table: a region of the floor where ``count`` pucks lie and
     respawn, with its own puck-type shares (m, degrees).
 
-    ``shape = "rectangle"``: centre ``x``, ``y``, ``width`` (along x before rotation),
-    ``height``, ``angle_deg`` (counter-clockwise); ``"disc"``: centre ``x``, ``y`` and
-    ``radius``; ``"polygon"``: ``vertices`` (a simple polygon, in order). Only the region's
-    free floor counts: its pucks are placed, and respawn, inside it where every wall and
-    obstacle is at least the pucks' clearance away (and inside the circle's wall clearance in
-    the paper's arena). Why: patchy worlds (red pucks in one room, green in another) test
-    whether the robots' local histories still track the global shares."""
+    ``shape = "rectangle"``: centre ``x``, ``y``, ``width`` (along x before rotation), ``height``,
+    ``angle_deg`` (counter-clockwise); ``"disc"``: centre ``x``, ``y`` and ``radius``;
+    ``"polygon"``: ``vertices`` (a simple polygon, in order); ``"colour"``: the pixels of the floor
+    plan (``arena.map``) of ``colour`` (coloured pixels are floor). Only the region's free floor
+    counts: its pucks are placed, and respawn, inside it where every wall and obstacle is at least
+    the pucks' clearance away (and inside the circle's wall clearance in the paper's arena). Why:
+    patchy worlds (red pucks in one room, green in another) test whether the robots' local histories
+    still track the global shares."""
 
     #: The source's name (distinct, non-empty): what ``source`` of a ``puck_fractions``
     #: event and the results call it.
     name: str = ""
-    #: "rectangle", "disc" or "polygon".
+    #: "rectangle", "disc", "polygon" or "colour".
     shape: str = "rectangle"
     #: Centre of a rectangle or disc, m.
     x: float = 0.0
@@ -145,6 +146,9 @@ class SourceConfig:
     radius: float = 1.0
     #: Polygon corners [[x, y], ...], m, in order, no edges crossing.
     vertices: list[list[float]] = field(default_factory=list)
+    #: ``shape = "colour"``: the floor plan's (``arena.map``) pixels of this colour
+    #: ("#rrggbb" or a colour name, compared at 8 bits a channel) form the region.
+    colour: str = ""
     #: Pucks of this source (>= 1); the sources' counts add up to ``pucks.count``.
     count: int = 1
     #: Share of this source's pucks of each type at t = 0 (one per task). Empty (default):
@@ -1372,10 +1376,10 @@ def _check_bodies_fit(a: ArenaConfig, r: RobotsConfig, p: PucksConfig,
 
 def _check_sources(sc: Scenario) -> None:
     """Puck sources (``pucks.sources``): at most :data:`lmms.arena.MAX_SOURCES`, distinct
-    non-empty names, a known shape with positive sizes (a simple polygon), counts adding up
-    to ``pucks.count``, shares (if given) one per task; each region has free floor at the
-    pucks' clearance making up at least :data:`lmms.arena.MIN_SOURCE_FREE` of where its
-    respawns draw (so respawn finds a spot), and room for its pucks."""
+    non-empty names, a known shape with positive sizes (a simple polygon; a colour of the
+    floor plan that some of its pixels have), counts adding up to ``pucks.count``, shares
+    (if given) one per task; each region has free floor at the pucks' clearance (with
+    respawn fallback cells on it: :func:`lmms.arena.fallback`), and room for its pucks."""
     srcs = sc.pucks.sources
     if not srcs:
         return
@@ -1383,43 +1387,25 @@ def _check_sources(sc: Scenario) -> None:
              f"pucks.sources must have at most {arena_geometry.MAX_SOURCES} entries, got "
              f"{len(srcs)}")
     names = [src.name for src in srcs]
+    for i, src in enumerate(srcs):
+        _check_source_shape(sc, i, src, names)
     geom = arena_geometry.build(sc.arena)
     clear = max(sc.pucks.diameter / 2, sc.pucks.wall_clearance)
     fp = _footprint(sc.pucks.diameter)
+    lim = geom.circle - clear if geom.circle is not None else None
+    fbs = arena_geometry.fallbacks(sc.arena, srcs, clear, lim)
     for i, src in enumerate(srcs):
         n = f"pucks.sources[{i}]"
-        _require(src.name.strip() != "", f"{n}.name must be a non-empty string, got "
-                 f"{src.name!r}")
-        _require(names.index(src.name) == i, f"{n}.name={src.name!r} is not distinct "
-                 f"(pucks.sources[{names.index(src.name)}] has it too)")
-        _require(src.shape in arena_geometry.SOURCE_SHAPES,
-                 f"{n}.shape must be one of {', '.join(arena_geometry.SOURCE_SHAPES)}, got "
-                 f"{src.shape!r}")
-        if src.shape == "rectangle":
-            _positive(f"{n}.width", src.width)
-            _positive(f"{n}.height", src.height)
-        elif src.shape == "disc":
-            _positive(f"{n}.radius", src.radius)
-        else:
-            for k, v in enumerate(src.vertices):
-                _require(len(v) == 2, f"{n}.vertices[{k}] must be a point [x, y], got {v!r}")
-            why = arena_geometry.polygon_problem(src.vertices)
-            _require(why is None, f"{n}.vertices {why}")
-        _at_least(f"{n}.count", src.count, 1)
-        if src.fractions:
-            _fractions(f"{n}.fractions", src.fractions, sc.n_tasks)
-        region = arena_geometry.source_region(src)
+        region = arena_geometry.source_region(src, sc.arena)
         free, share = arena_geometry.source_free(geom, region, clear)
-        where = (f"{n} ({src.name!r}, a {src.shape}) has "
-                 if src.shape == "polygon" else
-                 f"{n} ({src.name!r}, a {src.shape} at ({src.x!r}, {src.y!r})) has ")
-        _require(share > 0, where + "no free floor at the pucks' clearance "
-                 f"(pucks.wall_clearance={sc.pucks.wall_clearance!r} m from every wall and "
-                 "obstacle): it lies outside the arena, inside obstacles or too near walls")
-        _require(share >= arena_geometry.MIN_SOURCE_FREE, where + f"free floor on only "
-                 f"{100 * share:.3g} % of its region at the pucks' clearance (at least "
-                 f"{100 * arena_geometry.MIN_SOURCE_FREE:g} % is needed: respawn draws in "
-                 "the region); shrink it to the free floor")
+        where = {"polygon": f"{n} ({src.name!r}, a polygon) has ",
+                 "colour": f"{n} ({src.name!r}, the colour {src.colour!r} of arena.map) has "
+                 }.get(src.shape, f"{n} ({src.name!r}, a {src.shape} at ({src.x!r}, "
+                                  f"{src.y!r})) has ")
+        _require(share > 0 and len(fbs[i].centres) > 0, where + "no free floor at the "
+                 f"pucks' clearance (pucks.wall_clearance={sc.pucks.wall_clearance!r} m from "
+                 "every wall and obstacle): it lies outside the arena, inside obstacles or "
+                 "too near walls")
         _require(src.count * fp <= _FIT_SHARE * free,
                  f"{n}.count={src.count} pucks of diameter {sc.pucks.diameter!r} do not fit "
                  f"in the {free:.4g} m^2 of free floor of source {src.name!r} (at most "
@@ -1427,6 +1413,47 @@ def _check_sources(sc: Scenario) -> None:
     total = sum(int(src.count) for src in srcs)
     _require(total == sc.pucks.count, f"pucks.sources counts add up to {total}, not to "
              f"pucks.count={sc.pucks.count}: every puck belongs to one source")
+
+
+def _check_source_shape(sc: Scenario, i: int, src: SourceConfig, names: list[str]) -> None:
+    """``pucks.sources[i]``'s name, shape and its sizes, count and shares."""
+    n = f"pucks.sources[{i}]"
+    _require(src.name.strip() != "", f"{n}.name must be a non-empty string, got "
+             f"{src.name!r}")
+    _require(names.index(src.name) == i, f"{n}.name={src.name!r} is not distinct "
+             f"(pucks.sources[{names.index(src.name)}] has it too)")
+    _require(src.shape in arena_geometry.SOURCE_SHAPES,
+             f"{n}.shape must be one of {', '.join(arena_geometry.SOURCE_SHAPES)}, got "
+             f"{src.shape!r}")
+    if src.shape == "rectangle":
+        _positive(f"{n}.width", src.width)
+        _positive(f"{n}.height", src.height)
+    elif src.shape == "disc":
+        _positive(f"{n}.radius", src.radius)
+    elif src.shape == "colour":
+        _require(sc.arena.shape == "map", f"{n}.shape='colour' takes a colour of the floor "
+                 f"plan, but arena.shape is {sc.arena.shape!r} (a colour needs "
+                 "arena.shape = 'map')")
+        try:
+            rgb = arena_geometry.colour_rgb(src.colour)
+        except ValueError:
+            raise ScenarioError(f"{n}.colour must be a colour ('#rrggbb' or a colour name), "
+                                f"got {src.colour!r}") from None
+        if not arena_geometry.map_colour_mask(sc.arena.map, rgb).any():
+            have = arena_geometry.map_colours(sc.arena.map)
+            raise ScenarioError(
+                f"{n}.colour={src.colour!r}: no pixel of arena.map={sc.arena.map!r} has this "
+                "colour (" + (f"its coloured pixels are {', '.join(have[:6])}"
+                              + (", ..." if len(have) > 6 else "") if have else
+                              "it has no coloured pixel") + ")")
+    else:
+        for k, v in enumerate(src.vertices):
+            _require(len(v) == 2, f"{n}.vertices[{k}] must be a point [x, y], got {v!r}")
+        why = arena_geometry.polygon_problem(src.vertices)
+        _require(why is None, f"{n}.vertices {why}")
+    _at_least(f"{n}.count", src.count, 1)
+    if src.fractions:
+        _fractions(f"{n}.fractions", src.fractions, sc.n_tasks)
 
 
 def _puck_floor(a: ArenaConfig, p: PucksConfig) -> float:
@@ -1498,7 +1525,8 @@ _KIND_FIELDS = {"x": ("disc", "rectangle"), "y": ("disc", "rectangle"), "radius"
 
 _SOURCE_FIELDS = {"x": ("rectangle", "disc"), "y": ("rectangle", "disc"),
                   "width": ("rectangle",), "height": ("rectangle",),
-                  "angle_deg": ("rectangle",), "radius": ("disc",), "vertices": ("polygon",)}
+                  "angle_deg": ("rectangle",), "radius": ("disc",), "vertices": ("polygon",),
+                  "colour": ("colour",)}
 
 
 def _written(obj: Any, name: str) -> bool:

@@ -374,14 +374,14 @@ def test_puck_sources_round_trip_and_set_the_shares_in_force():
      "floor at the pucks' clearance"),
     ({2: {"x": 4.0, "y": -2.5, "radius": 0.7}}, "pucks.sources[2] ('north', a disc at (4.0, "
      "-2.5)) has no free floor"),
-    ({0: {"width": 5.0, "height": 0.8, "x": -4.5, "y": 1.5, "angle_deg": 0.0}},
-     "pucks.sources[0] ('west', a rectangle at (-4.5, 1.5)) has free floor on only 8.92 % of "
-     "its region"),
     ({0: {"count": 7}}, "pucks.sources counts add up to 15, not to pucks.count=16"),
     ({1: {"name": "west"}}, "pucks.sources[1].name='west' is not distinct"),
     ({1: {"vertices": [[1.0, -4.0], [6.0, 4.0], [6.0, -4.0], [1.0, 4.0]]}},
      "pucks.sources[1].vertices is self-intersecting"),
-    ({2: {"shape": "blob"}}, "pucks.sources[2].shape must be one of rectangle, disc, polygon"),
+    ({2: {"shape": "blob"}}, "pucks.sources[2].shape must be one of rectangle, disc, polygon, "
+     "colour"),
+    ({2: {"shape": "colour", "colour": "#ff0000"}}, "pucks.sources[2].shape='colour' takes a "
+     "colour of the floor plan, but arena.shape is 'rectangle'"),
     ({0: {"fractions": [0.5]}}, "pucks.sources[0].fractions must have 2 entries"),
     ({2: {"count": 12}, 0: {"count": 0}}, "pucks.sources[0].count must be >= 1"),
     ({"event": {"time": 10.0, "puck_fractions": [0.5, 0.5], "source": "south"}},
@@ -426,13 +426,28 @@ def test_puck_sources_in_the_paper_circle_and_the_well_mixed_levels():
     assert res.puck_fraction[0, [0, -1], 0] == pytest.approx(want)
 
 
+def _region_counts(sc, st) -> np.ndarray:
+    """(E, K, sources + 1): the active robots on each task in each source's region (the
+    first holding it), then in none, from the state's positions (host side, float64)."""
+    regions = [arena.source_region(src, sc.arena) for src in sc.pucks.sources]
+    E, N = st["rx"].shape
+    bucket = np.full((E, N), len(regions))
+    for k in reversed(range(len(regions))):
+        inside = regions[k].inside(st["rx"].ravel(), st["ry"].ravel()).reshape(E, N)
+        bucket[inside] = k
+    out = np.zeros((E, sc.n_tasks, len(regions) + 1), np.int64)
+    for e, i in zip(*np.nonzero(st["alive"] == 1), strict=True):
+        out[e, st["task"][e, i], bucket[e, i]] += 1
+    return out
+
+
 def _check_sources(w, st, geom, where):
     """Every source's pucks inside its region at the clearance; returns each source's type
     counts (summed over environments)."""
     counts = []
     for (name, lo, hi), src in zip(w.puck_sources(), w.sc.pucks.sources, strict=True):
         x, y = st["px"][:, lo:hi].ravel(), st["py"][:, lo:hi].ravel()
-        assert arena.source_region(src).inside(x, y).all(), (where, name)
+        assert arena.source_region(src, w.sc.arena).inside(x, y).all(), (where, name)
         assert arena.floor_parity(geom, x, y).all(), (where, name)
         assert arena.clearance(geom, x, y).min() >= w.puck_clear - 1e-4, (where, name)
         counts.append(np.bincount(st["ptype"][:, lo:hi].ravel(), minlength=2).tolist())
@@ -445,7 +460,9 @@ def test_pucks_of_a_source_respawn_inside_it_in_both_drivers(ti_runtime):
     compiles, and the maze test's closed worlds are taken from the pool): every
     250 ticks each source's pucks lie inside its region on free floor at the clearance, its
     type counts unchanged; a puck_fractions event naming one source
-    recolours that source's pucks only; the drivers agree bit for bit."""
+    recolours that source's pucks only; at every sample the robots per task per region
+    (``metrics()["regions"]``) are those of the robots' positions, and sum to the robots
+    per task; the drivers agree bit for bit."""
     from lmms.runner import apply_event
 
     sc = maze_sources([{"time": 150.0, "puck_fractions": [0.6, 0.4], "source": "east"}])
@@ -468,8 +485,49 @@ def test_pucks_of_a_source_respawn_inside_it_in_both_drivers(ti_runtime):
             other = worlds["robot"].state()
             for key in st:
                 assert np.array_equal(st[key], other[key]), (chunk, key)
+            s = 250 * (chunk + 1) // worlds["env"].ticks_per_sample
+            if 250 * (chunk + 1) % worlds["env"].ticks_per_sample == 0:
+                want_regions = _region_counts(sc, st)
+                for w in worlds.values():
+                    assert np.array_equal(w.metrics()["regions"][:, s], want_regions), chunk
         m = worlds["env"].metrics()
         assert m["collected"].sum() > 20 and m["respawn_fail"].sum() == 0
+        assert np.array_equal(m["regions"].sum(axis=-1), m["robots"])
+        assert m["regions"][..., :3].sum() > 0 and m["regions"][..., 3].sum() > 0
+        assert np.array_equal(m["regions"], worlds["robot"].metrics()["regions"])
+    finally:
+        for w in worlds.values():
+            w.close()
+
+
+def test_a_failed_respawn_lands_on_free_floor_in_both_drivers(ti_runtime):
+    """One source of all 16 pucks, a 120 m square over the 14 m x 10 m maze (free floor on
+    about 0.8 % of it: 64 draws all miss more than half the time): every failed respawn
+    (counted) goes to a fallback cell, so after every 250 ticks every puck lies on free
+    floor at the clearance and inside the arena, in both drivers, bit for bit alike (the
+    maze's engines)."""
+    d = to_dict(maze())
+    d["pucks"]["sources"] = [{"name": "all", "shape": "rectangle", "x": 0.0, "y": 0.0,
+                              "width": 120.0, "height": 120.0, "count": 16}]
+    sc = from_dict(d)
+    geom = arena.build(sc.arena)
+    worlds = _maze_pair(sc, 11)
+    try:
+        for w in worlds.values():
+            w.reset()
+        for chunk in range(4):
+            for w in worlds.values():
+                w.advance(250)
+            st = worlds["env"].state()
+            _check_sources(worlds["env"], st, geom, chunk)
+            other = worlds["robot"].state()
+            for key in st:
+                assert np.array_equal(st[key], other[key]), (chunk, key)
+        m = worlds["env"].metrics()
+        # about 0.56 of the respawns fail: with ~50 collected, none failing is a 1e-17 chance
+        assert m["collected"].sum() > 20
+        assert m["respawn_fail"].sum() >= 0.25 * m["collected"].sum()
+        assert np.array_equal(m["respawn_fail"], worlds["robot"].metrics()["respawn_fail"])
     finally:
         for w in worlds.values():
             w.close()
@@ -542,6 +600,148 @@ def test_bad_floor_plans_are_refused_naming_the_field(tmp_path, arena_text, need
     with pytest.raises(ScenarioError) as err:
         load_scenario(tmp_path / "sc.toml")
     assert needle in str(err.value) and "\n" not in str(err.value)
+
+
+RED, GREEN = (1.0, 0.0, 0.0), (0.0, 128 / 255, 0.0)
+
+
+def colour_plan(path, res: float = 1.4, more=()) -> Scenario:
+    """The floor plan of :func:`_plan` (a wall down column 4 with a door in rows 6-7) with a
+    red patch (rows 1-3, columns 0-2) and a green one (rows 1-6, columns 6-8), ``res`` m a
+    pixel, the maze's obstacles but its first wall on top (at 1.4 m a pixel the maze's
+    engine: 14 m x 11.2 m), 6 red pucks on the red pixels and 10 green on the green."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.image
+
+    img = np.ones((8, 10, 3))
+    img[:, 4] = 0.0
+    img[6:8, 4] = 1.0
+    img[1:4, 0:3] = RED
+    img[1:7, 6:9] = GREEN
+    for r, c, rgb in more:
+        img[r, c] = rgb
+    matplotlib.image.imsave(path, img)
+    d = to_dict(maze())
+    d["arena"] = {"shape": "map", "map": str(path), "map_resolution": res,
+                  "obstacles": [dict(o) for o in MAZE_OBSTACLES[1:]]}
+    d["pucks"]["sources"] = [
+        {"name": "red", "shape": "colour", "colour": "#ff0000", "count": 6,
+         "fractions": [1.0, 0.0]},
+        {"name": "green", "shape": "colour", "colour": "#008000", "count": 10,
+         "fractions": [0.0, 1.0]}]
+    return from_dict(d)
+
+
+def test_puck_sources_by_colour_of_the_floor_plan(tmp_path, ti_runtime):
+    """A source by colour is exactly its pixels (coloured pixels are floor, the walls stay
+    the dark grey pixels), round-trips through TOML, and in the kernels (the maze's engine:
+    nothing compiles) its pucks are placed and respawn on its pixels' free floor, with the
+    robots per region counted as their positions say."""
+    from lmms.kernels.world import World
+
+    sc = colour_plan(tmp_path / "colours.png")
+    assert loads_toml(dumps_toml(sc)) == sc
+    assert 'shape = "colour"\ncolour = "#ff0000"\ncount = 6\n' in dumps_toml(sc)
+    g = arena.build(sc.arena)
+    rows, cols = np.mgrid[0:8, 0:10]
+    x, y = -7.0 + (cols + 0.5) * 1.4, 5.6 - (rows + 0.5) * 1.4
+    wall = (cols == 4) & (rows < 6)
+    plan = arena.outline_geometry(sc.arena)  # the pixels' walls (no obstacles)
+    assert len(plan.caps) == 8
+    assert (arena.floor_parity(plan, x.ravel(), y.ravel()) == ~wall.ravel()).all()
+    red = arena.source_region(sc.pucks.sources[0], sc.arena)
+    assert (red.inside(x.ravel(), y.ravel()) == ((rows < 4) & (rows >= 1) & (cols < 3)).ravel()
+            ).all()
+    assert red.area == pytest.approx(9 * 1.4 ** 2) and len(red.edges) == 4
+    green = arena.source_region(sc.pucks.sources[1], sc.arena)
+    assert green.inside([3.5], [0.0])[0] and not green.inside([-3.5], [3.0])[0]
+    w = World(sc, E, seed=3, driver="env")
+    try:
+        assert w.engine_key() == World._configured(maze(), E, driver="env").engine_key()
+        w.reset()
+        collected = 0
+        for chunk in range(4):
+            w.advance(250)
+            st = w.state()
+            _check_sources(w, st, g, chunk)
+            if chunk % 2 == 1:
+                s = 250 * (chunk + 1) // w.ticks_per_sample
+                assert np.array_equal(w.metrics()["regions"][:, s], _region_counts(sc, st))
+        m = w.metrics()
+        collected = int(m["collected"].sum())
+        assert collected > 5 and m["respawn_fail"].sum() == 0
+    finally:
+        w.close()
+
+
+@pytest.mark.parametrize("change,needle", [
+    ({"colour": "#0000ff"}, "pucks.sources[0].colour='#0000ff': no pixel of arena.map="),
+    ({"colour": "reddish"}, "pucks.sources[0].colour must be a colour ('#rrggbb' or a colour "
+     "name), got 'reddish'"),
+    ({"colour": "#00ff00"}, "pucks.sources[0] ('red', the colour '#00ff00' of arena.map) has "
+     "no free floor"),
+])
+def test_bad_colour_sources_are_refused_naming_the_field(tmp_path, change, needle):
+    """No pixel of the colour (the message lists the map's colours), not a colour, and a
+    colour whose pixels have no free floor (one 1.4 m pixel boxed in by wall pixels and the
+    image's border, 0.75 m of clearance)."""
+    sc = colour_plan(tmp_path / "colours.png", more=[(7, 9, (0.0, 1.0, 0.0)),
+                                                     (6, 9, (0.0, 0.0, 0.0)),
+                                                     (7, 8, (0.0, 0.0, 0.0))])
+    d = to_dict(sc)
+    d["pucks"]["wall_clearance"] = 0.75
+    d["pucks"]["sources"][0].update(change)
+    with pytest.raises(ScenarioError) as err:
+        from_dict(d)
+    assert needle in str(err.value) and "\n" not in str(err.value)
+    if "no pixel" in needle:
+        assert "its coloured pixels are #008000, #ff0000, #00ff00" in str(err.value)
+
+
+def test_region_columns_of_timeseries_round_trip(tmp_path):
+    """With puck sources, timeseries.csv has a robots_in_<source> column per source and a
+    robots_outside_sources column (the rows as without: run x time x task); load gives
+    the counts back, to_dataframe equals the file, concat joins them; without sources the
+    file is as it was."""
+    import pandas as pd
+
+    from lmms.result import Result, concat
+
+    sc = maze_sources()
+    R, S, K = 2, 3, 2
+    g = np.random.default_rng(4)
+    reg = g.integers(0, 5, size=(R, S, K, 4))
+    robots = reg.sum(-1)
+    alive = robots.sum(-1)
+    res = Result(scenario=sc, times=np.arange(S) * 10.0,
+                 robot_fraction=robots / alive[..., None], puck_fraction=np.full((R, S, K), 0.5),
+                 alive=alive, collected=g.integers(0, 3, size=(R, S, K)),
+                 window_starts=np.zeros(1), switches=np.zeros((R, 1), np.int64),
+                 observations=np.ones(R, np.int64), pucks_seen=np.ones(R, np.int64),
+                 robots_seen=np.ones(R, np.int64), region_robots=reg)
+    res.save(tmp_path / "r")
+    head = (tmp_path / "r" / "timeseries.csv").read_text().splitlines()[0]
+    assert head == ("run,time,task,robot_fraction,puck_fraction,alive,collected,"
+                    "robots_in_west,robots_in_east,robots_in_north,robots_outside_sources")
+    back = Result.load(tmp_path / "r")
+    assert np.array_equal(back.region_robots, reg)
+    pd.testing.assert_frame_equal(back.to_dataframe(),
+                                  pd.read_csv(tmp_path / "r" / "timeseries.csv"))
+    assert concat([back, back]).region_robots.shape == (2 * R, S, K, 4)
+    try:
+        import xarray  # noqa: F401  (optional: the xarray extra)
+    except ImportError:
+        pass
+    else:
+        ds = back.to_xarray()
+        assert ds["region_robots"].sel(region="outside_sources").shape == (R, S, K)
+    res.region_robots = None
+    res.save(tmp_path / "plain")
+    assert Result.load(tmp_path / "plain").region_robots is None
+    assert (tmp_path / "plain" / "timeseries.csv").read_text().splitlines()[0] == (
+        "run,time,task,robot_fraction,puck_fraction,alive,collected")
 
 
 def test_render_draws_a_floor_plan_and_the_puck_sources():
