@@ -12,7 +12,8 @@ marks the puck grids for a rebuild.
 - :meth:`PerturbationsMixin.add_robots`: new robots in empty slots, at random free spots,
   with empty histories;
 - :meth:`PerturbationsMixin.set_puck_count`: pucks removed at random or added at random
-  free spots, keeping the current type shares.
+  free spots, keeping the current type shares (:meth:`PerturbationsMixin.set_source_count`:
+  those of one puck source, in its slots and region).
 """
 
 import math
@@ -86,34 +87,52 @@ class PerturbationsMixin:
         """Environment ``e`` gets ``count`` pucks: the type counts are those nearest to
         ``fractions`` (default: the current type shares; largest remainder); surplus pucks of
         a type are removed at random, missing ones added at uniform random free spots (within
-        the wall clearance, clear of robots and pucks) in the lowest empty slots."""
+        the wall clearance, clear of robots and pucks) in the lowest empty slots. With puck
+        sources use :meth:`set_source_count`."""
         if self.sc.pucks.sources:
-            raise ValueError("changing the puck count with puck sources (pucks.sources) is "
-                             "not built: a source's pucks keep its count")
+            raise ValueError("with puck sources (pucks.sources) a source's count changes: "
+                             "set_source_count")
+        if int(count) > self.P:
+            raise ValueError(f"no room for {count} pucks: capacity {self.P}")
+        self._set_count_in(e, 0, self.P, count, g, fractions, self.puck_region())
+
+    def set_source_count(self, e: int, k: int, count: int, g: np.random.Generator,
+                         fractions=None) -> None:
+        """Puck source ``k`` of environment ``e`` gets ``count`` pucks, in its slots
+        (:func:`lmms.scenario.source_slots`), as :meth:`set_puck_count` does for all of them:
+        new ones on its region's free floor, clear of robots and of every puck."""
+        _, lo, hi = self.puck_sources()[k]
+        if int(count) > hi - lo:
+            raise ValueError(f"no room for {count} pucks in source {k}: {hi - lo} slots")
+        self._set_count_in(e, lo, hi, count, g, fractions, self.source_placement(k))
+
+    def _set_count_in(self, e: int, lo: int, hi: int, count: int, g: np.random.Generator,
+                      fractions, region) -> None:
+        """The pucks of slots [lo, hi) of environment ``e`` become ``count`` (see
+        :meth:`set_puck_count`); new ones drawn on ``region``."""
         st = self.state()
         types = st["ptype"][e]
-        have = np.bincount(types[types >= 0], minlength=self.K)
+        mine = types[lo:hi]  # a view: changes go into ``types``
+        have = np.bincount(mine[mine >= 0], minlength=self.K)
         if fractions is None:
             if have.sum() == 0:
                 raise ValueError("no pucks left to take the type shares from")
             fractions = have / have.sum()
         want = target_counts(int(count), fractions)
-        if int(count) > self.P:
-            raise ValueError(f"no room for {count} pucks: capacity {self.P}")
         for k in range(self.K):
             if want[k] < have[k]:
-                idx = np.flatnonzero(types == k)
-                types[g.choice(idx, size=have[k] - want[k], replace=False)] = -1
+                idx = np.flatnonzero(mine == k)
+                mine[g.choice(idx, size=have[k] - want[k], replace=False)] = -1
         add = np.repeat(np.arange(self.K, dtype=np.int32), np.maximum(0, want - have))
         if len(add):
-            free = np.flatnonzero(types < 0)[:len(add)]
+            free = lo + np.flatnonzero(mine < 0)[:len(add)]
             robots = st["alive"][e] != 0
             keep = types >= 0
             x, y = placement.place_free(
                 g, len(add), self.puck_lim, st["rx"][e, robots], st["ry"][e, robots],
                 self.RR + self.PR, 2.0 * self.PR,
                 more=((st["px"][e, keep], st["py"][e, keep], 2.0 * self.PR),),
-                region=self.puck_region())
+                region=region)
             st["px"][e, free], st["py"][e, free] = x, y
             types[free] = add
         st["ptype"][e] = types

@@ -116,7 +116,7 @@ class WallsMixin:
     def _fill_sources(self, pad) -> None:
         """Copy the puck sources (:func:`lmms.arena.source_region`) into the source fields:
         their number (0: uniform respawn), region kinds and numbers, puck slot ranges
-        (:meth:`lmms.scenario.PucksConfig.source_slots`) and polygon edges."""
+        (:func:`lmms.scenario.source_slots`) and polygon edges."""
         import numpy as np
 
         from lmms import arena
@@ -124,7 +124,9 @@ class WallsMixin:
         srcs = self.sc.pucks.sources
         cap = self._logical[id(self.src_kind)][0]
         regions = [arena.source_region(src, self.sc.arena) for src in srcs]
-        slots = self.sc.pucks.source_slots()
+        from lmms.scenario import source_slots
+
+        slots = source_slots(self.sc)
         self.store(self.src_n, np.array([len(srcs)], np.int32))
         self.store(self.src_kind, pad([r.kind for r in regions], cap, np.int32))
         f = np.zeros((cap, 6), np.float32)
@@ -168,7 +170,9 @@ class WallsMixin:
         srcs = self.sc.pucks.sources
         if not srcs:
             return None
-        return [(src.name, lo, hi) for src, (lo, hi) in zip(srcs, self.sc.pucks.source_slots(),
+        from lmms.scenario import source_slots
+
+        return [(src.name, lo, hi) for src, (lo, hi) in zip(srcs, source_slots(self.sc),
                                                              strict=True)]
 
     def source_placement(self, k: int):

@@ -33,6 +33,7 @@ import time
 import numpy as np
 import taichi as ti
 
+from lmms import scenario
 from lmms.kernels import placement, runtime
 from lmms.kernels.behaviours import (  # noqa: F401  (the behaviour codes, re-exported)
     AVOIDING,
@@ -188,7 +189,9 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
         self._rule_given = rule_table
         self._size(sc, n_envs, seed, run_ids, puck_histories, robot_histories)
         self.N = max(self.n_robots0, int(robot_capacity or 0))
-        self.P = max(self.n_pucks0, int(puck_capacity or 0))
+        # with puck sources, each source's slots hold its largest count over the schedule
+        self.P = max(self.n_pucks0, int(puck_capacity or 0),
+                     scenario.puck_capacity(sc) if sc.pucks.sources else 0)
         # run-time numbers (SI units, radians), each concept's own; the order matters only
         # where one derives from another (grids need the sensor and motion reach)
         self._configure_physics(sc)
@@ -351,9 +354,11 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
         """Environment ``e``'s pucks with puck sources: each source's in its slots, on its
         region's free floor, clear of the robots at (x, y) and of the pucks placed before,
         its types from its own shares (in source order, from the one generator ``gp``)."""
-        for k, (src, (lo, hi)) in enumerate(zip(self.sc.pucks.sources,
-                                                self.sc.pucks.source_slots(), strict=True)):
-            px, py = st["px"][e, :lo], st["py"][e, :lo]
+        for k, (src, (lo, _)) in enumerate(zip(self.sc.pucks.sources,
+                                               scenario.source_slots(self.sc), strict=True)):
+            hi = lo + int(src.count)  # the rest of its slots: for pucks events to fill
+            placed = st["ptype"][e, :lo] >= 0
+            px, py = st["px"][e, :lo][placed], st["py"][e, :lo][placed]
             qx, qy = placement.place_free(
                 gp, hi - lo, self.puck_lim, x, y, self.RR + self.PR, 2.0 * self.PR,
                 more=((px, py, 2.0 * self.PR),), region=self.source_placement(k))

@@ -56,9 +56,16 @@ from lmms.scenario import (
     loads_toml,
     puck_capacity,
     robot_capacity,
+    split_count,
     validate,
 )
-from lmms.schedule import RECOLOUR_TAG, event_rng, recolour_plan, shares_in_force
+from lmms.schedule import (
+    RECOLOUR_TAG,
+    event_rng,
+    recolour_plan,
+    shares_in_force,
+    source_shares_in_force,
+)
 from lmms.version import __version__
 
 #: Env-ticks per physics chunk: about a quarter to half a second of work on a small CPU.
@@ -528,7 +535,8 @@ def _run_timeline(world, sc: Scenario, processes, on_advance, start_tick: int = 
 def _schedule_process(tl: Timeline):
     """Apply the scenario's schedule events at their times."""
     sc = tl.scenario
-    shares = shares_in_force(sc)
+    # the shares a pucks event keeps: of all pucks, or with puck sources of each source
+    shares = source_shares_in_force(sc) if sc.pucks.sources else shares_in_force(sc)
     for k in range(tl.events_done, len(sc.schedule.events)):
         ev = sc.schedule.events[k]
         yield tl.env.timeout(max(0.0, ev.time - tl.env.now))
@@ -544,7 +552,8 @@ def apply_event(world, sc: Scenario, ev: Event, event_index: int,
     spots, which pucks go or where new ones lie) come from
     :func:`lmms.schedule.event_rng` keyed by (seed, run, ``event_index``), so they do not
     depend on threads, drivers or how the runs are split over processes. ``shares``: the puck
-    shares in force (for :class:`~lmms.scenario.SetPuckCount`; default: the current ones).
+    shares in force (for :class:`~lmms.scenario.SetPuckCount`; default: the current ones;
+    with puck sources one list per source: :func:`set_source_counts`).
     A user SimPy process may call this too (``apply_event(tl.world, tl.scenario, ev, k)``,
     with a ``k`` of its own, distinct from the schedule's indices); the world's capacity must
     leave room for added robots or pucks (``World(robot_capacity=, puck_capacity=)``).
@@ -571,12 +580,36 @@ def apply_event(world, sc: Scenario, ev: Event, event_index: int,
             else:
                 tasks = np.full(ev.count, names.index(ev.task))
             world.add_robots(e, tasks, g)
+    elif isinstance(ev, SetPuckCount) and sc.pucks.sources:
+        set_source_counts(world, sc, ev, event_index, shares)
     elif isinstance(ev, SetPuckCount):
         for e in range(world.E):
             g = event_rng(world.host_seed, world.run_ids[e], event_index)
             world.set_puck_count(e, ev.count, g, shares)
     else:
         raise TypeError(f"not a schedule event: {ev!r}")
+
+
+def set_source_counts(world, sc: Scenario, ev: SetPuckCount, event_index: int,
+                      shares=None) -> None:
+    """A ``pucks`` event with puck sources, in every environment of ``world``: source
+    ``ev.source`` gets ``ev.count`` pucks, or (no source) the sources' counts now are split
+    to add up to ``ev.count`` (:func:`lmms.scenario.split_count`); each source that changes
+    keeps its shares (``shares``: one list per source, the shares in force,
+    :func:`lmms.schedule.source_shares_in_force`; default: its pucks' current shares)."""
+    names = [src.name for src in sc.pucks.sources]
+    types = world.state()["ptype"]
+    for e in range(world.E):
+        g = event_rng(world.host_seed, world.run_ids[e], event_index)
+        now = [int((types[e, lo:hi] >= 0).sum()) for _, lo, hi in world.puck_sources()]
+        new = list(now)
+        if ev.source is None:
+            new = split_count(ev.count, now)
+        else:
+            new[names.index(ev.source)] = int(ev.count)
+        for k in range(len(names)):
+            if new[k] != now[k]:
+                world.set_source_count(e, k, new[k], g, None if shares is None else shares[k])
 
 
 def recolour(world, fractions, event_index: int = 0, source: str | None = None) -> None:

@@ -195,15 +195,6 @@ class PucksConfig:
     #: respawn anywhere on the free floor.
     sources: list[SourceConfig] = field(default_factory=list)
 
-    def source_slots(self) -> list[tuple[int, int]]:
-        """(first, end) puck slot of each source, in order: the kernels keep a source's
-        pucks in consecutive slots, so a puck's slot says which region it respawns in."""
-        out, lo = [], 0
-        for src in self.sources:
-            out.append((lo, lo + int(src.count)))
-            lo += int(src.count)
-        return out
-
 
 @dataclass
 class TasksConfig:
@@ -394,10 +385,16 @@ class AddRobots:
 class SetPuckCount:
     """At ``time`` seconds the number of pucks (all types) becomes ``count``: the type counts
     nearest to the puck shares in force (largest remainder); surplus pucks of a type are removed
-    at random, missing ones placed at random free spots."""
+    at random, missing ones placed at random free spots.
+
+    With puck sources (``pucks.sources``): ``source`` names the one source whose count
+    becomes ``count`` (inside its region, at its shares in force); unset, ``count`` is the new
+    total, split over the sources in proportion to their counts in force (largest remainder:
+    :func:`source_counts_in_force`)."""
 
     time: float
     count: int
+    source: str | None = None
 
 
 #: One schedule event: a change of puck shares, a failure, new robots or a new puck count.
@@ -726,17 +723,17 @@ def _event_action(d: Mapping, name: str, time: float, actions: dict[str, type]) 
         raise ScenarioError(f"{name} has {what}: give exactly one of {', '.join(actions)}")
     key = given[0]
     cls = actions[key]
+    source = _value(d.get("source"), str | None, f"{name}.source")
     if cls is ProportionChange:
-        source = _value(d.get("source"), str | None, f"{name}.source")
         return ProportionChange(time, _value(d[key], list[float], f"{name}.{key}"), source)
-    if "source" in d:
-        raise ScenarioError(f"{name}.source belongs to puck_fractions events (which source's "
-                            f"shares change), not to {key} events")
+    if source is not None and cls is not SetPuckCount:
+        raise ScenarioError(f"{name}.source belongs to puck_fractions and pucks events (which "
+                            f"source's shares or count change), not to {key} events")
     table, where = d[key], f"{name}.{key}"
     if not isinstance(table, Mapping):
         raise ScenarioError(f"{where} must be a table, e.g. {{ count = 5 }}, got {_show(table)}")
     hints = _hints(cls)
-    names = [f.name for f in fields(cls) if f.name != "time"]
+    names = [f.name for f in fields(cls) if f.name not in ("time", "source")]
     for k in table:
         if k not in names:
             raise _unknown_key(where, str(k), names)
@@ -744,6 +741,8 @@ def _event_action(d: Mapping, name: str, time: float, actions: dict[str, type]) 
     for f in fields(cls):
         if f.name != "time" and f.name not in kwargs and f.default is MISSING:
             raise ScenarioError(f"{where} is missing the required key {f.name!r}")
+    if cls is SetPuckCount:
+        kwargs["source"] = source
     return cls(time=time, **kwargs)
 
 
@@ -757,8 +756,11 @@ def _event_dict(ev: Event) -> dict[str, Any]:
             out["source"] = ev.source
         return out
     body = {f.name: getattr(ev, f.name) for f in fields(ev)
-            if f.name != "time" and getattr(ev, f.name) is not None}
-    return {"time": ev.time, key: body}
+            if f.name not in ("time", "source") and getattr(ev, f.name) is not None}
+    out = {"time": ev.time, key: body}
+    if isinstance(ev, SetPuckCount) and ev.source is not None:
+        out["source"] = ev.source
+    return out
 
 
 def _check_types(sc: Scenario) -> None:
@@ -1214,16 +1216,16 @@ def _check_event(ev: Event, where: str, names: list[str], alive_before: int,
                  after: tuple[int, int, int], sc: Scenario) -> None:
     """One event's action (``where``: its TOML path); ``alive_before``: the fewest robots
     that can be alive just before it; ``after``: :func:`swarm_bounds` just after it."""
+    if isinstance(ev, (ProportionChange, SetPuckCount)) and ev.source is not None:
+        known = [src.name for src in sc.pucks.sources]
+        base = where.rsplit(".", 1)[0]
+        _require(bool(known), f"{base}.source={ev.source!r} names a puck source, but "
+                 "pucks.sources is empty")
+        _require(ev.source in known, f"{base}.source must be one of "
+                 f"{', '.join(map(repr, known))} (pucks.sources names), got "
+                 f"{ev.source!r}{_suggest(ev.source, known)}")
     if isinstance(ev, ProportionChange):
         _fractions(where, ev.puck_fractions, len(names))
-        if ev.source is not None:
-            known = [src.name for src in sc.pucks.sources]
-            base = where.rsplit(".", 1)[0]
-            _require(bool(known), f"{base}.source={ev.source!r} names a puck source, but "
-                     "pucks.sources is empty")
-            _require(ev.source in known, f"{base}.source must be one of "
-                     f"{', '.join(map(repr, known))} (pucks.sources names), got "
-                     f"{ev.source!r}{_suggest(ev.source, known)}")
     elif isinstance(ev, FailRobots):
         _require((ev.fraction is None) != (ev.count is None),
                  f"{where} must give exactly one of fraction and count, got "
@@ -1253,8 +1255,8 @@ def _check_event(ev: Event, where: str, names: list[str], alive_before: int,
                  f"{_at_most(free, fp)})")
     else:
         _at_least(f"{where}.count", ev.count, 1)
-        _require(not sc.pucks.sources, f"{where}: changing the puck count with puck sources "
-                 "(pucks.sources) is not built yet: a source's pucks keep its count")
+        if sc.pucks.sources:
+            return  # each source's counts: checked against its floor by _check_sources
         floor = _puck_floor(sc.arena, sc.pucks)
         free = _FIT_SHARE * floor
         fp = _footprint(sc.pucks.diameter)
@@ -1300,8 +1302,55 @@ def robot_capacity(sc: Scenario) -> int:
     return max(b[2] for b in swarm_bounds(sc))
 
 
+def split_count(count: int, counts) -> list[int]:
+    """``count`` pucks split over puck sources in proportion to their ``counts`` now
+    (largest remainder; evenly where they are all 0): what a ``pucks`` event naming no
+    source does with sources."""
+    c = [float(v) for v in counts]
+    total = sum(c)
+    raw = [int(count) * (v / total if total > 0 else 1.0 / len(c)) for v in c]
+    out = [math.floor(r + 1e-9) for r in raw]
+    rem = int(count) - sum(out)
+    for j in sorted(range(len(c)), key=lambda j: -(raw[j] - out[j]))[:max(rem, 0)]:
+        out[j] += 1
+    return out
+
+
+def source_counts_in_force(sc: Scenario) -> list[list[int]]:
+    """With puck sources: each source's puck count at the start and after each event
+    (``len(events) + 1`` lists; empty lists without sources). A ``pucks`` event naming a
+    source sets its count; one naming none splits its count over the sources
+    (:func:`split_count`); other events keep them."""
+    srcs = sc.pucks.sources
+    now = [int(src.count) for src in srcs]
+    out = [list(now)]
+    for ev in sc.schedule.events:
+        if srcs and isinstance(ev, SetPuckCount):
+            if ev.source is None:
+                now = split_count(ev.count, now)
+            else:
+                now[[src.name for src in srcs].index(ev.source)] = int(ev.count)
+        out.append(list(now))
+    return out
+
+
+def source_slots(sc: Scenario) -> list[tuple[int, int]]:
+    """(first, end) puck slot of each puck source, in order: the kernels keep a source's
+    pucks in consecutive slots, as many as its largest count over the schedule, so a puck's
+    slot says which region it respawns in."""
+    caps = [max(col) for col in zip(*source_counts_in_force(sc), strict=True)]
+    out, lo = [], 0
+    for c in caps:
+        out.append((lo, lo + int(c)))
+        lo += int(c)
+    return out
+
+
 def puck_capacity(sc: Scenario) -> int:
-    """Puck slots the kernels need: the largest puck count over the schedule."""
+    """Puck slots the kernels need: the largest puck count over the schedule (with puck
+    sources: the sum of each source's largest, :func:`source_slots`)."""
+    if sc.pucks.sources:
+        return source_slots(sc)[-1][1]
     counts = [int(sc.pucks.count)]
     counts += [int(ev.count) for ev in sc.schedule.events if isinstance(ev, SetPuckCount)]
     return max(counts)
@@ -1394,6 +1443,7 @@ def _check_sources(sc: Scenario) -> None:
     fp = _footprint(sc.pucks.diameter)
     lim = geom.circle - clear if geom.circle is not None else None
     fbs = arena_geometry.fallbacks(sc.arena, srcs, clear, lim)
+    counts = source_counts_in_force(sc)
     for i, src in enumerate(srcs):
         n = f"pucks.sources[{i}]"
         region = arena_geometry.source_region(src, sc.arena)
@@ -1410,6 +1460,14 @@ def _check_sources(sc: Scenario) -> None:
                  f"{n}.count={src.count} pucks of diameter {sc.pucks.diameter!r} do not fit "
                  f"in the {free:.4g} m^2 of free floor of source {src.name!r} (at most "
                  f"{_at_most(_FIT_SHARE * free, fp)})")
+        most = max(c[i] for c in counts)
+        if most > src.count:
+            k = next(j for j, c in enumerate(counts) if c[i] == most) - 1
+            _require(most * fp <= _FIT_SHARE * free,
+                     f"schedule.events[{k}].pucks brings source {src.name!r} "
+                     f"({n}) to {most} pucks, which do not fit in its {free:.4g} m^2 of free "
+                     f"floor (at most {_at_most(_FIT_SHARE * free, fp)}) (event at t = "
+                     f"{sc.schedule.events[k].time!r} s)")
     total = sum(int(src.count) for src in srcs)
     _require(total == sc.pucks.count, f"pucks.sources counts add up to {total}, not to "
              f"pucks.count={sc.pucks.count}: every puck belongs to one source")
@@ -1572,12 +1630,14 @@ def dumps_toml(sc: Scenario) -> str:
                     if ev.source is not None:
                         lines.append(f"source = {_toml_string(ev.source)}")
                     continue
-                set_fields = [f.name for f in fields(ev)
-                              if f.name != "time" and getattr(ev, f.name) is not None]
+                set_fields = [f.name for f in fields(ev) if f.name not in ("time", "source")
+                              and getattr(ev, f.name) is not None]
                 body = ", ".join(
                     f"{k} = {_toml_value(getattr(ev, k), _optional(hints[k]) or hints[k])}"
                     for k in set_fields)
                 lines.append(f"{key} = {{ {body} }}")
+                if isinstance(ev, SetPuckCount) and ev.source is not None:
+                    lines.append(f"source = {_toml_string(ev.source)}")
             continue
         hints = _hints(cls)
         if cls is ModelConfig:

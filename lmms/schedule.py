@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lmms.scenario import ProportionChange, Scenario
+from lmms.scenario import ProportionChange, Scenario, source_counts_in_force
 
 #: Random-stream tags: puck recolouring (kept from the first release, so results of
 #: puck_fractions schedules never change) and every other event.
@@ -52,11 +52,14 @@ def shares_in_force(sc: Scenario) -> list[list[float]]:
     """The puck-type shares the schedule sets, at the start and after each event
     (``len(events) + 1`` lists): a :class:`~lmms.scenario.ProportionChange` sets new ones,
     every other event keeps the previous. With puck sources: the shares of all pucks, the
-    sources' shares weighted by their counts (:func:`source_shares_in_force`)."""
+    sources' shares weighted by their counts in force (:func:`source_shares_in_force`,
+    :func:`lmms.scenario.source_counts_in_force`)."""
     if sc.pucks.sources:
-        counts = np.array([float(src.count) for src in sc.pucks.sources])
-        return [list(map(float, counts @ np.asarray(f) / counts.sum()))
-                for f in source_shares_in_force(sc)]
+        out = []
+        for c, f in zip(source_counts_in_force(sc), source_shares_in_force(sc), strict=True):
+            counts = np.asarray(c, dtype=np.float64)
+            out.append(list(map(float, counts @ np.asarray(f) / counts.sum())))
+        return out
     out = [list(map(float, sc.tasks.initial_puck_fractions))]
     for ev in sc.schedule.events:
         out.append(list(map(float, ev.puck_fractions)) if isinstance(ev, ProportionChange)

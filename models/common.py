@@ -444,7 +444,8 @@ def schedule_phases(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
         shares = shares_in_force(sc)
         starts, fracs = [0.0], [shares[0]]
         for k, ev in enumerate(sc.schedule.events):  # validated: in time order, t > 0
-            if isinstance(ev, ProportionChange):
+            # a pucks event changes the sources' weights, so the shares of all pucks
+            if isinstance(ev, ProportionChange) or shares[k + 1] != shares[k]:
                 starts.append(float(ev.time))
                 fracs.append(shares[k + 1])
         return np.asarray(starts), np.asarray(fracs)
@@ -501,9 +502,17 @@ def window_starts(sc: Scenario) -> np.ndarray:
 def swarm_events(sc: Scenario) -> list[tuple[int, Event]]:
     """The schedule's events that change the swarm or the puck count (``fail``, ``add``,
     ``pucks``), with their index in ``sc.schedule.events`` (the key of their random stream,
-    :func:`lmms.schedule.event_rng`), in time order."""
-    return [(i, ev) for i, ev in enumerate(sc.schedule.events)
-            if not isinstance(ev, ProportionChange)]
+    :func:`lmms.schedule.event_rng`), in time order; with puck sources a ``pucks`` event
+    carries the new total of all pucks (the well-mixed levels see one pool)."""
+    out = [(i, ev) for i, ev in enumerate(sc.schedule.events)
+           if not isinstance(ev, ProportionChange)]
+    if sc.pucks.sources:  # a pucks event's new total, whichever source it names
+        from lmms.scenario import SetPuckCount, source_counts_in_force
+
+        totals = [sum(c) for c in source_counts_in_force(sc)]
+        out = [(i, replace(ev, count=totals[i + 1], source=None)
+                if isinstance(ev, SetPuckCount) else ev) for i, ev in out]
+    return out
 
 
 def event_apply_time(sc: Scenario, t: float) -> float:

@@ -386,10 +386,13 @@ def test_puck_sources_round_trip_and_set_the_shares_in_force():
     ({2: {"count": 12}, 0: {"count": 0}}, "pucks.sources[0].count must be >= 1"),
     ({"event": {"time": 10.0, "puck_fractions": [0.5, 0.5], "source": "south"}},
      "schedule.events[0].source must be one of 'west', 'east', 'north'"),
-    ({"event": {"time": 10.0, "pucks": {"count": 10}}},
-     "schedule.events[0].pucks: changing the puck count with puck sources"),
+    ({"event": {"time": 10.0, "pucks": {"count": 10}, "source": "south"}},
+     "schedule.events[0].source must be one of 'west', 'east', 'north'"),
+    ({"event": {"time": 10.0, "pucks": {"count": 400}, "source": "north"}},
+     "schedule.events[0].pucks brings source 'north' (pucks.sources[2]) to 400 pucks, which "
+     "do not fit"),
     ({"event": {"time": 10.0, "fail": {"count": 1}, "source": "west"}},
-     "schedule.events[0].source belongs to puck_fractions events"),
+     "schedule.events[0].source belongs to puck_fractions and pucks events"),
 ])
 def test_bad_puck_sources_are_refused_naming_the_field(change, needle):
     d = to_dict(maze())
@@ -446,11 +449,12 @@ def _check_sources(w, st, geom, where):
     counts (summed over environments)."""
     counts = []
     for (name, lo, hi), src in zip(w.puck_sources(), w.sc.pucks.sources, strict=True):
-        x, y = st["px"][:, lo:hi].ravel(), st["py"][:, lo:hi].ravel()
+        live = st["ptype"][:, lo:hi].ravel() >= 0  # a source's spare slots are empty
+        x, y = st["px"][:, lo:hi].ravel()[live], st["py"][:, lo:hi].ravel()[live]
         assert arena.source_region(src, w.sc.arena).inside(x, y).all(), (where, name)
         assert arena.floor_parity(geom, x, y).all(), (where, name)
         assert arena.clearance(geom, x, y).min() >= w.puck_clear - 1e-4, (where, name)
-        counts.append(np.bincount(st["ptype"][:, lo:hi].ravel(), minlength=2).tolist())
+        counts.append(np.bincount(st["ptype"][:, lo:hi].ravel()[live], minlength=2).tolist())
     return counts
 
 
@@ -495,6 +499,53 @@ def test_pucks_of_a_source_respawn_inside_it_in_both_drivers(ti_runtime):
         assert np.array_equal(m["regions"].sum(axis=-1), m["robots"])
         assert m["regions"][..., :3].sum() > 0 and m["regions"][..., 3].sum() > 0
         assert np.array_equal(m["regions"], worlds["robot"].metrics()["regions"])
+    finally:
+        for w in worlds.values():
+            w.close()
+
+
+def test_puck_count_events_change_a_source_or_split_over_them(ti_runtime):
+    """``pucks`` events with sources: one naming a source sets its count (east: 5 -> 8
+    green pucks, in its region), one naming none splits the new total over the sources in
+    proportion to their counts (19 -> 10: 4, 4, 2 by largest remainder, each at its own
+    shares); the shares in force are weighted by the counts in force, the well-mixed levels
+    see the totals; both drivers alike (the maze's engines)."""
+    from lmms.models.common import schedule_phases, swarm_events
+    from lmms.runner import apply_event
+    from lmms.scenario import source_counts_in_force, source_slots
+    from lmms.schedule import shares_in_force, source_shares_in_force
+
+    sc = maze_sources([{"time": 50.0, "pucks": {"count": 8}, "source": "east"},
+                       {"time": 100.0, "pucks": {"count": 10}}])
+    assert loads_toml(dumps_toml(sc)) == sc
+    assert 'pucks = { count = 8 }\nsource = "east"\n' in dumps_toml(sc)
+    assert source_counts_in_force(sc) == [[8, 5, 3], [8, 8, 3], [4, 4, 2]]
+    assert source_slots(sc) == [(0, 8), (8, 16), (16, 19)]
+    assert shares_in_force(sc)[2] == pytest.approx([(4 + 0.6) / 10, (4 + 1.4) / 10])
+    assert [ev.count for _, ev in swarm_events(sc)] == [19, 10]
+    assert len(schedule_phases(sc)[0]) == 3
+    geom = arena.build(sc.arena)
+    shares = source_shares_in_force(sc)
+    worlds = _maze_pair(sc, 13)
+    try:
+        for w in worlds.values():
+            w.reset()
+            assert w.P >= 19
+        want = [[[32, 0], [0, 20], [4, 8]], [[32, 0], [0, 32], [4, 8]],
+                [[16, 0], [0, 16], [4, 4]]]
+        for k in range(3):
+            if k:
+                for w in worlds.values():
+                    apply_event(w, sc, sc.schedule.events[k - 1], k - 1, shares[k])
+            st = worlds["env"].state()
+            assert _check_sources(worlds["env"], st, geom, k) == want[k], k
+            for w in worlds.values():
+                w.advance(300)
+            st = worlds["env"].state()
+            assert _check_sources(worlds["env"], st, geom, k) == want[k], k
+            other = worlds["robot"].state()
+            for key in st:
+                assert np.array_equal(st[key], other[key]), (k, key)
     finally:
         for w in worlds.values():
             w.close()
