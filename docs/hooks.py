@@ -120,12 +120,13 @@ FIELDS: dict[str, FieldDoc] = {
     "pucks.sources": FieldDoc(
         "", f"at most {16} `[[pucks.sources]]` tables, each a `name` (distinct, non-empty), a "
         '`shape`: `"rectangle"` (`x`, `y`, `width`, `height` > 0, `angle_deg`), `"disc"` '
-        '(`x`, `y`, `radius` > 0) or `"polygon"` (`vertices`, a simple polygon), a `count` '
-        ">= 1 (the counts add up to `pucks.count`) and `fractions` (empty: "
-        "`tasks.initial_puck_fractions`; else one share per task). The region's free floor "
-        "at the pucks' clearance must be at least 25 % of it and hold its pucks (5 cm of "
-        "clearance around each on at most half of it); with sources, `pucks` events are "
-        "refused (not built)",
+        '(`x`, `y`, `radius` > 0), `"polygon"` (`vertices`, a simple polygon) or `"colour"` '
+        '(`colour`: `"#rrggbb"` or a colour name that some pixels of `arena.map` have; '
+        '`arena.shape = "map"`), a `count` >= 1 (the counts add up to `pucks.count`) and '
+        "`fractions` (empty: `tasks.initial_puck_fractions`; else one share per task). The "
+        "region must have free floor at the pucks' clearance, holding its pucks (5 cm of "
+        "clearance around each on at most half of it) at every count the schedule's `pucks` "
+        "events give it",
         ok=([S.SourceConfig(name="a", shape="disc", x=0.0, y=0.0, radius=3.0, count=50)],),
         bad=([S.SourceConfig(name="a", shape="disc", x=20.0, y=0.0, radius=3.0, count=50)],
              [S.SourceConfig(name="a", shape="disc", radius=3.0, count=49)],
@@ -233,6 +234,11 @@ FIELDS: dict[str, FieldDoc] = {
         meaning="With puck sources: the one source whose shares change (its pucks are "
                 "recoloured, the others' not); unset, every source's shares become "
                 "`puck_fractions`."),
+    "schedule.events.pucks.source": FieldDoc(
+        "", "unset, or the `name` of one of `pucks.sources`",
+        meaning="With puck sources: the one source whose count becomes `count` (at its "
+                "shares in force, new pucks in its region); unset, `count` is the new total, "
+                "split over the sources in proportion to their counts (largest remainder)."),
     "schedule.events.fail.fraction": FieldDoc(
         "share", "in (0, 1]; exactly one of `fraction` and `count`",
         meaning="Share of the alive robots (of `task`, if given) that fail, rounded half up "
