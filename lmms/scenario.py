@@ -121,18 +121,19 @@ class SourceConfig:
     """One ``[[pucks.sources]]`` table: a region of the floor where ``count`` pucks lie and
     respawn, with its own puck-type shares (m, degrees).
 
-    ``shape = "rectangle"``: centre ``x``, ``y``, ``width`` (along x before rotation),
-    ``height``, ``angle_deg`` (counter-clockwise); ``"disc"``: centre ``x``, ``y`` and
-    ``radius``; ``"polygon"``: ``vertices`` (a simple polygon, in order). Only the region's
-    free floor counts: its pucks are placed, and respawn, inside it where every wall and
-    obstacle is at least the pucks' clearance away (and inside the circle's wall clearance in
-    the paper's arena). Why: patchy worlds (red pucks in one room, green in another) test
-    whether the robots' local histories still track the global shares."""
+    ``shape = "rectangle"``: centre ``x``, ``y``, ``width`` (along x before rotation), ``height``,
+    ``angle_deg`` (counter-clockwise); ``"disc"``: centre ``x``, ``y`` and ``radius``;
+    ``"polygon"``: ``vertices`` (a simple polygon, in order); ``"colour"``: the pixels of the floor
+    plan (``arena.map``) of ``colour`` (coloured pixels are floor). Only the region's free floor
+    counts: its pucks are placed, and respawn, inside it where every wall and obstacle is at least
+    the pucks' clearance away (and inside the circle's wall clearance in the paper's arena). Why:
+    patchy worlds (red pucks in one room, green in another) test whether the robots' local histories
+    still track the global shares."""
 
     #: The source's name (distinct, non-empty): what ``source`` of a ``puck_fractions``
     #: event and the results call it.
     name: str = ""
-    #: "rectangle", "disc" or "polygon".
+    #: "rectangle", "disc", "polygon" or "colour".
     shape: str = "rectangle"
     #: Centre of a rectangle or disc, m.
     x: float = 0.0
@@ -145,6 +146,9 @@ class SourceConfig:
     radius: float = 1.0
     #: Polygon corners [[x, y], ...], m, in order, no edges crossing.
     vertices: list[list[float]] = field(default_factory=list)
+    #: ``shape = "colour"``: the floor plan's (``arena.map``) pixels of this colour
+    #: ("#rrggbb" or a colour name, compared at 8 bits a channel) form the region.
+    colour: str = ""
     #: Pucks of this source (>= 1); the sources' counts add up to ``pucks.count``.
     count: int = 1
     #: Share of this source's pucks of each type at t = 0 (one per task). Empty (default):
@@ -190,15 +194,6 @@ class PucksConfig:
     #: holds its own pucks, which respawn inside it. Empty (default): the paper's uniform
     #: respawn anywhere on the free floor.
     sources: list[SourceConfig] = field(default_factory=list)
-
-    def source_slots(self) -> list[tuple[int, int]]:
-        """(first, end) puck slot of each source, in order: the kernels keep a source's
-        pucks in consecutive slots, so a puck's slot says which region it respawns in."""
-        out, lo = [], 0
-        for src in self.sources:
-            out.append((lo, lo + int(src.count)))
-            lo += int(src.count)
-        return out
 
 
 @dataclass
@@ -390,10 +385,16 @@ class AddRobots:
 class SetPuckCount:
     """At ``time`` seconds the number of pucks (all types) becomes ``count``: the type counts
     nearest to the puck shares in force (largest remainder); surplus pucks of a type are removed
-    at random, missing ones placed at random free spots."""
+    at random, missing ones placed at random free spots.
+
+    With puck sources (``pucks.sources``): ``source`` names the one source whose count
+    becomes ``count`` (inside its region, at its shares in force); unset, ``count`` is the new
+    total, split over the sources in proportion to their counts in force (largest remainder:
+    :func:`source_counts_in_force`)."""
 
     time: float
     count: int
+    source: str | None = None
 
 
 #: One schedule event: a change of puck shares, a failure, new robots or a new puck count.
@@ -722,17 +723,17 @@ def _event_action(d: Mapping, name: str, time: float, actions: dict[str, type]) 
         raise ScenarioError(f"{name} has {what}: give exactly one of {', '.join(actions)}")
     key = given[0]
     cls = actions[key]
+    source = _value(d.get("source"), str | None, f"{name}.source")
     if cls is ProportionChange:
-        source = _value(d.get("source"), str | None, f"{name}.source")
         return ProportionChange(time, _value(d[key], list[float], f"{name}.{key}"), source)
-    if "source" in d:
-        raise ScenarioError(f"{name}.source belongs to puck_fractions events (which source's "
-                            f"shares change), not to {key} events")
+    if source is not None and cls is not SetPuckCount:
+        raise ScenarioError(f"{name}.source belongs to puck_fractions and pucks events (which "
+                            f"source's shares or count change), not to {key} events")
     table, where = d[key], f"{name}.{key}"
     if not isinstance(table, Mapping):
         raise ScenarioError(f"{where} must be a table, e.g. {{ count = 5 }}, got {_show(table)}")
     hints = _hints(cls)
-    names = [f.name for f in fields(cls) if f.name != "time"]
+    names = [f.name for f in fields(cls) if f.name not in ("time", "source")]
     for k in table:
         if k not in names:
             raise _unknown_key(where, str(k), names)
@@ -740,6 +741,8 @@ def _event_action(d: Mapping, name: str, time: float, actions: dict[str, type]) 
     for f in fields(cls):
         if f.name != "time" and f.name not in kwargs and f.default is MISSING:
             raise ScenarioError(f"{where} is missing the required key {f.name!r}")
+    if cls is SetPuckCount:
+        kwargs["source"] = source
     return cls(time=time, **kwargs)
 
 
@@ -753,8 +756,11 @@ def _event_dict(ev: Event) -> dict[str, Any]:
             out["source"] = ev.source
         return out
     body = {f.name: getattr(ev, f.name) for f in fields(ev)
-            if f.name != "time" and getattr(ev, f.name) is not None}
-    return {"time": ev.time, key: body}
+            if f.name not in ("time", "source") and getattr(ev, f.name) is not None}
+    out = {"time": ev.time, key: body}
+    if isinstance(ev, SetPuckCount) and ev.source is not None:
+        out["source"] = ev.source
+    return out
 
 
 def _check_types(sc: Scenario) -> None:
@@ -1210,16 +1216,16 @@ def _check_event(ev: Event, where: str, names: list[str], alive_before: int,
                  after: tuple[int, int, int], sc: Scenario) -> None:
     """One event's action (``where``: its TOML path); ``alive_before``: the fewest robots
     that can be alive just before it; ``after``: :func:`swarm_bounds` just after it."""
+    if isinstance(ev, (ProportionChange, SetPuckCount)) and ev.source is not None:
+        known = [src.name for src in sc.pucks.sources]
+        base = where.rsplit(".", 1)[0]
+        _require(bool(known), f"{base}.source={ev.source!r} names a puck source, but "
+                 "pucks.sources is empty")
+        _require(ev.source in known, f"{base}.source must be one of "
+                 f"{', '.join(map(repr, known))} (pucks.sources names), got "
+                 f"{ev.source!r}{_suggest(ev.source, known)}")
     if isinstance(ev, ProportionChange):
         _fractions(where, ev.puck_fractions, len(names))
-        if ev.source is not None:
-            known = [src.name for src in sc.pucks.sources]
-            base = where.rsplit(".", 1)[0]
-            _require(bool(known), f"{base}.source={ev.source!r} names a puck source, but "
-                     "pucks.sources is empty")
-            _require(ev.source in known, f"{base}.source must be one of "
-                     f"{', '.join(map(repr, known))} (pucks.sources names), got "
-                     f"{ev.source!r}{_suggest(ev.source, known)}")
     elif isinstance(ev, FailRobots):
         _require((ev.fraction is None) != (ev.count is None),
                  f"{where} must give exactly one of fraction and count, got "
@@ -1249,8 +1255,8 @@ def _check_event(ev: Event, where: str, names: list[str], alive_before: int,
                  f"{_at_most(free, fp)})")
     else:
         _at_least(f"{where}.count", ev.count, 1)
-        _require(not sc.pucks.sources, f"{where}: changing the puck count with puck sources "
-                 "(pucks.sources) is not built yet: a source's pucks keep its count")
+        if sc.pucks.sources:
+            return  # each source's counts: checked against its floor by _check_sources
         floor = _puck_floor(sc.arena, sc.pucks)
         free = _FIT_SHARE * floor
         fp = _footprint(sc.pucks.diameter)
@@ -1296,8 +1302,55 @@ def robot_capacity(sc: Scenario) -> int:
     return max(b[2] for b in swarm_bounds(sc))
 
 
+def split_count(count: int, counts) -> list[int]:
+    """``count`` pucks split over puck sources in proportion to their ``counts`` now
+    (largest remainder; evenly where they are all 0): what a ``pucks`` event naming no
+    source does with sources."""
+    c = [float(v) for v in counts]
+    total = sum(c)
+    raw = [int(count) * (v / total if total > 0 else 1.0 / len(c)) for v in c]
+    out = [math.floor(r + 1e-9) for r in raw]
+    rem = int(count) - sum(out)
+    for j in sorted(range(len(c)), key=lambda j: -(raw[j] - out[j]))[:max(rem, 0)]:
+        out[j] += 1
+    return out
+
+
+def source_counts_in_force(sc: Scenario) -> list[list[int]]:
+    """With puck sources: each source's puck count at the start and after each event
+    (``len(events) + 1`` lists; empty lists without sources). A ``pucks`` event naming a
+    source sets its count; one naming none splits its count over the sources
+    (:func:`split_count`); other events keep them."""
+    srcs = sc.pucks.sources
+    now = [int(src.count) for src in srcs]
+    out = [list(now)]
+    for ev in sc.schedule.events:
+        if srcs and isinstance(ev, SetPuckCount):
+            if ev.source is None:
+                now = split_count(ev.count, now)
+            else:
+                now[[src.name for src in srcs].index(ev.source)] = int(ev.count)
+        out.append(list(now))
+    return out
+
+
+def source_slots(sc: Scenario) -> list[tuple[int, int]]:
+    """(first, end) puck slot of each puck source, in order: the kernels keep a source's
+    pucks in consecutive slots, as many as its largest count over the schedule, so a puck's
+    slot says which region it respawns in."""
+    caps = [max(col) for col in zip(*source_counts_in_force(sc), strict=True)]
+    out, lo = [], 0
+    for c in caps:
+        out.append((lo, lo + int(c)))
+        lo += int(c)
+    return out
+
+
 def puck_capacity(sc: Scenario) -> int:
-    """Puck slots the kernels need: the largest puck count over the schedule."""
+    """Puck slots the kernels need: the largest puck count over the schedule (with puck
+    sources: the sum of each source's largest, :func:`source_slots`)."""
+    if sc.pucks.sources:
+        return source_slots(sc)[-1][1]
     counts = [int(sc.pucks.count)]
     counts += [int(ev.count) for ev in sc.schedule.events if isinstance(ev, SetPuckCount)]
     return max(counts)
@@ -1372,10 +1425,10 @@ def _check_bodies_fit(a: ArenaConfig, r: RobotsConfig, p: PucksConfig,
 
 def _check_sources(sc: Scenario) -> None:
     """Puck sources (``pucks.sources``): at most :data:`lmms.arena.MAX_SOURCES`, distinct
-    non-empty names, a known shape with positive sizes (a simple polygon), counts adding up
-    to ``pucks.count``, shares (if given) one per task; each region has free floor at the
-    pucks' clearance making up at least :data:`lmms.arena.MIN_SOURCE_FREE` of where its
-    respawns draw (so respawn finds a spot), and room for its pucks."""
+    non-empty names, a known shape with positive sizes (a simple polygon; a colour of the
+    floor plan that some of its pixels have), counts adding up to ``pucks.count``, shares
+    (if given) one per task; each region has free floor at the pucks' clearance (with
+    respawn fallback cells on it: :func:`lmms.arena.fallback`), and room for its pucks."""
     srcs = sc.pucks.sources
     if not srcs:
         return
@@ -1383,50 +1436,82 @@ def _check_sources(sc: Scenario) -> None:
              f"pucks.sources must have at most {arena_geometry.MAX_SOURCES} entries, got "
              f"{len(srcs)}")
     names = [src.name for src in srcs]
+    for i, src in enumerate(srcs):
+        _check_source_shape(sc, i, src, names)
     geom = arena_geometry.build(sc.arena)
     clear = max(sc.pucks.diameter / 2, sc.pucks.wall_clearance)
     fp = _footprint(sc.pucks.diameter)
+    lim = geom.circle - clear if geom.circle is not None else None
+    fbs = arena_geometry.fallbacks(sc.arena, srcs, clear, lim)
+    counts = source_counts_in_force(sc)
     for i, src in enumerate(srcs):
         n = f"pucks.sources[{i}]"
-        _require(src.name.strip() != "", f"{n}.name must be a non-empty string, got "
-                 f"{src.name!r}")
-        _require(names.index(src.name) == i, f"{n}.name={src.name!r} is not distinct "
-                 f"(pucks.sources[{names.index(src.name)}] has it too)")
-        _require(src.shape in arena_geometry.SOURCE_SHAPES,
-                 f"{n}.shape must be one of {', '.join(arena_geometry.SOURCE_SHAPES)}, got "
-                 f"{src.shape!r}")
-        if src.shape == "rectangle":
-            _positive(f"{n}.width", src.width)
-            _positive(f"{n}.height", src.height)
-        elif src.shape == "disc":
-            _positive(f"{n}.radius", src.radius)
-        else:
-            for k, v in enumerate(src.vertices):
-                _require(len(v) == 2, f"{n}.vertices[{k}] must be a point [x, y], got {v!r}")
-            why = arena_geometry.polygon_problem(src.vertices)
-            _require(why is None, f"{n}.vertices {why}")
-        _at_least(f"{n}.count", src.count, 1)
-        if src.fractions:
-            _fractions(f"{n}.fractions", src.fractions, sc.n_tasks)
-        region = arena_geometry.source_region(src)
+        region = arena_geometry.source_region(src, sc.arena)
         free, share = arena_geometry.source_free(geom, region, clear)
-        where = (f"{n} ({src.name!r}, a {src.shape}) has "
-                 if src.shape == "polygon" else
-                 f"{n} ({src.name!r}, a {src.shape} at ({src.x!r}, {src.y!r})) has ")
-        _require(share > 0, where + "no free floor at the pucks' clearance "
-                 f"(pucks.wall_clearance={sc.pucks.wall_clearance!r} m from every wall and "
-                 "obstacle): it lies outside the arena, inside obstacles or too near walls")
-        _require(share >= arena_geometry.MIN_SOURCE_FREE, where + f"free floor on only "
-                 f"{100 * share:.3g} % of its region at the pucks' clearance (at least "
-                 f"{100 * arena_geometry.MIN_SOURCE_FREE:g} % is needed: respawn draws in "
-                 "the region); shrink it to the free floor")
+        where = {"polygon": f"{n} ({src.name!r}, a polygon) has ",
+                 "colour": f"{n} ({src.name!r}, the colour {src.colour!r} of arena.map) has "
+                 }.get(src.shape, f"{n} ({src.name!r}, a {src.shape} at ({src.x!r}, "
+                                  f"{src.y!r})) has ")
+        _require(share > 0 and len(fbs[i].centres) > 0, where + "no free floor at the "
+                 f"pucks' clearance (pucks.wall_clearance={sc.pucks.wall_clearance!r} m from "
+                 "every wall and obstacle): it lies outside the arena, inside obstacles or "
+                 "too near walls")
         _require(src.count * fp <= _FIT_SHARE * free,
                  f"{n}.count={src.count} pucks of diameter {sc.pucks.diameter!r} do not fit "
                  f"in the {free:.4g} m^2 of free floor of source {src.name!r} (at most "
                  f"{_at_most(_FIT_SHARE * free, fp)})")
+        most = max(c[i] for c in counts)
+        if most > src.count:
+            k = next(j for j, c in enumerate(counts) if c[i] == most) - 1
+            _require(most * fp <= _FIT_SHARE * free,
+                     f"schedule.events[{k}].pucks brings source {src.name!r} "
+                     f"({n}) to {most} pucks, which do not fit in its {free:.4g} m^2 of free "
+                     f"floor (at most {_at_most(_FIT_SHARE * free, fp)}) (event at t = "
+                     f"{sc.schedule.events[k].time!r} s)")
     total = sum(int(src.count) for src in srcs)
     _require(total == sc.pucks.count, f"pucks.sources counts add up to {total}, not to "
              f"pucks.count={sc.pucks.count}: every puck belongs to one source")
+
+
+def _check_source_shape(sc: Scenario, i: int, src: SourceConfig, names: list[str]) -> None:
+    """``pucks.sources[i]``'s name, shape and its sizes, count and shares."""
+    n = f"pucks.sources[{i}]"
+    _require(src.name.strip() != "", f"{n}.name must be a non-empty string, got "
+             f"{src.name!r}")
+    _require(names.index(src.name) == i, f"{n}.name={src.name!r} is not distinct "
+             f"(pucks.sources[{names.index(src.name)}] has it too)")
+    _require(src.shape in arena_geometry.SOURCE_SHAPES,
+             f"{n}.shape must be one of {', '.join(arena_geometry.SOURCE_SHAPES)}, got "
+             f"{src.shape!r}")
+    if src.shape == "rectangle":
+        _positive(f"{n}.width", src.width)
+        _positive(f"{n}.height", src.height)
+    elif src.shape == "disc":
+        _positive(f"{n}.radius", src.radius)
+    elif src.shape == "colour":
+        _require(sc.arena.shape == "map", f"{n}.shape='colour' takes a colour of the floor "
+                 f"plan, but arena.shape is {sc.arena.shape!r} (a colour needs "
+                 "arena.shape = 'map')")
+        try:
+            rgb = arena_geometry.colour_rgb(src.colour)
+        except ValueError:
+            raise ScenarioError(f"{n}.colour must be a colour ('#rrggbb' or a colour name), "
+                                f"got {src.colour!r}") from None
+        if not arena_geometry.map_colour_mask(sc.arena.map, rgb).any():
+            have = arena_geometry.map_colours(sc.arena.map)
+            raise ScenarioError(
+                f"{n}.colour={src.colour!r}: no pixel of arena.map={sc.arena.map!r} has this "
+                "colour (" + (f"its coloured pixels are {', '.join(have[:6])}"
+                              + (", ..." if len(have) > 6 else "") if have else
+                              "it has no coloured pixel") + ")")
+    else:
+        for k, v in enumerate(src.vertices):
+            _require(len(v) == 2, f"{n}.vertices[{k}] must be a point [x, y], got {v!r}")
+        why = arena_geometry.polygon_problem(src.vertices)
+        _require(why is None, f"{n}.vertices {why}")
+    _at_least(f"{n}.count", src.count, 1)
+    if src.fractions:
+        _fractions(f"{n}.fractions", src.fractions, sc.n_tasks)
 
 
 def _puck_floor(a: ArenaConfig, p: PucksConfig) -> float:
@@ -1498,7 +1583,8 @@ _KIND_FIELDS = {"x": ("disc", "rectangle"), "y": ("disc", "rectangle"), "radius"
 
 _SOURCE_FIELDS = {"x": ("rectangle", "disc"), "y": ("rectangle", "disc"),
                   "width": ("rectangle",), "height": ("rectangle",),
-                  "angle_deg": ("rectangle",), "radius": ("disc",), "vertices": ("polygon",)}
+                  "angle_deg": ("rectangle",), "radius": ("disc",), "vertices": ("polygon",),
+                  "colour": ("colour",)}
 
 
 def _written(obj: Any, name: str) -> bool:
@@ -1544,12 +1630,14 @@ def dumps_toml(sc: Scenario) -> str:
                     if ev.source is not None:
                         lines.append(f"source = {_toml_string(ev.source)}")
                     continue
-                set_fields = [f.name for f in fields(ev)
-                              if f.name != "time" and getattr(ev, f.name) is not None]
+                set_fields = [f.name for f in fields(ev) if f.name not in ("time", "source")
+                              and getattr(ev, f.name) is not None]
                 body = ", ".join(
                     f"{k} = {_toml_value(getattr(ev, k), _optional(hints[k]) or hints[k])}"
                     for k in set_fields)
                 lines.append(f"{key} = {{ {body} }}")
+                if isinstance(ev, SetPuckCount) and ev.source is not None:
+                    lines.append(f"source = {_toml_string(ev.source)}")
             continue
         hints = _hints(cls)
         if cls is ModelConfig:
