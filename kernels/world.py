@@ -139,8 +139,11 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
     @classmethod
     def side_by_side(cls, *specs: dict) -> list["World"]:
         """Several worlds open at once, one per spec (the keyword arguments of ``World``,
-        ``sc`` and ``n_envs`` included), built in the order given: e.g. the two drivers on
-        one scenario, stepped in turn and compared.
+        ``sc`` and ``n_envs`` included), returned in the order given: e.g. the two drivers on
+        one scenario, stepped in turn and compared. They are built robot-driver worlds first
+        (in the order given), then the others: the robot driver's kernels take ~4 times as
+        long to compile as the env driver's, and the first world of a program is the one
+        whose ids, and kernels, are those of a world built on its own.
 
         Why not just ``World(...)`` twice: a world's kernels are keyed in Taichi's offline
         cache by their fields' ids, which a program hands out in creation order. The first
@@ -159,7 +162,9 @@ class World(ParamsMixin, StateMixin, GridsMixin, SensorsMixin, HistoriesMixin, C
         pooled = all(k is not None and runtime.pooled_count(k) >= n for k, n in need.items())
         if not pooled and runtime.live_worlds() == 0:
             runtime.clear_pool()
-        return [cls(**spec) for spec in specs]
+        order = sorted(range(len(specs)), key=lambda k: cfgs[k].driver != "robot")
+        built = {k: cls(**specs[k]) for k in order}
+        return [built[k] for k in range(len(specs))]
 
     @classmethod
     def _configured(cls, sc, n_envs: int, *, seed: int | None = None, run_ids=None,

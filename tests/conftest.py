@@ -7,6 +7,79 @@ os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
 
 import pytest  # noqa: E402
 
+#: test files that use no Taichi, in their own process or in a child: in a ``pytest -n N`` run
+#: they go first, while the shared engines compile (tests/shared_engines.py). A file listed
+#: here that did use Taichi would only be slower (it might compile an engine the children
+#: are compiling), never wrong.
+NO_TAICHI = frozenset({
+    "test_architecture.py", "test_compare.py", "test_des.py", "test_docs_reference.py",
+    "test_fuzz.py", "test_levels_events.py", "test_metrics.py", "test_ode.py",
+    "test_ode_modal.py", "test_ode_tasks.py", "test_plots.py", "test_result.py",
+    "test_result_frames.py", "test_scenario.py", "test_tasks.py",
+})
+#: the children's done files (os.pathsep-separated), set by the controller of an xdist run
+#: for its workers, which inherit the environment
+_SHARED = "LMMS_TEST_SHARED_ENGINES"
+
+
+def pytest_configure(config):
+    """The controller of a ``pytest -n N`` run (N >= 1) starts compiling the shared engines
+    (tests/shared_engines.py) before its workers start; ``LMMS_TEST_PRECOMPILE=0`` skips it."""
+    if hasattr(config, "workerinput") or os.environ.get("LMMS_TEST_PRECOMPILE") == "0":
+        return
+    try:
+        n = config.getoption("numprocesses")
+    except ValueError:  # no pytest-xdist
+        return
+    if not n or n in ("0", 0):
+        return
+    import tempfile
+    from pathlib import Path
+
+    import shared_engines
+
+    tmp = Path(tempfile.mkdtemp(prefix="lmms-shared-engines-"))
+    config._lmms_shared = (tmp, shared_engines.start(tmp))
+    os.environ[_SHARED] = os.pathsep.join(str(d) for _, d in config._lmms_shared[1])
+
+
+def pytest_unconfigure(config):
+    """The controller: no child outlives the run, and its folder goes."""
+    shared = getattr(config, "_lmms_shared", None)
+    if shared is None:
+        return
+    import shutil
+
+    for p, _ in shared[1]:
+        if p.poll() is None:
+            p.kill()
+        p.wait()
+    shutil.rmtree(shared[0], ignore_errors=True)
+
+
+def pytest_collection_modifyitems(config, items):
+    """While the shared engines compile, run the tests that use no Taichi first (a stable
+    sort: the same order in every worker, as pytest-xdist requires)."""
+    if os.environ.get(_SHARED):
+        items.sort(key=lambda item: item.path.name not in NO_TAICHI)
+
+
+_shared_done = False
+
+
+@pytest.fixture(autouse=True)
+def _shared_engines_compiled(request):
+    """A test that may use Taichi waits for the shared engines' children (if this run
+    started them), so that it loads those engines from the cache instead of compiling them
+    a second time."""
+    global _shared_done
+    files = os.environ.get(_SHARED)
+    if files and not _shared_done and request.node.path.name not in NO_TAICHI:
+        import shared_engines
+
+        shared_engines.wait(files.split(os.pathsep))
+        _shared_done = True
+
 
 @pytest.fixture(scope="session")
 def ti_runtime():

@@ -78,13 +78,34 @@ def _cache_entries(path) -> int:
     return sum(1 for _ in path.rglob("*.tic"))
 
 
-def test_new_numbers_and_nearby_sizes_compile_nothing(tmp_path, run_children, monkeypatch):
-    """Process 1 runs scenario 0 with both drivers in an empty offline cache; process 2 runs
+def _copy_cache(src, dst) -> None:
+    """A private copy of the offline cache at ``src``: its kernel files hard-linked (Taichi
+    writes each once, under its key's name, and never rewrites it), its index copied (which
+    a program rewrites when it ends)."""
+    import os
+    import shutil
+
+    dst.mkdir()
+    for f in (src.iterdir() if src.is_dir() else ()):
+        if f.suffix == ".tic":
+            os.link(f, dst / f.name)
+        elif f.is_file():
+            shutil.copy2(f, dst / f.name)
+
+
+def test_new_numbers_and_nearby_sizes_compile_nothing(tmp_path, run_children, monkeypatch,
+                                                       ti_runtime):
+    """Process 1 runs scenario 0 with both drivers in a private copy of this run's offline
+    cache (it loads what the suite compiled so far and stores what it lacks); process 2 runs
     scenario 1 (new seed, dt, cruise speed, camera range, servo gain, arena area, duration,
-    history length, robot and puck counts): it adds no cache entry."""
+    history length, robot and puck counts): it adds no cache entry. (From an empty cache
+    the test is the same, only slower: process 1 compiles both drivers' kernels.)"""
     import pathlib
 
+    import taichi as ti
+
     cache = tmp_path / "cache"
+    _copy_cache(pathlib.Path(ti.lang.impl.current_cfg().offline_cache_file_path), cache)
     monkeypatch.setenv("TI_OFFLINE_CACHE_FILE_PATH", str(cache))
     here = str(pathlib.Path(__file__).parent)
     run_children(_CHILD, {0: [0, here]})
@@ -148,7 +169,10 @@ def test_closed_world_is_reused_and_starts_clean(ti_runtime, driver):
     key = a.engine_key()
     _outputs(a, 300)
     a.close()
-    b = World(_scenario(1), 2, seed=2, driver=driver)
+    # scenario 1 with spare slots: the shape of test_padded_world_equals_exact_world, whose
+    # exact world (c below) is then the same engine, compiled once for both tests
+    shape = dict(robot_capacity=30, puck_capacity=70)
+    b = World(_scenario(1), 3, seed=2, driver=driver, **shape)
     assert b is a and b.engine_key() == key
     assert runtime.live_worlds() >= 1  # b is alive again, out of the pool
     # before its reset it holds what a new world holds: nothing of a's run is left (rg_on is
@@ -157,7 +181,7 @@ def test_closed_world_is_reused_and_starts_clean(ti_runtime, driver):
     assert not stale, stale
     got = _outputs(b, 300)
     b.close()
-    c = World(_scenario(1), 2, seed=2, driver=driver, exact_shapes=True)
+    c = World(_scenario(1), 3, seed=2, driver=driver, exact_shapes=True, **shape)
     assert c is not a
     want = _outputs(c, 300)
     c.close()
@@ -181,7 +205,9 @@ def test_side_by_side_takes_pooled_worlds_or_starts_from_an_empty_pool(ti_runtim
     assert [id(w) for w in again] == [id(w) for w in first]
     for w in again:
         w.close()
-    other = dict(specs[1], exact_shapes=True)  # an engine of its own, never pooled
+    # an engine of its own, never pooled (test_padded_world_equals_exact_world's exact one)
+    other = dict(specs[1], sc=_scenario(1), n_envs=3, robot_capacity=30, puck_capacity=70,
+                 exact_shapes=True)
     mixed = World.side_by_side(specs[0], other)
     try:
         assert all(w is not v for w in mixed for v in first)

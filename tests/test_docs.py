@@ -9,7 +9,8 @@ name a subcommand that exists and only flags that it has, spelled out exactly.
 Python blocks: each ```python block runs in a fresh namespace in a temporary directory. An
 HTML comment on the line before the block may say ``<!-- test: slow; needs pandas, xarray;
 replace "a" "b" -->``: mark it slow, skip it when a module is missing, and run it with ``a``
-replaced by ``b`` (``\\n`` a new line), to run it at a small size.
+replaced by ``b`` (``\\n`` a new line; ``{root}`` the repository's root, for a block that
+reads the repository's files, e.g. ``examples/``), to run it at a small size.
 """
 
 from __future__ import annotations
@@ -223,7 +224,7 @@ def test_python_block_runs(where, code, needs, replaces, tmp_path, monkeypatch):
             pytest.skip(f"{mod} is not installed")
     for a, b in replaces:
         assert a in code, f"{where}: the test directive replaces {a!r}, not in the block"
-        code = code.replace(a, b)
+        code = code.replace(a, b.replace("{root}", str(ROOT)))
     monkeypatch.chdir(tmp_path)
     with contextlib.redirect_stdout(io.StringIO()):
         exec(compile(code, where, "exec"), {"__name__": "__docs__"})  # noqa: S102

@@ -238,6 +238,10 @@ def test_three_tasks_embodied_settles_near_targets(ti_runtime) -> None:
     sc.tasks.initial_puck_fractions = [0.2, 0.3, 0.5]
     sc.robots.initial_fractions = [1 / 3, 1 / 3, 1 / 3]
     sc.run.duration, sc.run.runs = 4000.0, 6
+    # 201 samples and 40 switch windows: the small worlds' 256 and 64 slots, so this runs on
+    # the engine of the K = 3 draw-for-draw test (the defaults, 401 and 80, would need a
+    # larger size class: an engine of its own)
+    sc.run.sample_interval, sc.run.switch_window = 20.0, 100.0
     res = simulate(sc, progress=False)
     rf = np.asarray(res.robot_fraction)
     assert np.allclose(rf.sum(axis=2), 1.0)

@@ -209,9 +209,14 @@ SWITCH_ENVS = [(c, True) for c in SWITCH_CASES] + [
 S0 = len(RING_HP)  # the first switching environment
 
 
+#: environments of the probe world: the small worlds' 16 (their engine); the switching
+#: cases take the 13 after the rings, in rounds
+PROBE_ENVS = 16
+
+
 @pytest.fixture(scope="module", params=DRIVERS)
 def probe(request, ti_runtime):
-    n = S0 + len(SWITCH_ENVS)
+    n = PROBE_ENVS
     w = _world(_small(14, 40, history=5), n, seed=5,
                puck_histories=RING_HP + [5] * (n - S0),
                robot_histories=RING_HR + [5] * (n - S0), driver=request.param)
@@ -283,24 +288,38 @@ def test_kernel_switching_step_draw_for_draw(probe):
     u < (R - P)(1 - P). Each case is one environment (histories of 5 in 30-wide buffers); its
     tick is chosen so that the draw lies clearly on the intended side of the probability
     (switch or stay), or is the smallest available draw where the rule gives 0 (empty
-    histories, R = P, R < P).
+    histories, R = P, R < P). The cases run in rounds of as many as the world has
+    environments after the rings.
 
     Step A: robot 0 observes a hand-placed cone (known puck and robot colours), filling its
     empty histories, and decides. Step B: with those histories kept and nothing in its cone,
     it observes again (a task set anew: the other task in half the environments), and decides
     on the unchanged histories."""
+    w = probe
+    per_round = w.E - S0
+    switched_a, stayed_b = 0, []
+    for first in range(0, len(SWITCH_ENVS), per_round):
+        n_a, expect_b = _switching_round(w, SWITCH_ENVS[first:first + per_round])
+        switched_a += n_a
+        stayed_b += [task == k % 2 for k, task in enumerate(expect_b)]
+    assert 0 < switched_a < len(SWITCH_ENVS)  # both outcomes occur in step A
+    assert not all(stayed_b)  # some switched in step B too
+
+
+def _switching_round(w, cases):
+    """Steps A and B of :func:`test_kernel_switching_step_draw_for_draw` for ``cases`` in
+    environments ``S0 ..``; returns step A's number of switches and step B's tasks."""
     from lmms.kernels import rng
     from lmms.rule import switch_probability_counts
 
-    w = probe
     seed, ticks = w.host_seed, 900
-    envs = range(S0, w.E)
-    n = w.E - S0
-    assert list(w.run_ids[S0:]) == list(envs)  # the default run ids: the env index
+    n = len(cases)
+    envs = slice(S0, S0 + n)
+    assert list(w.run_ids[envs]) == list(range(S0, S0 + n))  # run ids: the env index
     st = _blank(w)
     expect_a = []
     cnt_p, cnt_r, n_switch = np.zeros((n, 2), int), np.zeros((n, 2), int), np.zeros(n, int)
-    for k, ((task, lp, a, lr, b), want) in enumerate(SWITCH_ENVS):
+    for k, ((task, lp, a, lr, b), want) in enumerate(cases):
         e = S0 + k
         _put_robot(st, e, 0, 0.0, 0.0, task=task, odo=2.5)
         # own/other colours interleaved in index order
@@ -329,16 +348,16 @@ def test_kernel_switching_step_draw_for_draw(probe):
     w.advance(1)
     st = w.state()
     h = w.histories()
-    assert np.array_equal(h["ph_len"][S0:, 0], cnt_p.sum(1))
-    assert np.array_equal(h["rh_len"][S0:, 0], cnt_r.sum(1))
-    assert np.array_equal(h["ph_cnt"][S0:, 0], cnt_p)
-    assert np.array_equal(h["rh_cnt"][S0:, 0], cnt_r)
-    assert st["task"][S0:, 0].tolist() == expect_a
-    assert np.array_equal(w.metrics()["switches"][S0:].sum(1), n_switch)
-    assert 0 < n_switch.sum() < n  # both outcomes occur
+    assert np.array_equal(h["ph_len"][envs, 0], cnt_p.sum(1))
+    assert np.array_equal(h["rh_len"][envs, 0], cnt_r.sum(1))
+    assert np.array_equal(h["ph_cnt"][envs, 0], cnt_p)
+    assert np.array_equal(h["rh_cnt"][envs, 0], cnt_r)
+    assert st["task"][envs, 0].tolist() == expect_a
+    assert np.array_equal(w.metrics()["switches"][envs].sum(1), n_switch)
     # the other robots did not observe (odometry 0)
-    assert w.metrics()["obs"][S0:].tolist() == [1] * n
+    assert w.metrics()["obs"][envs].tolist() == [1] * n
 
+    switched_a = int(n_switch.sum())
     # step B: nothing in the cone; the histories from step A decide
     st2 = _blank(w)
     expect_b = []
@@ -359,11 +378,11 @@ def test_kernel_switching_step_draw_for_draw(probe):
     w.advance(1)
     h2 = w.histories()
     for key in ("ph_len", "rh_len", "ph_cnt", "rh_cnt", "ph_head", "rh_head"):
-        assert np.array_equal(h2[key][S0:], h[key][S0:]), key
-    assert w.state()["task"][S0:, 0].tolist() == expect_b
-    assert np.array_equal(w.metrics()["switches"][S0:].sum(1), n_switch)
-    assert w.metrics()["obs"][S0:].tolist() == [2] * n
-    assert expect_b != [k % 2 for k in range(n)]  # some switched in step B too
+        assert np.array_equal(h2[key][envs], h[key][envs]), key
+    assert w.state()["task"][envs, 0].tolist() == expect_b
+    assert np.array_equal(w.metrics()["switches"][envs].sum(1), n_switch)
+    assert w.metrics()["obs"][envs].tolist() == [2] * n
+    return switched_a, expect_b
 
 
 # ------------------------------------------------------------------ 4. legality
@@ -371,13 +390,14 @@ def test_kernel_switching_step_draw_for_draw(probe):
 
 @pytest.mark.parametrize("driver", DRIVERS)
 def test_respawned_pucks_are_legal_and_many_were_collected(ti_runtime, driver):
-    """The paper's arena with 300 pucks, 1000 ticks, inspected after every tick. Every puck
+    """The paper's arena with 250 pucks (the small worlds' 256 puck slots: their engine),
+    1000 ticks, inspected after every tick. Every puck
     always lies within the wall clearance, R - max(puck radius, wall_clearance). A puck that
     moved was just respawned (pucks move only then): at that moment it is clear of every
     robot body (centre distance >= robot radius + puck radius) and of every puck not
     respawned in the same tick (>= one puck diameter); the initial layout is clear too.
-    Respawns equal the collected pucks, and there are hundreds of them (~870)."""
-    sc = _small(20, 300, history=10, duration=100.0)
+    Respawns equal the collected pucks, and there are hundreds of them (~700)."""
+    sc = _small(20, 250, history=10, duration=100.0)
     R = math.sqrt(sc.arena.area / math.pi)
     rr, pr = 0.5 * sc.robots.diameter, 0.5 * sc.pucks.diameter
     lim = R - max(pr, sc.pucks.wall_clearance)
