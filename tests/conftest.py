@@ -1,6 +1,7 @@
 """Shared fixtures: the Taichi CPU runtime (initialised per test session, reset after)."""
 
 import os
+import sys
 
 os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
 os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "False")
@@ -89,6 +90,17 @@ def ti_runtime():
     runtime.ensure_init("cpu", 2)
     yield
     runtime.reset()
+
+
+@pytest.fixture(autouse=True)
+def _suite_thread_count():
+    """After a test that ran Taichi at another thread count (a ``simulate(..., threads=1)``
+    in this process), Taichi is back at the suite's 2 threads: the tests after it build
+    their worlds on the current program, and would otherwise run (and compile) at 1."""
+    yield
+    rt = sys.modules.get("lmms.kernels.runtime")
+    if rt is not None and rt.current() not in (None, ("cpu", 2)):
+        rt.ensure_init("cpu", 2)
 
 
 @pytest.fixture

@@ -300,10 +300,12 @@ def test_a_user_process_can_issue_events():
 def test_event_choices_do_not_depend_on_the_process_split(monkeypatch):
     sc = failure_scenario("env")
     sc.run.duration = 1800.0
-    one = simulate(sc, runs=4, seed=9, threads=1, progress=False)
+    # at the suite's 2 threads (a run at 1 would restart this worker's Taichi program): too
+    # few env-ticks to split, then split at any size
+    one = simulate(sc, runs=4, seed=9, threads=2, progress=False)
     monkeypatch.setattr(runner, "SPLIT_MIN_ENV_TICKS", 0)
     split = simulate(sc, runs=4, seed=9, threads=2, progress=False)
-    assert split.meta["processes"] == 2
+    assert one.meta["processes"] == 1 and split.meta["processes"] == 2
     np.testing.assert_array_equal(one.alive, split.alive)
     np.testing.assert_array_equal(one.robot_fraction, split.robot_fraction)
 
@@ -343,7 +345,10 @@ def test_puck_fraction_schedules_give_the_bytes_of_the_code_before_events(driver
     sc.run.driver = driver
     sc.schedule.events = [ProportionChange(500.0, [0.8, 0.2]),
                           ProportionChange(1000.0, [0.1, 0.9])]
-    simulate(sc, runs=3, seed=7, threads=1, progress=False).save(tmp_path)
+    # the suite's 2 threads (results do not depend on them; too little work to split)
+    res = simulate(sc, runs=3, seed=7, threads=2, progress=False)
+    assert res.meta["processes"] == 1
+    res.save(tmp_path)
     h = hashlib.sha256()
     for name in ("timeseries.csv", "switches.csv", "observations.csv"):
         h.update((tmp_path / name).read_bytes())

@@ -86,7 +86,7 @@ def scenarios(draw, driver: str) -> tuple[Scenario, list[tuple[int, int]]]:
     sc.run.runs = draw(st.integers(1, 3))
     sc.run.seed = draw(st.integers(0, 2**32 - 1))
     sc.run.driver = driver
-    sc.run.threads = 1
+    sc.run.threads = 2  # the suite's (conftest): another count restarts Taichi's program
     slots = st.sampled_from([t + 5.0 for t in range(0, int(sc.run.duration) - 5, 10)])
     times = sorted(draw(st.sets(slots, max_size=4)))
     events = []

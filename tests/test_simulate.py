@@ -131,11 +131,13 @@ def test_robot_driver_runs_split_over_worker_processes_identically(ti_runtime, m
     workers too, with the same result as one process; a single run is never split."""
     from lmms import runner
 
-    monkeypatch.setattr(runner, "SPLIT_MIN_ROBOT_TICKS", 0)
     sc = short_paper(duration=300.0)
     sc.run.driver = "robot"
+    # one process first (too few robot-ticks to split), at the suite's 2 threads (a run at
+    # 1 would restart this worker's Taichi program), then split at any size
+    b = runner.simulate(sc, runs=3, seed=5, threads=2)
+    monkeypatch.setattr(runner, "SPLIT_MIN_ROBOT_TICKS", 0)
     a = runner.simulate(sc, runs=3, seed=5, threads=2)
-    b = runner.simulate(sc, runs=3, seed=5, threads=1)
     assert a.meta["driver"] == b.meta["driver"] == "robot"
     assert a.meta["processes"] == 2 and b.meta["processes"] == 1
     for name in ("robot_fraction", "puck_fraction", "collected", "switches", "observations",
@@ -175,10 +177,10 @@ def test_split_over_worker_processes_is_identical(ti_runtime, monkeypatch):
     process (every draw is keyed by seed and run id, not by position in a batch)."""
     from lmms import runner
 
-    monkeypatch.setattr(runner, "SPLIT_MIN_ENV_TICKS", 0)
     sc = short_paper(duration=600.0)
+    b = runner.simulate(sc, runs=3, seed=4, threads=2)  # too few env-ticks to split
+    monkeypatch.setattr(runner, "SPLIT_MIN_ENV_TICKS", 0)
     a = runner.simulate(sc, runs=3, seed=4, threads=2)
-    b = runner.simulate(sc, runs=3, seed=4, threads=1)
     assert a.meta["processes"] == 2 and b.meta["processes"] == 1
     for name in ("robot_fraction", "puck_fraction", "collected", "switches", "observations",
                  "pucks_seen", "robots_seen"):
