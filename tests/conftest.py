@@ -13,7 +13,7 @@ import pytest  # noqa: E402
 #: here that did use Taichi would only be slower (it might compile an engine the children
 #: are compiling), never wrong.
 NO_TAICHI = frozenset({
-    "test_architecture.py", "test_compare.py", "test_des.py", "test_docs_reference.py",
+    "test_architecture.py", "test_des.py", "test_docs_reference.py",
     "test_fuzz.py", "test_levels_events.py", "test_metrics.py", "test_ode.py",
     "test_ode_modal.py", "test_ode_tasks.py", "test_plots.py", "test_result.py",
     "test_result_frames.py", "test_scenario.py", "test_tasks.py",
@@ -126,12 +126,34 @@ def run_children():
     ``python -c code args`` per key (Taichi's version check and banner off), waits for all
     and returns ``{key: stderr}``; a child that fails (a crash, or a kill for memory: a
     negative return code) fails the test with its stderr, and on a timeout or any error every
-    child still running is killed, so none outlives the test."""
-    import os
+    child still running is killed, so none outlives the test. ``exclusive="name"``: the
+    children run while no other test's children of that name do (a lock file shared by the
+    run's workers): tests whose children compile the same engines compile them once, not
+    at the same time in two workers."""
+    import contextlib
+    import fcntl
     import subprocess
-    import sys
+    import tempfile
 
-    def run(code: str, args: dict, timeout: float = 900.0) -> dict:
+    @contextlib.contextmanager
+    def lock(name):
+        if name is None:
+            yield
+            return
+        path = os.path.join(tempfile.gettempdir(), f"lmms-tests-{os.getuid()}-{name}.lock")
+        with open(path, "w") as f:
+            fcntl.flock(f, fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(f, fcntl.LOCK_UN)
+
+    def run(code: str, args: dict, timeout: float = 900.0, exclusive: str | None = None
+            ) -> dict:
+        with lock(exclusive):
+            return _run(code, args, timeout)
+
+    def _run(code: str, args: dict, timeout: float) -> dict:
         env = dict(os.environ, TI_SKIP_VERSION_CHECK="ON", ENABLE_TAICHI_HEADER_PRINT="False")
         procs = {}
         try:

@@ -153,14 +153,16 @@ def test_well_mixed_levels_take_walled_arenas_only_calibrated():
 
 @pytest.fixture
 def maze_world(ti_runtime):
-    """The maze's env-driver world, reset; closed after the test, so the next test of its
-    engine takes it from the pool (no compile, no cache load)."""
-    from lmms.kernels.world import World
-
-    w = World(maze(), E, seed=5, driver="env")
+    """The maze's env-driver world, reset; built as one of :func:`_maze_pair` (the robot
+    world first, then this one: the same field ids, and kernels, as every pair of the
+    maze), both closed after the test, so the next test of the maze takes them from the
+    pool (no compile, no cache load)."""
+    worlds = _maze_pair(maze(), 5)
+    w = worlds["env"]
     w.reset()
     yield w
-    w.close()
+    for v in worlds.values():
+        v.close()
 
 
 def _maze_pair(sc, seed: int) -> dict:
@@ -708,7 +710,8 @@ def test_puck_sources_by_colour_of_the_floor_plan(tmp_path, ti_runtime):
     assert red.area == pytest.approx(9 * 1.4 ** 2) and len(red.edges) == 4
     green = arena.source_region(sc.pucks.sources[1], sc.arena)
     assert green.inside([3.5], [0.0])[0] and not green.inside([-3.5], [3.0])[0]
-    w = World(sc, E, seed=3, driver="env")
+    pair = _maze_pair(sc, 3)  # the maze's kernels, as the pair builds them
+    w = pair["env"]
     try:
         assert w.engine_key() == World._configured(maze(), E, driver="env").engine_key()
         w.reset()
@@ -724,7 +727,8 @@ def test_puck_sources_by_colour_of_the_floor_plan(tmp_path, ti_runtime):
         collected = int(m["collected"].sum())
         assert collected > 5 and m["respawn_fail"].sum() == 0
     finally:
-        w.close()
+        for v in pair.values():
+            v.close()
 
 
 @pytest.mark.parametrize("change,needle", [

@@ -514,7 +514,8 @@ def test_robot_driver_identical_at_1_and_2_threads(tmp_path, run_children):
     robots and 4 800 pucks: above Taichi's serial threshold; atomics, spatial re-sorts) for
     200 ticks: every state array, history and metric is bit-identical."""
     paths = {t: tmp_path / f"t{t}.npz" for t in (1, 2)}
-    run_children(_CHILD, {t: [t, p] for t, p in paths.items()})
+    # the engines of test_sensing's thread test: compiled once, whichever runs first
+    run_children(_CHILD, {t: [t, p] for t, p in paths.items()}, exclusive="thread-engines")
     a, b = (dict(np.load(paths[t])) for t in (1, 2))
     assert int(a.pop("threads")) == 1 and int(b.pop("threads")) == 2
     _assert_same(a, b, "1 vs 2 threads")

@@ -384,7 +384,8 @@ def test_robot_driver_with_noise_identical_at_1_and_2_threads(tmp_path, run_chil
     robot-parallel driver (one tick per launch, every loop 2 400 iterations: split over the
     threads), Taichi at 1 and at 2 CPU threads: bit-identical state, histories and metrics."""
     paths = {t: tmp_path / f"t{t}.npz" for t in (1, 2)}
-    run_children(_CHILD, {t: [t, p] for t, p in paths.items()})
+    # the engines of test_pinned_kernels' thread test: compiled once, whichever runs first
+    run_children(_CHILD, {t: [t, p] for t, p in paths.items()}, exclusive="thread-engines")
     a, b = (dict(np.load(paths[t])) for t in (1, 2))
     assert set(a) == set(b)
     for k in a:
