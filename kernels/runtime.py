@@ -37,6 +37,8 @@ import weakref
 
 import taichi as ti
 
+from lmms.kernels import trace_memo
+
 _current: tuple | None = None
 
 #: Taichi offline-cache size limit in bytes (module docstring)
@@ -179,6 +181,7 @@ def ensure_init(backend: str = "cpu", threads: int = 0, *, profile: bool = False
     # fresh program here would only throw the pool away
     if _current == want:
         return
+    trace_memo.install()  # Taichi's tracing, its repeated look-ups done once (that module)
     if _current is not None:
         _drop_pool()
         ti.reset()

@@ -104,3 +104,66 @@ def test_offline_cache_limit_is_raised_unless_the_user_sets_it(run_children, mon
     monkeypatch.setenv("TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES", "123456789")
     err = run_children(_CACHE_CHILD, {"user": []}, timeout=300)
     assert err["user"].split()[-1] == "123456789"
+
+
+_TRACE_CHILD = """
+import os, sys
+os.environ["TI_OFFLINE_CACHE_FILE_PATH"] = sys.argv[1]
+import taichi as ti
+from lmms.kernels import runtime, trace_memo
+runtime.ensure_init("cpu", 1)
+assert trace_memo._installed == (os.environ.get("LMMS_TAICHI_TRACE_MEMO") != "0")
+
+@ti.func
+def bump(v, k):
+    # a function traced at several call sites: its source and positions are looked up once
+    w = v * 2.0 + k
+    if w > 3.0:
+        w -= 1.0
+    return w
+
+x = ti.field(ti.f32, 8)
+
+@ti.kernel
+def fill(a: ti.f32):
+    for i in x:
+        x[i] = bump(bump(a, i), 1) + bump(a * 0.5, 2)
+
+@ti.kernel
+def broken(a: ti.f32):
+    for i in x:
+        x[i] = bump(a, i) + ti.Vector([1.0, 2.0]) @ 3
+
+fill(1.5)
+print(x.to_numpy().tolist())
+try:
+    broken(1.0)
+except Exception as err:
+    print(type(err).__name__, str(err))
+runtime.reset()
+"""
+
+
+def test_trace_memo_keeps_kernels_cache_keys_and_error_messages(tmp_path, run_children,
+                                                                monkeypatch):
+    """lmms.kernels.trace_memo (on unless LMMS_TAICHI_TRACE_MEMO=0) changes nothing Taichi
+    makes: a kernel calling a function at three sites compiles to the same offline-cache
+    entries with and without it (same keys: same IR), computes the same values, and a kernel
+    that does not compile fails with the same message, position text included."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "trace_child.py"  # a file: Taichi reads a kernel's source
+    script.write_text(_TRACE_CHILD)
+    out = {}
+    for memo in ("0", "1"):
+        monkeypatch.setenv("LMMS_TAICHI_TRACE_MEMO", memo)
+        cache = tmp_path / f"cache{memo}"
+        p = subprocess.run([sys.executable, str(script), str(cache)],
+                           capture_output=True, text=True, timeout=300)
+        assert p.returncode == 0, p.stderr[-3000:]
+        out[memo] = (p.stdout, sorted(f.name for f in cache.glob("*.tic")))
+    (text0, keys0), (text1, keys1) = out["0"], out["1"]
+    assert keys0 and keys0 == keys1
+    assert text0 == text1
+    assert 'trace_child.py", line' in text0 and "bump(a, i) + ti.Vector" in text0
