@@ -1,4 +1,9 @@
-"""Shared fixtures: the Taichi CPU runtime (initialised per test session, reset after)."""
+"""Shared fixtures: the Taichi CPU runtime (initialised per test session, reset after).
+
+World fixtures are per test, never per module: a closed world goes to the pool and the next
+test of its engine takes it over at no cost, while a world held open across tests would make
+every world another test builds meanwhile get other field ids, so its kernels would miss
+Taichi's cache and compile again (``World.side_by_side``)."""
 
 import os
 import sys

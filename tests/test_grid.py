@@ -28,7 +28,7 @@ def crowded_scenario() -> Scenario:
     return sc
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def robot_world(ti_runtime):
     from lmms.kernels.world import World
 

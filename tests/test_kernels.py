@@ -29,7 +29,7 @@ def probe_scenario() -> Scenario:
     return sc
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def world(ti_runtime):
     from lmms.kernels.world import World
 

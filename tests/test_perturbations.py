@@ -17,7 +17,7 @@ def small_scenario(robots=3, pucks=4) -> Scenario:
     return sc
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def probe(ti_runtime):
     """4 environments, 3 robots and 4 puck slots, for hand-placed cases."""
     from lmms.kernels.world import World

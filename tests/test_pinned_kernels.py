@@ -164,7 +164,8 @@ def _with_duration(sc, duration):
 
 # ------------------------------------------------------------------ 2 and 3: one probe world
 
-# The ring-buffer and switching tests share one world per driver (one compilation each):
+# The ring-buffer and switching tests share one engine per driver (the fixture is per test:
+# its world goes back to the pool, and the next test takes it):
 # environments 0-2 for the rings, the rest (H = 5) one per switching case. Buffers are 30
 # wide, so every ring with H < 30 lives in a wider buffer.
 RING_HP, RING_HR = [3, 10, 30], [10, 3, 30]
@@ -214,7 +215,7 @@ S0 = len(RING_HP)  # the first switching environment
 PROBE_ENVS = 16
 
 
-@pytest.fixture(scope="module", params=DRIVERS)
+@pytest.fixture(params=DRIVERS)
 def probe(request, ti_runtime):
     n = PROBE_ENVS
     w = _world(_small(14, 40, history=5), n, seed=5,

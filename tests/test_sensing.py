@@ -174,7 +174,7 @@ def _layout(far: bool):
     return pucks, beacons
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def noisy(ti_runtime):
     """The env-driver world with every noise source on (no occlusion), in a huge arena."""
     sc = _scenario(ODO_ROBOTS, N_PUCKS, history=30, area=HUGE_AREA,

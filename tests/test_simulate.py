@@ -15,7 +15,7 @@ def short_paper(duration=3000.0, history=10) -> Scenario:
     return sc
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture
 def paper_world(ti_runtime):
     from lmms.kernels.world import World
 
